@@ -1,0 +1,48 @@
+"""The `hybrid-vio` command line: sub-commands live in `hybrid_vio/commands/`, one module each.
+
+A `HybridVioError` (bad input) becomes one line on stderr and exit status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+import hybrid_vio.commands
+from hybrid_vio import __version__
+from hybrid_vio.errors import HybridVioError
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hybrid-vio",
+        description="EMA-VIO learned visual-inertial odometry, fused with a GTSAM iSAM2 sliding window.")
+    parser.add_argument("--version", action="version", version=f"hybrid-vio {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(hybrid_vio.commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"hybrid_vio.commands.{info.name}")
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except HybridVioError as err:
+        print(f"hybrid-vio {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"hybrid-vio {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Strict YAML -> frozen dataclass loading.
+
+Config classes are plain frozen dataclasses defined next to the code they configure (`network/config.py`,
+`graph/config.py`, ...), with a one-line docstring per field and range checks in `__post_init__` that raise
+`ValueError`. This module reads a YAML file with the safe loader and builds such a class, refusing unknown keys,
+wrong types and out-of-range values with a `HybridVioError` that names the file, the key and what is allowed.
+YAML values only override the dataclass defaults.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from hybrid_vio.errors import HybridVioError
+
+T = TypeVar("T")
+
+
+def load_yaml_mapping(path: str | Path) -> dict:
+    """Read a YAML file whose top level is a mapping (OpenCV's `%YAML:1.0` header line is tolerated)."""
+    path = Path(path)
+    if not path.is_file():
+        raise HybridVioError("file not found", path=path)
+    text = path.read_text()
+    if text.startswith("%YAML:"):  # OpenCV/EuRoC files: PyYAML only knows '%YAML 1.x'
+        text = text.split("\n", 1)[1] if "\n" in text else ""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        line = None if mark is None else mark.line + 1
+        raise HybridVioError(f"not valid YAML ({getattr(err, 'problem', err)})", path=path, line=line) from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise HybridVioError("the top level must be a mapping of keys to values", path=path)
+    return data
+
+
+def load_config(path: str | Path, cls: type[T]) -> T:
+    """Load `path` into the frozen dataclass `cls` (nested dataclasses allowed)."""
+    return from_dict(load_yaml_mapping(path), cls, source=str(path))
+
+
+def from_dict(data: dict, cls: type[T], *, source: str = "<config>", prefix: str = "") -> T:
+    """Build dataclass `cls` from a mapping; every error names `source` and the dotted key."""
+    if not isinstance(data, dict):
+        raise HybridVioError(f"expected a mapping for {cls.__name__}, got {type(data).__name__}",
+                             path=source, key=prefix.rstrip(".") or None)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise HybridVioError(f"unknown key; allowed keys: {', '.join(sorted(fields))}",
+                             path=source, key=prefix + str(unknown[0]))
+    hints = typing.get_type_hints(cls)
+    kwargs = {name: _convert(value, hints[name], source, prefix + name) for name, value in data.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as err:
+        raise HybridVioError(str(err), path=source, key=prefix.rstrip(".") or None) from None
+    except TypeError as err:  # a required field is missing
+        raise HybridVioError(str(err), path=source, key=prefix.rstrip(".") or None) from None
+
+
+def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if dataclasses.is_dataclass(hint):
+        return from_dict(value, hint, source=source, prefix=key + ".")
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _convert(value, arg, source, key)
+            except HybridVioError as err:
+                errors.append(err.what)
+        raise HybridVioError("; ".join(errors), path=source, key=key)
+    if origin is typing.Literal:
+        if value not in args:
+            raise HybridVioError(f"got {value!r}; allowed values: {', '.join(map(repr, args))}",
+                                 path=source, key=key)
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise HybridVioError(f"expected a list, got {value!r}", path=source, key=key)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], source, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise HybridVioError(f"expected a list of {len(args)} values, got {len(value)}", path=source, key=key)
+        return tuple(_convert(v, a, source, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise HybridVioError(f"expected a number, got {value!r}", path=source, key=key)
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise HybridVioError(f"expected a whole number, got {value!r}", path=source, key=key)
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise HybridVioError(f"expected true or false, got {value!r}", path=source, key=key)
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise HybridVioError(f"expected a string, got {value!r}", path=source, key=key)
+        return value
+    raise HybridVioError(f"config field type {hint!r} is not supported by the loader", path=source, key=key)
+
+
+def to_dict(config: Any) -> dict:
+    """A dataclass config as plain YAML-able Python values (tuples become lists)."""
+    def plain(value):
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+    return plain(dataclasses.asdict(config))

@@ -1,0 +1,158 @@
+"""The sequence data model: camera frames (read lazily), IMU at its native rate, ground truth, calibration.
+
+Frames and units:
+- `Sequence.gt.poses[k]` is `T_world_cam` of camera frame k (world = the dataset's ground-truth frame).
+- `ImuSamples` are in the IMU frame; `Calibration.T_cam_imu` maps IMU-frame points into the camera frame.
+- `gravity_world_m_s2` is the gravity vector (m/s^2) in the ground-truth world frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.trajectory import Trajectory, check_rotations, check_timestamps
+
+
+@dataclass(frozen=True)
+class ImuSamples:
+    """t_s (M,) strictly increasing; gyro_rad_s (M, 3); accel_m_s2 (M, 3) specific force; all in the IMU frame."""
+
+    t_s: np.ndarray
+    gyro_rad_s: np.ndarray
+    accel_m_s2: np.ndarray
+
+    def __post_init__(self):
+        t_s = np.asarray(self.t_s, dtype=float)
+        gyro = np.asarray(self.gyro_rad_s, dtype=float)
+        accel = np.asarray(self.accel_m_s2, dtype=float)
+        if t_s.ndim != 1 or gyro.shape != (len(t_s), 3) or accel.shape != (len(t_s), 3):
+            raise HybridVioError(f"IMU arrays must be (M,), (M, 3), (M, 3); got {t_s.shape}, {gyro.shape}, "
+                                 f"{accel.shape}")
+        check_timestamps(t_s, "IMU timestamps")
+        for name, values in (("gyro", gyro), ("accel", accel)):
+            bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+            if bad.size:
+                raise HybridVioError(f"IMU {name} sample {int(bad[0])} is not finite")
+        for a in (t_s, gyro, accel):
+            a.setflags(write=False)
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "gyro_rad_s", gyro)
+        object.__setattr__(self, "accel_m_s2", accel)
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def between(self, t0: float, t1: float) -> "ImuSamples":
+        """The samples with t0 <= t <= t1."""
+        keep = (self.t_s >= t0) & (self.t_s <= t1)
+        return ImuSamples(self.t_s[keep], self.gyro_rad_s[keep], self.accel_m_s2[keep])
+
+    @property
+    def rate_hz(self) -> float:
+        return float(1.0 / np.median(np.diff(self.t_s))) if len(self) > 1 else float("nan")
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels, image size, and distortion coefficients (OpenCV order k1 k2 p1 p2 [k3])."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple[float, ...] = ()
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """camera intrinsics and the camera-IMU extrinsic T_cam_imu (4, 4); `source` says where the numbers came from."""
+
+    camera: CameraIntrinsics
+    T_cam_imu: np.ndarray
+    source: str = ""
+
+    def __post_init__(self):
+        T = np.asarray(self.T_cam_imu, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise HybridVioError(f"T_cam_imu must be a finite 4x4 matrix, got shape {T.shape}")
+        check_rotations(T[None, :3, :3], "T_cam_imu rotation")
+        object.__setattr__(self, "T_cam_imu", T)
+
+
+class ImageSource:
+    """Lazy access to the N camera images of a sequence: nothing is read until `read(k)`.
+
+    `paths[k]` may be missing on disk (a dropped frame): `has(k)` tells, `read(k)` raises a HybridVioError naming
+    the file and frame. Images come back as uint8 (H, W) grey, and must have the size of the calibration.
+    """
+
+    def __init__(self, paths: list[Path], width: int | None = None, height: int | None = None,
+                 reader: Callable[[Path], np.ndarray | None] | None = None):
+        self.paths = [Path(p) for p in paths]
+        self.width, self.height = width, height
+        self._reader = reader or (lambda p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def has(self, k: int) -> bool:
+        return self.paths[k].is_file()
+
+    def read(self, k: int) -> np.ndarray:
+        path = self.paths[k]
+        if not path.is_file():
+            raise HybridVioError("image file is missing", path=path, frame=k)
+        image = self._reader(path)
+        if image is None:
+            raise HybridVioError("image cannot be decoded (truncated or not an image)", path=path, frame=k)
+        if self.width is not None and (image.shape[1], image.shape[0]) != (self.width, self.height):
+            raise HybridVioError(f"image is {image.shape[1]}x{image.shape[0]}, calibration says "
+                                 f"{self.width}x{self.height}", path=path, frame=k)
+        return image
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """One recording: camera timestamps cam_t_s (N,), optional lazy images, IMU, ground truth at camera times.
+
+    imu_interval_valid (N-1,) bool: False where the IMU between frames k and k+1 has a gap (its samples are then
+    absent from `imu`). gt.t_s equals cam_t_s where gt is given.
+    """
+
+    name: str
+    cam_t_s: np.ndarray
+    calib: Calibration
+    images: ImageSource | None = None
+    imu: ImuSamples | None = None
+    gt: Trajectory | None = None
+    gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
+    imu_interval_valid: np.ndarray | None = None
+    imu_noise: dict | None = None
+
+    def __post_init__(self):
+        cam_t_s = np.asarray(self.cam_t_s, dtype=float)
+        check_timestamps(cam_t_s, f"sequence {self.name} camera timestamps")
+        object.__setattr__(self, "cam_t_s", cam_t_s)
+        n = len(cam_t_s)
+        if self.images is not None and len(self.images) != n:
+            raise HybridVioError(f"sequence {self.name}: {len(self.images)} images for {n} camera timestamps")
+        if self.gt is not None and (len(self.gt) != n or not np.allclose(self.gt.t_s, cam_t_s)):
+            raise HybridVioError(f"sequence {self.name}: ground truth must be given at the {n} camera times")
+        if self.imu_interval_valid is None:
+            object.__setattr__(self, "imu_interval_valid", np.full(max(n - 1, 0), self.imu is not None))
+        elif len(self.imu_interval_valid) != max(n - 1, 0):
+            raise HybridVioError(f"sequence {self.name}: imu_interval_valid must have {n - 1} entries")
+
+    def __len__(self) -> int:
+        return len(self.cam_t_s)

@@ -1,0 +1,40 @@
+"""Shared fixtures.
+
+Real data (KITTI ground truth and IMU, the EuRoC clip) is found through ONE setting: the environment variable
+HYBRID_VIO_DATA, default `../shared/data` next to the repository root. Tests that need it are skipped, with the
+reason, when it is absent; under CI (CI=true) a missing data folder is an error instead, since CI has the data.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+def shared_data_dir() -> Path:
+    return Path(os.environ.get("HYBRID_VIO_DATA", str(DEFAULT_DATA)))
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        reason = f"real data not found at {path} (set HYBRID_VIO_DATA to the folder holding kitti/ and euroc/)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    return path
+
+
+@pytest.fixture(scope="session")
+def kitti_dir() -> Path:
+    """The folder with `poses/NN.txt` and `imu/NN.mat` of real KITTI."""
+    return _require(shared_data_dir() / "kitti")
+
+
+@pytest.fixture(scope="session")
+def euroc_clip_dir() -> Path:
+    """The real EuRoC V1_01 clip in the ASL layout (holds `mav0/`)."""
+    return _require(shared_data_dir() / "euroc" / "V1_01_clip")
