@@ -139,6 +139,9 @@ class Sequence:
     gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
     imu_interval_valid: np.ndarray | None = None
     imu_noise: dict | None = None
+    gt_states: dict = field(default_factory=dict)
+    """Extra ground-truth states at camera times where the dataset has them (EuRoC: velocity_world_m_s,
+    gyro_bias_rad_s, accel_bias_m_s2, each (N, 3))."""
 
     def __post_init__(self):
         cam_t_s = np.asarray(self.cam_t_s, dtype=float)

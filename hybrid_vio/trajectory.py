@@ -42,8 +42,15 @@ def check_timestamps(t_s: np.ndarray, what: str = "timestamps", path=None, first
     bad = np.flatnonzero(step <= 0 if strict else step < 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise HybridVioError(f"{what}: time {t_s[k]!r} does not increase after {t_s[k - 1]!r}", path=path,
+        raise HybridVioError(f"{what}: time {float(t_s[k])!r} does not increase after {float(t_s[k - 1])!r}", path=path,
                              line=None if first_line is None else first_line + k, frame=k if first_line is None else None)
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest to a 3x3 matrix M in the Frobenius norm."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
 
 
 @dataclass(frozen=True)
@@ -82,11 +89,16 @@ class Trajectory:
 
     @classmethod
     def from_relative(cls, t_s: np.ndarray, relative: np.ndarray, first: np.ndarray | None = None) -> "Trajectory":
-        """Compose relative poses (N-1, 4, 4) `T_k_k+1` from `first` (default identity) into N poses."""
+        """Compose relative poses (N-1, 4, 4) `T_k_k+1` from `first` (default identity) into N poses.
+
+        Each product is projected back onto SO(3): rounding in thousands of products (and file precision of the
+        inputs) would otherwise drift out of the rotation tolerance.
+        """
         poses = np.empty((len(relative) + 1, 4, 4))
         poses[0] = np.eye(4) if first is None else first
         for k, rel in enumerate(relative):
             poses[k + 1] = poses[k] @ rel
+            poses[k + 1, :3, :3] = nearest_rotation(poses[k + 1, :3, :3])
         return cls(t_s, poses)
 
     def relative(self, step: int = 1) -> np.ndarray:
@@ -106,7 +118,7 @@ class Trajectory:
         outside = (t_query < self.t_s[0] - 1e-9) | (t_query > self.t_s[-1] + 1e-9)
         if outside.any():
             k = int(np.flatnonzero(outside)[0])
-            raise HybridVioError(f"time {t_query[k]!r} is outside the trajectory [{self.t_s[0]!r}, {self.t_s[-1]!r}]")
+            raise HybridVioError(f"time {float(t_query[k])!r} is outside the trajectory [{float(self.t_s[0])!r}, {float(self.t_s[-1])!r}]")
         t_clip = np.clip(t_query, self.t_s[0], self.t_s[-1])
         R = Slerp(self.t_s, Rotation.from_matrix(self.poses[:, :3, :3]))(t_clip).as_matrix()
         p = np.stack([np.interp(t_clip, self.t_s, self.positions[:, i]) for i in range(3)], axis=1)

@@ -1,0 +1,91 @@
+"""`hybrid-vio evaluate`: the paper's metrics of an estimated trajectory against ground truth."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.formats import read_trajectory
+from hybrid_vio.trajectory import Trajectory
+
+VERTICAL_AXIS = {"kitti": 1, "tum": 2, "euroc": 2}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="metrics of an estimated trajectory against ground truth",
+        description="KITTI devkit t_rel / r_rel (with the per-length breakdown), ATE RMSE (no, SE(3), Sim(3) "
+                    "alignment), RPE per frame and the horizontal position error. KITTI files are matched line by "
+                    "line; TUM / EuRoC files by timestamp.")
+    p.add_argument("--gt", required=True, help="ground-truth trajectory file")
+    p.add_argument("--est", required=True, help="estimated trajectory file")
+    p.add_argument("--format", choices=sorted(VERTICAL_AXIS), default="kitti", help="file format of both files")
+    p.add_argument("--vertical-axis", type=int, choices=(0, 1, 2), default=None,
+                   help="world axis normal to the ground for the horizontal error (default: 1 for kitti "
+                        "(camera y down), 2 for tum/euroc)")
+    p.add_argument("--max-time-diff", type=float, default=0.01,
+                   help="largest timestamp difference (s) that matches a TUM/EuRoC pose to a ground-truth pose")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.add_argument("--plot", metavar="OUT.png", help="write a top view and the error per segment length")
+    p.set_defaults(func=run)
+
+
+def associate(gt: Trajectory, est: Trajectory, max_diff_s: float) -> tuple[Trajectory, Trajectory]:
+    """Pairs of poses whose timestamps differ by at most max_diff_s (nearest estimate for each truth pose)."""
+    idx = np.clip(np.searchsorted(est.t_s, gt.t_s), 1, len(est) - 1)
+    left_closer = np.abs(est.t_s[idx - 1] - gt.t_s) <= np.abs(est.t_s[idx] - gt.t_s)
+    nearest = np.where(left_closer, idx - 1, idx)
+    ok = np.abs(est.t_s[nearest] - gt.t_s) <= max_diff_s
+    _, unique = np.unique(nearest[ok], return_index=True)
+    gt_idx = np.flatnonzero(ok)[unique]
+    if len(gt_idx) < 2:
+        raise HybridVioError(f"fewer than 2 poses of the estimate lie within {max_diff_s} s of a ground-truth pose")
+    return gt.subset(gt_idx), est.subset(nearest[gt_idx])
+
+
+def run(args) -> int:
+    from hybrid_vio.metrics import evaluate
+
+    gt = read_trajectory(args.gt, args.format)
+    est = read_trajectory(args.est, args.format)
+    if args.format == "kitti":
+        if len(gt) != len(est):
+            raise HybridVioError(f"{len(est)} poses, but the ground truth {args.gt} has {len(gt)}", path=args.est)
+    else:
+        gt, est = associate(gt, est, args.max_time_diff)
+    vertical = VERTICAL_AXIS[args.format] if args.vertical_axis is None else args.vertical_axis
+    summary = evaluate(gt, est, vertical_axis=vertical)
+    if args.plot:
+        from hybrid_vio.plots import evaluation_figure
+        evaluation_figure(args.plot, gt, {"estimate": est}, {"estimate": summary.per_length}, vertical,
+                          title=f"{args.est} vs {args.gt}")
+    if args.json:
+        print(json.dumps(summary.as_dict()))
+    else:
+        print(format_table(summary))
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def format_table(summary) -> str:
+    rows = [
+        ("t_rel (KITTI devkit)", f"{summary.t_rel_pct:.3f} %"),
+        ("r_rel (KITTI devkit)", f"{summary.r_rel_deg_per_100m:.3f} deg/100 m"),
+        ("devkit segments", f"{summary.segments}"),
+        ("ATE RMSE, no alignment", f"{summary.ate_m:.3f} m"),
+        ("ATE RMSE, SE(3) aligned", f"{summary.ate_se3_m:.3f} m"),
+        ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m"),
+        ("RPE per frame, translation", f"{summary.rpe_trans_m:.4f} m"),
+        ("RPE per frame, rotation", f"{summary.rpe_rot_deg:.4f} deg"),
+        ("horizontal position error", f"{summary.hpe_m:.3f} m"),
+        ("path length", f"{summary.path_length_m:.1f} m"),
+    ]
+    lines = [f"{name:<28} {value}" for name, value in rows]
+    if summary.per_length:
+        lines.append("per segment length:   length   t_rel %   r_rel deg/100m   segments")
+        for length, v in summary.per_length.items():
+            lines.append(f"{'':<22}{length:>7.0f} {v['t_rel_pct']:>9.3f} {v['r_rel_deg_per_100m']:>16.3f} "
+                         f"{v['segments']:>10d}")
+    return "\n".join(lines)

@@ -1,0 +1,119 @@
+"""EuRoC MAV ASL layout loader (`mav0/cam0`, `mav0/imu0`, `mav0/state_groundtruth_estimate0`).
+
+Frames: the body frame B is the IMU frame (imu0's T_BS is the identity in EuRoC); `cam0/sensor.yaml` T_BS is
+T_body_cam. Ground truth rows are T_world_body (Vicon world, z up, gravity -z), interpolated to the image times and
+moved to the camera: T_world_cam = T_world_body @ T_body_cam.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hybrid_vio.config import load_yaml_mapping
+from hybrid_vio.conventions import se3_inverse
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.formats import read_euroc_gt, read_table
+from hybrid_vio.sequence import Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
+
+GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -9.81])
+
+
+def _mav0(path: Path) -> Path:
+    path = Path(path)
+    mav0 = path if path.name == "mav0" else path / "mav0"
+    if not mav0.is_dir():
+        raise HybridVioError("no mav0/ folder (expected the EuRoC ASL layout)", path=path)
+    return mav0
+
+
+def _sensor_transform(yaml_path: Path) -> np.ndarray:
+    data = load_yaml_mapping(yaml_path)
+    try:
+        T = np.array(data["T_BS"]["data"], dtype=float).reshape(4, 4)
+    except (KeyError, TypeError, ValueError):
+        raise HybridVioError("T_BS must hold 16 numbers under 'data'", path=yaml_path, key="T_BS") from None
+    return T
+
+
+def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
+    """(intrinsics, T_body_cam) of cam0."""
+    path = mav0 / "cam0" / "sensor.yaml"
+    data = load_yaml_mapping(path)
+    try:
+        fx, fy, cx, cy = (float(v) for v in data["intrinsics"])
+        width, height = (int(v) for v in data["resolution"])
+        distortion = tuple(float(v) for v in data.get("distortion_coefficients", ()))
+    except (KeyError, TypeError, ValueError) as err:
+        raise HybridVioError(f"camera calibration incomplete or malformed ({err})", path=path) from None
+    return CameraIntrinsics(fx, fy, cx, cy, width, height, distortion), _sensor_transform(path)
+
+
+def read_imu_csv(path: Path) -> ImuSamples:
+    """imu0/data.csv: t_ns, gyro x y z (rad/s), accel x y z (m/s^2)."""
+    values, lines = read_table(path, 7, delimiter=",")
+    try:
+        return ImuSamples(values[:, 0] * 1e-9, values[:, 1:4], values[:, 4:7])
+    except HybridVioError as err:
+        raise HybridVioError(err.what, path=path) from None
+
+
+def read_imu_noise(path: Path) -> dict:
+    data = load_yaml_mapping(path)
+    keys = ("gyroscope_noise_density", "gyroscope_random_walk", "accelerometer_noise_density",
+            "accelerometer_random_walk")
+    return {k: float(data[k]) for k in keys if k in data}
+
+
+def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
+    """Load a EuRoC sequence folder (the one holding mav0/, or mav0/ itself)."""
+    mav0 = _mav0(Path(path))
+    camera, T_body_cam = read_camera_calibration(mav0)
+    T_body_imu = _sensor_transform(mav0 / "imu0" / "sensor.yaml")
+    calib = Calibration(camera, se3_inverse(T_body_cam) @ T_body_imu, source=f"{mav0}/cam0/sensor.yaml")
+
+    frames_csv = mav0 / "cam0" / "data.csv"
+    table = _read_image_list(frames_csv)
+    cam_t_ns = np.array([t for t, _ in table], dtype=np.int64)
+    cam_t_s = cam_t_ns * 1e-9
+    images = ImageSource([mav0 / "cam0" / "data" / name for _, name in table], camera.width, camera.height) \
+        if with_images else None
+
+    imu = read_imu_csv(mav0 / "imu0" / "data.csv")
+    gt_path = mav0 / "state_groundtruth_estimate0" / "data.csv"
+    gt, gt_states = None, {}
+    if gt_path.is_file():
+        body, extras = read_euroc_gt(gt_path)
+        covered = (cam_t_s >= body.t_s[0]) & (cam_t_s <= body.t_s[-1])
+        if not covered.all():
+            raise HybridVioError(f"ground truth does not cover image {int(np.flatnonzero(~covered)[0])}",
+                                 path=gt_path)
+        gt = body.interpolate(cam_t_s).with_frame(T_body_cam)
+        gt_states = {name: np.stack([np.interp(cam_t_s, body.t_s, v[:, i]) for i in range(3)], axis=1)
+                     for name, v in extras.items()}
+    return Sequence(name=Path(path).resolve().name, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
+                    gravity_world_m_s2=GRAVITY_WORLD_M_S2.copy(),
+                    imu_noise=read_imu_noise(mav0 / "imu0" / "sensor.yaml"), gt_states=gt_states)
+
+
+def _read_image_list(path: Path) -> list[tuple[int, str]]:
+    if not path.is_file():
+        raise HybridVioError("file not found", path=path)
+    rows = []
+    with open(path) as handle:
+        for number, text in enumerate(handle, start=1):
+            text = text.strip()
+            if not text or text.startswith("#"):
+                continue
+            fields = [f.strip() for f in text.split(",")]
+            if len(fields) != 2:
+                raise HybridVioError(f"expected 2 columns (timestamp, filename), found {len(fields)}",
+                                     path=path, line=number)
+            if not fields[0].isdigit():
+                raise HybridVioError(f"timestamp is not a whole number of ns: {fields[0]!r}", path=path, line=number)
+            if rows and int(fields[0]) <= rows[-1][0]:
+                raise HybridVioError("timestamp does not increase", path=path, line=number)
+            rows.append((int(fields[0]), fields[1]))
+    if not rows:
+        raise HybridVioError("no images listed", path=path)
+    return rows

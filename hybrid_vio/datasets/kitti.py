@@ -1,0 +1,337 @@
+"""KITTI odometry layout: loader and writer (real KITTI and the project's synthetic sequences share it).
+
+Layout under a root folder:
+    poses/NN.txt                    T_world_cam0 per frame (KITTI format; world = camera 0 at frame 0)
+    imu/NN.mat                      `imu_data_interp` ((N-1)*10+1, 6) rows [accel xyz m/s^2, gyro xyz rad/s], IMU frame
+                                    (OXTS: x forward, y left, z up); optional `frame_valid` (N-1,) uint8 (0 = IMU gap)
+    sequences/NN/image_0/%06d.png   grey images (or image_2, colour, read as grey)
+    sequences/NN/times.txt          camera times in seconds (optional: else k * frame_period_s)
+    sequences/NN/calib.yaml         the project's calibration of this sequence (optional: else the constants below)
+
+IMU timing (`KittiImuTiming`): IMU row r is at time (r - image_row_offset) * frame_period_s / rows_per_frame on the
+camera clock, i.e. image k sits at row rows_per_frame * k + image_row_offset. The real KITTI files are off their
+nominal clock (../shared/data/kitti/README.md); `hybrid-vio calibrate` estimates the timing from training data into
+`configs/calibration/kitti_imu.yaml`. The true extrinsic of the IMU data frame is
+`T_cam_imu_nominal @ [Exp(rotation_correction_rad), 0; 0, 1]`; the loader returns it in `Sequence.calib.T_cam_imu`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.io
+
+from hybrid_vio.config import from_dict, load_config, to_dict
+from hybrid_vio.conventions import make_transform, so3_exp
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
+from hybrid_vio.io_utils import atomic_write
+from hybrid_vio.sequence import Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
+from hybrid_vio.trajectory import Trajectory
+
+GRAVITY_M_S2 = 9.80665
+
+# ---------------------------------------------------------------- calibration constants
+# Source: ../shared/notes/kitti.md, from the KITTI raw calibration files (calib_imu_to_velo.txt, calib_velo_to_cam.txt).
+_R_VELO_IMU = np.array([[9.999976e-01, 7.553071e-04, -2.035826e-03],
+                        [-7.854027e-04, 9.998898e-01, -1.482298e-02],
+                        [2.024406e-03, 1.482454e-02, 9.998881e-01]])
+_T_VELO_IMU = make_transform(_R_VELO_IMU, [-8.086759e-01, 3.195559e-01, -7.997231e-01])
+_T_CAM0_VELO = {
+    "2011_09_30": make_transform(np.array([[7.027555e-03, -9.999753e-01, 2.599616e-05],
+                                           [-2.254837e-03, -4.184312e-05, -9.999975e-01],
+                                           [9.999728e-01, 7.027479e-03, -2.255075e-03]]),
+                                 [-7.137748e-03, -7.482656e-02, -3.336324e-01]),
+    "2011_10_03": make_transform(np.array([[7.967514e-03, -9.999679e-01, -8.462264e-04],
+                                           [-2.771053e-03, 8.241710e-04, -9.999958e-01],
+                                           [9.999644e-01, 7.969825e-03, -2.764397e-03]]),
+                                 [-1.377769e-02, -5.542117e-02, -2.918589e-01]),
+    # 2011_09_26 (seq 03 only, which has no IMU): KITTI raw calib_velo_to_cam.txt of that date, not in the notes.
+    "2011_09_26": make_transform(np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04],
+                                           [1.480249e-02, 7.280733e-04, -9.998902e-01],
+                                           [9.998621e-01, 7.523790e-03, 1.480755e-02]]),
+                                 [-4.069766e-03, -7.631618e-02, -2.717806e-01]),
+}
+# Left grey camera (P0 of the odometry calib.txt files) and image size, per recording date.
+_CAM0 = {
+    "2011_10_03": CameraIntrinsics(718.856, 718.856, 607.1928, 185.2157, 1241, 376),
+    "2011_09_26": CameraIntrinsics(721.5377, 721.5377, 609.5593, 172.854, 1242, 375),
+    "2011_09_30": CameraIntrinsics(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370),
+}
+# Devkit table (notes/kitti.md): odometry sequence -> raw drive and its frame range.
+DRIVES = {
+    "00": ("2011_10_03", "0027", 0, 4540), "01": ("2011_10_03", "0042", 0, 1100),
+    "02": ("2011_10_03", "0034", 0, 4660), "03": ("2011_09_26", "0067", 0, 800),
+    "04": ("2011_09_30", "0016", 0, 270), "05": ("2011_09_30", "0018", 0, 2760),
+    "06": ("2011_09_30", "0020", 0, 1100), "07": ("2011_09_30", "0027", 0, 1100),
+    "08": ("2011_09_30", "0028", 1100, 5170), "09": ("2011_09_30", "0033", 0, 1590),
+    "10": ("2011_09_30", "0034", 0, 1200),
+}
+
+
+def kitti_calibration(seq: str) -> Calibration:
+    """The constants of an official odometry sequence 00-10: camera 0 intrinsics and nominal T_cam0_imu."""
+    if seq not in DRIVES:
+        raise HybridVioError(f"no built-in KITTI calibration for sequence {seq!r} (known: 00-10); "
+                             "give the sequence a calib.yaml")
+    date = DRIVES[seq][0]
+    return Calibration(_CAM0[date], _T_CAM0_VELO[date] @ _T_VELO_IMU,
+                       source=f"KITTI raw calibration of {date} (notes/kitti.md), odometry P0")
+
+
+# ---------------------------------------------------------------- per-sequence calibration file
+@dataclass(frozen=True)
+class KittiImuTiming:
+    """Where the IMU rows of imu/NN.mat sit on the camera clock, and the residual rotation of their frame."""
+
+    frame_period_s: float = 0.1
+    """Camera frame period; one IMU row lasts frame_period_s / rows_per_frame."""
+    image_row_offset: float = 0.0
+    """Image k sits at IMU row rows_per_frame * k + image_row_offset."""
+    rows_per_frame: int = 10
+    """IMU rows per camera frame interval."""
+    rotation_correction_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Rotation vector w: the IMU data frame is T_cam_imu_nominal @ Exp(w)."""
+    source: str = "nominal"
+    """How these numbers were obtained (the command that produced them)."""
+
+    def __post_init__(self):
+        if not 0.01 <= self.frame_period_s <= 10.0:
+            raise ValueError(f"frame_period_s must be in [0.01, 10] s, got {self.frame_period_s}")
+        if self.rows_per_frame < 1:
+            raise ValueError(f"rows_per_frame must be >= 1, got {self.rows_per_frame}")
+        if not abs(self.image_row_offset) <= 10 * self.rows_per_frame:
+            raise ValueError(f"image_row_offset must be within +-10 frames of rows, got {self.image_row_offset}")
+
+    def row_times(self, n_rows: int) -> np.ndarray:
+        """(n_rows,) times in seconds of the IMU rows."""
+        return (np.arange(n_rows) - self.image_row_offset) * self.frame_period_s / self.rows_per_frame
+
+
+@dataclass(frozen=True)
+class CameraFileEntry:
+    """Camera intrinsics in pixels and image size."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple[float, ...] = ()
+    """OpenCV order k1 k2 p1 p2 [k3]; empty for rectified / synthetic images."""
+
+
+@dataclass(frozen=True)
+class SequenceCalibFile:
+    """The project's `sequences/NN/calib.yaml`."""
+
+    camera: CameraFileEntry
+    T_cam_imu: tuple[float, ...]
+    """16 numbers, row-major: the nominal camera-from-IMU transform."""
+    imu_timing: KittiImuTiming = KittiImuTiming()
+    imu_source: str = "none"
+    """'real', 'simulated' or 'none': what imu/NN.mat holds."""
+    gravity_world_m_s2: tuple[float, float, float] | None = None
+    """Gravity in the world frame of poses/NN.txt, when known (synthetic data); else estimated from IMU + truth."""
+    source: str = ""
+    """Where the calibration came from."""
+
+    def __post_init__(self):
+        if len(self.T_cam_imu) != 16:
+            raise ValueError(f"T_cam_imu must have 16 numbers, got {len(self.T_cam_imu)}")
+        if self.imu_source not in ("real", "simulated", "none"):
+            raise ValueError(f"imu_source must be one of 'real', 'simulated', 'none'; got {self.imu_source!r}")
+
+
+def load_imu_timing(path: str | Path) -> KittiImuTiming:
+    """Read a KITTI IMU timing calibration file (as written by `hybrid-vio calibrate`)."""
+    return load_config(path, KittiImuTiming)
+
+
+def _calib_path(root: Path, seq: str) -> Path:
+    return root / "sequences" / seq / "calib.yaml"
+
+
+def write_sequence_calib(root: str | Path, seq: str, calib: Calibration, timing: KittiImuTiming, imu_source: str,
+                         gravity_world_m_s2=None) -> None:
+    import yaml
+    cam = calib.camera
+    entry = SequenceCalibFile(
+        camera=CameraFileEntry(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, tuple(cam.distortion)),
+        T_cam_imu=tuple(float(v) for v in np.asarray(calib.T_cam_imu).reshape(-1)), imu_timing=timing,
+        imu_source=imu_source, source=calib.source,
+        gravity_world_m_s2=None if gravity_world_m_s2 is None else tuple(float(g) for g in gravity_world_m_s2))
+    with atomic_write(_calib_path(Path(root), seq)) as handle:
+        yaml.safe_dump(to_dict(entry), handle, sort_keys=False)
+
+
+def read_sequence_calib(path: str | Path) -> SequenceCalibFile:
+    return load_config(path, SequenceCalibFile)
+
+
+# ---------------------------------------------------------------- loader
+def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | None = None,
+                        imu_timing: KittiImuTiming | None = None, with_images: bool = True) -> Sequence:
+    """Load sequence `seq` of a KITTI-odometry-layout folder.
+
+    imu_dir: where NN.mat is (default root/imu); a missing file means a sequence without IMU.
+    imu_timing: overrides the timing of calib.yaml (or, for real KITTI without calib.yaml, the nominal timing).
+    with_images: False skips the image folder (trajectory + IMU only).
+    """
+    root = Path(root)
+    seq_dir = root / "sequences" / seq
+    calib_file = read_sequence_calib(_calib_path(root, seq)) if _calib_path(root, seq).is_file() else None
+    timing = imu_timing or (calib_file.imu_timing if calib_file else KittiImuTiming())
+    calib = _calibration(seq, calib_file, timing)
+
+    poses_path = root / "poses" / f"{seq}.txt"
+    poses = read_kitti_poses(poses_path) if poses_path.is_file() else None
+    times_path = seq_dir / "times.txt"
+    if times_path.is_file():
+        cam_t_s = read_table(times_path, 1)[0][:, 0]
+    elif poses is not None:
+        cam_t_s = np.arange(len(poses)) * timing.frame_period_s
+    else:
+        raise HybridVioError(f"sequence {seq}: neither {poses_path} nor {times_path} exists", path=root)
+    if poses is not None and len(poses) != len(cam_t_s):
+        raise HybridVioError(f"{len(poses)} poses but {len(cam_t_s)} camera times in {times_path}", path=poses_path)
+    gt = None if poses is None else Trajectory(cam_t_s, poses)
+
+    images = _image_source(seq_dir, len(cam_t_s), calib.camera) if with_images else None
+    mat_path = Path(imu_dir or root / "imu") / f"{seq}.mat"
+    imu, valid = (_load_imu(mat_path, timing, cam_t_s) if mat_path.is_file() else (None, None))
+    if calib_file is not None and calib_file.gravity_world_m_s2 is not None:
+        gravity = np.array(calib_file.gravity_world_m_s2)
+    elif imu is not None and gt is not None:
+        gravity = estimate_gravity_world(gt, imu, calib.T_cam_imu)
+    else:
+        gravity = np.array([0.0, GRAVITY_M_S2, 0.0])  # camera 0 (y down) roughly level at frame 0
+    return Sequence(name=seq, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
+                    gravity_world_m_s2=gravity, imu_interval_valid=valid)
+
+
+def _calibration(seq: str, calib_file: SequenceCalibFile | None, timing: KittiImuTiming) -> Calibration:
+    if calib_file is None:
+        base = kitti_calibration(seq)
+    else:
+        c = calib_file.camera
+        base = Calibration(CameraIntrinsics(c.fx, c.fy, c.cx, c.cy, c.width, c.height, tuple(c.distortion)),
+                           np.array(calib_file.T_cam_imu).reshape(4, 4), source=calib_file.source or "calib.yaml")
+    correction = make_transform(so3_exp(np.array(timing.rotation_correction_rad)), np.zeros(3))
+    return dataclasses.replace(base, T_cam_imu=base.T_cam_imu @ correction)
+
+
+def _image_source(seq_dir: Path, n: int, camera: CameraIntrinsics) -> ImageSource | None:
+    for name in ("image_0", "image_2"):
+        folder = seq_dir / name
+        if folder.is_dir():
+            paths = [folder / f"{k:06d}.png" for k in range(n)]
+            return ImageSource(paths, camera.width, camera.height)
+    return None
+
+
+def _load_imu(path: Path, timing: KittiImuTiming, cam_t_s: np.ndarray) -> tuple[ImuSamples, np.ndarray]:
+    try:
+        mat = scipy.io.loadmat(str(path))
+    except Exception as err:  # scipy raises several types for corrupt files
+        raise HybridVioError(f"cannot read MATLAB file ({err})", path=path) from None
+    if "imu_data_interp" not in mat:
+        raise HybridVioError("no variable 'imu_data_interp'", path=path)
+    rows = np.asarray(mat["imu_data_interp"], dtype=float)
+    if rows.ndim != 2 or rows.shape[1] != 6:
+        raise HybridVioError(f"imu_data_interp must have 6 columns [accel, gyro], has shape {rows.shape}", path=path)
+    t_s = timing.row_times(len(rows))
+    keep = np.isfinite(rows).all(axis=1)
+    if "frame_valid" in mat:
+        row_valid = np.asarray(mat["frame_valid"]).reshape(-1).astype(bool)
+        # a row strictly inside an invalid row-interval was not measured
+        interval = np.arange(len(rows)) // timing.rows_per_frame
+        inside = np.arange(len(rows)) % timing.rows_per_frame != 0
+        in_range = interval < len(row_valid)
+        bad = np.zeros(len(rows), bool)
+        bad[in_range] = ~row_valid[interval[in_range]] & inside[in_range]
+        keep &= ~bad
+    imu = ImuSamples(t_s[keep], rows[keep, 3:6], rows[keep, 0:3])
+    return imu, imu_interval_coverage(imu.t_s, cam_t_s, timing.frame_period_s / timing.rows_per_frame)
+
+
+def imu_interval_coverage(imu_t_s: np.ndarray, cam_t_s: np.ndarray, sample_period_s: float) -> np.ndarray:
+    """(N-1,) bool: True where IMU samples cover [t_k, t_k+1] with no spacing above 1.5 sample periods."""
+    limit = 1.5 * sample_period_s
+    valid = np.zeros(max(len(cam_t_s) - 1, 0), bool)
+    lo = np.searchsorted(imu_t_s, cam_t_s[:-1], side="right") - 1
+    hi = np.searchsorted(imu_t_s, cam_t_s[1:], side="left")
+    gaps = np.diff(imu_t_s)
+    for k, (a, b) in enumerate(zip(lo, hi)):
+        if a < 0 or b >= len(imu_t_s):
+            continue
+        valid[k] = gaps[a:b].max() <= limit  # b > a always: sample a <= t_k < t_k+1 <= sample b
+    return valid
+
+
+def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarray) -> np.ndarray:
+    """Gravity (3,) in the ground-truth world frame, from truth accelerations and measured specific force.
+
+    f = R_world_imu^T (a_world - g), so g = a_world - R_world_imu f at every camera time; the mean over the
+    sequence is robust to the IMU's timing error because a_world averages out over a drive. Magnitude fixed to
+    the standard 9.80665 m/s^2.
+    """
+    t = gt.t_s
+    inside = (t > imu.t_s[0]) & (t < imu.t_s[-1])
+    inside[[0, -1]] = False
+    if inside.sum() < 3:
+        return np.array([0.0, GRAVITY_M_S2, 0.0])
+    p = gt.positions
+    dt_prev, dt_next = np.diff(t)[:-1], np.diff(t)[1:]
+    accel = np.zeros_like(p)
+    accel[1:-1] = 2 * ((p[2:] - p[1:-1]) / dt_next[:, None] - (p[1:-1] - p[:-2]) / dt_prev[:, None]) \
+        / (dt_prev + dt_next)[:, None]
+    f = np.stack([np.interp(t, imu.t_s, imu.accel_m_s2[:, i]) for i in range(3)], axis=1)
+    R_world_imu = gt.poses[:, :3, :3] @ T_cam_imu[:3, :3]
+    g = (accel - np.einsum("nij,nj->ni", R_world_imu, f))[inside].mean(axis=0)
+    return g / np.linalg.norm(g) * GRAVITY_M_S2
+
+
+# ---------------------------------------------------------------- writer
+def write_kitti_image(root: str | Path, seq: str, k: int, image: np.ndarray) -> None:
+    """Write grey image k (uint8 (H, W)) of sequence seq atomically as sequences/NN/image_0/%06d.png."""
+    ok, data = cv2.imencode(".png", np.asarray(image))
+    if not ok:
+        raise HybridVioError("PNG encoding failed", frame=k)
+    with atomic_write(Path(root) / "sequences" / seq / "image_0" / f"{k:06d}.png", "wb") as handle:
+        handle.write(data.tobytes())
+
+
+def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, poses_T_world_cam: np.ndarray | None,
+                         calib: Calibration, imu_timing: KittiImuTiming = KittiImuTiming(),
+                         imu_rows: np.ndarray | None = None, frame_valid: np.ndarray | None = None,
+                         imu_source: str = "none", gravity_world_m_s2=None, images=None) -> None:
+    """Write everything but (optionally) the images of one sequence in the KITTI layout; all files atomic.
+
+    cam_t_s (N,); poses_T_world_cam (N, 4, 4) or None; imu_rows ((N-1)*rows_per_frame+1, 6) [accel, gyro] in the IMU
+    frame of calib.T_cam_imu (nominal: the timing's rotation correction is applied on load) or None;
+    frame_valid (N-1,) of the IMU row intervals; images: optional iterable of (k, uint8 image), None for a dropped
+    frame (no file is written).
+    """
+    root = Path(root)
+    seq_dir = root / "sequences" / seq
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_write(seq_dir / "times.txt") as handle:
+        handle.writelines(f"{t:.6f}\n" for t in cam_t_s)
+    if poses_T_world_cam is not None:
+        write_kitti_poses(root / "poses" / f"{seq}.txt", poses_T_world_cam)
+    if imu_rows is not None:
+        variables = {"imu_data_interp": np.asarray(imu_rows, dtype=float)}
+        if frame_valid is not None:
+            variables["frame_valid"] = np.asarray(frame_valid, dtype=np.uint8).reshape(1, -1)
+        with atomic_write(root / "imu" / f"{seq}.mat", "wb") as handle:
+            scipy.io.savemat(handle, variables)
+    write_sequence_calib(root, seq, calib, imu_timing, imu_source if imu_rows is not None else "none",
+                         gravity_world_m_s2)
+    for k, image in images or ():
+        if image is not None:
+            write_kitti_image(root, seq, k, image)

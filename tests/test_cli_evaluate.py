@@ -1,0 +1,63 @@
+"""`hybrid-vio evaluate` end to end: JSON keys, values against the library, the plot, the console script."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hybrid_vio.cli import main
+from hybrid_vio.conventions import make_transform, so3_exp
+from hybrid_vio.formats import read_kitti_poses, write_kitti_poses, write_tum
+from hybrid_vio.metrics import kitti_relative_errors
+from hybrid_vio.trajectory import Trajectory
+
+KEYS = {"t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rpe_trans_m", "rpe_rot_deg", "hpe_m", "segments"}
+
+
+def perturbed(poses, seed=0):
+    gt = Trajectory(np.arange(len(poses), dtype=float), poses)
+    rng = np.random.default_rng(seed)
+    rel = [r @ make_transform(so3_exp(rng.normal(0, 0.002, 3)), rng.normal(0, 0.03, 3)) for r in gt.relative()]
+    return gt, Trajectory.from_relative(gt.t_s, np.array(rel), gt.poses[0])
+
+
+def test_evaluate_perturbed_kitti_ground_truth(kitti_dir, tmp_path, capsys):
+    gt, est = perturbed(read_kitti_poses(kitti_dir / "poses" / "04.txt"))
+    est_path = tmp_path / "04_est.txt"
+    write_kitti_poses(est_path, est.poses)
+    plot = tmp_path / "04.png"
+    assert main(["evaluate", "--gt", str(kitti_dir / "poses" / "04.txt"), "--est", str(est_path), "--json",
+                 "--plot", str(plot)]) == 0
+    out = capsys.readouterr().out
+    result = json.loads(out)  # exactly one JSON object
+    assert KEYS <= set(result)
+    expected = kitti_relative_errors(gt, Trajectory(gt.t_s, read_kitti_poses(est_path)))
+    assert result["t_rel_pct"] == pytest.approx(expected.t_rel_pct)
+    assert result["segments"] == expected.segments
+    assert 0.3 < result["t_rel_pct"] < 10 and result["rpe_trans_m"] == pytest.approx(np.sqrt(3) * 0.03, rel=0.3)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_tum_associates_by_time(tmp_path, capsys):
+    n = 400
+    t = np.arange(n) * 0.1
+    p = np.stack([np.zeros(n), np.zeros(n), t * 5.0], axis=1)
+    gt = Trajectory(t, make_transform(np.tile(np.eye(3), (n, 1, 1)), p))
+    est = Trajectory(t[::2] + 0.001, make_transform(np.tile(np.eye(3), (n // 2, 1, 1)), p[::2] * 1.01))
+    write_tum(tmp_path / "gt.tum", gt)
+    write_tum(tmp_path / "est.tum", est)
+    assert main(["evaluate", "--gt", str(tmp_path / "gt.tum"), "--est", str(tmp_path / "est.tum"),
+                 "--format", "tum", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    # every other ground-truth pose has a match; straight line, 1% scale error, steps of 1 m
+    assert result["t_rel_pct"] == pytest.approx(1.0, rel=0.02)
+
+
+def test_console_script_prints_a_table(kitti_dir, tmp_path):
+    gt_path = kitti_dir / "poses" / "04.txt"
+    _, est = perturbed(read_kitti_poses(gt_path), seed=3)
+    write_kitti_poses(tmp_path / "est.txt", est.poses)
+    out = subprocess.run([sys.executable, "-m", "hybrid_vio", "evaluate", "--gt", str(gt_path), "--est",
+                          str(tmp_path / "est.txt")], capture_output=True, text=True, check=True).stdout
+    assert "t_rel (KITTI devkit)" in out and "per segment length" in out

@@ -1,0 +1,69 @@
+"""EuRoC ASL loader on the real V1_01 clip: gyro integration agrees with the ground-truth relative rotation."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hybrid_vio.conventions import rotation_angle, se3_inverse
+from hybrid_vio.datasets.euroc import load_euroc
+from hybrid_vio.errors import HybridVioError
+
+
+@pytest.fixture(scope="module")
+def clip(euroc_clip_dir):
+    return load_euroc(euroc_clip_dir)
+
+
+def test_clip_contents(clip):
+    assert len(clip) == 185 and len(clip.imu) == 29120
+    assert clip.imu.rate_hz == pytest.approx(200.0, rel=1e-3)
+    assert clip.calib.camera.width == 752 and len(clip.calib.camera.distortion) == 4
+    assert clip.images.read(0).shape == (480, 752)
+    assert clip.imu_noise["gyroscope_noise_density"] == pytest.approx(1.6968e-4)
+
+
+def integrate_gyro(imu, t0, t1, bias):
+    """Rotation R_imu(t0)_imu(t1) from gyro samples, zero-order hold, clipped to [t0, t1]."""
+    t = imu.t_s
+    i0, i1 = np.searchsorted(t, t0, "right") - 1, np.searchsorted(t, t1, "left")
+    edges = np.clip(t[i0:i1 + 1], t0, t1)
+    R = np.eye(3)
+    for k in range(len(edges) - 1):
+        R = R @ Rotation.from_rotvec((imu.gyro_rad_s[i0 + k] - bias) * (edges[k + 1] - edges[k])).as_matrix()
+    return R
+
+
+def test_gyro_matches_ground_truth_rotation_between_frames(clip):
+    # As ../shared/data/euroc/README.md: over the moving segment, 0.05 deg mean, 0.14 deg worst.
+    T_imu_cam = se3_inverse(clip.calib.T_cam_imu)
+    rel = clip.gt.relative()
+    errors = []
+    for k in range(len(clip) - 1):
+        t0, t1 = clip.cam_t_s[k], clip.cam_t_s[k + 1]
+        if t1 - t0 > 0.06 or t0 < 1403715285.0:  # the moving segment, no image gap
+            continue
+        R_gt_imu = T_imu_cam[:3, :3] @ rel[k][:3, :3] @ T_imu_cam[:3, :3].T
+        R_gyro = integrate_gyro(clip.imu, t0, t1, clip.gt_states["gyro_bias_rad_s"][k])
+        errors.append(np.degrees(rotation_angle(R_gyro.T @ R_gt_imu)))
+    assert len(errors) == 89
+    assert np.mean(errors) < 0.08 and np.max(errors) < 0.2
+    mean_rotation = np.mean([np.degrees(rotation_angle(r[:3, :3])) for r in rel[95:]])
+    assert mean_rotation > 5 * np.mean(errors)  # the check is not trivially met by a still drone
+
+
+def test_bad_imu_line_is_named(tmp_path, euroc_clip_dir):
+    import shutil
+    dst = tmp_path / "clip"
+    shutil.copytree(euroc_clip_dir / "mav0" / "cam0", dst / "mav0" / "cam0", ignore=shutil.ignore_patterns("*.png"))
+    shutil.copytree(euroc_clip_dir / "mav0" / "imu0", dst / "mav0" / "imu0")
+    csv = dst / "mav0" / "imu0" / "data.csv"
+    lines = csv.read_text().splitlines()
+    lines[5] = lines[5].rsplit(",", 1)[0]  # one column short
+    csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(HybridVioError, match=r"imu0/data.csv:6: expected 7 columns, found 6"):
+        load_euroc(dst)
+
+
+def test_missing_camera_calibration(tmp_path):
+    (tmp_path / "mav0" / "cam0").mkdir(parents=True)
+    with pytest.raises(HybridVioError, match="sensor.yaml: file not found"):
+        load_euroc(tmp_path)

@@ -1,0 +1,139 @@
+"""Metrics against closed forms worked out by hand and against evo's APE / RPE on the same trajectories."""
+import copy
+
+import numpy as np
+import pytest
+from evo.core import metrics as evo_metrics
+from evo.core.trajectory import PosePath3D
+from scipy.spatial.transform import Rotation
+
+from hybrid_vio.conventions import make_transform, so3_exp
+from hybrid_vio.metrics import (DEVKIT_LENGTHS_M, KittiSegmentErrors, ate_rmse, evaluate,
+                                horizontal_position_error, kitti_relative_errors, rpe, umeyama_alignment)
+from hybrid_vio.trajectory import Trajectory
+
+
+def straight_line(n, step_m=1.0):
+    p = np.zeros((n, 3))
+    p[:, 2] = step_m * np.arange(n)  # camera z forward
+    return Trajectory(np.arange(n, dtype=float), make_transform(np.tile(np.eye(3), (n, 1, 1)), p))
+
+
+def test_devkit_scale_error_on_a_straight_line_closed_form():
+    # 1 m per frame, estimate 1% too long. The devkit's segment ends at the first frame MORE than L metres away:
+    # j = i + L + 1, so the error is 0.01 (L + 1) m over L m.
+    n = 1001
+    gt = straight_line(n)
+    est = straight_line(n, step_m=1.01)
+    errors = kitti_relative_errors(gt, est)
+    for L in DEVKIT_LENGTHS_M:
+        sel = errors.length_m == np.float32(L)
+        np.testing.assert_allclose(errors.t_err[sel], 0.01 * (L + 1) / L, rtol=1e-5)
+        # first frames i = 0, 10, ... with i + L + 1 <= n - 1
+        assert sel.sum() == len(range(0, int(n - 1 - L - 1) + 1, 10))
+    assert np.all(errors.r_err == 0)
+    expected = np.mean([0.01 * (L + 1) / L for L in errors.length_m.astype(float)]) * 100
+    assert errors.t_rel_pct == pytest.approx(expected, rel=1e-5)
+
+
+def test_devkit_rotation_error_closed_form():
+    # Straight line; the estimate yaws by a constant 1e-4 rad per frame about the camera y axis. Over a segment of
+    # L + 1 frame steps the estimated relative rotation is (L + 1) * 1e-4 rad; angle(E) is exactly that.
+    n = 901
+    gt = straight_line(n)
+    yaw = 1e-4 * np.arange(n)
+    R = so3_exp(np.stack([np.zeros(n), yaw, np.zeros(n)], axis=1))
+    est = Trajectory(gt.t_s, make_transform(R, gt.positions))
+    errors = kitti_relative_errors(gt, est)
+    np.testing.assert_allclose(errors.r_err, (errors.length_m + 1) * 1e-4 / errors.length_m, rtol=2e-3)
+    r100 = errors.per_length()[100.0]["r_rel_deg_per_100m"]
+    assert r100 == pytest.approx(np.degrees(101e-4 / 100) * 100, rel=2e-3)
+
+
+def test_devkit_skips_lengths_longer_than_the_sequence():
+    errors = kitti_relative_errors(straight_line(150), straight_line(150))
+    assert set(errors.length_m.tolist()) == {100.0}
+    assert errors.segments == len(range(0, 150 - 102 + 1, 10))
+    assert KittiSegmentErrors.concatenate([errors, errors]).segments == 2 * errors.segments
+
+
+def test_devkit_perfect_estimate_is_zero_on_real_kitti(kitti_dir):
+    from hybrid_vio.formats import read_kitti_poses
+    poses = read_kitti_poses(kitti_dir / "poses" / "07.txt")
+    gt = Trajectory(np.arange(len(poses), dtype=float), poses)
+    errors = kitti_relative_errors(gt, gt)
+    dist = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))])
+    assert errors.segments == sum(dist[-1] > dist[i] + L for i in range(0, len(poses), 10) for L in DEVKIT_LENGTHS_M)
+    assert errors.t_rel_pct < 1e-4 and errors.r_rel_deg_per_100m < 0.01  # float32 rounding only
+
+
+def random_walk(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    rel = [make_transform(so3_exp(rng.normal(0, 0.02, 3)), rng.normal([0, 0, 1.0], 0.1)) for _ in range(n - 1)]
+    return Trajectory.from_relative(np.arange(n, dtype=float), np.array(rel))
+
+
+def noisy_copy(traj, seed=1, sigma_r=0.003, sigma_t=0.05):
+    rng = np.random.default_rng(seed)
+    rel = [r @ make_transform(so3_exp(rng.normal(0, sigma_r, 3)), rng.normal(0, sigma_t, 3)) for r in traj.relative()]
+    return Trajectory.from_relative(traj.t_s, np.array(rel), traj.poses[0])
+
+
+def to_evo(traj):
+    return PosePath3D(poses_se3=list(traj.poses))
+
+
+@pytest.mark.parametrize("align", ["none", "se3", "sim3"])
+def test_ate_matches_evo_ape(align):
+    gt, est = random_walk(), noisy_copy(random_walk())
+    ref_evo, est_evo = to_evo(gt), copy.deepcopy(to_evo(est))
+    if align != "none":
+        est_evo.align(ref_evo, correct_scale=align == "sim3")
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref_evo, est_evo))
+    assert ate_rmse(gt, est, align) == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
+
+
+@pytest.mark.parametrize("delta,unit", [(1, "frames"), (10, "frames"), (20.0, "m")])
+def test_rpe_matches_evo(delta, unit):
+    gt, est = random_walk(), noisy_copy(random_walk())
+    evo_unit = evo_metrics.Unit.frames if unit == "frames" else evo_metrics.Unit.meters
+    ours = rpe(gt, est, delta, unit)
+    for relation, value in ((evo_metrics.PoseRelation.translation_part, ours.trans_m),
+                            (evo_metrics.PoseRelation.rotation_angle_deg, ours.rot_deg)):
+        metric = evo_metrics.RPE(relation, delta=delta, delta_unit=evo_unit, all_pairs=False,
+                                 pairs_from_reference=True)  # ours: pairs by ground-truth distance
+        metric.process_data((to_evo(gt), to_evo(est)))
+        assert value == pytest.approx(metric.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
+        assert ours.pairs == len(metric.error)
+
+
+def test_umeyama_recovers_a_known_similarity():
+    rng = np.random.default_rng(5)
+    src = rng.normal(0, 10, (100, 3))
+    R = Rotation.random(random_state=5).as_matrix()
+    t, s = np.array([3.0, -2.0, 7.0]), 1.7
+    R_hat, t_hat, s_hat = umeyama_alignment(src, s * src @ R.T + t, with_scale=True)
+    np.testing.assert_allclose(R_hat, R, atol=1e-12)
+    np.testing.assert_allclose(t_hat, t, atol=1e-10)
+    assert s_hat == pytest.approx(s, rel=1e-12)
+
+
+def test_ate_and_horizontal_error_closed_form():
+    gt = straight_line(100)
+    shifted = Trajectory(gt.t_s, gt.poses @ np.eye(4))
+    P = shifted.poses.copy()
+    P[:, :3, 3] += [3.0, 4.0, 12.0]  # constant offset: |d| = 13, horizontal (x, y with z vertical) = 5
+    est = Trajectory(gt.t_s, P)
+    assert ate_rmse(gt, est, "none") == pytest.approx(13.0)
+    assert ate_rmse(gt, est, "se3") == pytest.approx(0.0, abs=1e-9)
+    assert horizontal_position_error(gt, est, vertical_axis=2) == pytest.approx(5.0)
+    assert horizontal_position_error(gt, est, vertical_axis=1) == pytest.approx(np.hypot(3.0, 12.0))
+
+
+def test_evaluate_summary_keys_and_values():
+    gt, est = random_walk(1200), noisy_copy(random_walk(1200))
+    summary = evaluate(gt, est).as_dict()
+    for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rpe_trans_m", "rpe_rot_deg", "hpe_m", "segments"):
+        assert key in summary
+    assert summary["segments"] == kitti_relative_errors(gt, est).segments > 0
