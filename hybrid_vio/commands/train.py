@@ -1,0 +1,25 @@
+"""`hybrid-vio train`: train the network on sequences of a KITTI-layout folder (real or synthetic)."""
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train the EMA-VIO network",
+        description="ADAM with warm-up + cosine learning rate; validation t_rel each epoch chooses "
+                    "checkpoints/best.pt; checkpoints/last.pt every N steps; metrics.csv. Data-parallel with "
+                    "`torchrun --nproc_per_node N -m hybrid_vio train ...`.")
+    p.add_argument("--config", required=True, help="training config YAML (configs/train/...)")
+    p.add_argument("--data", required=True, help="KITTI-layout folder with the train and validation sequences")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv, config.yaml)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hybrid_vio.training import train
+    row = train(args.config, args.data, args.out, resume=args.resume, show_progress=not args.no_progress)
+    if row:
+        print(f"done: epoch {row['epoch']}, loss {row['loss']:.4f}, validation t_rel {row['val_t_rel_pct']:.2f} %, "
+              f"r_rel {row['val_r_rel_deg_per_100m']:.2f} deg/100 m; checkpoints in {args.out}/checkpoints")
+    return 0

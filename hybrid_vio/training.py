@@ -1,0 +1,434 @@
+"""Training of the EMA-VIO network: ADAM, warm-up + cosine learning rate, seeded, checkpointed, resumable, DDP.
+
+A run folder holds:
+    config.yaml           the training config and the resolved model config (what this run is)
+    checkpoints/last.pt   model + optimizer + scheduler + position in the epoch + RNG, every N steps and per epoch
+    checkpoints/best.pt   the weights with the best validation t_rel (validation sequences only, never test)
+    metrics.csv           one row per epoch: losses, validation t_rel / r_rel, learning rate, time
+    tensorboard/          the same scalars, when the tensorboard package is installed
+
+Resume (`--resume`) restarts at the exact batch after the last checkpoint: the batch order of an epoch is a
+permutation drawn from (seed, epoch), so a run killed and resumed ends with the same weights as one that was not
+(on CPU, same thread count).
+
+Data-parallel: under `torchrun --nproc_per_node N -m hybrid_vio train ...` each process takes every N-th sample of
+each global batch (gloo on CPU, nccl on GPU); gradients are averaged by DistributedDataParallel, so N processes
+train the same model as one process with the same global batch.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from hybrid_vio.config import from_dict, load_config, to_dict
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.io_utils import atomic_write
+from hybrid_vio.windows import SequenceArrays
+
+CHECKPOINT_FORMAT = "hybrid-vio-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`hybrid-vio train --config FILE`: what to train on and how."""
+
+    model_config: str
+    """Model YAML (configs/model/...), relative to this file's folder or to the working directory."""
+    train_seqs: tuple[str, ...]
+    """Sequences of --data to train on."""
+    val_seqs: tuple[str, ...] = ()
+    """Validation sequences: t_rel each epoch, chooses best.pt. Never the test sequences."""
+    epochs: int = 10
+    """Passes over the training windows."""
+    batch_size: int = 8
+    """Windows per optimizer step (the global batch, split over DDP processes)."""
+    lr: float = 1e-3
+    """Peak learning rate of ADAM."""
+    lr_final_ratio: float = 0.05
+    """The cosine schedule decays to lr * lr_final_ratio at the last step."""
+    warmup_steps: int = 50
+    """Linear warm-up steps."""
+    weight_decay: float = 0.0
+    """ADAM weight decay."""
+    grad_clip_norm: float = 10.0
+    """Gradient norm clip (0: none)."""
+    seed: int = 0
+    """Seed of weights and batch order."""
+    window_stride: int = 1
+    """Training windows start every window_stride frames."""
+    checkpoint_every_steps: int = 100
+    """Write checkpoints/last.pt every this many steps (and at each epoch's end)."""
+    max_steps_per_epoch: int = 0
+    """Cap on steps per epoch (0: all windows)."""
+    imu_timing: str = ""
+    """Optional KITTI IMU timing file for data without calib.yaml (real KITTI)."""
+    micro_batches: int = 1
+    """Each process splits its share of a batch into this many chunks and averages their losses (gradient
+    accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
+    with micro_batches = N."""
+
+    def __post_init__(self):
+        if not self.train_seqs:
+            raise ValueError("train_seqs must name at least one sequence")
+        overlap = set(self.train_seqs) & set(self.val_seqs)
+        if overlap:
+            raise ValueError(f"sequences {sorted(overlap)} are in both train_seqs and val_seqs")
+        for name in ("epochs", "batch_size", "window_stride", "checkpoint_every_steps", "micro_batches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr < 1:
+            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+        if not 0 < self.lr_final_ratio <= 1:
+            raise ValueError(f"lr_final_ratio must be in (0, 1], got {self.lr_final_ratio}")
+        for name in ("warmup_steps", "max_steps_per_epoch"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.weight_decay < 0 or self.grad_clip_norm < 0:
+            raise ValueError("weight_decay and grad_clip_norm must be >= 0")
+
+
+def resolve_model_config(train_config_path: Path, cfg: TrainConfig):
+    from network.config import ModelConfig
+    for base in (train_config_path.parent, Path.cwd()):
+        path = (base / cfg.model_config)
+        if path.is_file():
+            return load_config(path, ModelConfig), path
+    raise HybridVioError(f"model config {cfg.model_config!r} not found next to the file or in {Path.cwd()}",
+                         path=train_config_path, key="model_config")
+
+
+# ---------------------------------------------------------------- distributed helpers
+@dataclass(frozen=True)
+class Dist:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend=backend)
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+# ---------------------------------------------------------------- checkpoints
+def save_checkpoint(path: Path, payload: dict) -> None:
+    buffer = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buffer)
+    with atomic_write(path, "wb") as handle:
+        handle.write(buffer.getvalue())
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a checkpoint; a corrupt file or one that is not ours is refused with a HybridVioError."""
+    path = Path(path)
+    if not path.is_file():
+        raise HybridVioError("checkpoint not found", path=path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for truncated / foreign pickles
+        raise HybridVioError(f"not a readable checkpoint (corrupt or truncated file?): {type(err).__name__}",
+                             path=path) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise HybridVioError("not a hybrid-vio checkpoint (foreign file: no 'format: hybrid-vio-checkpoint')",
+                             path=path)
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise HybridVioError(f"checkpoint version {ckpt.get('version')} is not supported "
+                             f"(this code reads version {CHECKPOINT_VERSION})", path=path)
+    return ckpt
+
+
+def model_from_checkpoint(path: str | Path):
+    """(model in eval mode, ModelConfig) from a checkpoint file."""
+    from network.config import ModelConfig
+    from network.model import build_model
+    ckpt = load_checkpoint(path)
+    cfg = from_dict(ckpt["model_config"], ModelConfig, source=f"{path} (model_config)")
+    model = build_model(cfg)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise HybridVioError(f"weights do not fit the model config stored with them: {err}", path=path) from None
+    return model.eval(), cfg
+
+
+# ---------------------------------------------------------------- the schedule
+def lr_factor(step: int, total_steps: int, warmup: int, final_ratio: float) -> float:
+    """Linear warm-up to 1, then cosine decay to final_ratio at total_steps."""
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total_steps - warmup))
+    return final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# ---------------------------------------------------------------- data
+def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True, warn=None):
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    out = []
+    for name in names:
+        seq = load_kitti_odometry(data, name, imu_timing=imu_timing, with_images=with_images)
+        out.append((seq, SequenceArrays.build(seq, model_cfg.visual.image_height, model_cfg.visual.image_width,
+                                              model_cfg.inertial.n_imu, warn=warn)))
+    return out
+
+
+class WindowSet:
+    """All training windows of several sequences, addressable by one index."""
+
+    def __init__(self, arrays: list[SequenceArrays], seq_len: int, stride: int):
+        self.arrays = arrays
+        self.seq_len = seq_len
+        self.index = [(i, int(s)) for i, a in enumerate(arrays) for s in a.window_starts(seq_len, stride)]
+        if not self.index:
+            raise HybridVioError(f"no training window of {seq_len} usable frame pairs in "
+                                 f"{', '.join(a.name for a in arrays)}")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batch(self, ids: np.ndarray, channels: int):
+        parts = [self.arrays[i].window(s, self.seq_len) for i, s in (self.index[j] for j in ids)]
+        images = torch.from_numpy(np.stack([p[0] for p in parts]))
+        if channels != 1:
+            images = images.repeat(1, 1, channels, 1, 1)
+        return images, torch.from_numpy(np.stack([p[1] for p in parts])), torch.from_numpy(np.stack([p[2] for p in parts]))
+
+
+def epoch_batches(n_windows: int, batch_size: int, seed: int, epoch: int, max_steps: int) -> list[np.ndarray]:
+    """The global batches of an epoch: a permutation drawn from (seed, epoch), incomplete last batch dropped."""
+    order = np.random.default_rng([seed, epoch]).permutation(n_windows)
+    steps = n_windows // batch_size
+    if max_steps:
+        steps = min(steps, max_steps)
+    return [order[i * batch_size:(i + 1) * batch_size] for i in range(steps)]
+
+
+# ---------------------------------------------------------------- validation
+def validate(model, val_data) -> dict:
+    """Devkit t_rel / r_rel (all segments of all validation sequences together) of the network's dead-reckoned
+    trajectories, and the per-frame translation RPE (m), which also exists for sequences shorter than 100 m."""
+    from hybrid_vio.inference import compose_network_trajectory, predict_pairs
+    from hybrid_vio.metrics import KittiSegmentErrors, kitti_relative_errors, rpe
+    parts, rpes = [], []
+    for seq, arrays in val_data:
+        pose6, _, _ = predict_pairs(model, arrays)
+        est = compose_network_trajectory(seq.cam_t_s, pose6, seq.gt.poses[0])
+        parts.append(kitti_relative_errors(seq.gt, est))
+        rpes.append(rpe(seq.gt, est).trans_m)
+    total = KittiSegmentErrors.concatenate(parts)
+    return {"val_t_rel_pct": total.t_rel_pct, "val_r_rel_deg_per_100m": total.r_rel_deg_per_100m,
+            "val_rpe_trans_m": float(np.mean(rpes))}
+
+
+# ---------------------------------------------------------------- the loop
+METRIC_FIELDS = ["epoch", "global_step", "loss", "loss_frame", "loss_seq", "loss_nll", "val_t_rel_pct",
+                 "val_r_rel_deg_per_100m", "val_rpe_trans_m", "lr", "elapsed_s"]
+
+
+def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bool = False,
+          show_progress: bool = True, stop_after_steps: int | None = None) -> dict:
+    """Train per the config; returns the last epoch's metrics row. stop_after_steps: for tests of resume."""
+    from network.loss import vio_loss
+    from network.model import build_model
+
+    config_path, data, out = Path(config_path), Path(data), Path(out)
+    cfg = load_config(config_path, TrainConfig)
+    model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
+    dist = init_distributed()
+    if cfg.batch_size % (dist.world * cfg.micro_batches):
+        raise HybridVioError(f"batch_size {cfg.batch_size} is not divisible by {dist.world} processes x "
+                             f"{cfg.micro_batches} micro-batches", path=config_path, key="batch_size")
+    ckpt_dir = out / "checkpoints"
+    last_path = ckpt_dir / "last.pt"
+    if not resume and last_path.exists():
+        raise HybridVioError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(model_cfg)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    timing = None
+    if cfg.imu_timing:
+        from hybrid_vio.datasets.kitti import load_imu_timing
+        timing = load_imu_timing(cfg.imu_timing)
+    warn = (lambda m: print(f"warning: {m}")) if dist.main else None
+    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, warn=warn)]
+    windows = WindowSet(train_arrays, model_cfg.seq_len, cfg.window_stride)
+    val_data = load_sequences(data, cfg.val_seqs, model_cfg, timing, warn=warn) if dist.main else []
+    steps_per_epoch = len(epoch_batches(len(windows), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
+    if steps_per_epoch == 0:
+        raise HybridVioError(f"{len(windows)} training windows are fewer than one batch of {cfg.batch_size}")
+    total_steps = steps_per_epoch * cfg.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
+
+    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
+             "model_config": to_dict(model_cfg)}
+    if resume:
+        state = _restore(last_path, model, optimizer, scheduler, cfg, model_cfg)
+    elif dist.main:
+        _write_run_config(out, cfg, model_cfg, model_cfg_path)
+
+    ddp_model = model
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+        ddp_model = DistributedDataParallel(model)
+    logger = _TensorBoard(out / "tensorboard") if dist.main else None
+    progress = _progress(total_steps, state["global_step"], show_progress and dist.main)
+    start_time = time.time()
+    row = {}
+    for epoch in range(state["epoch"], cfg.epochs):
+        model.train()
+        batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
+        sums = {k: 0.0 for k in ("total", "frame", "seq", "nll")}
+        done_in_epoch = 0
+        for step in range(state["step_in_epoch"], len(batches)):
+            optimizer.zero_grad(set_to_none=True)
+            terms = _accumulate_gradients(ddp_model, windows, batches[step][dist.rank::dist.world],
+                                          cfg.micro_batches, model_cfg, vio_loss)
+            if cfg.grad_clip_norm:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            optimizer.step()
+            scheduler.step()
+            for k in sums:
+                sums[k] += float(terms[k])
+            done_in_epoch += 1
+            state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1)
+            if progress is not None:
+                progress.update(1)
+                rate = progress.format_dict.get("rate") or 0.0
+                progress.set_postfix(epoch=epoch, loss=f"{float(terms['total']):.4f}",
+                                     samples_s=f"{rate * cfg.batch_size:.1f}")
+            if dist.main and state["global_step"] % cfg.checkpoint_every_steps == 0:
+                _save_last(last_path, model, optimizer, scheduler, cfg, model_cfg, state)
+            if stop_after_steps is not None and state["global_step"] >= stop_after_steps:
+                if progress is not None:
+                    progress.close()
+                return {"stopped_at_step": state["global_step"]}
+        state.update(epoch=epoch + 1, step_in_epoch=0)
+        if dist.main:
+            row = _end_of_epoch(out, model, val_data, sums, done_in_epoch, epoch, state, optimizer, start_time,
+                                logger)
+            _save_last(last_path, model, optimizer, scheduler, cfg, model_cfg, state)
+        if dist.world > 1:
+            torch.distributed.barrier()
+    if progress is not None:
+        progress.close()
+    if logger is not None:
+        logger.close()
+    if dist.world > 1:
+        torch.distributed.destroy_process_group()
+    return row
+
+
+def _accumulate_gradients(model, windows, ids, micro_batches, model_cfg, loss_fn) -> dict:
+    """Backward the mean of the chunk losses of ids[c::micro_batches]; returns the mean loss terms."""
+    terms_sum = {}
+    for c in range(micro_batches):
+        images, imu, target = windows.batch(ids[c::micro_batches], model_cfg.visual.image_channels)
+        pose, logvar = model(images, imu)
+        terms = loss_fn(pose, logvar, target, model_cfg.loss)
+        (terms["total"] / micro_batches).backward()
+        for k, v in terms.items():
+            terms_sum[k] = terms_sum.get(k, 0.0) + v.detach() / micro_batches
+    return terms_sum
+
+
+def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_time, logger) -> dict:
+    model.eval()
+    val = validate(model, val_data) if val_data else {"val_t_rel_pct": float("nan"),
+                                                       "val_r_rel_deg_per_100m": float("nan"),
+                                                       "val_rpe_trans_m": float("nan")}
+    row = {"epoch": epoch, "global_step": state["global_step"],
+           **{f"loss{'' if k == 'total' else '_' + k}": v / max(n, 1) for k, v in sums.items()},
+           **val, "lr": optimizer.param_groups[0]["lr"], "elapsed_s": round(time.time() - start_time, 1)}
+    state["history"].append(row)
+    # best by validation t_rel; sequences shorter than 100 m have none: per-frame RPE; no validation: training loss
+    score = next((v for v in (val["val_t_rel_pct"], val["val_rpe_trans_m"], row["loss"]) if np.isfinite(v)))
+    if score < state["best_val"]:
+        state["best_val"] = score
+        save_checkpoint(out / "checkpoints" / "best.pt", {"model": model.state_dict(),
+                                                         "model_config": state["model_config"],
+                                                         "epoch": epoch, "score": score})
+    _write_metrics(out / "metrics.csv", state["history"])
+    if logger is not None:
+        logger.log(row)
+    return row
+
+
+def _save_last(path, model, optimizer, scheduler, cfg, model_cfg, state) -> None:
+    save_checkpoint(path, {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                           "scheduler": scheduler.state_dict(), "rng": torch.get_rng_state(),
+                           "train_config": to_dict(cfg), **{k: v for k, v in state.items()}})
+
+
+def _restore(path, model, optimizer, scheduler, cfg, model_cfg) -> dict:
+    ckpt = load_checkpoint(path)
+    if ckpt.get("model_config") != to_dict(model_cfg) or ckpt.get("train_config") != to_dict(cfg):
+        raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
+                             "config of that run (its config.yaml)", path=path)
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    torch.set_rng_state(ckpt["rng"])
+    return {k: ckpt[k] for k in ("epoch", "step_in_epoch", "global_step", "best_val", "history", "model_config")}
+
+
+def _write_run_config(out: Path, cfg, model_cfg, model_cfg_path) -> None:
+    with atomic_write(out / "config.yaml") as handle:
+        yaml.safe_dump({"train": to_dict(cfg), "model_config_file": str(model_cfg_path),
+                        "model": to_dict(model_cfg)}, handle, sort_keys=False)
+
+
+def _write_metrics(path: Path, history: list[dict]) -> None:
+    with atomic_write(path) as handle:
+        writer = csv.DictWriter(handle, fieldnames=METRIC_FIELDS)
+        writer.writeheader()
+        for row in history:
+            writer.writerow({k: row.get(k) for k in METRIC_FIELDS})
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
+
+
+class _TensorBoard:
+    """SummaryWriter when tensorboard is installed, else nothing (it is optional)."""
+
+    def __init__(self, folder: Path):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(folder))
+        except ImportError:
+            self.writer = None
+
+    def log(self, row: dict) -> None:
+        if self.writer is None:
+            return
+        for key, value in row.items():
+            if key not in ("epoch", "global_step") and value is not None and np.isfinite(value):
+                self.writer.add_scalar(key, value, row["global_step"])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()

@@ -1,0 +1,147 @@
+"""Training: resume gives the same weights, DDP on two CPU processes equals one process, bad checkpoints refused."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import REPO_ROOT
+from hybrid_vio.cli import main
+from hybrid_vio.conventions import make_transform, so3_exp
+from hybrid_vio.datasets.kitti import kitti_calibration, write_kitti_sequence
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.sequence import Calibration, CameraIntrinsics
+from hybrid_vio.training import load_checkpoint, model_from_checkpoint, train
+
+TINY_MODEL = """\
+name: tiny
+seq_len: 3
+visual:
+  image_height: 32
+  image_width: 64
+  conv_channels: [4, 4, 8, 8, 8, 8]
+  pool_size: [1, 2]
+  feature_dim: 16
+inertial:
+  channels: 8
+fusion:
+  memory_size: 4
+regressor:
+  hidden_dim: 16
+"""
+
+
+def write_dataset(root, names=("00", "01"), n=24, seed=0):
+    """Small KITTI-layout sequences: a moving textured bar (so images relate to motion), IMU from the motion."""
+    rng = np.random.default_rng(seed)
+    calib = Calibration(CameraIntrinsics(50.0, 50.0, 32.0, 16.0, 64, 32), kitti_calibration("05").T_cam_imu, "test")
+    for s, name in enumerate(names):
+        speed = 0.5 + 0.5 * s
+        poses = np.stack([make_transform(so3_exp(np.array([0.0, 0.01 * k, 0.0])), [0.0, 0.0, speed * k])
+                          for k in range(n)])
+        base = (rng.random((32, 256)) * 255).astype(np.uint8)
+        images = [(k, np.roll(base, -int(4 * speed * k), axis=1)[:, :64].copy()) for k in range(n)]
+        imu = rng.normal(0, 0.1, ((n - 1) * 10 + 1, 6))
+        write_kitti_sequence(root, name, cam_t_s=0.1 * np.arange(n), poses_T_world_cam=poses, calib=calib,
+                             imu_rows=imu, imu_source="simulated", images=images)
+
+
+@pytest.fixture
+def run_setup(tmp_path):
+    data = tmp_path / "data"
+    write_dataset(data)
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\nepochs: 2\nbatch_size: 4\n"
+                   "lr: 0.003\nwarmup_steps: 2\ncheckpoint_every_steps: 3\nseed: 5\n")
+    return cfg, data, tmp_path
+
+
+def weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_resume_after_interruption_gives_identical_weights(run_setup):
+    cfg, data, tmp = run_setup
+    train(cfg, data, tmp / "straight", show_progress=False)
+    # interrupted at step 7 (the last checkpoint was written at step 6), then resumed
+    train(cfg, data, tmp / "resumed", show_progress=False, stop_after_steps=7)
+    assert load_checkpoint(tmp / "resumed" / "checkpoints" / "last.pt")["global_step"] == 6
+    train(cfg, data, tmp / "resumed", resume=True, show_progress=False)
+    a, b = weights(tmp / "straight" / "checkpoints" / "last.pt"), weights(tmp / "resumed" / "checkpoints" / "last.pt")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    rows = (tmp / "resumed" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("epoch,global_step,loss")
+    assert (tmp / "straight" / "checkpoints" / "best.pt").is_file()
+    model, mcfg = model_from_checkpoint(tmp / "straight" / "checkpoints" / "best.pt")
+    assert mcfg.seq_len == 3
+
+
+def test_training_reduces_the_loss(run_setup):
+    cfg, data, tmp = run_setup
+    cfg.write_text(cfg.read_text().replace("epochs: 2", "epochs: 12"))
+    train(cfg, data, tmp / "run", show_progress=False)
+    losses = [float(r.split(",")[2]) for r in (tmp / "run" / "metrics.csv").read_text().splitlines()[1:]]
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_existing_run_is_not_overwritten(run_setup):
+    cfg, data, tmp = run_setup
+    train(cfg, data, tmp / "run", show_progress=False, stop_after_steps=3)
+    with pytest.raises(HybridVioError, match="--resume"):
+        train(cfg, data, tmp / "run", show_progress=False)
+
+
+def test_resume_with_another_config_is_refused(run_setup):
+    cfg, data, tmp = run_setup
+    train(cfg, data, tmp / "run", show_progress=False, stop_after_steps=3)
+    cfg.write_text(cfg.read_text().replace("lr: 0.003", "lr: 0.001"))
+    with pytest.raises(HybridVioError, match="another training or model config"):
+        train(cfg, data, tmp / "run", resume=True, show_progress=False)
+
+
+def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path, run_setup, capsys):
+    cfg, data, tmp = run_setup
+    train(cfg, data, tmp / "run", show_progress=False, stop_after_steps=3)
+    last = tmp / "run" / "checkpoints" / "last.pt"
+    last.write_bytes(last.read_bytes()[: len(last.read_bytes()) // 2])
+    with pytest.raises(HybridVioError, match="corrupt or truncated"):
+        load_checkpoint(last)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, foreign)
+    with pytest.raises(HybridVioError, match="not a hybrid-vio checkpoint"):
+        load_checkpoint(foreign)
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "run"), "--resume",
+                 "--no-progress"]) == 2
+    assert "last.pt: not a readable checkpoint" in capsys.readouterr().err
+
+
+def test_config_errors_name_the_key(run_setup, capsys):
+    cfg, data, tmp = run_setup
+    cfg.write_text(cfg.read_text() + "epoch: 3\n")
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
+    assert "key 'epoch': unknown key; allowed keys:" in capsys.readouterr().err
+    cfg.write_text(cfg.read_text().replace("epoch: 3\n", "").replace("val_seqs: ['01']", "val_seqs: ['00']"))
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
+    assert "in both train_seqs and val_seqs" in capsys.readouterr().err
+
+
+def test_two_process_ddp_equals_one_process(run_setup):
+    cfg, data, tmp = run_setup
+    # RMSE over a batch is not a mean over samples: 2 processes = 1 process averaging 2 chunk losses
+    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: []"))
+    single = tmp / "single.yaml"
+    single.write_text(cfg.read_text() + "micro_batches: 2\n")
+    train(single, data, tmp / "single", show_progress=False)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+                    "-m", "hybrid_vio", "train", "--config", str(cfg), "--data", str(data), "--out",
+                    str(tmp / "ddp"), "--no-progress"], cwd=REPO_ROOT, env=env, check=True, capture_output=True,
+                   timeout=240)
+    a, b = weights(tmp / "single" / "checkpoints" / "last.pt"), weights(tmp / "ddp" / "checkpoints" / "last.pt")
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5)
