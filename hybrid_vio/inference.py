@@ -19,8 +19,9 @@ from hybrid_vio.windows import SequenceArrays
 class StreamingPredictor:
     """push(pair images (2, H, W) uint8, imu (n_imu, 6)) -> (pose6 (6,), variance (6,)) of T_ck_ck+1."""
 
-    def __init__(self, model: torch.nn.Module):
+    def __init__(self, model: torch.nn.Module, variance_scale=None):
         self.model = model.eval()
+        self.variance_scale = np.ones(6) if variance_scale is None else np.asarray(variance_scale, float)
         self.seq_len = model.cfg.seq_len
         self.channels = model.cfg.visual.image_channels
         self.tokens: deque[torch.Tensor] = deque(maxlen=self.seq_len)
@@ -38,15 +39,16 @@ class StreamingPredictor:
         self.tokens.append(torch.cat([f_v, f_i], dim=-1)[0])
         fused = self.model.fusion(torch.stack(list(self.tokens))[None], causal=True)
         pose, logvar = self.model.pose_regressor(fused[0, -1])
-        return pose.double().numpy(), torch.exp(logvar).double().numpy()
+        return pose.double().numpy(), torch.exp(logvar).double().numpy() * self.variance_scale
 
 
-def predict_pairs(model: torch.nn.Module, arrays: SequenceArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def predict_pairs(model: torch.nn.Module, arrays: SequenceArrays,
+                  variance_scale=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stream a whole sequence. Returns pose6 (N-1, 6), variance (N-1, 6), predicted (N-1,) bool.
 
     Unusable pairs (a missing image or an IMU gap) get no prediction (NaN) and restart the window.
     """
-    predictor = StreamingPredictor(model)
+    predictor = StreamingPredictor(model, variance_scale)
     n_pairs = len(arrays.pair_ok)
     poses = np.full((n_pairs, 6), np.nan)
     variances = np.full((n_pairs, 6), np.nan)

@@ -158,6 +158,25 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def model_from_checkpoint(path: str | Path):
     """(model in eval mode, ModelConfig) from a checkpoint file."""
+    net = load_network(path)
+    return net.model, net.cfg
+
+
+@dataclass
+class LoadedNetwork:
+    """A trained network ready for inference.
+
+    variance_scale (6,): multiplies the predicted variances ([t, psi] order); fitted on the validation sequences
+    after training (the NLL is trained on training windows, where the network's errors are smaller than on unseen
+    data), 1 where no validation was run.
+    """
+
+    model: torch.nn.Module
+    cfg: object
+    variance_scale: np.ndarray
+
+
+def load_network(path: str | Path) -> LoadedNetwork:
     from network.config import ModelConfig
     from network.model import build_model
     ckpt = load_checkpoint(path)
@@ -167,7 +186,23 @@ def model_from_checkpoint(path: str | Path):
         model.load_state_dict(ckpt["model"])
     except RuntimeError as err:
         raise HybridVioError(f"weights do not fit the model config stored with them: {err}", path=path) from None
-    return model.eval(), cfg
+    scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float).reshape(6)
+    return LoadedNetwork(model.eval(), cfg, scale)
+
+
+def fit_variance_scale(model, val_data) -> np.ndarray:
+    """Per component, the mean squared normalised error of the network on the validation sequences: scaling the
+    variances by it makes E[(e / sigma)^2] = 1 there (a calibration on held-out data, never on test data)."""
+    from hybrid_vio.inference import predict_pairs
+    from hybrid_vio.uncertainty import pose6_errors
+    z2 = []
+    for seq, arrays in val_data:
+        pose6, var, _ = predict_pairs(model, arrays)
+        err = pose6_errors(pose6, seq.gt)
+        ok = np.isfinite(err).all(axis=1)
+        z2.append(err[ok] ** 2 / var[ok])
+    z2 = np.concatenate(z2)
+    return z2.mean(axis=0) if len(z2) else np.ones(6)
 
 
 # ---------------------------------------------------------------- the schedule
@@ -333,9 +368,20 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         progress.close()
     if logger is not None:
         logger.close()
+    if dist.main and val_data and (ckpt_dir / "best.pt").is_file():
+        _calibrate_best(ckpt_dir / "best.pt", val_data)
     if dist.world > 1:
         torch.distributed.destroy_process_group()
     return row
+
+
+def _calibrate_best(path: Path, val_data) -> None:
+    """Store the validation-fitted variance scale in best.pt."""
+    best = load_checkpoint(path)
+    net = load_network(path)
+    scale = fit_variance_scale(net.model, val_data)
+    best["variance_scale"] = [float(v) for v in scale]
+    save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
 def _accumulate_gradients(model, windows, ids, micro_batches, model_cfg, loss_fn) -> dict:

@@ -1,0 +1,35 @@
+"""`hybrid-vio compare`: pure network vs graph-fused vs IMU-only on sequences, a table and plots."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from hybrid_vio.commands.run import add_data_arguments
+    p = subparsers.add_parser(
+        "compare", help="compare network, fused and IMU-only odometry on sequences",
+        description="Runs the three modes on each sequence, prints the paper-style table (t_rel, r_rel per "
+                    "sequence and averaged, ATE and horizontal position error) and writes plots: top views, error "
+                    "against distance, and the calibration of the learned covariances.")
+    add_data_arguments(p)
+    p.add_argument("--seqs", nargs="+", required=True, help="sequence names (KITTI layout)")
+    p.add_argument("--out", default=None, help="folder for trajectories, summaries and plots")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.reporting import compare, format_compare_table
+    if args.checkpoint is None:
+        raise HybridVioError("compare needs --checkpoint (the network of the network and fused modes)")
+    report = compare(Path(args.data), args.seqs, args.checkpoint, args.graph_config, args.imu_timing,
+                     Path(args.out) if args.out else None, progress=not (args.no_progress or args.json))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_compare_table(report))
+        for path in report.get("plots", []):
+            print(f"plot: {path}")
+    return 0

@@ -1,0 +1,77 @@
+"""`hybrid-vio demo`: the main job in one command, no download, no GPU.
+
+Builds (or reuses) the small synthetic test set of `configs/synthetic/default_test.yaml`, loads the checkpoint
+shipped in the package (`hybrid_vio/data/checkpoints/ema_vio_synthetic.pt`, trained on the synthetic training set
+only: see README for the command that reproduces it), runs `compare` on the test sequences and prints the table
+and where the plots are.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+PACKAGE_DATA = Path(__file__).resolve().parents[1] / "data"
+DEMO_CHECKPOINT = PACKAGE_DATA / "checkpoints" / "ema_vio_synthetic.pt"
+DEMO_DATASET_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "synthetic" / "default_test.yaml"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo", help="the one-command demo: synthetic test set, shipped checkpoint, compare",
+        description="Builds or reuses the synthetic test set, runs network / fused / IMU-only odometry with the "
+                    "shipped checkpoint, prints the comparison table and writes the plots.")
+    p.add_argument("--out", default="runs/demo", help="work folder: test data in OUT/data, results in OUT/compare")
+    p.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT), help="network checkpoint (default: the shipped one)")
+    p.add_argument("--dataset-config", default=str(DEMO_DATASET_CONFIG), help="synthetic test set config")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object (compare's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _stamp(config_path: Path) -> str:
+    return hashlib.sha256(config_path.read_bytes()).hexdigest()[:16]
+
+
+def ensure_dataset(config_path: Path, root: Path, progress: bool, log) -> None:
+    """Generate the dataset into root unless a complete one made from the same config is already there."""
+    from hybrid_vio.config import load_config
+    from hybrid_vio.io_utils import atomic_write
+    from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+    from hybrid_vio.synthetic.generate import generate_dataset
+    stamp_file = root / ".demo_stamp"
+    stamp = _stamp(config_path)
+    if stamp_file.is_file() and stamp_file.read_text().strip() == stamp:
+        log(f"reusing the synthetic test set in {root}")
+        return
+    log(f"building the synthetic test set in {root} (from {config_path})")
+    generate_dataset(root, load_config(config_path, SyntheticDatasetConfig), progress=progress, log=log,
+                     source=f"hybrid-vio demo --dataset-config {config_path}")
+    with atomic_write(stamp_file) as handle:  # written last: an interrupted build is rebuilt next time
+        handle.write(stamp + "\n")
+
+
+def run(args) -> int:
+    from hybrid_vio.config import load_config
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.reporting import compare, format_compare_table
+    from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+    config_path = Path(args.dataset_config)
+    if not Path(args.checkpoint).is_file():
+        raise HybridVioError("checkpoint not found (the package should ship it; reinstall, or pass --checkpoint)",
+                             path=args.checkpoint)
+    out = Path(args.out)
+    quiet = args.json
+    log = (lambda m: None) if quiet else print
+    ensure_dataset(config_path, out / "data", progress=not (args.no_progress or quiet), log=log)
+    names = [s.name for s in load_config(config_path, SyntheticDatasetConfig).sequences]
+    report = compare(out / "data", names, args.checkpoint, out=out / "compare",
+                     progress=not (args.no_progress or quiet))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(format_compare_table(report))
+    for path in report.get("plots", []):
+        print(f"plot: {path}")
+    print(f"trajectories and summaries: {out / 'compare'}")
+    return 0

@@ -1,0 +1,205 @@
+"""Outputs of `run` and `compare`: trajectory files, covariances, summary JSON, the paper-style table, plots."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.formats import write_kitti_poses, write_tum
+from hybrid_vio.io_utils import write_json
+from hybrid_vio.pipeline import MODES, RunResult, default_graph_config, load_graph_config, run_sequence
+
+PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
+               "10": {"t_rel_pct": 7.46, "r_rel_deg_per_100m": 2.26}}  # EMA-VIO, Table I of the paper
+
+
+def vertical_axis(seq) -> int:
+    """The world axis normal to the ground: y for KITTI's camera-0 world, else the one along gravity."""
+    return int(np.argmax(np.abs(seq.gravity_world_m_s2)))
+
+
+def _model(checkpoint):
+    if checkpoint is None:
+        return None
+    from hybrid_vio.training import load_network
+    return load_network(checkpoint)
+
+
+def _graph_config(seq, data: Path, graph_config):
+    return load_graph_config(Path(graph_config) if graph_config else default_graph_config(seq, data))
+
+
+def summarize(seq, result: RunResult) -> dict:
+    """Metrics (with ground truth), run statistics, and the network covariance consistency."""
+    from hybrid_vio.metrics import evaluate
+    from hybrid_vio.uncertainty import consistency
+    summary = {"sequence": seq.name, "mode": result.mode, "stats": result.stats}
+    if seq.gt is not None:
+        summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq)).as_dict()
+        if result.smoothed is not None:
+            summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq)).as_dict()
+        if result.net_pose6 is not None:
+            c = consistency(result.net_pose6, result.net_var, seq.gt)
+            c.pop("nees", None)
+            summary["network_covariance"] = c
+    return summary
+
+
+def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
+    """KITTI + TUM trajectories (online, and smoothed for graph modes), covariances.npz, summary.json."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_kitti_poses(out / "trajectory_kitti.txt", result.trajectory.poses)
+    write_tum(out / "trajectory.tum", result.trajectory)
+    if result.smoothed is not None:
+        write_kitti_poses(out / "smoothed_kitti.txt", result.smoothed.poses)
+        write_tum(out / "smoothed.tum", result.smoothed)
+    arrays = {"t_s": seq.cam_t_s}
+    if result.cov_pose_body is not None:
+        arrays["cov_pose_body_rot_trans"] = result.cov_pose_body
+    if result.net_pose6 is not None:
+        arrays["network_pose6"] = result.net_pose6
+        arrays["network_var_pose6"] = result.net_var
+    from hybrid_vio.io_utils import atomic_write
+    with atomic_write(out / "covariances.npz", "wb") as handle:
+        np.savez(handle, **arrays)
+    write_json(out / "summary.json", {**summary, "out_dir": str(out)})
+
+
+def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True) -> dict:
+    from hybrid_vio.commands.run import load_sequence
+    seq = load_sequence(data, seq_name, imu_timing)
+    if mode != "imu" and checkpoint is None:
+        raise HybridVioError(f"--mode {mode} needs --checkpoint")
+    result = run_sequence(seq, mode, model=_model(checkpoint) if mode != "imu" else None,
+                          graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
+                          progress=progress)
+    summary = summarize(seq, result)
+    write_run(out, seq, result, summary)
+    return {**summary, "out_dir": str(out)}
+
+
+# ---------------------------------------------------------------- compare
+def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=None, out: Path | None = None,
+            progress=True) -> dict:
+    """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
+    from hybrid_vio.commands.run import load_sequence
+    model = _model(checkpoint)
+    per_seq, runs = {}, {}
+    for name in seq_names:
+        seq = load_sequence(data, name, imu_timing)
+        if seq.gt is None:
+            raise HybridVioError(f"sequence {name} has no ground truth to compare against", path=data)
+        cfg = _graph_config(seq, data, graph_config)
+        results = {mode: run_sequence(seq, mode, model=model if mode != "imu" else None,
+                                      graph_config=cfg if mode != "network" else None, progress=progress)
+                   for mode in MODES}
+        summaries = {mode: summarize(seq, r) for mode, r in results.items()}
+        per_seq[seq.name] = {mode: _row(s) for mode, s in summaries.items()}
+        per_seq[seq.name]["network_covariance"] = summaries["network"].get("network_covariance")
+        runs[seq.name] = (seq, results)
+        if out is not None:
+            for mode, r in results.items():
+                write_run(out / seq.name / mode, seq, r, summaries[mode])
+    report = {mode: _average([per_seq[s][mode] for s in per_seq]) for mode in MODES}
+    report["per_seq"] = per_seq
+    if out is not None:
+        report["plots"] = write_compare_plots(out, runs, per_seq)
+        write_json(out / "compare.json", report)
+    return report
+
+
+def _row(summary: dict) -> dict:
+    m = summary["metrics"]
+    row = {k: m[k] for k in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "segments")}
+    row["per_length"] = m["per_length"]
+    for k in ("frames_per_s", "real_time_factor", "gated", "accepted", "latency_ms_median"):
+        if k in summary["stats"]:
+            row[k] = summary["stats"][k]
+    if "metrics_smoothed" in summary:
+        row["t_rel_pct_smoothed"] = summary["metrics_smoothed"]["t_rel_pct"]
+    return row
+
+
+def _average(rows: list[dict]) -> dict:
+    """The paper's 'average' row: the mean of the per-sequence values (not the devkit's pooled segments)."""
+    keys = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m")
+    out = {}
+    for k in keys:
+        values = [r[k] for r in rows if r[k] is not None]
+        out[k] = float(np.mean(values)) if values else None
+    return out
+
+
+def _fmt(value, width: int, digits: int = 2) -> str:
+    return f"{value:>{width}.{digits}f}" if value is not None and np.isfinite(value) else f"{'-':>{width}}"
+
+
+def format_compare_table(report: dict) -> str:
+    header = f"{'seq':<6}" + "".join(f"{m + ' t_rel%':>15}{m + ' r_rel':>14}" for m in MODES) + \
+             f"{'fused ATE m':>13}{'fused HPE m':>13}{'cov in 95%':>12}"
+    lines = [header, "-" * len(header)]
+    for name, row in report["per_seq"].items():
+        cov = (row.get("network_covariance") or {}).get("share_in_95_ellipse")
+        lines.append(f"{name:<6}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
+                                             for m in MODES)
+                     + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
+                     + (f"{cov * 100:>11.1f}%" if cov is not None else f"{'-':>12}"))
+    lines.append(f"{'avg':<6}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
+                                         for m in MODES)
+                 + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13))
+    lines.append("t_rel in %, r_rel in deg/100 m (KITTI devkit, no alignment); avg = mean over sequences as in the "
+                 "paper; cov in 95% = share of the network's relative-pose errors inside its 95% ellipse")
+    return "\n".join(lines)
+
+
+def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
+    """Per sequence: top view and error vs distance of all modes; one figure of covariance calibration."""
+    from hybrid_vio.plots import _pyplot, plot_errors_per_length, plot_top_view, save_figure
+    from hybrid_vio.uncertainty import K_SIGMAS, consistency
+    plt = _pyplot()
+    written = []
+    for name, (seq, results) in runs.items():
+        fig, axes = plt.subplots(1, 3, figsize=(17, 5))
+        plot_top_view(axes[0], {"ground truth": seq.gt, **{m: r.trajectory for m, r in results.items()}},
+                      vertical_axis(seq))
+        axes[0].set_title(f"sequence {name}: top view")
+        for mode in MODES:
+            if per_seq[name][mode]["per_length"]:
+                plot_errors_per_length(axes[1], axes[2], per_seq[name][mode]["per_length"], mode)
+        axes[1].set_title("translation error vs segment length")
+        axes[2].set_title("rotation error vs segment length")
+        path = out / f"{name}_trajectories.png"
+        save_figure(fig, path)
+        plt.close(fig)
+        written.append(str(path))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    ks = np.array(K_SIGMAS)
+    axes[0].plot(ks, [2 * _phi(k) - 1 for k in ks], "k--", label="Gaussian expectation")
+    for name, (seq, results) in runs.items():
+        c = consistency(results["network"].net_pose6, results["network"].net_var, seq.gt)
+        if not c.get("pairs"):
+            continue
+        axes[0].plot(ks, [c["share_within_k_sigma"][f"{k:g}"] for k in ks], "o-", label=f"{name}")
+        axes[1].hist(np.clip(c["nees"], 0, 60), bins=60, density=True, histtype="step", label=f"{name}")
+    from scipy.stats import chi2
+    x = np.linspace(0, 60, 300)
+    axes[1].plot(x, chi2.pdf(x, 6), "k--", label="chi-square, 6 dof")
+    axes[0].set_xlabel("k")
+    axes[0].set_ylabel("share of errors within k sigma")
+    axes[0].set_title("network covariance calibration (per component)")
+    axes[1].set_xlabel("NEES of the relative pose (6 dof)")
+    axes[1].set_title("NEES distribution")
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(True, alpha=0.3)
+    path = out / "covariance_calibration.png"
+    save_figure(fig, path)
+    plt.close(fig)
+    written.append(str(path))
+    return written
+
+
+def _phi(k: float) -> float:
+    import math
+    return 0.5 * (1 + math.erf(k / math.sqrt(2)))

@@ -1,0 +1,45 @@
+"""Are the learned covariances honest? Compare the network's relative-pose errors with its predicted variances.
+
+For a calibrated Gaussian, the normalised error e_i / sigma_i of each component is N(0, 1): the share within
+k sigma is erf(k / sqrt 2), and the squared Mahalanobis norm over the 6 components (the NEES) is chi-square with 6
+degrees of freedom: mean 6, and 95% of errors inside the 95% ellipse (NEES <= 12.59).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from hybrid_vio.conventions import matrix_to_pose6
+from hybrid_vio.trajectory import Trajectory
+
+K_SIGMAS = (1.0, 2.0, 3.0)
+
+
+def pose6_errors(pred_pose6: np.ndarray, gt: Trajectory) -> np.ndarray:
+    """(N-1, 6) prediction minus truth of the relative pose 6-vectors, angles wrapped to (-pi, pi]."""
+    err = pred_pose6 - matrix_to_pose6(gt.relative())
+    err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    return err
+
+
+def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
+    """Share of errors in the 95% ellipse, mean NEES, and per-component shares within k sigma (with the Gaussian
+    expectation). Pairs without a prediction (NaN) are left out."""
+    err = pose6_errors(pred_pose6, gt)
+    ok = np.isfinite(err).all(axis=1) & np.isfinite(var).all(axis=1)
+    err, var = err[ok], var[ok]
+    if not len(err):
+        return {"pairs": 0}
+    z = err / np.sqrt(var)
+    nees = np.sum(z ** 2, axis=1)
+    within = {f"{k:g}": float(np.mean(np.abs(z) <= k)) for k in K_SIGMAS}
+    return {"pairs": int(len(err)),
+            "share_in_95_ellipse": float(np.mean(nees <= chi2.ppf(0.95, 6))),
+            "nees_mean": float(nees.mean()), "nees_expected": 6.0,
+            "share_within_k_sigma": within,
+            "share_within_k_sigma_expected": {f"{k:g}": math.erf(k / math.sqrt(2)) for k in K_SIGMAS},
+            "share_within_k_sigma_per_component": {
+                f"{k:g}": [float(v) for v in np.mean(np.abs(z) <= k, axis=0)] for k in K_SIGMAS},
+            "nees": nees}
