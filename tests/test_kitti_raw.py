@@ -175,22 +175,19 @@ def test_prepared_folder_loads_with_the_odometry_loader(prepared):
     out, frame_t_ns, raw_t_ns = prepared
     seq = load_kitti_odometry(out, "04", with_images=False)
     want = expected_mask(frame_t_ns, raw_t_ns)
-    # the loader puts rows on a uniform clock (mean period), so with frame-time jitter it may also drop an
-    # interval next to a gap, never a far one, and never keeps a bad one
-    got = seq.imu_interval_valid
-    assert not np.any(got & ~want)
-    extra = np.flatnonzero(~got & want)
-    bad = np.flatnonzero(~want)
-    assert all(np.min(np.abs(bad - k)) == 1 for k in extra)
+    # rows follow the real (jittered) frame times, so the loader's coverage check finds exactly the gap mask
+    np.testing.assert_array_equal(seq.imu_interval_valid, want)
+    frame_rows = seq.imu.t_s[np.isin(seq.imu.t_s, seq.cam_t_s)]
+    assert len(frame_rows) >= 0.9 * len(seq.cam_t_s)  # row 10 k sits exactly at frame k (bar rows inside gaps)
     # calibration parsed from the raw files equals the project's constants of that date (notes/kitti.md)
     np.testing.assert_allclose(seq.calib.T_cam_imu, kitti_calibration("04").T_cam_imu, atol=1e-12)
     assert (seq.calib.camera.fx, seq.calib.camera.width, seq.calib.camera.height) == (707.0912, 1226, 370)
     timing = read_sequence_calib(out / "sequences" / "04" / "calib.yaml").imu_timing
-    assert timing.image_row_offset == 0.0 and timing.rows_per_frame == 10
+    assert timing.image_row_offset == 0.0 and timing.rows_per_frame == 10 and timing.rows_follow_frame_times
     mean_period = (frame_t_ns[-1] - frame_t_ns[0]) * 1e-9 / 270
     assert abs(timing.frame_period_s - mean_period) < 1e-12
     np.testing.assert_allclose(seq.imu.t_s[-1], seq.cam_t_s[-1], atol=1e-6)
-    assert abs(np.median(np.diff(seq.imu.t_s)) - mean_period / 10) < 1e-9
+    assert abs(np.median(np.diff(seq.imu.t_s)) - mean_period / 10) < 1e-4
 
 
 def test_report_printed(tmp_path, capsys):

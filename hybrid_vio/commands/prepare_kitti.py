@@ -115,7 +115,7 @@ def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, 
                         source=f"KITTI raw calibration files of {date} (P_rect_00, T_cam0_velo @ T_velo_imu)")
     period = float(cam_t_s[-1] / (n - 1))
     timing = KittiImuTiming(
-        frame_period_s=period, image_row_offset=0.0, rows_per_frame=rows_per_frame,
+        frame_period_s=period, image_row_offset=0.0, rows_per_frame=rows_per_frame, rows_follow_frame_times=True,
         source=f"hybrid-vio prepare-kitti: rows resampled at the image times of {date}_drive_{number}_sync frames "
                f"{first}-{last} (period = their mean interval); rotation not calibrated")
     write_kitti_sequence(out, seq, cam_t_s=cam_t_s, poses_T_world_cam=None, calib=calib, imu_timing=timing,

@@ -97,6 +97,9 @@ class KittiImuTiming:
     """Rotation vector w: the IMU data frame is T_cam_imu_nominal @ Exp(w)."""
     source: str = "nominal"
     """How these numbers were obtained (the command that produced them)."""
+    rows_follow_frame_times: bool = False
+    """True for files resampled onto the real frame times (prepare-kitti): row rows_per_frame * k + j is then at
+    t_k + j / rows_per_frame * (t_k+1 - t_k) of times.txt, and frame_period_s / image_row_offset are not used."""
 
     def __post_init__(self):
         if not 0.01 <= self.frame_period_s <= 10.0:
@@ -106,8 +109,14 @@ class KittiImuTiming:
         if not abs(self.image_row_offset) <= 10 * self.rows_per_frame:
             raise ValueError(f"image_row_offset must be within +-10 frames of rows, got {self.image_row_offset}")
 
-    def row_times(self, n_rows: int) -> np.ndarray:
-        """(n_rows,) times in seconds of the IMU rows."""
+    def row_times(self, n_rows: int, cam_t_s: np.ndarray | None = None) -> np.ndarray:
+        """(n_rows,) times in seconds of the IMU rows (cam_t_s (N,) needed when rows follow the frame times)."""
+        if self.rows_follow_frame_times:
+            if cam_t_s is None or n_rows != (len(cam_t_s) - 1) * self.rows_per_frame + 1:
+                raise HybridVioError(f"{n_rows} IMU rows do not follow {0 if cam_t_s is None else len(cam_t_s)} "
+                                     f"frames at {self.rows_per_frame} rows per frame")
+            frame_index = np.arange(len(cam_t_s))
+            return np.interp(np.arange(n_rows) / self.rows_per_frame, frame_index, cam_t_s)
         return (np.arange(n_rows) - self.image_row_offset) * self.frame_period_s / self.rows_per_frame
 
 
@@ -244,7 +253,10 @@ def _load_imu(path: Path, timing: KittiImuTiming, cam_t_s: np.ndarray) -> tuple[
     rows = np.asarray(mat["imu_data_interp"], dtype=float)
     if rows.ndim != 2 or rows.shape[1] != 6:
         raise HybridVioError(f"imu_data_interp must have 6 columns [accel, gyro], has shape {rows.shape}", path=path)
-    t_s = timing.row_times(len(rows))
+    try:
+        t_s = timing.row_times(len(rows), cam_t_s)
+    except HybridVioError as err:
+        raise HybridVioError(err.what, path=path) from None
     keep = np.isfinite(rows).all(axis=1)
     if "frame_valid" in mat:
         row_valid = np.asarray(mat["frame_valid"]).reshape(-1).astype(bool)
