@@ -81,9 +81,6 @@ class TrainConfig:
     def __post_init__(self):
         if not self.train_seqs:
             raise ValueError("train_seqs must name at least one sequence")
-        overlap = set(self.train_seqs) & set(self.val_seqs)
-        if overlap:
-            raise ValueError(f"sequences {sorted(overlap)} are in both train_seqs and val_seqs")
         for name in ("epochs", "batch_size", "window_stride", "checkpoint_every_steps", "micro_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -279,13 +276,21 @@ METRIC_FIELDS = ["epoch", "global_step", "loss", "loss_frame", "loss_seq", "loss
 
 
 def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bool = False,
-          show_progress: bool = True, stop_after_steps: int | None = None) -> dict:
-    """Train per the config; returns the last epoch's metrics row. stop_after_steps: for tests of resume."""
+          show_progress: bool = True, stop_after_steps: int | None = None, val_data: str | Path | None = None) -> dict:
+    """Train per the config; returns the last epoch's metrics row.
+
+    val_data: the folder of the validation sequences (default: data). stop_after_steps: for tests of resume.
+    """
     from network.loss import vio_loss
     from network.model import build_model
 
     config_path, data, out = Path(config_path), Path(data), Path(out)
+    val_data = data if val_data is None else Path(val_data)
     cfg = load_config(config_path, TrainConfig)
+    overlap = set(cfg.train_seqs) & set(cfg.val_seqs)
+    if overlap and val_data.resolve() == data.resolve():
+        raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and val_seqs",
+                             path=config_path, key="val_seqs")
     model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
     dist = init_distributed()
     if cfg.batch_size % (dist.world * cfg.micro_batches):
@@ -306,7 +311,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     warn = (lambda m: print(f"warning: {m}")) if dist.main else None
     train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, warn=warn)]
     windows = WindowSet(train_arrays, model_cfg.seq_len, cfg.window_stride)
-    val_data = load_sequences(data, cfg.val_seqs, model_cfg, timing, warn=warn) if dist.main else []
+    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, warn=warn) if dist.main else []
     steps_per_epoch = len(epoch_batches(len(windows), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
     if steps_per_epoch == 0:
         raise HybridVioError(f"{len(windows)} training windows are fewer than one batch of {cfg.batch_size}")
@@ -359,7 +364,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                 return {"stopped_at_step": state["global_step"]}
         state.update(epoch=epoch + 1, step_in_epoch=0)
         if dist.main:
-            row = _end_of_epoch(out, model, val_data, sums, done_in_epoch, epoch, state, optimizer, start_time,
+            row = _end_of_epoch(out, model, val_set, sums, done_in_epoch, epoch, state, optimizer, start_time,
                                 logger)
             _save_last(last_path, model, optimizer, scheduler, cfg, model_cfg, state)
         if dist.world > 1:
@@ -368,8 +373,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         progress.close()
     if logger is not None:
         logger.close()
-    if dist.main and val_data and (ckpt_dir / "best.pt").is_file():
-        _calibrate_best(ckpt_dir / "best.pt", val_data)
+    if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
+        _calibrate_best(ckpt_dir / "best.pt", val_set)
     if dist.world > 1:
         torch.distributed.destroy_process_group()
     return row

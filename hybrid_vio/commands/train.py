@@ -10,6 +10,7 @@ def register(subparsers) -> None:
                     "`torchrun --nproc_per_node N -m hybrid_vio train ...`.")
     p.add_argument("--config", required=True, help="training config YAML (configs/train/...)")
     p.add_argument("--data", required=True, help="KITTI-layout folder with the train and validation sequences")
+    p.add_argument("--val-data", default=None, help="folder of the validation sequences (default: --data)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv, config.yaml)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -18,7 +19,8 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from hybrid_vio.training import train
-    row = train(args.config, args.data, args.out, resume=args.resume, show_progress=not args.no_progress)
+    row = train(args.config, args.data, args.out, resume=args.resume, show_progress=not args.no_progress,
+                val_data=args.val_data)
     if row:
         print(f"done: epoch {row['epoch']}, loss {row['loss']:.4f}, validation t_rel {row['val_t_rel_pct']:.2f} %, "
               f"r_rel {row['val_r_rel_deg_per_100m']:.2f} deg/100 m; checkpoints in {args.out}/checkpoints")

@@ -1,0 +1,19 @@
+# The shipped demo checkpoint (hybrid_vio/data/checkpoints/ema_vio_synthetic.pt): EMA-VIO at CPU scale, trained on
+# the synthetic training set, validated (best checkpoint, variance scale) on the synthetic validation set. The test
+# set (configs/synthetic/default_test.yaml) is never seen. Reproduce (README):
+#   hybrid-vio generate --config configs/synthetic/default_train.yaml --out data/synthetic/train
+#   hybrid-vio generate --config configs/synthetic/default_val.yaml --out data/synthetic/val
+#   hybrid-vio train --config configs/train/synthetic_cpu.yaml --data data/synthetic/train \
+#       --val-data data/synthetic/val --out runs/synthetic_cpu
+model_config: ../model/ema_vio_cpu.yaml
+train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07"]
+val_seqs: ["00", "01"]
+epochs: 30
+batch_size: 16
+lr: 1.0e-3
+lr_final_ratio: 0.05
+warmup_steps: 100
+grad_clip_norm: 10.0
+seed: 0
+window_stride: 1
+checkpoint_every_steps: 200
