@@ -1,0 +1,69 @@
+"""Training loss, Eqs. 12-15, plus the Gaussian NLL that trains the covariance head.
+
+    L_total = L_frame + seq_weight * L_seq + nll_weight * L_nll                 (Eq. 12 has seq_weight = 1)
+    L_frame = RMSE(t_frame - t^_frame) + lambda_1 RMSE(psi_frame - psi^_frame)  (Eq. 13)
+    T_1->n = T_1->2 T_2->3 ... T_n-1->n                                         (Eq. 11)
+    L_seq   = RMSE(t_seq - t^_seq)     + lambda_2 RMSE(psi_seq - psi^_seq)      (Eq. 15)
+RMSE(e) = sqrt(mean of e^2 over the batch, the pairs and the 3 components). L_seq composes the window's predicted
+relative poses as SE(3) matrices (differentiably, `network/geometry.compose_relative`), and the ground truth's the
+same way, and compares translation and Euler angles of T_1->n. Angle errors are wrapped to (-pi, pi].
+
+L_nll: the mean over all pairs and the 6 components of the Gaussian negative log-likelihood
+    0.5 * (log(2 pi) + logvar + r^2 exp(-logvar)),   r = (pose - gt) DETACHED,
+so its gradient reaches only the log-variances: the means are trained by the paper's loss alone (an NLL on the
+means would down-weight the hard pairs the paper's loss is meant to fit).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from network.config import LossConfig
+from network.geometry import compose_relative, matrix_to_pose6, wrap_angle
+
+# keeps sqrt's derivative finite (0 * finite) when every error is exactly zero; far below any real error
+_RMSE_EPS = 1e-20
+
+
+def rmse(err: torch.Tensor) -> torch.Tensor:
+    """sqrt(mean(err^2)) over every element."""
+    return torch.sqrt(err.pow(2).mean() + _RMSE_EPS)
+
+
+def frame_loss(pose: torch.Tensor, gt: torch.Tensor, lambda_1: float) -> torch.Tensor:
+    """Eq. 13. pose, gt (B, S, 6) [t, psi] of T_ck_ck+1."""
+    return rmse(pose[..., :3] - gt[..., :3]) + lambda_1 * rmse(wrap_angle(pose[..., 3:] - gt[..., 3:]))
+
+
+def seq_loss(pose: torch.Tensor, gt: torch.Tensor, lambda_2: float) -> torch.Tensor:
+    """Eqs. 11, 15: compare T_c0_cS composed from the predicted and the true relative poses (B, S, 6)."""
+    pred_seq = matrix_to_pose6(compose_relative(pose)[:, -1])
+    gt_seq = matrix_to_pose6(compose_relative(gt)[:, -1])
+    return rmse(pred_seq[:, :3] - gt_seq[:, :3]) + lambda_2 * rmse(wrap_angle(pred_seq[:, 3:] - gt_seq[:, 3:]))
+
+
+def gaussian_nll(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean Gaussian NLL of gt under N(pose, exp(logvar)), per component; the residual is detached.
+
+    Shape: pose, logvar, gt (..., 6). Returns a scalar.
+    """
+    resid = (pose - gt).detach()
+    resid = torch.cat([resid[..., :3], wrap_angle(resid[..., 3:])], dim=-1)
+    return 0.5 * (math.log(2.0 * math.pi) + logvar + resid.pow(2) * torch.exp(-logvar)).mean()
+
+
+def vio_loss(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor,
+             cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """The total loss and its terms. pose, logvar, gt (B, S, 6). Returns {"total", "frame", "seq", "nll"}."""
+    if pose.shape != gt.shape or logvar.shape != gt.shape or gt.ndim != 3 or gt.shape[-1] != 6:
+        raise ValueError(f"pose, logvar, gt must all be (B, S, 6); got {tuple(pose.shape)}, "
+                         f"{tuple(logvar.shape)}, {tuple(gt.shape)}")
+    terms = {"frame": frame_loss(pose, gt, cfg.lambda_1)}
+    if cfg.kind == "frame+seq":
+        terms["seq"] = seq_loss(pose, gt, cfg.lambda_2)
+    else:
+        terms["seq"] = torch.zeros((), dtype=pose.dtype, device=pose.device)
+    terms["nll"] = gaussian_nll(pose, logvar, gt)
+    terms["total"] = terms["frame"] + cfg.seq_weight * terms["seq"] + cfg.nll_weight * terms["nll"]
+    return terms
