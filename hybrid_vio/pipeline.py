@@ -34,7 +34,8 @@ class RunResult:
     trajectory: online estimate of T_world_cam at every frame; smoothed: after the window (fused / imu modes);
     cov_pose_body (N, 6, 6): online marginal covariance of T_world_body, GTSAM order [rot, trans] (graph modes);
     net_pose6 / net_var (N-1, 6): the network's relative poses of T_ck_ck+1 and their variances ([t, psi]; NaN where
-    there was no prediction); stats: counters (gated measurements, rebuilds, ...) and timing.
+    there was no prediction); stats: counters (gated measurements, rebuilds, ...) and timing; gate_log (M, 4):
+    per gated-or-accepted measurement (frame i, frame j, squared Mahalanobis innovation, accepted 0/1).
     """
 
     sequence: str
@@ -45,6 +46,7 @@ class RunResult:
     net_pose6: np.ndarray | None = None
     net_var: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
+    gate_log: np.ndarray | None = None
 
 
 def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
@@ -82,15 +84,20 @@ def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
     return T_world_body[0], v0
 
 
-class _FrameStream:
-    """Reads image k lazily, resized for the network, and the IMU of each pair; a missing or unreadable image is
-    a dropped frame (a warning, no prediction for its pairs)."""
+class NetworkSource:
+    """Relative-pose measurements from the network: image k is read lazily (resized for the network), and pair
+    (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (a
+    warning, no measurement for its pairs, the window restarts); so is an IMU gap."""
 
-    def __init__(self, seq: Sequence, height: int, width: int, n_imu: int, warn):
-        self.seq, self.height, self.width, self.n_imu, self.warn = seq, height, width, n_imu, warn
-        self.previous = None
+    def __init__(self, net, seq: Sequence, warn=print):
+        from hybrid_vio.inference import StreamingPredictor
+        self.predictor = StreamingPredictor(net.model, net.variance_scale)
+        v = net.cfg.visual
+        self.seq, self.height, self.width, self.n_imu, self.warn = seq, v.image_height, v.image_width, \
+            net.cfg.inertial.n_imu, warn
+        self.previous = self._image(0)
 
-    def image(self, k: int):
+    def _image(self, k: int):
         if self.seq.images is None or not self.seq.images.has(k):
             return None
         try:
@@ -99,34 +106,58 @@ class _FrameStream:
             self.warn(f"skipping unreadable frame: {err}")
             return None
 
-    def pair_imu(self, k: int) -> np.ndarray | None:
-        """IMU of pair (k-1, k), or None over an IMU gap."""
+    def _pair_imu(self, k: int) -> np.ndarray | None:
         if self.seq.imu is None or not self.seq.imu_interval_valid[k - 1]:
             return None
         return imu_for_pair(self.seq.imu, self.seq.cam_t_s[k - 1], self.seq.cam_t_s[k], self.n_imu)
 
+    def measure(self, k: int):
+        """(pose6 (6,), variance (6,)) of T_ck-1_ck, or None."""
+        image, imu = self._image(k), self._pair_imu(k)
+        previous, self.previous = self.previous, image
+        if image is None or previous is None or imu is None:
+            self.predictor.reset()
+            return None
+        return self.predictor.push(np.stack([previous, image]), imu)
+
+
+class OracleSource:
+    """A stand-in for the network: the ground-truth relative pose with seeded Gaussian noise of known sigma on the
+    pose 6-vector, and that variance. For tests and for isolating the graph from the network."""
+
+    def __init__(self, seq: Sequence, sigma_t_m: float = 0.03, sigma_r_rad: float = 0.002, seed: int = 0):
+        from hybrid_vio.conventions import matrix_to_pose6
+        if seq.gt is None:
+            raise HybridVioError(f"sequence {seq.name}: the oracle needs ground truth")
+        self.truth = matrix_to_pose6(seq.gt.relative())
+        self.sigma = np.array([sigma_t_m] * 3 + [sigma_r_rad] * 3)
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, k: int):
+        return self.truth[k - 1] + self.rng.normal(size=6) * self.sigma, self.sigma ** 2
+
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 warn=print) -> RunResult:
-    """Stream one sequence through the chosen mode. model: a LoadedNetwork (network / fused); graph_config: an
-    EstimatorConfig (fused / imu)."""
+                 warn=print, source=None, measurement_filter=None) -> RunResult:
+    """Stream one sequence through the chosen mode.
+
+    model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
+    `measure(k) -> (pose6, variance) | None` for pair (k-1, k) (e.g. OracleSource). measurement_filter: optional
+    callable (k, pose6, variance) -> (pose6, variance) | None between source and graph (fault injection).
+    graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU).
+    """
     if mode not in MODES:
         raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
-    if mode != "imu" and model is None:
+    if source is None and model is not None and mode != "imu":
+        source = NetworkSource(model, seq, warn)
+    if mode != "imu" and source is None:
         raise HybridVioError(f"mode {mode} needs a network checkpoint")
     if mode != "network" and seq.imu is None:
         raise HybridVioError(f"mode {mode} needs IMU data, and sequence {seq.name} has none")
     n = len(seq)
     net_pose6, net_var = np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan)
-    predictor = stream = None
-    if model is not None:
-        from hybrid_vio.inference import StreamingPredictor
-        predictor = StreamingPredictor(model.model, model.variance_scale)
-        v = model.cfg.visual
-        stream = _FrameStream(seq, v.image_height, v.image_width, model.cfg.inertial.n_imu, warn)
     estimator = _make_estimator(seq, graph_config) if mode != "network" else None
-    T_cam_imu = seq.calib.T_cam_imu
-    T_body_cam = se3_inverse(T_cam_imu)
+    T_body_cam = se3_inverse(seq.calib.T_cam_imu)
 
     poses = np.empty((n, 4, 4))
     covs = np.full((n, 6, 6), np.nan) if estimator is not None else None
@@ -138,33 +169,27 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         covs[0] = first.cov_pose
     else:
         poses[0] = seq.gt.poses[0] if seq.gt is not None else np.eye(4)
-    previous_image = stream.image(0) if stream is not None else None
     bar = _bar(n, progress, f"{seq.name} {mode}")
     imu_cursor = 0
     last_motion = np.eye(4)
     for k in range(1, n):
         if estimator is not None:
             imu_cursor = _feed_imu(estimator, seq, imu_cursor, seq.cam_t_s[k])
-        measurement = None
-        if stream is not None:
-            image = stream.image(k)
-            imu = stream.pair_imu(k)
-            if image is None or previous_image is None or imu is None:
-                predictor.reset()
-            else:
-                net_pose6[k - 1], net_var[k - 1] = predictor.push(np.stack([previous_image, image]), imu)
-                measurement = net_pose6[k - 1]
-            previous_image = image
+        measurement = source.measure(k) if source is not None else None
+        if measurement is not None and measurement_filter is not None:
+            measurement = measurement_filter(k, *measurement)
+        if measurement is not None:
+            net_pose6[k - 1], net_var[k - 1] = measurement
         if estimator is None:
             if measurement is not None:
-                last_motion = pose6_to_matrix(measurement)
-            poses[k] = poses[k - 1] @ last_motion  # no prediction: constant velocity
+                last_motion = pose6_to_matrix(measurement[0])
+            poses[k] = poses[k - 1] @ last_motion  # no measurement: constant velocity
         else:
             rel = []
             if measurement is not None and mode == "fused":
                 from graph.estimator import RelativePose
-                cov = pose6_cov_to_tangent_cov(measurement, np.diag(net_var[k - 1]))
-                rel.append(RelativePose(float(seq.cam_t_s[k - 1]), pose6_to_matrix(measurement), cov))
+                cov = pose6_cov_to_tangent_cov(measurement[0], np.diag(measurement[1]))
+                rel.append(RelativePose(float(seq.cam_t_s[k - 1]), pose6_to_matrix(measurement[0]), cov))
             est = estimator.add_frame(float(seq.cam_t_s[k]), rel)
             poses[k] = est.T_world_body @ T_body_cam
             covs[k] = est.cov_pose
@@ -180,15 +205,18 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     duration = float(seq.cam_t_s[-1] - seq.cam_t_s[0])
     stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
-             "network_predictions": int(np.isfinite(net_pose6).all(axis=1).sum())}
+             "measurements": int(np.isfinite(net_pose6).all(axis=1).sum())}
+    gate_log = None
     if estimator is not None:
         s = estimator.stats
         latency = np.array(s.latency_s) * 1e3
         stats.update(accepted=s.accepted, gated=s.gated, rebuilds=s.rebuilds, imu_gap_intervals=s.imu_gap_intervals,
                      latency_ms_median=float(np.median(latency)) if len(latency) else None,
                      latency_ms_p99=float(np.percentile(latency, 99)) if len(latency) else None)
+        gate_log = np.array(s.gate_log, dtype=float).reshape(-1, 4)
+    has_source = source is not None
     return RunResult(seq.name, mode, _nearest_rotations(seq.cam_t_s, poses), smoothed, covs,
-                     net_pose6 if model is not None else None, net_var if model is not None else None, stats)
+                     net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
 
 
 def _nearest_rotations(t_s, poses) -> Trajectory:
