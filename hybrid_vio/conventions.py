@@ -75,21 +75,27 @@ def trans_rot_to_rot_trans(x: np.ndarray) -> np.ndarray:
 rot_trans_to_trans_rot = trans_rot_to_rot_trans  # the permutation is an involution
 
 
-def pose6_cov_to_tangent_cov(pose6: np.ndarray, cov6: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+def euler_right_jacobian(psi: np.ndarray) -> np.ndarray:
+    """J (3, 3) with R(psi)^T R(psi + dpsi) = Exp(J dpsi) to first order (body-frame rates of the Euler angles).
+
+    R = Ry Rx Rz gives R^T dR = [Rz^T e_x]^ drx + [Rz^T Rx^T e_y]^ dry + [e_z]^ drz.
+    """
+    rx, ry, rz = np.asarray(psi, dtype=float)
+    Rx = so3_exp(np.array([rx, 0.0, 0.0]))
+    Rz = so3_exp(np.array([0.0, 0.0, rz]))
+    return np.stack([Rz.T[:, 0], Rz.T @ Rx.T[:, 1], np.array([0.0, 0.0, 1.0])], axis=1)
+
+
+def pose6_cov_to_tangent_cov(pose6: np.ndarray, cov6: np.ndarray) -> np.ndarray:
     """Covariance of a pose 6-vector -> covariance of GTSAM's right tangent xi, `T(p + dp) = T(p) Exp(xi)`.
 
     pose6 (6,) [t, psi]; cov6 (6, 6) in [t, psi] order. Returns (6, 6) in GTSAM order [rotation, translation].
-    First order: xi = J dp with J = d Log(T(p)^-1 T(p + dp)) / d dp, taken by central differences.
+    First order: the rotation part is w = J_euler(psi) dpsi, the translation part v = R(psi)^T dt.
     """
     pose6 = np.asarray(pose6, dtype=float)
-    T0_inv = np.linalg.inv(pose6_to_matrix(pose6))
     J = np.zeros((6, 6))
-    for k in range(6):
-        step = np.zeros(6)
-        step[k] = eps
-        plus = se3_log(T0_inv @ pose6_to_matrix(pose6 + step))
-        minus = se3_log(T0_inv @ pose6_to_matrix(pose6 - step))
-        J[:, k] = (plus - minus) / (2 * eps)
+    J[:3, 3:] = euler_right_jacobian(pose6[3:])
+    J[3:, :3] = euler_to_matrix(pose6[3:]).T
     return J @ np.asarray(cov6, dtype=float) @ J.T
 
 

@@ -67,6 +67,15 @@ def test_tangent_order_matches_gtsam_pose3():
     np.testing.assert_allclose(cv.rot_trans_to_trans_rot(cv.trans_rot_to_rot_trans(cov)), cov)
 
 
+def test_euler_right_jacobian_against_finite_differences():
+    for psi in RNG.uniform([-1.2, -np.pi, -np.pi], [1.2, np.pi, np.pi], size=(10, 3)):
+        R0 = cv.euler_to_matrix(psi)
+        numeric = np.stack([(cv.so3_log(R0.T @ cv.euler_to_matrix(psi + h)) -
+                             cv.so3_log(R0.T @ cv.euler_to_matrix(psi - h))) / 2e-6
+                            for h in np.eye(3) * 1e-6], axis=1)
+        np.testing.assert_allclose(cv.euler_right_jacobian(psi), numeric, atol=1e-8)
+
+
 def test_pose6_covariance_to_tangent_by_monte_carlo():
     pose6 = np.array([1.0, -0.2, 3.0, 0.05, 0.4, -0.1])
     sigma = np.array([0.02, 0.01, 0.05, 0.01, 0.02, 0.005])

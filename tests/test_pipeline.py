@@ -1,0 +1,138 @@
+"""The hybrid pipeline on a generated synthetic sequence: wiring of measurements, covariances, extrinsic and time
+into the graph (checked with an oracle of known noise), and `run` / `compare` outputs read back with evo."""
+import json
+
+import numpy as np
+import pytest
+from evo.tools import file_interface
+
+from hybrid_vio.cli import main
+from hybrid_vio.config import from_dict
+from hybrid_vio.datasets.kitti import load_kitti_odometry
+from hybrid_vio.metrics import ate_rmse, rpe
+from hybrid_vio.pipeline import OracleSource, default_graph_config, load_graph_config, run_sequence
+from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+from hybrid_vio.synthetic.generate import generate_dataset
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    ds = from_dict({"sequences": [{"name": "00", "seed": 11, "duration_s": 15.0},
+                                  {"name": "01", "seed": 12, "duration_s": 8.0}]}, SyntheticDatasetConfig)
+    generate_dataset(root, ds, progress=False, log=lambda m: None)
+    return root
+
+
+@pytest.fixture(scope="module")
+def seq(synthetic):
+    return load_kitti_odometry(synthetic, "00")
+
+
+@pytest.fixture(scope="module")
+def graph_cfg(synthetic, seq):
+    return load_graph_config(default_graph_config(seq, synthetic))
+
+
+def test_fused_oracle_beats_its_measurements_and_the_imu(seq, graph_cfg):
+    # Relative poses of known noise (0.03 m, 0.002 rad per frame): the fused online estimate must drift less than
+    # dead reckoning of the same measurements, and far less than the IMU alone.
+    network = run_sequence(seq, "network", source=OracleSource(seq, 0.03, 0.002, seed=1))
+    fused = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
+    imu = run_sequence(seq, "imu", graph_config=graph_cfg)
+    ate = {name: ate_rmse(seq.gt, r.trajectory) for name, r in
+           (("network", network), ("fused", fused), ("imu", imu))}
+    assert ate["fused"] < 0.8 * ate["network"], ate
+    assert ate["fused"] < 0.35 * ate["imu"], ate
+    assert fused.stats["gated"] == 0 and fused.stats["accepted"] == len(seq) - 1
+    assert ate_rmse(seq.gt, fused.smoothed) <= ate["fused"] * 1.05
+
+
+def test_fused_nearly_exact_measurements_follow_the_truth(seq, graph_cfg):
+    fused = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 1e-4, 1e-5, seed=2))
+    step = rpe(seq.gt, fused.trajectory)
+    assert step.trans_m < 0.01 and step.rot_deg < 0.01
+    # covariances are reported for every frame and are positive definite
+    assert np.all(np.linalg.eigvalsh(fused.cov_pose_body) > 0)
+
+
+def test_outliers_are_gated(seq, graph_cfg):
+    rng = np.random.default_rng(3)
+    bad = set(rng.choice(np.arange(5, len(seq)), size=6, replace=False).tolist())
+
+    def corrupt(k, pose6, var):
+        if k in bad:
+            pose6 = pose6 + np.array([1.5, 0.0, 2.0, 0.0, 0.3, 0.0])
+        return pose6, var
+
+    fused = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=4),
+                         measurement_filter=corrupt)
+    rejected = {int(j) for i, j, m2, ok in fused.gate_log if not ok}
+    assert rejected == bad
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(synthetic, tmp_path_factory):
+    from test_training import TINY_MODEL
+    from hybrid_vio.training import train
+    work = tmp_path_factory.mktemp("tiny")
+    (work / "tiny.yaml").write_text(TINY_MODEL)
+    (work / "train.yaml").write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\nepochs: 1\n"
+                                     "batch_size: 8\n")
+    train(work / "train.yaml", synthetic, work / "run", show_progress=False)
+    return work / "run" / "checkpoints" / "best.pt"
+
+
+def test_run_writes_trajectories_covariances_and_summary(synthetic, tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "fused"
+    assert main(["run", "--data", str(synthetic), "--seq", "01", "--checkpoint", str(tiny_checkpoint),
+                 "--mode", "fused", "--out", str(out), "--no-progress"]) == 0
+    seq = load_kitti_odometry(synthetic, "01")
+    kitti = np.array(file_interface.read_kitti_poses_file(str(out / "trajectory_kitti.txt")).poses_se3)
+    tum = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    assert kitti.shape == (len(seq), 4, 4)
+    np.testing.assert_allclose(np.array(tum.poses_se3), kitti, atol=1e-6)
+    np.testing.assert_allclose(tum.timestamps, seq.cam_t_s, atol=1e-6)
+    cov = np.load(out / "covariances.npz")
+    assert cov["cov_pose_body_rot_trans"].shape == (len(seq), 6, 6)
+    assert cov["network_var_pose6"].shape == (len(seq) - 1, 6)
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("frames_per_s", "real_time_factor", "gated", "accepted"):
+        assert key in summary["stats"]
+    assert summary["metrics"]["ate_m"] == pytest.approx(ate_rmse(seq.gt, _read(out / "trajectory_kitti.txt", seq)))
+    assert "network_covariance" in summary
+
+
+def _read(path, seq):
+    from hybrid_vio.formats import read_trajectory
+    return read_trajectory(path, "kitti", seq.cam_t_s)
+
+
+def test_compare_json_and_plots(synthetic, tiny_checkpoint, tmp_path, capsys):
+    assert main(["compare", "--data", str(synthetic), "--seqs", "00", "01", "--checkpoint", str(tiny_checkpoint),
+                 "--out", str(tmp_path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    for mode in ("network", "fused", "imu"):
+        assert set(report[mode]) >= {"t_rel_pct", "r_rel_deg_per_100m"}
+        assert set(report["per_seq"]["00"][mode]) >= {"t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m"}
+    assert report["fused"]["ate_m"] == pytest.approx(np.mean([report["per_seq"][s]["fused"]["ate_m"]
+                                                              for s in ("00", "01")]))
+    for plot in report["plots"]:
+        assert open(plot, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_on_euroc(euroc_clip_dir, tiny_checkpoint, tmp_path):
+    out = tmp_path / "euroc"
+    assert main(["run", "--data", str(euroc_clip_dir), "--checkpoint", str(tiny_checkpoint), "--mode", "fused",
+                 "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["frames"] == 185 and summary["metrics"]["ate_m"] is not None
+
+
+def test_imu_mode_needs_no_checkpoint_and_network_mode_does(synthetic, tmp_path, capsys):
+    assert main(["run", "--data", str(synthetic), "--seq", "01", "--mode", "imu", "--out", str(tmp_path / "i"),
+                 "--no-progress"]) == 0
+    assert main(["run", "--data", str(synthetic), "--seq", "01", "--mode", "network", "--out",
+                 str(tmp_path / "n"), "--no-progress"]) == 2
+    assert "needs --checkpoint" in capsys.readouterr().err
+    assert main(["run", "--data", str(synthetic), "--seq", "07", "--mode", "imu", "--out", str(tmp_path / "x")]) == 2
