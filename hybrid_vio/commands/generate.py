@@ -1,0 +1,71 @@
+"""`hybrid-vio generate`: write synthetic visual-inertial sequences in the KITTI odometry layout."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from hybrid_vio.errors import HybridVioError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "generate", help="render synthetic visual-inertial sequences (KITTI layout)",
+        description="Either a synthetic dataset from a config (seeded motion, rendered world, simulated IMU, hard "
+                    "conditions), or images rendered along real KITTI ground truth (--kitti-motion) paired with the "
+                    "real IMU of each sequence where its file exists (simulated otherwise).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", help="synthetic dataset config (configs/synthetic/*.yaml)")
+    src.add_argument("--kitti-motion", metavar="KITTI_DIR",
+                     help="folder with poses/NN.txt (and imu/NN.mat) of real KITTI")
+    p.add_argument("--render-config", metavar="YAML",
+                   help="with --kitti-motion: rendering config (a KittiMotionConfig: camera, imu, world, conditions, "
+                        "seed)")
+    p.add_argument("--seqs", nargs="+", metavar="NN", help="with --kitti-motion: sequences to render (e.g. 00 01)")
+    p.add_argument("--imu-dir", help="with --kitti-motion: folder of the real NN.mat files (default: imu/ next to "
+                                     "poses/)")
+    p.add_argument("--calib", help="with --kitti-motion: IMU timing calibration file (default: "
+                                   "configs/calibration/kitti_imu.yaml if present, else the data README's values)")
+    p.add_argument("--max-frames", type=int, help="cut every sequence to its first N frames")
+    p.add_argument("--out", required=True, help="output folder (KITTI layout)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace sequences that already exist in --out (their old images are deleted first)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hybrid_vio.config import load_config
+    from hybrid_vio.synthetic.config import KittiMotionConfig, SyntheticDatasetConfig
+    from hybrid_vio.synthetic.generate import generate_dataset, generate_kitti_motion
+
+    if args.max_frames is not None and args.max_frames < 4:
+        raise HybridVioError(f"--max-frames must be at least 4, got {args.max_frames}")
+    out = Path(args.out)
+    if args.kitti_motion:
+        if not args.seqs:
+            raise HybridVioError("--kitti-motion needs --seqs (e.g. --seqs 00 01 02)")
+        for s in args.seqs:
+            if not (len(s) == 2 and s.isdigit()):
+                raise HybridVioError(f"sequence names are two digits like 00, got {s!r}")
+        poses_dir = Path(args.kitti_motion) / "poses"
+        missing = [s for s in args.seqs if not (poses_dir / f"{s}.txt").is_file()]
+        if missing:
+            raise HybridVioError(f"no ground truth for sequence(s) {' '.join(missing)}", path=poses_dir)
+        if args.imu_dir is not None and not Path(args.imu_dir).is_dir():
+            raise HybridVioError("IMU folder not found", path=args.imu_dir)
+        cfg = load_config(args.render_config, KittiMotionConfig) if args.render_config else KittiMotionConfig()
+        generate_kitti_motion(args.kitti_motion, args.seqs, out, imu_dir=args.imu_dir, calib_file=args.calib,
+                              cfg=cfg, max_frames=args.max_frames, progress=not args.no_progress,
+                              overwrite=args.overwrite)
+        print(f"wrote {len(args.seqs)} sequence(s) to {out}")
+        return 0
+    if args.seqs or args.imu_dir or args.calib or args.render_config:
+        raise HybridVioError("--seqs, --imu-dir, --calib and --render-config go with --kitti-motion")
+    ds = load_config(args.config, SyntheticDatasetConfig)
+    if args.max_frames is not None:
+        import dataclasses
+        seqs = tuple(dataclasses.replace(s, duration_s=min(s.duration_s, (args.max_frames - 1) *
+                                                           ds.camera.frame_period_s)) for s in ds.sequences)
+        ds = dataclasses.replace(ds, sequences=seqs)
+    generate_dataset(out, ds, progress=not args.no_progress, source=str(args.config), overwrite=args.overwrite)
+    print(f"wrote {len(ds.sequences)} sequence(s) to {out}")
+    return 0

@@ -1,0 +1,246 @@
+"""Configuration of synthetic sequences: frozen dataclasses, loaded with `hybrid_vio.config.load_config`.
+
+A dataset file (`configs/synthetic/*.yaml`) is a `SyntheticDatasetConfig`: the camera, IMU and world shared by all
+its sequences, and a list of sequences, each with its own seed, motion and conditions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be in [{lo}, {hi}], got {value}")
+
+
+def _check_pair(name: str, pair: tuple[float, float], lo: float, hi: float) -> None:
+    if not lo <= pair[0] <= pair[1] <= hi:
+        raise ValueError(f"{name} must be a range [a, b] with {lo} <= a <= b <= {hi}, got {list(pair)}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera of the rendered images (grey, no distortion) and its timing."""
+
+    width: int = 192
+    """Image width in pixels."""
+    height: int = 64
+    """Image height in pixels."""
+    hfov_deg: float = 81.6
+    """Horizontal field of view (KITTI camera 0: 81.6 deg); fy = fx (square pixels), principal point at the centre."""
+    frame_period_s: float = 0.1
+    """Time between camera frames (KITTI: 10 Hz)."""
+    extrinsic: Literal["kitti_2011_09_30", "kitti_2011_10_03"] = "kitti_2011_09_30"
+    """Camera-IMU extrinsic T_cam_imu: that of KITTI camera 0 and the OXTS IMU on the given recording date."""
+    camera_height_m: float = 1.65
+    """Height of the camera above the ground for car motion (KITTI: 1.65 m)."""
+
+    def __post_init__(self):
+        _check_range("width", self.width, 16, 4096)
+        _check_range("height", self.height, 16, 4096)
+        _check_range("hfov_deg", self.hfov_deg, 10.0, 150.0)
+        _check_range("frame_period_s", self.frame_period_s, 0.005, 2.0)
+        _check_range("camera_height_m", self.camera_height_m, 0.2, 5.0)
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """Simulated IMU: white noise and bias random walk (continuous-time densities); defaults of a MEMS IMU.
+
+    The default densities are the ADIS16448 figures used for EuRoC (Kalibr): gyro 1.6968e-4 rad/s/sqrt(Hz) and
+    1.9393e-5 rad/s^2/sqrt(Hz), accelerometer 2.0e-3 m/s^2/sqrt(Hz) and 3.0e-3 m/s^3/sqrt(Hz).
+    """
+
+    accel_noise_density: float = 2.0e-3
+    """Accelerometer white noise, m/s^2/sqrt(Hz)."""
+    gyro_noise_density: float = 1.6968e-4
+    """Gyroscope white noise, rad/s/sqrt(Hz)."""
+    accel_bias_random_walk: float = 3.0e-3
+    """Accelerometer bias random walk, m/s^3/sqrt(Hz)."""
+    gyro_bias_random_walk: float = 1.9393e-5
+    """Gyroscope bias random walk, rad/s^2/sqrt(Hz)."""
+    accel_bias_init_sigma: float = 0.05
+    """Standard deviation of the initial accelerometer bias per axis, m/s^2."""
+    gyro_bias_init_sigma: float = 0.002
+    """Standard deviation of the initial gyroscope bias per axis, rad/s."""
+    gravity_m_s2: float = 9.80665
+    """Magnitude of gravity."""
+
+    def __post_init__(self):
+        for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
+                     "gyro_bias_random_walk", "accel_bias_init_sigma", "gyro_bias_init_sigma"):
+            _check_range(name, getattr(self, name), 0.0, 10.0)
+        _check_range("gravity_m_s2", self.gravity_m_s2, 9.7, 9.9)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The scene placed along the path: buildings on both sides, parked objects, poles, lane markings."""
+
+    building_setback_m: tuple[float, float] = (7.0, 13.0)
+    """Range of the lateral distance from the path to a building front."""
+    building_length_m: tuple[float, float] = (6.0, 20.0)
+    """Range of building front lengths."""
+    building_height_m: tuple[float, float] = (4.0, 18.0)
+    """Range of building heights."""
+    building_gap_m: tuple[float, float] = (0.5, 8.0)
+    """Range of the gaps between neighbouring buildings."""
+    building_probability: float = 0.85
+    """Probability that a slot along the path holds a building (else open space)."""
+    objects_per_100m: float = 12.0
+    """Parked cars / crates per 100 m of path (both sides together)."""
+    poles_per_100m: float = 6.0
+    """Poles (lamps, signs) per 100 m of path."""
+    lane_markings: bool = True
+    """Dashed centre line and solid edge lines on the road."""
+    clearance_m: float = 2.5
+    """No object comes closer than this to the path (horizontal distance)."""
+    max_range_m: float = 150.0
+    """Nothing beyond this distance is drawn (haze takes over before)."""
+
+    def __post_init__(self):
+        _check_pair("building_setback_m", self.building_setback_m, 2.0, 100.0)
+        _check_pair("building_length_m", self.building_length_m, 1.0, 200.0)
+        _check_pair("building_height_m", self.building_height_m, 1.0, 200.0)
+        _check_pair("building_gap_m", self.building_gap_m, 0.0, 100.0)
+        _check_range("building_probability", self.building_probability, 0.0, 1.0)
+        _check_range("objects_per_100m", self.objects_per_100m, 0.0, 200.0)
+        _check_range("poles_per_100m", self.poles_per_100m, 0.0, 200.0)
+        _check_range("clearance_m", self.clearance_m, 0.5, 20.0)
+        _check_range("max_range_m", self.max_range_m, 10.0, 2000.0)
+
+
+@dataclass(frozen=True)
+class ConditionsConfig:
+    """Hard conditions and sensor faults; every one is off by default. All random choices come from the seed."""
+
+    light: Literal["day", "overcast", "low_light"] = "day"
+    """'day': sun and shadows of face orientation; 'overcast': flat light, low gain, grey sky, more noise;
+    'low_light': dusk, very low gain and strong noise."""
+    wet_ground: bool = False
+    """Wet road with puddles that mirror the world (reflection blended by a Fresnel term and a puddle mask)."""
+    wet_reflectivity: float = 0.7
+    """Largest reflection weight in puddles (0-1)."""
+    low_texture: bool = False
+    """Texture contrast cut to `low_texture_contrast`, no lane markings, few objects."""
+    low_texture_contrast: float = 0.15
+    """Contrast factor of all textures under low_texture."""
+    motion_blur_exposure_s: float = 0.0
+    """Exposure time for motion blur (0: sharp); the image averages `motion_blur_samples` renders within it."""
+    motion_blur_samples: int = 5
+    """Sub-frames averaged for motion blur."""
+    exposure_flicker: float = 0.0
+    """Standard deviation of the per-frame log-gain (0: no flicker; 0.2 is strong)."""
+    image_noise_std: float = 1.0
+    """Read noise in grey levels (0-255) at day light; overcast / low light raise it."""
+    dropped_frame_probability: float = 0.0
+    """Probability that a frame's image file is not written (frame 0 is always written)."""
+    imu_gaps_per_minute: float = 0.0
+    """Mean number of IMU gaps per minute (intervals marked invalid in frame_valid)."""
+    imu_gap_duration_s: tuple[float, float] = (0.5, 2.0)
+    """Range of IMU gap durations."""
+    timestamp_jitter_s: float = 0.0
+    """Standard deviation of the error of the camera timestamps written to times.txt (images stay at true times)."""
+
+    def __post_init__(self):
+        _check_range("wet_reflectivity", self.wet_reflectivity, 0.0, 1.0)
+        _check_range("low_texture_contrast", self.low_texture_contrast, 0.0, 1.0)
+        _check_range("motion_blur_exposure_s", self.motion_blur_exposure_s, 0.0, 0.2)
+        _check_range("motion_blur_samples", self.motion_blur_samples, 2, 32)
+        _check_range("exposure_flicker", self.exposure_flicker, 0.0, 1.0)
+        _check_range("image_noise_std", self.image_noise_std, 0.0, 50.0)
+        _check_range("dropped_frame_probability", self.dropped_frame_probability, 0.0, 0.5)
+        _check_range("imu_gaps_per_minute", self.imu_gaps_per_minute, 0.0, 30.0)
+        _check_pair("imu_gap_duration_s", self.imu_gap_duration_s, 0.01, 30.0)
+        _check_range("timestamp_jitter_s", self.timestamp_jitter_s, 0.0, 0.02)
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """How the IMU body moves."""
+
+    kind: Literal["car", "free"] = "car"
+    """'car': planar, non-holonomic, turns and stops; 'free': 6-DoF handheld / drone motion."""
+    max_speed_m_s: float = 15.0
+    """Largest speed (car: cruise speeds are drawn up to it)."""
+    stop_probability: float = 0.15
+    """Car: probability that a speed segment is a stop."""
+    max_lateral_accel_m_s2: float = 3.0
+    """Car: turn radii are chosen so that v^2 / R stays below this."""
+    max_long_accel_m_s2: float = 2.0
+    """Car: largest acceleration / braking."""
+    free_height_m: tuple[float, float] = (1.0, 3.0)
+    """Free motion: range of the height of the body above the ground."""
+    free_tilt_deg: float = 10.0
+    """Free motion: scale of the random roll and pitch."""
+
+    def __post_init__(self):
+        _check_range("max_speed_m_s", self.max_speed_m_s, 0.1, 40.0)
+        _check_range("stop_probability", self.stop_probability, 0.0, 1.0)
+        _check_range("max_lateral_accel_m_s2", self.max_lateral_accel_m_s2, 0.1, 10.0)
+        _check_range("max_long_accel_m_s2", self.max_long_accel_m_s2, 0.1, 10.0)
+        _check_pair("free_height_m", self.free_height_m, 0.2, 100.0)
+        _check_range("free_tilt_deg", self.free_tilt_deg, 0.0, 60.0)
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """One synthetic sequence."""
+
+    name: str
+    """Sequence name in the KITTI layout, two digits ('00')."""
+    seed: int
+    """Seed of everything random in this sequence (motion, world, noise, faults)."""
+    duration_s: float = 30.0
+    """Length of the sequence."""
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    """How the body moves."""
+    conditions: ConditionsConfig = field(default_factory=ConditionsConfig)
+    """Hard conditions and sensor faults."""
+
+    def __post_init__(self):
+        if not (len(self.name) == 2 and self.name.isdigit()):
+            raise ValueError(f"name must be two digits like '00', got {self.name!r}")
+        _check_range("seed", self.seed, 0, 2**31 - 1)
+        _check_range("duration_s", self.duration_s, 1.0, 3600.0)
+
+
+@dataclass(frozen=True)
+class SyntheticDatasetConfig:
+    """A synthetic dataset: shared sensors and world settings, and its sequences."""
+
+    sequences: tuple[SequenceConfig, ...]
+    """The sequences to write (distinct names)."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """The camera of all sequences."""
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    """The IMU of all sequences (rate: 10 rows per camera frame, the KITTI layout)."""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    """How the scene is built along each path."""
+
+    def __post_init__(self):
+        names = [s.name for s in self.sequences]
+        if not names:
+            raise ValueError("sequences must list at least one sequence")
+        if len(set(names)) != len(names):
+            raise ValueError(f"sequence names must be distinct, got {names}")
+
+
+@dataclass(frozen=True)
+class KittiMotionConfig:
+    """Rendering along real KITTI ground-truth trajectories (`hybrid-vio generate --kitti-motion`)."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """Image size (the intrinsics are KITTI camera 0's, scaled to it; hfov_deg and extrinsic are not used)."""
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    """The simulated IMU, for sequences without a real IMU file."""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    """How the scene is built along each trajectory."""
+    conditions: ConditionsConfig = field(default_factory=ConditionsConfig)
+    """Hard conditions for all sequences (faults apply to the images and simulated IMU only)."""
+    seed: int = 0
+    """Base seed; sequence NN uses seed + int(NN)."""
+
+    def __post_init__(self):
+        _check_range("seed", self.seed, 0, 2**31 - 101)

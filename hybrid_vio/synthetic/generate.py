@@ -1,0 +1,311 @@
+"""Whole sequences and datasets in the KITTI odometry layout (`hybrid_vio.datasets.kitti.write_kitti_sequence`).
+
+Synthetic sequences: seeded motion of the IMU body in a z-up world, a world built along its path, images rendered
+at the camera poses `T_world_body @ T_body_cam` at t_k = k * frame_period_s, IMU rows at r * frame_period_s / 10
+(10 rows per frame, image k at row 10 k: nominal timing, exact by construction). Poses are written as KITTI does:
+T_cam0_0^-1 T_world_cam_k (world = camera 0 at frame 0), with gravity in that frame in calib.yaml.
+
+KITTI motion: images rendered at the real ground-truth poses of camera 0 (poses/NN.txt, written back unchanged),
+paired with the real IMU file of the sequence when there is one (its real timing and rotation correction go into
+calib.yaml), else with a simulated IMU on the nominal clock.
+
+Also written: `sequences/NN/truth.npz` (t_true_s (N,) true camera times; velocity_world_m_s (N, 3) of the IMU origin
+in the world frame of poses/NN.txt; imu_t_s (M,), accel_bias_m_s2, gyro_bias_rad_s (M, 3) of the simulated IMU rows,
+empty for a real IMU; dropped (N,) bool; frame_valid (N-1,) uint8) and `generation.json` at the root (configs and a
+summary per sequence).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import scipy.io
+
+from hybrid_vio.config import to_dict
+from hybrid_vio.conventions import make_transform, se3_inverse
+from hybrid_vio.datasets.kitti import (KittiImuTiming, kitti_calibration, load_imu_timing, write_kitti_sequence)
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.formats import read_kitti_poses
+from hybrid_vio.io_utils import atomic_write, write_json
+from hybrid_vio.sequence import Calibration, CameraIntrinsics
+from hybrid_vio.synthetic import conditions as cnd
+from hybrid_vio.synthetic.config import (ConditionsConfig, KittiMotionConfig, SequenceConfig,
+                                         SyntheticDatasetConfig)
+from hybrid_vio.synthetic.imu_sim import simulate_imu
+from hybrid_vio.synthetic.motion import generate_motion, trajectory_motion
+from hybrid_vio.synthetic.render import Renderer, intrinsics_from_fov, scale_intrinsics
+from hybrid_vio.synthetic.world import FlatGround, PathGround, build_world
+
+ROWS_PER_FRAME = 10
+# render frame (x forward, y left, z up) from the KITTI world = camera 0 at frame 0 (x right, y down, z forward)
+R_RENDER_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_RENDER_KITTI = make_transform(R_RENDER_KITTI, np.zeros(3))
+KITTI_CAMERA_HEIGHT_M = 1.65
+# ../shared/data/kitti/README.md: measured timing of the real IMU files (used when no calibration file is given)
+README_KITTI_TIMING = KittiImuTiming(frame_period_s=0.10414, image_row_offset=6.4, rows_per_frame=10,
+                                     rotation_correction_rad=(-7.8e-3, -4.3e-3, 11.1e-3),
+                                     source="../shared/data/kitti/README.md (measured on 05-08)")
+_EXTRINSIC_SEQ = {"kitti_2011_09_30": "05", "kitti_2011_10_03": "00"}
+
+
+def kitti_extrinsic(name: str) -> np.ndarray:
+    """T_cam_imu (4, 4) of KITTI camera 0 and the OXTS IMU for the recording date in `name`."""
+    return kitti_calibration(_EXTRINSIC_SEQ[name]).T_cam_imu
+
+
+def prepare_output(root: str | Path, names: list[str], overwrite: bool) -> None:
+    """Refuse to write into sequences that already exist under root, unless overwrite: then their old images go
+    (a stale image would stand in for a frame that is dropped this time)."""
+    import shutil
+
+    root = Path(root)
+    existing = [n for n in names if (root / "sequences" / n).exists() or (root / "poses" / f"{n}.txt").exists()]
+    if existing and not overwrite:
+        raise HybridVioError(f"sequence(s) {' '.join(existing)} already exist; pass --overwrite to replace them",
+                             path=root)
+    for n in existing:
+        shutil.rmtree(root / "sequences" / n / "image_0", ignore_errors=True)
+        (root / "imu" / f"{n}.mat").unlink(missing_ok=True)
+
+
+def _seeds(seed: int, n: int) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
+
+
+def _frames(renderer: Renderer, T_render_cam: Callable[[np.ndarray], np.ndarray], t_s: np.ndarray,
+            cond: ConditionsConfig, dropped: np.ndarray, gains: np.ndarray, rng: np.random.Generator,
+            progress: str | None) -> Iterator[tuple[int, np.ndarray | None]]:
+    """(k, uint8 image or None) for every frame; motion blur averages renders over the exposure around t_k."""
+    from tqdm import tqdm
+
+    blur = cond.motion_blur_exposure_s > 0
+    offsets = (np.linspace(-0.5, 0.5, cond.motion_blur_samples) * cond.motion_blur_exposure_s) if blur else [0.0]
+    frames = range(len(t_s))
+    bar = tqdm(frames, desc=progress, unit="frame", leave=True, disable=progress is None, dynamic_ncols=True)
+    for k in bar:
+        if dropped[k]:
+            yield k, None
+            continue
+        poses = T_render_cam(t_s[k] + np.asarray(offsets))
+        radiance = renderer.render(poses[0])
+        for T in poses[1:]:
+            radiance = radiance + renderer.render(T)
+        radiance = radiance * np.float32(1.0 / len(poses))
+        yield k, cnd.form_image(radiance, cond, rng, float(gains[k]))
+
+
+def _renderer(world, cam: CameraIntrinsics, cond: ConditionsConfig, max_range_m: float, rng) -> Renderer:
+    return Renderer(world, cam, light=cond.light, wet=cond.wet_ground, wet_reflectivity=cond.wet_reflectivity,
+                    texture_contrast=cond.low_texture_contrast if cond.low_texture else 1.0,
+                    max_range_m=max_range_m, sun_azimuth_rad=float(rng.uniform(-np.pi, np.pi)))
+
+
+def generate_sequence(root: str | Path, seq: SequenceConfig, ds: SyntheticDatasetConfig,
+                      progress: bool = True) -> dict:
+    """Write synthetic sequence `seq` of dataset `ds` under root; returns a summary dict."""
+    start = time.perf_counter()
+    r_motion, r_world, r_imu, r_faults, r_image = _seeds(seq.seed, 5)
+    cam_cfg, cond = ds.camera, seq.conditions
+    T_cam_imu = kitti_extrinsic(cam_cfg.extrinsic)
+    T_body_cam = se3_inverse(T_cam_imu)  # body = IMU
+    body_height = cam_cfg.camera_height_m - T_body_cam[2, 3]
+    motion = generate_motion(seq.duration_s, seq.motion, r_motion, body_height_m=body_height)
+    period = cam_cfg.frame_period_s
+    n = int(round(seq.duration_s / period)) + 1
+    t_s = np.arange(n) * period
+
+    track_t = np.arange(motion.t_start_s, motion.t_end_s, 0.1)
+    path = motion.position(track_t)
+    path[:, 2] = 0.0
+    world = build_world(path, ds.world, r_world, ground=FlatGround(), low_texture=cond.low_texture)
+    cam = intrinsics_from_fov(cam_cfg.width, cam_cfg.height, cam_cfg.hfov_deg)
+    renderer = _renderer(world, cam, cond, ds.world.max_range_m, r_world)
+
+    def T_world_cam(t):
+        return motion.pose(t) @ T_body_cam
+
+    T_wc = T_world_cam(t_s)
+    T_c0_w = se3_inverse(T_wc[0])
+    poses = T_c0_w @ T_wc
+    g_world = np.array([0.0, 0.0, -ds.imu.gravity_m_s2])
+    gravity_c0 = T_c0_w[:3, :3] @ g_world
+
+    row_t = np.arange((n - 1) * ROWS_PER_FRAME + 1) * (period / ROWS_PER_FRAME)
+    imu = simulate_imu(motion, row_t, g_world, ds.imu, r_imu)
+    frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
+    rows = cnd.fill_imu_gaps(imu.rows(), frame_valid, ROWS_PER_FRAME)
+    dropped = cnd.dropped_frames(n, cond.dropped_frame_probability, r_faults)
+    times = cnd.jitter_times(t_s, cond.timestamp_jitter_s, r_faults)
+    gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
+
+    calib = Calibration(cam, T_cam_imu, source=f"synthetic ({cam_cfg.extrinsic} extrinsic, pinhole "
+                                               f"{cam_cfg.width}x{cam_cfg.height}, hfov {cam_cfg.hfov_deg} deg)")
+    timing = KittiImuTiming(frame_period_s=period, image_row_offset=0.0, rows_per_frame=ROWS_PER_FRAME,
+                            source="synthetic: exact nominal timing")
+    images = _frames(renderer, T_world_cam, t_s, cond, dropped, gains, r_image,
+                     f"seq {seq.name}" if progress else None)
+    write_kitti_sequence(root, seq.name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
+                         imu_rows=rows, frame_valid=frame_valid if cond.imu_gaps_per_minute > 0 else None,
+                         imu_source="simulated", gravity_world_m_s2=gravity_c0, images=images)
+    velocity_c0 = motion.velocity(t_s) @ T_c0_w[:3, :3].T  # of the IMU body origin, in the poses' world frame
+    _write_truth(root, seq.name, t_s, velocity_c0, imu, dropped, frame_valid)
+    length = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+    return {"name": seq.name, "seed": seq.seed, "frames": n, "dropped_frames": int(dropped.sum()),
+            "imu_gap_intervals": int((frame_valid == 0).sum()), "path_length_m": round(length, 1),
+            "motion": seq.motion.kind, "conditions": cnd.describe(cond), "imu_source": "simulated",
+            "seconds": round(time.perf_counter() - start, 2)}
+
+
+def _write_truth(root, name, t_true_s, velocity, imu, dropped, frame_valid) -> None:
+    path = Path(root) / "sequences" / name / "truth.npz"
+    with atomic_write(path, "wb") as handle:
+        np.savez_compressed(handle, t_true_s=t_true_s, velocity_world_m_s=velocity,
+                            imu_t_s=imu.t_s if imu is not None else np.zeros(0),
+                            accel_bias_m_s2=imu.accel_bias_m_s2 if imu is not None else np.zeros((0, 3)),
+                            gyro_bias_rad_s=imu.gyro_bias_rad_s if imu is not None else np.zeros((0, 3)),
+                            dropped=dropped, frame_valid=frame_valid)
+
+
+def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: bool = True,
+                     log: Callable[[str], None] = print, source: str = "", overwrite: bool = False) -> list[dict]:
+    """Write every sequence of ds under root, then root/generation.json; returns the per-sequence summaries.
+
+    Sequences that exist under root already are an error unless overwrite (see `prepare_output`)."""
+    root = Path(root)
+    prepare_output(root, [s.name for s in ds.sequences], overwrite)
+    summaries = []
+    for seq in ds.sequences:
+        s = generate_sequence(root, seq, ds, progress=progress)
+        log(f"sequence {s['name']}: {s['frames']} frames ({s['dropped_frames']} dropped), {s['path_length_m']} m "
+            f"{s['motion']} motion, {s['conditions']}, simulated IMU; {s['seconds']} s")
+        summaries.append(s)
+    write_json(root / "generation.json", {"source": source, "config": to_dict(ds), "sequences": summaries})
+    return summaries
+
+
+# ---------------------------------------------------------------- KITTI ground-truth motion
+def default_kitti_calibration_file() -> Path:
+    """configs/calibration/kitti_imu.yaml (written by `hybrid-vio calibrate`): in the working directory if there,
+    else in this repository."""
+    relative = Path("configs") / "calibration" / "kitti_imu.yaml"
+    return relative if relative.is_file() else Path(__file__).resolve().parents[2] / relative
+
+
+def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming, str]:
+    """The timing of the real KITTI IMU: from calib_file (must exist when given), else the repository's
+    calibration file if present, else the README's measured values. Returns (timing, where it came from)."""
+    if calib_file is not None:
+        path = Path(calib_file)
+        if not path.is_file():
+            raise HybridVioError("IMU calibration file not found", path=path)
+        return load_imu_timing(path), str(path)
+    default = default_kitti_calibration_file()
+    if default.is_file():
+        return load_imu_timing(default), str(default)
+    return README_KITTI_TIMING, README_KITTI_TIMING.source
+
+
+def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Path, *,
+                          imu_dir: str | Path | None = None, calib_file: str | Path | None = None,
+                          cfg: KittiMotionConfig = KittiMotionConfig(), max_frames: int | None = None,
+                          progress: bool = True, log: Callable[[str], None] = print,
+                          overwrite: bool = False) -> list[dict]:
+    """Render images along real KITTI ground truth and pair them with the real IMU where a file exists.
+
+    kitti_root holds poses/NN.txt; imu_dir (default kitti_root/imu) holds NN.mat; max_frames cuts each sequence
+    (tests). Writes out/{poses,imu,sequences}/... and out/generation.json; returns the per-sequence summaries.
+    """
+    kitti_root = Path(kitti_root)
+    imu_dir = Path(imu_dir) if imu_dir is not None else kitti_root / "imu"
+    prepare_output(out, list(seqs), overwrite)
+    real_timing, timing_from = None, None
+    summaries = []
+    for seq in seqs:
+        start = time.perf_counter()
+        poses_path = kitti_root / "poses" / f"{seq}.txt"
+        poses = read_kitti_poses(poses_path)
+        n_full = len(poses)
+        n = n_full if max_frames is None else min(n_full, max_frames)
+        if n < 4:
+            raise HybridVioError(f"sequence {seq} needs at least 4 frames, has {n}", path=poses_path)
+        poses = poses[:n]
+        r_world, r_imu, r_faults, r_image, r_light = _seeds(cfg.seed + int(seq), 5)
+        cond = cfg.conditions
+        base = kitti_calibration(seq)
+        T_cam_imu = base.T_cam_imu
+        mat_path = imu_dir / f"{seq}.mat"
+        frame_valid = None
+        gravity = None
+        imu_truth = None
+        if mat_path.is_file():
+            if real_timing is None:
+                real_timing, timing_from = resolve_kitti_timing(calib_file)
+                log(f"real IMU timing from {timing_from}: frame period {real_timing.frame_period_s:.6f} s, image k "
+                    f"at row 10 k + {real_timing.image_row_offset:.3f}, rotation correction "
+                    f"{np.round(np.array(real_timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
+            timing = real_timing
+            rows = _read_real_imu(mat_path, n_full)[:(n - 1) * ROWS_PER_FRAME + 1]
+            imu_source = "real"
+            said = f"real IMU from {mat_path}"
+        else:
+            timing = KittiImuTiming(frame_period_s=0.1, image_row_offset=0.0, rows_per_frame=ROWS_PER_FRAME,
+                                    source="nominal (simulated IMU)")
+            imu_source = "simulated"
+            said = f"no {mat_path}: simulated IMU (nominal timing 0.1 s, row offset 0)"
+        period = timing.frame_period_s
+        t_s = np.arange(n) * period
+        T_render_cam = T_RENDER_KITTI @ poses
+        cam_motion = trajectory_motion(t_s, T_render_cam)
+        body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # the IMU body through the truth
+        if imu_source == "simulated":
+            row_t = np.arange((n - 1) * ROWS_PER_FRAME + 1) * (period / ROWS_PER_FRAME)
+            g_render = np.array([0.0, 0.0, -cfg.imu.gravity_m_s2])
+            imu_truth = simulate_imu(body, row_t, g_render, cfg.imu, r_imu)
+            frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
+            rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
+            gravity = R_RENDER_KITTI.T @ g_render
+
+        road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
+        ground = PathGround(road)
+        world = build_world(road, cfg.world, r_world, ground=ground, low_texture=cond.low_texture)
+        cam = scale_intrinsics(base.camera, cfg.camera.width, cfg.camera.height)
+        renderer = _renderer(world, cam, cond, cfg.world.max_range_m, r_light)
+        dropped = cnd.dropped_frames(n, cond.dropped_frame_probability, r_faults)
+        times = cnd.jitter_times(t_s, cond.timestamp_jitter_s, r_faults)
+        gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
+        calib = Calibration(cam, T_cam_imu, source=f"{base.source}; intrinsics scaled to "
+                                                   f"{cam.width}x{cam.height}")
+        log(f"sequence {seq}: {said}")
+        images = _frames(renderer, lambda t: cam_motion.pose(np.clip(t, t_s[0], t_s[-1])), t_s, cond, dropped,
+                         gains, r_image, f"seq {seq}" if progress else None)
+        write_kitti_sequence(out, seq, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
+                             imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
+                             cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,
+                             gravity_world_m_s2=gravity, images=images)
+        velocity = body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
+        _write_truth(out, seq, t_s, velocity, imu_truth, dropped,
+                     frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
+        summaries.append({"name": seq, "frames": n, "imu_source": imu_source, "imu_file": str(mat_path)
+                          if imu_source == "real" else None, "imu_timing": to_dict(timing),
+                          "dropped_frames": int(dropped.sum()), "conditions": cnd.describe(cond),
+                          "seconds": round(time.perf_counter() - start, 2)})
+    write_json(Path(out) / "generation.json", {"source": "kitti-motion", "kitti_root": str(kitti_root),
+                                               "imu_dir": str(imu_dir), "config": to_dict(cfg),
+                                               "sequences": summaries})
+    return summaries
+
+
+def _read_real_imu(path: Path, n_frames: int) -> np.ndarray:
+    try:
+        rows = np.asarray(scipy.io.loadmat(str(path))["imu_data_interp"], dtype=float)
+    except KeyError:
+        raise HybridVioError("no variable 'imu_data_interp'", path=path) from None
+    except Exception as err:  # scipy raises several types for corrupt files
+        raise HybridVioError(f"cannot read MATLAB file ({err})", path=path) from None
+    want = ((n_frames - 1) * ROWS_PER_FRAME + 1, 6)
+    if rows.shape != want:
+        raise HybridVioError(f"imu_data_interp has shape {rows.shape}, the {n_frames} ground-truth poses need {want}",
+                             path=path)
+    return rows

@@ -1,0 +1,204 @@
+"""End to end: `hybrid-vio generate` writes KITTI-layout sequences that the project's loader reads back, whose IMU
+agrees with their ground-truth poses, and whose faults are where the truth file says."""
+import textwrap
+
+import numpy as np
+import pytest
+import scipy.io
+from scipy.spatial.transform import Rotation
+
+from hybrid_vio.cli import main
+from hybrid_vio.datasets.kitti import load_kitti_odometry, read_sequence_calib
+from hybrid_vio.formats import read_kitti_poses
+from hybrid_vio.synthetic.generate import README_KITTI_TIMING, default_kitti_calibration_file
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "ds.yaml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def _gyro_rotation(imu, t0, t1):
+    """Rotation integrated from the gyro samples with t0 <= t <= t1 (midpoint rule)."""
+    keep = (imu.t_s >= t0 - 1e-9) & (imu.t_s <= t1 + 1e-9)
+    t, w = imu.t_s[keep], imu.gyro_rad_s[keep]
+    R = Rotation.identity()
+    for k in range(len(t) - 1):
+        R = R * Rotation.from_rotvec(0.5 * (w[k] + w[k + 1]) * (t[k + 1] - t[k]))
+    return R
+
+
+@pytest.fixture(scope="module")
+def faulty_dataset(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("synthetic")
+    cfg = _write(tmp, """\
+        sequences:
+          - name: "00"
+            seed: 12
+            duration_s: 8.0
+            conditions: {light: overcast, wet_ground: true, dropped_frame_probability: 0.1,
+                         imu_gaps_per_minute: 20.0, imu_gap_duration_s: [0.3, 0.6], timestamp_jitter_s: 0.002,
+                         exposure_flicker: 0.1}
+          - {name: "01", seed: 13, duration_s: 4.0, motion: {kind: free, max_speed_m_s: 1.5}}
+        """)
+    out = tmp / "out"
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_generated_sequence_has_its_faults_where_the_truth_says(faulty_dataset):
+    seq = load_kitti_odometry(faulty_dataset, "00")
+    truth = np.load(faulty_dataset / "sequences" / "00" / "truth.npz")
+    assert len(seq) == 81 and np.allclose(seq.gt.poses[0], np.eye(4))
+    assert read_sequence_calib(faulty_dataset / "sequences" / "00" / "calib.yaml").imu_source == "simulated"
+    dropped = truth["dropped"]
+    assert 0 < dropped.sum() < 30
+    assert [not seq.images.has(k) for k in range(len(seq))] == dropped.tolist()
+    kept = np.flatnonzero(~dropped)
+    image = seq.images.read(int(kept[-1]))
+    assert image.shape == (64, 192) and image.std() > 3
+    jitter = seq.cam_t_s - truth["t_true_s"]
+    assert 0 < np.abs(jitter).max() < 0.03 and np.allclose(truth["t_true_s"], np.arange(81) * 0.1)
+    # the IMU gaps: the loader marks every interval the generator marked; with jittered image times it may also
+    # mark a neighbour whose recorded (not true) end lies in the gap
+    valid = truth["frame_valid"].astype(bool)
+    assert not valid.all()
+    loaded = seq.imu_interval_valid
+    assert not loaded[~valid].any()
+    extra = np.flatnonzero(~loaded & valid)
+    bad = np.flatnonzero(~valid)
+    assert all(np.abs(bad - k).min() == 1 for k in extra)
+
+
+@pytest.mark.parametrize("name", ["00", "01"])
+def test_generated_imu_agrees_with_the_written_poses(faulty_dataset, name):
+    seq = load_kitti_odometry(faulty_dataset, name)
+    truth = np.load(faulty_dataset / "sequences" / name / "truth.npz")
+    t = truth["t_true_s"]
+    R_world_imu = seq.gt.poses[:, :3, :3] @ seq.calib.T_cam_imu[:3, :3]
+    valid = seq.imu_interval_valid
+    errors = []
+    for k in np.flatnonzero(valid):
+        R_gt = Rotation.from_matrix(R_world_imu[k].T @ R_world_imu[k + 1])
+        errors.append(np.rad2deg((_gyro_rotation(seq.imu, t[k], t[k + 1]).inv() * R_gt).magnitude()))
+    assert np.max(errors) < 0.05  # MEMS noise and bias over 0.1 s are far below this
+    # accelerometer: 1 s of dead reckoning from the true state, with the true biases removed
+    T_world_imu = seq.gt.poses @ seq.calib.T_cam_imu
+    v_imu = truth["velocity_world_m_s"]
+    g = seq.gravity_world_m_s2
+    imu_t = truth["imu_t_s"]
+    acc_true = np.asarray(scipy.io.loadmat(faulty_dataset / "imu" / f"{name}.mat")["imu_data_interp"])[:, :3] \
+        - truth["accel_bias_m_s2"]
+    gyr_true = np.asarray(scipy.io.loadmat(faulty_dataset / "imu" / f"{name}.mat")["imu_data_interp"])[:, 3:] \
+        - truth["gyro_bias_rad_s"]
+    for k in range(0, len(seq) - 11, 10):
+        if not valid[k:k + 10].all():
+            continue
+        R, v, p = T_world_imu[k, :3, :3], v_imu[k], T_world_imu[k, :3, 3]
+        for r in range(10 * k, 10 * (k + 10)):
+            dt = imu_t[r + 1] - imu_t[r]
+            w = 0.5 * (gyr_true[r] + gyr_true[r + 1])
+            R_next = R @ Rotation.from_rotvec(w * dt).as_matrix()
+            a = 0.5 * (R @ acc_true[r] + R_next @ acc_true[r + 1]) + g
+            p = p + v * dt + 0.5 * a * dt**2
+            v = v + a * dt
+            R = R_next
+        assert np.linalg.norm(p - T_world_imu[k + 10, :3, 3]) < 0.02
+        assert np.linalg.norm(v - v_imu[k + 10]) < 0.05
+
+
+def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys):
+    cfg = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 1, duration_s: 2.0, conditions: {fog: true}}
+        """)
+    assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "conditions.fog" in err[0]
+    cfg = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 1, duration_s: 2.0, conditions: {dropped_frame_probability: 0.9}}
+        """)
+    assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "dropped_frame_probability" in capsys.readouterr().err
+
+
+def test_default_configs_load():
+    from conftest import REPO_ROOT
+    from hybrid_vio.config import load_config
+    from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+
+    total = 0
+    for name in ("default_train", "default_val", "default_test"):
+        ds = load_config(REPO_ROOT / "configs" / "synthetic" / f"{name}.yaml", SyntheticDatasetConfig)
+        total += sum(int(round(s.duration_s / ds.camera.frame_period_s)) + 1 for s in ds.sequences)
+    assert 2000 <= total <= 8000  # a few thousand frames
+
+
+def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kitti_dir, tmp_path, capsys):
+    out = tmp_path / "km"
+    assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "03", "--max-frames", "30",
+                 "--out", str(out), "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    assert "sequence 04: real IMU" in said and "sequence 03: no" in said and "simulated IMU" in said
+    expected_timing = README_KITTI_TIMING.frame_period_s
+    if default_kitti_calibration_file().is_file():
+        from hybrid_vio.datasets.kitti import load_imu_timing
+        expected_timing = load_imu_timing(default_kitti_calibration_file()).frame_period_s
+    c04 = read_sequence_calib(out / "sequences" / "04" / "calib.yaml")
+    c03 = read_sequence_calib(out / "sequences" / "03" / "calib.yaml")
+    assert c04.imu_source == "real" and c04.imu_timing.frame_period_s == pytest.approx(expected_timing)
+    assert c03.imu_source == "simulated" and c03.imu_timing.frame_period_s == 0.1
+    assert c03.imu_timing.image_row_offset == 0.0 and c03.gravity_world_m_s2 is not None
+    real = scipy.io.loadmat(kitti_dir / "imu" / "04.mat")["imu_data_interp"]
+    written = scipy.io.loadmat(out / "imu" / "04.mat")["imu_data_interp"]
+    assert np.array_equal(written, real[:29 * 10 + 1])
+    for name in ("04", "03"):
+        gt = read_kitti_poses(kitti_dir / "poses" / f"{name}.txt")[:30]
+        seq = load_kitti_odometry(out, name)
+        assert np.allclose(seq.gt.poses, gt, atol=1e-6)
+        images = [seq.images.read(k) for k in range(30)]
+        assert all(im.std() > 5 and im[32:].std() > 2 for im in images)  # texture in every frame, ground too
+        assert not np.array_equal(images[0], images[-1])
+    # the simulated IMU of 03 agrees with its truth (its loader applies the nominal timing)
+    seq = load_kitti_odometry(out, "03")
+    R_world_imu = seq.gt.poses[:, :3, :3] @ seq.calib.T_cam_imu[:3, :3]
+    for k in range(29):
+        R_gt = Rotation.from_matrix(R_world_imu[k].T @ R_world_imu[k + 1])
+        R_imu = _gyro_rotation(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1])
+        assert np.rad2deg((R_imu.inv() * R_gt).magnitude()) < 0.05
+
+
+def test_kitti_motion_with_an_empty_imu_dir_simulates_and_a_missing_calib_file_is_an_error(kitti_dir, tmp_path,
+                                                                                          capsys):
+    empty = tmp_path / "no_imu"
+    empty.mkdir()
+    assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "--max-frames", "6",
+                 "--imu-dir", str(empty), "--out", str(tmp_path / "a"), "--no-progress"]) == 0
+    assert read_sequence_calib(tmp_path / "a" / "sequences" / "04" / "calib.yaml").imu_source == "simulated"
+    capsys.readouterr()
+    assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "--max-frames", "6",
+                 "--calib", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "b"), "--no-progress"]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
+    assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "42", "--out", str(tmp_path / "c")]) == 2
+
+
+def test_existing_sequences_need_overwrite_which_leaves_no_stale_images(tmp_path, capsys):
+    out = tmp_path / "o"
+    clean = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 3, duration_s: 2.0}
+        """)
+    assert main(["generate", "--config", str(clean), "--out", str(out), "--no-progress"]) == 0
+    assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 21
+    assert main(["generate", "--config", str(clean), "--out", str(out), "--no-progress"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    faulty = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 3, duration_s: 2.0, conditions: {dropped_frame_probability: 0.4}}
+        """)
+    assert main(["generate", "--config", str(faulty), "--out", str(out), "--no-progress", "--overwrite"]) == 0
+    dropped = np.load(out / "sequences" / "00" / "truth.npz")["dropped"]
+    present = [(out / "sequences" / "00" / "image_0" / f"{k:06d}.png").is_file() for k in range(21)]
+    assert dropped.any() and present == (~dropped).tolist()
