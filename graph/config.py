@@ -1,0 +1,110 @@
+"""Configuration of the sliding-window backend: IMU noise (from the IMU's specification) and the estimator.
+
+Frozen dataclasses; YAML files under `configs/graph/` override the defaults (loaded by
+`hybrid_vio.config.load_config(path, EstimatorConfig)`). Noise densities are continuous-time, as an IMU data sheet
+or a Kalibr `imu.yaml` states them; gtsam's `Preintegration*Params` take their squares as covariances.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def _non_negative(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ImuNoiseConfig:
+    """IMU noise model and bias prior, continuous-time densities as on a data sheet."""
+
+    accel_noise_density: float = 2.0e-3
+    """Accelerometer white noise, m/s^2/sqrt(Hz)."""
+    gyro_noise_density: float = 1.7e-4
+    """Gyroscope white noise, rad/s/sqrt(Hz)."""
+    accel_bias_random_walk: float = 3.0e-3
+    """Accelerometer bias random walk, m/s^3/sqrt(Hz)."""
+    gyro_bias_random_walk: float = 2.0e-5
+    """Gyroscope bias random walk, rad/s^2/sqrt(Hz)."""
+    integration_sigma: float = 1.0e-4
+    """Position integration error density (gtsam's integration covariance is its square), m/s/sqrt(Hz)."""
+    accel_bias_prior_sigma_m_s2: float = 0.1
+    """Prior sigma of the initial accelerometer bias, m/s^2."""
+    gyro_bias_prior_sigma_rad_s: float = 1.0e-3
+    """Prior sigma of the initial gyroscope bias, rad/s (decides online accuracy: take it from the IMU spec)."""
+    gravity_m_s2: float = 9.81
+    """Magnitude of gravity, m/s^2."""
+
+    def __post_init__(self):
+        for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
+                     "gyro_bias_random_walk", "integration_sigma", "accel_bias_prior_sigma_m_s2",
+                     "gyro_bias_prior_sigma_rad_s"):
+            _positive(name, getattr(self, name))
+        if not (isinstance(self.gravity_m_s2, (int, float)) and 9.7 <= self.gravity_m_s2 <= 9.9):
+            raise ValueError(f"gravity_m_s2 must be within [9.7, 9.9] (Earth), got {self.gravity_m_s2!r}")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The fixed-lag smoother, its initial priors, the measurement gate and the IMU-gap handling."""
+
+    imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
+    """IMU noise model and bias prior."""
+    lag_s: float = 3.0
+    """Length of the fixed-lag window, seconds; older states are marginalized."""
+    relinearize_threshold: float = 0.1
+    """iSAM2 relinearization threshold on the tangent-space update (one value for all variables; gtsam's default)."""
+    relinearize_skip: int = 10
+    """iSAM2 checks for relinearization every this many updates (gtsam's default)."""
+    gate_enabled: bool = True
+    """Gate every relative-pose measurement with a chi-square test against the IMU prediction."""
+    gate_probability: float = 0.999
+    """Chi-square acceptance probability of the gate (6 degrees of freedom)."""
+    gate_max_consecutive: int = 5
+    """After this many consecutive gated measurements the next one is accepted regardless (then the IMU prediction,
+    not the measurements, has gone wrong, and gating on would lock the estimator out for good); 0: never."""
+    init_rot_sigma_rad: float = 1.0e-3
+    """Prior sigma of the initial orientation (per axis), rad."""
+    init_pos_sigma_m: float = 1.0e-3
+    """Prior sigma of the initial position (per axis), m."""
+    init_vel_sigma_m_s: float = 0.05
+    """Prior sigma of the initial velocity (per axis), m/s."""
+    imu_gap_s: float = 0.05
+    """A spacing of IMU samples (or a frame time beyond the last sample) longer than this is a gap, seconds."""
+    gap_noise_inflation: float = 100.0
+    """Over a frame interval with a gap (or marked invalid), the accelerometer and gyroscope noise sigmas are
+    multiplied by this. Large on purpose: values bridged over a gap are guesses with systematic errors (on KITTI 00,
+    whose IMU has 1.6 s stretches upsampled from 10 Hz, 100 gave t_rel 0.99% against 2.0% with 10)."""
+    frame_time_tolerance_s: float = 1.0e-3
+    """A measurement time matches a frame if within this many seconds."""
+    smoothed_covariance: Literal["full", "pose", "none"] = "full"
+    """Marginals read for each state as it leaves the window: pose, velocity and bias ('full'), the pose only
+    ('pose'), or none ('none', the smoothed mean only). The first marginal of an old state costs about 1 ms (its
+    Bayes-tree shortcut), the other two little, so 'pose' saves little over 'full'."""
+
+    def __post_init__(self):
+        if not isinstance(self.imu, ImuNoiseConfig):
+            raise ValueError(f"imu must be an ImuNoiseConfig, got {type(self.imu).__name__}")
+        if not (isinstance(self.lag_s, (int, float)) and 0.2 <= self.lag_s <= 60.0):
+            raise ValueError(f"lag_s must be within [0.2, 60] s, got {self.lag_s!r}")
+        _positive("relinearize_threshold", self.relinearize_threshold)
+        if not (isinstance(self.relinearize_skip, int) and 1 <= self.relinearize_skip <= 100):
+            raise ValueError(f"relinearize_skip must be an integer in [1, 100], got {self.relinearize_skip!r}")
+        if not (isinstance(self.gate_probability, (int, float)) and 0.5 <= self.gate_probability < 1.0):
+            raise ValueError(f"gate_probability must be within [0.5, 1), got {self.gate_probability!r}")
+        if not (isinstance(self.gate_max_consecutive, int) and 0 <= self.gate_max_consecutive <= 1000):
+            raise ValueError(f"gate_max_consecutive must be an integer in [0, 1000], got {self.gate_max_consecutive!r}")
+        for name in ("init_rot_sigma_rad", "init_pos_sigma_m", "init_vel_sigma_m_s", "imu_gap_s",
+                     "frame_time_tolerance_s"):
+            _positive(name, getattr(self, name))
+        if self.smoothed_covariance not in ("full", "pose", "none"):
+            raise ValueError(f"smoothed_covariance must be 'full', 'pose' or 'none', got {self.smoothed_covariance!r}")
+        if not (isinstance(self.gap_noise_inflation, (int, float)) and 1.0 <= self.gap_noise_inflation <= 1e4):
+            raise ValueError(f"gap_noise_inflation must be within [1, 1e4], got {self.gap_noise_inflation!r}")

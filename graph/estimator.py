@@ -1,0 +1,528 @@
+"""Streaming visual-inertial estimator: IMU preintegration + relative-pose factors in a fixed-lag iSAM2 window.
+
+Numpy in, numpy out. One state (pose X, velocity V, bias B) per camera frame, keyed by the frame index k;
+consecutive states are joined by a `CombinedImuFactor`; relative-pose measurements (from the network, or anything
+else) become `BetweenFactorPose3` between two states after a chi-square gate against the IMU prediction.
+`gtsam.IncrementalFixedLagSmoother` (QR factorization, `findUnusedFactorSlots`) marginalizes states older than
+`lag_s` behind the newest one.
+
+Frames and conventions:
+- world = the navigation frame in which `gravity_nav_m_s2` is given; body = the IMU frame.
+- poses are T_world_body (4, 4); velocities v_world (3,) m/s; biases (6,) [accel m/s^2, gyro rad/s];
+- covariances of poses are 6x6 in gtsam's order [rotation, translation] of the right perturbation
+  `T = T_hat * Exp(xi)`; velocity covariance 3x3 in the world frame; bias covariance 6x6 [acc, gyro].
+- relative poses come in the camera frame: T_ci_cj maps camera-j points into camera i, with covariance of
+  xi in `T_ci_cj * Exp(xi)`; `T_body_cam` (camera into body, = inv(T_cam_imu)) moves them into the body frame.
+
+Usage: `add_imu(...)` as samples arrive (before the frames they cover), `initialize(...)` or
+`initialize_static(...)` once, then per camera frame `add_frame(t_s, relative_poses=[...])`, which creates the
+new state, adds the measurements that end at it and runs one smoother update; `add_relative_pose(...)` adds a late
+measurement between two frames still in the window. `finalize()` at the end. `online` holds the estimate of each
+frame as returned when it was added, `smoothed()` the estimate as of when the frame left the window (or the end).
+
+Gate: the squared Mahalanobis distance of Log(T_meas^-1 T_pred), T_pred the IMU prediction of T_bi_bj from
+state i's estimate, with covariance cov_meas + the first-order covariance of the prediction
+(`graph.measurements.predicted_relative_cov`), against the chi-square quantile of `gate_probability` (6 dof).
+After `gate_max_consecutive` rejections in a row the next measurement is accepted anyway (counted in
+`stats.gate_forced`): a run of rejections means the prediction has gone wrong, and gating on would lock it out.
+
+Robustness: IMU gaps are preintegrated over (the covariance grows with dt) and, if longer than `imu_gap_s` (or
+when the caller passes `imu_valid=False`), the white noise of that interval is inflated by `gap_noise_inflation`;
+frames without a measurement stay IMU-only states; a gtsam exception (RuntimeError, IndexError) makes the
+estimator rebuild its window from the last good state (priors from its marginals) and retry with fewer factors;
+if all fails the frame gets the IMU prediction and the window restarts from it. The run does not die and no
+estimate already returned is lost.
+
+Latency (`stats.latency_s`): wall time of each add_frame / add_relative_pose call, including preintegration, the
+gate, the iSAM2 update and the marginals (the online marginals of the new state, and the smoothed ones of the
+state that leaves the window, about 1 ms: see `EstimatorConfig.smoothed_covariance`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from graph.config import EstimatorConfig
+from graph.imu import ImuBuffer, make_params, preintegrate
+from graph.measurements import camera_to_body, chi2_ppf_even, mahalanobis2, predicted_relative_cov
+
+GTSAM_ERRORS = (RuntimeError, IndexError)
+
+
+@dataclass(frozen=True)
+class FrameEstimate:
+    """The estimate of one camera frame's state.
+
+    T_world_body (4, 4); v_world_m_s (3,); bias_acc_gyro (6,) [acc m/s^2, gyro rad/s];
+    cov_pose (6, 6) [rot, trans] right perturbation; cov_vel (3, 3) world frame; cov_bias (6, 6) [acc, gyro].
+    Online estimates always carry all three; smoothed ones carry what `smoothed_covariance` asks for (None else).
+    source: 'smoother', or 'imu_prediction' when the smoother failed even after a rebuild.
+    """
+
+    index: int
+    t_s: float
+    T_world_body: np.ndarray
+    v_world_m_s: np.ndarray
+    bias_acc_gyro: np.ndarray
+    cov_pose: np.ndarray | None
+    cov_vel: np.ndarray | None
+    cov_bias: np.ndarray | None
+    source: str = "smoother"
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """A relative-pose measurement from the frame at t_i_s to the frame being added (or t_j_s).
+
+    T_ci_cj (4, 4) camera frame; cov (6, 6) gtsam order [rot, trans] of xi in `T_ci_cj * Exp(xi)`.
+    """
+
+    t_i_s: float
+    T_ci_cj: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass
+class EstimatorStats:
+    """Counters of one run; latency_s holds the wall time of every add_frame / add_relative_pose call."""
+
+    accepted: int = 0
+    gated: int = 0
+    gate_forced: int = 0  # accepted although outside the gate, after gate_max_consecutive rejections in a row
+    late: int = 0
+    dropped_on_rebuild: int = 0
+    rebuilds: int = 0
+    imu_gap_intervals: int = 0
+    imu_prediction_frames: int = 0
+    gate_log: list = field(default_factory=list)  # (index_i, index_j, mahalanobis^2, accepted)
+    latency_s: list = field(default_factory=list)
+
+
+def _sym(c: np.ndarray) -> np.ndarray:
+    c = np.asarray(c, dtype=float)
+    return 0.5 * (c + c.T)
+
+
+def _bias(vec6: np.ndarray) -> gtsam.imuBias.ConstantBias:
+    vec6 = np.asarray(vec6, dtype=float)
+    return gtsam.imuBias.ConstantBias(vec6[:3], vec6[3:])
+
+
+class SlidingWindowEstimator:
+    """See the module docstring. T_body_cam (4, 4) camera into IMU body; gravity_nav_m_s2 (3,) world frame."""
+
+    def __init__(self, config: EstimatorConfig, T_body_cam: np.ndarray, gravity_nav_m_s2: np.ndarray):
+        self.config = config
+        self.T_body_cam = np.asarray(T_body_cam, dtype=float)
+        if self.T_body_cam.shape != (4, 4) or not np.all(np.isfinite(self.T_body_cam)):
+            raise ValueError(f"T_body_cam must be a finite 4x4 matrix, got shape {self.T_body_cam.shape}")
+        g = np.asarray(gravity_nav_m_s2, dtype=float).reshape(3)
+        if not 9.0 < np.linalg.norm(g) < 10.5:
+            raise ValueError(f"gravity_nav_m_s2 must have Earth's magnitude, got |g| = {np.linalg.norm(g):.3f}")
+        self.gravity_nav_m_s2 = g
+        self._params = make_params(config.imu, g)
+        self._params_gap = make_params(config.imu, g, inflation=config.gap_noise_inflation)
+        self._gate_threshold = chi2_ppf_even(config.gate_probability, 6)
+        self.imu = ImuBuffer()
+        self.stats = EstimatorStats()
+        self.online: list[FrameEstimate] = []
+        self._smoothed: dict[int, FrameEstimate] = {}
+        self._frame_t: list[float] = []
+        self._live: list[int] = []          # frame indices in the window, oldest first
+        self._pims: dict[int, gtsam.PreintegratedCombinedMeasurements] = {}  # interval (k-1, k) -> pim
+        self._t0 = None
+        self._smoother = None
+        self._consecutive_gated = 0
+        self._fault_hook = None            # tests: a callable(graph) run before each smoother update
+
+    # ------------------------------------------------------------------ input
+    def add_imu(self, t_s, accel_m_s2, gyro_rad_s) -> None:
+        """IMU samples (body frame): t_s scalar or (M,); accel_m_s2 specific force and gyro_rad_s (3,) or (M, 3)."""
+        self.imu.add(t_s, accel_m_s2, gyro_rad_s)
+
+    @property
+    def initialized(self) -> bool:
+        return self._smoother is not None
+
+    @property
+    def gate_threshold(self) -> float:
+        """Chi-square threshold (6 dof) a measurement's squared Mahalanobis innovation must not exceed."""
+        return self._gate_threshold
+
+    def initialize(self, t_s: float, T_world_body: np.ndarray, v_world_m_s: np.ndarray,
+                   bias_acc_gyro: np.ndarray | None = None) -> FrameEstimate:
+        """Create frame 0 at t_s with priors on its pose, velocity (config sigmas) and bias (IMU spec sigmas)."""
+        if self.initialized:
+            raise ValueError("the estimator is already initialized")
+        cfg = self.config
+        bias = np.zeros(6) if bias_acc_gyro is None else np.asarray(bias_acc_gyro, dtype=float).reshape(6)
+        cov_pose = np.diag([cfg.init_rot_sigma_rad ** 2] * 3 + [cfg.init_pos_sigma_m ** 2] * 3)
+        cov_vel = np.eye(3) * cfg.init_vel_sigma_m_s ** 2
+        cov_bias = np.diag([cfg.imu.accel_bias_prior_sigma_m_s2 ** 2] * 3
+                           + [cfg.imu.gyro_bias_prior_sigma_rad_s ** 2] * 3)
+        self._t0 = float(t_s)
+        self._frame_t.append(float(t_s))
+        seed = FrameEstimate(0, float(t_s), np.asarray(T_world_body, dtype=float),
+                             np.asarray(v_world_m_s, float).reshape(3), bias, cov_pose, cov_vel, cov_bias)
+        self._new_smoother()
+        est = self._seed_window(seed)
+        self.online.append(est)
+        self._live = [0]
+        self.imu.discard_before(float(t_s))
+        return est
+
+    def initialize_static(self, t_s: np.ndarray, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray,
+                          position_world_m: np.ndarray | None = None) -> FrameEstimate:
+        """Initialize from samples of a body at rest: t_s (M,), accel_m_s2 (M, 3), gyro_rad_s (M, 3).
+
+        Gyro bias = the mean gyro; orientation = the smallest rotation taking the mean specific force onto
+        -gravity (yaw is unobservable and set by that choice); velocity 0; accel bias 0. The samples are added
+        to the IMU buffer; frame 0 is at the last sample's time.
+        """
+        t_s = np.asarray(t_s, dtype=float)
+        acc = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3)
+        gyr = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
+        if len(t_s) < 10:
+            raise ValueError(f"a static initialization needs at least 10 IMU samples, got {len(t_s)}")
+        f_mean = acc.mean(axis=0)
+        up_body = f_mean / np.linalg.norm(f_mean)
+        up_world = -self.gravity_nav_m_s2 / np.linalg.norm(self.gravity_nav_m_s2)
+        R_world_body = _rotation_between(up_body, up_world)
+        T = np.eye(4)
+        T[:3, :3] = R_world_body
+        if position_world_m is not None:
+            T[:3, 3] = position_world_m
+        if t_s[-1] > self.imu.last_t_s:
+            new = t_s > self.imu.last_t_s
+            self.imu.add(t_s[new], acc[new], gyr[new])
+        bias = np.concatenate([np.zeros(3), gyr.mean(axis=0)])
+        return self.initialize(float(t_s[-1]), T, np.zeros(3), bias)
+
+    # ------------------------------------------------------------------ frames and measurements
+    def add_frame(self, t_s: float, relative_poses: tuple | list = (), imu_valid: bool = True) -> FrameEstimate:
+        """Create the state of a new camera frame at t_s and add the measurements `relative_poses` (RelativePose,
+        each from an earlier frame to this one); one smoother update. Returns the online estimate of the frame.
+
+        imu_valid=False marks the IMU since the previous frame as unreliable although its samples are there (e.g.
+        values interpolated by the data set, not measured): the interval is then treated as an IMU gap."""
+        if not self.initialized:
+            raise ValueError("initialize the estimator before adding frames")
+        t_s = float(t_s)
+        prev = len(self._frame_t) - 1
+        if not t_s > self._frame_t[prev]:
+            raise ValueError(f"frame time {t_s!r} must be after the previous frame's {self._frame_t[prev]!r}")
+        start = time.perf_counter()
+        j = prev + 1
+        est_prev = self.online[prev]
+        seg = self.imu.segments(self._frame_t[prev], t_s, self.config.imu_gap_s)
+        gap = seg.max_gap_s > 0 or not imu_valid
+        self.stats.imu_gap_intervals += int(gap)
+        bias_prev = _bias(est_prev.bias_acc_gyro)
+        pim = preintegrate(self._params_gap if gap else self._params, bias_prev, seg)
+        nav_prev = gtsam.NavState(gtsam.Pose3(est_prev.T_world_body), est_prev.v_world_m_s)
+        nav_pred = pim.predict(nav_prev, bias_prev)
+        self._frame_t.append(t_s)
+        self._pims[j] = pim
+
+        imu_factor = gtsam.CombinedImuFactor(X(prev), V(prev), X(j), V(j), B(prev), B(j), pim)
+        values = gtsam.Values()
+        values.insert(X(j), nav_pred.pose())
+        values.insert(V(j), nav_pred.velocity())
+        values.insert(B(j), bias_prev)
+        between = []
+        for m in relative_poses:
+            factor = self._gated_factor(m.t_i_s, j, m.T_ci_cj, m.cov, pred_j=(prev, nav_pred))
+            if factor is not None:
+                between.append(factor)
+        est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim)
+        self.online.append(est)
+        self.imu.discard_before(self._frame_t[self._live[0]])
+        self._pims.pop(prev, None)  # only the newest interval's preintegration is needed (by the gate)
+        self.stats.latency_s.append(time.perf_counter() - start)
+        return est
+
+    def add_relative_pose(self, t_i_s: float, t_j_s: float, T_ci_cj: np.ndarray, cov: np.ndarray) -> bool:
+        """A measurement between two frames already added (both must still be in the window, else it is counted
+        as late and dropped). Gated like the others; runs one smoother update. Returns whether it was added."""
+        start = time.perf_counter()
+        j = self._frame_index(t_j_s)
+        if j is None or j not in self._live:
+            self.stats.late += 1
+            return False
+        factor = self._gated_factor(t_i_s, j, T_ci_cj, cov, pred_j=None)
+        if factor is None:
+            return False
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(factor)
+        try:
+            self._run_update(graph, gtsam.Values(), {})
+        except GTSAM_ERRORS:
+            self.stats.dropped_on_rebuild += 1
+            try:
+                self._rebuild(self._live[-1])
+            except GTSAM_ERRORS:
+                pass
+        self.stats.latency_s.append(time.perf_counter() - start)
+        return True
+
+    def window_estimate(self, t_s: float, with_covariance: bool = False) -> FrameEstimate:
+        """The current smoother estimate of a frame still in the window (ValueError if it is not); covariances
+        only if with_covariance (each costs a Bayes-tree query)."""
+        k = self._frame_index(t_s)
+        if k is None:
+            raise ValueError(f"no frame at {t_s!r} in the window")
+        if with_covariance:
+            return self._read(k)
+        s = self._smoother
+        return FrameEstimate(k, self._frame_t[k], s.calculateEstimatePose3(X(k)).matrix(),
+                             np.asarray(s.calculateEstimateVector(V(k)), float).copy(),
+                             np.asarray(s.calculateEstimateConstantBias(B(k)).vector(), float).copy(), None, None, None)
+
+    def finalize(self) -> list[FrameEstimate]:
+        """Read the smoothed estimate of every frame still in the window; returns `smoothed()`."""
+        self._save_leaving([k for k in self._live if k not in self._smoothed])
+        return self.smoothed()
+
+    def smoothed(self) -> list[FrameEstimate]:
+        """Per frame, the estimate as of when it left the window (after `finalize()`: every frame); frames not
+        yet out of the window are absent."""
+        return [self._smoothed[k] for k in sorted(self._smoothed)]
+
+    # ------------------------------------------------------------------ internals
+    def _frame_index(self, t_s: float) -> int | None:
+        """The live frame at time t_s (within the tolerance), else None."""
+        best = min(self._live, key=lambda k: abs(self._frame_t[k] - t_s), default=None)
+        if best is None or abs(self._frame_t[best] - t_s) > self.config.frame_time_tolerance_s:
+            return None
+        return best
+
+    def _stamp(self, t_s: float) -> float:
+        return float(t_s) - self._t0
+
+    def _new_smoother(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization("QR")
+        params.findUnusedFactorSlots = True
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, params)
+
+    def _seed_window(self, seed: FrameEstimate) -> FrameEstimate:
+        """First update of a (new) smoother: priors on X, V, B of `seed` with its covariances."""
+        k = seed.index
+        graph = gtsam.NonlinearFactorGraph()
+        pose = gtsam.Pose3(seed.T_world_body)
+        graph.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(_sym(seed.cov_pose))))
+        graph.add(gtsam.PriorFactorVector(V(k), seed.v_world_m_s,
+                                          gtsam.noiseModel.Gaussian.Covariance(_sym(seed.cov_vel))))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), _bias(seed.bias_acc_gyro),
+                                                gtsam.noiseModel.Gaussian.Covariance(_sym(seed.cov_bias))))
+        values = gtsam.Values()
+        values.insert(X(k), pose)
+        values.insert(V(k), seed.v_world_m_s)
+        values.insert(B(k), _bias(seed.bias_acc_gyro))
+        stamp = self._stamp(seed.t_s)
+        self._smoother.update(graph, values, {X(k): stamp, V(k): stamp, B(k): stamp})
+        return self._read(k)
+
+    def _read(self, k: int, source: str = "smoother") -> FrameEstimate:
+        s = self._smoother
+        pose = s.calculateEstimatePose3(X(k))
+        vel = s.calculateEstimateVector(V(k))
+        bias = s.calculateEstimateConstantBias(B(k))
+        return FrameEstimate(k, self._frame_t[k], pose.matrix(), np.asarray(vel, float).copy(),
+                             np.asarray(bias.vector(), float).copy(), _sym(s.marginalCovariance(X(k))),
+                             _sym(s.marginalCovariance(V(k))), _sym(s.marginalCovariance(B(k))), source)
+
+    def _read_or_online(self, k: int) -> FrameEstimate:
+        try:
+            return self._read(k)
+        except GTSAM_ERRORS:
+            return self.online[k]
+
+    def _run_update(self, graph, values, stamps) -> None:
+        if self._fault_hook is not None:
+            self._fault_hook(graph)
+        self._smoother.update(graph, values, stamps)
+
+    def _gated_factor(self, t_i_s: float, j: int, T_ci_cj, cov_cam, pred_j):
+        """The BetweenFactorPose3 of a measurement i -> j in the body frame, or None if late or gated.
+
+        The prediction: state i (its current estimate) propagated to t_j with the IMU. pred_j = (prev, NavState)
+        gives frame j's IMU prediction from frame prev = j - 1 for a frame being added.
+        """
+        i = self._frame_index(t_i_s)
+        if i is None or i not in self._live or i >= j:
+            self.stats.late += 1
+            return None
+        T_ci_cj = np.asarray(T_ci_cj, dtype=float)
+        cov_cam = np.asarray(cov_cam, dtype=float)
+        if T_ci_cj.shape != (4, 4) or cov_cam.shape != (6, 6) or not np.all(np.isfinite(cov_cam)):
+            raise ValueError("a relative pose needs T_ci_cj (4, 4) and a finite covariance (6, 6)")
+        T_b, cov_b = camera_to_body(self.T_body_cam, T_ci_cj, cov_cam)
+        if np.min(np.linalg.eigvalsh(cov_b)) <= 0:
+            raise ValueError("the covariance of a relative pose must be positive definite")
+        meas = gtsam.Pose3(T_b)
+        if self.config.gate_enabled:
+            d2 = self._innovation(i, j, meas, cov_b, pred_j)
+            accepted = d2 <= self._gate_threshold
+            limit = self.config.gate_max_consecutive
+            forced = not accepted and limit > 0 and self._consecutive_gated >= limit
+            self.stats.gate_log.append((i, j, d2, bool(accepted or forced)))
+            if forced:
+                self.stats.gate_forced += 1
+            elif not accepted:
+                self.stats.gated += 1
+                self._consecutive_gated += 1
+                return None
+            self._consecutive_gated = 0
+        self.stats.accepted += 1
+        return gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b))
+
+    def _innovation(self, i: int, j: int, meas: gtsam.Pose3, cov_meas: np.ndarray, pred_j) -> float:
+        """Squared Mahalanobis distance of the measurement from the IMU prediction of T_bi_bj."""
+        est_i = self.online[i]
+        if pred_j is not None and pred_j[0] == i:
+            pim = self._pims[j]
+            nav_i = gtsam.NavState(gtsam.Pose3(est_i.T_world_body), est_i.v_world_m_s)
+            nav_j = pred_j[1]
+        else:
+            # several intervals (or a late measurement): re-preintegrate i -> j from state i's current estimate
+            try:
+                pose_i = self._smoother.calculateEstimatePose3(X(i))
+                vel_i = np.asarray(self._smoother.calculateEstimateVector(V(i)), float)
+                bias_i = self._smoother.calculateEstimateConstantBias(B(i))
+            except GTSAM_ERRORS:
+                pose_i, vel_i, bias_i = gtsam.Pose3(est_i.T_world_body), est_i.v_world_m_s, _bias(est_i.bias_acc_gyro)
+            seg = self.imu.segments(self._frame_t[i], self._frame_t[j], self.config.imu_gap_s)
+            pim = preintegrate(self._params_gap if seg.max_gap_s > 0 else self._params, bias_i, seg)
+            nav_i = gtsam.NavState(pose_i, vel_i)
+            nav_j = pim.predict(nav_i, bias_i)
+        T_pred = nav_i.pose().between(nav_j.pose())
+        residual = gtsam.Pose3.Logmap(meas.between(T_pred))
+        cov_pred = predicted_relative_cov(pim.preintMeasCov(), pim.deltaRij().matrix(),
+                                          nav_i.pose().rotation().matrix(), np.asarray(nav_i.velocity(), float),
+                                          self.gravity_nav_m_s2, pim.deltaTij(), est_i.cov_pose[:3, :3],
+                                          est_i.cov_vel, est_i.cov_bias)
+        return mahalanobis2(residual, cov_meas + cov_pred)
+
+    def _leaving(self, t_new_s: float) -> list[int]:
+        """Live frames that the next update (newest time t_new_s) will marginalize."""
+        limit = t_new_s - self.config.lag_s + 1e-6  # a little early rather than too late: gtsam may use <=
+        return [k for k in self._live if self._frame_t[k] < limit]
+
+    def _save_leaving(self, leaving: list[int]) -> None:
+        mode = self.config.smoothed_covariance
+        for k in leaving:
+            if k in self._smoothed:
+                continue
+            if mode == "full":
+                self._smoothed[k] = self._read_or_online(k)
+                continue
+            try:
+                s = self._smoother
+                self._smoothed[k] = FrameEstimate(
+                    k, self._frame_t[k], s.calculateEstimatePose3(X(k)).matrix(),
+                    np.asarray(s.calculateEstimateVector(V(k)), float).copy(),
+                    np.asarray(s.calculateEstimateConstantBias(B(k)).vector(), float).copy(),
+                    _sym(s.marginalCovariance(X(k))) if mode == "pose" else None, None, None)
+            except GTSAM_ERRORS:
+                self._smoothed[k] = self.online[k]
+
+    def _update_new_frame(self, j, t_s, imu_factor, between, values, nav_pred, pim) -> FrameEstimate:
+        """One smoother update for a new frame; on a gtsam error rebuild from the last good state and retry with
+        fewer factors; as a last resort return the IMU prediction and restart the window from it."""
+        stamp = self._stamp(t_s)
+        stamps = {X(j): stamp, V(j): stamp, B(j): stamp}
+        prev = j - 1
+        leaving = self._leaving(t_s)
+        self._save_leaving(leaving)
+        attempts = [between, [f for f in between if _first_key(f) == X(prev)], []]
+        for n, factors in enumerate(attempts):
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(imu_factor)
+            for f in factors:
+                graph.add(f)
+            try:
+                if n > 0:
+                    self.stats.dropped_on_rebuild += len(attempts[n - 1]) - len(factors)
+                    self._rebuild(prev)
+                self._run_update(graph, values, stamps)
+                est = self._read(j)
+            except GTSAM_ERRORS:
+                continue
+            self._sync_live(j)
+            return est
+        # the smoother failed three times: propagate the covariance with the IMU alone and restart from there
+        self.stats.imu_prediction_frames += 1
+        est_prev = self.online[prev]
+        est = _imu_prediction(j, t_s, nav_pred, est_prev, pim)
+        for k in self._live:
+            if k not in self._smoothed:
+                self._smoothed[k] = self.online[k]
+        self._new_smoother()
+        try:
+            self._seed_window(est)
+        except GTSAM_ERRORS:
+            pass
+        self._live = [j]
+        return est
+
+    def _rebuild(self, seed_index: int) -> None:
+        """Replace the smoother by a new one holding only frame seed_index, with priors from its estimate."""
+        self.stats.rebuilds += 1
+        # the failed smoother may be half-updated: keep the online estimates of the frames it held
+        for k in self._live:
+            if k not in self._smoothed and k != seed_index:
+                self._smoothed[k] = self.online[k]
+        self._live = [seed_index]
+        self._new_smoother()
+        self._seed_window(self.online[seed_index])
+
+    def _sync_live(self, j: int) -> None:
+        """After a successful update: the live frames are those whose keys the smoother still holds."""
+        stamps = self._smoother.timestamps()
+        self._live = [k for k in self._live + [j] if X(k) in stamps]
+
+
+def _first_key(factor) -> int:
+    return factor.keys()[0]
+
+
+def _imu_prediction(j, t_s, nav_pred, est_prev: FrameEstimate, pim) -> FrameEstimate:
+    """Frame j from the IMU alone: the prediction with covariance of the previous state propagated plus the
+    preintegration noise (first order, cross terms neglected)."""
+    dt = pim.deltaTij()
+    C = pim.preintMeasCov()
+    R_prev = est_prev.T_world_body[:3, :3]
+    dR = pim.deltaRij().matrix()
+    cov_pose = np.zeros((6, 6))
+    cov_pose[:3, :3] = dR.T @ est_prev.cov_pose[:3, :3] @ dR + C[:3, :3]
+    R_j = nav_pred.pose().rotation().matrix()
+    cov_p_world = R_prev @ est_prev.cov_pose[3:, 3:] @ R_prev.T + est_prev.cov_vel * dt ** 2
+    cov_pose[3:, 3:] = R_j.T @ cov_p_world @ R_j + dR.T @ C[3:6, 3:6] @ dR
+    cov_vel = est_prev.cov_vel + R_prev @ C[6:9, 6:9] @ R_prev.T
+    cov_bias = est_prev.cov_bias + C[9:15, 9:15]
+    return FrameEstimate(j, t_s, nav_pred.pose().matrix(), np.asarray(nav_pred.velocity(), float).copy(),
+                         est_prev.bias_acc_gyro.copy(), _sym(cov_pose), _sym(cov_vel), _sym(cov_bias),
+                         "imu_prediction")
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation R (3, 3) with R a = b for unit vectors a, b (3,)."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        return gtsam.Rot3.Rodrigues(axis / np.linalg.norm(axis) * math.pi).matrix()
+    return gtsam.Rot3.Rodrigues(v / s * math.atan2(s, c)).matrix()

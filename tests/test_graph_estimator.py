@@ -1,0 +1,352 @@
+"""graph.estimator on exact synthetic motion (gtsam.ConstantTwistScenario / ScenarioRunner): noise-free
+reproduction of the truth, the chi-square gate, IMU gaps, IMU-only stretches, static initialisation and recovery
+from gtsam exceptions. Truth comes from gtsam's scenario, never from the estimator."""
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+from scipy.stats import chi2
+
+from graph.config import EstimatorConfig, ImuNoiseConfig
+from graph.estimator import RelativePose, SlidingWindowEstimator
+from graph.imu import ImuBuffer, dead_reckon
+
+G = 9.81
+GRAVITY = np.array([0.0, 0.0, -G])
+IMU_RATE_HZ = 200.0
+FRAME_DT_S = 0.1
+# camera in body: camera z forward along body x, x right along -body y (a car's camera), with a lever arm
+T_BODY_CAM = gtsam.Pose3(gtsam.Rot3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+                         .compose(gtsam.Rot3.RzRyRx(0.02, -0.01, 0.03)), np.array([0.3, -0.1, 0.2])).matrix()
+SIG_ROT = 0.002
+SIG_TRANS = 0.03
+
+
+class Motion:
+    """A constant-twist drive (turning, climbing slightly) with exact IMU and camera poses from gtsam."""
+
+    def __init__(self, duration_s=12.0, w_body=(0.02, -0.01, 0.25), v_body=(6.0, 0.0, 0.1)):
+        self.scenario = gtsam.ConstantTwistScenario(np.array(w_body, float), np.array(v_body, float))
+        params = gtsam.PreintegrationCombinedParams.MakeSharedU(G)
+        self.runner = gtsam.ScenarioRunner(self.scenario, params, 1.0 / IMU_RATE_HZ, gtsam.imuBias.ConstantBias())
+        self.t_imu = np.arange(0.0, duration_s + 0.05, 1.0 / IMU_RATE_HZ)
+        self.acc = np.array([self.runner.actualSpecificForce(t) for t in self.t_imu])
+        self.gyr = np.array([self.scenario.omega_b(t) for t in self.t_imu])
+        # frames off the IMU grid, so that interpolation between samples is exercised
+        self.t_frames = np.concatenate([[0.0], np.arange(1, int(duration_s / FRAME_DT_S)) * FRAME_DT_S + 0.0013])
+
+    def T_world_body(self, t):
+        return self.scenario.pose(float(t)).matrix()
+
+    def T_world_cam(self, t):
+        return self.T_world_body(t) @ T_BODY_CAM
+
+    def rel_cam(self, ti, tj):
+        return np.linalg.inv(self.T_world_cam(ti)) @ self.T_world_cam(tj)
+
+
+def make_estimator(config=None):
+    return SlidingWindowEstimator(config or EstimatorConfig(), T_BODY_CAM, GRAVITY)
+
+
+def run(motion: Motion, est: SlidingWindowEstimator, *, acc=None, gyr=None, t_imu=None, measure=None,
+        noise_rng=None, outlier_frames=(), cov=None):
+    """Feed IMU and one measurement per frame (from the previous frame) through `est`; returns online estimates.
+
+    measure(k) -> bool decides which frames get a measurement; outlier_frames get a grossly wrong one."""
+    acc = motion.acc if acc is None else acc
+    gyr = motion.gyr if gyr is None else gyr
+    t_imu = motion.t_imu if t_imu is None else t_imu
+    est.add_imu(t_imu, acc, gyr)
+    t = motion.t_frames
+    scen = motion.scenario
+    est.initialize(t[0], motion.T_world_body(t[0]), scen.velocity_n(t[0]))
+    cov = np.diag([SIG_ROT ** 2] * 3 + [SIG_TRANS ** 2] * 3) if cov is None else cov
+    for k in range(1, len(t)):
+        meas = []
+        if measure is None or measure(k):
+            T = motion.rel_cam(t[k - 1], t[k])
+            if noise_rng is not None:
+                xi = np.concatenate([noise_rng.normal(0, SIG_ROT, 3), noise_rng.normal(0, SIG_TRANS, 3)])
+                T = T @ gtsam.Pose3.Expmap(xi).matrix()
+            if k in outlier_frames:
+                T = T @ gtsam.Pose3.Expmap(np.array([0.05, -0.08, 0.1, 0.6, -0.4, 0.5])).matrix()
+            meas.append(RelativePose(t[k - 1], T, cov))
+        est.add_frame(t[k], meas)
+    return est.online
+
+
+def position_errors(motion, estimates):
+    return np.array([np.linalg.norm(e.T_world_body[:3, 3] - motion.T_world_body(e.t_s)[:3, 3]) for e in estimates])
+
+
+def rotation_errors(motion, estimates):
+    return np.array([np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(motion.T_world_body(e.t_s)[:3, :3]).between(
+        gtsam.Rot3(e.T_world_body[:3, :3])))) for e in estimates])
+
+
+def relative_errors(motion, estimates, step=10):
+    """RMS translation error (m) of the relative poses over `step` frames, truth from the scenario."""
+    errs = []
+    for a, b in zip(estimates[:-step], estimates[step:]):
+        est_rel = np.linalg.inv(a.T_world_body) @ b.T_world_body
+        true_rel = np.linalg.inv(motion.T_world_body(a.t_s)) @ motion.T_world_body(b.t_s)
+        errs.append(np.linalg.norm(est_rel[:3, 3] - true_rel[:3, 3]))
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+def noisy_imu(motion, rng, noise: ImuNoiseConfig):
+    sd_a = noise.accel_noise_density * np.sqrt(IMU_RATE_HZ)
+    sd_g = noise.gyro_noise_density * np.sqrt(IMU_RATE_HZ)
+    return motion.acc + rng.normal(0, sd_a, motion.acc.shape), motion.gyr + rng.normal(0, sd_g, motion.gyr.shape)
+
+
+# ---------------------------------------------------------------- exact motion
+def test_dead_reckoning_noise_free_follows_the_scenario():
+    """The preintegration (midpoint rule over interpolated samples) alone: 1 mm after 5 s at 6 m/s."""
+    m = Motion(duration_s=6.0)
+    buf = ImuBuffer()
+    buf.add(m.t_imu, m.acc, m.gyr)
+    t = m.t_frames[:51]
+    poses, vels = dead_reckon(ImuNoiseConfig(), GRAVITY, buf, t, m.T_world_body(0), m.scenario.velocity_n(0))
+    err = [np.linalg.norm(poses[k, :3, 3] - m.T_world_body(t[k])[:3, 3]) for k in range(len(t))]
+    assert max(err) < 1e-3
+    np.testing.assert_allclose(vels[-1], m.scenario.velocity_n(t[-1]), atol=1e-3)
+
+
+def test_noise_free_imu_and_measurements_reproduce_truth_to_1mm():
+    m = Motion()
+    est = make_estimator()
+    online = run(m, est, cov=np.diag([1e-8] * 3 + [1e-6] * 3))
+    smoothed = est.finalize()
+    assert len(online) == len(m.t_frames) and len(smoothed) == len(m.t_frames)
+    assert position_errors(m, online).max() < 1e-3
+    assert position_errors(m, smoothed).max() < 1e-3
+    assert rotation_errors(m, online).max() < 1e-5
+    for e in online[1:]:
+        np.testing.assert_allclose(e.v_world_m_s, m.scenario.velocity_n(e.t_s), atol=1e-3)
+    assert est.stats.gated == 0 and est.stats.accepted == len(m.t_frames) - 1
+    assert est.stats.rebuilds == 0
+    # the window really is 3 s: frames older than that were read out as they left it, before the end
+    assert est.config.lag_s == 3.0
+
+
+def test_online_covariance_is_consistent_with_the_errors():
+    """Noisy IMU and measurements with the stated noise: normalised squared pose errors average about 6 (chi2_6)."""
+    rng = np.random.default_rng(11)
+    cfg = EstimatorConfig()
+    m = Motion(duration_s=20.0)
+    acc, gyr = noisy_imu(m, rng, cfg.imu)
+    est = make_estimator(cfg)
+    online = run(m, est, acc=acc, gyr=gyr, noise_rng=rng)
+    nees = []
+    for e in online[40:]:
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(m.T_world_body(e.t_s)).between(gtsam.Pose3(e.T_world_body)))
+        nees.append(xi @ np.linalg.solve(e.cov_pose, xi))
+    # the errors of consecutive frames are correlated, so the mean converges slowly: a wide but telling band
+    assert 2.0 < np.mean(nees) < 15.0
+
+
+# ---------------------------------------------------------------- gate
+def test_gate_rejects_outliers_and_accepts_inliers():
+    rng = np.random.default_rng(12)
+    cfg = EstimatorConfig()
+    m = Motion(duration_s=20.0)
+    acc, gyr = noisy_imu(m, rng, cfg.imu)
+    outliers = set(range(15, 190, 12))
+    est = make_estimator(cfg)
+    online = run(m, est, acc=acc, gyr=gyr, noise_rng=rng, outlier_frames=outliers)
+    log = est.stats.gate_log
+    rejected = {j for (_, j, _, ok) in log if not ok}
+    assert outliers <= rejected, f"outliers accepted: {sorted(outliers - rejected)}"
+    inlier_d2 = np.array([d2 for (_, j, d2, _) in log if j not in outliers])
+    false_rejections = len(rejected - outliers)
+    # p = 0.999: about 0.2 of ~180 inliers expected; allow 2
+    assert false_rejections <= 2
+    assert est.stats.gated == len(rejected) and est.stats.accepted == len(log) - len(rejected)
+    # the gate's covariance is right in scale: the inlier innovations follow chi2 with 6 dof
+    assert np.median(inlier_d2) == pytest.approx(chi2.median(6), rel=0.35)
+    assert len(online) == len(m.t_frames)
+    assert est.gate_threshold == pytest.approx(chi2.ppf(0.999, 6))
+
+    def rerun(config, outlier_frames):
+        rng = np.random.default_rng(12)
+        acc, gyr = noisy_imu(m, rng, cfg.imu)  # the same IMU and measurement noise as above
+        other = make_estimator(config)
+        return other, run(m, other, acc=acc, gyr=gyr, noise_rng=rng, outlier_frames=outlier_frames)
+
+    # without outliers at all: the gated run is as good (its outlier frames are IMU-only states)
+    _, online_clean = rerun(cfg, ())
+    err_gated = relative_errors(m, online)
+    assert err_gated < 1.3 * relative_errors(m, online_clean)
+    # without the gate the outliers go in and damage the trajectory
+    ungated, online_ungated = rerun(dataclasses.replace(cfg, gate_enabled=False), outliers)
+    assert ungated.stats.gated == 0
+    assert relative_errors(m, online_ungated) > 3 * err_gated
+
+
+# ---------------------------------------------------------------- gaps and IMU-only frames
+def test_imu_gap_is_bridged_with_inflated_noise():
+    m = Motion()
+    gap = (m.t_imu > 5.02) & (m.t_imu < 5.53)  # 0.5 s without IMU samples
+    keep = ~gap
+    cfg = EstimatorConfig()
+    est = make_estimator(cfg)
+    online = run(m, est, acc=m.acc[keep], gyr=m.gyr[keep], t_imu=m.t_imu[keep])
+    ref = make_estimator(cfg)
+    online_ref = run(m, ref)
+    gap_frames = [k for k, t in enumerate(m.t_frames) if 5.0 < t < 5.6]
+    assert est.stats.imu_gap_intervals == len(gap_frames) and ref.stats.imu_gap_intervals == 0
+    assert len(online) == len(m.t_frames)
+    # the measurements carry the state through; the IMU factors over the gap are weaker
+    assert position_errors(m, online).max() < 0.05
+    k = gap_frames[-1]
+    assert np.trace(online[k].cov_pose) > np.trace(online_ref[k].cov_pose)
+    # after the gap the estimator is back to its normal accuracy
+    assert position_errors(m, online[k + 20:]).max() < 0.05
+
+
+def test_imu_marked_invalid_is_treated_as_a_gap():
+    m = Motion(duration_s=3.0)
+    runs = []
+    for valid_at_10 in (True, False):
+        est = make_estimator()
+        est.add_imu(m.t_imu, m.acc, m.gyr)
+        est.initialize(0.0, m.T_world_body(0.0), m.scenario.velocity_n(0.0))
+        for k in range(1, 12):
+            est.add_frame(m.t_frames[k], imu_valid=valid_at_10 or k != 10)
+        runs.append(est)
+    assert runs[0].stats.imu_gap_intervals == 0 and runs[1].stats.imu_gap_intervals == 1
+    # without measurements the orientation variance of frame 10 is the sum of the intervals' gyro noise: the
+    # invalid interval adds (inflation^2 - 1) sigma_g^2 dt per axis (closed form)
+    cfg = runs[0].config
+    dt = m.t_frames[10] - m.t_frames[9]
+    extra = (cfg.gap_noise_inflation ** 2 - 1) * cfg.imu.gyro_noise_density ** 2 * dt
+    diff = np.diag(runs[1].online[10].cov_pose)[:3] - np.diag(runs[0].online[10].cov_pose)[:3]
+    np.testing.assert_allclose(diff, extra, rtol=0.05)
+    np.testing.assert_allclose(np.diag(runs[1].online[9].cov_pose), np.diag(runs[0].online[9].cov_pose), rtol=1e-6)
+
+
+def test_frames_without_measurements_are_imu_only_states():
+    rng = np.random.default_rng(13)
+    cfg = EstimatorConfig()
+    m = Motion(duration_s=15.0)
+    acc, gyr = noisy_imu(m, rng, cfg.imu)
+    stretch = range(50, 80)  # 3 s without any measurement
+    est = make_estimator(cfg)
+    online = run(m, est, acc=acc, gyr=gyr, noise_rng=rng, measure=lambda k: k not in stretch)
+    assert len(online) == len(m.t_frames)
+    sig = [np.sqrt(np.trace(online[k].cov_pose[3:, 3:])) for k in stretch]
+    assert all(b > a for a, b in zip(sig, sig[1:])), "position uncertainty must grow without measurements"
+    err = position_errors(m, [online[k] for k in stretch])
+    assert np.all(err < 5 * np.array(sig))
+    # measurements resume: the uncertainty shrinks again
+    assert np.trace(online[100].cov_pose[3:, 3:]) < np.trace(online[79].cov_pose[3:, 3:])
+
+
+def test_late_measurement_between_window_frames():
+    m = Motion(duration_s=5.0)
+    est = make_estimator()
+    run(m, est, measure=lambda k: False)  # IMU only ...
+    t = m.t_frames
+    # ... then a two-frame measurement inside the window, and one from a frame that has left it
+    assert est.add_relative_pose(t[-3], t[-1], m.rel_cam(t[-3], t[-1]), np.diag([1e-6] * 3 + [1e-4] * 3))
+    assert not est.add_relative_pose(t[0], t[-1], m.rel_cam(t[0], t[-1]), np.eye(6) * 1e-4)
+    assert est.stats.late == 1 and est.stats.accepted == 1
+
+
+# ---------------------------------------------------------------- static initialisation
+def test_static_initialisation_finds_tilt_and_gyro_bias():
+    rng = np.random.default_rng(14)
+    R_true = gtsam.Rot3.RzRyRx(0.1, -0.2, 1.0)  # tilted, yawed
+    bias_gyro = np.array([0.01, -0.02, 0.005])
+    n = 400
+    t = np.arange(n) / IMU_RATE_HZ
+    f_body = R_true.unrotate(-GRAVITY)
+    acc = f_body + rng.normal(0, 0.02, (n, 3))
+    gyr = bias_gyro + rng.normal(0, 0.002, (n, 3))
+    est = make_estimator()
+    e0 = est.initialize_static(t, acc, gyr)
+    assert e0.t_s == t[-1]
+    # tilt: the estimated body sees gravity where the true body does (yaw is free)
+    g_body_est = e0.T_world_body[:3, :3].T @ GRAVITY
+    g_body_true = R_true.unrotate(GRAVITY)
+    angle = np.arccos(np.clip(g_body_est @ g_body_true / G ** 2, -1, 1))
+    assert angle < 3e-3
+    np.testing.assert_allclose(e0.bias_acc_gyro[3:], bias_gyro, atol=5 * 0.002 / np.sqrt(n))
+    np.testing.assert_allclose(e0.v_world_m_s, 0.0)
+    # then the body keeps still: the estimate stays put
+    t2 = t[-1] + np.arange(1, 201) / IMU_RATE_HZ
+    est.add_imu(t2, f_body + rng.normal(0, 0.02, (200, 3)), bias_gyro + rng.normal(0, 0.002, (200, 3)))
+    for k in range(1, 10):
+        e = est.add_frame(t[-1] + 0.1 * k, [RelativePose(t[-1] + 0.1 * (k - 1), np.eye(4),
+                                                          np.diag([1e-6] * 3 + [1e-4] * 3))])
+    assert np.linalg.norm(e.T_world_body[:3, 3]) < 0.01
+
+
+# ---------------------------------------------------------------- gtsam exceptions
+class _BogusFactor:
+    """Fault injection: on chosen updates add a factor on a key that does not exist, so gtsam itself throws."""
+
+    def __init__(self, fail_on_calls):
+        self.calls = 0
+        self.fail_on = set(fail_on_calls)
+        self.raised = 0
+
+    def __call__(self, graph):
+        self.calls += 1
+        if self.calls in self.fail_on:
+            graph.add(gtsam.BetweenFactorPose3(X(10 ** 6), X(10 ** 6 + 1), gtsam.Pose3(),
+                                               gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+            self.raised += 1
+
+
+def test_gtsam_exception_rebuilds_and_continues():
+    m = Motion()
+    est = make_estimator()
+    hook = _BogusFactor({40, 80})
+    est._fault_hook = hook
+    online = run(m, est, cov=np.diag([1e-8] * 3 + [1e-6] * 3))
+    smoothed = est.finalize()
+    assert hook.raised == 2
+    assert est.stats.rebuilds == 2
+    assert len(online) == len(m.t_frames) and len(smoothed) == len(m.t_frames)
+    assert [e.index for e in smoothed] == list(range(len(m.t_frames)))
+    # the retry after a rebuild keeps the frame's measurement: the trajectory stays exact
+    assert position_errors(m, online).max() < 2e-3
+    assert all(e.source == "smoother" for e in online)
+
+
+def test_gtsam_failing_repeatedly_falls_back_to_imu_prediction():
+    m = Motion()
+    est = make_estimator()
+    hook = _BogusFactor({40, 41, 42})  # the update and both retries of one frame fail
+    est._fault_hook = hook
+    online = run(m, est, cov=np.diag([1e-8] * 3 + [1e-6] * 3))
+    assert est.stats.imu_prediction_frames == 1
+    assert sum(e.source == "imu_prediction" for e in online) == 1
+    assert len(online) == len(m.t_frames)
+    # noise-free IMU: the prediction is still right, and the run goes on from it
+    assert position_errors(m, online).max() < 5e-3
+    assert len(est.finalize()) == len(m.t_frames)
+
+
+# ---------------------------------------------------------------- input validation
+def test_bad_input_is_refused():
+    est = make_estimator()
+    with pytest.raises(ValueError):
+        est.add_frame(0.1)  # not initialised
+    est.add_imu(np.arange(0, 1, 0.005), np.tile([0, 0, G], (200, 1)), np.zeros((200, 3)))
+    with pytest.raises(ValueError):
+        est.add_imu([0.5], [[0, 0, G]], [[0, 0, 0]])  # time goes back
+    est.initialize(0.0, np.eye(4), np.zeros(3))
+    with pytest.raises(ValueError):
+        est.add_frame(0.0)
+    with pytest.raises(ValueError):
+        est.add_frame(0.1, [RelativePose(0.0, np.eye(4), -np.eye(6))])
+    with pytest.raises(ValueError):
+        SlidingWindowEstimator(EstimatorConfig(), np.eye(4), np.array([0.0, 0.0, -1.0]))
