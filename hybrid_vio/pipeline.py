@@ -190,7 +190,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                 from graph.estimator import RelativePose
                 cov = pose6_cov_to_tangent_cov(measurement[0], np.diag(measurement[1]))
                 rel.append(RelativePose(float(seq.cam_t_s[k - 1]), pose6_to_matrix(measurement[0]), cov))
-            est = estimator.add_frame(float(seq.cam_t_s[k]), rel)
+            est = estimator.add_frame(float(seq.cam_t_s[k]), rel, imu_valid=bool(seq.imu_interval_valid[k - 1]))
             poses[k] = est.T_world_body @ T_body_cam
             covs[k] = est.cov_pose
         if bar is not None:
