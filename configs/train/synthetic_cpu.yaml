@@ -8,12 +8,12 @@
 model_config: ../model/ema_vio_cpu.yaml
 train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07"]
 val_seqs: ["00", "01"]
-epochs: 30
+epochs: 15
 batch_size: 16
 lr: 1.0e-3
 lr_final_ratio: 0.05
 warmup_steps: 100
 grad_clip_norm: 10.0
 seed: 0
-window_stride: 1
+window_stride: 2
 checkpoint_every_steps: 200
