@@ -68,6 +68,7 @@ class CameraIntrinsics:
     width: int
     height: int
     distortion: tuple[float, ...] = ()
+    """OpenCV order k1 k2 p1 p2 [k3]; empty for rectified or synthetic images."""
 
     @property
     def K(self) -> np.ndarray:

@@ -121,24 +121,10 @@ class KittiImuTiming:
 
 
 @dataclass(frozen=True)
-class CameraFileEntry:
-    """Camera intrinsics in pixels and image size."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    distortion: tuple[float, ...] = ()
-    """OpenCV order k1 k2 p1 p2 [k3]; empty for rectified / synthetic images."""
-
-
-@dataclass(frozen=True)
 class SequenceCalibFile:
     """The project's `sequences/NN/calib.yaml`."""
 
-    camera: CameraFileEntry
+    camera: CameraIntrinsics
     T_cam_imu: tuple[float, ...]
     """16 numbers, row-major: the nominal camera-from-IMU transform."""
     imu_timing: KittiImuTiming = KittiImuTiming()
@@ -168,9 +154,8 @@ def _calib_path(root: Path, seq: str) -> Path:
 def write_sequence_calib(root: str | Path, seq: str, calib: Calibration, timing: KittiImuTiming, imu_source: str,
                          gravity_world_m_s2=None) -> None:
     import yaml
-    cam = calib.camera
     entry = SequenceCalibFile(
-        camera=CameraFileEntry(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, tuple(cam.distortion)),
+        camera=calib.camera,
         T_cam_imu=tuple(float(v) for v in np.asarray(calib.T_cam_imu).reshape(-1)), imu_timing=timing,
         imu_source=imu_source, source=calib.source,
         gravity_world_m_s2=None if gravity_world_m_s2 is None else tuple(float(g) for g in gravity_world_m_s2))
@@ -227,9 +212,8 @@ def _calibration(seq: str, calib_file: SequenceCalibFile | None, timing: KittiIm
     if calib_file is None:
         base = kitti_calibration(seq)
     else:
-        c = calib_file.camera
-        base = Calibration(CameraIntrinsics(c.fx, c.fy, c.cx, c.cy, c.width, c.height, tuple(c.distortion)),
-                           np.array(calib_file.T_cam_imu).reshape(4, 4), source=calib_file.source or "calib.yaml")
+        base = Calibration(calib_file.camera, np.array(calib_file.T_cam_imu).reshape(4, 4),
+                           source=calib_file.source or "calib.yaml")
     correction = make_transform(so3_exp(np.array(timing.rotation_correction_rad)), np.zeros(3))
     return dataclasses.replace(base, T_cam_imu=base.T_cam_imu @ correction)
 
