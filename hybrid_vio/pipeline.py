@@ -51,13 +51,14 @@ class RunResult:
 
 def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
     """The estimator config that fits the sequence's IMU: real KITTI, EuRoC, or the synthetic MEMS IMU."""
-    source = "real"
     if data_dir is not None:
         calib = data_dir / "sequences" / seq.name / "calib.yaml"
         if calib.is_file():
             from hybrid_vio.datasets.kitti import read_sequence_calib
-            source = read_sequence_calib(calib).imu_source
-            if source == "simulated":
+            entry = read_sequence_calib(calib)
+            if entry.graph_config:
+                return REPO_CONFIGS / "graph" / f"{entry.graph_config}.yaml"
+            if entry.imu_source == "simulated":
                 return REPO_CONFIGS / "graph" / "synthetic.yaml"
     if seq.imu_noise:  # EuRoC's sensor.yaml
         return REPO_CONFIGS / "graph" / "euroc.yaml"

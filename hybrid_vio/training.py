@@ -188,8 +188,14 @@ def load_network(path: str | Path) -> LoadedNetwork:
 
 
 def fit_variance_scale(model, val_data) -> np.ndarray:
-    """Per component, the mean squared normalised error of the network on the validation sequences: scaling the
-    variances by it makes E[(e / sigma)^2] = 1 there (a calibration on held-out data, never on test data)."""
+    """A per-component scale (6,) of the predicted variances, fitted on the validation sequences (never on test).
+
+    Shape: the mean squared normalised error of each component (makes E[(e / sigma)^2] = 1 there). Level: one
+    more factor so that 95% of the validation errors lie inside the 95% ellipse (chi-square, 6 dof): the errors
+    have heavier tails than a Gaussian, and a mean-matched scale leaves too many of them outside.
+    """
+    from scipy.stats import chi2
+
     from hybrid_vio.inference import predict_pairs
     from hybrid_vio.uncertainty import pose6_errors
     z2 = []
@@ -199,7 +205,11 @@ def fit_variance_scale(model, val_data) -> np.ndarray:
         ok = np.isfinite(err).all(axis=1)
         z2.append(err[ok] ** 2 / var[ok])
     z2 = np.concatenate(z2)
-    return z2.mean(axis=0) if len(z2) else np.ones(6)
+    if not len(z2):
+        return np.ones(6)
+    shape = z2.mean(axis=0)
+    nees = (z2 / shape).sum(axis=1)
+    return shape * max(1.0, float(np.quantile(nees, 0.95) / chi2.ppf(0.95, 6)))
 
 
 # ---------------------------------------------------------------- the schedule
@@ -483,3 +493,11 @@ class _TensorBoard:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def recalibrate(checkpoint: str | Path, data: str | Path, val_seqs, imu_timing=None) -> np.ndarray:
+    """Refit the variance scale of a checkpoint on validation sequences of `data` and store it in the file."""
+    net = load_network(checkpoint)
+    val_set = load_sequences(Path(data), val_seqs, net.cfg, imu_timing)
+    _calibrate_best(Path(checkpoint), val_set)
+    return load_network(checkpoint).variance_scale

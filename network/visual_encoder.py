@@ -12,8 +12,12 @@ to F_V. Choices where the paper is vague:
 - He (Kaiming) normal initialisation of the convs, zero biases (FlowNet implementations initialise their convs
   explicitly too): PyTorch's default conv init shrinks the input-dependent signal about 3x per conv + ReLU, which
   leaves F_V nearly the same for every input at initialisation, six layers down.
-- Input normalisation happens here: images come in as floats in [0, 1] and are centred by subtracting 0.5
-  (FlowNet also feeds zero-centred images).
+- Input normalisation happens here: images come in as floats in [0, 1] and each image (each channel of the
+  pair) is standardised to zero mean and unit variance over its pixels. Centring alone (subtracting 0.5) was
+  tried first: on overcast, low-light and low-texture images (pixel std ~0.05-0.1) the signal entering conv1 was
+  so small that, after training, F_V varied by 0.2% of its magnitude between inputs and the network predicted a
+  constant forward motion (the IMU path carried the rest). Standardising gives conv1 unit-variance input in every
+  lighting and removes exposure flicker between the two frames, which is not motion.
 """
 from __future__ import annotations
 
@@ -46,7 +50,9 @@ class VisualEncoder(nn.Module):
         self.fc = nn.Linear(in_ch * cfg.pool_size[0] * cfg.pool_size[1], cfg.feature_dim)
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
-        x = self.convs(pairs - 0.5)
+        mean = pairs.mean(dim=(2, 3), keepdim=True)
+        std = pairs.std(dim=(2, 3), keepdim=True)
+        x = self.convs((pairs - mean) / (std + 1e-3))  # + 1e-3: a uniform (black) image stays finite
         return self.fc(torch.flatten(self.pool(x), 1))
 
 

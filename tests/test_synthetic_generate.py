@@ -133,7 +133,7 @@ def test_default_configs_load():
     for name in ("default_train", "default_val", "default_test"):
         ds = load_config(REPO_ROOT / "configs" / "synthetic" / f"{name}.yaml", SyntheticDatasetConfig)
         total += sum(int(round(s.duration_s / ds.camera.frame_period_s)) + 1 for s in ds.sequences)
-    assert 2000 <= total <= 8000  # a few thousand frames
+    assert 2000 <= total <= 15000  # about ten thousand frames: a few minutes to build here
 
 
 def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kitti_dir, tmp_path, capsys):
@@ -161,13 +161,16 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
         images = [seq.images.read(k) for k in range(30)]
         assert all(im.std() > 5 and im[32:].std() > 2 for im in images)  # texture in every frame, ground too
         assert not np.array_equal(images[0], images[-1])
-    # the simulated IMU of 03 agrees with its truth (its loader applies the nominal timing)
+    # the simulated IMU of 03 (noise like KITTI's OXTS: 8.75e-4 rad/s/sqrt(Hz), 0.016 deg per frame) agrees with
+    # its truth as the real KITTI IMU does with its ground truth (0.10 deg per frame on average, data README)
     seq = load_kitti_odometry(out, "03")
     R_world_imu = seq.gt.poses[:, :3, :3] @ seq.calib.T_cam_imu[:3, :3]
+    errors = []
     for k in range(29):
         R_gt = Rotation.from_matrix(R_world_imu[k].T @ R_world_imu[k + 1])
         R_imu = _gyro_rotation(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1])
-        assert np.rad2deg((R_imu.inv() * R_gt).magnitude()) < 0.05
+        errors.append(np.rad2deg((R_imu.inv() * R_gt).magnitude()))
+    assert np.mean(errors) < 0.05 and np.max(errors) < 0.1
 
 
 def test_kitti_motion_with_an_empty_imu_dir_simulates_and_a_missing_calib_file_is_an_error(kitti_dir, tmp_path,

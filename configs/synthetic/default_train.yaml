@@ -1,5 +1,5 @@
-# Default synthetic training set: 8 sequences of 40 s (401 frames each, 3208 in all) at 64x192, 10 Hz camera,
-# 100 Hz MEMS IMU; car motion (and one handheld-speed free 6-DoF sequence), every hard condition present at least once.
+# Default synthetic training set: 24 sequences of 40 s (401 frames each, 9624 in all) at 64x192, 10 Hz camera,
+# 100 Hz MEMS IMU; car motion (and three handheld-speed free 6-DoF sequences), every hard condition present 3 times.
 # hybrid-vio generate --config configs/synthetic/default_train.yaml --out data/synthetic/train
 camera:
   width: 192
@@ -14,3 +14,19 @@ sequences:
   - {name: "06", seed: 106, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0,
                                                            timestamp_jitter_s: 0.002}}
   - {name: "07", seed: 107, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "08", seed: 108, duration_s: 40.0}
+  - {name: "09", seed: 109, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "10", seed: 110, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "11", seed: 111, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "12", seed: 112, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "13", seed: 113, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "14", seed: 114, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "15", seed: 115, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "16", seed: 116, duration_s: 40.0}
+  - {name: "17", seed: 117, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "18", seed: 118, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "19", seed: 119, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "20", seed: 120, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "21", seed: 121, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "22", seed: 122, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "23", seed: 123, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}

@@ -6,9 +6,10 @@
 #   hybrid-vio train --config configs/train/synthetic_cpu.yaml --data data/synthetic/train \
 #       --val-data data/synthetic/val --out runs/synthetic_cpu
 model_config: ../model/ema_vio_cpu.yaml
-train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07"]
+train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15", "16", "17",
+             "18", "19", "20", "21", "22", "23"]
 val_seqs: ["00", "01"]
-epochs: 15
+epochs: 12
 batch_size: 16
 lr: 1.0e-3
 lr_final_ratio: 0.05

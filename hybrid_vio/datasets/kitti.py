@@ -132,6 +132,9 @@ class SequenceCalibFile:
     """'real', 'simulated' or 'none': what imu/NN.mat holds."""
     gravity_world_m_s2: tuple[float, float, float] | None = None
     """Gravity in the world frame of poses/NN.txt, when known (synthetic data); else estimated from IMU + truth."""
+    graph_config: str = ""
+    """The estimator config of configs/graph/ whose IMU noise model fits this IMU ('synthetic', 'kitti'); empty:
+    chosen from imu_source."""
     source: str = ""
     """Where the calibration came from."""
 
@@ -152,12 +155,12 @@ def _calib_path(root: Path, seq: str) -> Path:
 
 
 def write_sequence_calib(root: str | Path, seq: str, calib: Calibration, timing: KittiImuTiming, imu_source: str,
-                         gravity_world_m_s2=None) -> None:
+                         gravity_world_m_s2=None, graph_config: str = "") -> None:
     import yaml
     entry = SequenceCalibFile(
         camera=calib.camera,
         T_cam_imu=tuple(float(v) for v in np.asarray(calib.T_cam_imu).reshape(-1)), imu_timing=timing,
-        imu_source=imu_source, source=calib.source,
+        imu_source=imu_source, source=calib.source, graph_config=graph_config,
         gravity_world_m_s2=None if gravity_world_m_s2 is None else tuple(float(g) for g in gravity_world_m_s2))
     with atomic_write(_calib_path(Path(root), seq)) as handle:
         yaml.safe_dump(to_dict(entry), handle, sort_keys=False)
@@ -305,7 +308,8 @@ def write_kitti_image(root: str | Path, seq: str, k: int, image: np.ndarray) -> 
 def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, poses_T_world_cam: np.ndarray | None,
                          calib: Calibration, imu_timing: KittiImuTiming = KittiImuTiming(),
                          imu_rows: np.ndarray | None = None, frame_valid: np.ndarray | None = None,
-                         imu_source: str = "none", gravity_world_m_s2=None, images=None) -> None:
+                         imu_source: str = "none", gravity_world_m_s2=None, images=None,
+                         graph_config: str = "") -> None:
     """Write everything but (optionally) the images of one sequence in the KITTI layout; all files atomic.
 
     cam_t_s (N,); poses_T_world_cam (N, 4, 4) or None; imu_rows ((N-1)*rows_per_frame+1, 6) [accel, gyro] in the IMU
@@ -327,7 +331,7 @@ def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, pos
         with atomic_write(root / "imu" / f"{seq}.mat", "wb") as handle:
             scipy.io.savemat(handle, variables)
     write_sequence_calib(root, seq, calib, imu_timing, imu_source if imu_rows is not None else "none",
-                         gravity_world_m_s2)
+                         gravity_world_m_s2, graph_config)
     for k, image in images or ():
         if image is not None:
             write_kitti_image(root, seq, k, image)

@@ -227,14 +227,22 @@ class SyntheticDatasetConfig:
             raise ValueError(f"sequence names must be distinct, got {names}")
 
 
+def kitti_oxts_imu() -> ImuConfig:
+    """A simulated IMU like KITTI's OXTS RT3003 as the project models it (configs/graph/kitti.yaml): the noise
+    densities and random walks of that config, and a small initial bias (the OXTS output is bias-compensated), so
+    that simulated 09/10 IMU looks to the network like the real IMU of 00-08 it was trained on."""
+    return ImuConfig(accel_noise_density=0.05, gyro_noise_density=8.75e-4, accel_bias_random_walk=8.35e-4,
+                     gyro_bias_random_walk=1.455e-5, accel_bias_init_sigma=0.05, gyro_bias_init_sigma=1.0e-4)
+
+
 @dataclass(frozen=True)
 class KittiMotionConfig:
     """Rendering along real KITTI ground-truth trajectories (`hybrid-vio generate --kitti-motion`)."""
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     """Image size (the intrinsics are KITTI camera 0's, scaled to it; hfov_deg and extrinsic are not used)."""
-    imu: ImuConfig = field(default_factory=ImuConfig)
-    """The simulated IMU, for sequences without a real IMU file."""
+    imu: ImuConfig = field(default_factory=kitti_oxts_imu)
+    """The simulated IMU, for sequences without a real IMU file (default: like KITTI's OXTS, kitti_oxts_imu)."""
     world: WorldConfig = field(default_factory=WorldConfig)
     """How the scene is built along each trajectory."""
     conditions: ConditionsConfig = field(default_factory=ConditionsConfig)

@@ -148,7 +148,8 @@ def generate_sequence(root: str | Path, seq: SequenceConfig, ds: SyntheticDatase
                      f"seq {seq.name}" if progress else None)
     write_kitti_sequence(root, seq.name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                          imu_rows=rows, frame_valid=frame_valid if cond.imu_gaps_per_minute > 0 else None,
-                         imu_source="simulated", gravity_world_m_s2=gravity_c0, images=images)
+                         imu_source="simulated", gravity_world_m_s2=gravity_c0, images=images,
+                         graph_config="synthetic")
     velocity_c0 = motion.velocity(t_s) @ T_c0_w[:3, :3].T  # of the IMU body origin, in the poses' world frame
     _write_truth(root, seq.name, t_s, velocity_c0, imu, dropped, frame_valid)
     length = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
@@ -283,7 +284,7 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
         write_kitti_sequence(out, seq, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                              imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
                              cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,
-                             gravity_world_m_s2=gravity, images=images)
+                             gravity_world_m_s2=gravity, images=images, graph_config="kitti")
         velocity = body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
         _write_truth(out, seq, t_s, velocity, imu_truth, dropped,
                      frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
