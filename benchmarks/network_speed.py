@@ -9,7 +9,7 @@ same without the visual encoder (its features computed once beforehand), the par
 compares.
 Each figure is the median over the timed iterations after one warm-up iteration.
 
-    python benchmarks/network.py [--scale cpu|paper|both] [--iters N] [--paper-iters N] [--batch B] [--threads T]
+    python benchmarks/network_speed.py [--scale cpu|paper|both] [--iters N] [--paper-iters N] [--batch B] [--threads T]
 """
 from __future__ import annotations
 
@@ -18,9 +18,6 @@ import statistics
 import sys
 import time
 from pathlib import Path
-
-# this file is named network.py: drop its own folder from the path so `network` is the package, not this script
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import torch  # noqa: E402
 
