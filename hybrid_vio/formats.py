@@ -64,7 +64,7 @@ def _is_number(text: str) -> bool:
         return False
 
 
-def _check_rows(path, lines, t_s=None, R=None):
+def check_rows(path, lines, t_s=None, R=None):
     """Re-raise construction checks with the file line of the first offending row."""
     try:
         if t_s is not None:
@@ -82,7 +82,7 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     values, lines = read_table(path, 12)
     poses = np.tile(np.eye(4), (len(values), 1, 1))
     poses[:, :3, :] = values.reshape(-1, 3, 4)
-    _check_rows(path, lines, R=poses[:, :3, :3])
+    check_rows(path, lines, R=poses[:, :3, :3])
     return poses
 
 
@@ -99,7 +99,7 @@ def read_tum(path: str | Path) -> Trajectory:
     """TUM file -> Trajectory (t_s, T_world_frame)."""
     values, lines = read_table(path, 8)
     R = quat_xyzw_to_matrix(values[:, 4:8])
-    _check_rows(path, lines, t_s=values[:, 0])
+    check_rows(path, lines, t_s=values[:, 0])
     _check_quaternion_norms(path, lines, values[:, 4:8])
     return Trajectory(values[:, 0], make_transform(R, values[:, 1:4]))
 
@@ -127,7 +127,7 @@ def read_euroc_gt(path: str | Path) -> tuple[Trajectory, dict[str, np.ndarray]]:
     """
     values, lines = read_table(path, (8, 17), delimiter=",")
     t_ns = values[:, 0]
-    _check_rows(path, lines, t_s=t_ns)
+    check_rows(path, lines, t_s=t_ns)
     q = values[:, 4:8]
     _check_quaternion_norms(path, lines, q)
     R = quat_xyzw_to_matrix(quat_wxyz_to_xyzw(q))

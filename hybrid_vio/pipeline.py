@@ -99,7 +99,10 @@ class NetworkSource:
         self.previous = self._image(0)
 
     def _image(self, k: int):
-        if self.seq.images is None or not self.seq.images.has(k):
+        if self.seq.images is None:
+            return None
+        if not self.seq.images.has(k):
+            self.warn(f"skipping missing frame: {self.seq.images.paths[k]}, frame {k}: image file is missing")
             return None
         try:
             return prepare_image(self.seq.images.read(k), self.height, self.width)
@@ -149,6 +152,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     """
     if mode not in MODES:
         raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
+    if source is None and model is not None and mode != "imu" and seq.images is None:
+        raise HybridVioError(f"sequence {seq.name} has no images (no image_0/ or image_2/ folder); mode {mode} needs "
+                             "them")
     if source is None and model is not None and mode != "imu":
         source = NetworkSource(model, seq, warn)
     if mode != "imu" and source is None:

@@ -84,6 +84,8 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "window_stride", "checkpoint_every_steps", "micro_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.seed < 2 ** 32:
+            raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         if not 0 < self.lr < 1:
             raise ValueError(f"lr must be in (0, 1), got {self.lr}")
         if not 0 < self.lr_final_ratio <= 1:
@@ -349,6 +351,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
         sums = {k: 0.0 for k in ("total", "frame", "seq", "nll")}
         done_in_epoch = 0
+        if state["step_in_epoch"] and state.get("epoch_sums"):  # resumed mid-epoch: the epoch's loss so far
+            sums, done_in_epoch = dict(state["epoch_sums"]), int(state["epoch_done"])
         for step in range(state["step_in_epoch"], len(batches)):
             optimizer.zero_grad(set_to_none=True)
             terms = _accumulate_gradients(ddp_model, windows, batches[step][dist.rank::dist.world],
@@ -360,7 +364,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
             for k in sums:
                 sums[k] += float(terms[k])
             done_in_epoch += 1
-            state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1)
+            state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
+                         epoch_sums=dict(sums), epoch_done=done_in_epoch)
             if progress is not None:
                 progress.update(1)
                 rate = progress.format_dict.get("rate") or 0.0
@@ -372,7 +377,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                 if progress is not None:
                     progress.close()
                 return {"stopped_at_step": state["global_step"]}
-        state.update(epoch=epoch + 1, step_in_epoch=0)
+        state.update(epoch=epoch + 1, step_in_epoch=0, epoch_sums={}, epoch_done=0)
         if dist.main:
             row = _end_of_epoch(out, model, val_set, sums, done_in_epoch, epoch, state, optimizer, start_time,
                                 logger)
@@ -449,7 +454,9 @@ def _restore(path, model, optimizer, scheduler, cfg, model_cfg) -> dict:
     optimizer.load_state_dict(ckpt["optimizer"])
     scheduler.load_state_dict(ckpt["scheduler"])
     torch.set_rng_state(ckpt["rng"])
-    return {k: ckpt[k] for k in ("epoch", "step_in_epoch", "global_step", "best_val", "history", "model_config")}
+    state = {k: ckpt[k] for k in ("epoch", "step_in_epoch", "global_step", "best_val", "history", "model_config")}
+    state.update(epoch_sums=ckpt.get("epoch_sums", {}), epoch_done=ckpt.get("epoch_done", 0))
+    return state
 
 
 def _write_run_config(out: Path, cfg, model_cfg, model_cfg_path) -> None:

@@ -27,7 +27,7 @@ import scipy.io
 from hybrid_vio.config import from_dict, load_config, to_dict
 from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
+from hybrid_vio.formats import check_rows, read_kitti_poses, read_table, write_kitti_poses
 from hybrid_vio.io_utils import atomic_write
 from hybrid_vio.sequence import Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
 from hybrid_vio.trajectory import Trajectory
@@ -183,13 +183,20 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     seq_dir = root / "sequences" / seq
     calib_file = read_sequence_calib(_calib_path(root, seq)) if _calib_path(root, seq).is_file() else None
     timing = imu_timing or (calib_file.imu_timing if calib_file else KittiImuTiming())
-    calib = _calibration(seq, calib_file, timing)
+    try:
+        calib = _calibration(seq, calib_file, timing)
+    except HybridVioError as err:
+        if calib_file is not None:
+            raise
+        raise HybridVioError(f"no calibration file, and {err.what}", path=_calib_path(root, seq)) from None
 
     poses_path = root / "poses" / f"{seq}.txt"
     poses = read_kitti_poses(poses_path) if poses_path.is_file() else None
     times_path = seq_dir / "times.txt"
     if times_path.is_file():
-        cam_t_s = read_table(times_path, 1)[0][:, 0]
+        values, lines = read_table(times_path, 1)
+        cam_t_s = values[:, 0]
+        check_rows(times_path, lines, t_s=cam_t_s)
     elif poses is not None:
         cam_t_s = np.arange(len(poses)) * timing.frame_period_s
     else:

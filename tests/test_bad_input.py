@@ -1,0 +1,305 @@
+"""Bad files through the CLI: one-line errors naming the file (and line or frame) with exit status 2, or, for a
+single unreadable frame inside a sequence, a skip with a warning that names the file; outputs written atomically.
+
+The loaders' own messages are tested in test_formats / test_kitti_loader / test_euroc_loader; here the whole chain
+`hybrid-vio run` -> loader -> pipeline -> CLI is exercised, and what the pipeline does with a bad frame is checked
+against the frames that were broken (which measurements are missing).
+"""
+import contextlib
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from hybrid_vio import formats
+from hybrid_vio.cli import main
+from hybrid_vio.config import from_dict, to_dict
+from hybrid_vio.trajectory import Trajectory
+from test_training import TINY_MODEL, write_dataset
+
+N = 12
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """The tiny network on a shared 2-core machine: more threads only contend."""
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def kitti(tmp_path):
+    """A KITTI-layout folder with sequence 00 (12 frames of 64x32) and a tiny untrained checkpoint."""
+    from network.config import ModelConfig
+    from network.model import build_model
+    from hybrid_vio.training import save_checkpoint
+    data = tmp_path / "data"
+    write_dataset(data, names=("00",), n=N)
+    cfg = from_dict(yaml.safe_load(TINY_MODEL), ModelConfig)
+    save_checkpoint(tmp_path / "tiny.pt", {"model": build_model(cfg).state_dict(), "model_config": to_dict(cfg)})
+    return data, tmp_path / "tiny.pt", tmp_path / "out"
+
+
+def run(args, capsys):
+    rc = main(["run", *map(str, args), "--no-progress"])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def assert_one_line_error(rc, err, *needles):
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hybrid-vio run: error: "), err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+def network_run(data, ckpt, out, capsys, seq="00"):
+    return run(["--data", data, "--seq", seq, "--mode", "network", "--checkpoint", ckpt, "--out", out], capsys)
+
+
+def measured_pairs(out) -> np.ndarray:
+    with np.load(out / "covariances.npz") as z:
+        return np.isfinite(z["network_pose6"]).all(axis=1)
+
+
+def image_path(data, k):
+    return data / "sequences" / "00" / "image_0" / f"{k:06d}.png"
+
+
+# ---------------------------------------------------------------- single bad frames: skipped with a warning
+def test_truncated_image_is_skipped_with_a_warning_naming_it(kitti, capsys):
+    data, ckpt, out = kitti
+    path = image_path(data, 5)
+    path.write_bytes(path.read_bytes()[:60])
+    rc, stdout, err = network_run(data, ckpt, out, capsys)
+    assert rc == 0, err
+    warning = [line for line in stdout.splitlines() if "skipping unreadable frame" in line]
+    assert len(warning) == 1 and f"{path}, frame 5: image cannot be decoded" in warning[0]
+    # the two pairs that use frame 5 have no measurement, every other pair has one
+    expected = np.ones(N - 1, bool)
+    expected[[4, 5]] = False
+    np.testing.assert_array_equal(measured_pairs(out), expected)
+    assert len(formats.read_kitti_poses(out / "trajectory_kitti.txt")) == N
+
+
+def test_wrong_size_image_is_skipped_with_a_warning_naming_it(kitti, capsys):
+    data, ckpt, out = kitti
+    path = image_path(data, 3)
+    cv2.imwrite(str(path), np.zeros((20, 40), np.uint8))
+    rc, stdout, err = network_run(data, ckpt, out, capsys)
+    assert rc == 0, err
+    assert f"{path}, frame 3: image is 40x20, calibration says 64x32" in stdout
+    expected = np.ones(N - 1, bool)
+    expected[[2, 3]] = False
+    np.testing.assert_array_equal(measured_pairs(out), expected)
+
+
+def test_missing_image_inside_a_sequence_is_skipped_with_a_warning(kitti, capsys):
+    data, ckpt, out = kitti
+    path = image_path(data, 7)
+    path.unlink()
+    rc, stdout, err = network_run(data, ckpt, out, capsys)
+    assert rc == 0, err
+    expected = np.ones(N - 1, bool)
+    expected[[6, 7]] = False
+    np.testing.assert_array_equal(measured_pairs(out), expected)
+    assert str(path) in stdout
+
+
+def test_sequence_without_images_is_refused_by_network_modes(kitti, capsys):
+    data, ckpt, out = kitti
+    shutil.rmtree(data / "sequences" / "00" / "image_0")
+    rc, _, err = network_run(data, ckpt, out, capsys)
+    assert_one_line_error(rc, err, "00", "no images")
+
+
+# ---------------------------------------------------------------- bad files: one line, exit 2
+def test_nan_in_the_pose_file_names_file_and_line(kitti, capsys):
+    data, _, out = kitti
+    poses = data / "poses" / "00.txt"
+    lines = poses.read_text().splitlines()
+    lines[3] = " ".join(["nan"] + lines[3].split()[1:])
+    poses.write_text("\n".join(lines) + "\n")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{poses}:4", "NaN")
+    assert not out.exists()
+
+
+def test_wrong_column_count_in_times_names_file_and_line(kitti, capsys):
+    data, _, out = kitti
+    times = data / "sequences" / "00" / "times.txt"
+    lines = times.read_text().splitlines()
+    lines[6] += " 0.5"
+    times.write_text("\n".join(lines) + "\n")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{times}:7", "expected 1 columns, found 2")
+
+
+def test_repeated_timestamp_in_times_names_file_and_line(kitti, capsys):
+    data, _, out = kitti
+    times = data / "sequences" / "00" / "times.txt"
+    lines = times.read_text().splitlines()
+    lines[5] = lines[4]
+    times.write_text("\n".join(lines) + "\n")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{times}:6", "does not increase")
+
+
+def test_nan_rows_in_the_kitti_imu_file_become_an_imu_gap(kitti, capsys):
+    import json
+
+    import scipy.io
+    data, _, out = kitti
+    mat = data / "imu" / "00.mat"
+    rows = scipy.io.loadmat(mat)["imu_data_interp"]
+    rows[33, 2] = np.nan  # row 33 lies inside interval 3 (rows 30-40)
+    scipy.io.savemat(mat, {"imu_data_interp": rows})
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
+    assert rc == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["imu_gap_intervals"] == 1
+    assert len(formats.read_kitti_poses(out / "trajectory_kitti.txt")) == N
+
+
+def test_unknown_kitti_sequence_without_calibration_is_refused(kitti, capsys):
+    data, _, out = kitti
+    shutil.copytree(data / "sequences" / "00", data / "sequences" / "77")
+    shutil.copy(data / "poses" / "00.txt", data / "poses" / "77.txt")
+    (data / "sequences" / "77" / "calib.yaml").unlink()
+    rc, _, err = run(["--data", data, "--seq", "77", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, "no built-in KITTI calibration for sequence '77'", "calib.yaml")
+
+
+def test_unknown_kitti_sequence_error_names_the_missing_calibration_file(kitti, capsys):
+    data, _, out = kitti
+    shutil.copytree(data / "sequences" / "00", data / "sequences" / "77")
+    shutil.copy(data / "poses" / "00.txt", data / "poses" / "77.txt")
+    (data / "sequences" / "77" / "calib.yaml").unlink()
+    rc, _, err = run(["--data", data, "--seq", "77", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, str(data / "sequences" / "77" / "calib.yaml"))
+
+
+@pytest.fixture
+def euroc(tmp_path, euroc_clip_dir):
+    """A copy of the real EuRoC clip's text files (the images linked, not copied)."""
+    src, dst = euroc_clip_dir / "mav0", tmp_path / "clip" / "mav0"
+    for sub in ("cam0", "imu0", "state_groundtruth_estimate0"):
+        shutil.copytree(src / sub, dst / sub, ignore=shutil.ignore_patterns("data"))
+        if (src / sub / "data").is_dir():
+            (dst / sub / "data").symlink_to(src / sub / "data")
+    return dst.parent, tmp_path / "out"
+
+
+def _edit_line(path, index, edit):
+    lines = path.read_text().splitlines()
+    lines[index] = edit(lines[index])
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_euroc_imu_csv_line_with_a_missing_column(euroc, capsys):
+    data, out = euroc
+    csv = data / "mav0" / "imu0" / "data.csv"
+    _edit_line(csv, 9, lambda s: s.rsplit(",", 1)[0])
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{csv}:10", "expected 7 columns, found 6")
+
+
+def test_euroc_image_list_line_with_an_extra_column(euroc, capsys):
+    data, out = euroc
+    csv = data / "mav0" / "cam0" / "data.csv"
+    _edit_line(csv, 4, lambda s: s + ",extra")
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{csv}:5", "expected 2 columns")
+
+
+def test_euroc_ground_truth_with_nan(euroc, capsys):
+    data, out = euroc
+    csv = data / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    _edit_line(csv, 20, lambda s: ",".join(s.split(",")[:2] + ["nan"] + s.split(",")[3:]))
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{csv}:21", "NaN")
+
+
+def test_euroc_imu_csv_with_nan_names_the_line(euroc, capsys):
+    data, out = euroc
+    csv = data / "mav0" / "imu0" / "data.csv"
+    _edit_line(csv, 30, lambda s: ",".join(s.split(",")[:4] + ["nan"] + s.split(",")[5:]))
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{csv}:31", "NaN")
+
+
+@pytest.mark.parametrize("sensor", ["cam0", "imu0"])
+def test_euroc_missing_sensor_calibration(euroc, capsys, sensor):
+    data, out = euroc
+    path = data / "mav0" / sensor / "sensor.yaml"
+    path.unlink()
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{path}: file not found")
+
+
+def test_euroc_missing_image_list(euroc, capsys):
+    data, out = euroc
+    path = data / "mav0" / "cam0" / "data.csv"
+    path.unlink()
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{path}: file not found")
+
+
+# ---------------------------------------------------------------- atomic outputs
+class _FailingHandle:
+    """A file handle that raises `error` on its `fail_at`-th write, after passing the earlier ones through."""
+
+    def __init__(self, handle, fail_at, error):
+        self.handle, self.fail_at, self.error, self.writes = handle, fail_at, error, 0
+
+    def write(self, text):
+        self.writes += 1
+        if self.writes == self.fail_at:
+            raise self.error
+        return self.handle.write(text)
+
+    def __getattr__(self, name):
+        return getattr(self.handle, name)
+
+
+def _interrupt_writes(monkeypatch, fail_at, error):
+    real = formats.atomic_write
+
+    @contextlib.contextmanager
+    def failing(path, mode="w"):
+        with real(path, mode) as handle:
+            yield _FailingHandle(handle, fail_at, error)
+    monkeypatch.setattr(formats, "atomic_write", failing)
+
+
+def _poses(n, offset):
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = np.arange(n) + offset
+    return T
+
+
+@pytest.mark.parametrize("error", [OSError("disk full"), KeyboardInterrupt()])
+def test_interrupted_trajectory_write_keeps_the_previous_file(tmp_path, monkeypatch, error):
+    path = tmp_path / "trajectory_kitti.txt"
+    formats.write_kitti_poses(path, _poses(50, 0.0))
+    before = path.read_bytes()
+    _interrupt_writes(monkeypatch, 20, error)
+    with pytest.raises(type(error)):
+        formats.write_kitti_poses(path, _poses(50, 100.0))
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trajectory_kitti.txt"]  # no temp file left
+    np.testing.assert_array_equal(formats.read_kitti_poses(path), _poses(50, 0.0))
+
+
+def test_interrupted_first_write_leaves_no_file(tmp_path, monkeypatch):
+    _interrupt_writes(monkeypatch, 3, OSError("disk full"))
+    traj = Trajectory(0.1 * np.arange(10), _poses(10, 0.0))
+    with pytest.raises(OSError):
+        formats.write_tum(tmp_path / "trajectory.tum", traj)
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,175 @@
+"""Every YAML file under configs/ loads into its dataclass, and a misspelt key, a wrong type or an out-of-range
+value in it is refused with a HybridVioError that names the file, the key and what is allowed.
+
+Each file is edited in memory (one change at a time) and written to a temporary file; the refusal comes from
+`hybrid_vio.config.load_config`, exactly as the CLI would load the file.
+"""
+import dataclasses
+import importlib
+import re
+import types
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import REPO_ROOT
+from hybrid_vio.config import load_config, load_yaml_mapping
+from hybrid_vio.errors import HybridVioError
+
+CONFIGS = REPO_ROOT / "configs"
+CLASSES = {  # configs/<folder> -> the dataclass its files are loaded into
+    "model": ("network.config", "ModelConfig"),
+    "graph": ("graph.config", "EstimatorConfig"),
+    "synthetic": ("hybrid_vio.synthetic.config", "SyntheticDatasetConfig"),
+    "calibration": ("hybrid_vio.datasets.kitti", "KittiImuTiming"),
+    "train": ("hybrid_vio.training", "TrainConfig"),
+}
+FILES = sorted(CONFIGS.rglob("*.yaml"))
+IDS = [str(p.relative_to(CONFIGS)) for p in FILES]
+RANGE_WORDS = re.compile(r"must be|allowed|within|\[|\(|>|<")
+EXPECTED_TYPE = {float: "expected a number", int: "expected a whole number", bool: "expected true or false",
+                 str: "expected a string"}
+
+
+def config_class(path: Path):
+    folder = path.relative_to(CONFIGS).parts[0]
+    module, name = CLASSES[folder]
+    return getattr(importlib.import_module(module), name)
+
+
+def scalar_fields(cls, prefix=()):
+    """(key path tuple, type) of the int / float / bool / str / Literal fields of cls and of its nested dataclass
+    fields (one level down)."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):
+            args = [a for a in typing.get_args(hint) if a is not type(None)]
+            hint = args[0] if len(args) == 1 else hint
+        if dataclasses.is_dataclass(hint):
+            if not prefix:
+                out += scalar_fields(hint, (f.name,))
+        elif hint in (int, float, bool, str) or typing.get_origin(hint) is typing.Literal:
+            out.append((prefix + (f.name,), hint))
+    return out
+
+
+def with_value(data: dict, key: tuple, value) -> dict:
+    data = yaml.safe_load(yaml.safe_dump(data))  # a deep copy
+    node = data
+    for part in key[:-1]:
+        node = node.setdefault(part, {})
+    node[key[-1]] = value
+    return data
+
+
+def load_edited(tmp_path, data, cls):
+    path = tmp_path / "edited.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_config(path, cls), path
+
+
+def misspell(key: str) -> str:
+    """Two neighbouring letters swapped (or, for a short key, one doubled)."""
+    i = next((i for i in range(1, len(key) - 1) if key[i] != key[i + 1] and key[i].isalpha()
+              and key[i + 1].isalpha()), None)
+    return key + key[-1] if i is None else key[:i] + key[i + 1] + key[i] + key[i + 2:]
+
+
+def test_every_config_folder_has_a_class():
+    folders = {p.relative_to(CONFIGS).parts[0] for p in FILES}
+    assert folders <= set(CLASSES), folders - set(CLASSES)
+    assert {"model", "graph", "synthetic", "calibration"} <= folders
+
+
+@pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_config_loads(path):
+    config = load_config(path, config_class(path))
+    data = load_yaml_mapping(path)
+    for key, value in data.items():  # every key of the file reaches the dataclass
+        if isinstance(value, (int, float, str, bool)):
+            assert getattr(config, key) == value, key
+
+
+@pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_misspelt_top_level_key_is_refused(path, tmp_path):
+    cls = config_class(path)
+    data = load_yaml_mapping(path)
+    allowed = sorted(f.name for f in dataclasses.fields(cls))
+    for key in list(data):
+        wrong = misspell(key)
+        edited = {(wrong if k == key else k): v for k, v in data.items()}
+        with pytest.raises(HybridVioError) as err:
+            load_edited(tmp_path, edited, cls)
+        e = err.value
+        assert e.key == wrong and e.path == str(tmp_path / "edited.yaml")
+        assert f"allowed keys: {', '.join(allowed)}" in e.what
+        assert f"key '{wrong}'" in str(e)
+
+
+@pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_wrong_type_is_refused_naming_key_and_type(path, tmp_path):
+    cls = config_class(path)
+    data = load_yaml_mapping(path)
+    fields = scalar_fields(cls)
+    assert fields
+    for key, hint in fields:
+        literal = typing.get_origin(hint) is typing.Literal
+        wrong = "not-a-value" if literal or hint is not str else 12345
+        with pytest.raises(HybridVioError) as err:
+            load_edited(tmp_path, with_value(data, key, wrong), cls)
+        e = err.value
+        assert e.key == ".".join(key), (key, str(e))
+        if literal:
+            assert "allowed values: " + ", ".join(map(repr, typing.get_args(hint))) in e.what
+        else:
+            assert EXPECTED_TYPE[hint] in e.what, (key, e.what)
+
+
+def out_of_range_refusals(path, tmp_path):
+    """For each numeric field: the first of -1e9, 1e9, -1, 0 that is refused, and the error (or None)."""
+    cls = config_class(path)
+    data = load_yaml_mapping(path)
+    found = {}
+    for key, hint in scalar_fields(cls):
+        if hint not in (int, float):
+            continue
+        found[key] = None
+        for value in (-10 ** 9, 10 ** 9, -1, 0):
+            try:
+                load_edited(tmp_path, with_value(data, key, hint(value)), cls)
+            except HybridVioError as err:
+                found[key] = (value, err)
+                break
+    return found
+
+
+@pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_out_of_range_value_is_refused_naming_key_and_range(path, tmp_path):
+    found = out_of_range_refusals(path, tmp_path)
+    refused = {k: v for k, v in found.items() if v is not None}
+    assert refused, f"no numeric field of {path.name} has a range check"
+    for key, (value, err) in refused.items():
+        name = key[-1]
+        assert err.path == str(tmp_path / "edited.yaml")
+        # the key: dotted in err.key, or (top level / a check over several fields) by name in the message
+        assert name in err.what or err.key == ".".join(key), (key, value, str(err))
+        assert RANGE_WORDS.search(err.what) and re.search(r"\d", err.what), (key, value, str(err))
+
+
+def test_negative_training_seed_is_refused(tmp_path):
+    from hybrid_vio.training import TrainConfig, epoch_batches
+    path = CONFIGS / "train" / "synthetic_cpu.yaml"
+    if not path.is_file():
+        pytest.skip("no configs/train/synthetic_cpu.yaml")
+    data = with_value(load_yaml_mapping(path), ("seed",), -1)
+    try:
+        config, _ = load_edited(tmp_path, data, TrainConfig)
+    except HybridVioError as err:
+        assert "seed" in err.what and RANGE_WORDS.search(err.what) and "0" in err.what
+        return
+    epoch_batches(100, config.batch_size, config.seed, 0, 0)  # what training does with it first
+    pytest.fail("a negative seed was accepted")
