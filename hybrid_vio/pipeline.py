@@ -85,6 +85,15 @@ def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
     return T_world_body[0], v0
 
 
+def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
+    """False for a frame that carries no motion information: black or saturated (more than max_clipped of the
+    pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
+    The network was never trained on such frames and its variance does not grow for them (benchmarks/faults.py),
+    so they get no measurement: the graph bridges them with the IMU, as over a dropped frame."""
+    clipped = np.mean((image <= 0) | (image >= 255))
+    return bool(clipped <= max_clipped and image.std() >= min_std)
+
+
 class NetworkSource:
     """Relative-pose measurements from the network: image k is read lazily (resized for the network), and pair
     (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (a
@@ -96,6 +105,7 @@ class NetworkSource:
         v = net.cfg.visual
         self.seq, self.height, self.width, self.n_imu, self.warn = seq, v.image_height, v.image_width, \
             net.cfg.inertial.n_imu, warn
+        self.blinded = 0  # frames refused as black, saturated or featureless
         self.previous = self._image(0)
 
     def _image(self, k: int):
@@ -105,10 +115,14 @@ class NetworkSource:
             self.warn(f"skipping missing frame: {self.seq.images.paths[k]}, frame {k}: image file is missing")
             return None
         try:
-            return prepare_image(self.seq.images.read(k), self.height, self.width)
+            image = prepare_image(self.seq.images.read(k), self.height, self.width)
         except HybridVioError as err:
             self.warn(f"skipping unreadable frame: {err}")
             return None
+        if not image_has_content(image):
+            self.blinded += 1
+            return None
+        return image
 
     def _pair_imu(self, k: int) -> np.ndarray | None:
         if self.seq.imu is None or not self.seq.imu_interval_valid[k - 1]:
@@ -212,7 +226,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     duration = float(seq.cam_t_s[-1] - seq.cam_t_s[0])
     stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
-             "measurements": int(np.isfinite(net_pose6).all(axis=1).sum())}
+             "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
+             "frames_without_content": int(getattr(source, "blinded", 0))}
     gate_log = None
     if estimator is not None:
         s = estimator.stats

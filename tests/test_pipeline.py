@@ -136,3 +136,14 @@ def test_imu_mode_needs_no_checkpoint_and_network_mode_does(synthetic, tmp_path,
                  str(tmp_path / "n"), "--no-progress"]) == 2
     assert "needs --checkpoint" in capsys.readouterr().err
     assert main(["run", "--data", str(synthetic), "--seq", "07", "--mode", "imu", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_blinded_frames_get_no_measurement(synthetic):
+    from hybrid_vio.pipeline import image_has_content
+    seq = load_kitti_odometry(synthetic, "00")
+    frames = [seq.images.read(k) for k in range(0, len(seq), 5)]
+    assert all(image_has_content(im) for im in frames)  # every rendered frame passes
+    assert not image_has_content(np.zeros_like(frames[0]))
+    assert not image_has_content(np.full_like(frames[0], 255))
+    assert not image_has_content(np.clip(frames[0].astype(int) * 8, 0, 255).astype(np.uint8))  # overexposed
+    assert not image_has_content(np.full_like(frames[0], 128))
