@@ -4,8 +4,6 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-import numpy as np
-
 from hybrid_vio.io_utils import atomic_write
 from hybrid_vio.trajectory import Trajectory
 
@@ -73,6 +71,3 @@ def evaluation_figure(path: str | Path, gt: Trajectory, estimates: dict[str, Tra
     save_figure(fig, path)
     plt.close(fig)
 
-
-def np_finite_or_none(x: float):
-    return None if x is None or not np.isfinite(x) else x
