@@ -22,7 +22,7 @@ ROWS = [("VIO (LSTM + LSTM)", "ablation_1_vio"), ("VIO + EA", "ablation_2_ea"),
 
 
 def main() -> int:
-    from hybrid_vio.commands.run import load_sequence
+    from hybrid_vio.datasets import load_sequence
     from hybrid_vio.metrics import kitti_relative_errors
     from hybrid_vio.pipeline import run_sequence
     from hybrid_vio.training import load_network, train

@@ -252,7 +252,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from hybrid_vio.commands.run import load_sequence
+    from hybrid_vio.datasets import load_sequence
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     from hybrid_vio.training import load_network

@@ -22,7 +22,7 @@ if str(REPO) not in sys.path:
 
 def main() -> int:
     from hybrid_vio.commands.demo import DEMO_CHECKPOINT, DEMO_DATASET_CONFIG, ensure_dataset
-    from hybrid_vio.commands.run import load_sequence
+    from hybrid_vio.datasets import load_sequence
     from hybrid_vio.pipeline import MODES, default_graph_config, load_graph_config, run_sequence
     from hybrid_vio.training import load_network
 

@@ -67,7 +67,7 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
 
 
 def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True) -> dict:
-    from hybrid_vio.commands.run import load_sequence
+    from hybrid_vio.datasets import load_sequence
     seq = load_sequence(data, seq_name, imu_timing)
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
@@ -83,7 +83,7 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
 def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=None, out: Path | None = None,
             progress=True) -> dict:
     """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
-    from hybrid_vio.commands.run import load_sequence
+    from hybrid_vio.datasets import load_sequence
     model = _model(checkpoint)
     per_seq, runs = {}, {}
     for name in seq_names:

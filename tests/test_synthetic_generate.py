@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 from hybrid_vio.cli import main
 from hybrid_vio.datasets.kitti import load_kitti_odometry, read_sequence_calib
 from hybrid_vio.formats import read_kitti_poses
-from hybrid_vio.synthetic.generate import README_KITTI_TIMING, default_kitti_calibration_file
+from hybrid_vio.datasets.kitti import default_imu_timing_file
+from hybrid_vio.synthetic.generate import README_KITTI_TIMING
 
 
 def _write(tmp_path, text):
@@ -143,9 +144,9 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
     said = capsys.readouterr().out
     assert "sequence 04: real IMU" in said and "sequence 03: no" in said and "simulated IMU" in said
     expected_timing = README_KITTI_TIMING.frame_period_s
-    if default_kitti_calibration_file().is_file():
+    if default_imu_timing_file().is_file():
         from hybrid_vio.datasets.kitti import load_imu_timing
-        expected_timing = load_imu_timing(default_kitti_calibration_file()).frame_period_s
+        expected_timing = load_imu_timing(default_imu_timing_file()).frame_period_s
     c04 = read_sequence_calib(out / "sequences" / "04" / "calib.yaml")
     c03 = read_sequence_calib(out / "sequences" / "03" / "calib.yaml")
     assert c04.imu_source == "real" and c04.imu_timing.frame_period_s == pytest.approx(expected_timing)

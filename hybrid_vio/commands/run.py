@@ -3,8 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hybrid_vio.errors import HybridVioError
-
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -29,26 +27,6 @@ def add_data_arguments(p) -> None:
                    help="KITTI IMU timing calibration (default for real KITTI without calib.yaml: "
                         "configs/calibration/kitti_imu.yaml when present)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def load_sequence(data: Path, seq: str | None, imu_timing: str | None):
-    """A EuRoC folder (holding mav0/) or sequence `seq` of a KITTI-layout folder."""
-    from hybrid_vio.datasets.euroc import load_euroc
-    from hybrid_vio.datasets.kitti import load_imu_timing, load_kitti_odometry
-    from hybrid_vio.pipeline import REPO_CONFIGS
-    if (data / "mav0").is_dir() or data.name == "mav0":
-        return load_euroc(data)
-    if seq is None:
-        raise HybridVioError("--seq is required for a KITTI-layout folder", path=data)
-    if not (data / "poses" / f"{seq}.txt").is_file() and not (data / "sequences" / seq).is_dir():
-        raise HybridVioError(f"no sequence {seq} here (no poses/{seq}.txt, no sequences/{seq}/)", path=data)
-    timing = None
-    if imu_timing:
-        timing = load_imu_timing(imu_timing)
-    elif not (data / "sequences" / seq / "calib.yaml").is_file():
-        shipped = REPO_CONFIGS / "calibration" / "kitti_imu.yaml"
-        timing = load_imu_timing(shipped) if shipped.is_file() else None
-    return load_kitti_odometry(data, seq, imu_timing=timing)
 
 
 def run(args) -> int:

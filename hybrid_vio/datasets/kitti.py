@@ -145,6 +145,13 @@ class SequenceCalibFile:
             raise ValueError(f"imu_source must be one of 'real', 'simulated', 'none'; got {self.imu_source!r}")
 
 
+def default_imu_timing_file() -> Path:
+    """configs/calibration/kitti_imu.yaml (written by `hybrid-vio calibrate`): in the working directory if there,
+    else in this repository. It may not exist."""
+    relative = Path("configs") / "calibration" / "kitti_imu.yaml"
+    return relative if relative.is_file() else Path(__file__).resolve().parents[2] / relative
+
+
 def load_imu_timing(path: str | Path) -> KittiImuTiming:
     """Read a KITTI IMU timing calibration file (as written by `hybrid-vio calibrate`)."""
     return load_config(path, KittiImuTiming)

@@ -25,7 +25,8 @@ import scipy.io
 
 from hybrid_vio.config import to_dict
 from hybrid_vio.conventions import make_transform, se3_inverse
-from hybrid_vio.datasets.kitti import (KittiImuTiming, kitti_calibration, load_imu_timing, write_kitti_sequence)
+from hybrid_vio.datasets.kitti import (KittiImuTiming, default_imu_timing_file, kitti_calibration, load_imu_timing,
+                                       write_kitti_sequence)
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.io_utils import atomic_write, write_json
@@ -187,13 +188,6 @@ def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: boo
 
 
 # ---------------------------------------------------------------- KITTI ground-truth motion
-def default_kitti_calibration_file() -> Path:
-    """configs/calibration/kitti_imu.yaml (written by `hybrid-vio calibrate`): in the working directory if there,
-    else in this repository."""
-    relative = Path("configs") / "calibration" / "kitti_imu.yaml"
-    return relative if relative.is_file() else Path(__file__).resolve().parents[2] / relative
-
-
 def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming, str]:
     """The timing of the real KITTI IMU: from calib_file (must exist when given), else the repository's
     calibration file if present, else the README's measured values. Returns (timing, where it came from)."""
@@ -202,7 +196,7 @@ def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming,
         if not path.is_file():
             raise HybridVioError("IMU calibration file not found", path=path)
         return load_imu_timing(path), str(path)
-    default = default_kitti_calibration_file()
+    default = default_imu_timing_file()
     if default.is_file():
         return load_imu_timing(default), str(default)
     return README_KITTI_TIMING, README_KITTI_TIMING.source
