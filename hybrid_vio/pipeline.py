@@ -11,6 +11,7 @@ so no rotation to a z-up frame is needed. The IMU body is the IMU frame: T_world
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,6 +86,11 @@ def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
     return T_world_body[0], v0
 
 
+def warn_stderr(message: str) -> None:
+    """Warnings go to stderr, so that stdout keeps exactly what a command promises (one JSON object with --json)."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
     """False for a frame that carries no motion information: black or saturated (more than max_clipped of the
     pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
@@ -99,12 +105,12 @@ class NetworkSource:
     (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (a
     warning, no measurement for its pairs, the window restarts); so is an IMU gap."""
 
-    def __init__(self, net, seq: Sequence, warn=print):
+    def __init__(self, net, seq: Sequence, warn=None):
         from hybrid_vio.inference import StreamingPredictor
         self.predictor = StreamingPredictor(net.model, net.variance_scale)
         v = net.cfg.visual
         self.seq, self.height, self.width, self.n_imu, self.warn = seq, v.image_height, v.image_width, \
-            net.cfg.inertial.n_imu, warn
+            net.cfg.inertial.n_imu, warn or warn_stderr
         self.blinded = 0  # frames refused as black, saturated or featureless
         self.previous = self._image(0)
 
@@ -156,7 +162,7 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 warn=print, source=None, measurement_filter=None) -> RunResult:
+                 warn=None, source=None, measurement_filter=None) -> RunResult:
     """Stream one sequence through the chosen mode.
 
     model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
@@ -192,7 +198,6 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         poses[0] = seq.gt.poses[0] if seq.gt is not None else np.eye(4)
     bar = _bar(n, progress, f"{seq.name} {mode}")
     imu_cursor = 0
-    last_motion = np.eye(4)
     for k in range(1, n):
         if estimator is not None:
             imu_cursor = _feed_imu(estimator, seq, imu_cursor, seq.cam_t_s[k])
@@ -201,11 +206,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
             measurement = measurement_filter(k, *measurement)
         if measurement is not None:
             net_pose6[k - 1], net_var[k - 1] = measurement
-        if estimator is None:
-            if measurement is not None:
-                last_motion = pose6_to_matrix(measurement[0])
-            poses[k] = poses[k - 1] @ last_motion  # no measurement: constant velocity
-        else:
+        if estimator is not None:
             rel = []
             if measurement is not None and mode == "fused":
                 from graph.estimator import RelativePose
@@ -217,7 +218,11 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         if bar is not None:
             bar.update(1)
     smoothed = None
-    if estimator is not None:
+    if estimator is None:  # network mode: dead reckoning, constant velocity over pairs without a measurement
+        from hybrid_vio.inference import compose_network_trajectory
+        trajectory = compose_network_trajectory(seq.cam_t_s, net_pose6, poses[0])
+    else:
+        trajectory = _nearest_rotations(seq.cam_t_s, poses)
         smoothed_states = estimator.finalize()
         smoothed = Trajectory(seq.cam_t_s, np.stack([s.T_world_body @ T_body_cam for s in smoothed_states]))
     wall = time.perf_counter() - start
@@ -237,7 +242,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                      latency_ms_p99=float(np.percentile(latency, 99)) if len(latency) else None)
         gate_log = np.array(s.gate_log, dtype=float).reshape(-1, 4)
     has_source = source is not None
-    return RunResult(seq.name, mode, _nearest_rotations(seq.cam_t_s, poses), smoothed, covs,
+    return RunResult(seq.name, mode, trajectory, smoothed, covs,
                      net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
 
 

@@ -79,7 +79,7 @@ def test_truncated_image_is_skipped_with_a_warning_naming_it(kitti, capsys):
     path.write_bytes(path.read_bytes()[:60])
     rc, stdout, err = network_run(data, ckpt, out, capsys)
     assert rc == 0, err
-    warning = [line for line in stdout.splitlines() if "skipping unreadable frame" in line]
+    warning = [line for line in err.splitlines() if "skipping unreadable frame" in line]  # warnings: stderr
     assert len(warning) == 1 and f"{path}, frame 5: image cannot be decoded" in warning[0]
     # the two pairs that use frame 5 have no measurement, every other pair has one
     expected = np.ones(N - 1, bool)
@@ -94,7 +94,7 @@ def test_wrong_size_image_is_skipped_with_a_warning_naming_it(kitti, capsys):
     cv2.imwrite(str(path), np.zeros((20, 40), np.uint8))
     rc, stdout, err = network_run(data, ckpt, out, capsys)
     assert rc == 0, err
-    assert f"{path}, frame 3: image is 40x20, calibration says 64x32" in stdout
+    assert f"{path}, frame 3: image is 40x20, calibration says 64x32" in err
     expected = np.ones(N - 1, bool)
     expected[[2, 3]] = False
     np.testing.assert_array_equal(measured_pairs(out), expected)
@@ -109,7 +109,7 @@ def test_missing_image_inside_a_sequence_is_skipped_with_a_warning(kitti, capsys
     expected = np.ones(N - 1, bool)
     expected[[6, 7]] = False
     np.testing.assert_array_equal(measured_pairs(out), expected)
-    assert str(path) in stdout
+    assert str(path) in err
 
 
 def test_sequence_without_images_is_refused_by_network_modes(kitti, capsys):

@@ -111,7 +111,7 @@ def _read(path, seq):
 def test_compare_json_and_plots(synthetic, tiny_checkpoint, tmp_path, capsys):
     assert main(["compare", "--data", str(synthetic), "--seqs", "00", "01", "--checkpoint", str(tiny_checkpoint),
                  "--out", str(tmp_path), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    report = json.loads(capsys.readouterr().out)  # exactly one JSON object on stdout
     for mode in ("network", "fused", "imu"):
         assert set(report[mode]) >= {"t_rel_pct", "r_rel_deg_per_100m"}
         assert set(report["per_seq"]["00"][mode]) >= {"t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m"}
@@ -147,3 +147,14 @@ def test_blinded_frames_get_no_measurement(synthetic):
     assert not image_has_content(np.full_like(frames[0], 255))
     assert not image_has_content(np.clip(frames[0].astype(int) * 8, 0, 255).astype(np.uint8))  # overexposed
     assert not image_has_content(np.full_like(frames[0], 128))
+
+
+def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_checkpoint, tmp_path, capsys):
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(synthetic, data)
+    (data / "sequences" / "01" / "image_0" / "000010.png").unlink()
+    assert main(["compare", "--data", str(data), "--seqs", "01", "--checkpoint", str(tiny_checkpoint), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["per_seq"]["01"]["network"]["segments"] == 0  # stdout is only the JSON object
+    assert "000010.png, frame 10: image file is missing" in captured.err
