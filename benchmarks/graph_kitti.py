@@ -24,6 +24,7 @@ Creep: median of the last 500 updates / median of the first 500.
 
 Usage: python benchmarks/graph_kitti.py --data ../shared/data/kitti --seq 08 [--imu-dir DIR] [--json]
        [--cov-scale 0.25|4] [--outliers 0.05] [--calib configs/calibration/kitti_imu.yaml] [--frames N]
+       [--seed S] [--seeds K]   (K > 1: t_rel / r_rel averaged over the noise seeds S .. S+K-1, per seed listed)
 """
 from __future__ import annotations
 
@@ -216,6 +217,25 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     return result
 
 
+ESTIMATES = ("imu_only", "vo_only", "fused", "fused_smoothed")
+
+
+def run_kitti_seeds(data: str | Path, seq: str, seeds, **kwargs) -> dict:
+    """`run_kitti` once per measurement-noise seed; each estimate's t_rel / r_rel is the mean over the seeds (the
+    noise is one draw per seed: on a short sequence one draw decides a lot, see README), with the per-seed values
+    under "per_seed". Latency and gate counts are those of the first seed's run."""
+    runs = [run_kitti(data, seq, seed=int(s), **kwargs) for s in seeds]
+    out = {k: v for k, v in runs[0].items() if not k.startswith("_")}
+    out["seeds"] = [int(s) for s in seeds]
+    out["per_seed"] = {name: [{m: r[name][m] for m in ("t_rel_pct", "r_rel_deg_per_100m")} for r in runs]
+                       for name in ESTIMATES}
+    for name in ESTIMATES:
+        out[name] = {m: float(np.mean([r[name][m] for r in runs])) for m in ("t_rel_pct", "r_rel_deg_per_100m")}
+        out[name]["segments"] = runs[0][name]["segments"]
+    out["gated"] = [r["gated"] for r in runs]
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -231,19 +251,23 @@ def main(argv=None) -> int:
     parser.add_argument("--sigma-trans", type=float, default=0.03, help="measurement noise, m per frame")
     parser.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, default=1, help="average over this many noise seeds, from --seed on")
     parser.add_argument("--noise-free", action="store_true", help="exact measurements (stated covariance as set)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", default=None, help="write a figure (top view, error per segment length) here")
     args = parser.parse_args(argv)
     from hybrid_vio.errors import HybridVioError
-    if not 0.0 <= args.outliers < 1.0 or args.cov_scale <= 0:
-        print("graph_kitti: --outliers must be in [0, 1) and --cov-scale > 0", file=sys.stderr)
+    if not 0.0 <= args.outliers < 1.0 or args.cov_scale <= 0 or args.seeds < 1:
+        print("graph_kitti: --outliers must be in [0, 1), --cov-scale > 0 and --seeds >= 1", file=sys.stderr)
         return 2
+    kwargs = dict(imu_dir=args.imu_dir, calib=args.calib, frames=args.frames, sigma_rot_rad=args.sigma_rot,
+                  sigma_trans_m=args.sigma_trans, cov_scale=args.cov_scale, outliers=args.outliers,
+                  config_path=args.config, noise_free=args.noise_free)
     try:
-        res = run_kitti(args.data, args.seq, imu_dir=args.imu_dir, calib=args.calib, frames=args.frames,
-                        sigma_rot_rad=args.sigma_rot, sigma_trans_m=args.sigma_trans, cov_scale=args.cov_scale,
-                        outliers=args.outliers, seed=args.seed, config_path=args.config,
-                        noise_free=args.noise_free, progress=not args.json)
+        if args.seeds > 1:
+            return _print_seeds(run_kitti_seeds(args.data, args.seq, range(args.seed, args.seed + args.seeds),
+                                                **kwargs), args.json)
+        res = run_kitti(args.data, args.seq, seed=args.seed, progress=not args.json, **kwargs)
     except HybridVioError as err:
         print(f"graph_kitti: {err}", file=sys.stderr)
         return 2
@@ -270,6 +294,20 @@ def main(argv=None) -> int:
     creep = "n/a (< 1000 updates)" if out["creep_ratio"] is None else f"{out['creep_ratio']:.3f}"
     print(f"latency ms: median {out['latency_ms_median']:.2f}, p99 {out['latency_ms_p99']:.2f}, "
           f"max {out['latency_ms_max']:.1f} over {out['updates']} updates; creep (last/first 500 median) {creep}")
+    return 0
+
+
+def _print_seeds(out: dict, as_json: bool) -> int:
+    if as_json:
+        print(json.dumps(out))
+        return 0
+    print(f"KITTI {out['sequence']}: {out['frames']} frames, mean over noise seeds {out['seeds']}")
+    print(f"{'estimate':16s} {'t_rel %':>8s} {'r_rel deg/100m':>15s}   t_rel % per seed")
+    for name in ESTIMATES:
+        per = " ".join(f"{r['t_rel_pct']:.3f}" for r in out["per_seed"][name])
+        print(f"{name:16s} {out[name]['t_rel_pct']:8.3f} {out[name]['r_rel_deg_per_100m']:15.3f}   {per}")
+    best = min(out["imu_only"]["t_rel_pct"], out["vo_only"]["t_rel_pct"])
+    print(f"fused / better single source: {out['fused']['t_rel_pct'] / best:.3f}; gated per seed {out['gated']}")
     return 0
 
 

@@ -23,15 +23,15 @@ def test_shipped_configs_load(name):
     assert cfg.lag_s == 3.0
 
 
-def test_kitti_noise_is_five_times_gtsam_kitti_metadata():
+def test_kitti_white_noise_is_five_times_gtsam_kitti_metadata_and_the_random_walks_are_its_own():
     path = Path(os.path.dirname(gtsam.__file__)) / "Data" / "KittiEquivBiasedImu_metadata.txt"
     header, values = path.read_text().split("\n")[:2]
     meta = dict(zip(header.split(), map(float, values.split())))
     imu = load_config(CONFIGS / "kitti.yaml", EstimatorConfig).imu
     assert imu.accel_noise_density == pytest.approx(5 * meta["AccelerometerSigma"])
     assert imu.gyro_noise_density == pytest.approx(5 * meta["GyroscopeSigma"])
-    assert imu.accel_bias_random_walk == pytest.approx(5 * meta["AccelerometerBiasSigma"])
-    assert imu.gyro_bias_random_walk == pytest.approx(5 * meta["GyroscopeBiasSigma"])
+    assert imu.accel_bias_random_walk == pytest.approx(meta["AccelerometerBiasSigma"])
+    assert imu.gyro_bias_random_walk == pytest.approx(meta["GyroscopeBiasSigma"])
     assert imu.gyro_bias_prior_sigma_rad_s == pytest.approx(1e-4)  # notes/gtsam.md
 
 

@@ -91,6 +91,20 @@ def test_kitti_fused_is_at_most_half_the_better_single_source(default_run):
     assert len(r["_estimator"].smoothed()) == 1101
 
 
+TRAINING_SEQS = ("00", "01", "02", "04", "05", "06", "07", "08")  # 03 has no IMU; 09 and 10 are held back
+
+
+@pytest.mark.parametrize("seq", TRAINING_SEQS)
+def test_kitti_fused_is_at_most_half_the_better_single_source_on_every_training_sequence(kitti_dir, seq):
+    """The criterion on each training sequence, t_rel averaged over three noise seeds: on a short sequence one draw
+    of the measurement noise decides much (04, 271 frames: seed 0 gives online 0.63% where composing the noisy
+    translations with the TRUE rotations already gives 0.64%, seeds 1-4 give 0.28-0.42%)."""
+    from graph_kitti import run_kitti_seeds
+    r = run_kitti_seeds(kitti_dir, seq, seeds=(0, 1, 2))
+    best_single = min(r["imu_only"]["t_rel_pct"], r["vo_only"]["t_rel_pct"])
+    assert r["fused"]["t_rel_pct"] <= 0.5 * best_single, r
+
+
 def test_kitti_outliers_are_gated(kitti_dir, default_run):
     r = run_kitti(kitti_dir, SEQ, outliers=0.05, seed=1)
     assert r["outliers_injected"] > 30
