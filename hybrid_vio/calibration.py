@@ -283,3 +283,23 @@ def sequence_window_data(root, seq: str, *, imu_dir=None, rows_per_frame: int = 
     if np.any(np.isnan(gyro[np.cumsum(used)[:-1] > 0])):
         raise HybridVioError(f"sequence {seq}: gyro rows inside the usable windows are missing", path=root)
     return data
+
+
+def white_noise_density(t_s: np.ndarray, samples: np.ndarray) -> np.ndarray:
+    """Noise density (3,) (unit/sqrt(Hz)) of the white part of IMU samples (M, 3) taken at the times t_s (M,).
+
+    The second difference x[k+1] - 2 x[k] + x[k-1] of white noise of sigma s per sample has variance 6 s^2, while a
+    smooth motion contributes almost nothing at 100 Hz; s comes from its median absolute value (robust to spikes),
+    and density = s sqrt(dt). Exactly-zero second differences (stretches a recorder filled by linear interpolation)
+    are left out.
+    """
+    x = np.asarray(samples, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 3 or len(x) < 3 or len(t_s) != len(x):
+        raise HybridVioError(f"white_noise_density needs (M >= 3, 3) samples and (M,) times; got {x.shape}, "
+                             f"{np.shape(t_s)}")
+    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    d2 = d2[np.abs(d2).max(axis=1) > 1e-12]
+    if not len(d2):
+        return np.zeros(3)
+    sigma = 1.4826 * np.median(np.abs(d2), axis=0) / np.sqrt(6.0)
+    return sigma * np.sqrt(float(np.median(np.diff(t_s))))

@@ -228,3 +228,34 @@ def test_shipped_calibration_through_the_odometry_loader(kitti_dir):
     own = 1e3 * window_residuals(data, shipped.frame_period_s, shipped.image_row_offset,
                                  np.array(shipped.rotation_correction_rad))
     np.testing.assert_allclose(after, own, atol=0.02)
+
+
+def test_white_noise_density_recovers_a_known_density_under_smooth_motion_and_a_filled_hole():
+    from hybrid_vio.calibration import white_noise_density
+    rng = np.random.default_rng(4)
+    dt, density = 0.0104, np.array([2e-3, 5e-3, 1e-2])
+    t = dt * np.arange(20000)
+    motion = np.stack([np.sin(0.7 * t), 3 * np.cos(0.2 * t), 0.5 * t], axis=1)  # car-like, far below 48 Hz
+    x = motion + rng.normal(0.0, 1.0, (len(t), 3)) * density / np.sqrt(dt)
+    x[5000:5200] = np.linspace(x[5000], x[5199], 200)  # a stretch a recorder filled by interpolation
+    np.testing.assert_allclose(white_noise_density(t, x), density, rtol=0.03)
+    with pytest.raises(Exception, match="white_noise_density"):
+        white_noise_density(t[:2], x[:2])
+
+
+def test_the_simulated_kitti_imu_has_the_white_noise_of_the_real_training_imu(kitti_dir):
+    """The stand-in for the held-back 09/10 IMU (synthetic.config.kitti_oxts_imu) against the real OXTS of the
+    training sequences: within a factor 2 of the median per-axis density (vibration makes x and y noisier than z)."""
+    from hybrid_vio.calibration import white_noise_density
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    from hybrid_vio.synthetic.config import kitti_oxts_imu
+    acc, gyr = [], []
+    for name in ("00", "01", "02", "04", "05", "06", "07", "08"):
+        seq = load_kitti_odometry(kitti_dir, name, with_images=False)
+        acc.append(white_noise_density(seq.imu.t_s, seq.imu.accel_m_s2))
+        gyr.append(white_noise_density(seq.imu.t_s, seq.imu.gyro_rad_s))
+    sim = kitti_oxts_imu()
+    assert 0.5 < sim.accel_noise_density / np.median(acc) < 2.0
+    assert 0.5 < sim.gyro_noise_density / np.median(gyr) < 2.0
+    # the graph's noise model (configs/graph/kitti.yaml, 1 s prediction errors) is far above the samples' noise
+    assert np.median(acc) < 0.05 / 10 and np.median(gyr) < 8.75e-4 / 5

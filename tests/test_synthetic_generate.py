@@ -134,7 +134,7 @@ def test_default_configs_load():
     for name in ("default_train", "default_val", "default_test"):
         ds = load_config(REPO_ROOT / "configs" / "synthetic" / f"{name}.yaml", SyntheticDatasetConfig)
         total += sum(int(round(s.duration_s / ds.camera.frame_period_s)) + 1 for s in ds.sequences)
-    assert 2000 <= total <= 15000  # about ten thousand frames: a few minutes to build here
+    assert 2000 <= total <= 30000  # about 24,000 frames: the training set took 4 min to build here
 
 
 def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kitti_dir, tmp_path, capsys):
@@ -143,15 +143,18 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
                  "--out", str(out), "--no-progress"]) == 0
     said = capsys.readouterr().out
     assert "sequence 04: real IMU" in said and "sequence 03: no" in said and "simulated IMU" in said
-    expected_timing = README_KITTI_TIMING.frame_period_s
+    expected = README_KITTI_TIMING
     if default_imu_timing_file().is_file():
         from hybrid_vio.datasets.kitti import load_imu_timing
-        expected_timing = load_imu_timing(default_imu_timing_file()).frame_period_s
+        expected = load_imu_timing(default_imu_timing_file())
     c04 = read_sequence_calib(out / "sequences" / "04" / "calib.yaml")
     c03 = read_sequence_calib(out / "sequences" / "03" / "calib.yaml")
-    assert c04.imu_source == "real" and c04.imu_timing.frame_period_s == pytest.approx(expected_timing)
-    assert c03.imu_source == "simulated" and c03.imu_timing.frame_period_s == 0.1
-    assert c03.imu_timing.image_row_offset == 0.0 and c03.gravity_world_m_s2 is not None
+    assert c04.imu_source == "real" and c03.imu_source == "simulated" and c03.gravity_world_m_s2 is not None
+    # the simulated IMU is on the real IMU's clock and in its data frame: the network sees one kind of sensor
+    for c in (c04, c03):
+        assert c.imu_timing.frame_period_s == pytest.approx(expected.frame_period_s)
+        assert c.imu_timing.image_row_offset == pytest.approx(expected.image_row_offset)
+        np.testing.assert_allclose(c.imu_timing.rotation_correction_rad, expected.rotation_correction_rad)
     real = scipy.io.loadmat(kitti_dir / "imu" / "04.mat")["imu_data_interp"]
     written = scipy.io.loadmat(out / "imu" / "04.mat")["imu_data_interp"]
     assert np.array_equal(written, real[:29 * 10 + 1])

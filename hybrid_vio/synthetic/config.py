@@ -228,11 +228,18 @@ class SyntheticDatasetConfig:
 
 
 def kitti_oxts_imu() -> ImuConfig:
-    """A simulated IMU like KITTI's OXTS RT3003 as the project models it (configs/graph/kitti.yaml): the noise
-    densities and random walks of that config, and a small initial bias (the OXTS output is bias-compensated), so
-    that simulated 09/10 IMU looks to the network like the real IMU of 00-08 it was trained on."""
-    return ImuConfig(accel_noise_density=0.05, gyro_noise_density=8.75e-4, accel_bias_random_walk=8.35e-4,
-                     gyro_bias_random_walk=1.455e-5, accel_bias_init_sigma=0.05, gyro_bias_init_sigma=1.0e-4)
+    """A simulated IMU like KITTI's OXTS RT3003 output, so that simulated 09/10 IMU looks to the network like the real
+    IMU of 00-08 it was trained on.
+
+    White noise: measured on the real training IMU (`calibration.white_noise_density`, 00-08 per axis 0.0011-0.0040
+    m/s^2/sqrt(Hz) and 2.7e-5-1.8e-4 rad/s/sqrt(Hz)): the OXTS output is filtered, so it is far smoother per sample
+    than the spec sheet (0.01, 1.75e-4) and than the 5x inflated model of configs/graph/kitti.yaml, which describes
+    1 s prediction errors, not samples. A simulated IMU with the graph's densities had 20x (accel) and 10x (gyro) the
+    real per-sample noise, and the network trained on real IMU was 2-5 times less accurate on it. Bias random walks
+    as in configs/graph/kitti.yaml; a small initial bias (the output is bias-compensated).
+    """
+    return ImuConfig(accel_noise_density=2.5e-3, gyro_noise_density=1.0e-4, accel_bias_random_walk=1.67e-4,
+                     gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.05, gyro_bias_init_sigma=1.0e-4)
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ at the camera poses `T_world_body @ T_body_cam` at t_k = k * frame_period_s, IMU
 T_cam0_0^-1 T_world_cam_k (world = camera 0 at frame 0), with gravity in that frame in calib.yaml.
 
 KITTI motion: images rendered at the real ground-truth poses of camera 0 (poses/NN.txt, written back unchanged),
-paired with the real IMU file of the sequence when there is one (its real timing and rotation correction go into
-calib.yaml), else with a simulated IMU on the nominal clock.
+paired with the real IMU file of the sequence when there is one, else with a simulated IMU on the real IMU's clock
+and in its data frame (both get the real timing and rotation correction in calib.yaml).
 
 Also written: `sequences/NN/truth.npz` (t_true_s (N,) true camera times; velocity_world_m_s (N, 3) of the IMU origin
 in the world frame of poses/NN.txt; imu_t_s (M,), accel_bias_m_s2, gyro_bias_rad_s (M, 3) of the simulated IMU rows,
@@ -22,9 +22,10 @@ from typing import Callable, Iterator
 
 import numpy as np
 import scipy.io
+from scipy.ndimage import gaussian_filter1d
 
 from hybrid_vio.config import to_dict
-from hybrid_vio.conventions import make_transform, se3_inverse
+from hybrid_vio.conventions import make_transform, se3_inverse, so3_exp
 from hybrid_vio.datasets.kitti import (KittiImuTiming, default_imu_timing_file, kitti_calibration, load_imu_timing,
                                        write_kitti_sequence)
 from hybrid_vio.errors import HybridVioError
@@ -44,6 +45,7 @@ ROWS_PER_FRAME = 10
 R_RENDER_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 T_RENDER_KITTI = make_transform(R_RENDER_KITTI, np.zeros(3))
 KITTI_CAMERA_HEIGHT_M = 1.65
+GT_SMOOTHING_FRAMES = 1.0  # see _imu_body_motion
 # ../shared/data/kitti/README.md: measured timing of the real IMU files (used when no calibration file is given)
 README_KITTI_TIMING = KittiImuTiming(frame_period_s=0.10414, image_row_offset=6.4, rows_per_frame=10,
                                      rotation_correction_rad=(-7.8e-3, -4.3e-3, 11.1e-3),
@@ -234,33 +236,37 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
         frame_valid = None
         gravity = None
         imu_truth = None
+        if real_timing is None:
+            real_timing, timing_from = resolve_kitti_timing(calib_file)
+            log(f"KITTI IMU timing from {timing_from}: frame period {real_timing.frame_period_s:.6f} s, image k "
+                f"at row 10 k + {real_timing.image_row_offset:.3f}, rotation correction "
+                f"{np.round(np.array(real_timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
+        # A simulated IMU gets the real one's clock and data frame too: the network learns the IMU's timing and
+        # mounting implicitly, so a stand-in on another clock (0.1 s instead of 0.104 s per frame) is a different
+        # sensor to it (it was 2-5 times less accurate in rotation on such 09/10 than on 07).
+        timing = real_timing
         if mat_path.is_file():
-            if real_timing is None:
-                real_timing, timing_from = resolve_kitti_timing(calib_file)
-                log(f"real IMU timing from {timing_from}: frame period {real_timing.frame_period_s:.6f} s, image k "
-                    f"at row 10 k + {real_timing.image_row_offset:.3f}, rotation correction "
-                    f"{np.round(np.array(real_timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
-            timing = real_timing
             rows = _read_real_imu(mat_path, n_full)[:(n - 1) * ROWS_PER_FRAME + 1]
             imu_source = "real"
             said = f"real IMU from {mat_path}"
         else:
-            timing = KittiImuTiming(frame_period_s=0.1, image_row_offset=0.0, rows_per_frame=ROWS_PER_FRAME,
-                                    source="nominal (simulated IMU)")
             imu_source = "simulated"
-            said = f"no {mat_path}: simulated IMU (nominal timing 0.1 s, row offset 0)"
+            said = f"no {mat_path}: simulated IMU on the real IMU's clock and data frame"
         period = timing.frame_period_s
         t_s = np.arange(n) * period
         T_render_cam = T_RENDER_KITTI @ poses
         cam_motion = trajectory_motion(t_s, T_render_cam)
-        body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # the IMU body through the truth
         if imu_source == "simulated":
-            row_t = np.arange((n - 1) * ROWS_PER_FRAME + 1) * (period / ROWS_PER_FRAME)
+            T_cam_imu_data = T_cam_imu @ make_transform(so3_exp(np.array(timing.rotation_correction_rad)),
+                                                        np.zeros(3))
+            row_t = (np.arange((n - 1) * ROWS_PER_FRAME + 1) - timing.image_row_offset) * (period / ROWS_PER_FRAME)
+            body = _imu_body_motion(t_s, T_render_cam @ T_cam_imu_data, row_t[0])
             g_render = np.array([0.0, 0.0, -cfg.imu.gravity_m_s2])
             imu_truth = simulate_imu(body, row_t, g_render, cfg.imu, r_imu)
             frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
             rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
             gravity = R_RENDER_KITTI.T @ g_render
+        body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # the nominal IMU body, for the velocity truth
 
         road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
         ground = PathGround(road)
@@ -290,6 +296,27 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
                                                "imu_dir": str(imu_dir), "config": to_dict(cfg),
                                                "sequences": summaries})
     return summaries
+
+
+def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float):
+    """The motion a simulated IMU follows through ground-truth body poses (K, 4, 4) at t_s, from t_first_s <= t_s[0]
+    (IMU rows before the first image: the first frame interval's motion repeated backwards).
+
+    Positions are smoothed with a Gaussian of GT_SMOOTHING_FRAMES frames first: a spline through KITTI's 10 Hz
+    ground truth turns its centimetre jitter into a zigzag acceleration that no real IMU reads. Against the real IMU
+    of 05 and 07 (10-row means, forward / lateral / up) the simulated specific force differed by 0.55 / 0.50 / 0.20
+    and 0.36 / 0.51 / 0.20 m/s^2 without smoothing, 0.27 / 0.41 / 0.17 and 0.18 / 0.39 / 0.16 with one frame (the
+    best of 0.5, 1, 1.5, 2, 3). Rotations stay exact (the real gyro agrees with them).
+    """
+    period = t_s[1] - t_s[0]
+    back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
+    step = se3_inverse(T_world_body[1]) @ T_world_body[0]  # T_b1_b0: one interval backwards
+    before = []
+    for _ in range(back):
+        before.insert(0, (before[0] if before else T_world_body[0]) @ step)
+    T = np.concatenate([np.stack(before), T_world_body]) if before else np.array(T_world_body, dtype=float)
+    T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_SMOOTHING_FRAMES, axis=0, mode="nearest")
+    return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s)), T)
 
 
 def _read_real_imu(path: Path, n_frames: int) -> np.ndarray:
