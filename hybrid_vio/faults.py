@@ -190,7 +190,8 @@ def nan_imu_samples(seq: Sequence, fraction: float, seed: int) -> RawImu:
 
 def sanitize_imu(seq: Sequence, raw: RawImu, warn: Warn = print) -> Sequence:
     """seq with the IMU of `raw` after dropping the samples that are not finite or whose time does not increase
-    (one warning with the count and the first index); the intervals they leave uncovered become IMU gaps."""
+    (one warning with the count and the first index); a lone dropped sample is bridged, two or more in a row make the
+    interval an IMU gap (`kitti.imu_interval_coverage`)."""
     t = np.asarray(raw.t_s, float)
     gyro, accel = np.asarray(raw.gyro_rad_s, float), np.asarray(raw.accel_m_s2, float)
     finite = np.isfinite(t) & np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
@@ -203,8 +204,7 @@ def sanitize_imu(seq: Sequence, raw: RawImu, warn: Warn = print) -> Sequence:
     bad = np.flatnonzero(~keep)
     if bad.size:
         warn(f"sequence {seq.name}: dropped {bad.size} IMU sample(s) that are not finite or do not increase in time "
-             f"(first: sample {int(bad[0])} at t = {t[bad[0]]:.6f} s); the intervals they leave uncovered are IMU "
-             "gaps")
+             f"(first: sample {int(bad[0])} at t = {t[bad[0]]:.6f} s); lone ones are bridged, runs make IMU gaps")
     kept_t = t[keep]
     period = float(np.median(np.diff(kept_t))) if len(kept_t) > 1 else float("nan")
     imu = ImuSamples(kept_t, gyro[keep], accel[keep])

@@ -151,19 +151,21 @@ def test_repeated_timestamp_in_times_names_file_and_line(kitti, capsys):
     assert_one_line_error(rc, err, f"{times}:6", "does not increase")
 
 
-def test_nan_rows_in_the_kitti_imu_file_become_an_imu_gap(kitti, capsys):
+@pytest.mark.parametrize("nan_rows, gaps", [((33, 34), 1), ((33,), 0)])
+def test_nan_rows_in_the_kitti_imu_file_make_an_imu_gap_unless_alone(kitti, capsys, nan_rows, gaps):
+    """Two NaN rows in a row inside interval 3 (rows 30-40) make it an IMU gap; a lone one is bridged."""
     import json
 
     import scipy.io
     data, _, out = kitti
     mat = data / "imu" / "00.mat"
     rows = scipy.io.loadmat(mat)["imu_data_interp"]
-    rows[33, 2] = np.nan  # row 33 lies inside interval 3 (rows 30-40)
+    rows[list(nan_rows), 2] = np.nan
     scipy.io.savemat(mat, {"imu_data_interp": rows})
     rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
     assert rc == 0, err
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["stats"]["imu_gap_intervals"] == 1
+    assert summary["stats"]["imu_gap_intervals"] == gaps
     assert len(formats.read_kitti_poses(out / "trajectory_kitti.txt")) == N
 
 

@@ -34,12 +34,12 @@ def seq(tmp_path):
 
 def brute_force_valid(imu_t, cam_t, period):
     """Interval k is valid iff IMU samples exist at or before t_k and at or after t_k+1 and no spacing of more than
-    1.5 periods overlaps (t_k, t_k+1)."""
+    2.5 periods (two or more missing samples in a row) overlaps (t_k, t_k+1)."""
     valid = []
     for a, b in zip(cam_t[:-1], cam_t[1:]):
         ok = imu_t[0] <= a and imu_t[-1] >= b
         for s0, s1 in zip(imu_t[:-1], imu_t[1:]):
-            if s1 - s0 > 1.5 * period and s0 < b and s1 > a:
+            if s1 - s0 > 2.5 * period and s0 < b and s1 > a:
                 ok = False
         valid.append(ok)
     return np.array(valid)
@@ -114,7 +114,7 @@ def test_an_earlier_gap_is_kept(seq):
     assert not out.imu_interval_valid[5] and not out.imu_interval_valid[40]
 
 
-def test_nan_imu_samples_are_dropped_at_the_boundary_as_gaps(seq):
+def test_nan_imu_samples_are_dropped_at_the_boundary_and_lone_ones_bridged(seq):
     raw = F.nan_imu_samples(seq, 0.02, seed=1)
     bad = ~(np.isfinite(raw.gyro_rad_s).all(axis=1) & np.isfinite(raw.accel_m_s2).all(axis=1))
     assert bad.sum() == round(0.02 * len(seq.imu))
@@ -127,7 +127,18 @@ def test_nan_imu_samples_are_dropped_at_the_boundary_as_gaps(seq):
     np.testing.assert_array_equal(out.imu.accel_m_s2, seq.imu.accel_m_s2[~bad])
     expected = brute_force_valid(seq.imu.t_s[~bad], seq.cam_t_s, PERIOD)
     np.testing.assert_array_equal(out.imu_interval_valid, expected)
-    assert (~expected).sum() >= bad.sum() // 2  # each lone missing sample is a gap of 2 periods > 1.5
+    lone = np.array([r for r in np.flatnonzero(bad) if not bad[max(r - 1, 0)] and not bad[min(r + 1, len(bad) - 1)]])
+    assert len(lone) >= bad.sum() - 2  # at 2% nearly every missing sample is alone ...
+    assert (~expected).sum() <= 2 * (bad.sum() - len(lone))  # ... and is bridged: only runs make gaps
+
+
+def test_two_missing_samples_in_a_row_make_a_gap_one_does_not(seq):
+    for missing, gap in ((1, False), (2, True)):
+        raw = F.RawImu(seq.imu.t_s.copy(), seq.imu.gyro_rad_s.copy(), seq.imu.accel_m_s2.copy())
+        raw.gyro_rad_s[55:55 + missing] = np.nan  # inside interval 5 (samples 50..60)
+        out = F.sanitize_imu(seq, raw, lambda message: None)
+        assert out.imu_interval_valid[5] == (not gap)
+        assert out.imu_interval_valid[:5].all() and out.imu_interval_valid[6:].all()
 
 
 def test_sanitize_imu_drops_times_that_do_not_increase(seq):

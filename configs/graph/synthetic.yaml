@@ -18,7 +18,7 @@ gate_max_consecutive: 5
 init_rot_sigma_rad: 1.0e-3
 init_pos_sigma_m: 1.0e-3
 init_vel_sigma_m_s: 0.05
-imu_gap_s: 0.015
+imu_gap_s: 0.025                     # samples are 10 ms apart: a lone missing sample is bridged, two make a gap
 gap_noise_inflation: 100.0
 frame_time_tolerance_s: 1.0e-3
 smoothed_covariance: full

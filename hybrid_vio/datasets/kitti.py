@@ -272,9 +272,15 @@ def _load_imu(path: Path, timing: KittiImuTiming, cam_t_s: np.ndarray) -> tuple[
     return imu, imu_interval_coverage(imu.t_s, cam_t_s, timing.frame_period_s / timing.rows_per_frame)
 
 
+# A lone missing IMU sample (a spacing of 2 periods) is bridged by linear interpolation, as the network's resampling
+# (`windows.imu_for_pair`) and the preintegration do between any two samples; two or more in a row make a gap.
+MAX_BRIDGED_SPACING_PERIODS = 2.5
+
+
 def imu_interval_coverage(imu_t_s: np.ndarray, cam_t_s: np.ndarray, sample_period_s: float) -> np.ndarray:
-    """(N-1,) bool: True where IMU samples cover [t_k, t_k+1] with no spacing above 1.5 sample periods."""
-    limit = 1.5 * sample_period_s
+    """(N-1,) bool: True where IMU samples cover [t_k, t_k+1] with no spacing above MAX_BRIDGED_SPACING_PERIODS
+    sample periods."""
+    limit = MAX_BRIDGED_SPACING_PERIODS * sample_period_s
     valid = np.zeros(max(len(cam_t_s) - 1, 0), bool)
     lo = np.searchsorted(imu_t_s, cam_t_s[:-1], side="right") - 1
     hi = np.searchsorted(imu_t_s, cam_t_s[1:], side="left")
