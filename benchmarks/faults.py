@@ -3,7 +3,7 @@
 Faults are injected in memory by `hybrid_vio/faults.py` (pure functions returning a modified `Sequence`), or, for
 outlier measurements, by `run_sequence(..., measurement_filter=...)` between the network and the graph. Faults a
 valid `Sequence` cannot hold (repeated camera timestamps, NaN IMU samples) go through the boundary sanitisers of
-`hybrid_vio/faults.py`, which drop them with a warning (a dropped IMU sample is an IMU gap).
+`hybrid_vio/faults.py`, which drop them with a warning.
 
 Scenarios (times from the first frame; the default test sequence is 50 s, 501 frames, 10 Hz camera, 100 Hz IMU):
     clean                  no fault
@@ -12,13 +12,17 @@ Scenarios (times from the first frame; the default test sequence is 50 s, 501 fr
     imu_gap_0.1s/0.5s/1s   the IMU samples of [20 s, 20 s + d) removed
     blackout_2s            the images of [30 s, 32 s) all zeros
     overexposed_2s         the images of [30 s, 32 s) times 6, clipped at 255
+    ..._no_content_check   the two above with the pipeline's frame-content check off (`NetworkSource(
+                           content_check=False)`): the network's measurements reach the gate, and its learned
+                           variance (trained with blinding) has to say they are worth little
     outliers_5pct          5% of the network's measurements (seeded) moved by 0.5-2 m along and rotated by
                            0.05-0.3 rad about random axes, with the network's own variance kept (overconfident)
     duplicated_frames      1% of the frames delivered twice (same time, same image): the duplicate is dropped
     duplicated_timestamps  1% of the frames delivered with the previous frame's timestamp (a stuck clock): those
                            frames are dropped at the boundary (the sequence has fewer frames)
     jitter_2ms / jitter_10ms  camera timestamps with Gaussian jitter (sigma 2 / 10 ms), IMU on the true clock
-    nan_imu_1pct           1% of the IMU samples hold a NaN: dropped at the boundary, their intervals become gaps
+    nan_imu_1pct           1% of the IMU samples hold a NaN: dropped at the boundary; a lone missing sample is
+                           bridged, two or more in a row make the interval an IMU gap
 
 Per scenario: completed (no exception), frames with a finite estimate / frames, KITTI devkit t_rel (%) of the
 online fused trajectory (and ratio to the clean run's), plus ATE (m, no alignment) and per-frame RPE (m), since
@@ -53,6 +57,7 @@ DEFAULT_SYNTHETIC = REPO / "configs" / "synthetic" / "default_test.yaml"
 FAULT_START_S = 20.0
 IMAGE_FAULT_START_S = 30.0
 SEED = 7
+NO_CHECK = "_no_content_check"  # scenario suffix: NetworkSource(content_check=False)
 GRACEFUL_RATIO = 2.0  # a scenario "degrades gracefully" if t_rel stays within this factor of the clean run's
 
 
@@ -100,6 +105,9 @@ def build_scenarios(seq, warn):
         scen[f"imu_gap_{d:g}s"] = (lambda d=d: (F.remove_imu(seq, FAULT_START_S, d), None, None))
     scen["blackout_2s"] = lambda: (F.blackout(seq, IMAGE_FAULT_START_S, 2.0), None, image_stretch)
     scen["overexposed_2s"] = lambda: (F.overexpose(seq, IMAGE_FAULT_START_S, 2.0, gain=6.0), None, image_stretch)
+    # the same without the frame-content check: what the network's learned variance and the gate do on their own
+    scen[f"blackout_2s{NO_CHECK}"] = scen["blackout_2s"]
+    scen[f"overexposed_2s{NO_CHECK}"] = scen["overexposed_2s"]
     scen["outliers_5pct"] = lambda: (seq, F.OutlierInjector(0.05, SEED), None)
     some = np.random.default_rng(SEED).choice(np.arange(1, n), size=max(1, n // 100), replace=False)
     scen["duplicated_frames"] = lambda: (F.sanitize_camera_stream(F.duplicate_frames(seq, some), warn), None, None)
@@ -118,12 +126,19 @@ def gate_threshold(graph_config) -> float:
     return float(chi2.ppf(graph_config.gate_probability, 6))
 
 
-def gate_split(result, stretch: np.ndarray, threshold: float) -> dict:
+def gate_split(result, stretch: np.ndarray, threshold: float, gt=None) -> dict:
     """Network variance and gate decisions for pairs ending inside `stretch` (N,) bool frames against elsewhere.
-    forced: accepted although outside the gate (the estimator's gate_max_consecutive rule)."""
+    forced: accepted although outside the gate (the estimator's gate_max_consecutive rule). With the ground truth
+    `gt` (Trajectory): also the share of the network's errors inside its 95% ellipse (is the variance honest?)."""
+    from scipy.stats import chi2
+
+    from hybrid_vio.uncertainty import pose6_errors
     pair_in = stretch[1:]  # pair (k-1, k) belongs to frame k
     var_t = result.net_var[:, :3].sum(axis=1)
     var_r = result.net_var[:, 3:].sum(axis=1)
+    nees = np.full(len(var_t), np.nan)
+    if gt is not None:
+        nees = np.sum(pose6_errors(result.net_pose6, gt) ** 2 / result.net_var, axis=1)
     out = {}
     log = result.gate_log if result.gate_log is not None else np.zeros((0, 4))
     j = log[:, 1].astype(int)
@@ -136,7 +151,9 @@ def gate_split(result, stretch: np.ndarray, threshold: float) -> dict:
                      "net_var_rot_rad2_median": float(np.median(var_r[ok])) if ok.any() else None,
                      "accepted": int((entries[:, 3] > 0.5).sum()), "gated": int((entries[:, 3] < 0.5).sum()),
                      "forced": int(((entries[:, 3] > 0.5) & (entries[:, 2] > threshold)).sum()),
-                     "mahalanobis2_median": float(np.median(entries[:, 2])) if len(entries) else None}
+                     "mahalanobis2_median": float(np.median(entries[:, 2])) if len(entries) else None,
+                     "net_errors_in_95_ellipse": (float(np.mean(nees[ok] <= chi2.ppf(0.95, 6)))
+                                                  if ok.any() and gt is not None else None)}
     return out
 
 
@@ -150,7 +167,9 @@ def run_scenario(name, make, model, graph_config, clean_t_rel=None) -> dict:
     try:
         seq, measurement_filter, stretch = make()
         row["frames_total"] = len(seq)
-        result = run_sequence(seq, "fused", model=model, graph_config=graph_config, warn=warnings.append,
+        from hybrid_vio.pipeline import NetworkSource
+        source = NetworkSource(model, seq, warnings.append, content_check=not name.endswith(NO_CHECK))
+        result = run_sequence(seq, "fused", source=source, graph_config=graph_config, warn=warnings.append,
                               measurement_filter=measurement_filter)
         finite = np.isfinite(result.trajectory.poses).all(axis=(1, 2))
         row.update(completed=True, frames_estimated=int(finite.sum()))
@@ -165,7 +184,7 @@ def run_scenario(name, make, model, graph_config, clean_t_rel=None) -> dict:
                    gated=s["gated"], rebuilds=s["rebuilds"], imu_gap_intervals=s["imu_gap_intervals"],
                    frames_per_s=round(s["frames_per_s"], 1))
         if stretch is not None:
-            row["stretch"] = gate_split(result, stretch, gate_threshold(graph_config))
+            row["stretch"] = gate_split(result, stretch, gate_threshold(graph_config), seq.gt)
         if measurement_filter is not None:
             row["outliers"] = outlier_split(result, measurement_filter.corrupted, gate_threshold(graph_config))
         log = result.gate_log if result.gate_log is not None else np.zeros((0, 4))
@@ -198,6 +217,14 @@ def outlier_split(result, corrupted: list[int], threshold: float) -> dict:
 
 
 # ---------------------------------------------------------------- main
+def _sci(v) -> str:
+    return "-" if v is None else f"{v:.2e}"
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.0f}%"
+
+
 def format_table(rows: dict) -> str:
     head = (f"{'scenario':<24}{'done':>5}{'frames':>10}{'t_rel %':>9}{'x clean':>8}{'ATE m':>8}{'RPE m':>8}"
             f"{'jump m':>8}{'meas':>6}{'gated':>6}{'forced':>7}{'gaps':>5}{'warn':>5}{'ok':>4}")
@@ -221,7 +248,8 @@ def format_table(rows: dict) -> str:
                 p = s[part]
                 lines.append(f"    {part:<9} pairs {p['pairs']:>4}, measurements {p['measurements']:>4}, network var "
                              f"trans {f(p['net_var_trans_m2_median'], 0, 4).strip()} m^2 rot "
-                             f"{f(p['net_var_rot_rad2_median'], 0, 6).strip()} rad^2, gate accepted "
+                             f"{_sci(p['net_var_rot_rad2_median'])} rad^2, in 95% ellipse "
+                             f"{_pct(p['net_errors_in_95_ellipse'])}, gate accepted "
                              f"{p['accepted']} (forced {p['forced']}) gated {p['gated']}, median d^2 "
                              f"{f(p['mahalanobis2_median'], 0, 1).strip()}")
         if "outliers" in r:

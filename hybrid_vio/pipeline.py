@@ -94,8 +94,9 @@ def warn_stderr(message: str) -> None:
 def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
     """False for a frame that carries no motion information: black or saturated (more than max_clipped of the
     pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
-    The network was never trained on such frames and its variance does not grow for them (benchmarks/faults.py),
-    so they get no measurement: the graph bridges them with the IMU, as over a dropped frame."""
+    They get no measurement (the graph bridges them with the IMU, as over a dropped frame) unless the source is made
+    with content_check=False; a network trained with blinding (`TrainConfig.blind_probability`) then says itself
+    that they carry no motion, by a larger variance (benchmarks/faults.py shows both)."""
     clipped = np.mean((image <= 0) | (image >= 255))
     return bool(clipped <= max_clipped and image.std() >= min_std)
 
@@ -103,14 +104,16 @@ def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: floa
 class NetworkSource:
     """Relative-pose measurements from the network: image k is read lazily (resized for the network), and pair
     (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (a
-    warning, no measurement for its pairs, the window restarts); so is an IMU gap."""
+    warning, no measurement for its pairs, the window restarts); so is an IMU gap. content_check: frames that fail
+    `image_has_content` count as dropped too."""
 
-    def __init__(self, net, seq: Sequence, warn=None):
+    def __init__(self, net, seq: Sequence, warn=None, content_check: bool = True):
         from hybrid_vio.inference import StreamingPredictor
         self.predictor = StreamingPredictor(net.model, net.variance_scale)
         v = net.cfg.visual
         self.seq, self.height, self.width, self.n_imu, self.warn = seq, v.image_height, v.image_width, \
             net.cfg.inertial.n_imu, warn or warn_stderr
+        self.content_check = content_check
         self.blinded = 0  # frames refused as black, saturated or featureless
         self.previous = self._image(0)
 
@@ -125,7 +128,7 @@ class NetworkSource:
         except HybridVioError as err:
             self.warn(f"skipping unreadable frame: {err}")
             return None
-        if not image_has_content(image):
+        if self.content_check and not image_has_content(image):
             self.blinded += 1
             return None
         return image

@@ -73,6 +73,10 @@ class TrainConfig:
     """Cap on steps per epoch (0: all windows)."""
     imu_timing: str = ""
     """Optional KITTI IMU timing file for data without calib.yaml (real KITTI)."""
+    blind_probability: float = 0.0
+    """Share of training windows in which a run of consecutive frames is blinded (all black, or overexposed by a
+    gain of 4-10 and clipped), targets unchanged: the network learns that such frames carry no motion and its
+    variance grows there (benchmarks/faults.py). 0: off."""
     micro_batches: int = 1
     """Each process splits its share of a batch into this many chunks and averages their losses (gradient
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
@@ -93,6 +97,8 @@ class TrainConfig:
         for name in ("warmup_steps", "max_steps_per_epoch"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.blind_probability <= 1.0:
+            raise ValueError(f"blind_probability must be in [0, 1], got {self.blind_probability}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             raise ValueError("weight_decay and grad_clip_norm must be >= 0")
 
@@ -356,7 +362,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         for step in range(state["step_in_epoch"], len(batches)):
             optimizer.zero_grad(set_to_none=True)
             terms = _accumulate_gradients(ddp_model, windows, batches[step][dist.rank::dist.world],
-                                          cfg.micro_batches, model_cfg, vio_loss)
+                                          cfg.micro_batches, model_cfg, vio_loss,
+                                          lambda images, ids: blind_windows(images, ids, cfg.blind_probability,
+                                                                            cfg.seed, epoch))
             if cfg.grad_clip_norm:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
             optimizer.step()
@@ -404,11 +412,35 @@ def _calibrate_best(path: Path, val_data) -> None:
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
-def _accumulate_gradients(model, windows, ids, micro_batches, model_cfg, loss_fn) -> dict:
-    """Backward the mean of the chunk losses of ids[c::micro_batches]; returns the mean loss terms."""
+def blind_windows(images: torch.Tensor, ids: np.ndarray, probability: float, seed: int, epoch: int) -> torch.Tensor:
+    """Blinding augmentation, in place: images (B, S+1, C, H, W) in [0, 1] of the windows ids (B,). Each window is
+    blinded with `probability`: a run of 1..S+1 consecutive frames becomes black, or is overexposed (gain 4-10,
+    clipped). Drawn from (seed, epoch, window id) only, so resume, DDP and micro-batches see the same frames."""
+    if probability <= 0.0:
+        return images
+    for b, window_id in enumerate(ids):
+        rng = np.random.default_rng([seed, epoch, int(window_id), 0xB1])
+        if rng.random() >= probability:
+            continue
+        n = images.shape[1]
+        length = int(rng.integers(1, n + 1))
+        start = int(rng.integers(0, n - length + 1))
+        run = images[b, start:start + length]
+        if rng.random() < 0.5:
+            run.zero_()
+        else:
+            run.mul_(float(rng.uniform(4.0, 10.0))).clamp_(max=1.0)
+    return images
+
+
+def _accumulate_gradients(model, windows, ids, micro_batches, model_cfg, loss_fn, augment=None) -> dict:
+    """Backward the mean of the chunk losses of ids[c::micro_batches]; returns the mean loss terms.
+    augment(images, ids) -> images, if given, changes a chunk's images before the forward pass."""
     terms_sum = {}
     for c in range(micro_batches):
         images, imu, target = windows.batch(ids[c::micro_batches], model_cfg.visual.image_channels)
+        if augment is not None:
+            images = augment(images, ids[c::micro_batches])
         pose, logvar = model(images, imu)
         terms = loss_fn(pose, logvar, target, model_cfg.loss)
         (terms["total"] / micro_batches).backward()

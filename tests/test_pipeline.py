@@ -149,6 +149,23 @@ def test_blinded_frames_get_no_measurement(synthetic):
     assert not image_has_content(np.full_like(frames[0], 128))
 
 
+def test_the_content_check_can_be_left_to_the_network(synthetic, tiny_checkpoint):
+    """With content_check=False a black frame reaches the network (a measurement for its pairs); with the default
+    check its two pairs get none."""
+    from hybrid_vio import faults as F
+    from hybrid_vio.pipeline import NetworkSource
+    from hybrid_vio.training import load_network
+    net = load_network(tiny_checkpoint)
+    seq = F.blackout(load_kitti_odometry(synthetic, "00"), 1.0, 0.05)  # frame 10 only
+    black = [k for k in range(len(seq)) if not seq.images.read(k).any()]
+    assert black == [10]
+    checked, unchecked = NetworkSource(net, seq, lambda m: None), NetworkSource(net, seq, lambda m: None, False)
+    got_checked = [checked.measure(k) is not None for k in range(1, 13)]
+    got_unchecked = [unchecked.measure(k) is not None for k in range(1, 13)]
+    assert got_unchecked == [True] * 12
+    assert got_checked == [k not in (10, 11) for k in range(1, 13)] and checked.blinded == 1
+
+
 def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_checkpoint, tmp_path, capsys):
     import shutil
     data = tmp_path / "data"

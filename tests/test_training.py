@@ -145,3 +145,30 @@ def test_two_process_ddp_equals_one_process(run_setup):
     a, b = weights(tmp / "single" / "checkpoints" / "last.pt"), weights(tmp / "ddp" / "checkpoints" / "last.pt")
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5)
+
+
+def test_blinding_augmentation_is_seeded_per_window_and_leaves_other_frames_alone():
+    import torch
+
+    from hybrid_vio.training import blind_windows
+    rng = np.random.default_rng(0)
+    clean = torch.from_numpy(rng.uniform(0.05, 0.5, (400, 5, 1, 4, 6)).astype(np.float32))
+    ids = np.arange(1000, 1400)
+    out = blind_windows(clean.clone(), ids, 0.25, seed=3, epoch=2)
+    changed = (out != clean).flatten(2).any(dim=2)  # (B, S+1) frames touched
+    hit = changed.any(dim=1).numpy()
+    assert 0.18 < hit.mean() < 0.32  # about a quarter of the windows
+    for b in np.flatnonzero(hit):
+        frames = np.flatnonzero(changed[b].numpy())
+        assert np.array_equal(frames, np.arange(frames[0], frames[-1] + 1))  # one run of consecutive frames
+        run, before = out[b, frames], clean[b, frames]
+        if not bool((run == 0).all()):  # else black; overexposed: one gain of 4-10, then clipped at 1
+            unclipped = run < 1.0
+            gain = (run[unclipped] / before[unclipped]).numpy()
+            assert np.ptp(gain) < 1e-4 and 4.0 <= gain[0] <= 10.0
+            assert torch.allclose(run, torch.clamp(before * float(gain[0]), max=1.0))
+    # the same window in another batch position, another chunk or after a resume is blinded the same way
+    again = blind_windows(torch.flip(clean, [0]), ids[::-1], 0.25, seed=3, epoch=2)
+    assert torch.equal(again, torch.flip(out, [0]))
+    assert not torch.equal(blind_windows(clean.clone(), ids, 0.25, seed=3, epoch=3), out)  # a new draw each epoch
+    assert torch.equal(blind_windows(clean.clone(), ids, 0.0, seed=3, epoch=2), clean)
