@@ -6,10 +6,11 @@
 #   hybrid-vio train --config configs/train/synthetic_cpu.yaml --data data/synthetic/train \
 #       --val-data data/synthetic/val --out runs/synthetic_cpu
 model_config: ../model/ema_vio_cpu.yaml
-train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15", "16", "17",
-             "18", "19", "20", "21", "22", "23"]
-val_seqs: ["00", "01"]
-epochs: 12
+train_seqs: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15",
+             "16", "17", "18", "19", "20", "21", "22", "23", "24", "25", "26", "27", "28", "29", "30", "31",
+             "32", "33", "34", "35", "36", "37", "38", "39", "40", "41", "42", "43", "44", "45", "46", "47"]
+val_seqs: ["00", "01", "02", "03", "04", "05", "06", "07"]
+epochs: 8
 batch_size: 16
 lr: 1.0e-3
 lr_final_ratio: 0.05
@@ -18,3 +19,4 @@ grad_clip_norm: 10.0
 seed: 0
 window_stride: 2
 checkpoint_every_steps: 200
+blind_probability: 0.2         # blinded frames in 1 of 5 windows: the variance learns to grow on them
