@@ -1,0 +1,97 @@
+"""Why are the network's covariances (mis)calibrated on a sequence? Per sequence and component of the relative pose.
+
+For each sequence: the share of the network's relative-pose errors inside its 95% ellipse; per component [t, psi]
+(camera frame: x right, y down, z forward; [tx ty tz rx ry rz] as in `hybrid_vio.conventions`) the mean squared
+normalised error (1 when calibrated), RMS error against RMS predicted sigma, the correlation of |error| with sigma
+(does the variance follow the error?), the lag-1 autocorrelation of the error (independent from frame to frame, as
+the graph assumes?); and the forward-motion fit: error of t_z = a * (true t_z) + b, with the correlation and the
+spread of the true forward motion. a near -1 means the network predicts about the same forward motion whatever the
+speed, so its error grows with how much the speed varies in the sequence. The scale that would put 95% of this
+sequence's errors inside the ellipse is printed too (never fit it on test sequences: it is a diagnosis).
+
+Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02 [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+COMPONENTS = ("tx", "ty", "tz", "rx", "ry", "rz")  # hybrid_vio.conventions pose 6-vector order
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 and a.std() > 0 and b.std() > 0 else float("nan")
+
+
+def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
+    """pose6, var, gt_pose6 (N-1, 6) [t, psi]; pairs without a prediction (NaN) are left out."""
+    from scipy.stats import chi2
+    err = pose6 - gt_pose6
+    err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    ok = np.isfinite(err).all(axis=1) & np.isfinite(var).all(axis=1)
+    e, v, truth = err[ok], var[ok], gt_pose6[ok]
+    z2 = e ** 2 / v
+    nees = z2.sum(axis=1)
+    threshold = chi2.ppf(0.95, 6)
+    a, b = np.polyfit(truth[:, 2], e[:, 2], 1)
+    return {
+        "pairs": int(ok.sum()),
+        "share_in_95_ellipse": float(np.mean(nees <= threshold)),
+        "scale_for_95": float(np.quantile(nees, 0.95) / threshold),
+        "mean_z2": z2.mean(axis=0).tolist(),
+        "rms_error": np.sqrt((e ** 2).mean(axis=0)).tolist(),
+        "rms_sigma": np.sqrt(v.mean(axis=0)).tolist(),
+        "corr_abs_error_sigma": [_corr(np.abs(e[:, i]), np.sqrt(v[:, i])) for i in range(6)],
+        "lag1_autocorr": [_corr(e[:-1, i], e[1:, i]) for i in range(6)],
+        "forward_fit": {"slope": float(a), "offset_m": float(b), "corr": _corr(truth[:, 2], e[:, 2]),
+                        "true_forward_std_m": float(truth[:, 2].std())},
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--data", required=True, help="KITTI-layout folder")
+    parser.add_argument("--seqs", nargs="+", required=True)
+    parser.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
+    args = parser.parse_args(argv)
+    from hybrid_vio.conventions import matrix_to_pose6
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.inference import predict_pairs
+    from hybrid_vio.training import load_network, load_sequences
+    try:
+        net = load_network(args.checkpoint)
+        out = {}
+        for seq, arrays in load_sequences(Path(args.data), args.seqs, net.cfg):
+            if seq.gt is None:
+                raise HybridVioError(f"sequence {seq.name} has no ground truth", path=args.data)
+            pose6, var, _ = predict_pairs(net.model, arrays, net.variance_scale)
+            out[seq.name] = analyse(pose6, var, matrix_to_pose6(seq.gt.relative()))
+    except HybridVioError as err:
+        print(f"covariance_analysis: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for name, r in out.items():
+        f = r["forward_fit"]
+        print(f"sequence {name}: {r['pairs']} pairs, {100 * r['share_in_95_ellipse']:.1f}% inside the 95% ellipse "
+              f"(scale for 95%: {r['scale_for_95']:.2f}); forward error = {f['slope']:+.2f} * true "
+              f"{f['offset_m']:+.2f} m (corr {f['corr']:+.2f}, true forward std {f['true_forward_std_m']:.2f} m)")
+        print(f"  {'':22s}" + "".join(f" {c:>10s}" for c in COMPONENTS))
+        for key, label in (("mean_z2", "mean (e/sigma)^2"), ("rms_error", "rms error"), ("rms_sigma", "rms sigma"),
+                           ("corr_abs_error_sigma", "corr(|e|, sigma)"), ("lag1_autocorr", "lag-1 autocorr")):
+            print(f"  {label:22s}" + "".join(f" {x:10.4g}" for x in r[key]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
