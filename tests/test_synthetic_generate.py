@@ -134,7 +134,7 @@ def test_default_configs_load():
     for name in ("default_train", "default_val", "default_test"):
         ds = load_config(REPO_ROOT / "configs" / "synthetic" / f"{name}.yaml", SyntheticDatasetConfig)
         total += sum(int(round(s.duration_s / ds.camera.frame_period_s)) + 1 for s in ds.sequences)
-    assert 2000 <= total <= 30000  # about 24,000 frames: the training set took 4 min to build here
+    assert 2000 <= total <= 50000  # 43,207 frames: the training set took 4.2 min to build here (2 processes)
 
 
 def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kitti_dir, tmp_path, capsys):
@@ -209,3 +209,34 @@ def test_existing_sequences_need_overwrite_which_leaves_no_stale_images(tmp_path
     dropped = np.load(out / "sequences" / "00" / "truth.npz")["dropped"]
     present = [(out / "sequences" / "00" / "image_0" / f"{k:06d}.png").is_file() for k in range(21)]
     assert dropped.any() and present == (~dropped).tolist()
+
+
+def test_parallel_generation_writes_the_same_sequences_as_one_process(tmp_path):
+    cfg = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 21, duration_s: 2.0, conditions: {dropped_frame_probability: 0.2}}
+          - {name: "01", seed: 22, duration_s: 2.0, conditions: {imu_gaps_per_minute: 30.0, light: overcast}}
+          - {name: "02", seed: 23, duration_s: 2.0, motion: {kind: free, max_speed_m_s: 1.5}}
+        """)
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["generate", "--config", str(cfg), "--out", str(one), "--no-progress", "--jobs", "1"]) == 0
+    assert main(["generate", "--config", str(cfg), "--out", str(two), "--no-progress", "--jobs", "2"]) == 0
+    for name in ("00", "01", "02"):
+        images = sorted(p.name for p in (one / "sequences" / name / "image_0").glob("*.png"))
+        assert images and images == sorted(p.name for p in (two / "sequences" / name / "image_0").glob("*.png"))
+        for rel in [f"sequences/{name}/image_0/{i}" for i in images] + [f"poses/{name}.txt",
+                                                                        f"sequences/{name}/times.txt"]:
+            assert (one / rel).read_bytes() == (two / rel).read_bytes(), rel
+        a, b = np.load(one / "sequences" / name / "truth.npz"), np.load(two / "sequences" / name / "truth.npz")
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
+        imu_a, imu_b = scipy.io.loadmat(one / "imu" / f"{name}.mat"), scipy.io.loadmat(two / "imu" / f"{name}.mat")
+        assert np.array_equal(imu_a["imu_data_interp"], imu_b["imu_data_interp"])
+
+
+def test_jobs_must_be_positive(tmp_path, capsys):
+    cfg = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 1, duration_s: 2.0}
+        """)
+    assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "o"), "--jobs", "0"]) == 2
+    assert "--jobs" in capsys.readouterr().err

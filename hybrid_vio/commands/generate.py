@@ -1,6 +1,7 @@
 """`hybrid-vio generate`: write synthetic visual-inertial sequences in the KITTI odometry layout."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError
@@ -28,6 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="output folder (KITTI layout)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace sequences that already exist in --out (their old images are deleted first)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                   help="with --config: sequences rendered in parallel processes (default: one per CPU core; the "
+                        "files do not depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -37,6 +41,8 @@ def run(args) -> int:
     from hybrid_vio.synthetic.config import KittiMotionConfig, SyntheticDatasetConfig
     from hybrid_vio.synthetic.generate import generate_dataset, generate_kitti_motion
 
+    if args.jobs < 1:
+        raise HybridVioError(f"--jobs must be at least 1, got {args.jobs}")
     if args.max_frames is not None and args.max_frames < 4:
         raise HybridVioError(f"--max-frames must be at least 4, got {args.max_frames}")
     out = Path(args.out)
@@ -66,6 +72,7 @@ def run(args) -> int:
         seqs = tuple(dataclasses.replace(s, duration_s=min(s.duration_s, (args.max_frames - 1) *
                                                            ds.camera.frame_period_s)) for s in ds.sequences)
         ds = dataclasses.replace(ds, sequences=seqs)
-    generate_dataset(out, ds, progress=not args.no_progress, source=str(args.config), overwrite=args.overwrite)
+    generate_dataset(out, ds, progress=not args.no_progress, source=str(args.config), overwrite=args.overwrite,
+                     jobs=args.jobs)
     print(f"wrote {len(ds.sequences)} sequence(s) to {out}")
     return 0

@@ -173,19 +173,50 @@ def _write_truth(root, name, t_true_s, velocity, imu, dropped, frame_valid) -> N
 
 
 def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: bool = True,
-                     log: Callable[[str], None] = print, source: str = "", overwrite: bool = False) -> list[dict]:
+                     log: Callable[[str], None] = print, source: str = "", overwrite: bool = False,
+                     jobs: int = 1) -> list[dict]:
     """Write every sequence of ds under root, then root/generation.json; returns the per-sequence summaries.
 
-    Sequences that exist under root already are an error unless overwrite (see `prepare_output`)."""
+    Sequences that exist under root already are an error unless overwrite (see `prepare_output`). With jobs > 1 the
+    sequences are rendered in that many processes; every sequence draws only from its own seed, so the files are
+    the same as with one process."""
     root = Path(root)
     prepare_output(root, [s.name for s in ds.sequences], overwrite)
-    summaries = []
-    for seq in ds.sequences:
-        s = generate_sequence(root, seq, ds, progress=progress)
-        log(f"sequence {s['name']}: {s['frames']} frames ({s['dropped_frames']} dropped), {s['path_length_m']} m "
-            f"{s['motion']} motion, {s['conditions']}, simulated IMU; {s['seconds']} s")
-        summaries.append(s)
+    if jobs > 1 and len(ds.sequences) > 1:
+        summaries = _generate_in_processes(root, ds, min(jobs, len(ds.sequences)), progress, log)
+    else:
+        summaries = []
+        for seq in ds.sequences:
+            summaries.append(generate_sequence(root, seq, ds, progress=progress))
+            log(_describe(summaries[-1]))
     write_json(root / "generation.json", {"source": source, "config": to_dict(ds), "sequences": summaries})
+    return summaries
+
+
+def _describe(s: dict) -> str:
+    return (f"sequence {s['name']}: {s['frames']} frames ({s['dropped_frames']} dropped), {s['path_length_m']} m "
+            f"{s['motion']} motion, {s['conditions']}, simulated IMU; {s['seconds']} s")
+
+
+def _generate_in_processes(root: Path, ds: SyntheticDatasetConfig, jobs: int, progress: bool,
+                           log: Callable[[str], None]) -> list[dict]:
+    """Summaries in config order; one progress bar over sequences (per-frame bars of parallel workers would mix)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    # spawn, not fork: a forked child would inherit the parent's thread pools (torch, BLAS) in whatever state
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(generate_sequence, root, seq, ds, False): i for i, seq in enumerate(ds.sequences)}
+        summaries: list[dict | None] = [None] * len(futures)
+        bar = tqdm(total=len(futures), desc=f"sequences ({jobs} processes)", unit="seq", disable=not progress,
+                   dynamic_ncols=True)
+        for done in as_completed(futures):
+            summaries[futures[done]] = summary = done.result()
+            (bar.write if progress else log)(_describe(summary))
+            bar.update()
+        bar.close()
     return summaries
 
 
@@ -266,7 +297,7 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
             frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
             rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
             gravity = R_RENDER_KITTI.T @ g_render
-        body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # the nominal IMU body, for the velocity truth
+        nominal_body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # for the velocity truth
 
         road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
         ground = PathGround(road)
@@ -285,7 +316,7 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
                              imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
                              cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,
                              gravity_world_m_s2=gravity, images=images, graph_config="kitti")
-        velocity = body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
+        velocity = nominal_body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
         _write_truth(out, seq, t_s, velocity, imu_truth, dropped,
                      frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
         summaries.append({"name": seq, "frames": n, "imu_source": imu_source, "imu_file": str(mat_path)
