@@ -1,5 +1,5 @@
-# Default synthetic training set: 48 sequences of 40 s (401 frames each, 19,248 in all) at 64x192, 10 Hz camera,
-# 100 Hz MEMS IMU; car motion (and six handheld-speed free 6-DoF sequences), every hard condition present 6 times.
+# Default synthetic training set: 96 sequences of 40 s (401 frames each, 38,496 in all) at 64x192, 10 Hz camera,
+# 100 Hz MEMS IMU; car motion (and twelve handheld-speed free 6-DoF sequences), every hard condition present 12 times.
 # hybrid-vio generate --config configs/synthetic/default_train.yaml --out data/synthetic/train
 camera:
   width: 192
@@ -54,3 +54,51 @@ sequences:
   - {name: "45", seed: 145, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
   - {name: "46", seed: 146, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
   - {name: "47", seed: 147, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "48", seed: 148, duration_s: 40.0}
+  - {name: "49", seed: 149, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "50", seed: 150, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "51", seed: 151, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "52", seed: 152, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "53", seed: 153, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "54", seed: 154, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "55", seed: 155, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "56", seed: 156, duration_s: 40.0}
+  - {name: "57", seed: 157, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "58", seed: 158, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "59", seed: 159, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "60", seed: 160, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "61", seed: 161, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "62", seed: 162, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "63", seed: 163, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "64", seed: 164, duration_s: 40.0}
+  - {name: "65", seed: 165, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "66", seed: 166, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "67", seed: 167, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "68", seed: 168, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "69", seed: 169, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "70", seed: 170, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "71", seed: 171, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "72", seed: 172, duration_s: 40.0}
+  - {name: "73", seed: 173, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "74", seed: 174, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "75", seed: 175, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "76", seed: 176, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "77", seed: 177, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "78", seed: 178, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "79", seed: 179, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "80", seed: 180, duration_s: 40.0}
+  - {name: "81", seed: 181, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "82", seed: 182, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "83", seed: 183, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "84", seed: 184, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "85", seed: 185, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "86", seed: 186, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "87", seed: 187, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
+  - {name: "88", seed: 188, duration_s: 40.0}
+  - {name: "89", seed: 189, duration_s: 40.0, conditions: {light: overcast}}
+  - {name: "90", seed: 190, duration_s: 40.0, conditions: {wet_ground: true, light: overcast}}
+  - {name: "91", seed: 191, duration_s: 40.0, conditions: {low_texture: true}}
+  - {name: "92", seed: 192, duration_s: 40.0, conditions: {motion_blur_exposure_s: 0.03, exposure_flicker: 0.15}}
+  - {name: "93", seed: 193, duration_s: 40.0, conditions: {light: low_light, dropped_frame_probability: 0.03}}
+  - {name: "94", seed: 194, duration_s: 40.0, conditions: {wet_ground: true, imu_gaps_per_minute: 2.0, timestamp_jitter_s: 0.002}}
+  - {name: "95", seed: 195, duration_s: 40.0, motion: {kind: free, max_speed_m_s: 2.0}}
