@@ -214,7 +214,8 @@ def _generate_in_processes(root: Path, ds: SyntheticDatasetConfig, jobs: int, pr
                    dynamic_ncols=True)
         for done in as_completed(futures):
             summaries[futures[done]] = summary = done.result()
-            (bar.write if progress else log)(_describe(summary))
+            with tqdm.external_write_mode():  # the caller's log, printed above the bar rather than through it
+                log(_describe(summary))
             bar.update()
         bar.close()
     return summaries
