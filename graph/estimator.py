@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, C, V, X
 
 from graph.config import EstimatorConfig
 from graph.imu import ImuBuffer, make_params, preintegrate
@@ -80,11 +80,20 @@ class RelativePose:
     """A relative-pose measurement from the frame at t_i_s to the frame being added (or t_j_s).
 
     T_ci_cj (4, 4) camera frame; cov (6, 6) gtsam order [rot, trans] of xi in `T_ci_cj * Exp(xi)`.
+
+    Correlated errors (optional, for measurements between consecutive frames): the error is then
+    xi = c_j + w_j, with w_j ~ N(0, cov) white and c_j a slowly varying offset of the measurement source, carried
+    as a state C(j) of the graph: c_j = rho * c_{j-1} + u_j (rho (6,) per tangent component, [rot, trans]),
+    stationary covariance bias_cov (6, 6) camera frame, so u_j ~ N(0, (1 - rho rho^T) * bias_cov). A run of such
+    measurements on consecutive frames forms one chain; the first of a chain (or after a gap, a gated measurement
+    or a rebuild) puts the prior N(0, bias_cov) on its offset. The gate and `stats` see cov + bias_cov.
     """
 
     t_i_s: float
     T_ci_cj: np.ndarray
     cov: np.ndarray
+    bias_cov: np.ndarray | None = None
+    bias_rho: np.ndarray | None = None
 
 
 @dataclass
@@ -121,6 +130,7 @@ class SlidingWindowEstimator:
         self.T_body_cam = np.asarray(T_body_cam, dtype=float)
         if self.T_body_cam.shape != (4, 4) or not np.all(np.isfinite(self.T_body_cam)):
             raise ValueError(f"T_body_cam must be a finite 4x4 matrix, got shape {self.T_body_cam.shape}")
+        self._Ad_cam_body = gtsam.Pose3(self.T_body_cam).inverse().AdjointMap()
         g = np.asarray(gravity_nav_m_s2, dtype=float).reshape(3)
         if not 9.0 < np.linalg.norm(g) < 10.5:
             raise ValueError(f"gravity_nav_m_s2 must have Earth's magnitude, got |g| = {np.linalg.norm(g):.3f}")
@@ -138,6 +148,8 @@ class SlidingWindowEstimator:
         self._t0 = None
         self._smoother = None
         self._consecutive_gated = 0
+        self._chain_end = None             # the frame whose offset state C(k) a correlated measurement chains to
+        self._chain_offset = np.zeros(6)   # its estimate when it was added
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
 
     # ------------------------------------------------------------------ input
@@ -234,12 +246,19 @@ class SlidingWindowEstimator:
         values.insert(X(j), nav_pred.pose())
         values.insert(V(j), nav_pred.velocity())
         values.insert(B(j), bias_prev)
-        between = []
+        between, chain = [], None
         for m in relative_poses:
-            factor = self._gated_factor(m.t_i_s, j, m.T_ci_cj, m.cov, pred_j=(prev, nav_pred))
-            if factor is not None:
-                between.append(factor)
-        est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim)
+            correlated = m.bias_cov is not None
+            cov = m.cov + m.bias_cov if correlated else m.cov
+            gated = self._gated_measurement(m.t_i_s, j, m.T_ci_cj, cov, pred_j=(prev, nav_pred))
+            if gated is None:
+                continue
+            i, meas, cov_b = gated
+            if correlated and chain is None and i == prev:
+                chain = self._bias_chain(prev, j, meas, m)
+            else:
+                between.append(gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b)))
+        est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim, chain)
         self.online.append(est)
         self.imu.discard_before(self._frame_t[self._live[0]])
         self._pims.pop(prev, None)  # only the newest interval's preintegration is needed (by the gate)
@@ -254,9 +273,11 @@ class SlidingWindowEstimator:
         if j is None or j not in self._live:
             self.stats.late += 1
             return False
-        factor = self._gated_factor(t_i_s, j, T_ci_cj, cov, pred_j=None)
-        if factor is None:
+        gated = self._gated_measurement(t_i_s, j, T_ci_cj, cov, pred_j=None)
+        if gated is None:
             return False
+        i, meas, cov_b = gated
+        factor = gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b))
         graph = gtsam.NonlinearFactorGraph()
         graph.add(factor)
         try:
@@ -350,8 +371,9 @@ class SlidingWindowEstimator:
             self._fault_hook(graph)
         self._smoother.update(graph, values, stamps)
 
-    def _gated_factor(self, t_i_s: float, j: int, T_ci_cj, cov_cam, pred_j):
-        """The BetweenFactorPose3 of a measurement i -> j in the body frame, or None if late or gated.
+    def _gated_measurement(self, t_i_s: float, j: int, T_ci_cj, cov_cam, pred_j):
+        """(frame index i, T_bi_bj as a Pose3, its covariance (6, 6)) of a measurement i -> j in the body frame,
+        or None if late or gated.
 
         The prediction: state i (its current estimate) propagated to t_j with the IMU. pred_j = (prev, NavState)
         gives frame j's IMU prediction from frame prev = j - 1 for a frame being added.
@@ -382,7 +404,28 @@ class SlidingWindowEstimator:
                 return None
             self._consecutive_gated = 0
         self.stats.accepted += 1
-        return gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b))
+        return i, meas, cov_b
+
+    def _bias_chain(self, prev: int, j: int, meas: gtsam.Pose3, m: RelativePose) -> "_BiasChain":
+        """The factors of a correlated measurement prev -> j: the measurement with offset state C(j), and the offset's
+        AR(1) step from C(prev) when the chain goes on (else its stationary prior)."""
+        cov_w = _sym(m.cov)
+        cov_c = _sym(m.bias_cov)
+        rho = np.asarray(m.bias_rho, dtype=float).reshape(6)
+        for name, c in (("cov", cov_w), ("bias_cov", cov_c)):
+            if c.shape != (6, 6) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(c)) <= 0:
+                raise ValueError(f"{name} of a correlated relative pose must be a positive definite 6x6 matrix")
+        if not np.all((rho >= 0) & (rho < 1)):
+            raise ValueError(f"bias_rho must lie in [0, 1), got {rho}")
+        factors = [_offset_measurement_factor(X(prev), X(j), C(j), meas, self._Ad_cam_body, cov_w)]
+        if self._chain_end == prev:
+            scale = np.sqrt(1.0 - rho ** 2)
+            factors.append(_ar1_factor(C(prev), C(j), rho, scale[:, None] * cov_c * scale[None, :]))
+            guess = rho * self._chain_offset
+        else:
+            factors.append(gtsam.PriorFactorVector(C(j), np.zeros(6), gtsam.noiseModel.Gaussian.Covariance(cov_c)))
+            guess = np.zeros(6)
+        return _BiasChain(factors, C(j), guess)
 
     def _innovation(self, i: int, j: int, meas: gtsam.Pose3, cov_meas: np.ndarray, pred_j) -> float:
         """Squared Mahalanobis distance of the measurement from the IMU prediction of T_bi_bj."""
@@ -434,30 +477,42 @@ class SlidingWindowEstimator:
             except GTSAM_ERRORS:
                 self._smoothed[k] = self.online[k]
 
-    def _update_new_frame(self, j, t_s, imu_factor, between, values, nav_pred, pim) -> FrameEstimate:
+    def _update_new_frame(self, j, t_s, imu_factor, between, values, nav_pred, pim, chain=None) -> FrameEstimate:
         """One smoother update for a new frame; on a gtsam error rebuild from the last good state and retry with
-        fewer factors; as a last resort return the IMU prediction and restart the window from it."""
+        fewer factors (a rebuild ends an offset chain); as a last resort return the IMU prediction and restart the
+        window from it."""
         stamp = self._stamp(t_s)
-        stamps = {X(j): stamp, V(j): stamp, B(j): stamp}
         prev = j - 1
         leaving = self._leaving(t_s)
         self._save_leaving(leaving)
-        attempts = [between, [f for f in between if _first_key(f) == X(prev)], []]
+        first = between + (chain.factors if chain is not None else [])
+        attempts = [first, [f for f in between if _first_key(f) == X(prev)], []]
         for n, factors in enumerate(attempts):
             graph = gtsam.NonlinearFactorGraph()
             graph.add(imu_factor)
             for f in factors:
                 graph.add(f)
+            stamps = {X(j): stamp, V(j): stamp, B(j): stamp}
+            new_values = values
+            with_chain = n == 0 and chain is not None
+            if with_chain:
+                new_values = gtsam.Values(values)
+                new_values.insert(chain.key, chain.guess)
+                stamps[chain.key] = stamp
             try:
                 if n > 0:
                     self.stats.dropped_on_rebuild += len(attempts[n - 1]) - len(factors)
                     self._rebuild(prev)
-                self._run_update(graph, values, stamps)
+                self._run_update(graph, new_values, stamps)
                 est = self._read(j)
+                if with_chain:
+                    self._chain_offset = np.asarray(self._smoother.calculateEstimateVector(chain.key), float)
             except GTSAM_ERRORS:
                 continue
+            self._chain_end = j if with_chain else None
             self._sync_live(j)
             return est
+        self._chain_end = None
         # the smoother failed three times: propagate the covariance with the IMU alone and restart from there
         self.stats.imu_prediction_frames += 1
         est_prev = self.online[prev]
@@ -476,6 +531,7 @@ class SlidingWindowEstimator:
     def _rebuild(self, seed_index: int) -> None:
         """Replace the smoother by a new one holding only frame seed_index, with priors from its estimate."""
         self.stats.rebuilds += 1
+        self._chain_end = None
         # the failed smoother may be half-updated: keep the online estimates of the frames it held
         for k in self._live:
             if k not in self._smoothed and k != seed_index:
@@ -492,6 +548,47 @@ class SlidingWindowEstimator:
 
 def _first_key(factor) -> int:
     return factor.keys()[0]
+
+
+@dataclass(frozen=True)
+class _BiasChain:
+    """The factors of one correlated measurement, the offset key they add and its initial value."""
+
+    factors: list
+    key: int
+    guess: np.ndarray
+
+
+def _offset_measurement_factor(key_i: int, key_j: int, key_c: int, meas_body: gtsam.Pose3, Ad_cam_body: np.ndarray,
+                               cov_white_cam: np.ndarray) -> gtsam.CustomFactor:
+    """Error Ad_cb Log(T_meas^-1 X_i^-1 X_j) + c_j (camera-frame tangent) with white covariance cov_white_cam: the
+    measurement T_meas = T_ci_cj Exp(c_j + w_j) moved into the body frame, offset c_j = the state key_c.
+    Jacobians from the BetweenFactorPose3 of the same measurement (linearized with unit noise: A = H, b = -error)."""
+    between = gtsam.BetweenFactorPose3(key_i, key_j, meas_body, gtsam.noiseModel.Unit.Create(6))
+
+    def error(this, values, jacobians):
+        A, b = between.linearize(values).jacobian()
+        e = Ad_cam_body @ -b + values.atVector(key_c)
+        if jacobians is not None:
+            jacobians[0] = Ad_cam_body @ A[:, :6]
+            jacobians[1] = Ad_cam_body @ A[:, 6:]
+            jacobians[2] = np.eye(6)
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov_white_cam), [key_i, key_j, key_c], error)
+
+
+def _ar1_factor(key_prev: int, key_next: int, rho: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
+    """c_next - rho * c_prev ~ N(0, cov): the first-order autoregressive step of an offset state."""
+    d_prev = -np.diag(rho)
+
+    def error(this, values, jacobians):
+        if jacobians is not None:
+            jacobians[0] = d_prev
+            jacobians[1] = np.eye(6)
+        return values.atVector(key_next) - rho * values.atVector(key_prev)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [key_prev, key_next], error)
 
 
 def _imu_prediction(j, t_s, nav_pred, est_prev: FrameEstimate, pim) -> FrameEstimate:

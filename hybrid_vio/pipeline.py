@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix, se3_inverse
+from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
@@ -165,13 +165,14 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 warn=None, source=None, measurement_filter=None) -> RunResult:
+                 warn=None, source=None, measurement_filter=None, fusion_noise=None) -> RunResult:
     """Stream one sequence through the chosen mode.
 
     model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
     `measure(k) -> (pose6, variance) | None` for pair (k-1, k) (e.g. OracleSource). measurement_filter: optional
     callable (k, pose6, variance) -> (pose6, variance) | None between source and graph (fault injection).
-    graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU).
+    graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU). fusion_noise: the
+    `FusionNoiseModel` that turns measurements into factors (default: the model's own, else per-frame).
     """
     if mode not in MODES:
         raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
@@ -184,6 +185,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"mode {mode} needs a network checkpoint")
     if mode != "network" and seq.imu is None:
         raise HybridVioError(f"mode {mode} needs IMU data, and sequence {seq.name} has none")
+    if fusion_noise is None:
+        from hybrid_vio.fusion_noise import PER_FRAME
+        fusion_noise = getattr(model, "fusion_noise", None) or PER_FRAME
     n = len(seq)
     net_pose6, net_var = np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan)
     estimator = _make_estimator(seq, graph_config) if mode != "network" else None
@@ -212,9 +216,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         if estimator is not None:
             rel = []
             if measurement is not None and mode == "fused":
-                from graph.estimator import RelativePose
-                cov = pose6_cov_to_tangent_cov(measurement[0], np.diag(measurement[1]))
-                rel.append(RelativePose(float(seq.cam_t_s[k - 1]), pose6_to_matrix(measurement[0]), cov))
+                rel.append(fusion_noise.relative_pose(seq.cam_t_s[k - 1], *measurement))
             est = estimator.add_frame(float(seq.cam_t_s[k]), rel, imu_valid=bool(seq.imu_interval_valid[k - 1]))
             poses[k] = est.T_world_body @ T_body_cam
             covs[k] = est.cov_pose

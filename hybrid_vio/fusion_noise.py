@@ -1,0 +1,101 @@
+"""The fusion noise model: how the network's relative poses and variances become factors of the graph.
+
+The network predicts, per frame pair, a relative pose `[t, psi]` (pose 6-vector order) and its variance, calibrated
+per frame on validation sequences (`LoadedNetwork.variance_scale`). Its errors are correlated from frame to frame
+(neighbouring pairs share images and scene; `benchmarks/covariance_analysis.py` measures the autocorrelation), and a
+graph that takes every factor as independent trusts the sum of a window's factors many times more than it should.
+A `FusionNoiseModel` says how much to trust them, one of:
+
+- `per_frame`:  cov = diag(var): independent factors with the per-frame calibrated variance (the baseline);
+- `inflated`:   cov = diag(var * scale): independent factors, each variance component multiplied by its scale;
+- `correlated`: the error of pair k is c_k + w_k, a white part w_k with variance (1 - share) * var * scale and a
+  slowly varying offset c_k with stationary variance share * var * scale and per-frame correlation rho, carried as
+  a state of the graph (`graph.estimator.RelativePose.bias_cov`): the graph then estimates the network's current
+  offset against the IMU instead of averaging it away as if it were noise.
+
+Every vector here is in pose 6-vector order [tx, ty, tz, rx, ry, rz] (camera frame); the conversion to GTSAM's
+[rotation, translation] tangent order happens in `relative_pose`, through `hybrid_vio.conventions`. A model is
+fitted on validation sequences (`hybrid_vio.fusion_fit`) and stored with the checkpoint (`to_dict` / `from_dict`).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from hybrid_vio.config import from_dict, to_dict
+from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix, trans_rot_to_rot_trans
+
+KINDS = ("per_frame", "inflated", "correlated")
+ONES = (1.0,) * 6
+ZEROS = (0.0,) * 6
+MIN_SHARE = 1e-4  # a component without correlated part still gets a (tiny) offset state: keeps its prior finite
+
+
+def _check6(name: str, values, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
+    if len(values) != 6:
+        raise ValueError(f"{name} must have 6 values (pose 6-vector order), got {len(values)}")
+    for v in values:
+        if not (np.isfinite(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)):
+            raise ValueError(f"{name} values must lie in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}, "
+                             f"got {list(values)}")
+
+
+@dataclass(frozen=True)
+class FusionNoiseModel:
+    """How the network's per-pair (pose6, variance) enter the graph (see the module docstring)."""
+
+    kind: Literal["per_frame", "inflated", "correlated"] = "per_frame"
+    """'per_frame', 'inflated' or 'correlated'."""
+    scale: tuple[float, float, float, float, float, float] = ONES
+    """Multiplies each variance component [t, psi] (inflated and correlated)."""
+    correlated_share: tuple[float, float, float, float, float, float] = ZEROS
+    """Correlated: share of each (scaled) variance component carried by the offset state, in [0, 1)."""
+    rho: tuple[float, float, float, float, float, float] = ZEROS
+    """Correlated: per-frame correlation of the offset, in [0, 1)."""
+    label: str = ""
+    """What this model is (the name of the candidate it was fitted as)."""
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        _check6("scale", self.scale, 0.0, 1e8, lo_open=True)
+        _check6("correlated_share", self.correlated_share, 0.0, 1.0, hi_open=True)
+        _check6("rho", self.rho, 0.0, 1.0, hi_open=True)
+
+    @property
+    def name(self) -> str:
+        return self.label or self.kind
+
+    def relative_pose(self, t_i_s: float, pose6: np.ndarray, var: np.ndarray):
+        """The graph measurement (`graph.estimator.RelativePose`) of the pair ending at the frame being added, from
+        the network's pose6 (6,) and variance (6,) of T_ci_cj."""
+        from graph.estimator import RelativePose
+        pose6 = np.asarray(pose6, dtype=float)
+        var = np.asarray(var, dtype=float) * (np.asarray(self.scale) if self.kind != "per_frame" else 1.0)
+        T = pose6_to_matrix(pose6)
+        if self.kind != "correlated":
+            return RelativePose(float(t_i_s), T, pose6_cov_to_tangent_cov(pose6, np.diag(var)))
+        share = np.maximum(np.asarray(self.correlated_share), MIN_SHARE)
+        return RelativePose(float(t_i_s), T, pose6_cov_to_tangent_cov(pose6, np.diag(var * (1.0 - share))),
+                            bias_cov=pose6_cov_to_tangent_cov(pose6, np.diag(var * share)),
+                            bias_rho=trans_rot_to_rot_trans(np.asarray(self.rho)))
+
+    def marginal_variance(self, var: np.ndarray) -> np.ndarray:
+        """The variance (..., 6) of one pair's error that this model implies (white + offset part)."""
+        return np.asarray(var, dtype=float) * (np.asarray(self.scale) if self.kind != "per_frame" else 1.0)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<checkpoint>") -> "FusionNoiseModel":
+        return from_dict(data, cls, source=source, prefix="fusion_noise.")
+
+    def replace(self, **changes) -> "FusionNoiseModel":
+        return dataclasses.replace(self, **changes)
+
+
+PER_FRAME = FusionNoiseModel()
