@@ -120,7 +120,11 @@ def _check_quaternion_norms(path, lines, q: np.ndarray, tol: float = 1e-3) -> No
 
 # ---------------------------------------------------------------- EuRoC
 def read_euroc_gt(path: str | Path) -> tuple[Trajectory, dict[str, np.ndarray]]:
-    """EuRoC ground-truth csv -> (Trajectory of T_world_body with t_s = t_ns / 1e9, extra states).
+    """EuRoC ground-truth csv -> (Trajectory of T_world_body with t_s = t_ns * 1e-9, extra states).
+
+    t_ns * 1e-9 is the conversion of the EuRoC loader's camera and IMU times, so that equal ns give equal seconds
+    (at 1.4e9 s, t_ns / 1e9 differs from it by one float step, 0.24 us, and an image at the last pose's time would
+    fall outside the ground truth).
 
     The extras, where the file has the 17 columns: "velocity_world_m_s" (N, 3), "gyro_bias_rad_s" (N, 3),
     "accel_bias_m_s2" (N, 3).
@@ -135,7 +139,7 @@ def read_euroc_gt(path: str | Path) -> tuple[Trajectory, dict[str, np.ndarray]]:
     if values.shape[1] == 17:
         extras = {"velocity_world_m_s": values[:, 8:11], "gyro_bias_rad_s": values[:, 11:14],
                   "accel_bias_m_s2": values[:, 14:17]}
-    return Trajectory(t_ns / 1e9, make_transform(R, values[:, 1:4])), extras
+    return Trajectory(t_ns * 1e-9, make_transform(R, values[:, 1:4])), extras
 
 
 def write_euroc_gt(path: str | Path, traj: Trajectory) -> None:
@@ -146,6 +150,17 @@ def write_euroc_gt(path: str | Path, traj: Trajectory) -> None:
                      "q_RS_z []\n")
         for t, p, qq in zip(traj.t_s, traj.positions, q):
             handle.write(f"{int(round(t * 1e9))}," + ",".join(f"{v:.9f}" for v in (*p, *qq)) + "\n")
+
+
+def write_euroc_gt_rows(path: str | Path, t_ns: np.ndarray, p_world_m: np.ndarray, q_wxyz: np.ndarray) -> None:
+    """EuRoC ground-truth csv with the 8 pose columns from raw rows (atomic): t_ns (N,) int (kept exact, unlike a
+    float seconds round trip), p_world_m (N, 3), q_wxyz (N, 4) written exactly (repr) as given."""
+    with atomic_write(path) as handle:
+        handle.write("#timestamp [ns], p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], "
+                     "q_RS_z []\n")
+        for t, p, q in zip(np.asarray(t_ns, dtype=np.int64).tolist(), np.asarray(p_world_m, dtype=float).tolist(),
+                           np.asarray(q_wxyz, dtype=float).tolist()):
+            handle.write(f"{t}," + ",".join(repr(v) for v in (*p, *q)) + "\n")
 
 
 # ---------------------------------------------------------------- dispatch

@@ -6,6 +6,7 @@ moved to the camera: T_world_cam = T_world_body @ T_body_cam.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -117,3 +118,56 @@ def _read_image_list(path: Path) -> list[tuple[int, str]]:
     if not rows:
         raise HybridVioError("no images listed", path=path)
     return rows
+
+
+# ---------------------------------------------------------------- writers (the same layout, read back by load_euroc)
+IMU_CSV_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+                  "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+IMU_NOISE_KEYS = ("gyroscope_noise_density", "gyroscope_random_walk", "accelerometer_noise_density",
+                  "accelerometer_random_walk")
+
+
+def write_imu_csv(path: Path, t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> None:
+    """imu0/data.csv (atomic): t_ns (M,) int, gyro_rad_s (M, 3), accel_m_s2 (M, 3), values written exactly (repr)."""
+    from hybrid_vio.io_utils import atomic_write
+    with atomic_write(path) as handle:
+        handle.write(IMU_CSV_HEADER + "\n")
+        for t, w, a in zip(np.asarray(t_ns, dtype=np.int64).tolist(), np.asarray(gyro_rad_s, dtype=float).tolist(),
+                           np.asarray(accel_m_s2, dtype=float).tolist()):
+            handle.write(f"{t}," + ",".join(repr(v) for v in (*w, *a)) + "\n")
+
+
+def write_image_list(path: Path, t_ns: np.ndarray) -> None:
+    """cam0/data.csv (atomic): one row `t_ns,t_ns.png` per image, t_ns (N,) int increasing."""
+    from hybrid_vio.io_utils import atomic_write
+    with atomic_write(path) as handle:
+        handle.write("#timestamp [ns],filename\n")
+        for t in np.asarray(t_ns, dtype=np.int64).tolist():
+            handle.write(f"{t},{t}.png\n")
+
+
+def write_sensor_yaml(path: Path, fields: dict, T_BS: np.ndarray) -> None:
+    """A sensor.yaml as EuRoC writes it (`%YAML:1.0` header, T_BS (4, 4) as rows/cols/data, one row a line), atomic.
+
+    fields: sensor_type, comment, then the other keys in order (rate_hz, resolution, intrinsics, ...), each a scalar
+    or a list of scalars; floats are written exactly (repr)."""
+    from hybrid_vio.io_utils import atomic_write
+    rows = np.asarray(T_BS, dtype=float).reshape(4, 4).tolist()
+    matrix = ",\n         ".join(", ".join(repr(v) for v in row) for row in rows)
+    lines = [f"{k}: {_yaml_value(fields[k])}" for k in ("sensor_type", "comment") if k in fields]
+    lines.append(f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{matrix}]")
+    lines += [f"{k}: {_yaml_value(v)}" for k, v in fields.items() if k not in ("sensor_type", "comment")]
+    with atomic_write(path) as handle:
+        handle.write("%YAML:1.0\n" + "\n".join(lines) + "\n")
+
+
+def _yaml_value(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_value(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return repr(float(value)) if isinstance(value, (float, np.floating)) else str(int(value))
+    return json.dumps(str(value))  # a JSON string is a YAML double-quoted scalar
