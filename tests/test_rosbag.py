@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sqlite3
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -25,6 +26,7 @@ except ImportError:  # CI installs the test extra, which has it: there a missing
         raise
     pytest.skip("convert-bag needs the rosbags package (pip install 'hybrid-vio[bags]')", allow_module_level=True)
 
+from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
@@ -336,7 +338,7 @@ T0_NS = 1_700_000_000_000_000_000
 
 
 def tiny_bag(path: Path, ros: int = 2, *, encoding: str = "mono8", n_images: int = 4, camera_info: bool = True,
-             imu_messages: int = 30, imu_times=None, stamp_zero: bool = False, sizes=None, gt_from: int = 0) -> Path:
+             imu_messages: int = 31, imu_times=None, stamp_zero: bool = False, sizes=None, gt_from: int = 0) -> Path:
     """A few 8x6 images at 20 Hz, a 200 Hz IMU over them (or at imu_times, ns after T0), ground truth at image times
     from image gt_from on."""
     w = BagWriter(path, ros)
@@ -360,13 +362,14 @@ def tiny_bag(path: Path, ros: int = 2, *, encoding: str = "mono8", n_images: int
     times = imu_times if imu_times is not None else [k * 5_000_000 for k in range(imu_messages)]
     for k, dt in enumerate(times):
         w.add("/imu", "sensor_msgs/msg/Imu", T0_NS + k * 5_000_000,
-              w.imu(T0_NS + dt, [0.01 * k, 0.0, 0.0], [0.0, 0.0, 9.81 + k]))
+              w.imu(T0_NS + dt, [0.01 * k, 0.0, 0.0], [0.0, 0.0, 9.81 + 0.01 * k]))
     return w.write()
 
 
 def _cli(tmp_path, bag, *extra, out=None):
     out = out or tmp_path / "out"
-    return main(["convert-bag", str(bag), "--image-topic", "/cam/image_raw", "--imu-topic", "/imu", "--out", str(out),
+    bags = [str(b) for b in bag] if isinstance(bag, list) else [str(bag)]
+    return main(["convert-bag", *bags, "--image-topic", "/cam/image_raw", "--imu-topic", "/imu", "--out", str(out),
                  "--no-progress", *extra]), out
 
 
@@ -468,6 +471,45 @@ def test_not_a_bag(tmp_path, capsys):
     _one_line_error(capsys, "bag not found")
 
 
+def test_truncated_bag_is_bad_input(tmp_path, capsys):
+    bag = tiny_bag(tmp_path / "whole.bag", ros=1)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(bag.read_bytes()[: bag.stat().st_size // 2])  # a recording killed half-way, never indexed
+    rc, out = _cli(tmp_path, cut)
+    assert rc == 2
+    _one_line_error(capsys, "cut.bag: cannot open the bag")
+    assert not out.exists()
+
+
+def test_split_ros1_recording_and_ros2_without_definitions(tmp_path):
+    """Several .bag files of one recording read as one; a ROS 2 bag without message definitions (Humble and
+    before record none) is read with the standard types."""
+    whole = tiny_bag(tmp_path / "whole.bag", ros=1)
+    rc, reference = _cli(tmp_path, whole, "--gt-topic", "/gt", out=tmp_path / "ref")
+    assert rc == 0
+    parts = []
+    for k, keep in enumerate((lambda t: t < T0_NS + 70_000_000, lambda t: t >= T0_NS + 70_000_000)):
+        w = BagWriter(tmp_path / f"part{k}.bag", 1)
+        with AnyReader([whole]) as reader:
+            for conn, t, raw in reader.messages():
+                w.topics.setdefault(conn.topic, conn.msgtype)
+                if keep(t):
+                    w.messages.append((t, len(w.messages), conn.topic, reader.deserialize(raw, conn.msgtype)))
+        parts.append(w.write())
+    rc, split = _cli(tmp_path, parts, "--gt-topic", "/gt", out=tmp_path / "split")
+    assert rc == 0
+    ros2 = tiny_bag(tmp_path / "ros2", ros=2)
+    db = sqlite3.connect(next(ros2.glob("*.db3")))
+    db.execute("DELETE FROM message_definitions")
+    db.commit()
+    db.close()
+    rc, plain = _cli(tmp_path, ros2, "--gt-topic", "/gt", out=tmp_path / "plain")
+    assert rc == 0
+    for other in (split, plain):
+        for name in ("cam0/data.csv", "imu0/data.csv", "state_groundtruth_estimate0/data.csv"):
+            assert (other / "mav0" / name).read_text() == (reference / "mav0" / name).read_text()
+
+
 def test_imu_out_of_order_and_repeated_stamps_are_sorted_and_reported(tmp_path, capsys):
     times = [0, 5, 15, 10, 20, 20, 25, 30, 35, 40, 45, 50, 55, 60, 65, 70, 75, 80, 85, 90, 95, 100, 105, 110, 115,
              120, 125, 130, 135, 140, 145, 150, 155, 160]
@@ -480,8 +522,8 @@ def test_imu_out_of_order_and_repeated_stamps_are_sorted_and_reported(tmp_path, 
     rows = _csv_rows(out / "mav0" / "imu0" / "data.csv")
     t = [int(r[0]) - T0_NS for r in rows]
     assert t == sorted(set(times_ns := [x * 1_000_000 for x in times])) and len(t) == len(times_ns) - 1
-    # the first message of a repeated time is kept: message 4 (az 9.81 + 4), not message 5
-    assert float(rows[t.index(20_000_000)][6]) == 9.81 + 4
+    # the first message of a repeated time is kept: message 4, not message 5
+    assert float(rows[t.index(20_000_000)][6]) == 9.81 + 0.01 * 4
 
 
 def test_clip_to_gt(tmp_path, capsys):
@@ -511,8 +553,8 @@ def test_summary_names_every_topic(tmp_path, capsys):
     rc, _ = _cli(tmp_path, tiny_bag(tmp_path / "bag"), "--gt-topic", "/gt")
     assert rc == 0
     out = capsys.readouterr().out
-    assert "(ROS 2): 42 messages" in out  # 4 images, 30 IMU, 4 poses, 4 camera infos
-    assert "/cam/image_raw: 4 read, 4 written, 20.0 Hz" in out and "/imu: 30 read, 30 written, 200.0 Hz" in out
+    assert "(ROS 2): 43 messages" in out  # 4 images, 31 IMU, 4 poses, 4 camera infos
+    assert "/cam/image_raw: 4 read, 4 written, 20.0 Hz" in out and "/imu: 31 read, 31 written, 200.0 Hz" in out
     assert "/gt: 4 read, 4 written" in out and "/cam/camera_info: 4 read, 1 written" in out
 
 

@@ -419,12 +419,20 @@ def convert_bag(bags: list[str | Path], out: str | Path, topics: BagTopics,
     check_output_folder(out, options.overwrite, paths)
     if not 9 <= options.mono16_bits <= 16:
         raise HybridVioError(f"mono16 bit depth must be 9 to 16, got {options.mono16_bits}")
+    from rosbags.rosbag1 import ReaderError as ReaderError1
+    from rosbags.rosbag2 import ReaderError as ReaderError2
     try:
         # bags from ROS 2 before Iron hold no message definitions: the standard ones are the same in every release
-        with AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-            return _convert(reader, bag, out, topics, options, start)
-    except AnyReaderError as err:
+        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as err:  # whatever rosbags finds wrong in the files is bad input, not a failure here
+        raise HybridVioError(f"cannot open the bag ({type(err).__name__}: {err})", path=bag) from None
+    try:
+        return _convert(reader, bag, out, topics, options, start)
+    except (AnyReaderError, ReaderError1, ReaderError2) as err:
         raise HybridVioError(f"cannot read the bag ({err})", path=bag) from None
+    finally:
+        reader.close()
 
 
 def _convert(reader, bag: str, out: Path, topics: BagTopics, options: ConvertOptions, start: float):
