@@ -39,6 +39,7 @@ state that leaves the window, about 1 ms: see `EstimatorConfig.smoothed_covarian
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -62,6 +63,8 @@ class FrameEstimate:
     cov_pose (6, 6) [rot, trans] right perturbation; cov_vel (3, 3) world frame; cov_bias (6, 6) [acc, gyro].
     Online estimates always carry all three; smoothed ones carry what `smoothed_covariance` asks for (None else).
     source: 'smoother', or 'imu_prediction' when the smoother failed even after a rebuild.
+    measurement_offset (6,) [rot, trans] camera frame: the estimated offset c_j of a correlated measurement that
+    ended at this frame (online estimates only; None without one).
     """
 
     index: int
@@ -73,6 +76,7 @@ class FrameEstimate:
     cov_vel: np.ndarray | None
     cov_bias: np.ndarray | None
     source: str = "smoother"
+    measurement_offset: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -304,6 +308,20 @@ class SlidingWindowEstimator:
                              np.asarray(s.calculateEstimateVector(V(k)), float).copy(),
                              np.asarray(s.calculateEstimateConstantBias(B(k)).vector(), float).copy(), None, None, None)
 
+    def relative_covariance(self, t_i_s: float, t_j_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The current estimate of T_bi_bj (4, 4) between two frames still in the window and its covariance (6, 6)
+        [rot, trans] of xi in `T_bi_bj * Exp(xi)`, from the joint marginal of X(i), X(j): with T_i Exp(xi_i) and
+        T_j Exp(xi_j), xi = -Ad(T_bj_bi) xi_i + xi_j to first order. ValueError if a frame is not in the window."""
+        i, j = self._frame_index(t_i_s), self._frame_index(t_j_s)
+        if i is None or j is None or i == j:
+            raise ValueError(f"frames at {t_i_s!r} and {t_j_s!r} must be two different frames in the window")
+        joint = self._smoother.getISAM2().jointMarginalCovariance([X(i), X(j)])
+        T_ij = self._smoother.calculateEstimatePose3(X(i)).between(self._smoother.calculateEstimatePose3(X(j)))
+        A = -T_ij.inverse().AdjointMap()
+        S_ij = joint.at(X(i), X(j))
+        cov = A @ joint.at(X(i), X(i)) @ A.T + A @ S_ij + S_ij.T @ A.T + joint.at(X(j), X(j))
+        return T_ij.matrix(), _sym(cov)
+
     def finalize(self) -> list[FrameEstimate]:
         """Read the smoothed estimate of every frame still in the window; returns `smoothed()`."""
         self._save_leaving([k for k in self._live if k not in self._smoothed])
@@ -506,7 +524,8 @@ class SlidingWindowEstimator:
                 self._run_update(graph, new_values, stamps)
                 est = self._read(j)
                 if with_chain:
-                    self._chain_offset = np.asarray(self._smoother.calculateEstimateVector(chain.key), float)
+                    self._chain_offset = np.asarray(self._smoother.calculateEstimateVector(chain.key), float).copy()
+                    est = dataclasses.replace(est, measurement_offset=self._chain_offset)
             except GTSAM_ERRORS:
                 continue
             self._chain_end = j if with_chain else None

@@ -59,6 +59,8 @@ class FusionNoiseModel:
     """What this model is (the name of the candidate it was fitted as)."""
 
     def __post_init__(self):
+        for name in ("scale", "correlated_share", "rho"):  # plain floats: checkpoints are unpickled weights-only
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
         _check6("scale", self.scale, 0.0, 1e8, lo_open=True)

@@ -165,7 +165,7 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 warn=None, source=None, measurement_filter=None, fusion_noise=None) -> RunResult:
+                 warn=None, source=None, measurement_filter=None, fusion_noise=None, on_frame=None) -> RunResult:
     """Stream one sequence through the chosen mode.
 
     model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
@@ -173,6 +173,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     callable (k, pose6, variance) -> (pose6, variance) | None between source and graph (fault injection).
     graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU). fusion_noise: the
     `FusionNoiseModel` that turns measurements into factors (default: the model's own, else per-frame).
+    on_frame: optional callable (k, estimator) after frame k's graph update (graph modes; diagnostics).
     """
     if mode not in MODES:
         raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
@@ -218,6 +219,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
             if measurement is not None and mode == "fused":
                 rel.append(fusion_noise.relative_pose(seq.cam_t_s[k - 1], *measurement))
             est = estimator.add_frame(float(seq.cam_t_s[k]), rel, imu_valid=bool(seq.imu_interval_valid[k - 1]))
+            if on_frame is not None:
+                on_frame(k, estimator)
             poses[k] = est.T_world_body @ T_body_cam
             covs[k] = est.cov_pose
         if bar is not None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import logging
 import math
 import os
 import time
@@ -81,6 +82,9 @@ class TrainConfig:
     """Each process splits its share of a batch into this many chunks and averages their losses (gradient
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
     with micro_batches = N."""
+    fit_fusion: bool = False
+    """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio
+    fit-fusion` does (needs val_seqs of at least 100 m together)."""
 
     def __post_init__(self):
         if not self.train_seqs:
@@ -179,6 +183,9 @@ class LoadedNetwork:
     model: torch.nn.Module
     cfg: object
     variance_scale: np.ndarray
+    fusion_noise: object = None
+    """The `FusionNoiseModel` fitted on the validation sequences (`hybrid-vio fit-fusion`); per-frame when the
+    checkpoint has none."""
 
 
 def load_network(path: str | Path) -> LoadedNetwork:
@@ -192,7 +199,17 @@ def load_network(path: str | Path) -> LoadedNetwork:
     except RuntimeError as err:
         raise HybridVioError(f"weights do not fit the model config stored with them: {err}", path=path) from None
     scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float).reshape(6)
-    return LoadedNetwork(model.eval(), cfg, scale)
+    return LoadedNetwork(model.eval(), cfg, scale, _fusion_noise(ckpt, path))
+
+
+def _fusion_noise(ckpt: dict, path):
+    from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
+    if "fusion_noise" not in ckpt:
+        logging.getLogger(__name__).warning(
+            f"{path}: no fusion noise model (made before `hybrid-vio fit-fusion`); its factors enter the graph "
+            "with the per-frame variances")
+        return PER_FRAME
+    return FusionNoiseModel.from_dict(ckpt["fusion_noise"], source=str(path))
 
 
 def fit_variance_scale(model, val_data) -> np.ndarray:
@@ -398,9 +415,23 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         logger.close()
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
         _calibrate_best(ckpt_dir / "best.pt", val_set)
+        _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
+        if cfg.fit_fusion:
+            from hybrid_vio.fusion_fit import fit_checkpoint, format_table
+            _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress)
+            logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
+                                             + format_table(table))
     if dist.world > 1:
         torch.distributed.destroy_process_group()
     return row
+
+
+def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
+    """Store which sequences validated this checkpoint (their fingerprints): fit-fusion refuses any other."""
+    from hybrid_vio.fusion_fit import validation_record
+    best = load_checkpoint(path)
+    best["validation"] = validation_record(val_data, val_seqs)
+    save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
 def _calibrate_best(path: Path, val_data) -> None:

@@ -43,3 +43,31 @@ def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict
             "share_within_k_sigma_per_component": {
                 f"{k:g}": [float(v) for v in np.mean(np.abs(z) <= k, axis=0)] for k in K_SIGMAS},
             "nees": nees}
+
+
+class RelativeMotionConsistency:
+    """Is the graph's own covariance honest? A `run_sequence(on_frame=...)` callback that, every `lag` frames, takes
+    the graph's current estimate of the body motion over the last `lag` frames with its covariance (joint marginal,
+    `SlidingWindowEstimator.relative_covariance`) and the NEES of its error against the ground truth. For a
+    consistent estimator the NEES is chi-square with 6 dof (95% of them <= 12.59). Relative, because the absolute
+    pose of an odometry drifts without bound in its unobservable directions."""
+
+    def __init__(self, seq, lag: int):
+        from hybrid_vio.conventions import se3_inverse
+        self.lag = int(lag)
+        self.t_s = seq.cam_t_s
+        self.T_world_body = seq.gt.poses @ seq.calib.T_cam_imu
+        self._inv = se3_inverse
+        self.nees: list[float] = []
+
+    def __call__(self, k: int, estimator) -> None:
+        if k < self.lag or k % self.lag:
+            return
+        from hybrid_vio.conventions import se3_log
+        try:
+            T_est, cov = estimator.relative_covariance(self.t_s[k - self.lag], self.t_s[k])
+        except ValueError:  # a frame left the window early (a rebuild): no estimate of this motion
+            return
+        T_true = self._inv(self.T_world_body[k - self.lag]) @ self.T_world_body[k]
+        xi = se3_log(self._inv(T_est) @ T_true)
+        self.nees.append(float(xi @ np.linalg.solve(cov, xi)))

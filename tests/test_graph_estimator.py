@@ -350,3 +350,90 @@ def test_bad_input_is_refused():
         est.add_frame(0.1, [RelativePose(0.0, np.eye(4), -np.eye(6))])
     with pytest.raises(ValueError):
         SlidingWindowEstimator(EstimatorConfig(), np.eye(4), np.array([0.0, 0.0, -1.0]))
+
+
+# ---------------------------------------------------------------- correlated measurement errors (offset state)
+def _offset_run(correlated: bool, offset_cam: np.ndarray, duration_s: float = 12.0):
+    """Exact IMU; every measurement = truth * Exp(offset_cam) (a constant offset, camera frame, [rot, trans]).
+    Correlated: white 1 cm / 0.1 mrad plus an offset state (5 cm / 1 mrad stationary, rho 0.999); else the same
+    total covariance on independent factors."""
+    m = Motion(duration_s=duration_s)
+    est = make_estimator()
+    est.add_imu(m.t_imu, m.acc, m.gyr)
+    t = m.t_frames
+    est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+    white = np.diag([1e-4 ** 2] * 3 + [0.01 ** 2] * 3)
+    bias = np.diag([1e-3 ** 2] * 3 + [0.05 ** 2] * 3)
+    for k in range(1, len(t)):
+        T = m.rel_cam(t[k - 1], t[k]) @ gtsam.Pose3.Expmap(offset_cam).matrix()
+        meas = RelativePose(t[k - 1], T, white, bias_cov=bias, bias_rho=np.full(6, 0.999)) if correlated \
+            else RelativePose(t[k - 1], T, white + bias)
+        est.add_frame(t[k], [meas])
+    return m, est
+
+
+def test_correlated_measurements_estimate_their_offset_and_leave_the_trajectory_alone():
+    """A source that reads 4 cm per frame too far forward (camera z) and 0.5 mrad of extra pitch: the offset state
+    takes it up (its estimate comes within 15% of the true offset: the IMU's noise model lets the velocity absorb
+    the rest), so the trajectory stays near the exact IMU's, while independent factors with the same per-frame
+    covariance pull the trajectory along (3 m after 12 s)."""
+    offset = np.array([5e-4, 0.0, 0.0, 0.0, 0.0, 0.04])
+    m, est = _offset_run(True, offset)
+    m_ref, ref = _offset_run(False, offset)
+    found = est.online[-1].measurement_offset
+    np.testing.assert_allclose(found[5], 0.04, rtol=0.15)
+    np.testing.assert_allclose(found[0], 5e-4, rtol=0.2)
+    assert np.all(np.abs(found[[1, 2, 3, 4]]) < 0.2 * np.abs(offset).max())
+    assert position_errors(m, est.online).max() < 0.15 * position_errors(m_ref, ref.online).max()
+    assert est.stats.accepted == len(m.t_frames) - 1 and est.stats.rebuilds == 0
+    assert ref.online[-1].measurement_offset is None
+
+
+def test_correlated_chain_restarts_after_a_frame_without_measurement():
+    """A frame without a measurement ends the chain: the next measurement gets the stationary prior again, and
+    noise-free correlated measurements still reproduce the truth."""
+    m = Motion(duration_s=6.0)
+    est = make_estimator()
+    cov = np.diag([1e-8] * 3 + [1e-6] * 3)
+    online = run(m, est, cov=cov, measure=lambda k: k % 7 != 0)
+    assert position_errors(m, online).max() < 1e-3
+    est2 = make_estimator()
+    est2.add_imu(m.t_imu, m.acc, m.gyr)
+    t = m.t_frames
+    est2.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+    for k in range(1, len(t)):
+        meas = [] if k % 7 == 0 else [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), cov, bias_cov=cov,
+                                                   bias_rho=np.full(6, 0.9))]
+        e = est2.add_frame(t[k], meas)
+        assert (e.measurement_offset is None) == (k % 7 == 0)
+    assert position_errors(m, est2.online).max() < 1e-3
+
+
+def test_relative_covariance_is_the_joint_marginal_of_the_two_poses():
+    """Against gtsam's batch Marginals of the same window (an independent factorisation) and a Monte Carlo of the
+    relative pose drawn from that joint marginal."""
+    rng = np.random.default_rng(5)
+    cfg = EstimatorConfig()
+    m = Motion(duration_s=6.0)
+    acc, gyr = noisy_imu(m, rng, cfg.imu)
+    est = make_estimator(cfg)
+    run(m, est, acc=acc, gyr=gyr, noise_rng=rng)
+    t = m.t_frames
+    ti, tj = t[-11], t[-1]
+    T_ij, cov = est.relative_covariance(ti, tj)
+    smoother = est._smoother
+    i, j = est._frame_index(ti), est._frame_index(tj)
+    values = smoother.calculateEstimate()
+    joint = gtsam.Marginals(smoother.getFactors(), values).jointMarginalCovariance([X(i), X(j)]).fullMatrix()
+    np.testing.assert_allclose(T_ij, values.atPose3(X(i)).between(values.atPose3(X(j))).matrix(), atol=1e-9)
+    samples = rng.multivariate_normal(np.zeros(12), 0.5 * (joint + joint.T), 4000)
+    Ti, Tj = values.atPose3(X(i)), values.atPose3(X(j))
+    rel = gtsam.Pose3(T_ij)
+    xs = np.array([gtsam.Pose3.Logmap(rel.between(Ti.compose(gtsam.Pose3.Expmap(s[:6])).between(
+        Tj.compose(gtsam.Pose3.Expmap(s[6:]))))) for s in samples])
+    mc = np.cov(xs.T)
+    sd = np.sqrt(np.diag(cov))
+    np.testing.assert_allclose(np.sqrt(np.diag(mc)), sd, rtol=0.08)
+    np.testing.assert_allclose(mc / np.outer(sd, sd), cov / np.outer(sd, sd), atol=0.08)
+    with pytest.raises(ValueError):
+        est.relative_covariance(t[0], tj)  # frame 0 left the window long ago

@@ -236,10 +236,12 @@ def kitti_oxts_imu() -> ImuConfig:
     than the spec sheet (0.01, 1.75e-4) and than the 5x inflated model of configs/graph/kitti.yaml, which describes
     1 s prediction errors, not samples. A simulated IMU with the graph's densities had 20x (accel) and 10x (gyro) the
     real per-sample noise, and the network trained on real IMU was 2-5 times less accurate on it. Bias random walks
-    as in configs/graph/kitti.yaml; a small initial bias (the output is bias-compensated).
+    as in configs/graph/kitti.yaml. Initial biases: the RMS over the training sequences 00-08 of the real IMU's
+    per-sequence mean bias, as the graph estimates it with ground-truth relative poses (`python
+    benchmarks/imu_twin.py`: 0.0064 m/s^2, 14.5 urad/s; the output is bias-compensated).
     """
     return ImuConfig(accel_noise_density=2.5e-3, gyro_noise_density=1.0e-4, accel_bias_random_walk=1.67e-4,
-                     gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.05, gyro_bias_init_sigma=1.0e-4)
+                     gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.0064, gyro_bias_init_sigma=1.45e-5)
 
 
 @dataclass(frozen=True)

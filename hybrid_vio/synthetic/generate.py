@@ -33,9 +33,9 @@ from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.io_utils import atomic_write, write_json
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
 from hybrid_vio.synthetic import conditions as cnd
-from hybrid_vio.synthetic.config import (ConditionsConfig, KittiMotionConfig, SequenceConfig,
+from hybrid_vio.synthetic.config import (ConditionsConfig, ImuConfig, KittiMotionConfig, SequenceConfig,
                                          SyntheticDatasetConfig)
-from hybrid_vio.synthetic.imu_sim import simulate_imu
+from hybrid_vio.synthetic.imu_sim import SimulatedImu, simulate_imu
 from hybrid_vio.synthetic.motion import generate_motion, trajectory_motion
 from hybrid_vio.synthetic.render import Renderer, intrinsics_from_fov, scale_intrinsics
 from hybrid_vio.synthetic.world import FlatGround, PathGround, build_world
@@ -289,15 +289,9 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
         T_render_cam = T_RENDER_KITTI @ poses
         cam_motion = trajectory_motion(t_s, T_render_cam)
         if imu_source == "simulated":
-            T_cam_imu_data = T_cam_imu @ make_transform(so3_exp(np.array(timing.rotation_correction_rad)),
-                                                        np.zeros(3))
-            row_t = (np.arange((n - 1) * ROWS_PER_FRAME + 1) - timing.image_row_offset) * (period / ROWS_PER_FRAME)
-            body = _imu_body_motion(t_s, T_render_cam @ T_cam_imu_data, row_t[0])
-            g_render = np.array([0.0, 0.0, -cfg.imu.gravity_m_s2])
-            imu_truth = simulate_imu(body, row_t, g_render, cfg.imu, r_imu)
+            imu_truth, gravity = simulate_kitti_imu(poses, T_cam_imu, timing, cfg.imu, r_imu)
             frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
             rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
-            gravity = R_RENDER_KITTI.T @ g_render
         nominal_body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # for the velocity truth
 
         road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
@@ -328,6 +322,22 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
                                                "imu_dir": str(imu_dir), "config": to_dict(cfg),
                                                "sequences": summaries})
     return summaries
+
+
+def simulate_kitti_imu(poses_T_world_cam: np.ndarray, T_cam_imu: np.ndarray, timing: KittiImuTiming, imu: ImuConfig,
+                       rng: np.random.Generator) -> tuple[SimulatedImu, np.ndarray]:
+    """The simulated twin of the KITTI OXTS along ground-truth camera-0 poses (N, 4, 4) (KITTI world): the rows of
+    imu/NN.mat ((N-1) * 10 + 1) on the real IMU's clock (`timing`) and in its data frame (T_cam_imu with the timing's
+    rotation correction). Returns the simulated IMU (times on the camera clock, from the first row) and gravity (3,)
+    in the KITTI world frame."""
+    n = len(poses_T_world_cam)
+    period = timing.frame_period_s
+    t_s = np.arange(n) * period
+    T_cam_imu_data = T_cam_imu @ make_transform(so3_exp(np.array(timing.rotation_correction_rad)), np.zeros(3))
+    row_t = (np.arange((n - 1) * ROWS_PER_FRAME + 1) - timing.image_row_offset) * (period / ROWS_PER_FRAME)
+    body = _imu_body_motion(t_s, T_RENDER_KITTI @ poses_T_world_cam @ T_cam_imu_data, row_t[0])
+    g_render = np.array([0.0, 0.0, -imu.gravity_m_s2])
+    return simulate_imu(body, row_t, g_render, imu, rng), R_RENDER_KITTI.T @ g_render
 
 
 def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float):

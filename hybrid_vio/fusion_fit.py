@@ -1,0 +1,281 @@
+"""Fitting the fusion noise model of a checkpoint on its validation sequences (`hybrid-vio fit-fusion`, and the last
+step of `hybrid-vio train`).
+
+1. The network runs once over each validation sequence, causally, exactly as `run --mode network` does
+   (`cache_network_outputs`): its relative pose and variance per frame pair.
+2. The fused graph is replayed from these cached outputs under every candidate noise model (`ReplaySource`: seconds
+   per sequence instead of minutes), and each candidate is scored on the fused online trajectory: the devkit t_rel
+   (%) plus r_rel (deg/100 m), all validation segments pooled as the devkit pools them.
+3. The candidates (`candidate_models`): the per-frame calibration (baseline); independent factors inflated by
+   (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
+   per-group scales (translation x rotation); and the correlated model (an offset state per frame, its share of the
+   variance and its per-frame correlation fitted to the validation errors' autocorrelation function, on a grid of
+   per-group scales). The best score wins.
+
+It never reads a test sequence: a checkpoint records the fingerprints of its validation sequences (the bytes of
+their ground truth) when it is trained, and fitting refuses any other sequence. A checkpoint that records none (made
+before this existed) gets the given sequences recorded as its validation set, with a warning.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
+
+log = logging.getLogger(__name__)
+
+TRANS_SCALES = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
+ROT_SCALES = (1.0, 10.0, 100.0, 1000.0)
+CORRELATED_TRANS_SCALES = (1.0, 3.0, 10.0, 30.0)
+CORRELATED_ROT_SCALES = (1.0, 10.0, 100.0)
+ACF_MAX_LAG = 20
+CONSISTENCY_LAG_FRAMES = 10
+
+
+# ---------------------------------------------------------------- validation sequences and their record
+def sequence_fingerprint(data: Path, name: str) -> str:
+    """sha256 of the ground truth of a sequence (KITTI layout: poses/NN.txt; EuRoC: the ground-truth csv)."""
+    data = Path(data)
+    candidates = [data / "poses" / f"{name}.txt", data / "mav0" / "state_groundtruth_estimate0" / "data.csv"]
+    for path in candidates:
+        if path.is_file():
+            return hashlib.sha256(path.read_bytes()).hexdigest()
+    raise HybridVioError(f"sequence {name} has no ground truth to fit on (no poses/{name}.txt)", path=data)
+
+
+def validation_record(data: Path, names) -> dict:
+    """What a checkpoint stores about its validation sequences: the folder and each sequence's fingerprint."""
+    return {"data": str(data), "sequences": {name: sequence_fingerprint(data, name) for name in names}}
+
+
+def check_validation(record: dict | None, data: Path, names) -> None:
+    """Refuse sequences that are not the recorded validation sequences (by content, not by name or folder)."""
+    if not record:
+        return
+    recorded = set(record["sequences"].values())
+    for name in names:
+        if sequence_fingerprint(data, name) not in recorded:
+            raise HybridVioError(f"sequence {name} is not one of this checkpoint's validation sequences (its ground "
+                                 f"truth differs from those recorded at training: {', '.join(record['sequences'])} "
+                                 f"of {record['data']}); the fusion model is fitted on validation data only",
+                                 path=data)
+
+
+# ---------------------------------------------------------------- cached network outputs and their replay
+@dataclass
+class CachedSequence:
+    """One validation sequence without images, the graph config that `run` uses on it, and the network's outputs:
+    pose6 / var (N-1, 6) [t, psi] of T_ck_ck+1 (NaN where `run` had no measurement)."""
+
+    seq: object
+    graph_config: object
+    pose6: np.ndarray
+    var: np.ndarray
+
+
+class ReplaySource:
+    """A measurement source for `run_sequence` that hands back cached network outputs."""
+
+    def __init__(self, pose6: np.ndarray, var: np.ndarray):
+        self.pose6, self.var = pose6, var
+
+    def measure(self, k: int):
+        if not np.isfinite(self.pose6[k - 1]).all():
+            return None
+        return self.pose6[k - 1], self.var[k - 1]
+
+
+def cache_network_outputs(net, data: Path, names, progress: bool = False) -> list[CachedSequence]:
+    """Run the network over each sequence as `run --mode network` does and keep its outputs."""
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    out = []
+    for name in names:
+        seq = load_sequence(Path(data), name, None)
+        if seq.gt is None:
+            raise HybridVioError(f"sequence {name} has no ground truth to fit on", path=data)
+        result = run_sequence(seq, "network", model=net, progress=progress)
+        config = load_graph_config(default_graph_config(seq, Path(data)))
+        out.append(CachedSequence(dataclasses.replace(seq, images=None), config, result.net_pose6, result.net_var))
+    return out
+
+
+# ---------------------------------------------------------------- scoring a candidate
+def normalised_errors(cached: list[CachedSequence]) -> list[np.ndarray]:
+    """Per sequence (M, 6): the network's errors divided by its predicted sigma, pairs with a prediction only."""
+    from hybrid_vio.uncertainty import pose6_errors
+    out = []
+    for c in cached:
+        z = pose6_errors(c.pose6, c.seq.gt) / np.sqrt(c.var)
+        out.append(z[np.isfinite(z).all(axis=1)])
+    return out
+
+
+def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consistency: bool = False) -> dict:
+    """Fused online devkit errors of the replayed sequences (pooled and per sequence), the score, the share of the
+    network's errors inside the 95% ellipse of the variance the model implies, and (if asked) the graph's own
+    1 s relative-motion consistency."""
+    from scipy.stats import chi2
+
+    from hybrid_vio.metrics import KittiSegmentErrors, kitti_relative_errors
+    from hybrid_vio.pipeline import run_sequence
+    from hybrid_vio.uncertainty import RelativeMotionConsistency, pose6_errors
+    lengths = segment_lengths(cached)
+    parts, per_seq, nees, relative = [], {}, [], []
+    for c in cached:
+        check = RelativeMotionConsistency(c.seq, CONSISTENCY_LAG_FRAMES) if consistency else None
+        result = run_sequence(c.seq, "fused", graph_config=c.graph_config, source=ReplaySource(c.pose6, c.var),
+                              fusion_noise=model, on_frame=check)
+        errors = kitti_relative_errors(c.seq.gt, result.trajectory, lengths)
+        parts.append(errors)
+        per_seq[c.seq.name] = {"t_rel_pct": errors.t_rel_pct, "r_rel_deg_per_100m": errors.r_rel_deg_per_100m,
+                               "segments": errors.segments, "gated": result.stats["gated"]}
+        err = pose6_errors(c.pose6, c.seq.gt)
+        ok = np.isfinite(err).all(axis=1)
+        nees.append(np.sum(err[ok] ** 2 / model.marginal_variance(c.var[ok]), axis=1))
+        if check is not None:
+            relative.append(check.nees)
+    pooled = KittiSegmentErrors.concatenate(parts)
+    out = {"model": model.to_dict(), "name": model.name, "segment_lengths_m": list(lengths),
+           "t_rel_pct": pooled.t_rel_pct,
+           "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m,
+           "score": pooled.t_rel_pct + pooled.r_rel_deg_per_100m, "per_seq": per_seq,
+           "network_errors_in_95_ellipse": float(np.mean(np.concatenate(nees) <= chi2.ppf(0.95, 6)))}
+    if consistency:
+        all_nees = np.concatenate(relative)
+        out["graph_relative_in_95_ellipse"] = float(np.mean(all_nees <= chi2.ppf(0.95, 6)))
+        out["graph_relative_nees_mean"] = float(np.mean(all_nees))
+    return out
+
+
+def segment_lengths(cached: list[CachedSequence]) -> tuple[float, ...]:
+    """The devkit's segment lengths (100 ... 800 m), or a tenth of them (10 ... 80 m) when the validation
+    sequences hold no 100 m segment (short sequences, e.g. a drone's): the same for every candidate."""
+    from hybrid_vio.metrics import DEVKIT_LENGTHS_M, kitti_relative_errors
+    for lengths in (DEVKIT_LENGTHS_M, tuple(x / 10 for x in DEVKIT_LENGTHS_M)):
+        if any(kitti_relative_errors(c.seq.gt, c.seq.gt, lengths).segments for c in cached):
+            return tuple(lengths)
+    raise HybridVioError("the validation sequences are too short for a relative error over 10 m")
+
+
+# ---------------------------------------------------------------- candidates
+def autocorrelation(z: list[np.ndarray], max_lag: int = ACF_MAX_LAG) -> np.ndarray:
+    """(max_lag, 6) autocorrelation of the normalised errors at lags 1..max_lag, pooled over sequences (each
+    centred on its own mean)."""
+    num, den = np.zeros((max_lag, 6)), np.zeros(6)
+    for zz in z:
+        x = zz - zz.mean(axis=0)
+        den += np.sum(x * x, axis=0)
+        for lag in range(1, max_lag + 1):
+            if len(x) > lag:
+                num[lag - 1] += np.sum(x[:-lag] * x[lag:], axis=0)
+    return num / np.maximum(den, 1e-300)
+
+
+def fit_offset_process(acf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Share a (6,) and per-frame correlation rho (6,) of an offset c_k = rho c_k-1 + u_k under white noise, whose
+    autocorrelation is a * rho^lag: a log-linear least-squares fit over the lags where the acf exceeds 0.05."""
+    lags = np.arange(1, len(acf) + 1)
+    share, rho = np.zeros(6), np.zeros(6)
+    for i in range(6):
+        keep = acf[:, i] > 0.05
+        if keep.sum() < 2:
+            continue
+        slope, intercept = np.polyfit(lags[keep], np.log(acf[keep, i]), 1)
+        share[i] = np.clip(np.exp(intercept), 0.0, 0.99)
+        rho[i] = np.clip(np.exp(slope), 0.0, 0.995)
+    return share, rho
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The per-group scales (translation, rotation) the candidates are built on."""
+
+    trans_scales: tuple[float, ...] = TRANS_SCALES
+    rot_scales: tuple[float, ...] = ROT_SCALES
+    correlated_trans_scales: tuple[float, ...] = CORRELATED_TRANS_SCALES
+    correlated_rot_scales: tuple[float, ...] = CORRELATED_ROT_SCALES
+
+
+def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[FusionNoiseModel]:
+    """Every noise model fitting compares (see the module docstring); scales in pose 6-vector order [t, psi]."""
+    acf = autocorrelation(normalised_errors(cached))
+    lag1 = np.clip(acf[0], 0.0, 0.99)
+    models = [PER_FRAME.replace(label="per_frame"),
+              FusionNoiseModel("inflated", scale=tuple((1 + lag1) / (1 - lag1)), label="autocorrelation")]
+    for ts in grid.trans_scales:
+        for rs in grid.rot_scales:
+            models.append(FusionNoiseModel("inflated", scale=(ts,) * 3 + (rs,) * 3, label=f"grid t{ts:g} r{rs:g}"))
+    share, rho = fit_offset_process(acf)
+    for ts in grid.correlated_trans_scales:
+        for rs in grid.correlated_rot_scales:
+            models.append(FusionNoiseModel("correlated", scale=(ts,) * 3 + (rs,) * 3, correlated_share=tuple(share),
+                                           rho=tuple(rho), label=f"correlated t{ts:g} r{rs:g}"))
+    return models
+
+
+def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid()
+        ) -> tuple[FusionNoiseModel, list[dict]]:
+    """Score every candidate; returns the best model and the table (one dict per candidate, best first), the
+    baseline and the best with the graph's relative-motion consistency."""
+    import sys
+
+    from tqdm import tqdm
+    models = candidate_models(cached, grid)
+    table = []
+    for model in tqdm(models, disable=not (progress and sys.stderr.isatty()), desc="fusion models", unit="model"):
+        table.append(evaluate_model(cached, model))
+    table.sort(key=lambda row: row["score"])
+    best = FusionNoiseModel.from_dict(table[0]["model"])
+    for row in (table[0], next(r for r in table if r["name"] == "per_frame")):
+        row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
+    return best, table
+
+
+def format_table(table: list[dict]) -> str:
+    lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'score':>9}{'net in 95%':>12}{'graph 1 s in 95%':>18}"]
+    for row in table:
+        graph = row.get("graph_relative_in_95_ellipse")
+        lines.append(f"{row['name']:<28}{row['t_rel_pct']:>9.3f}{row['r_rel_deg_per_100m']:>9.3f}"
+                     f"{row['score']:>9.3f}{100 * row['network_errors_in_95_ellipse']:>11.1f}%"
+                     + (f"{100 * graph:>17.1f}%" if graph is not None else f"{'-':>18}"))
+    lines.append("fused online, validation segments pooled; score = t_rel % + r_rel deg/100 m (lower is better); "
+                 "net in 95% = share of the network's errors inside the 95% ellipse of the variance the model "
+                 "implies; graph 1 s = share of 10-frame relative motions inside the graph's 95% ellipse")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- the checkpoint entry
+def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None = None,
+                   progress: bool = False, grid: Grid = Grid()) -> tuple[FusionNoiseModel, list[dict]]:
+    """Fit the fusion noise model of `checkpoint` on its validation sequences in `val_data` and write the checkpoint
+    with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences."""
+    from hybrid_vio.training import load_checkpoint, load_network, save_checkpoint
+    checkpoint, val_data = Path(checkpoint), Path(val_data)
+    ckpt = load_checkpoint(checkpoint)
+    record = ckpt.get("validation")
+    if seqs is None:
+        if not record:
+            raise HybridVioError("the checkpoint records no validation sequences: name them with --seqs",
+                                 path=checkpoint)
+        seqs = list(record["sequences"])
+    check_validation(record, val_data, seqs)
+    if not record:
+        log.warning(f"{checkpoint} records no validation sequences: recording {' '.join(seqs)} of {val_data} as its "
+                    "validation set (fit-fusion will refuse any other sequence from now on)")
+        record = validation_record(val_data, seqs)
+    net = load_network(checkpoint)
+    best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid)
+    ckpt.update(fusion_noise=best.to_dict(), validation=record,
+                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": "t_rel_pct + r_rel_deg_per_100m",
+                            "table": table})
+    save_checkpoint(Path(out) if out is not None else checkpoint,
+                    {k: v for k, v in ckpt.items() if k not in ("format", "version")})
+    return best, table

@@ -1,0 +1,182 @@
+"""The fusion noise model (hybrid_vio.fusion_noise) and its fit on validation sequences (hybrid_vio.fusion_fit):
+the factors each model makes, the statistics the fit rests on (against closed forms), that fitting reads validation
+sequences only, that an old checkpoint still loads and runs, and that the fit is reproducible."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from hybrid_vio.cli import main
+from hybrid_vio.config import from_dict
+from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.fusion_fit import (CachedSequence, Grid, autocorrelation, fit, fit_checkpoint, fit_offset_process,
+                                   sequence_fingerprint)
+from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
+from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+from hybrid_vio.synthetic.generate import generate_dataset
+
+POSE6 = np.array([0.02, -0.01, 1.1, 0.002, 0.03, -0.001])
+VAR = np.array([1e-4, 2e-4, 4e-3, 1e-6, 4e-6, 2e-6])
+SMALL_GRID = Grid(trans_scales=(1.0, 30.0), rot_scales=(1.0, 100.0), correlated_trans_scales=(3.0,),
+                  correlated_rot_scales=(10.0,))
+
+
+# ---------------------------------------------------------------- the models' factors
+def test_per_frame_and_inflated_factors():
+    m = PER_FRAME.relative_pose(1.5, POSE6, VAR)
+    assert m.t_i_s == 1.5 and m.bias_cov is None
+    np.testing.assert_allclose(m.T_ci_cj, pose6_to_matrix(POSE6))
+    np.testing.assert_allclose(m.cov, pose6_cov_to_tangent_cov(POSE6, np.diag(VAR)))
+    scale = np.array([10.0, 10.0, 10.0, 100.0, 100.0, 100.0])
+    inflated = FusionNoiseModel("inflated", scale=tuple(scale)).relative_pose(1.5, POSE6, VAR)
+    np.testing.assert_allclose(inflated.cov, pose6_cov_to_tangent_cov(POSE6, np.diag(VAR * scale)))
+
+
+def test_correlated_factor_splits_the_scaled_variance_and_orders_rho_like_gtsam():
+    share = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4)
+    rho = (0.91, 0.92, 0.93, 0.94, 0.95, 0.96)
+    model = FusionNoiseModel("correlated", scale=(2.0,) * 6, correlated_share=share, rho=rho)
+    m = model.relative_pose(0.0, POSE6, VAR)
+    np.testing.assert_allclose(m.cov + m.bias_cov, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR)), rtol=1e-12)
+    np.testing.assert_allclose(m.bias_cov, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR * np.array(share))))
+    np.testing.assert_allclose(m.bias_rho, [0.94, 0.95, 0.96, 0.91, 0.92, 0.93])  # [rot, trans]
+    np.testing.assert_allclose(model.marginal_variance(VAR), 2 * VAR)
+
+
+def test_model_round_trips_and_refuses_bad_values():
+    model = FusionNoiseModel("correlated", scale=(3.0,) * 3 + (10.0,) * 3, correlated_share=(0.5,) * 6,
+                             rho=(0.9,) * 6, label="correlated t3 r10")
+    assert FusionNoiseModel.from_dict(model.to_dict()) == model
+    for bad in ({"kind": "magic"}, {"scale": [1.0] * 5}, {"rho": [1.0] * 6}, {"scale": [0.0] * 6},
+                {"colour": "red"}):
+        with pytest.raises(HybridVioError, match="fusion_noise"):
+            FusionNoiseModel.from_dict(bad)
+
+
+# ---------------------------------------------------------------- statistics of the fit
+def test_autocorrelation_matches_numpy():
+    rng = np.random.default_rng(1)
+    z = [rng.normal(size=(500, 6)).cumsum(axis=0) * 0.1 + rng.normal(size=(500, 6))]
+    acf = autocorrelation(z, max_lag=5)
+    x = z[0][:, 2] - z[0][:, 2].mean()
+    expected = [np.dot(x[:-lag], x[lag:]) / np.dot(x, x) for lag in range(1, 6)]
+    np.testing.assert_allclose(acf[:, 2], expected, rtol=1e-12)
+
+
+def test_offset_process_fit_recovers_a_known_ar1_plus_white_noise():
+    """x_k = c_k + w_k, c_k = rho c_k-1 + u_k with var(c) = a, var(w) = 1 - a: acf(lag) = a rho^lag."""
+    rng = np.random.default_rng(2)
+    a, rho, n = np.array([0.8, 0.5, 0.9, 0.3, 0.6, 0.7]), np.array([0.95, 0.9, 0.97, 0.8, 0.93, 0.85]), 60000
+    c = np.zeros((n, 6))
+    u = rng.normal(size=(n, 6)) * np.sqrt(a * (1 - rho ** 2))
+    c[0] = rng.normal(size=6) * np.sqrt(a)
+    for k in range(1, n):
+        c[k] = rho * c[k - 1] + u[k]
+    x = c + rng.normal(size=(n, 6)) * np.sqrt(1 - a)
+    share, fitted_rho = fit_offset_process(autocorrelation([x]))
+    np.testing.assert_allclose(share, a, atol=0.06)
+    np.testing.assert_allclose(fitted_rho, rho, atol=0.02)
+
+
+# ---------------------------------------------------------------- the fit on cached outputs
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    """A validation folder and a test folder whose sequences have the same names but other content."""
+    out = {}
+    for name, seed in (("val", 21), ("test", 31)):
+        root = tmp_path_factory.mktemp(name)
+        ds = from_dict({"sequences": [{"name": "00", "seed": seed, "duration_s": 20.0}]}, SyntheticDatasetConfig)
+        generate_dataset(root, ds, progress=False, log=lambda m: None)
+        out[name] = root
+    return out
+
+
+def _cached_with_correlated_errors(root, seed=0):
+    """A sequence without images and 'network' outputs made from its ground truth: an AR(1) offset (rho 0.95) plus
+    white noise on the pose 6-vector, and that total variance as the per-frame variance."""
+    from hybrid_vio.conventions import matrix_to_pose6
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config
+    seq = load_kitti_odometry(root, "00", with_images=False)
+    truth = matrix_to_pose6(seq.gt.relative())
+    sigma = np.array([0.02, 0.02, 0.05, 5e-4, 1e-3, 5e-4])
+    rng = np.random.default_rng(seed)
+    offset = np.zeros_like(truth)
+    for k in range(1, len(truth)):
+        offset[k] = 0.95 * offset[k - 1] + rng.normal(size=6) * sigma * np.sqrt(0.8 * (1 - 0.95 ** 2))
+    noisy = truth + offset + rng.normal(size=truth.shape) * sigma * np.sqrt(0.2)
+    return [CachedSequence(seq, load_graph_config(default_graph_config(seq, root)), noisy,
+                           np.tile(sigma ** 2, (len(truth), 1)))]
+
+
+def test_fit_is_reproducible_and_reports_every_candidate(folders):
+    cached = _cached_with_correlated_errors(folders["val"])
+    best, table = fit(cached, grid=SMALL_GRID)
+    best_again, table_again = fit(_cached_with_correlated_errors(folders["val"]), grid=SMALL_GRID)
+    assert best == best_again
+    assert [(r["name"], r["score"]) for r in table] == [(r["name"], r["score"]) for r in table_again]
+    assert {r["name"] for r in table} == {"per_frame", "autocorrelation", "grid t1 r1", "grid t1 r100",
+                                          "grid t30 r1", "grid t30 r100", "correlated t3 r10"}
+    assert table[0]["score"] == min(r["score"] for r in table) and best.name == table[0]["name"]
+    assert "graph_relative_in_95_ellipse" in table[0]
+    # the fitted offset process resembles the one the errors were made with (rho 0.95, share 0.8; 200 pairs only)
+    correlated = next(r for r in table if r["name"].startswith("correlated"))["model"]
+    assert np.all((np.array(correlated["rho"]) > 0.75) & (np.array(correlated["rho"]) < 0.995))
+    assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) < 0.99))
+
+
+# ---------------------------------------------------------------- validation only, old checkpoints
+@pytest.fixture(scope="module")
+def checkpoint(folders, tmp_path_factory):
+    """A tiny network trained on the validation folder's sequence (what it learns does not matter here)."""
+    from test_training import TINY_MODEL
+    from hybrid_vio.training import train
+    work = tmp_path_factory.mktemp("tiny_fit")
+    (work / "tiny.yaml").write_text(TINY_MODEL)
+    (work / "train.yaml").write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['00']\nepochs: 1\n"
+                                     "batch_size: 8\nmax_steps_per_epoch: 2\n")
+    train(work / "train.yaml", folders["test"], work / "run", show_progress=False, val_data=folders["val"])
+    return work / "run" / "checkpoints" / "best.pt"
+
+
+def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_folder(folders, checkpoint, capsys):
+    from hybrid_vio.training import load_checkpoint
+    record = load_checkpoint(checkpoint)["validation"]
+    assert record["sequences"] == {"00": sequence_fingerprint(folders["val"], "00")}
+    code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folders["test"]),
+                 "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "not one of this checkpoint's validation sequences" in err
+
+
+def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint, tmp_path, monkeypatch):
+    from hybrid_vio import fusion_fit
+    from hybrid_vio.training import load_checkpoint, load_network
+    out = tmp_path / "fitted.pt"
+    best, table = fit_checkpoint(checkpoint, folders["val"], out=out, grid=SMALL_GRID)
+    stored = load_checkpoint(out)
+    assert FusionNoiseModel.from_dict(stored["fusion_noise"]) == best
+    assert [r["name"] for r in stored["fusion_fit"]["table"]] == [r["name"] for r in table]
+    assert load_network(out).fusion_noise == best
+    monkeypatch.setattr(fusion_fit, "sequence_fingerprint", lambda data, name: "another sequence")
+    with pytest.raises(HybridVioError, match="validation sequences"):
+        fit_checkpoint(out, folders["val"], grid=SMALL_GRID)
+
+
+def test_checkpoint_without_fusion_model_loads_with_a_warning_and_runs_per_frame(folders, checkpoint, caplog):
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    from hybrid_vio.pipeline import run_sequence
+    from hybrid_vio.training import load_network
+    with caplog.at_level(logging.WARNING):
+        net = load_network(checkpoint)
+    assert net.fusion_noise == PER_FRAME
+    assert any("no fusion noise model" in r.getMessage() for r in caplog.records)
+    seq = load_kitti_odometry(folders["val"], "00")
+    result = run_sequence(seq, "fused", model=net)
+    explicit = run_sequence(seq, "fused", model=net, fusion_noise=PER_FRAME)
+    np.testing.assert_array_equal(result.trajectory.poses, explicit.trajectory.poses)
+    assert result.stats["accepted"] > 0
