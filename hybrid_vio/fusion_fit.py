@@ -34,8 +34,8 @@ log = logging.getLogger(__name__)
 TRANS_SCALES = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 ROT_SCALES = (1.0, 10.0, 100.0, 1000.0)
 CORRELATED_TRANS_SCALES = (1.0, 3.0, 10.0, 30.0)
-CORRELATED_ROT_SCALES = (1.0, 10.0, 100.0)
-ACF_MAX_LAG = 20
+CORRELATED_ROT_SCALES = (10.0, 100.0)
+ACF_FIT_LAGS = (20, 50, 100)  # frames: the offset process is fitted over lags 1..L, one candidate family per L
 CONSISTENCY_LAG_FRAMES = 10
 
 
@@ -166,12 +166,14 @@ def segment_lengths(cached: list[CachedSequence]) -> tuple[float, ...]:
 
 
 # ---------------------------------------------------------------- candidates
-def autocorrelation(z: list[np.ndarray], max_lag: int = ACF_MAX_LAG) -> np.ndarray:
-    """(max_lag, 6) autocorrelation of the normalised errors at lags 1..max_lag, pooled over sequences (each
-    centred on its own mean)."""
+def autocorrelation(z: list[np.ndarray], max_lag: int = max(ACF_FIT_LAGS)) -> np.ndarray:
+    """(max_lag, 6) autocorrelation of the normalised errors at lags 1..max_lag, pooled over sequences.
+
+    The errors are taken as zero-mean (the network is trained to be unbiased over its training data), not centred
+    on each sequence's own mean: a sequence's constant bias is part of its correlated error, and centring would
+    hide it (and bias the estimate of a slowly decaying autocorrelation downwards)."""
     num, den = np.zeros((max_lag, 6)), np.zeros(6)
-    for zz in z:
-        x = zz - zz.mean(axis=0)
+    for x in z:
         den += np.sum(x * x, axis=0)
         for lag in range(1, max_lag + 1):
             if len(x) > lag:
@@ -202,41 +204,78 @@ class Grid:
     rot_scales: tuple[float, ...] = ROT_SCALES
     correlated_trans_scales: tuple[float, ...] = CORRELATED_TRANS_SCALES
     correlated_rot_scales: tuple[float, ...] = CORRELATED_ROT_SCALES
+    acf_fit_lags: tuple[int, ...] = ACF_FIT_LAGS
 
 
 def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[FusionNoiseModel]:
     """Every noise model fitting compares (see the module docstring); scales in pose 6-vector order [t, psi]."""
-    acf = autocorrelation(normalised_errors(cached))
+    acf = autocorrelation(normalised_errors(cached), max(grid.acf_fit_lags))
     lag1 = np.clip(acf[0], 0.0, 0.99)
     models = [PER_FRAME.replace(label="per_frame"),
               FusionNoiseModel("inflated", scale=tuple((1 + lag1) / (1 - lag1)), label="autocorrelation")]
     for ts in grid.trans_scales:
         for rs in grid.rot_scales:
             models.append(FusionNoiseModel("inflated", scale=(ts,) * 3 + (rs,) * 3, label=f"grid t{ts:g} r{rs:g}"))
-    share, rho = fit_offset_process(acf)
-    for ts in grid.correlated_trans_scales:
-        for rs in grid.correlated_rot_scales:
-            models.append(FusionNoiseModel("correlated", scale=(ts,) * 3 + (rs,) * 3, correlated_share=tuple(share),
-                                           rho=tuple(rho), label=f"correlated t{ts:g} r{rs:g}"))
+    for max_lag in grid.acf_fit_lags:
+        share, rho = fit_offset_process(acf[:max_lag])
+        for ts in grid.correlated_trans_scales:
+            for rs in grid.correlated_rot_scales:
+                models.append(FusionNoiseModel("correlated", scale=(ts,) * 3 + (rs,) * 3,
+                                               correlated_share=tuple(share), rho=tuple(rho),
+                                               label=f"correlated L{max_lag} t{ts:g} r{rs:g}"))
     return models
 
 
-def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid()
+def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(), jobs: int = 1
         ) -> tuple[FusionNoiseModel, list[dict]]:
-    """Score every candidate; returns the best model and the table (one dict per candidate, best first), the
-    baseline and the best with the graph's relative-motion consistency."""
-    import sys
-
-    from tqdm import tqdm
+    """Score every candidate (in `jobs` processes); returns the best model and the table (one dict per candidate,
+    best first), the baseline and the best with the graph's relative-motion consistency. The replays are
+    deterministic, so the table does not depend on jobs."""
     models = candidate_models(cached, grid)
-    table = []
-    for model in tqdm(models, disable=not (progress and sys.stderr.isatty()), desc="fusion models", unit="model"):
-        table.append(evaluate_model(cached, model))
+    table = _evaluate_all(cached, models, progress, jobs)
     table.sort(key=lambda row: row["score"])
     best = FusionNoiseModel.from_dict(table[0]["model"])
     for row in (table[0], next(r for r in table if r["name"] == "per_frame")):
         row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
     return best, table
+
+
+def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
+    import sys
+
+    from tqdm import tqdm
+    bar = tqdm(total=len(models), disable=not (progress and sys.stderr.isatty()), desc="fusion models",
+               unit="model", dynamic_ncols=True)
+    if jobs <= 1:
+        rows = []
+        for model in models:
+            rows.append(evaluate_model(cached, model))
+            bar.update()
+        bar.close()
+        return rows
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: a forked child would inherit torch's thread pools in whatever state they are
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                             initargs=(cached,)) as pool:
+        rows = []
+        for row in pool.map(_worker_evaluate, models):
+            rows.append(row)
+            bar.update()
+    bar.close()
+    return rows
+
+
+_WORKER_CACHED: list[CachedSequence] = []
+
+
+def _worker_init(cached) -> None:
+    _WORKER_CACHED[:] = cached
+
+
+def _worker_evaluate(model: FusionNoiseModel) -> dict:
+    return evaluate_model(_WORKER_CACHED, model)
 
 
 def format_table(table: list[dict]) -> str:
@@ -254,7 +293,7 @@ def format_table(table: list[dict]) -> str:
 
 # ---------------------------------------------------------------- the checkpoint entry
 def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None = None,
-                   progress: bool = False, grid: Grid = Grid()) -> tuple[FusionNoiseModel, list[dict]]:
+                   progress: bool = False, grid: Grid = Grid(), jobs: int = 1) -> tuple[FusionNoiseModel, list[dict]]:
     """Fit the fusion noise model of `checkpoint` on its validation sequences in `val_data` and write the checkpoint
     with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences."""
     from hybrid_vio.training import load_checkpoint, load_network, save_checkpoint
@@ -272,7 +311,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
                     "validation set (fit-fusion will refuse any other sequence from now on)")
         record = validation_record(val_data, seqs)
     net = load_network(checkpoint)
-    best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid)
+    best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid, jobs)
     ckpt.update(fusion_noise=best.to_dict(), validation=record,
                 fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": "t_rel_pct + r_rel_deg_per_100m",
                             "table": table})

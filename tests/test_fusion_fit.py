@@ -21,7 +21,7 @@ from hybrid_vio.synthetic.generate import generate_dataset
 POSE6 = np.array([0.02, -0.01, 1.1, 0.002, 0.03, -0.001])
 VAR = np.array([1e-4, 2e-4, 4e-3, 1e-6, 4e-6, 2e-6])
 SMALL_GRID = Grid(trans_scales=(1.0, 30.0), rot_scales=(1.0, 100.0), correlated_trans_scales=(3.0,),
-                  correlated_rot_scales=(10.0,))
+                  correlated_rot_scales=(10.0,), acf_fit_lags=(20,))
 
 
 # ---------------------------------------------------------------- the models' factors
@@ -57,12 +57,12 @@ def test_model_round_trips_and_refuses_bad_values():
 
 
 # ---------------------------------------------------------------- statistics of the fit
-def test_autocorrelation_matches_numpy():
+def test_autocorrelation_is_the_zero_mean_one_pooled_over_sequences():
     rng = np.random.default_rng(1)
-    z = [rng.normal(size=(500, 6)).cumsum(axis=0) * 0.1 + rng.normal(size=(500, 6))]
+    z = [rng.normal(size=(500, 6)).cumsum(axis=0) * 0.1 + rng.normal(size=(500, 6)) + 0.3, rng.normal(size=(80, 6))]
     acf = autocorrelation(z, max_lag=5)
-    x = z[0][:, 2] - z[0][:, 2].mean()
-    expected = [np.dot(x[:-lag], x[lag:]) / np.dot(x, x) for lag in range(1, 6)]
+    x = [zz[:, 2] for zz in z]  # not centred: a sequence's own bias counts as correlated error
+    expected = [sum(np.dot(v[:-lag], v[lag:]) for v in x) / sum(np.dot(v, v) for v in x) for lag in range(1, 6)]
     np.testing.assert_allclose(acf[:, 2], expected, rtol=1e-12)
 
 
@@ -113,19 +113,20 @@ def _cached_with_correlated_errors(root, seed=0):
 
 
 def test_fit_is_reproducible_and_reports_every_candidate(folders):
+    """Same data, same table, also when the candidates are replayed in two processes."""
     cached = _cached_with_correlated_errors(folders["val"])
     best, table = fit(cached, grid=SMALL_GRID)
-    best_again, table_again = fit(_cached_with_correlated_errors(folders["val"]), grid=SMALL_GRID)
+    best_again, table_again = fit(_cached_with_correlated_errors(folders["val"]), grid=SMALL_GRID, jobs=2)
     assert best == best_again
     assert [(r["name"], r["score"]) for r in table] == [(r["name"], r["score"]) for r in table_again]
     assert {r["name"] for r in table} == {"per_frame", "autocorrelation", "grid t1 r1", "grid t1 r100",
-                                          "grid t30 r1", "grid t30 r100", "correlated t3 r10"}
+                                          "grid t30 r1", "grid t30 r100", "correlated L20 t3 r10"}
     assert table[0]["score"] == min(r["score"] for r in table) and best.name == table[0]["name"]
     assert "graph_relative_in_95_ellipse" in table[0]
     # the fitted offset process resembles the one the errors were made with (rho 0.95, share 0.8; 200 pairs only)
     correlated = next(r for r in table if r["name"].startswith("correlated"))["model"]
     assert np.all((np.array(correlated["rho"]) > 0.75) & (np.array(correlated["rho"]) < 0.995))
-    assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) < 0.99))
+    assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) <= 0.99))
 
 
 # ---------------------------------------------------------------- validation only, old checkpoints
