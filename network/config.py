@@ -75,6 +75,12 @@ class InertialEncoderConfig:
     """WaveNet: dilation of each layer (the paper: four layers, doubling)."""
     residual_1x1: bool = True
     """WaveNet: 1x1 convolutions on the residual and skip paths (as in WaveNet); false: identity paths."""
+    output_stack: bool = False
+    """WaveNet: WaveNet's own output stack after the skip sum, ReLU -> 1x1 conv -> ReLU -> 1x1 conv (the paper
+    hands the skip sum on as it is: false)."""
+    time_reduction: Literal["last", "mean", "last+mean"] = "last"
+    """WaveNet: how the time axis of the skip sum becomes F_I: its last step (whose receptive field holds every
+    sample of the interval), its mean over the interval's steps, or the sum of both."""
     lstm_hidden: int = 64
     """LSTM variant: hidden size; F_I has this length."""
     lstm_layers: int = 2

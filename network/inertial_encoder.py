@@ -14,9 +14,11 @@ F_I = sum of the layers' (skip) outputs. Choices where the paper is vague:
 - With `residual_1x1` (default, as in WaveNet) the residual and skip paths are 1x1 convolutions of z; without it
   they are z itself. The last layer has no residual 1x1 convolution: only skip outputs are summed (Eq. 3), so
   its residual output would feed nothing (and never get a gradient).
-- Reduction over time: the LAST time step of the summed skip outputs. With causal convolutions it is the only step
-  whose receptive field holds every sample of the interval (earlier steps see zero padding), and it mirrors the
-  LSTM variant, which also hands on its last hidden state.
+- Reduction over time (`time_reduction`): by default the LAST time step of the summed skip outputs. With causal
+  convolutions it is the only step whose receptive field holds every sample of the interval (earlier steps see
+  zero padding), and it mirrors the LSTM variant, which also hands on its last hidden state. `mean` averages the
+  steps (an average of accelerations is what a velocity change is made of); `last+mean` adds both.
+- `output_stack`: WaveNet's ReLU -> 1x1 -> ReLU -> 1x1 after the skip sum (the paper passes the sum on directly).
 """
 from __future__ import annotations
 
@@ -62,6 +64,8 @@ class WaveNetEncoder(nn.Module):
         n = len(cfg.dilations)
         self.layers = nn.ModuleList(_GatedCausalLayer(cfg.channels, cfg.kernel_size, d, cfg.residual_1x1, i == n - 1)
                                     for i, d in enumerate(cfg.dilations))
+        self.output = nn.Sequential(nn.ReLU(), nn.Conv1d(cfg.channels, cfg.channels, 1), nn.ReLU(),
+                                    nn.Conv1d(cfg.channels, cfg.channels, 1)) if cfg.output_stack else None
 
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         x = self.input((imu / self.scale).transpose(1, 2))
@@ -69,7 +73,14 @@ class WaveNetEncoder(nn.Module):
         for layer in self.layers:
             x, skip = layer(x)
             skip_sum = skip_sum + skip
-        return skip_sum[:, :, -1]
+        if self.output is not None:
+            skip_sum = self.output(skip_sum)
+        reduction = self.cfg.time_reduction
+        if reduction == "last":
+            return skip_sum[:, :, -1]
+        if reduction == "mean":
+            return skip_sum.mean(dim=2)
+        return skip_sum[:, :, -1] + skip_sum.mean(dim=2)
 
 
 class LstmInertialEncoder(nn.Module):

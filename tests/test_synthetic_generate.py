@@ -240,3 +240,34 @@ def test_jobs_must_be_positive(tmp_path, capsys):
         """)
     assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "o"), "--jobs", "0"]) == 2
     assert "--jobs" in capsys.readouterr().err
+
+
+def test_kitti_motion_in_several_worlds_keeps_motion_and_imu_and_varies_the_scene(kitti_dir, tmp_path):
+    """--worlds 3: 04, 04_w1, 04_w2 share poses and IMU; world 0 is the single-world rendering; the others differ
+    in their images and say which conditions they drew; two processes write the same files as one."""
+    import hashlib
+    import json
+    one, two, single = tmp_path / "one", tmp_path / "two", tmp_path / "single"
+    common = ["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "--max-frames", "8", "--no-progress"]
+    assert main(common + ["--worlds", "3", "--jobs", "1", "--out", str(one)]) == 0
+    assert main(common + ["--worlds", "3", "--jobs", "2", "--out", str(two)]) == 0
+    assert main(common + ["--out", str(single)]) == 0
+
+    def digest(root, name):  # file bytes; the .mat by content (its header holds its creation time)
+        files = sorted(p for p in (root / "sequences" / name).rglob("*") if p.is_file()) + [root / "poses" /
+                                                                                          f"{name}.txt"]
+        out = {p.relative_to(root).as_posix(): hashlib.md5(p.read_bytes()).hexdigest() for p in files}
+        out["imu"] = hashlib.md5(scipy.io.loadmat(root / "imu" / f"{name}.mat")["imu_data_interp"].tobytes()).digest()
+        return out
+
+    for name in ("04", "04_w1", "04_w2"):
+        assert digest(one, name) == digest(two, name)
+    assert digest(one, "04") == digest(single, "04")
+    worlds = [load_kitti_odometry(one, name) for name in ("04", "04_w1", "04_w2")]
+    for w in worlds[1:]:
+        np.testing.assert_array_equal(w.gt.poses, worlds[0].gt.poses)
+        np.testing.assert_array_equal(w.imu.accel_m_s2, worlds[0].imu.accel_m_s2)
+        assert not np.array_equal(w.images.read(4), worlds[0].images.read(4))
+    summary = {s["name"]: s for s in json.loads((one / "generation.json").read_text())["sequences"]}
+    assert set(summary) == {"04", "04_w1", "04_w2"} and summary["04_w2"]["trajectory"] == "04"
+    assert summary["04_w1"]["world_settings"] != summary["04_w2"]["world_settings"]

@@ -25,13 +25,16 @@ def register(subparsers) -> None:
                                      "poses/)")
     p.add_argument("--calib", help="with --kitti-motion: IMU timing calibration file (default: "
                                    "configs/calibration/kitti_imu.yaml if present, else the data README's values)")
+    p.add_argument("--worlds", type=int, default=1,
+                   help="with --kitti-motion: render each trajectory in this many worlds (NN, NN_w1, ...: other "
+                        "layout, textures, light and conditions per world, seeded; default 1)")
     p.add_argument("--max-frames", type=int, help="cut every sequence to its first N frames")
     p.add_argument("--out", required=True, help="output folder (KITTI layout)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace sequences that already exist in --out (their old images are deleted first)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                   help="with --config: sequences rendered in parallel processes (default: one per CPU core; the "
-                        "files do not depend on it)")
+                   help="sequences rendered in parallel processes (default: one per CPU core; the files do not "
+                        "depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -43,6 +46,8 @@ def run(args) -> int:
 
     if args.jobs < 1:
         raise HybridVioError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.worlds < 1 or (args.worlds > 1 and not args.kitti_motion):
+        raise HybridVioError(f"--worlds must be at least 1 and goes with --kitti-motion, got {args.worlds}")
     if args.max_frames is not None and args.max_frames < 4:
         raise HybridVioError(f"--max-frames must be at least 4, got {args.max_frames}")
     out = Path(args.out)
@@ -59,10 +64,11 @@ def run(args) -> int:
         if args.imu_dir is not None and not Path(args.imu_dir).is_dir():
             raise HybridVioError("IMU folder not found", path=args.imu_dir)
         cfg = load_config(args.render_config, KittiMotionConfig) if args.render_config else KittiMotionConfig()
-        generate_kitti_motion(args.kitti_motion, args.seqs, out, imu_dir=args.imu_dir, calib_file=args.calib,
-                              cfg=cfg, max_frames=args.max_frames, progress=not args.no_progress,
-                              overwrite=args.overwrite)
-        print(f"wrote {len(args.seqs)} sequence(s) to {out}")
+        summaries = generate_kitti_motion(args.kitti_motion, args.seqs, out, imu_dir=args.imu_dir,
+                                          calib_file=args.calib, cfg=cfg, max_frames=args.max_frames,
+                                          progress=not args.no_progress, overwrite=args.overwrite,
+                                          worlds=args.worlds, jobs=args.jobs)
+        print(f"wrote {len(summaries)} sequence(s) to {out}")
         return 0
     if args.seqs or args.imu_dir or args.calib or args.render_config:
         raise HybridVioError("--seqs, --imu-dir, --calib and --render-config go with --kitti-motion")

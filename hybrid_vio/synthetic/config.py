@@ -245,6 +245,49 @@ def kitti_oxts_imu() -> ImuConfig:
 
 
 @dataclass(frozen=True)
+class WorldVariationConfig:
+    """How the extra worlds of `generate --kitti-motion --worlds K` differ from the first (world 0 is the configured
+    world and conditions): every extra world draws its own layout and textures (its seed), sun, and, with these
+    probabilities, light, wet ground, low texture, motion blur and exposure flicker. No faults: the training
+    windows stay complete."""
+
+    overcast_probability: float = 0.3
+    """Share of extra worlds under overcast light."""
+    low_light_probability: float = 0.15
+    """Share of extra worlds at dusk (low light); the rest are day."""
+    wet_ground_probability: float = 0.25
+    """Share of extra worlds with a wet, reflecting road."""
+    low_texture_probability: float = 0.1
+    """Share of extra worlds with low texture contrast."""
+    motion_blur_probability: float = 0.2
+    """Share of extra worlds with motion blur (exposure drawn from motion_blur_exposure_s)."""
+    motion_blur_exposure_s: tuple[float, float] = (0.004, 0.012)
+    """Range of the exposure time of blurred worlds."""
+    flicker_probability: float = 0.2
+    """Share of extra worlds with exposure flicker (log-gain std drawn from flicker_std)."""
+    flicker_std: tuple[float, float] = (0.03, 0.12)
+    """Range of the per-frame log-gain standard deviation of flickering worlds."""
+    building_probability: tuple[float, float] = (0.5, 0.95)
+    """Range of the share of slots along the road holding a building."""
+    objects_per_100m: tuple[float, float] = (4.0, 20.0)
+    """Range of parked objects per 100 m."""
+    poles_per_100m: tuple[float, float] = (2.0, 10.0)
+    """Range of poles per 100 m."""
+
+    def __post_init__(self):
+        for name in ("overcast_probability", "low_light_probability", "wet_ground_probability",
+                     "low_texture_probability", "motion_blur_probability", "flicker_probability"):
+            _check_range(name, getattr(self, name), 0.0, 1.0)
+        if self.overcast_probability + self.low_light_probability > 1.0:
+            raise ValueError("overcast_probability + low_light_probability must not exceed 1")
+        _check_pair("motion_blur_exposure_s", self.motion_blur_exposure_s, 0.0, 0.2)
+        _check_pair("flicker_std", self.flicker_std, 0.0, 1.0)
+        _check_pair("building_probability", self.building_probability, 0.0, 1.0)
+        _check_pair("objects_per_100m", self.objects_per_100m, 0.0, 200.0)
+        _check_pair("poles_per_100m", self.poles_per_100m, 0.0, 200.0)
+
+
+@dataclass(frozen=True)
 class KittiMotionConfig:
     """Rendering along real KITTI ground-truth trajectories (`hybrid-vio generate --kitti-motion`)."""
 
@@ -257,7 +300,9 @@ class KittiMotionConfig:
     conditions: ConditionsConfig = field(default_factory=ConditionsConfig)
     """Hard conditions for all sequences (faults apply to the images and simulated IMU only)."""
     seed: int = 0
-    """Base seed; sequence NN uses seed + int(NN)."""
+    """Base seed; sequence NN uses seed + int(NN) (its extra worlds: that and the world's number)."""
+    world_variation: WorldVariationConfig = field(default_factory=WorldVariationConfig)
+    """How the extra worlds of --worlds K differ from the first."""
 
     def __post_init__(self):
         _check_range("seed", self.seed, 0, 2**31 - 101)

@@ -16,6 +16,7 @@ summary per sequence).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -34,7 +35,7 @@ from hybrid_vio.io_utils import atomic_write, write_json
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
 from hybrid_vio.synthetic import conditions as cnd
 from hybrid_vio.synthetic.config import (ConditionsConfig, ImuConfig, KittiMotionConfig, SequenceConfig,
-                                         SyntheticDatasetConfig)
+                                         SyntheticDatasetConfig, WorldConfig)
 from hybrid_vio.synthetic.imu_sim import SimulatedImu, simulate_imu
 from hybrid_vio.synthetic.motion import generate_motion, trajectory_motion
 from hybrid_vio.synthetic.render import Renderer, intrinsics_from_fov, scale_intrinsics
@@ -236,92 +237,170 @@ def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming,
     return README_KITTI_TIMING, README_KITTI_TIMING.source
 
 
+def world_name(seq: str, world: int) -> str:
+    """The sequence name of world `world` of KITTI sequence `seq` ('07' for world 0, '07_w2' for world 2)."""
+    return seq if world == 0 else f"{seq}_w{world}"
+
+
+def world_conditions(cfg: KittiMotionConfig, rng: np.random.Generator) -> tuple[ConditionsConfig, WorldConfig]:
+    """The conditions and scene settings of one extra world, drawn with `cfg.world_variation`'s probabilities."""
+    v = cfg.world_variation
+    u = rng.random()
+    light = "overcast" if u < v.overcast_probability else (
+        "low_light" if u < v.overcast_probability + v.low_light_probability else "day")
+    blur = float(rng.uniform(*v.motion_blur_exposure_s)) if rng.random() < v.motion_blur_probability else 0.0
+    flicker = float(rng.uniform(*v.flicker_std)) if rng.random() < v.flicker_probability else 0.0
+    cond = dataclasses.replace(cfg.conditions, light=light, wet_ground=bool(rng.random() < v.wet_ground_probability),
+                               low_texture=bool(rng.random() < v.low_texture_probability),
+                               motion_blur_exposure_s=blur, exposure_flicker=flicker)
+    world = dataclasses.replace(cfg.world, building_probability=float(rng.uniform(*v.building_probability)),
+                                objects_per_100m=float(rng.uniform(*v.objects_per_100m)),
+                                poles_per_100m=float(rng.uniform(*v.poles_per_100m)))
+    return cond, world
+
+
 def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Path, *,
                           imu_dir: str | Path | None = None, calib_file: str | Path | None = None,
                           cfg: KittiMotionConfig = KittiMotionConfig(), max_frames: int | None = None,
                           progress: bool = True, log: Callable[[str], None] = print,
-                          overwrite: bool = False) -> list[dict]:
+                          overwrite: bool = False, worlds: int = 1, jobs: int = 1) -> list[dict]:
     """Render images along real KITTI ground truth and pair them with the real IMU where a file exists.
 
     kitti_root holds poses/NN.txt; imu_dir (default kitti_root/imu) holds NN.mat; max_frames cuts each sequence
-    (tests). Writes out/{poses,imu,sequences}/... and out/generation.json; returns the per-sequence summaries.
+    (tests). worlds: each trajectory is rendered in that many worlds (`world_name`: NN, NN_w1, ...; world 0 is
+    the configured one, the others drawn by `world_conditions`), each with the same motion and IMU. jobs: render
+    in that many processes (the files do not depend on it). Writes out/{poses,imu,sequences}/... and
+    out/generation.json (entries of other sequences already there are kept); returns the summaries.
     """
     kitti_root = Path(kitti_root)
     imu_dir = Path(imu_dir) if imu_dir is not None else kitti_root / "imu"
-    prepare_output(out, list(seqs), overwrite)
-    real_timing, timing_from = None, None
-    summaries = []
-    for seq in seqs:
-        start = time.perf_counter()
-        poses_path = kitti_root / "poses" / f"{seq}.txt"
-        poses = read_kitti_poses(poses_path)
-        n_full = len(poses)
-        n = n_full if max_frames is None else min(n_full, max_frames)
-        if n < 4:
-            raise HybridVioError(f"sequence {seq} needs at least 4 frames, has {n}", path=poses_path)
-        poses = poses[:n]
-        r_world, r_imu, r_faults, r_image, r_light = _seeds(cfg.seed + int(seq), 5)
-        cond = cfg.conditions
-        base = kitti_calibration(seq)
-        T_cam_imu = base.T_cam_imu
-        mat_path = imu_dir / f"{seq}.mat"
-        frame_valid = None
-        gravity = None
-        imu_truth = None
-        if real_timing is None:
-            real_timing, timing_from = resolve_kitti_timing(calib_file)
-            log(f"KITTI IMU timing from {timing_from}: frame period {real_timing.frame_period_s:.6f} s, image k "
-                f"at row 10 k + {real_timing.image_row_offset:.3f}, rotation correction "
-                f"{np.round(np.array(real_timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
-        # A simulated IMU gets the real one's clock and data frame too: the network learns the IMU's timing and
-        # mounting implicitly, so a stand-in on another clock (0.1 s instead of 0.104 s per frame) is a different
-        # sensor to it (it was 2-5 times less accurate in rotation on such 09/10 than on 07).
-        timing = real_timing
-        if mat_path.is_file():
-            rows = _read_real_imu(mat_path, n_full)[:(n - 1) * ROWS_PER_FRAME + 1]
-            imu_source = "real"
-            said = f"real IMU from {mat_path}"
-        else:
-            imu_source = "simulated"
-            said = f"no {mat_path}: simulated IMU on the real IMU's clock and data frame"
-        period = timing.frame_period_s
-        t_s = np.arange(n) * period
-        T_render_cam = T_RENDER_KITTI @ poses
-        cam_motion = trajectory_motion(t_s, T_render_cam)
-        if imu_source == "simulated":
-            imu_truth, gravity = simulate_kitti_imu(poses, T_cam_imu, timing, cfg.imu, r_imu)
-            frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
-            rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
-        nominal_body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # for the velocity truth
-
-        road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
-        ground = PathGround(road)
-        world = build_world(road, cfg.world, r_world, ground=ground, low_texture=cond.low_texture)
-        cam = scale_intrinsics(base.camera, cfg.camera.width, cfg.camera.height)
-        renderer = _renderer(world, cam, cond, cfg.world.max_range_m, r_light)
-        dropped = cnd.dropped_frames(n, cond.dropped_frame_probability, r_faults)
-        times = cnd.jitter_times(t_s, cond.timestamp_jitter_s, r_faults)
-        gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
-        calib = Calibration(cam, T_cam_imu, source=f"{base.source}; intrinsics scaled to "
-                                                   f"{cam.width}x{cam.height}")
-        log(f"sequence {seq}: {said}")
-        images = _frames(renderer, lambda t: cam_motion.pose(np.clip(t, t_s[0], t_s[-1])), t_s, cond, dropped,
-                         gains, r_image, f"seq {seq}" if progress else None)
-        write_kitti_sequence(out, seq, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
-                             imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
-                             cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,
-                             gravity_world_m_s2=gravity, images=images, graph_config="kitti")
-        velocity = nominal_body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
-        _write_truth(out, seq, t_s, velocity, imu_truth, dropped,
-                     frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
-        summaries.append({"name": seq, "frames": n, "imu_source": imu_source, "imu_file": str(mat_path)
-                          if imu_source == "real" else None, "imu_timing": to_dict(timing),
-                          "dropped_frames": int(dropped.sum()), "conditions": cnd.describe(cond),
-                          "seconds": round(time.perf_counter() - start, 2)})
-    write_json(Path(out) / "generation.json", {"source": "kitti-motion", "kitti_root": str(kitti_root),
-                                               "imu_dir": str(imu_dir), "config": to_dict(cfg),
-                                               "sequences": summaries})
+    items = [(seq, w) for seq in seqs for w in range(worlds)]
+    prepare_output(out, [world_name(seq, w) for seq, w in items], overwrite)
+    timing, timing_from = resolve_kitti_timing(calib_file)
+    log(f"KITTI IMU timing from {timing_from}: frame period {timing.frame_period_s:.6f} s, image k at row 10 k + "
+        f"{timing.image_row_offset:.3f}, rotation correction "
+        f"{np.round(np.array(timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
+    job = dict(kitti_root=kitti_root, out=Path(out), imu_dir=imu_dir, timing=timing, cfg=cfg, max_frames=max_frames)
+    if jobs > 1 and len(items) > 1:
+        summaries = _kitti_motion_in_processes(items, job, min(jobs, len(items)), progress, log)
+    else:
+        summaries = []
+        for seq, w in items:
+            summaries.append(kitti_motion_sequence(seq, w, progress=progress, **job))
+            log(_describe_kitti_motion(summaries[-1]))
+    _update_generation_json(Path(out) / "generation.json", summaries,
+                            {"source": "kitti-motion", "kitti_root": str(kitti_root), "imu_dir": str(imu_dir),
+                             "config": to_dict(cfg)})
     return summaries
+
+
+def _describe_kitti_motion(s: dict) -> str:
+    imu = f"real IMU from {s['imu_file']}" if s["imu_source"] == "real" else \
+        f"no {s['imu_file']}: simulated IMU on the real IMU's clock and data frame"
+    return f"sequence {s['name']}: {imu}; {s['frames']} frames, {s['conditions']}; {s['seconds']} s"
+
+
+def _update_generation_json(path: Path, summaries: list[dict], header: dict) -> None:
+    """Write generation.json with these summaries replacing entries of the same names (others are kept)."""
+    import json
+    previous = []
+    if path.is_file():
+        try:
+            previous = json.loads(path.read_text()).get("sequences", [])
+        except (ValueError, AttributeError):
+            previous = []
+    names = {s["name"] for s in summaries}
+    kept = [s for s in previous if isinstance(s, dict) and s.get("name") not in names]
+    write_json(path, {**header, "sequences": sorted(kept + summaries, key=lambda s: s["name"])})
+
+
+def _kitti_motion_in_processes(items, job: dict, jobs: int, progress: bool, log) -> list[dict]:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(kitti_motion_sequence, seq, w, progress=False, **job): i
+                   for i, (seq, w) in enumerate(items)}
+        summaries: list[dict | None] = [None] * len(futures)
+        bar = tqdm(total=len(futures), desc=f"sequences ({jobs} processes)", unit="seq", disable=not progress,
+                   dynamic_ncols=True)
+        for done in as_completed(futures):
+            summaries[futures[done]] = summary = done.result()
+            with tqdm.external_write_mode():
+                log(_describe_kitti_motion(summary))
+            bar.update()
+        bar.close()
+    return summaries
+
+
+def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, imu_dir: Path,
+                          timing: KittiImuTiming, cfg: KittiMotionConfig, max_frames: int | None,
+                          progress: bool) -> dict:
+    """Render world `world` of KITTI sequence `seq` into out (as `world_name(seq, world)`); returns its summary.
+
+    World 0 draws from seed + int(seq) exactly as a single-world dataset does; world w > 0 from (seed + int(seq),
+    w), with conditions and scene settings of `world_conditions`."""
+    start = time.perf_counter()
+    name = world_name(seq, world)
+    poses_path = kitti_root / "poses" / f"{seq}.txt"
+    poses = read_kitti_poses(poses_path)
+    n_full = len(poses)
+    n = n_full if max_frames is None else min(n_full, max_frames)
+    if n < 4:
+        raise HybridVioError(f"sequence {seq} needs at least 4 frames, has {n}", path=poses_path)
+    poses = poses[:n]
+    if world == 0:
+        r_world, r_imu, r_faults, r_image, r_light = _seeds(cfg.seed + int(seq), 5)
+        cond, world_cfg = cfg.conditions, cfg.world
+    else:
+        r_world, r_imu, r_faults, r_image, r_light, r_variation = [
+            np.random.default_rng(s) for s in np.random.SeedSequence([cfg.seed + int(seq), world]).spawn(6)]
+        cond, world_cfg = world_conditions(cfg, r_variation)
+    base = kitti_calibration(seq)
+    T_cam_imu = base.T_cam_imu
+    mat_path = imu_dir / f"{seq}.mat"
+    frame_valid, gravity, imu_truth = None, None, None
+    period = timing.frame_period_s
+    t_s = np.arange(n) * period
+    # A simulated IMU gets the real one's clock and data frame too: the network learns the IMU's timing and
+    # mounting implicitly, so a stand-in on another clock is a different sensor to it.
+    if mat_path.is_file():
+        rows = _read_real_imu(mat_path, n_full)[:(n - 1) * ROWS_PER_FRAME + 1]
+        imu_source = "real"
+    else:
+        imu_source = "simulated"
+        imu_truth, gravity = simulate_kitti_imu(poses, T_cam_imu, timing, cfg.imu, r_imu)
+        frame_valid = cnd.imu_gaps(n, period, cond.imu_gaps_per_minute, cond.imu_gap_duration_s, r_faults)
+        rows = cnd.fill_imu_gaps(imu_truth.rows(), frame_valid, ROWS_PER_FRAME)
+    T_render_cam = T_RENDER_KITTI @ poses
+    cam_motion = trajectory_motion(t_s, T_render_cam)
+    nominal_body = trajectory_motion(t_s, T_render_cam @ T_cam_imu)  # for the velocity truth
+
+    road = T_render_cam[:, :3, 3] - np.array([0.0, 0.0, KITTI_CAMERA_HEIGHT_M])
+    world_model = build_world(road, world_cfg, r_world, ground=PathGround(road), low_texture=cond.low_texture)
+    cam = scale_intrinsics(base.camera, cfg.camera.width, cfg.camera.height)
+    renderer = _renderer(world_model, cam, cond, world_cfg.max_range_m, r_light)
+    dropped = cnd.dropped_frames(n, cond.dropped_frame_probability, r_faults)
+    times = cnd.jitter_times(t_s, cond.timestamp_jitter_s, r_faults)
+    gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
+    calib = Calibration(cam, T_cam_imu, source=f"{base.source}; intrinsics scaled to {cam.width}x{cam.height}")
+    images = _frames(renderer, lambda t: cam_motion.pose(np.clip(t, t_s[0], t_s[-1])), t_s, cond, dropped,
+                     gains, r_image, f"seq {name}" if progress else None)
+    write_kitti_sequence(out, name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
+                         imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
+                         cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,
+                         gravity_world_m_s2=gravity, images=images, graph_config="kitti")
+    velocity = nominal_body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
+    _write_truth(out, name, t_s, velocity, imu_truth, dropped,
+                 frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
+    return {"name": name, "trajectory": seq, "world": world, "frames": n, "imu_source": imu_source,
+            "imu_file": str(mat_path), "imu_timing": to_dict(timing),
+            "dropped_frames": int(dropped.sum()), "conditions": cnd.describe(cond),
+            "world_settings": {k: getattr(world_cfg, k) for k in ("building_probability", "objects_per_100m",
+                                                                   "poles_per_100m")},
+            "seconds": round(time.perf_counter() - start, 2)}
 
 
 def simulate_kitti_imu(poses_T_world_cam: np.ndarray, T_cam_imu: np.ndarray, timing: KittiImuTiming, imu: ImuConfig,
