@@ -220,7 +220,7 @@ def test_official_times_are_cross_checked(tmp_path, capsys):
 
 def test_frame_range_of_the_synced_drive(tmp_path):
     """A sequence that starts inside its drive (like 08: frames 1100-5170) takes those synced frames' times."""
-    from hybrid_vio.commands.prepare_kitti import prepare_sequence
+    from hybrid_vio.datasets.kitti_raw import prepare_sequence
 
     raw, odom, out = tmp_path / "raw", tmp_path / "odom", tmp_path / "out"
     frame_t_ns, raw_t_ns = make_raw(raw, n_sync=120, drive="0099")

@@ -3,11 +3,9 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_trajectory
-from hybrid_vio.trajectory import Trajectory
+from hybrid_vio.sync import associate
 
 VERTICAL_AXIS = {"kitti": 1, "tum": 2, "euroc": 2}
 
@@ -29,19 +27,6 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--plot", metavar="OUT.png", help="write a top view and the error per segment length")
     p.set_defaults(func=run)
-
-
-def associate(gt: Trajectory, est: Trajectory, max_diff_s: float) -> tuple[Trajectory, Trajectory]:
-    """Pairs of poses whose timestamps differ by at most max_diff_s (nearest estimate for each truth pose)."""
-    idx = np.clip(np.searchsorted(est.t_s, gt.t_s), 1, len(est) - 1)
-    left_closer = np.abs(est.t_s[idx - 1] - gt.t_s) <= np.abs(est.t_s[idx] - gt.t_s)
-    nearest = np.where(left_closer, idx - 1, idx)
-    ok = np.abs(est.t_s[nearest] - gt.t_s) <= max_diff_s
-    _, unique = np.unique(nearest[ok], return_index=True)
-    gt_idx = np.flatnonzero(ok)[unique]
-    if len(gt_idx) < 2:
-        raise HybridVioError(f"fewer than 2 poses of the estimate lie within {max_diff_s} s of a ground-truth pose")
-    return gt.subset(gt_idx), est.subset(nearest[gt_idx])
 
 
 def run(args) -> int:
