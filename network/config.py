@@ -148,10 +148,8 @@ class LossConfig:
     kind: Literal["frame", "frame+seq"] = "frame+seq"
     """`frame`: per-frame loss only; `frame+seq`: adds the multi-state sequence loss (MC)."""
     lambda_1: float = 10.0
-    """Weight of the rotation RMSE in L_frame (Eq. 13). The paper gives no value. 100 (radians are ~100x smaller
-    than metres per frame) was tried first: the rotation gradients then swamped the shared layers and after 300
-    steps the predicted forward motion correlated 0.23 with the truth (0.98 with 10, 0.99 with 1), while the
-    rotation error was alike; 10 keeps the rotation error lowest of the two that learn translation."""
+    """Weight of the rotation RMSE in L_frame (Eq. 13); the paper gives no value. Larger weights let the rotation
+    gradients swamp the shared layers, so translation is not learnt (docs/experiments.md)."""
     lambda_2: float = 10.0
     """Weight of the rotation RMSE in L_seq (Eq. 15)."""
     seq_weight: float = 1.0

@@ -13,11 +13,9 @@ to F_V. Choices where the paper is vague:
   explicitly too): PyTorch's default conv init shrinks the input-dependent signal about 3x per conv + ReLU, which
   leaves F_V nearly the same for every input at initialisation, six layers down.
 - Input normalisation happens here: images come in as floats in [0, 1] and each image (each channel of the
-  pair) is standardised to zero mean and unit variance over its pixels. Centring alone (subtracting 0.5) was
-  tried first: on overcast, low-light and low-texture images (pixel std ~0.05-0.1) the signal entering conv1 was
-  so small that, after training, F_V varied by 0.2% of its magnitude between inputs and the network predicted a
-  constant forward motion (the IMU path carried the rest). Standardising gives conv1 unit-variance input in every
-  lighting and removes exposure flicker between the two frames, which is not motion.
+  pair) is standardised to zero mean and unit variance over its pixels, so that conv1 gets unit-variance input
+  in every lighting (dark, low-contrast images would otherwise barely reach it: docs/experiments.md) and exposure
+  flicker between the two frames, which is not motion, is removed.
 """
 from __future__ import annotations
 

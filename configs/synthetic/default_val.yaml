@@ -1,8 +1,7 @@
 # Default synthetic validation set: 8 sequences of 40 s (401 frames each), seeds disjoint from train and test, one
 # of each of the training set's eight kinds (clear, overcast, wet, low texture, blur + flicker, low light + drops,
 # wet + IMU gaps + jitter, free 6-DoF motion). It chooses the best epoch and fits the variance scale, so it has to
-# hold every condition the network meets: a 2-sequence set (clear, wet) fitted a scale that left 77-80% of the
-# errors of the test sequences 00 and 02 inside the 95% ellipse.
+# hold every condition the network meets (docs/experiments.md).
 # hybrid-vio generate --config configs/synthetic/default_val.yaml --out data/synthetic/val
 camera:
   width: 192
