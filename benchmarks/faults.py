@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -93,7 +94,7 @@ def ensure_data(seq_name: str) -> Path:
 
 
 # ---------------------------------------------------------------- scenarios
-def build_scenarios(seq, warn):
+def build_scenarios(seq):
     """name -> (sequence, measurement filter or None, image-fault frame mask or None)."""
     from hybrid_vio import faults as F
     n = len(seq)
@@ -110,12 +111,12 @@ def build_scenarios(seq, warn):
     scen[f"overexposed_2s{NO_CHECK}"] = scen["overexposed_2s"]
     scen["outliers_5pct"] = lambda: (seq, F.OutlierInjector(0.05, SEED), None)
     some = np.random.default_rng(SEED).choice(np.arange(1, n), size=max(1, n // 100), replace=False)
-    scen["duplicated_frames"] = lambda: (F.sanitize_camera_stream(F.duplicate_frames(seq, some), warn), None, None)
-    scen["duplicated_timestamps"] = lambda: (F.sanitize_camera_stream(F.repeat_timestamps(seq, some), warn),
+    scen["duplicated_frames"] = lambda: (F.sanitize_camera_stream(F.duplicate_frames(seq, some)), None, None)
+    scen["duplicated_timestamps"] = lambda: (F.sanitize_camera_stream(F.repeat_timestamps(seq, some)),
                                              None, None)
     scen["jitter_2ms"] = lambda: (F.jitter_timestamps(seq, 0.002, SEED), None, None)
     scen["jitter_10ms"] = lambda: (F.jitter_timestamps(seq, 0.010, SEED), None, None)
-    scen["nan_imu_1pct"] = lambda: (F.sanitize_imu(seq, F.nan_imu_samples(seq, 0.01, SEED), warn), None, None)
+    scen["nan_imu_1pct"] = lambda: (F.sanitize_imu(seq, F.nan_imu_samples(seq, 0.01, SEED)), None, None)
     return scen
 
 
@@ -297,8 +298,9 @@ def main(argv=None) -> int:
     except HybridVioError as err:
         print(f"faults: error: {err}", file=sys.stderr)
         return 2
-    boundary_warnings: list[str] = []
-    scenarios = build_scenarios(seq, boundary_warnings.append)
+    boundary_warnings = _BoundaryWarnings()
+    logging.getLogger("hybrid_vio.sanitize").addHandler(boundary_warnings)
+    scenarios = build_scenarios(seq)
     names = list(scenarios) if args.scenarios is None else ["clean"] + [s for s in args.scenarios if s != "clean"]
     unknown = [s for s in names if s not in scenarios]
     if unknown:
@@ -307,10 +309,10 @@ def main(argv=None) -> int:
         return 2
     rows = {}
     for name in names:
-        before = len(boundary_warnings)
+        before = len(boundary_warnings.messages)
         rows[name] = run_scenario(name, scenarios[name], model, graph_config,
                                   rows["clean"]["t_rel_pct"] if "clean" in rows else None)
-        extra = boundary_warnings[before:]
+        extra = boundary_warnings.messages[before:]
         if extra:
             rows[name]["warnings"] += len(extra)
             rows[name]["boundary_warning"] = extra[0]
@@ -323,6 +325,17 @@ def main(argv=None) -> int:
         print(f"fault suite: sequence {args.seq} of {data}, checkpoint {checkpoint}, fused mode")
         print(format_table(rows))
     return 0 if all(r["graceful"] for r in rows.values()) else 1
+
+
+class _BoundaryWarnings(logging.Handler):
+    """Collects the boundary sanitisers' warnings (one per dropped kind of sample), for the table's count."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
 
 
 if __name__ == "__main__":

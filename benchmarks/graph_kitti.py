@@ -7,12 +7,12 @@ frame), default sr = 0.002 rad, st = 0.03 m per frame. The estimator is told the
 T_true * Exp(xi_out) with a rotation of 0.05-0.3 rad and a translation of 0.5-2 m about / along random axes.
 
 Navigation frame: the ground-truth world (camera 0 at frame 0) with gravity estimated from ground-truth
-accelerations and the measured specific force over the whole sequence (the loader's
-`estimate_gravity_world`, magnitude from the config); the first state is the true first pose (body = IMU frame,
-T_world_body = T_world_cam0 T_cam_imu) and the velocity from a second-order difference of the true positions.
-The IMU samples are fed up to the first sample at or after each frame time (as a real front end waits for them).
-Frame intervals whose IMU rows the data set filled by linear interpolation from 10 Hz (holes in 00, 02, 05, 06) or
-that the loader marks as gaps are passed as `imu_valid=False`: the estimator treats them as IMU gaps.
+accelerations and the measured specific force over the whole sequence (the loader's `estimate_gravity_world`);
+the first state is the true first pose (body = IMU frame, T_world_body = T_world_cam0 T_cam_imu) and the velocity
+from a second-order difference of the true positions. The IMU samples are fed up to the first sample at or after
+each frame time (as a real front end waits for them). The loader's IMU-invalid intervals (gaps, and rows the data
+set filled by linear interpolation from 10 Hz: holes in 00, 02, 05, 06) are passed as `imu_valid=False`, and the
+graph's gap threshold follows the loader's rule (`pipeline.with_imu_gap_rule`), exactly as in `hybrid-vio run`.
 
 Estimates reported (KITTI devkit t_rel %, r_rel deg/100 m, camera 0 poses):
     imu_only        dead reckoning from the true first state, bias 0, same preintegration as the estimator
@@ -23,7 +23,7 @@ Latency: wall time of each `add_frame` call (preintegration, gate, iSAM2 update,
 Creep: median of the last 500 updates / median of the first 500.
 
 Usage: python benchmarks/graph_kitti.py --data ../shared/data/kitti --seq 08 [--imu-dir DIR] [--json]
-       [--cov-scale 0.25|4] [--outliers 0.05] [--calib configs/calibration/kitti_imu.yaml] [--frames N]
+       [--cov-scale 0.25|4] [--outliers 0.05] [--calib TIMING.yaml] [--frames N]
        [--seed S] [--seeds K]   (K > 1: t_rel / r_rel averaged over the noise seeds S .. S+K-1, per seed listed)
 """
 from __future__ import annotations
@@ -40,11 +40,6 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 DEFAULT_CONFIG = REPO / "configs" / "graph" / "kitti.yaml"
-DEFAULT_CALIB = REPO / "configs" / "calibration" / "kitti_imu.yaml"
-# ../shared/data/kitti/README.md, measured on 05-08; used only when no calibration file is given or shipped
-README_TIMING = dict(frame_period_s=0.10414, image_row_offset=6.4, rows_per_frame=10,
-                     rotation_correction_rad=(-7.8e-3, -4.3e-3, 11.1e-3),
-                     source="../shared/data/kitti/README.md numbers (fit on 05-08)")
 
 
 def _pose_exp(xi: np.ndarray) -> np.ndarray:
@@ -72,29 +67,6 @@ def make_measurements(gt_poses: np.ndarray, sigma_rot_rad: float, sigma_trans_m:
     return meas, outlier
 
 
-def upsampled_intervals(mat_path: Path, timing, n_frames: int) -> np.ndarray:
-    """(n_frames-1,) bool: True where the IMU rows between image k and k+1 include rows that the data set filled by
-    linear interpolation between 10 Hz values (../shared/data/kitti/README.md: holes in 00, 02, 05, 06) rather than
-    measured. Such a 10-row block has zero second differences (< 1e-9) at all its 9 inner rows."""
-    import scipy.io
-    rows = np.asarray(scipy.io.loadmat(str(mat_path))["imu_data_interp"], dtype=float)
-    per = timing.rows_per_frame
-    d2 = np.abs(rows[2:] - 2 * rows[1:-1] + rows[:-2]).max(axis=1)  # d2[r - 1] belongs to row r
-    n_blocks = (len(rows) - 1) // per
-    linear = np.array([d2[per * b:per * b + per - 1].max() < 1e-9 for b in range(n_blocks)], bool)
-    r = np.arange(len(rows))
-    filled = np.zeros(len(rows), bool)
-    inner = (r % per != 0) & (r // per < n_blocks)
-    filled[inner] = linear[r[inner] // per]
-    out = np.zeros(max(n_frames - 1, 0), bool)
-    for k in range(len(out)):
-        lo = int(np.ceil(per * k + timing.image_row_offset))
-        hi = int(np.floor(per * (k + 1) + timing.image_row_offset))
-        lo, hi = max(lo - 1, 0), min(hi + 1, len(rows) - 1)  # the rows bracketing the interval count too
-        out[k] = lo <= hi and filled[lo:hi + 1].any()
-    return out
-
-
 def initial_velocity(t_s: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Velocity (3,) at t_s[0] from the first three positions (second-order one-sided difference)."""
     h1, h2 = t_s[1] - t_s[0], t_s[2] - t_s[0]
@@ -113,22 +85,20 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     '_traj' (camera-0 Trajectory objects: gt, imu_only, vo_only, fused, fused_smoothed) and '_estimator'.
     config: an EstimatorConfig to use instead of the file config_path. noise_free: exact measurements, still stated
     with the covariance of sigma_rot_rad, sigma_trans_m (times cov_scale)."""
-    from graph.config import EstimatorConfig
     from graph.estimator import RelativePose, SlidingWindowEstimator
     from graph.imu import ImuBuffer, dead_reckon
-    from hybrid_vio.config import load_config
     from hybrid_vio.conventions import se3_inverse
-    from hybrid_vio.datasets.kitti import KittiImuTiming, load_imu_timing, load_kitti_odometry
+    from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.metrics import kitti_relative_errors
+    from hybrid_vio.pipeline import load_graph_config, with_imu_gap_rule
     from hybrid_vio.trajectory import Trajectory
 
     if config is None:
-        config = load_config(config_path, EstimatorConfig)
-    if calib is None and DEFAULT_CALIB.is_file():
-        calib = DEFAULT_CALIB
-    timing = load_imu_timing(calib) if calib is not None else KittiImuTiming(**README_TIMING)
+        config = load_graph_config(Path(config_path))
+    timing = load_imu_timing(calib if calib is not None else default_imu_timing_file())
     sequence = load_kitti_odometry(data, seq, imu_dir=imu_dir, imu_timing=timing, with_images=False)
+    config = with_imu_gap_rule(config, sequence)
     if sequence.imu is None or sequence.gt is None:
         raise HybridVioError(f"sequence {seq} needs ground truth and IMU", path=data)
     n = len(sequence) if frames is None else min(int(frames), len(sequence))
@@ -140,13 +110,11 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     T_body_cam = se3_inverse(T_cam_imu)
     gt_body = gt_cam @ T_cam_imu
     g = np.asarray(sequence.gravity_world_m_s2, dtype=float)
-    g = g / np.linalg.norm(g) * config.imu.gravity_m_s2
     v0 = initial_velocity(t, gt_body[:, :3, 3])
     imu = sequence.imu
 
-    mat_path = Path(imu_dir or Path(data) / "imu") / f"{seq}.mat"
-    upsampled = upsampled_intervals(mat_path, timing, n)
-    imu_valid = np.asarray(sequence.imu_interval_valid[:n - 1], bool) & ~upsampled
+    imu_valid = sequence.imu_interval_valid[:n - 1]  # gaps and upsampled stretches, marked by the loader
+    upsampled = sequence.imu_interval_upsampled[:n - 1]
 
     meas, outlier = make_measurements(gt_cam, sigma_rot_rad, sigma_trans_m, outliers, seed, noise_free)
     stated_cov = np.diag([sigma_rot_rad ** 2] * 3 + [sigma_trans_m ** 2] * 3) * cov_scale
@@ -243,7 +211,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seq", required=True, help="sequence, e.g. 08")
     parser.add_argument("--imu-dir", default=None, help="folder of NN.mat (default DATA/imu)")
     parser.add_argument("--calib", default=None, help="IMU timing calibration YAML (default: the shipped "
-                        "configs/calibration/kitti_imu.yaml if present, else the README numbers)")
+                        "configs/calibration/kitti_imu.yaml)")
     parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="estimator config YAML")
     parser.add_argument("--cov-scale", type=float, default=1.0, help="stated / true measurement covariance")
     parser.add_argument("--outliers", type=float, default=0.0, help="fraction of measurements made outliers")

@@ -39,16 +39,12 @@ class ImuNoiseConfig:
     """Prior sigma of the initial accelerometer bias, m/s^2."""
     gyro_bias_prior_sigma_rad_s: float = 1.0e-3
     """Prior sigma of the initial gyroscope bias, rad/s (decides online accuracy: take it from the IMU spec)."""
-    gravity_m_s2: float = 9.81
-    """Magnitude of gravity, m/s^2."""
 
     def __post_init__(self):
         for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
                      "gyro_bias_random_walk", "integration_sigma", "accel_bias_prior_sigma_m_s2",
                      "gyro_bias_prior_sigma_rad_s"):
             _positive(name, getattr(self, name))
-        if not (isinstance(self.gravity_m_s2, (int, float)) and 9.7 <= self.gravity_m_s2 <= 9.9):
-            raise ValueError(f"gravity_m_s2 must be within [9.7, 9.9] (Earth), got {self.gravity_m_s2!r}")
 
 
 @dataclass(frozen=True)
@@ -77,11 +73,13 @@ class EstimatorConfig:
     init_vel_sigma_m_s: float = 0.05
     """Prior sigma of the initial velocity (per axis), m/s."""
     imu_gap_s: float = 0.05
-    """A spacing of IMU samples (or a frame time beyond the last sample) longer than this is a gap, seconds."""
+    """A spacing of IMU samples (or a frame time beyond the last sample) longer than this is a gap, seconds. The
+    application derives it from the IMU's nominal rate by the loaders' gap rule (`hybrid_vio.pipeline.
+    with_imu_gap_rule`) and refuses it in a config file; this default serves graph/ used on its own."""
     gap_noise_inflation: float = 100.0
     """Over a frame interval with a gap (or marked invalid), the accelerometer and gyroscope noise sigmas are
-    multiplied by this. Large on purpose: values bridged over a gap are guesses with systematic errors (on KITTI 00,
-    whose IMU has 1.6 s stretches upsampled from 10 Hz, 100 gave t_rel 0.99% against 2.0% with 10)."""
+    multiplied by this. Large on purpose: values bridged over a gap are guesses with systematic errors
+    (docs/experiments.md)."""
     frame_time_tolerance_s: float = 1.0e-3
     """A measurement time matches a frame if within this many seconds."""
     smoothed_covariance: Literal["full", "pose", "none"] = "full"

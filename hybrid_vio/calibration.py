@@ -267,7 +267,7 @@ def sequence_window_data(root, seq: str, *, imu_dir=None, rows_per_frame: int = 
     gyro = np.full((idx.max() + 1, 3), np.nan)
     gyro[idx] = s.imu.gyro_rad_s
     R_world_imu = s.gt.poses[:, :3, :3] @ s.calib.T_cam_imu[:3, :3]
-    valid = np.asarray(s.imu_interval_valid, dtype=bool)
+    valid = np.asarray(s.imu_interval_sampled, dtype=bool)  # upsampled rows too: the robust scale handles them
     if frames is not None:
         first, stop = frames
         if not 0 <= first < stop <= len(R_world_imu):

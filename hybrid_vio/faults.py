@@ -5,9 +5,9 @@ files or the input. Image faults wrap the sequence's `ImageSource` (`FaultyImage
 
 Faults a valid `Sequence` cannot hold (a camera timestamp that does not increase, a NaN IMU sample: the data model
 refuses both) are expressed as raw streams (`CameraStream`, `RawImu`), which the sanitisers `sanitize_camera_stream`
-and `sanitize_imu` turn back into a valid `Sequence`: they drop the offending frames / samples with a warning, and
-an IMU sample dropped this way becomes an IMU gap (`imu_interval_valid` recomputed with
-`hybrid_vio.datasets.kitti.imu_interval_coverage`). That is what a loader should do at its boundary.
+and `sanitize_imu` turn back into a valid `Sequence` with the loaders' own boundary code (`hybrid_vio.sanitize`):
+the offending frames / samples are dropped with one warning, and the IMU intervals are judged by the one IMU-gap
+rule (`sanitize.imu_interval_coverage`, in the sequence's nominal IMU period).
 
 Times are seconds on the sequence's camera clock; `start_s` is relative to the first frame.
 """
@@ -20,12 +20,10 @@ from typing import Callable
 import numpy as np
 
 from hybrid_vio.conventions import so3_exp
-from hybrid_vio.datasets.kitti import imu_interval_coverage
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.sanitize import clean_imu_samples, imu_interval_coverage, increasing, warn_dropped_frames
 from hybrid_vio.sequence import ImageSource, ImuSamples, Sequence
 from hybrid_vio.trajectory import Trajectory
-
-Warn = Callable[[str], None]
 
 
 # ---------------------------------------------------------------- images
@@ -142,15 +140,12 @@ def _as_mask(frames, n: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- IMU
-def imu_sample_period(imu: ImuSamples) -> float:
-    """The nominal sample period (s): the median spacing."""
-    return float(np.median(np.diff(imu.t_s)))
-
-
-def _with_imu(seq: Sequence, imu: ImuSamples, period_s: float) -> Sequence:
-    """seq with new IMU samples; an interval is valid where it was valid before and the new samples cover it."""
-    valid = imu_interval_coverage(imu.t_s, seq.cam_t_s, period_s) & np.asarray(seq.imu_interval_valid, bool)
-    return dataclasses.replace(seq, imu=imu, imu_interval_valid=valid)
+def _with_imu(seq: Sequence, imu: ImuSamples) -> Sequence:
+    """seq with new IMU samples; an interval keeps its flags where the new samples cover it (in the sequence's
+    nominal IMU period), and is a gap elsewhere."""
+    covered = imu_interval_coverage(imu.t_s, seq.cam_t_s, seq.imu_period_s)
+    return dataclasses.replace(seq, imu=imu, imu_interval_valid=seq.imu_interval_valid & covered,
+                               imu_interval_upsampled=seq.imu_interval_upsampled & covered)
 
 
 def remove_imu(seq: Sequence, start_s: float, duration_s: float) -> Sequence:
@@ -160,7 +155,7 @@ def remove_imu(seq: Sequence, start_s: float, duration_s: float) -> Sequence:
     t0 = seq.cam_t_s[0] + start_s
     keep = ~((seq.imu.t_s >= t0 - 1e-9) & (seq.imu.t_s < t0 + duration_s - 1e-9))
     imu = ImuSamples(seq.imu.t_s[keep], seq.imu.gyro_rad_s[keep], seq.imu.accel_m_s2[keep])
-    return _with_imu(seq, imu, imu_sample_period(seq.imu))
+    return _with_imu(seq, imu)
 
 
 @dataclass(frozen=True)
@@ -188,27 +183,12 @@ def nan_imu_samples(seq: Sequence, fraction: float, seed: int) -> RawImu:
     return RawImu(seq.imu.t_s.copy(), gyro, accel)
 
 
-def sanitize_imu(seq: Sequence, raw: RawImu, warn: Warn = print) -> Sequence:
-    """seq with the IMU of `raw` after dropping the samples that are not finite or whose time does not increase
-    (one warning with the count and the first index); a lone dropped sample is bridged, two or more in a row make the
-    interval an IMU gap (`kitti.imu_interval_coverage`)."""
-    t = np.asarray(raw.t_s, float)
-    gyro, accel = np.asarray(raw.gyro_rad_s, float), np.asarray(raw.accel_m_s2, float)
-    finite = np.isfinite(t) & np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
-    keep = np.zeros(len(t), bool)
-    last = -np.inf
-    for r in np.flatnonzero(finite):
-        if t[r] > last:
-            keep[r] = True
-            last = t[r]
-    bad = np.flatnonzero(~keep)
-    if bad.size:
-        warn(f"sequence {seq.name}: dropped {bad.size} IMU sample(s) that are not finite or do not increase in time "
-             f"(first: sample {int(bad[0])} at t = {t[bad[0]]:.6f} s); lone ones are bridged, runs make IMU gaps")
-    kept_t = t[keep]
-    period = float(np.median(np.diff(kept_t))) if len(kept_t) > 1 else float("nan")
-    imu = ImuSamples(kept_t, gyro[keep], accel[keep])
-    return _with_imu(seq, imu, period)
+def sanitize_imu(seq: Sequence, raw: RawImu) -> Sequence:
+    """seq with the IMU of `raw`, after the loaders' boundary rule (`sanitize.clean_imu_samples`): samples that are
+    not finite or whose time does not increase are dropped with one warning; a lone dropped sample is bridged, two
+    or more in a row make the interval an IMU gap."""
+    imu, _ = clean_imu_samples(raw.t_s, raw.gyro_rad_s, raw.accel_m_s2, f"sequence {seq.name}")
+    return _with_imu(seq, imu)
 
 
 # ---------------------------------------------------------------- camera timestamps
@@ -222,10 +202,11 @@ def jitter_timestamps(seq: Sequence, sigma_s: float, seed: int) -> Sequence:
     limit = np.min(np.diff(seq.cam_t_s)) / 3
     t = seq.cam_t_s + np.clip(rng.normal(0.0, sigma_s, len(seq)), -limit, limit)
     gt = None if seq.gt is None else Trajectory(t, seq.gt.poses)
-    valid = np.asarray(seq.imu_interval_valid, bool)
+    covered = np.ones(len(t) - 1, bool)
     if seq.imu is not None:
-        valid = valid & imu_interval_coverage(seq.imu.t_s, t, imu_sample_period(seq.imu))
-    return dataclasses.replace(seq, cam_t_s=t, gt=gt, imu_interval_valid=valid)
+        covered = imu_interval_coverage(seq.imu.t_s, t, seq.imu_period_s)
+    return dataclasses.replace(seq, cam_t_s=t, gt=gt, imu_interval_valid=seq.imu_interval_valid & covered,
+                               imu_interval_upsampled=seq.imu_interval_upsampled & covered)
 
 
 @dataclass(frozen=True)
@@ -255,21 +236,15 @@ def repeat_timestamps(seq: Sequence, frames) -> CameraStream:
     return CameraStream(seq, t, np.arange(len(seq)))
 
 
-def sanitize_camera_stream(stream: CameraStream, warn: Warn = print) -> Sequence:
-    """A valid Sequence from a delivered camera stream: a frame whose timestamp is not finite or does not exceed
-    the last kept frame's is dropped, with a warning naming it. The kept frames bring their images and ground truth;
-    an interval between kept frames is IMU-valid if every original interval inside it was and the IMU covers it."""
+def sanitize_camera_stream(stream: CameraStream) -> Sequence:
+    """A valid Sequence from a delivered camera stream, by the loaders' boundary rule (`sanitize.increasing`): a
+    frame whose timestamp is not finite or does not exceed the last kept frame's is dropped (one warning for all).
+    The kept frames bring their images and ground truth; an interval between kept frames is IMU-valid if every
+    original interval inside it was and the IMU covers it."""
     seq = stream.seq
     t = np.asarray(stream.t_s, float)
-    keep = np.zeros(len(t), bool)
-    last = -np.inf
-    for i, ti in enumerate(t):
-        if np.isfinite(ti) and ti > last:
-            keep[i] = True
-            last = ti
-        else:
-            warn(f"sequence {seq.name}: delivered frame {i} (frame {int(stream.source_frame[i])}) has timestamp "
-                 f"{ti!r}, not after the previous frame's {last!r}: dropped")
+    keep = increasing(t)
+    warn_dropped_frames(f"sequence {seq.name}", keep, t)
     src = np.asarray(stream.source_frame, int)[keep]
     if np.any(np.diff(src) <= 0):
         raise HybridVioError(f"sequence {seq.name}: the kept frames do not show increasing source frames")
@@ -278,13 +253,15 @@ def sanitize_camera_stream(stream: CameraStream, warn: Warn = print) -> Sequence
     if seq.images is not None:
         images = _SubsetImages(seq.images, src)
     gt = None if seq.gt is None else Trajectory(t_kept, seq.gt.poses[src])
-    orig_valid = np.asarray(seq.imu_interval_valid, bool)
-    valid = np.array([orig_valid[a:b].all() for a, b in zip(src[:-1], src[1:])], dtype=bool)
+    spans = list(zip(src[:-1], src[1:]))
+    valid = np.array([seq.imu_interval_valid[a:b].all() for a, b in spans], dtype=bool)
+    sampled = np.array([seq.imu_interval_sampled[a:b].all() for a, b in spans], dtype=bool)
     if seq.imu is not None:
-        valid &= imu_interval_coverage(seq.imu.t_s, t_kept, imu_sample_period(seq.imu))
+        covered = imu_interval_coverage(seq.imu.t_s, t_kept, seq.imu_period_s)
+        valid, sampled = valid & covered, sampled & covered
     gt_states = {name: v[src] for name, v in seq.gt_states.items()}
     return dataclasses.replace(seq, cam_t_s=t_kept, images=images, gt=gt, imu_interval_valid=valid,
-                               gt_states=gt_states)
+                               imu_interval_upsampled=sampled & ~valid, gt_states=gt_states)
 
 
 class _SubsetImages(ImageSource):

@@ -22,10 +22,11 @@ FORMATS = ("kitti", "tum", "euroc")
 
 
 def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str | None = None,
-               comment: str = "#") -> tuple[np.ndarray, np.ndarray]:
+               comment: str = "#", finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Parse a numeric text table. columns: an exact count, or (min, max). Returns (values (N, C), line numbers (N,)).
 
     Every row must have the same number of columns; each bad line is reported with its 1-based line number.
+    finite: a NaN or infinite value is an error (False: kept, for samples the caller drops at its boundary).
     """
     path = Path(path)
     if not path.is_file():
@@ -47,7 +48,7 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
             except ValueError:
                 bad = next(f for f in fields if not _is_number(f))
                 raise HybridVioError(f"not a number: {bad!r}", path=path, line=number) from None
-            if not all(np.isfinite(values)):
+            if finite and not all(np.isfinite(values)):
                 raise HybridVioError("value is NaN or infinite", path=path, line=number)
             rows.append(values)
             lines.append(number)

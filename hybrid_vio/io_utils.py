@@ -31,3 +31,20 @@ def write_json(path: str | Path, obj) -> None:
     with atomic_write(path) as handle:
         json.dump(obj, handle, indent=2, sort_keys=False)
         handle.write("\n")
+
+
+def check_output_dir(path: str | Path, what: str = "--out") -> Path:
+    """Refuse, before any work, an output folder that could not be written at the end: `path` or one of its
+    parents is an existing file, or the nearest existing parent is not writable. Creates nothing."""
+    from hybrid_vio.errors import HybridVioError
+    path = Path(path)
+    for folder in (path, *path.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                name = "is" if folder == path else f"lies under {folder}, which is"
+                raise HybridVioError(f"{what} must name a folder, but it {name} an existing file", path=path)
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise HybridVioError(f"{what}: cannot create or write files in {folder} (permission denied)",
+                                     path=path)
+            break
+    return path

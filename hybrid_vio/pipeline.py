@@ -67,9 +67,27 @@ def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
 
 
 def load_graph_config(path: Path):
+    """An EstimatorConfig from YAML. `imu_gap_s` may not be set there: it is derived per sequence from the IMU's
+    nominal rate by the loaders' gap rule (`with_imu_gap_rule`), so that loader and graph agree on what a gap is."""
     from graph.config import EstimatorConfig
-    from hybrid_vio.config import load_config
-    return load_config(path, EstimatorConfig)
+    from hybrid_vio.config import from_dict, load_yaml_mapping
+    data = load_yaml_mapping(path)
+    if "imu_gap_s" in data:
+        raise HybridVioError("imu_gap_s is not set in a config: it follows from the IMU's nominal sample rate "
+                             "(gaps are spacings above 2.5 sample periods, as the loaders mark them)", path=path,
+                             key="imu_gap_s")
+    return from_dict(data, EstimatorConfig, source=str(path))
+
+
+def with_imu_gap_rule(graph_config, seq: Sequence):
+    """graph_config with imu_gap_s set by the loaders' rule for the sequence's IMU (`sanitize.imu_gap_threshold_s`
+    of `Sequence.imu_period_s`): the estimator then calls a gap exactly what the loader marked invalid."""
+    import dataclasses
+
+    from hybrid_vio.sanitize import imu_gap_threshold_s
+    if seq.imu_period_s is None:
+        return graph_config
+    return dataclasses.replace(graph_config, imu_gap_s=imu_gap_threshold_s(seq.imu_period_s))
 
 
 def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +152,7 @@ class NetworkSource:
         return image
 
     def _pair_imu(self, k: int) -> np.ndarray | None:
-        if self.seq.imu is None or not self.seq.imu_interval_valid[k - 1]:
+        if self.seq.imu is None or not self.seq.imu_interval_sampled[k - 1]:  # upsampled IMU is still an input
             return None
         return imu_for_pair(self.seq.imu, self.seq.cam_t_s[k - 1], self.seq.cam_t_s[k], self.n_imu)
 
@@ -266,7 +284,8 @@ def _make_estimator(seq: Sequence, graph_config):
     from graph.estimator import SlidingWindowEstimator
     if graph_config is None:
         graph_config = load_graph_config(default_graph_config(seq))
-    return SlidingWindowEstimator(graph_config, se3_inverse(seq.calib.T_cam_imu), seq.gravity_world_m_s2)
+    return SlidingWindowEstimator(with_imu_gap_rule(graph_config, seq), se3_inverse(seq.calib.T_cam_imu),
+                                  seq.gravity_world_m_s2)
 
 
 def _initialize(estimator, seq: Sequence, T0_body, v0):

@@ -7,7 +7,7 @@ import numpy as np
 
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
-from hybrid_vio.io_utils import write_json
+from hybrid_vio.io_utils import check_output_dir, write_json
 from hybrid_vio.pipeline import MODES, RunResult, default_graph_config, load_graph_config, run_sequence
 
 PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
@@ -68,10 +68,12 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
 
 def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True) -> dict:
     from hybrid_vio.datasets import load_sequence
-    seq = load_sequence(data, seq_name, imu_timing)
+    check_output_dir(out)
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
-    result = run_sequence(seq, mode, model=_model(checkpoint) if mode != "imu" else None,
+    seq = load_sequence(data, seq_name, imu_timing)
+    model = _model(checkpoint) if mode != "imu" else None
+    result = run_sequence(seq, mode, model=model,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
                           progress=progress)
     summary = summarize(seq, result)
@@ -84,13 +86,17 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
             progress=True) -> dict:
     """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
     from hybrid_vio.datasets import load_sequence
+    if out is not None:
+        check_output_dir(out)
     model = _model(checkpoint)
-    per_seq, runs = {}, {}
-    for name in seq_names:
-        seq = load_sequence(data, name, imu_timing)
+    sequences = [load_sequence(data, name, imu_timing) for name in seq_names]  # every input checked before work
+    configs = []
+    for name, seq in zip(seq_names, sequences):
         if seq.gt is None:
             raise HybridVioError(f"sequence {name} has no ground truth to compare against", path=data)
-        cfg = _graph_config(seq, data, graph_config)
+        configs.append(_graph_config(seq, data, graph_config))
+    per_seq, runs = {}, {}
+    for seq, cfg in zip(sequences, configs):
         results = {mode: run_sequence(seq, mode, model=model if mode != "imu" else None,
                                       graph_config=cfg if mode != "network" else None, progress=progress)
                    for mode in MODES}

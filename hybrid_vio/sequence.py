@@ -3,7 +3,8 @@
 Frames and units:
 - `Sequence.gt.poses[k]` is `T_world_cam` of camera frame k (world = the dataset's ground-truth frame).
 - `ImuSamples` are in the IMU frame; `Calibration.T_cam_imu` maps IMU-frame points into the camera frame.
-- `gravity_world_m_s2` is the gravity vector (m/s^2) in the ground-truth world frame.
+- `gravity_world_m_s2` is the gravity vector (m/s^2) in the ground-truth world frame; where a data set does not
+  give its magnitude, it is STANDARD_GRAVITY_M_S2 (the one value of the project).
 """
 from __future__ import annotations
 
@@ -16,6 +17,10 @@ import numpy as np
 
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.trajectory import Trajectory, check_rotations, check_timestamps
+
+STANDARD_GRAVITY_M_S2 = 9.80665
+"""Standard gravity (CGPM 1901), m/s^2: the magnitude every loader and simulator uses; local gravity at the data
+sets' sites (Karlsruhe, Zurich) differs from it by under 0.03%."""
 
 
 @dataclass(frozen=True)
@@ -127,8 +132,12 @@ class ImageSource:
 class Sequence:
     """One recording: camera timestamps cam_t_s (N,), optional lazy images, IMU, ground truth at camera times.
 
-    imu_interval_valid (N-1,) bool: False where the IMU between frames k and k+1 has a gap (its samples are then
-    absent from `imu`). gt.t_s equals cam_t_s where gt is given.
+    imu_interval_valid (N-1,) bool: True where the IMU between frames k and k+1 was measured without a gap
+    (`hybrid_vio.sanitize.imu_interval_coverage`); False over a gap (its samples are then absent from `imu`) and
+    where the data set filled the samples in (`imu_interval_upsampled`). imu_interval_upsampled (N-1,) bool: the
+    interval's samples are there but were interpolated by the data set, not measured. imu_period_s: the IMU's
+    nominal sample period (s), from its calibration where the loader knows it, else the median spacing; the
+    IMU-gap rule counts in it. gt.t_s equals cam_t_s where gt is given.
     """
 
     name: str
@@ -137,12 +146,14 @@ class Sequence:
     images: ImageSource | None = None
     imu: ImuSamples | None = None
     gt: Trajectory | None = None
-    gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
+    gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -STANDARD_GRAVITY_M_S2]))
     imu_interval_valid: np.ndarray | None = None
     imu_noise: dict | None = None
     gt_states: dict = field(default_factory=dict)
     """Extra ground-truth states at camera times where the dataset has them (EuRoC: velocity_world_m_s,
     gyro_bias_rad_s, accel_bias_m_s2, each (N, 3))."""
+    imu_interval_upsampled: np.ndarray | None = None
+    imu_period_s: float | None = None
 
     def __post_init__(self):
         cam_t_s = np.asarray(self.cam_t_s, dtype=float)
@@ -157,6 +168,20 @@ class Sequence:
             object.__setattr__(self, "imu_interval_valid", np.full(max(n - 1, 0), self.imu is not None))
         elif len(self.imu_interval_valid) != max(n - 1, 0):
             raise HybridVioError(f"sequence {self.name}: imu_interval_valid must have {n - 1} entries")
+        if self.imu_interval_upsampled is None:
+            object.__setattr__(self, "imu_interval_upsampled", np.zeros(max(n - 1, 0), bool))
+        elif len(self.imu_interval_upsampled) != max(n - 1, 0):
+            raise HybridVioError(f"sequence {self.name}: imu_interval_upsampled must have {n - 1} entries")
+        object.__setattr__(self, "imu_interval_valid", np.asarray(self.imu_interval_valid, bool))
+        object.__setattr__(self, "imu_interval_upsampled", np.asarray(self.imu_interval_upsampled, bool))
+        if self.imu_period_s is None and self.imu is not None and len(self.imu) > 1:
+            object.__setattr__(self, "imu_period_s", float(np.median(np.diff(self.imu.t_s))))
 
     def __len__(self) -> int:
         return len(self.cam_t_s)
+
+    @property
+    def imu_interval_sampled(self) -> np.ndarray:
+        """(N-1,) bool: IMU samples cover the interval (measured, or filled in by the data set): the network's
+        input can be built there, while the graph trusts only `imu_interval_valid`."""
+        return self.imu_interval_valid | self.imu_interval_upsampled

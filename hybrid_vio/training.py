@@ -33,7 +33,7 @@ import yaml
 
 from hybrid_vio.config import from_dict, load_config, to_dict
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.io_utils import atomic_write
+from hybrid_vio.io_utils import atomic_write, check_output_dir
 from hybrid_vio.windows import SequenceArrays
 
 CHECKPOINT_FORMAT = "hybrid-vio-checkpoint"
@@ -194,10 +194,10 @@ def load_network(path: str | Path) -> LoadedNetwork:
     ckpt = load_checkpoint(path)
     cfg = from_dict(ckpt["model_config"], ModelConfig, source=f"{path} (model_config)")
     model = build_model(cfg)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as err:
-        raise HybridVioError(f"weights do not fit the model config stored with them: {err}", path=path) from None
+    mismatch = state_dict_mismatch(model.state_dict(), ckpt["model"])
+    if mismatch:
+        raise HybridVioError(f"the weights do not fit the model config stored with them: {mismatch}", path=path)
+    model.load_state_dict(ckpt["model"])
     scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float).reshape(6)
     return LoadedNetwork(model.eval(), cfg, scale, _fusion_noise(ckpt, path))
 
@@ -210,6 +210,28 @@ def _fusion_noise(ckpt: dict, path):
             "with the per-frame variances")
         return PER_FRAME
     return FusionNoiseModel.from_dict(ckpt["fusion_noise"], source=str(path))
+
+
+def state_dict_mismatch(expected: dict, found: dict) -> str:
+    """One line on the first difference between a model's state dict (what its config builds) and a checkpoint's
+    weights: a tensor of another shape, then a missing one, then an unexpected one (and how many more); "" if they
+    fit."""
+    def shape(tensor) -> str:
+        return "(" + ", ".join(str(int(d)) for d in tensor.shape) + ")"
+    wrong = [k for k in expected if k in found and tuple(expected[k].shape) != tuple(found[k].shape)]
+    missing = [k for k in expected if k not in found]
+    unexpected = [k for k in found if k not in expected]
+    problems = len(wrong) + len(missing) + len(unexpected)
+    if not problems:
+        return ""
+    if wrong:
+        k = wrong[0]
+        first = f"tensor '{k}' is {shape(found[k])} in the checkpoint, the config builds {shape(expected[k])}"
+    elif missing:
+        first = f"tensor '{missing[0]}' of the config's model is not in the checkpoint"
+    else:
+        first = f"the checkpoint holds tensor '{unexpected[0]}', which the config's model has not"
+    return first + (f" ({problems - 1} more tensors differ)" if problems > 1 else "")
 
 
 def fit_variance_scale(model, val_data) -> np.ndarray:
@@ -333,8 +355,13 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                              f"{cfg.micro_batches} micro-batches", path=config_path, key="batch_size")
     ckpt_dir = out / "checkpoints"
     last_path = ckpt_dir / "last.pt"
+    check_output_dir(out)
     if not resume and last_path.exists():
         raise HybridVioError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+    resumed = _resumable(last_path, cfg, model_cfg, out) if resume else None
+    from hybrid_vio.datasets.kitti import check_sequences_exist
+    check_sequences_exist(data, cfg.train_seqs, "train_seqs: sequence", path=config_path, key="train_seqs")
+    check_sequences_exist(val_data, cfg.val_seqs, "val_seqs: sequence", path=config_path, key="val_seqs")
 
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
@@ -357,7 +384,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
              "model_config": to_dict(model_cfg)}
     if resume:
-        state = _restore(last_path, model, optimizer, scheduler, cfg, model_cfg)
+        state = _restore(resumed, model, optimizer, scheduler)
     elif dist.main:
         _write_run_config(out, cfg, model_cfg, model_cfg_path)
 
@@ -508,11 +535,32 @@ def _save_last(path, model, optimizer, scheduler, cfg, model_cfg, state) -> None
                            "train_config": to_dict(cfg), **{k: v for k, v in state.items()}})
 
 
-def _restore(path, model, optimizer, scheduler, cfg, model_cfg) -> dict:
+def _resumable(path: Path, cfg, model_cfg, out: Path) -> dict:
+    """The checkpoint to resume from, checked before any work: it exists, it was made with these configs, and the
+    run is not finished (a finished run is reported with its last metrics)."""
+    if not path.is_file():
+        raise HybridVioError(f"--resume: {out} holds no run to resume (no checkpoints/last.pt)", path=path)
     ckpt = load_checkpoint(path)
     if ckpt.get("model_config") != to_dict(model_cfg) or ckpt.get("train_config") != to_dict(cfg):
         raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
                              "config of that run (its config.yaml)", path=path)
+    if ckpt.get("epoch", 0) >= cfg.epochs and not ckpt.get("step_in_epoch"):
+        last = (ckpt.get("history") or [{}])[-1]
+        raise HybridVioError(f"--resume: the run in {out} is already finished ({cfg.epochs} of {cfg.epochs} "
+                             f"epochs; {_metrics_line(last)}); nothing to resume")
+    return ckpt
+
+
+def _metrics_line(row: dict) -> str:
+    """An epoch's metrics row as words: 'metrics.csv epoch 5: loss 0.1234, validation t_rel 6.87 %, r_rel ...'."""
+    def number(key, digits):
+        value = row.get(key)
+        return "-" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+    return (f"metrics.csv epoch {row.get('epoch', '-')}: loss {number('loss', 4)}, validation t_rel "
+            f"{number('val_t_rel_pct', 2)} %, r_rel {number('val_r_rel_deg_per_100m', 2)} deg/100 m")
+
+
+def _restore(ckpt: dict, model, optimizer, scheduler) -> dict:
     model.load_state_dict(ckpt["model"])
     optimizer.load_state_dict(ckpt["optimizer"])
     scheduler.load_state_dict(ckpt["scheduler"])

@@ -66,7 +66,7 @@ class SequenceArrays:
                 if warn is not None:
                     warn(f"skipping unreadable frame: {err}")
         imu = np.stack([imu_for_pair(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1], n_imu) for k in range(n - 1)])
-        pair_ok = image_ok[:-1] & image_ok[1:] & seq.imu_interval_valid
+        pair_ok = image_ok[:-1] & image_ok[1:] & seq.imu_interval_sampled
         targets = (matrix_to_pose6(seq.gt.relative()) if seq.gt is not None else np.full((n - 1, 6), np.nan))
         return cls(seq.name, images, image_ok, imu.astype(np.float32), pair_ok, targets.astype(np.float32))
 

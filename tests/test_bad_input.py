@@ -1,11 +1,15 @@
-"""Bad files through the CLI: one-line errors naming the file (and line or frame) with exit status 2, or, for a
-single unreadable frame inside a sequence, a skip with a warning that names the file; outputs written atomically.
+"""Bad files through the CLI: one-line errors naming the file (and line or frame) with exit status 2, before any
+work is done, or, for a single unreadable frame inside a sequence, a duplicated or non-increasing camera time or a
+NaN IMU sample, a skip with one warning that names the file; outputs written atomically. (README's list "Robustness:
+faults and bad input", row by row.)
 
 The loaders' own messages are tested in test_formats / test_kitti_loader / test_euroc_loader; here the whole chain
 `hybrid-vio run` -> loader -> pipeline -> CLI is exercised, and what the pipeline does with a bad frame is checked
 against the frames that were broken (which measurements are missing).
 """
 import contextlib
+import json
+import logging
 import shutil
 
 import cv2
@@ -51,12 +55,30 @@ def run(args, capsys):
     return rc, captured.out, captured.err
 
 
-def assert_one_line_error(rc, err, *needles):
+def assert_one_line_error(rc, err, *needles, command="run"):
     assert rc == 2
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("hybrid-vio run: error: "), err
+    assert len(lines) == 1 and lines[0].startswith(f"hybrid-vio {command}: error: "), err
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Makes any start of the real work (streaming a sequence, building training windows) fail the test: the
+    errors below must come before it."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("work started before the input was checked")
+    import hybrid_vio.reporting
+    import hybrid_vio.training
+    monkeypatch.setattr(hybrid_vio.reporting, "run_sequence", refuse)
+    monkeypatch.setattr(hybrid_vio.training, "load_sequences", refuse)
+
+
+@pytest.fixture
+def boundary_warnings(caplog):
+    caplog.set_level(logging.WARNING, logger="hybrid_vio.sanitize")
+    return lambda: [r.getMessage() for r in caplog.records if r.name == "hybrid_vio.sanitize"]
 
 
 def network_run(data, ckpt, out, capsys, seq="00"):
@@ -141,14 +163,23 @@ def test_wrong_column_count_in_times_names_file_and_line(kitti, capsys):
     assert_one_line_error(rc, err, f"{times}:7", "expected 1 columns, found 2")
 
 
-def test_repeated_timestamp_in_times_names_file_and_line(kitti, capsys):
+def test_repeated_timestamp_in_times_is_dropped_with_its_pose_and_image(kitti, capsys, boundary_warnings):
     data, _, out = kitti
     times = data / "sequences" / "00" / "times.txt"
     lines = times.read_text().splitlines()
     lines[5] = lines[4]
     times.write_text("\n".join(lines) + "\n")
     rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
-    assert_one_line_error(rc, err, f"{times}:6", "does not increase")
+    assert rc == 0, err
+    (warning,) = boundary_warnings()
+    assert f"{times}" in warning and "dropped 1 of 12 camera frames" in warning and "first: line 6" in warning
+    written = formats.read_tum(out / "trajectory.tum")
+    expected_t = np.delete(np.array([float(v) for v in lines]), 5)
+    np.testing.assert_allclose(written.t_s, expected_t, atol=1e-9)
+    # the poses kept are those of the kept rows: the imu-mode estimate starts at frame 0's true pose
+    truth = formats.read_kitti_poses(data / "poses" / "00.txt")
+    np.testing.assert_allclose(written.poses[0], truth[0], atol=1e-6)
+    assert json.loads((out / "summary.json").read_text())["stats"]["frames"] == N - 1
 
 
 @pytest.mark.parametrize("nan_rows, gaps", [((33, 34), 1), ((33,), 0)])
@@ -228,12 +259,29 @@ def test_euroc_ground_truth_with_nan(euroc, capsys):
     assert_one_line_error(rc, err, f"{csv}:21", "NaN")
 
 
-def test_euroc_imu_csv_with_nan_names_the_line(euroc, capsys):
+def test_euroc_imu_csv_with_nan_is_dropped_with_a_warning(euroc, capsys, boundary_warnings):
     data, out = euroc
     csv = data / "mav0" / "imu0" / "data.csv"
     _edit_line(csv, 30, lambda s: ",".join(s.split(",")[:4] + ["nan"] + s.split(",")[5:]))
     rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
-    assert_one_line_error(rc, err, f"{csv}:31", "NaN")
+    assert rc == 0, err
+    (warning,) = boundary_warnings()
+    assert f"{csv}: dropped 1 of 29120 IMU samples" in warning and "first: line 31" in warning
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["frames"] == 185 and summary["stats"]["imu_gap_intervals"] == 0  # a lone one: bridged
+
+
+def test_euroc_duplicated_image_row_is_dropped_with_a_warning(euroc, capsys, boundary_warnings):
+    data, out = euroc
+    csv = data / "mav0" / "cam0" / "data.csv"
+    lines = csv.read_text().splitlines()
+    lines.insert(8, lines[7])
+    csv.write_text("\n".join(lines) + "\n")
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert rc == 0, err
+    (warning,) = boundary_warnings()
+    assert f"{csv}: dropped 1 of 186 camera frames" in warning and "first: line 9" in warning
+    assert len(formats.read_tum(out / "trajectory.tum")) == 185
 
 
 @pytest.mark.parametrize("sensor", ["cam0", "imu0"])
@@ -251,6 +299,104 @@ def test_euroc_missing_image_list(euroc, capsys):
     path.unlink()
     rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
     assert_one_line_error(rc, err, f"{path}: file not found")
+
+
+# ---------------------------------------------------------------- refused before any work
+def test_generated_sequence_without_calibration_is_refused(kitti, capsys, no_work):
+    """64x32 rendered images in a folder whose sequence 00 lost its calib.yaml: the built-in calibration of real
+    KITTI 00 (1241x376) must not stand in (before: 0 network measurements, exit 0)."""
+    data, ckpt, out = kitti
+    calib = data / "sequences" / "00" / "calib.yaml"
+    calib.unlink()
+    rc, _, err = network_run(data, ckpt, out, capsys)
+    assert_one_line_error(rc, err, f"{calib}: no calibration file, and the images are 64x32, not the 1241x376")
+    shutil.rmtree(data / "sequences" / "00" / "image_0")
+    (data / "generation.json").write_text("{}")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{calib}: no calibration file in a generated folder")
+    assert not out.exists()
+
+
+def test_out_naming_an_existing_file_is_refused(kitti, capsys, no_work, tmp_path):
+    data, ckpt, _ = kitti
+    out = tmp_path / "taken.txt"
+    out.write_text("keep me\n")
+    rc, _, err = network_run(data, ckpt, out, capsys)
+    assert_one_line_error(rc, err, f"{out}: --out must name a folder, but it is an existing file")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out / "sub"], capsys)
+    assert_one_line_error(rc, err, f"lies under {out}, which is an existing file")
+    assert out.read_text() == "keep me\n"
+    assert main(["compare", "--data", str(data), "--seqs", "00", "--checkpoint", str(ckpt), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert_one_line_error(2, capsys.readouterr().err, "--out must name a folder", command="compare")
+
+
+def test_checkpoint_whose_config_does_not_fit_its_weights_is_one_line(kitti, capsys, no_work):
+    from hybrid_vio.training import load_checkpoint, save_checkpoint
+    data, ckpt, out = kitti
+    payload = load_checkpoint(ckpt)
+    payload["model_config"]["visual"]["feature_dim"] = 24  # the weights were made with 16
+    save_checkpoint(ckpt, {k: v for k, v in payload.items() if k not in ("format", "version")})
+    rc, _, err = network_run(data, ckpt, out, capsys)
+    assert_one_line_error(rc, err, f"{ckpt}: the weights do not fit the model config stored with them: tensor "
+                                   "'visual_encoder.fc.weight' is (16, 16) in the checkpoint, the config builds "
+                                   "(24, 16)", "more tensors differ")
+
+
+def test_graph_config_errors_name_file_and_key(kitti, capsys, no_work, tmp_path):
+    data, _, out = kitti
+    cfg = tmp_path / "graph.yaml"
+    cfg.write_text("lag_s: 3.0\nimu_gap_s: 0.03\n")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--graph-config", cfg, "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'imu_gap_s': imu_gap_s is not set in a config")
+    cfg.write_text("lag_s: [3.0\n")  # malformed YAML
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--graph-config", cfg, "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{cfg}:", "not valid YAML")
+    cfg.write_text("lag_seconds: 3.0\n")
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--graph-config", cfg, "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'lag_seconds': unknown key")
+
+
+@pytest.fixture
+def training_run(tmp_path):
+    from test_training import TINY_MODEL
+    data = tmp_path / "train_data"
+    write_dataset(data, names=("00", "01"), n=N)
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\nepochs: 1\nbatch_size: 4\n"
+                   "lr: 0.003\nwarmup_steps: 1\ncheckpoint_every_steps: 50\nseed: 5\n")
+    return cfg, data, tmp_path / "run"
+
+
+def train_cli(cfg, data, out, capsys, *extra):
+    rc = main(["train", "--config", str(cfg), "--data", str(data), "--out", str(out), "--no-progress", *extra])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def test_val_seqs_naming_a_missing_sequence_says_so(training_run, capsys, no_work):
+    cfg, data, out = training_run
+    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: ['01', '07']"))
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'val_seqs': val_seqs: sequence 07 is not in {data}",
+                          command="train")
+    assert "calib" not in err
+
+
+def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_run, capsys, monkeypatch):
+    cfg, data, out = training_run
+    rc, stdout, err = train_cli(cfg, data, out, capsys)
+    assert rc == 0, err
+    import hybrid_vio.training
+    monkeypatch.setattr(hybrid_vio.training, "load_sequences", lambda *a, **k: pytest.fail("work started"))
+    rc, _, err = train_cli(cfg, data, out, capsys, "--resume")
+    last = (out / "metrics.csv").read_text().splitlines()[-1].split(",")
+    assert_one_line_error(rc, err, f"the run in {out} is already finished (1 of 1 epochs; metrics.csv epoch 0: "
+                                   f"loss {float(last[2]):.4f}, validation t_rel", "nothing to resume",
+                          command="train")
+    rc, _, err = train_cli(cfg, data, out.parent / "never_started", capsys, "--resume")
+    assert_one_line_error(rc, err, "holds no run to resume", command="train")
 
 
 # ---------------------------------------------------------------- atomic outputs

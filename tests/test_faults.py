@@ -3,6 +3,9 @@
 The expected results are restated by brute force from the definitions (which frames, which samples, which
 intervals), not taken from the functions under test.
 """
+import dataclasses
+import logging
+
 import cv2
 import numpy as np
 import pytest
@@ -43,6 +46,23 @@ def brute_force_valid(imu_t, cam_t, period):
                 ok = False
         valid.append(ok)
     return np.array(valid)
+
+
+@pytest.fixture
+def warnings(caplog):
+    """The boundary's warnings (hybrid_vio.sanitize logs them), as a live list of messages."""
+    caplog.set_level(logging.WARNING, logger="hybrid_vio.sanitize")
+
+    class Messages:
+        def __len__(self):
+            return len(self.list())
+
+        def __getitem__(self, i):
+            return self.list()[i]
+
+        def list(self):
+            return [r.getMessage() for r in caplog.records if r.name == "hybrid_vio.sanitize"]
+    return Messages()
 
 
 def same_image(a: ImageSource, b: ImageSource, k: int) -> bool:
@@ -114,15 +134,14 @@ def test_an_earlier_gap_is_kept(seq):
     assert not out.imu_interval_valid[5] and not out.imu_interval_valid[40]
 
 
-def test_nan_imu_samples_are_dropped_at_the_boundary_and_lone_ones_bridged(seq):
+def test_nan_imu_samples_are_dropped_at_the_boundary_and_lone_ones_bridged(seq, warnings):
     raw = F.nan_imu_samples(seq, 0.02, seed=1)
     bad = ~(np.isfinite(raw.gyro_rad_s).all(axis=1) & np.isfinite(raw.accel_m_s2).all(axis=1))
     assert bad.sum() == round(0.02 * len(seq.imu))
     with pytest.raises(Exception, match="not finite"):  # the data model refuses them
         ImuSamples(raw.t_s, raw.gyro_rad_s, raw.accel_m_s2)
-    warnings = []
-    out = F.sanitize_imu(seq, raw, warnings.append)
-    assert len(warnings) == 1 and f"dropped {bad.sum()} IMU sample(s)" in warnings[0]
+    out = F.sanitize_imu(seq, raw)
+    assert len(warnings) == 1 and f"dropped {bad.sum()} of {len(seq.imu)} IMU samples" in warnings[0]
     np.testing.assert_array_equal(out.imu.t_s, seq.imu.t_s[~bad])
     np.testing.assert_array_equal(out.imu.accel_m_s2, seq.imu.accel_m_s2[~bad])
     expected = brute_force_valid(seq.imu.t_s[~bad], seq.cam_t_s, PERIOD)
@@ -136,17 +155,16 @@ def test_two_missing_samples_in_a_row_make_a_gap_one_does_not(seq):
     for missing, gap in ((1, False), (2, True)):
         raw = F.RawImu(seq.imu.t_s.copy(), seq.imu.gyro_rad_s.copy(), seq.imu.accel_m_s2.copy())
         raw.gyro_rad_s[55:55 + missing] = np.nan  # inside interval 5 (samples 50..60)
-        out = F.sanitize_imu(seq, raw, lambda message: None)
+        out = F.sanitize_imu(seq, raw)
         assert out.imu_interval_valid[5] == (not gap)
         assert out.imu_interval_valid[:5].all() and out.imu_interval_valid[6:].all()
 
 
-def test_sanitize_imu_drops_times_that_do_not_increase(seq):
+def test_sanitize_imu_drops_times_that_do_not_increase(seq, warnings):
     t = seq.imu.t_s.copy()
     t[100] = t[99]  # a repeated stamp
     raw = F.RawImu(t, seq.imu.gyro_rad_s, seq.imu.accel_m_s2)
-    warnings = []
-    out = F.sanitize_imu(seq, raw, warnings.append)
+    out = F.sanitize_imu(seq, raw)
     assert len(out.imu) == len(seq.imu) - 1 and "sample 100" in warnings[0]
 
 
@@ -160,27 +178,27 @@ def test_jitter_moves_only_the_camera_stamps(seq):
     assert out.imu is seq.imu and out.images is seq.images
 
 
-def test_duplicated_frames_are_dropped_and_give_back_the_sequence(seq):
+def test_duplicated_frames_are_dropped_and_give_back_the_sequence(seq, warnings):
     stream = F.duplicate_frames(seq, [5, 30])
     assert len(stream.t_s) == N + 2 and np.sum(np.diff(stream.t_s) == 0) == 2
     with pytest.raises(Exception, match="does not increase"):
         Sequence("00", stream.t_s, seq.calib)
-    warnings = []
-    out = F.sanitize_camera_stream(stream, warnings.append)
-    assert len(warnings) == 2 and "delivered frame 6 (frame 5)" in warnings[0] and "dropped" in warnings[0]
+    out = F.sanitize_camera_stream(stream)
+    assert len(warnings) == 1 and f"dropped 2 of {N + 2} camera frames" in warnings[0]  # one warning, a count
+    assert "first: frame 6" in warnings[0]  # the second delivery of frame 5
     np.testing.assert_array_equal(out.cam_t_s, seq.cam_t_s)
     np.testing.assert_array_equal(out.gt.poses, seq.gt.poses)
     np.testing.assert_array_equal(out.imu_interval_valid, seq.imu_interval_valid)
     assert all(same_image(out.images, seq.images, k) for k in range(N))
 
 
-def test_a_stuck_clock_drops_the_frame_and_merges_its_intervals(seq):
+def test_a_stuck_clock_drops_the_frame_and_merges_its_intervals(seq, warnings):
     seq = F.remove_imu(seq, 3.02, 0.03)  # an IMU gap inside interval 30 (3.0 - 3.1)
     stream = F.repeat_timestamps(seq, [12, 31])
-    warnings = []
-    out = F.sanitize_camera_stream(stream, warnings.append)
+    out = F.sanitize_camera_stream(stream)
     kept = [k for k in range(N) if k not in (12, 31)]
-    assert len(out) == N - 2 and len(warnings) == 2 and "(frame 12)" in warnings[0]
+    assert len(out) == N - 2 and len(warnings) == 1 and "dropped 2 of 60" in warnings[0]
+    assert "first: frame 12" in warnings[0]
     np.testing.assert_array_equal(out.cam_t_s, seq.cam_t_s[kept])
     np.testing.assert_array_equal(out.gt.poses, seq.gt.poses[kept])
     assert [p.name for p in out.images.paths] == [f"{k:06d}.png" for k in kept]
@@ -191,12 +209,30 @@ def test_a_stuck_clock_drops_the_frame_and_merges_its_intervals(seq):
     assert sum(not v for v in valid.values()) == 1
 
 
-def test_non_finite_camera_stamps_are_dropped(seq):
+def test_non_finite_camera_stamps_are_dropped(seq, warnings):
     t = seq.cam_t_s.copy()
     t[7] = np.nan
-    warnings = []
-    out = F.sanitize_camera_stream(F.CameraStream(seq, t, np.arange(N)), warnings.append)
-    assert len(out) == N - 1 and "delivered frame 7" in warnings[0]
+    out = F.sanitize_camera_stream(F.CameraStream(seq, t, np.arange(N)))
+    assert len(out) == N - 1 and "first: frame 7" in warnings[0]
+
+
+def test_upsampled_intervals_stay_flagged_through_the_faults(seq):
+    """An interval the data set filled in keeps that flag under a camera-stream fault and a jitter, and becomes a
+    plain gap where samples are then missing too."""
+    upsampled = np.zeros(N - 1, bool)
+    upsampled[[20, 40]] = True
+    seq = dataclasses.replace(seq, imu_interval_valid=~upsampled, imu_interval_upsampled=upsampled)
+    out = F.sanitize_camera_stream(F.duplicate_frames(seq, [5]))
+    np.testing.assert_array_equal(out.imu_interval_upsampled, upsampled)
+    np.testing.assert_array_equal(out.imu_interval_valid, ~upsampled)
+    jittered = F.jitter_timestamps(seq, 0.002, seed=1)
+    np.testing.assert_array_equal(jittered.imu_interval_upsampled, upsampled)
+    gapped = F.remove_imu(seq, 2.0, 0.1)  # samples of interval 20 removed
+    assert not gapped.imu_interval_upsampled[20] and not gapped.imu_interval_valid[20]
+    assert gapped.imu_interval_upsampled[40]
+    # merging an upsampled interval with a measured one keeps it usable for the network, not for the graph
+    merged = F.sanitize_camera_stream(F.repeat_timestamps(seq, [41]))
+    assert merged.imu_interval_upsampled[40] and not merged.imu_interval_valid[40]
 
 
 @pytest.mark.parametrize("trans_m, rot_rad", [(0.5, 0.05), (2.0, 0.3)])

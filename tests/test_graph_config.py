@@ -18,7 +18,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "graph"
 
 @pytest.mark.parametrize("name", ["kitti.yaml", "euroc.yaml", "synthetic.yaml"])
 def test_shipped_configs_load(name):
-    cfg = load_config(CONFIGS / name, EstimatorConfig)
+    from hybrid_vio.pipeline import load_graph_config
+    cfg = load_graph_config(CONFIGS / name)  # which refuses imu_gap_s: it follows from the IMU's rate
     assert isinstance(cfg.imu, ImuNoiseConfig)
     assert cfg.lag_s == 3.0
 
@@ -57,7 +58,7 @@ def test_estimator_config_range_checks(field, value):
 
 @pytest.mark.parametrize("field,value", [
     ("accel_noise_density", 0.0), ("gyro_noise_density", -1e-3), ("gyro_bias_prior_sigma_rad_s", float("nan")),
-    ("gravity_m_s2", 1.0), ("integration_sigma", 0.0),
+    ("integration_sigma", 0.0),
 ])
 def test_imu_config_range_checks(field, value):
     with pytest.raises(ValueError):
@@ -76,4 +77,4 @@ def test_yaml_errors_name_the_key(tmp_path):
 
 def test_default_is_valid():
     cfg = EstimatorConfig()
-    assert np.isfinite(cfg.imu.gravity_m_s2)
+    assert np.isfinite(cfg.imu.gyro_noise_density) and cfg.imu_gap_s > 0

@@ -1,7 +1,7 @@
 """The estimator on real KITTI (training sequence 07, its real IMU) with relative-pose measurements made from the
 ground truth: noise-free reproduction, the issue's accuracy criterion with the default noise, and outliers.
 
-IMU timing: the shipped configs/calibration/kitti_imu.yaml when present, else the README numbers (as the benchmark).
+IMU timing: the shipped configs/calibration/kitti_imu.yaml (as the benchmark).
 """
 from __future__ import annotations
 
@@ -15,18 +15,16 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from graph_kitti import DEFAULT_CALIB, README_TIMING, initial_velocity, run_kitti  # noqa: E402
+from graph_kitti import initial_velocity, run_kitti  # noqa: E402
 
-from graph.config import EstimatorConfig  # noqa: E402
 from graph.estimator import RelativePose, SlidingWindowEstimator  # noqa: E402
-from hybrid_vio.config import load_config  # noqa: E402
 
 SEQ = "07"  # a training sequence (design and tune on 00-08; 09 and 10 are held back)
 
 
 def _timing():
-    from hybrid_vio.datasets.kitti import KittiImuTiming, load_imu_timing
-    return load_imu_timing(DEFAULT_CALIB) if DEFAULT_CALIB.is_file() else KittiImuTiming(**README_TIMING)
+    from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing
+    return load_imu_timing(default_imu_timing_file())
 
 
 def _rotation_error(R_a: np.ndarray, R_b: np.ndarray) -> float:
@@ -46,15 +44,15 @@ def test_kitti_noise_free_measurements_reproduce_ground_truth(kitti_dir):
     level, which the OXTS data do not meet (about a fifth of the frames would be gated)."""
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     seq = load_kitti_odometry(kitti_dir, SEQ, imu_timing=_timing(), with_images=False)
-    cfg = dataclasses.replace(load_config(REPO / "configs" / "graph" / "kitti.yaml", EstimatorConfig),
+    from hybrid_vio.pipeline import load_graph_config, with_imu_gap_rule
+    cfg = dataclasses.replace(with_imu_gap_rule(load_graph_config(REPO / "configs" / "graph" / "kitti.yaml"), seq),
                               gate_enabled=False)
     n = 300
     t = seq.cam_t_s[:n]
     gt_cam = seq.gt.poses[:n]
     T_cam_imu = seq.calib.T_cam_imu
     gt_body = gt_cam @ T_cam_imu
-    g = seq.gravity_world_m_s2 / np.linalg.norm(seq.gravity_world_m_s2) * cfg.imu.gravity_m_s2
-    est = SlidingWindowEstimator(cfg, np.linalg.inv(T_cam_imu), g)
+    est = SlidingWindowEstimator(cfg, np.linalg.inv(T_cam_imu), seq.gravity_world_m_s2)
     est.add_imu(seq.imu.t_s, seq.imu.accel_m_s2, seq.imu.gyro_rad_s)
     est.initialize(t[0], gt_body[0], initial_velocity(t, gt_body[:, :3, 3]))
     cov = np.diag([1e-10] * 3 + [1e-8] * 3)
@@ -112,28 +110,3 @@ def test_kitti_outliers_are_gated(kitti_dir, default_run):
     assert r["inliers_gated"] <= 5
     # losing 5% of the measurements to the gate costs little
     assert r["fused"]["t_rel_pct"] < 1.5 * default_run["fused"]["t_rel_pct"]
-
-
-def test_upsampled_imu_rows_are_found(tmp_path):
-    """A .mat whose block 5 (rows 50..60) was filled by linear interpolation: the frame intervals that use its
-    inner rows are flagged, the others are not."""
-    import scipy.io
-    from graph_kitti import upsampled_intervals
-    from hybrid_vio.datasets.kitti import KittiImuTiming
-    rng = np.random.default_rng(0)
-    rows = rng.normal(size=(101, 6))
-    rows[51:60] = rows[50] + (rows[60] - rows[50]) * (np.arange(1, 10) / 10.0)[:, None]
-    scipy.io.savemat(tmp_path / "xx.mat", {"imu_data_interp": rows})
-    timing = KittiImuTiming(frame_period_s=0.1, image_row_offset=6.4)
-    flagged = upsampled_intervals(tmp_path / "xx.mat", timing, 11)
-    # interval k spans rows 10 k + 6.4 .. 10 k + 16.4 (and the rows bracketing it): rows 51..59 fall in k = 4, 5
-    assert np.flatnonzero(flagged).tolist() == [4, 5]
-
-
-def test_upsampled_stretch_of_kitti_05_is_found(kitti_dir):
-    """The README's hole in 05 (about 1.6 s of rows upsampled from 10 Hz); 07 has none."""
-    from graph_kitti import upsampled_intervals
-    timing = _timing()
-    flagged_05 = np.flatnonzero(upsampled_intervals(kitti_dir / "imu" / "05.mat", timing, 2761))
-    assert 12 <= len(flagged_05) <= 20 and flagged_05.max() - flagged_05.min() == len(flagged_05) - 1
-    assert not upsampled_intervals(kitti_dir / "imu" / "07.mat", timing, 1101).any()

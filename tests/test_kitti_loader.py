@@ -1,11 +1,17 @@
-"""KITTI odometry layout: the real ground truth + IMU, and a write -> load round trip of every file of the layout."""
+"""KITTI odometry layout: the real ground truth + IMU, and a write -> load round trip of every file of the layout;
+what the loader drops or marks at its boundary (non-increasing times, NaN rows, upsampled IMU) and when the
+built-in KITTI calibration may stand in for a missing calib.yaml."""
+import logging
+
+import cv2
 import numpy as np
 import pytest
+import scipy.io
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.conventions import make_transform, so3_exp
-from hybrid_vio.datasets.kitti import (KittiImuTiming, kitti_calibration, load_imu_timing, load_kitti_odometry,
-                                       write_kitti_sequence)
+from hybrid_vio.datasets.kitti import (KittiImuTiming, default_imu_timing_file, kitti_calibration, load_imu_timing,
+                                       load_kitti_odometry, write_kitti_sequence)
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
 
@@ -20,7 +26,42 @@ def test_real_kitti_sequence_without_images(kitti_dir):
     # gravity estimated from truth + IMU points along camera-0's y (down) to within a few degrees
     angle = np.degrees(np.arccos(seq.gravity_world_m_s2[1] / np.linalg.norm(seq.gravity_world_m_s2)))
     assert angle < 5.0
-    assert seq.imu_interval_valid.all()
+    # no gap; the one stretch of rows upsampled from 10 Hz is the only IMU-invalid part
+    np.testing.assert_array_equal(seq.imu_interval_valid, ~seq.imu_interval_upsampled)
+    assert seq.imu_period_s == pytest.approx(0.01)
+
+
+def brute_force_upsampled(rows, row_t, cam_t):
+    """Intervals using a row (inside, or bracketing the interval) of a 10-row block whose inner rows equal the
+    straight line between its end rows (to 1e-9)."""
+    filled = np.zeros(len(rows), bool)
+    for b in range((len(rows) - 1) // 10):
+        line = rows[10 * b] + (rows[10 * b + 10] - rows[10 * b]) * (np.arange(11) / 10)[:, None]
+        if np.abs(rows[10 * b:10 * b + 11] - line).max() < 1e-9:
+            filled[10 * b + 1:10 * b + 10] = True
+    out = []
+    for a, b in zip(cam_t[:-1], cam_t[1:]):
+        inside = np.flatnonzero((row_t >= a) & (row_t <= b))
+        out.append(bool(filled[max(inside[0] - 1, 0):min(inside[-1] + 2, len(rows))].any()))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seq_name, frames", [("05", 2761), ("07", 1101)])
+def test_upsampled_imu_stretches_are_marked_on_the_shipped_timing(kitti_dir, seq_name, frames):
+    """../shared/data/kitti/README.md: about 1.6 s of 05's rows are upsampled from 10 Hz; 07 has none."""
+    timing = load_imu_timing(default_imu_timing_file())
+    seq = load_kitti_odometry(kitti_dir, seq_name, imu_timing=timing, with_images=False)
+    rows = scipy.io.loadmat(kitti_dir / "imu" / f"{seq_name}.mat")["imu_data_interp"]
+    expected = brute_force_upsampled(rows, timing.row_times(len(rows)), seq.cam_t_s)
+    np.testing.assert_array_equal(seq.imu_interval_upsampled, expected)
+    flagged = np.flatnonzero(seq.imu_interval_upsampled)
+    if seq_name == "05":
+        assert 12 <= len(flagged) <= 20 and flagged.max() - flagged.min() == len(flagged) - 1
+    else:
+        assert len(flagged) == 0
+    # image k at row 10 k + 6.4: the last frame lies after the last row, so only its interval is not covered
+    np.testing.assert_array_equal(seq.imu_interval_valid[:-1], ~seq.imu_interval_upsampled[:-1])
+    assert seq.imu_interval_sampled[:-1].all() and not seq.imu_interval_sampled[-1]
 
 
 def test_real_kitti_test_sequence_has_no_imu_here(kitti_dir):
@@ -131,3 +172,99 @@ def test_timing_file_round_trip_and_validation(tmp_path):
     path.write_text("frame_period_s: fast\n")
     with pytest.raises(HybridVioError, match="key 'frame_period_s': expected a number"):
         load_imu_timing(path)
+
+
+@pytest.mark.parametrize("imu_source, flagged", [("real", [1, 2]), ("simulated", [])])
+def test_upsampled_rows_of_a_real_imu_file_are_marked(tmp_path, imu_source, flagged):
+    """Block 2 (rows 20..30) filled by linear interpolation: in a real IMU file intervals 1-3 use its inner rows or
+    bracket them (nominal timing: interval k is rows 10 k .. 10 k + 10, and the rows around it), in a simulated one
+    nothing is flagged (the generator never upsamples)."""
+    cam_t, poses, imu_rows, calib, _ = small_sequence()
+    imu_rows[21:30] = imu_rows[20] + (imu_rows[30] - imu_rows[20]) * (np.arange(1, 10) / 10.0)[:, None]
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
+                         imu_source=imu_source)
+    seq = load_kitti_odometry(tmp_path, "00")
+    expected = brute_force_upsampled(imu_rows, seq.imu.t_s, seq.cam_t_s) if imu_source == "real" else np.zeros(5, bool)
+    np.testing.assert_array_equal(seq.imu_interval_upsampled, expected)
+    assert np.flatnonzero(expected).tolist() == ([1, 2, 3] if imu_source == "real" else [])
+    np.testing.assert_array_equal(seq.imu_interval_valid, ~expected)
+    assert len(seq.imu) == len(imu_rows)  # the samples stay: the network can still read them
+
+
+@pytest.fixture
+def boundary_log(caplog):
+    caplog.set_level(logging.WARNING, logger="hybrid_vio.sanitize")
+    return lambda: [r.getMessage() for r in caplog.records if r.name == "hybrid_vio.sanitize"]
+
+
+@pytest.mark.parametrize("edit, dropped", [
+    (lambda t: np.insert(np.delete(t, 3), 3, t[2]), [3]),   # row 4 repeats row 3's time
+    (lambda t: np.where(np.arange(len(t)) == 4, t[1], t), [4]),  # row 5 goes back in time
+])
+def test_non_increasing_rows_of_times_txt_are_dropped_with_their_poses_and_images(tmp_path, boundary_log, edit,
+                                                                                 dropped):
+    cam_t, poses, imu_rows, calib, images = small_sequence()
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
+                         imu_source="simulated", images=images)
+    times = tmp_path / "sequences" / "00" / "times.txt"
+    times.write_text("".join(f"{t:.6f}\n" for t in edit(cam_t)))
+    seq = load_kitti_odometry(tmp_path, "00")
+    kept = [k for k in range(len(cam_t)) if k not in dropped]
+    np.testing.assert_allclose(seq.cam_t_s, edit(cam_t)[kept])
+    np.testing.assert_allclose(seq.gt.poses, poses[kept], atol=1e-8)
+    for i, k in enumerate(kept):
+        np.testing.assert_array_equal(seq.images.read(i), images[k][1])
+    (message,) = boundary_log()
+    assert f"{times}" in message and f"dropped 1 of {len(cam_t)} camera frames" in message
+    assert f"first: line {dropped[0] + 1}" in message
+
+
+def test_nan_imu_rows_are_dropped_with_one_warning(tmp_path, boundary_log):
+    cam_t, poses, imu_rows, calib, _ = small_sequence()
+    imu_rows[[7, 33, 34], [1, 4, 0]] = np.nan
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
+                         imu_source="simulated")
+    seq = load_kitti_odometry(tmp_path, "00")
+    assert len(seq.imu) == len(imu_rows) - 3
+    (message,) = boundary_log()
+    assert "imu/00.mat: dropped 3 of 51 IMU samples (3 not finite" in message
+    # a lone missing row is bridged, two in a row (33, 34 in interval 3) make a gap
+    np.testing.assert_array_equal(seq.imu_interval_valid, [True, True, True, False, True])
+
+
+def _real_kitti_like(root, image_size):
+    """Sequence 00 (a real KITTI number) without calib.yaml, with one image of the given (width, height)."""
+    cam_t, poses, imu_rows, calib, _ = small_sequence()
+    write_kitti_sequence(root, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
+                         imu_source="real")
+    (root / "sequences" / "00" / "calib.yaml").unlink()
+    folder = root / "sequences" / "00" / "image_0"
+    folder.mkdir(parents=True)
+    cv2.imwrite(str(folder / "000000.png"), np.zeros(image_size[::-1], np.uint8))
+
+
+def test_real_kitti_images_may_use_the_built_in_calibration(tmp_path):
+    _real_kitti_like(tmp_path, (1241, 376))  # sequence 00's camera
+    seq = load_kitti_odometry(tmp_path, "00")
+    assert seq.calib.camera == kitti_calibration("00").camera and "KITTI raw calibration" in seq.calib.source
+
+
+def test_images_of_another_size_refuse_the_built_in_calibration(tmp_path):
+    _real_kitti_like(tmp_path, (192, 64))  # rendered: a generated folder that lost its calib.yaml
+    with pytest.raises(HybridVioError, match=r"calib.yaml: no calibration file, and the images are 192x64, not "
+                                             r"the 1241x376 of KITTI sequence 00's camera"):
+        load_kitti_odometry(tmp_path, "00")
+
+
+def test_a_generated_folder_refuses_the_built_in_calibration(tmp_path):
+    _real_kitti_like(tmp_path, (1241, 376))
+    (tmp_path / "generation.json").write_text('{"source": "kitti-motion"}')
+    with pytest.raises(HybridVioError, match="no calibration file in a generated folder"):
+        load_kitti_odometry(tmp_path, "00", with_images=False)
+
+
+def test_a_missing_sequence_is_named_as_such(tmp_path):
+    cam_t, poses, _, calib, _ = small_sequence()
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib)
+    with pytest.raises(HybridVioError, match=r"no sequence 07 here \(no poses/07.txt, no sequences/07/\)"):
+        load_kitti_odometry(tmp_path, "07")

@@ -11,7 +11,6 @@ from hybrid_vio.cli import main
 from hybrid_vio.datasets.kitti import load_kitti_odometry, read_sequence_calib
 from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.datasets.kitti import default_imu_timing_file
-from hybrid_vio.synthetic.generate import README_KITTI_TIMING
 
 
 def _write(tmp_path, text):
@@ -143,10 +142,8 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
                  "--out", str(out), "--no-progress"]) == 0
     said = capsys.readouterr().out
     assert "sequence 04: real IMU" in said and "sequence 03: no" in said and "simulated IMU" in said
-    expected = README_KITTI_TIMING
-    if default_imu_timing_file().is_file():
-        from hybrid_vio.datasets.kitti import load_imu_timing
-        expected = load_imu_timing(default_imu_timing_file())
+    from hybrid_vio.datasets.kitti import load_imu_timing
+    expected = load_imu_timing(default_imu_timing_file())  # the one source of the real IMU's timing
     c04 = read_sequence_calib(out / "sequences" / "04" / "calib.yaml")
     c03 = read_sequence_calib(out / "sequences" / "03" / "calib.yaml")
     assert c04.imu_source == "real" and c03.imu_source == "simulated" and c03.gravity_world_m_s2 is not None

@@ -1,5 +1,6 @@
 # Sliding-window backend for the project's synthetic sequences: a consumer MEMS IMU (the class of the ADIS16448 /
-# BMI-series parts), 200 Hz. Densities and random walks as typical MEMS data sheets give them.
+# BMI-series parts) at 100 Hz (10 rows per 10 Hz frame). Densities and random walks as typical MEMS data sheets
+# give them. The IMU-gap threshold follows from the IMU's rate; gravity comes with the sequence.
 imu:
   accel_noise_density: 2.0e-3        # m/s^2/sqrt(Hz)
   gyro_noise_density: 1.7e-4         # rad/s/sqrt(Hz)
@@ -8,7 +9,6 @@ imu:
   integration_sigma: 1.0e-4
   accel_bias_prior_sigma_m_s2: 0.1
   gyro_bias_prior_sigma_rad_s: 1.0e-3
-  gravity_m_s2: 9.81
 lag_s: 3.0
 relinearize_threshold: 0.1
 relinearize_skip: 10
@@ -18,7 +18,6 @@ gate_max_consecutive: 5
 init_rot_sigma_rad: 1.0e-3
 init_pos_sigma_m: 1.0e-3
 init_vel_sigma_m_s: 0.05
-imu_gap_s: 0.025                     # samples are 10 ms apart: a lone missing sample is bridged, two make a gap
 gap_noise_inflation: 100.0
 frame_time_tolerance_s: 1.0e-3
 smoothed_covariance: full

@@ -60,7 +60,8 @@ def run(args) -> int:
     if not Path(args.checkpoint).is_file():
         raise HybridVioError("checkpoint not found (the package should ship it; reinstall, or pass --checkpoint)",
                              path=args.checkpoint)
-    out = Path(args.out)
+    from hybrid_vio.io_utils import check_output_dir
+    out = check_output_dir(args.out)
     quiet = args.json
     log = (lambda m: None) if quiet else print
     ensure_dataset(config_path, out / "data", progress=not (args.no_progress or quiet), log=log)

@@ -10,7 +10,7 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None):
     """A EuRoC folder (holding mav0/) or sequence `seq` of a KITTI-layout folder.
 
     imu_timing: a KITTI IMU timing file; without one, a KITTI sequence without its own calib.yaml (real KITTI)
-    gets the shipped calibration (`kitti.default_imu_timing_file()`) when it exists.
+    gets the shipped calibration (`kitti.default_imu_timing_file()`).
     """
     from hybrid_vio.datasets.euroc import load_euroc
     from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
@@ -18,12 +18,9 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None):
         return load_euroc(data)
     if seq is None:
         raise HybridVioError("--seq is required for a KITTI-layout folder", path=data)
-    if not (data / "poses" / f"{seq}.txt").is_file() and not (data / "sequences" / seq).is_dir():
-        raise HybridVioError(f"no sequence {seq} here (no poses/{seq}.txt, no sequences/{seq}/)", path=data)
     timing = None
     if imu_timing:
         timing = load_imu_timing(imu_timing)
     elif not (data / "sequences" / seq / "calib.yaml").is_file():
-        shipped = default_imu_timing_file()
-        timing = load_imu_timing(shipped) if shipped.is_file() else None
+        timing = load_imu_timing(default_imu_timing_file())
     return load_kitti_odometry(data, seq, imu_timing=timing)

@@ -3,6 +3,10 @@
 Frames: the body frame B is the IMU frame (imu0's T_BS is the identity in EuRoC); `cam0/sensor.yaml` T_BS is
 T_body_cam. Ground truth rows are T_world_body (Vicon world, z up, gravity -z), interpolated to the image times and
 moved to the camera: T_world_cam = T_world_body @ T_body_cam.
+
+At the boundary (`hybrid_vio.sanitize`): rows of cam0/data.csv whose timestamp does not increase (a duplicated or
+decreasing row) and IMU rows with a NaN or a non-increasing timestamp are dropped with one warning each; IMU gaps
+are marked by the project's rule from imu0's nominal rate (`rate_hz`).
 """
 from __future__ import annotations
 
@@ -15,9 +19,11 @@ from hybrid_vio.config import load_yaml_mapping
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
-from hybrid_vio.sequence import Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
+from hybrid_vio.sanitize import clean_imu_samples, imu_interval_coverage, increasing, warn_dropped_frames
+from hybrid_vio.sequence import STANDARD_GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, \
+    Sequence
 
-GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -9.81])
+GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -STANDARD_GRAVITY_M_S2])  # the Vicon world is z up
 
 
 def _mav0(path: Path) -> Path:
@@ -51,12 +57,22 @@ def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
 
 
 def read_imu_csv(path: Path) -> ImuSamples:
-    """imu0/data.csv: t_ns, gyro x y z (rad/s), accel x y z (m/s^2)."""
-    values, lines = read_table(path, 7, delimiter=",")
+    """imu0/data.csv: t_ns, gyro x y z (rad/s), accel x y z (m/s^2); rows with a NaN or a timestamp that does not
+    increase are dropped with one warning (`sanitize.clean_imu_samples`)."""
+    values, lines = read_table(path, 7, delimiter=",", finite=False)
+    return clean_imu_samples(values[:, 0] * 1e-9, values[:, 1:4], values[:, 4:7], str(path), lines)[0]
+
+
+def read_imu_rate_hz(path: Path) -> float | None:
+    """imu0/sensor.yaml's nominal sample rate (rate_hz), None if absent."""
+    value = load_yaml_mapping(path).get("rate_hz")
     try:
-        return ImuSamples(values[:, 0] * 1e-9, values[:, 1:4], values[:, 4:7])
-    except HybridVioError as err:
-        raise HybridVioError(err.what, path=path) from None
+        rate = None if value is None else float(value)
+    except (TypeError, ValueError):
+        raise HybridVioError(f"rate_hz must be a number, got {value!r}", path=path, key="rate_hz") from None
+    if rate is not None and not rate > 0:
+        raise HybridVioError(f"rate_hz must be > 0, got {rate}", path=path, key="rate_hz")
+    return rate
 
 
 def read_imu_noise(path: Path) -> dict:
@@ -74,13 +90,19 @@ def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
     calib = Calibration(camera, se3_inverse(T_body_cam) @ T_body_imu, source=f"{mav0}/cam0/sensor.yaml")
 
     frames_csv = mav0 / "cam0" / "data.csv"
-    table = _read_image_list(frames_csv)
+    table, lines = _read_image_list(frames_csv)
     cam_t_ns = np.array([t for t, _ in table], dtype=np.int64)
-    cam_t_s = cam_t_ns * 1e-9
+    keep = increasing(cam_t_ns)
+    warn_dropped_frames(str(frames_csv), keep, cam_t_ns * 1e-9, lines)
+    table = [row for row, k in zip(table, keep) if k]
+    cam_t_s = cam_t_ns[keep] * 1e-9
     images = ImageSource([mav0 / "cam0" / "data" / name for _, name in table], camera.width, camera.height) \
         if with_images else None
 
+    imu_yaml = mav0 / "imu0" / "sensor.yaml"
     imu = read_imu_csv(mav0 / "imu0" / "data.csv")
+    rate_hz = read_imu_rate_hz(imu_yaml)
+    period = 1.0 / rate_hz if rate_hz else float(np.median(np.diff(imu.t_s)))
     gt_path = mav0 / "state_groundtruth_estimate0" / "data.csv"
     gt, gt_states = None, {}
     if gt_path.is_file():
@@ -93,14 +115,16 @@ def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
         gt_states = {name: np.stack([np.interp(cam_t_s, body.t_s, v[:, i]) for i in range(3)], axis=1)
                      for name, v in extras.items()}
     return Sequence(name=Path(path).resolve().name, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
-                    gravity_world_m_s2=GRAVITY_WORLD_M_S2.copy(),
-                    imu_noise=read_imu_noise(mav0 / "imu0" / "sensor.yaml"), gt_states=gt_states)
+                    gravity_world_m_s2=GRAVITY_WORLD_M_S2.copy(), imu_noise=read_imu_noise(imu_yaml),
+                    gt_states=gt_states, imu_interval_valid=imu_interval_coverage(imu.t_s, cam_t_s, period),
+                    imu_period_s=period)
 
 
-def _read_image_list(path: Path) -> list[tuple[int, str]]:
+def _read_image_list(path: Path) -> tuple[list[tuple[int, str]], np.ndarray]:
+    """cam0/data.csv -> ([(t_ns, file name)], line numbers (N,)), in file order (times not yet checked)."""
     if not path.is_file():
         raise HybridVioError("file not found", path=path)
-    rows = []
+    rows, lines = [], []
     with open(path) as handle:
         for number, text in enumerate(handle, start=1):
             text = text.strip()
@@ -112,12 +136,11 @@ def _read_image_list(path: Path) -> list[tuple[int, str]]:
                                      path=path, line=number)
             if not fields[0].isdigit():
                 raise HybridVioError(f"timestamp is not a whole number of ns: {fields[0]!r}", path=path, line=number)
-            if rows and int(fields[0]) <= rows[-1][0]:
-                raise HybridVioError("timestamp does not increase", path=path, line=number)
             rows.append((int(fields[0]), fields[1]))
+            lines.append(number)
     if not rows:
         raise HybridVioError("no images listed", path=path)
-    return rows
+    return rows, np.array(lines)
 
 
 # ---------------------------------------------------------------- writers (the same layout, read back by load_euroc)

@@ -27,12 +27,13 @@ import scipy.io
 from hybrid_vio.config import from_dict, load_config, to_dict
 from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.formats import check_rows, read_kitti_poses, read_table, write_kitti_poses
+from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
 from hybrid_vio.io_utils import atomic_write
-from hybrid_vio.sequence import Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
+from hybrid_vio.sanitize import (clean_imu_samples, imu_interval_coverage, increasing, intervals_touching,
+                                 linearly_filled_rows, warn_dropped_frames)
+from hybrid_vio.sequence import (STANDARD_GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples,
+                                 Sequence)
 from hybrid_vio.trajectory import Trajectory
-
-GRAVITY_M_S2 = 9.80665
 
 # ---------------------------------------------------------------- calibration constants
 # Source: ../shared/notes/kitti.md, from the KITTI raw calibration files (calib_imu_to_velo.txt, calib_velo_to_cam.txt).
@@ -147,7 +148,7 @@ class SequenceCalibFile:
 
 def default_imu_timing_file() -> Path:
     """configs/calibration/kitti_imu.yaml (written by `hybrid-vio calibrate`): in the working directory if there,
-    else in this repository. It may not exist."""
+    else the shipped one. The one source of the real KITTI IMU's timing: no copy of its numbers lives in code."""
     relative = Path("configs") / "calibration" / "kitti_imu.yaml"
     return relative if relative.is_file() else Path(__file__).resolve().parents[2] / relative
 
@@ -178,51 +179,110 @@ def read_sequence_calib(path: str | Path) -> SequenceCalibFile:
 
 
 # ---------------------------------------------------------------- loader
+def sequence_exists(root: str | Path, seq: str) -> bool:
+    """Whether a KITTI-layout folder holds sequence `seq` (poses/NN.txt or sequences/NN/)."""
+    root = Path(root)
+    return (root / "poses" / f"{seq}.txt").is_file() or (root / "sequences" / seq).is_dir()
+
+
+def check_sequences_exist(root: str | Path, names, what: str = "sequence", **where) -> None:
+    """HybridVioError naming the first of `names` that `root` does not hold (what: how the caller names the list,
+    e.g. "val_seqs"; where: path / key of the HybridVioError)."""
+    missing = [name for name in names if not sequence_exists(root, name)]
+    if missing:
+        raise HybridVioError(f"{what} {missing[0]} is not in {root} (no poses/{missing[0]}.txt, no "
+                             f"sequences/{missing[0]}/)" + (f"; also missing: {' '.join(missing[1:])}"
+                                                           if missing[1:] else ""), **where)
+
+
 def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | None = None,
                         imu_timing: KittiImuTiming | None = None, with_images: bool = True) -> Sequence:
-    """Load sequence `seq` of a KITTI-odometry-layout folder.
+    """Load sequence `seq` of a KITTI-layout folder.
 
     imu_dir: where NN.mat is (default root/imu); a missing file means a sequence without IMU.
     imu_timing: overrides the timing of calib.yaml (or, for real KITTI without calib.yaml, the nominal timing).
     with_images: False skips the image folder (trajectory + IMU only).
+    Rows of times.txt whose time does not increase are dropped with their poses and images (one warning); NaN
+    IMU rows are dropped (one warning); in a real IMU file without a `frame_valid` mask (the public KITTI files),
+    rows the data set upsampled (`sanitize.linearly_filled_rows`) make their intervals IMU-invalid
+    (`Sequence.imu_interval_upsampled`).
     """
     root = Path(root)
+    if not sequence_exists(root, seq):
+        raise HybridVioError(f"no sequence {seq} here (no poses/{seq}.txt, no sequences/{seq}/)", path=root)
     seq_dir = root / "sequences" / seq
     calib_file = read_sequence_calib(_calib_path(root, seq)) if _calib_path(root, seq).is_file() else None
     timing = imu_timing or (calib_file.imu_timing if calib_file else KittiImuTiming())
-    try:
-        calib = _calibration(seq, calib_file, timing)
-    except HybridVioError as err:
-        if calib_file is not None:
-            raise
-        raise HybridVioError(f"no calibration file, and {err.what}", path=_calib_path(root, seq)) from None
+    if calib_file is None:
+        _check_builtin_calibration_applies(root, seq)
+    calib = _calibration(seq, calib_file, timing)
 
     poses_path = root / "poses" / f"{seq}.txt"
     poses = read_kitti_poses(poses_path) if poses_path.is_file() else None
     times_path = seq_dir / "times.txt"
     if times_path.is_file():
         values, lines = read_table(times_path, 1)
-        cam_t_s = values[:, 0]
-        check_rows(times_path, lines, t_s=cam_t_s)
+        all_t_s = values[:, 0]
+        keep = increasing(all_t_s)
+        warn_dropped_frames(f"sequence {seq} ({times_path})", keep, all_t_s, lines)
     elif poses is not None:
-        cam_t_s = np.arange(len(poses)) * timing.frame_period_s
+        all_t_s = np.arange(len(poses)) * timing.frame_period_s
+        keep = np.ones(len(all_t_s), bool)
     else:
         raise HybridVioError(f"sequence {seq}: neither {poses_path} nor {times_path} exists", path=root)
-    if poses is not None and len(poses) != len(cam_t_s):
-        raise HybridVioError(f"{len(poses)} poses but {len(cam_t_s)} camera times in {times_path}", path=poses_path)
-    gt = None if poses is None else Trajectory(cam_t_s, poses)
+    if poses is not None and len(poses) != len(all_t_s):
+        raise HybridVioError(f"{len(poses)} poses but {len(all_t_s)} camera times in {times_path}", path=poses_path)
+    frames = np.flatnonzero(keep)  # the file rows (= frame numbers of images and poses) that are kept
+    cam_t_s = all_t_s[frames]
+    gt = None if poses is None else Trajectory(cam_t_s, poses[frames])
 
-    images = _image_source(seq_dir, len(cam_t_s), calib.camera) if with_images else None
+    images = _image_source(seq_dir, frames, calib.camera) if with_images else None
     mat_path = Path(imu_dir or root / "imu") / f"{seq}.mat"
-    imu, valid = (_load_imu(mat_path, timing, cam_t_s) if mat_path.is_file() else (None, None))
+    imu, valid, upsampled = None, None, None
+    if mat_path.is_file():
+        real = calib_file is None or calib_file.imu_source == "real"
+        imu, valid, upsampled = _load_imu(mat_path, timing, all_t_s, cam_t_s, detect_upsampled=real)
     if calib_file is not None and calib_file.gravity_world_m_s2 is not None:
         gravity = np.array(calib_file.gravity_world_m_s2)
     elif imu is not None and gt is not None:
         gravity = estimate_gravity_world(gt, imu, calib.T_cam_imu)
     else:
-        gravity = np.array([0.0, GRAVITY_M_S2, 0.0])  # camera 0 (y down) roughly level at frame 0
+        gravity = np.array([0.0, STANDARD_GRAVITY_M_S2, 0.0])  # camera 0 (y down) roughly level at frame 0
     return Sequence(name=seq, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
-                    gravity_world_m_s2=gravity, imu_interval_valid=valid)
+                    gravity_world_m_s2=gravity, imu_interval_valid=valid, imu_interval_upsampled=upsampled,
+                    imu_period_s=timing.frame_period_s / timing.rows_per_frame if imu is not None else None)
+
+
+def _check_builtin_calibration_applies(root: Path, seq: str) -> None:
+    """Without calib.yaml only a real KITTI odometry sequence (00-10) may use the built-in calibration: not one of a
+    generated folder (generation.json: its sequences always get a calib.yaml) and not one whose images have
+    another size than that sequence's camera (rendered or resized images)."""
+    calib_path = _calib_path(root, seq)
+    if seq not in DRIVES:
+        raise HybridVioError(f"no calibration file, and no built-in KITTI calibration for sequence {seq!r} "
+                             "(known: 00-10); give the sequence a calib.yaml", path=calib_path)
+    if (root / "generation.json").is_file():
+        raise HybridVioError("no calibration file in a generated folder (generation.json is there; generated "
+                             "sequences always get one: generate the sequence again)", path=calib_path)
+    camera = _CAM0[DRIVES[seq][0]]
+    size = _first_image_size(root / "sequences" / seq)
+    if size is not None and size != (camera.width, camera.height):
+        raise HybridVioError(f"no calibration file, and the images are {size[0]}x{size[1]}, not the "
+                             f"{camera.width}x{camera.height} of KITTI sequence {seq}'s camera: not real KITTI "
+                             "images, so the built-in KITTI calibration does not apply; give the sequence a "
+                             "calib.yaml", path=calib_path)
+
+
+def _first_image_size(seq_dir: Path, tries: int = 10) -> tuple[int, int] | None:
+    """(width, height) of the first readable of the first `tries` images of image_0/ or image_2/, else None."""
+    for name in ("image_0", "image_2"):
+        folder = seq_dir / name
+        if folder.is_dir():
+            for path in sorted(folder.glob("*.png"))[:tries]:
+                image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+                if image is not None:
+                    return image.shape[1], image.shape[0]
+    return None
 
 
 def _calibration(seq: str, calib_file: SequenceCalibFile | None, timing: KittiImuTiming) -> Calibration:
@@ -235,16 +295,24 @@ def _calibration(seq: str, calib_file: SequenceCalibFile | None, timing: KittiIm
     return dataclasses.replace(base, T_cam_imu=base.T_cam_imu @ correction)
 
 
-def _image_source(seq_dir: Path, n: int, camera: CameraIntrinsics) -> ImageSource | None:
+def _image_source(seq_dir: Path, frames: np.ndarray, camera: CameraIntrinsics) -> ImageSource | None:
+    """The images of file frames `frames` (M,) (image k is %06d.png of frame number frames[k])."""
     for name in ("image_0", "image_2"):
         folder = seq_dir / name
         if folder.is_dir():
-            paths = [folder / f"{k:06d}.png" for k in range(n)]
+            paths = [folder / f"{int(k):06d}.png" for k in frames]
             return ImageSource(paths, camera.width, camera.height)
     return None
 
 
-def _load_imu(path: Path, timing: KittiImuTiming, cam_t_s: np.ndarray) -> tuple[ImuSamples, np.ndarray]:
+def _load_imu(path: Path, timing: KittiImuTiming, all_t_s: np.ndarray, cam_t_s: np.ndarray,
+              detect_upsampled: bool) -> tuple[ImuSamples, np.ndarray, np.ndarray]:
+    """(IMU samples, imu_interval_valid (N-1,), imu_interval_upsampled (N-1,)) of an imu/NN.mat.
+
+    all_t_s: the times of every row of times.txt (the rows follow them with rows_follow_frame_times); cam_t_s
+    (N,): the kept frames' times, whose intervals are judged. detect_upsampled: flag rows filled by linear
+    interpolation (a real IMU; a simulated one never is), unless the file marks its own holes (`frame_valid`, as
+    prepare-kitti writes it: its rows are interpolated by design, and where the raw stream had a hole it says so)."""
     try:
         mat = scipy.io.loadmat(str(path))
     except Exception as err:  # scipy raises several types for corrupt files
@@ -255,41 +323,25 @@ def _load_imu(path: Path, timing: KittiImuTiming, cam_t_s: np.ndarray) -> tuple[
     if rows.ndim != 2 or rows.shape[1] != 6:
         raise HybridVioError(f"imu_data_interp must have 6 columns [accel, gyro], has shape {rows.shape}", path=path)
     try:
-        t_s = timing.row_times(len(rows), cam_t_s)
+        t_s = timing.row_times(len(rows), all_t_s)
     except HybridVioError as err:
         raise HybridVioError(err.what, path=path) from None
-    keep = np.isfinite(rows).all(axis=1)
+    measured = np.ones(len(rows), bool)
     if "frame_valid" in mat:
         row_valid = np.asarray(mat["frame_valid"]).reshape(-1).astype(bool)
         # a row strictly inside an invalid row-interval was not measured
         interval = np.arange(len(rows)) // timing.rows_per_frame
         inside = np.arange(len(rows)) % timing.rows_per_frame != 0
         in_range = interval < len(row_valid)
-        bad = np.zeros(len(rows), bool)
-        bad[in_range] = ~row_valid[interval[in_range]] & inside[in_range]
-        keep &= ~bad
-    imu = ImuSamples(t_s[keep], rows[keep, 3:6], rows[keep, 0:3])
-    return imu, imu_interval_coverage(imu.t_s, cam_t_s, timing.frame_period_s / timing.rows_per_frame)
-
-
-# A lone missing IMU sample (a spacing of 2 periods) is bridged by linear interpolation, as the network's resampling
-# (`windows.imu_for_pair`) and the preintegration do between any two samples; two or more in a row make a gap.
-MAX_BRIDGED_SPACING_PERIODS = 2.5
-
-
-def imu_interval_coverage(imu_t_s: np.ndarray, cam_t_s: np.ndarray, sample_period_s: float) -> np.ndarray:
-    """(N-1,) bool: True where IMU samples cover [t_k, t_k+1] with no spacing above MAX_BRIDGED_SPACING_PERIODS
-    sample periods."""
-    limit = MAX_BRIDGED_SPACING_PERIODS * sample_period_s
-    valid = np.zeros(max(len(cam_t_s) - 1, 0), bool)
-    lo = np.searchsorted(imu_t_s, cam_t_s[:-1], side="right") - 1
-    hi = np.searchsorted(imu_t_s, cam_t_s[1:], side="left")
-    gaps = np.diff(imu_t_s)
-    for k, (a, b) in enumerate(zip(lo, hi)):
-        if a < 0 or b >= len(imu_t_s):
-            continue
-        valid[k] = gaps[a:b].max() <= limit  # b > a always: sample a <= t_k < t_k+1 <= sample b
-    return valid
+        measured[in_range] = row_valid[interval[in_range]] | ~inside[in_range]
+    imu, kept = clean_imu_samples(t_s[measured], rows[measured, 3:6], rows[measured, 0:3], str(path))
+    period = timing.frame_period_s / timing.rows_per_frame
+    upsampled = np.zeros(max(len(cam_t_s) - 1, 0), bool)
+    if detect_upsampled and "frame_valid" not in mat:
+        filled = linearly_filled_rows(rows, timing.rows_per_frame)
+        upsampled = intervals_touching(t_s[measured][kept], filled[measured][kept], cam_t_s)
+    covered = imu_interval_coverage(imu.t_s, cam_t_s, period)
+    return imu, covered & ~upsampled, covered & upsampled  # a gap stays a gap, upsampled or not
 
 
 def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarray) -> np.ndarray:
@@ -297,13 +349,13 @@ def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarra
 
     f = R_world_imu^T (a_world - g), so g = a_world - R_world_imu f at every camera time; the mean over the
     sequence is robust to the IMU's timing error because a_world averages out over a drive. Magnitude fixed to
-    the standard 9.80665 m/s^2.
+    STANDARD_GRAVITY_M_S2.
     """
     t = gt.t_s
     inside = (t > imu.t_s[0]) & (t < imu.t_s[-1])
     inside[[0, -1]] = False
     if inside.sum() < 3:
-        return np.array([0.0, GRAVITY_M_S2, 0.0])
+        return np.array([0.0, STANDARD_GRAVITY_M_S2, 0.0])
     p = gt.positions
     dt_prev, dt_next = np.diff(t)[:-1], np.diff(t)[1:]
     accel = np.zeros_like(p)
@@ -312,7 +364,7 @@ def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarra
     f = np.stack([np.interp(t, imu.t_s, imu.accel_m_s2[:, i]) for i in range(3)], axis=1)
     R_world_imu = gt.poses[:, :3, :3] @ T_cam_imu[:3, :3]
     g = (accel - np.einsum("nij,nj->ni", R_world_imu, f))[inside].mean(axis=0)
-    return g / np.linalg.norm(g) * GRAVITY_M_S2
+    return g / np.linalg.norm(g) * STANDARD_GRAVITY_M_S2
 
 
 # ---------------------------------------------------------------- writer

@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from hybrid_vio.sequence import STANDARD_GRAVITY_M_S2
+
 
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
     if not lo <= value <= hi:
@@ -64,8 +66,8 @@ class ImuConfig:
     """Standard deviation of the initial accelerometer bias per axis, m/s^2."""
     gyro_bias_init_sigma: float = 0.002
     """Standard deviation of the initial gyroscope bias per axis, rad/s."""
-    gravity_m_s2: float = 9.80665
-    """Magnitude of gravity."""
+    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
+    """Magnitude of gravity in the simulated world, m/s^2."""
 
     def __post_init__(self):
         for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
@@ -231,14 +233,11 @@ def kitti_oxts_imu() -> ImuConfig:
     """A simulated IMU like KITTI's OXTS RT3003 output, so that simulated 09/10 IMU looks to the network like the real
     IMU of 00-08 it was trained on.
 
-    White noise: measured on the real training IMU (`calibration.white_noise_density`, 00-08 per axis 0.0011-0.0040
-    m/s^2/sqrt(Hz) and 2.7e-5-1.8e-4 rad/s/sqrt(Hz)): the OXTS output is filtered, so it is far smoother per sample
-    than the spec sheet (0.01, 1.75e-4) and than the 5x inflated model of configs/graph/kitti.yaml, which describes
-    1 s prediction errors, not samples. A simulated IMU with the graph's densities had 20x (accel) and 10x (gyro) the
-    real per-sample noise, and the network trained on real IMU was 2-5 times less accurate on it. Bias random walks
-    as in configs/graph/kitti.yaml. Initial biases: the RMS over the training sequences 00-08 of the real IMU's
-    per-sequence mean bias, as the graph estimates it with ground-truth relative poses (`python
-    benchmarks/imu_twin.py`: 0.0064 m/s^2, 14.5 urad/s; the output is bias-compensated).
+    White noise: as measured per sample on the real training IMU (`calibration.white_noise_density` on 00-08; the
+    filtered OXTS output is far smoother per sample than its spec sheet or the graph's 1 s prediction model:
+    docs/experiments.md). Bias random walks as in configs/graph/kitti.yaml. Initial biases: the RMS over the
+    training sequences 00-08 of the real IMU's per-sequence mean bias, as the graph estimates it with ground-truth
+    relative poses (`python benchmarks/imu_twin.py`: 0.0064 m/s^2, 14.5 urad/s; the output is bias-compensated).
     """
     return ImuConfig(accel_noise_density=2.5e-3, gyro_noise_density=1.0e-4, accel_bias_random_walk=1.67e-4,
                      gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.0064, gyro_bias_init_sigma=1.45e-5)

@@ -47,10 +47,6 @@ R_RENDER_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 T_RENDER_KITTI = make_transform(R_RENDER_KITTI, np.zeros(3))
 KITTI_CAMERA_HEIGHT_M = 1.65
 GT_SMOOTHING_FRAMES = 1.0  # see _imu_body_motion
-# ../shared/data/kitti/README.md: measured timing of the real IMU files (used when no calibration file is given)
-README_KITTI_TIMING = KittiImuTiming(frame_period_s=0.10414, image_row_offset=6.4, rows_per_frame=10,
-                                     rotation_correction_rad=(-7.8e-3, -4.3e-3, 11.1e-3),
-                                     source="../shared/data/kitti/README.md (measured on 05-08)")
 _EXTRINSIC_SEQ = {"kitti_2011_09_30": "05", "kitti_2011_10_03": "00"}
 
 
@@ -224,17 +220,12 @@ def _generate_in_processes(root: Path, ds: SyntheticDatasetConfig, jobs: int, pr
 
 # ---------------------------------------------------------------- KITTI ground-truth motion
 def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming, str]:
-    """The timing of the real KITTI IMU: from calib_file (must exist when given), else the repository's
-    calibration file if present, else the README's measured values. Returns (timing, where it came from)."""
-    if calib_file is not None:
-        path = Path(calib_file)
-        if not path.is_file():
-            raise HybridVioError("IMU calibration file not found", path=path)
-        return load_imu_timing(path), str(path)
-    default = default_imu_timing_file()
-    if default.is_file():
-        return load_imu_timing(default), str(default)
-    return README_KITTI_TIMING, README_KITTI_TIMING.source
+    """The timing of the real KITTI IMU: from calib_file, else the shipped calibration file (the one source of
+    these numbers). Returns (timing, where it came from)."""
+    path = Path(calib_file) if calib_file is not None else default_imu_timing_file()
+    if not path.is_file():
+        raise HybridVioError("IMU calibration file not found", path=path)
+    return load_imu_timing(path), str(path)
 
 
 def world_name(seq: str, world: int) -> str:
@@ -424,10 +415,8 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     (IMU rows before the first image: the first frame interval's motion repeated backwards).
 
     Positions are smoothed with a Gaussian of GT_SMOOTHING_FRAMES frames first: a spline through KITTI's 10 Hz
-    ground truth turns its centimetre jitter into a zigzag acceleration that no real IMU reads. Against the real IMU
-    of 05 and 07 (10-row means, forward / lateral / up) the simulated specific force differed by 0.55 / 0.50 / 0.20
-    and 0.36 / 0.51 / 0.20 m/s^2 without smoothing, 0.27 / 0.41 / 0.17 and 0.18 / 0.39 / 0.16 with one frame (the
-    best of 0.5, 1, 1.5, 2, 3). Rotations stay exact (the real gyro agrees with them).
+    ground truth turns its centimetre jitter into a zigzag acceleration that no real IMU reads (one frame matched
+    the real IMU best: docs/experiments.md). Rotations stay exact (the real gyro agrees with them).
     """
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
