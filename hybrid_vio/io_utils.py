@@ -36,15 +36,30 @@ def write_json(path: str | Path, obj) -> None:
 def check_output_dir(path: str | Path, what: str = "--out") -> Path:
     """Refuse, before any work, an output folder that could not be written at the end: `path` or one of its
     parents is an existing file, or the nearest existing parent is not writable. Creates nothing."""
+    path = Path(path)
+    _check_parents(path, (path, *path.parents), what)
+    return path
+
+
+def check_output_file(path: str | Path, what: str = "--out") -> Path:
+    """As `check_output_dir`, for an output file: `path` must not be a folder, its parents must be folders."""
     from hybrid_vio.errors import HybridVioError
     path = Path(path)
-    for folder in (path, *path.parents):
+    if path.is_dir():
+        raise HybridVioError(f"{what} must name a file, but it is an existing folder", path=path)
+    _check_parents(path, path.parents, what)
+    return path
+
+
+def _check_parents(path: Path, folders, what: str) -> None:
+    from hybrid_vio.errors import HybridVioError
+    for folder in folders:
         if folder.exists():
             if not folder.is_dir():
-                name = "is" if folder == path else f"lies under {folder}, which is"
-                raise HybridVioError(f"{what} must name a folder, but it {name} an existing file", path=path)
+                raise HybridVioError(f"{what} must name a folder, but it is an existing file" if folder == path else
+                                     f"{what} lies under {folder}, which is an existing file, not a folder",
+                                     path=path)
             if not os.access(folder, os.W_OK | os.X_OK):
                 raise HybridVioError(f"{what}: cannot create or write files in {folder} (permission denied)",
                                      path=path)
-            break
-    return path
+            return

@@ -183,10 +183,9 @@ def test_repeated_timestamp_in_times_is_dropped_with_its_pose_and_image(kitti, c
 
 
 @pytest.mark.parametrize("nan_rows, gaps", [((33, 34), 1), ((33,), 0)])
-def test_nan_rows_in_the_kitti_imu_file_make_an_imu_gap_unless_alone(kitti, capsys, nan_rows, gaps):
-    """Two NaN rows in a row inside interval 3 (rows 30-40) make it an IMU gap; a lone one is bridged."""
-    import json
-
+def test_nan_rows_in_the_kitti_imu_file_make_an_imu_gap_unless_alone(kitti, capsys, boundary_warnings, nan_rows,
+                                                                      gaps):
+    """Two NaN rows in a row inside interval 3 (rows 30-40) make it an IMU gap; a lone one is bridged; one warning."""
     import scipy.io
     data, _, out = kitti
     mat = data / "imu" / "00.mat"
@@ -195,6 +194,8 @@ def test_nan_rows_in_the_kitti_imu_file_make_an_imu_gap_unless_alone(kitti, caps
     scipy.io.savemat(mat, {"imu_data_interp": rows})
     rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out], capsys)
     assert rc == 0, err
+    (warning,) = boundary_warnings()
+    assert f"{mat}: dropped {len(nan_rows)} of 111 IMU samples" in warning
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stats"]["imu_gap_intervals"] == gaps
     assert len(formats.read_kitti_poses(out / "trajectory_kitti.txt")) == N
@@ -259,14 +260,19 @@ def test_euroc_ground_truth_with_nan(euroc, capsys):
     assert_one_line_error(rc, err, f"{csv}:21", "NaN")
 
 
-def test_euroc_imu_csv_with_nan_is_dropped_with_a_warning(euroc, capsys, boundary_warnings):
+@pytest.mark.parametrize("edit, kind", [
+    (lambda s: ",".join(s.split(",")[:4] + ["nan"] + s.split(",")[5:]), "1 not finite"),
+    (lambda s: ",".join([str(int(s.split(",")[0]) - 10_000_000)] + s.split(",")[1:]), "1 whose time does not"),
+])
+def test_euroc_imu_csv_with_nan_or_a_time_going_back_is_dropped_with_a_warning(euroc, capsys, boundary_warnings,
+                                                                                edit, kind):
     data, out = euroc
     csv = data / "mav0" / "imu0" / "data.csv"
-    _edit_line(csv, 30, lambda s: ",".join(s.split(",")[:4] + ["nan"] + s.split(",")[5:]))
+    _edit_line(csv, 30, edit)
     rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
     assert rc == 0, err
     (warning,) = boundary_warnings()
-    assert f"{csv}: dropped 1 of 29120 IMU samples" in warning and "first: line 31" in warning
+    assert f"{csv}: dropped 1 of 29120 IMU samples" in warning and kind in warning and "first: line 31" in warning
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stats"]["frames"] == 185 and summary["stats"]["imu_gap_intervals"] == 0  # a lone one: bridged
 
@@ -324,11 +330,16 @@ def test_out_naming_an_existing_file_is_refused(kitti, capsys, no_work, tmp_path
     rc, _, err = network_run(data, ckpt, out, capsys)
     assert_one_line_error(rc, err, f"{out}: --out must name a folder, but it is an existing file")
     rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--out", out / "sub"], capsys)
-    assert_one_line_error(rc, err, f"lies under {out}, which is an existing file")
+    assert_one_line_error(rc, err, f"--out lies under {out}, which is an existing file, not a folder")
     assert out.read_text() == "keep me\n"
     assert main(["compare", "--data", str(data), "--seqs", "00", "--checkpoint", str(ckpt), "--out", str(out),
                  "--no-progress"]) == 2
     assert_one_line_error(2, capsys.readouterr().err, "--out must name a folder", command="compare")
+    assert main(["generate", "--config", "configs/synthetic/default_test.yaml", "--out", str(out)]) == 2
+    assert_one_line_error(2, capsys.readouterr().err, "--out must name a folder", command="generate")
+    assert main(["calibrate", "--data", str(data), "--seqs", "00", "--out", str(tmp_path)]) == 2
+    assert_one_line_error(2, capsys.readouterr().err, f"{tmp_path}: --out must name a file, but it is an existing "
+                                                      "folder", command="calibrate")
 
 
 def test_checkpoint_whose_config_does_not_fit_its_weights_is_one_line(kitti, capsys, no_work):

@@ -46,8 +46,9 @@ def run(args) -> int:
     from hybrid_vio.calibration import fit_timing, residual_stats_mrad, sequence_window_data
     from hybrid_vio.config import to_dict
     from hybrid_vio.datasets.kitti import KittiImuTiming
-    from hybrid_vio.io_utils import atomic_write
+    from hybrid_vio.io_utils import atomic_write, check_output_file
 
+    check_output_file(args.out)
     seqs = list(dict.fromkeys(args.seqs))
     test = [s for s in seqs if s in TEST_SEQUENCES]
     if test and not args.allow_test_seqs:

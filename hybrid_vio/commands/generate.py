@@ -50,7 +50,8 @@ def run(args) -> int:
         raise HybridVioError(f"--worlds must be at least 1 and goes with --kitti-motion, got {args.worlds}")
     if args.max_frames is not None and args.max_frames < 4:
         raise HybridVioError(f"--max-frames must be at least 4, got {args.max_frames}")
-    out = Path(args.out)
+    from hybrid_vio.io_utils import check_output_dir
+    out = check_output_dir(args.out)
     if args.kitti_motion:
         if not args.seqs:
             raise HybridVioError("--kitti-motion needs --seqs (e.g. --seqs 00 01 02)")
