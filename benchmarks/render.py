@@ -25,7 +25,6 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hybrid_vio.conventions import se3_inverse  # noqa: E402
-from hybrid_vio.sequence import STANDARD_GRAVITY_M_S2  # noqa: E402
 from hybrid_vio.synthetic import conditions as cnd  # noqa: E402
 from hybrid_vio.synthetic.config import (CameraConfig, ConditionsConfig, MotionConfig, SequenceConfig,  # noqa: E402
                                          SyntheticDatasetConfig, WorldConfig)
@@ -160,7 +159,7 @@ def _fault_plots(out_dir: Path) -> list[Path]:
     motion = car_motion(40.0, MotionConfig(), rng)
     n = 301
     row_t = np.arange((n - 1) * 10 + 1) * 0.01
-    imu = simulate_imu(motion, row_t, np.array([0.0, 0.0, -STANDARD_GRAVITY_M_S2]), ImuConfig(), rng)
+    imu = simulate_imu(motion, row_t, np.array([0.0, 0.0, -ImuConfig().gravity_m_s2]), ImuConfig(), rng)
     valid = cnd.imu_gaps(n, 0.1, 8.0, (0.5, 2.0), np.random.default_rng(2))
     rows = cnd.fill_imu_gaps(imu.rows(), valid, 10)
     fig, ax = plt.subplots(figsize=(8, 2.6), dpi=100)

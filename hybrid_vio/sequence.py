@@ -3,8 +3,8 @@
 Frames and units:
 - `Sequence.gt.poses[k]` is `T_world_cam` of camera frame k (world = the dataset's ground-truth frame).
 - `ImuSamples` are in the IMU frame; `Calibration.T_cam_imu` maps IMU-frame points into the camera frame.
-- `gravity_world_m_s2` is the gravity vector (m/s^2) in the ground-truth world frame; where a data set does not
-  give its magnitude, it is STANDARD_GRAVITY_M_S2 (the one value of the project).
+- `gravity_world_m_s2` is the gravity vector (m/s^2) in the ground-truth world frame; where the data do not state
+  its magnitude (real KITTI, EuRoC), it is GRAVITY_M_S2, the project's one value.
 """
 from __future__ import annotations
 
@@ -18,9 +18,10 @@ import numpy as np
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.trajectory import Trajectory, check_rotations, check_timestamps
 
-STANDARD_GRAVITY_M_S2 = 9.80665
-"""Standard gravity (CGPM 1901), m/s^2: the magnitude every loader and simulator uses; local gravity at the data
-sets' sites (Karlsruhe, Zurich) differs from it by under 0.03%."""
+GRAVITY_M_S2 = 9.81
+"""Magnitude of gravity (m/s^2) for real data that do not state it: every loader, the graph and the benchmarks use
+it. Local gravity at the data sets' sites rounded (Karlsruhe about 9.8095, Zurich about 9.808 by the normal-gravity
+formula); generated sequences state their own (calib.yaml gravity_world_m_s2)."""
 
 
 @dataclass(frozen=True)
@@ -146,7 +147,7 @@ class Sequence:
     images: ImageSource | None = None
     imu: ImuSamples | None = None
     gt: Trajectory | None = None
-    gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -STANDARD_GRAVITY_M_S2]))
+    gravity_world_m_s2: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_M_S2]))
     imu_interval_valid: np.ndarray | None = None
     imu_noise: dict | None = None
     gt_states: dict = field(default_factory=dict)

@@ -20,10 +20,9 @@ from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
 from hybrid_vio.sanitize import clean_imu_samples, imu_interval_coverage, increasing, warn_dropped_frames
-from hybrid_vio.sequence import STANDARD_GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, \
-    Sequence
+from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
 
-GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -STANDARD_GRAVITY_M_S2])  # the Vicon world is z up
+GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -GRAVITY_M_S2])  # the Vicon world is z up
 
 
 def _mav0(path: Path) -> Path:

@@ -31,8 +31,7 @@ from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
 from hybrid_vio.io_utils import atomic_write
 from hybrid_vio.sanitize import (clean_imu_samples, imu_interval_coverage, increasing, intervals_touching,
                                  linearly_filled_rows, warn_dropped_frames)
-from hybrid_vio.sequence import (STANDARD_GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples,
-                                 Sequence)
+from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
 from hybrid_vio.trajectory import Trajectory
 
 # ---------------------------------------------------------------- calibration constants
@@ -247,7 +246,7 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     elif imu is not None and gt is not None:
         gravity = estimate_gravity_world(gt, imu, calib.T_cam_imu)
     else:
-        gravity = np.array([0.0, STANDARD_GRAVITY_M_S2, 0.0])  # camera 0 (y down) roughly level at frame 0
+        gravity = np.array([0.0, GRAVITY_M_S2, 0.0])  # camera 0 (y down) roughly level at frame 0
     return Sequence(name=seq, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
                     gravity_world_m_s2=gravity, imu_interval_valid=valid, imu_interval_upsampled=upsampled,
                     imu_period_s=timing.frame_period_s / timing.rows_per_frame if imu is not None else None)
@@ -349,13 +348,13 @@ def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarra
 
     f = R_world_imu^T (a_world - g), so g = a_world - R_world_imu f at every camera time; the mean over the
     sequence is robust to the IMU's timing error because a_world averages out over a drive. Magnitude fixed to
-    STANDARD_GRAVITY_M_S2.
+    GRAVITY_M_S2.
     """
     t = gt.t_s
     inside = (t > imu.t_s[0]) & (t < imu.t_s[-1])
     inside[[0, -1]] = False
     if inside.sum() < 3:
-        return np.array([0.0, STANDARD_GRAVITY_M_S2, 0.0])
+        return np.array([0.0, GRAVITY_M_S2, 0.0])
     p = gt.positions
     dt_prev, dt_next = np.diff(t)[:-1], np.diff(t)[1:]
     accel = np.zeros_like(p)
@@ -364,7 +363,7 @@ def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarra
     f = np.stack([np.interp(t, imu.t_s, imu.accel_m_s2[:, i]) for i in range(3)], axis=1)
     R_world_imu = gt.poses[:, :3, :3] @ T_cam_imu[:3, :3]
     g = (accel - np.einsum("nij,nj->ni", R_world_imu, f))[inside].mean(axis=0)
-    return g / np.linalg.norm(g) * STANDARD_GRAVITY_M_S2
+    return g / np.linalg.norm(g) * GRAVITY_M_S2
 
 
 # ---------------------------------------------------------------- writer

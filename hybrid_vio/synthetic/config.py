@@ -8,8 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from hybrid_vio.sequence import STANDARD_GRAVITY_M_S2
-
 
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
     if not lo <= value <= hi:
@@ -66,8 +64,10 @@ class ImuConfig:
     """Standard deviation of the initial accelerometer bias per axis, m/s^2."""
     gyro_bias_init_sigma: float = 0.002
     """Standard deviation of the initial gyroscope bias per axis, rad/s."""
-    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
-    """Magnitude of gravity in the simulated world, m/s^2."""
+    gravity_m_s2: float = 9.80665
+    """Magnitude of gravity in the simulated world, m/s^2 (standard gravity). A property of the generated data: it
+    goes into each sequence's calib.yaml (gravity_world_m_s2), which the loader reads; the value that loaders assume
+    for real data is `hybrid_vio.sequence.GRAVITY_M_S2`."""
 
     def __post_init__(self):
         for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
