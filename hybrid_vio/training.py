@@ -544,11 +544,21 @@ def _resumable(path: Path, cfg, model_cfg, out: Path) -> dict:
     if ckpt.get("model_config") != to_dict(model_cfg) or ckpt.get("train_config") != to_dict(cfg):
         raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
                              "config of that run (its config.yaml)", path=path)
-    if ckpt.get("epoch", 0) >= cfg.epochs and not ckpt.get("step_in_epoch"):
+    if ckpt.get("epoch", 0) >= cfg.epochs and not ckpt.get("step_in_epoch") and _post_training_done(path, cfg):
         last = (ckpt.get("history") or [{}])[-1]
         raise HybridVioError(f"--resume: the run in {out} is already finished ({cfg.epochs} of {cfg.epochs} "
                              f"epochs; {_metrics_line(last)}); nothing to resume")
     return ckpt
+
+
+def _post_training_done(last_path: Path, cfg) -> bool:
+    """Whether the steps after the last epoch (variance scale, fusion noise model in best.pt) were done: a run killed
+    during them resumes to finish them."""
+    best = last_path.parent / "best.pt"
+    if not cfg.val_seqs or not best.is_file():
+        return True
+    stored = load_checkpoint(best)
+    return "variance_scale" in stored and (not cfg.fit_fusion or "fusion_noise" in stored)
 
 
 def _metrics_line(row: dict) -> str:

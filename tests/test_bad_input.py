@@ -410,6 +410,22 @@ def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_
     assert_one_line_error(rc, err, "holds no run to resume", command="train")
 
 
+def test_resume_finishes_a_run_killed_after_its_last_epoch(training_run, capsys):
+    """Killed while the variance scale was fitted (best.pt without it): --resume does what was left, no epoch."""
+    from hybrid_vio.training import load_checkpoint, save_checkpoint
+    cfg, data, out = training_run
+    assert train_cli(cfg, data, out, capsys)[0] == 0
+    best = out / "checkpoints" / "best.pt"
+    stored = load_checkpoint(best)
+    scale = stored.pop("variance_scale")
+    save_checkpoint(best, {k: v for k, v in stored.items() if k not in ("format", "version")})
+    before = (out / "metrics.csv").read_text()
+    rc, _, err = train_cli(cfg, data, out, capsys, "--resume")
+    assert rc == 0, err
+    assert (out / "metrics.csv").read_text() == before
+    assert load_checkpoint(best)["variance_scale"] == scale
+
+
 # ---------------------------------------------------------------- atomic outputs
 class _FailingHandle:
     """A file handle that raises `error` on its `fail_at`-th write, after passing the earlier ones through."""
