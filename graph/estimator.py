@@ -271,7 +271,8 @@ class SlidingWindowEstimator:
 
     def add_relative_pose(self, t_i_s: float, t_j_s: float, T_ci_cj: np.ndarray, cov: np.ndarray) -> bool:
         """A measurement between two frames already added (both must still be in the window, else it is counted
-        as late and dropped). Gated like the others; runs one smoother update. Returns whether it was added."""
+        as late and dropped). Gated like the others; runs one smoother update. Returns whether the graph holds it:
+        False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it)."""
         start = time.perf_counter()
         j = self._frame_index(t_j_s)
         if j is None or j not in self._live:
@@ -284,16 +285,18 @@ class SlidingWindowEstimator:
         factor = gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b))
         graph = gtsam.NonlinearFactorGraph()
         graph.add(factor)
+        added = True
         try:
             self._run_update(graph, gtsam.Values(), {})
         except GTSAM_ERRORS:
+            added = False
             self.stats.dropped_on_rebuild += 1
             try:
                 self._rebuild(self._live[-1])
             except GTSAM_ERRORS:
                 pass
         self.stats.latency_s.append(time.perf_counter() - start)
-        return True
+        return added
 
     def window_estimate(self, t_s: float, with_covariance: bool = False) -> FrameEstimate:
         """The current smoother estimate of a frame still in the window (ValueError if it is not); covariances

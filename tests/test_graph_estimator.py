@@ -335,6 +335,18 @@ def test_gtsam_failing_repeatedly_falls_back_to_imu_prediction():
     assert len(est.finalize()) == len(m.t_frames)
 
 
+def test_late_measurement_dropped_by_a_gtsam_failure_is_reported_as_not_added():
+    m = Motion(duration_s=5.0)
+    est = make_estimator()
+    run(m, est, measure=lambda k: False)
+    t = m.t_frames
+    est._fault_hook = _BogusFactor({1})  # the next smoother update (the measurement's) throws
+    rebuilds = est.stats.rebuilds
+    assert not est.add_relative_pose(t[-3], t[-1], m.rel_cam(t[-3], t[-1]), np.diag([1e-6] * 3 + [1e-4] * 3))
+    assert est._fault_hook.raised == 1
+    assert est.stats.dropped_on_rebuild == 1 and est.stats.rebuilds == rebuilds + 1
+
+
 # ---------------------------------------------------------------- input validation
 def test_bad_input_is_refused():
     est = make_estimator()
