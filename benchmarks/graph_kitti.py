@@ -39,7 +39,9 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-DEFAULT_CONFIG = REPO / "configs" / "graph" / "kitti.yaml"
+from hybrid_vio import resources  # noqa: E402
+
+DEFAULT_CONFIG = resources.config_path("graph/kitti.yaml")
 
 
 def _pose_exp(xi: np.ndarray) -> np.ndarray:
@@ -134,10 +136,8 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     fed = int(np.searchsorted(imu.t_s, t[0], side="left")) + 1  # samples up to the first one at/after t[0]
     est.add_imu(imu.t_s[:fed], imu.accel_m_s2[:fed], imu.gyro_rad_s[:fed])
     est.initialize(t[0], gt_body[0], v0)
-    iterator = range(1, n)
-    if progress:
-        from tqdm import tqdm
-        iterator = tqdm(iterator, desc=f"KITTI {seq}", unit="frame", file=sys.stderr)
+    from hybrid_vio.progress import progress_iter
+    iterator = progress_iter(range(1, n), desc=f"KITTI {seq}", unit="frame", enabled=progress)
     for k in iterator:
         upto = min(int(np.searchsorted(imu.t_s, t[k], side="left")) + 1, len(imu.t_s))
         if upto > fed:

@@ -17,17 +17,17 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch  # noqa: E402
 
 from hybrid_vio.config import load_config  # noqa: E402
+from hybrid_vio.resources import configs_dir  # noqa: E402
 from network.config import ModelConfig  # noqa: E402
 from network.loss import vio_loss  # noqa: E402
 from network.model import VioNet  # noqa: E402
 from network.visual_encoder import stack_pairs  # noqa: E402
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
+CONFIGS = configs_dir() / "model"
 PAIRS = {"cpu": [("ablation_1_vio", "baseline"), ("ema_vio_cpu", "EMA-VIO")],
          "paper": [("vinet_paper", "baseline"), ("ema_vio_paper", "EMA-VIO")]}
 

@@ -147,9 +147,11 @@ class SequenceCalibFile:
 
 def default_imu_timing_file() -> Path:
     """configs/calibration/kitti_imu.yaml (written by `hybrid-vio calibrate`): in the working directory if there,
-    else the shipped one. The one source of the real KITTI IMU's timing: no copy of its numbers lives in code."""
+    else the one shipped with the package. The one source of the real KITTI IMU's timing: no copy of its numbers
+    lives in code."""
+    from hybrid_vio.resources import default_imu_calibration
     relative = Path("configs") / "calibration" / "kitti_imu.yaml"
-    return relative if relative.is_file() else Path(__file__).resolve().parents[2] / relative
+    return relative if relative.is_file() else default_imu_calibration()
 
 
 def load_imu_timing(path: str | Path) -> KittiImuTiming:
