@@ -1,6 +1,8 @@
 """The `hybrid-vio` command line: sub-commands live in `hybrid_vio/commands/`, one module each.
 
-A `HybridVioError` (bad input) becomes one line on stderr and exit status 2, never a traceback.
+A `HybridVioError` (bad input) becomes one line on stderr and exit status 2, never a traceback. Log records
+(warnings, progress notes) go to stderr one line each (`hybrid_vio.logs`); `--threads` is applied before the
+command runs (`hybrid_vio.threads`).
 """
 from __future__ import annotations
 
@@ -29,12 +31,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hybrid_vio.logs import setup_cli_logging
+    from hybrid_vio.threads import early_threads_from_argv, set_threads
+    early_threads_from_argv(sys.argv[1:] if argv is None else list(argv))  # before the commands import numpy
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
+    setup_cli_logging()
     try:
+        if hasattr(args, "threads"):
+            set_threads(args.threads, torch=args.threads_torch)
         return int(args.func(args) or 0)
     except HybridVioError as err:
         print(f"hybrid-vio {args.command}: error: {err}", file=sys.stderr)

@@ -12,6 +12,10 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# One thread per library unless the caller says otherwise: the suite's models are tiny, and on a shared 2-core
+# machine more threads than free cores spin-wait on each other (README, "Threads"). The CLI reads it too.
+os.environ.setdefault("HYBRID_VIO_THREADS", "1")
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
@@ -38,3 +42,8 @@ def kitti_dir() -> Path:
 def euroc_clip_dir() -> Path:
     """The real EuRoC V1_01 clip in the ASL layout (holds `mav0/`)."""
     return _require(shared_data_dir() / "euroc" / "V1_01_clip")
+
+
+def pytest_configure(config):
+    from hybrid_vio.threads import default_threads, set_threads
+    set_threads(default_threads(), torch=True)

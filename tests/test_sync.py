@@ -9,14 +9,13 @@ from hybrid_vio.trajectory import Trajectory
 
 
 def brute_force(t_ref, t, max_diff):
-    pairs, used = [], set()
+    best = {}  # estimate j -> (|dt|, i) of the nearest reference time that chose it
     for i, tr in enumerate(t_ref):
         d = np.abs(t - tr)
         j = int(np.flatnonzero(d == d.min())[0])  # the earlier of two equally near ones
-        if d[j] <= max_diff and j not in used:
-            pairs.append((i, j))
-            used.add(j)
-    return pairs
+        if d[j] <= max_diff and (j not in best or d[j] < best[j][0]):
+            best[j] = (d[j], i)
+    return sorted((i, j) for j, (_, i) in best.items())
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -36,7 +35,7 @@ def test_matches_evo_where_every_estimate_is_near_one_truth_pose(seed):
 @pytest.mark.parametrize("seed", range(6))
 def test_an_estimate_is_used_once(seed):
     """Truth at 200 Hz, estimate at 20 Hz with a wide tolerance: several truth poses are nearest to one estimate
-    (evo keeps them all); only the first of them is paired."""
+    (evo keeps them all); only the nearest of them is paired."""
     rng = np.random.default_rng(seed)
     t_gt = np.arange(0, 5, 0.005)
     t_est = np.sort(rng.uniform(-0.1, 5.1, 80))

@@ -10,6 +10,7 @@ import datetime
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.threads import add_threads_argument
 
 TEST_SEQUENCES = ("09", "10")  # the paper's KITTI test split: its IMU is for acceptance tests only
 
@@ -32,6 +33,7 @@ def register(subparsers) -> None:
                    help="search the image row offset in +-this many rows (default 20)")
     p.add_argument("--allow-test-seqs", action="store_true",
                    help=f"allow fitting on the test sequences {' and '.join(TEST_SEQUENCES)} (not for results)")
+    add_threads_argument(p, torch=False)
     p.set_defaults(func=run)
 
 

@@ -9,11 +9,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from pathlib import Path
 
-PACKAGE_DATA = Path(__file__).resolve().parents[1] / "data"
-DEMO_CHECKPOINT = PACKAGE_DATA / "checkpoints" / "ema_vio_synthetic.pt"
-DEMO_DATASET_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "synthetic" / "default_test.yaml"
+from hybrid_vio.resources import user_checkpoint, user_config
+from hybrid_vio.threads import add_threads_argument
+
+DEMO_CHECKPOINT = "ema_vio_synthetic.pt"  # shipped (hybrid_vio.resources)
+DEMO_DATASET_CONFIG = "synthetic/default_test.yaml"
+
+
+logger = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
@@ -22,10 +28,13 @@ def register(subparsers) -> None:
         description="Builds or reuses the synthetic test set, runs network / fused / IMU-only odometry with the "
                     "shipped checkpoint, prints the comparison table and writes the plots.")
     p.add_argument("--out", default="runs/demo", help="work folder: test data in OUT/data, results in OUT/compare")
-    p.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT), help="network checkpoint (default: the shipped one)")
-    p.add_argument("--dataset-config", default=str(DEMO_DATASET_CONFIG), help="synthetic test set config")
+    p.add_argument("--checkpoint", default=DEMO_CHECKPOINT, type=user_checkpoint,
+                   help=f"network checkpoint (default: the shipped {DEMO_CHECKPOINT})")
+    p.add_argument("--dataset-config", default=DEMO_DATASET_CONFIG, type=user_config,
+                   help=f"synthetic test set config (default: the shipped configs/{DEMO_DATASET_CONFIG})")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (compare's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 
@@ -33,19 +42,20 @@ def _stamp(config_path: Path) -> str:
     return hashlib.sha256(config_path.read_bytes()).hexdigest()[:16]
 
 
-def ensure_dataset(config_path: Path, root: Path, progress: bool, log) -> None:
+def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
     """Generate the dataset into root unless a complete one made from the same config is already there."""
     from hybrid_vio.config import load_config
     from hybrid_vio.io_utils import atomic_write
     from hybrid_vio.synthetic.config import SyntheticDatasetConfig
     from hybrid_vio.synthetic.generate import generate_dataset
+    config_path = Path(config_path)
     stamp_file = root / ".demo_stamp"
     stamp = _stamp(config_path)
     if stamp_file.is_file() and stamp_file.read_text().strip() == stamp:
-        log(f"reusing the synthetic test set in {root}")
+        logger.info(f"reusing the synthetic test set in {root}")
         return
-    log(f"building the synthetic test set in {root} (from {config_path})")
-    generate_dataset(root, load_config(config_path, SyntheticDatasetConfig), progress=progress, log=log,
+    logger.info(f"building the synthetic test set in {root} (from {config_path})")
+    generate_dataset(root, load_config(config_path, SyntheticDatasetConfig), progress=progress,
                      source=f"hybrid-vio demo --dataset-config {config_path}")
     with atomic_write(stamp_file) as handle:  # written last: an interrupted build is rebuilt next time
         handle.write(stamp + "\n")
@@ -63,8 +73,7 @@ def run(args) -> int:
     from hybrid_vio.io_utils import check_output_dir
     out = check_output_dir(args.out)
     quiet = args.json
-    log = (lambda m: None) if quiet else print
-    ensure_dataset(config_path, out / "data", progress=not (args.no_progress or quiet), log=log)
+    ensure_dataset(config_path, out / "data", progress=not (args.no_progress or quiet))
     names = [s.name for s in load_config(config_path, SyntheticDatasetConfig).sequences]
     report = compare(out / "data", names, args.checkpoint, out=out / "compare",
                      progress=not (args.no_progress or quiet))

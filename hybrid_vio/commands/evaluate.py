@@ -14,14 +14,23 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate", help="metrics of an estimated trajectory against ground truth",
         description="KITTI devkit t_rel / r_rel (with the per-length breakdown), ATE RMSE (no, SE(3), Sim(3) "
-                    "alignment), RPE per frame and the horizontal position error. KITTI files are matched line by "
-                    "line; TUM / EuRoC files by timestamp.")
+                    "alignment), RPE per frame and the horizontal position error. Two timestamped files (TUM, "
+                    "EuRoC) are matched by timestamp; otherwise line by line.")
     p.add_argument("--gt", required=True, help="ground-truth trajectory file")
     p.add_argument("--est", required=True, help="estimated trajectory file")
-    p.add_argument("--format", choices=sorted(VERTICAL_AXIS), default="kitti", help="file format of both files")
+    p.add_argument("--format", choices=sorted(VERTICAL_AXIS), default="kitti",
+                   help="file format of both files (default kitti), unless --gt-format / --est-format say otherwise")
+    p.add_argument("--gt-format", choices=sorted(VERTICAL_AXIS), default=None,
+                   help="format of the ground truth (default: --format), e.g. euroc for "
+                        "mav0/state_groundtruth_estimate0/data.csv")
+    p.add_argument("--est-format", choices=sorted(VERTICAL_AXIS), default=None,
+                   help="format of the estimate (default: --format), e.g. tum for run's trajectory.tum")
+    p.add_argument("--gt-sensor", metavar="SENSOR_YAML", default=None,
+                   help="move the ground truth from the body (IMU) frame to this sensor's frame with its T_BS, e.g. "
+                        "mav0/cam0/sensor.yaml: EuRoC ground truth is the body's pose, run writes camera 0's")
     p.add_argument("--vertical-axis", type=int, choices=(0, 1, 2), default=None,
-                   help="world axis normal to the ground for the horizontal error (default: 1 for kitti "
-                        "(camera y down), 2 for tum/euroc)")
+                   help="world axis normal to the ground for the horizontal error (default from the ground truth's "
+                        "format: 1 for kitti (camera y down), 2 for tum/euroc)")
     p.add_argument("--max-time-diff", type=float, default=0.01,
                    help="largest timestamp difference (s) that matches a TUM/EuRoC pose to a ground-truth pose")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
@@ -32,14 +41,20 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from hybrid_vio.metrics import evaluate
 
-    gt = read_trajectory(args.gt, args.format)
-    est = read_trajectory(args.est, args.format)
-    if args.format == "kitti":
+    gt_format = args.gt_format or args.format
+    est_format = args.est_format or args.format
+    gt = read_trajectory(args.gt, gt_format)
+    est = read_trajectory(args.est, est_format)
+    if args.gt_sensor:
+        from hybrid_vio.datasets.euroc import read_T_body_sensor
+        gt = gt.with_frame(read_T_body_sensor(args.gt_sensor))
+    if "kitti" in (gt_format, est_format):  # a KITTI file has no timestamps: pose k is frame k
         if len(gt) != len(est):
-            raise HybridVioError(f"{len(est)} poses, but the ground truth {args.gt} has {len(gt)}", path=args.est)
+            raise HybridVioError(f"{len(est)} poses, but the ground truth {args.gt} has {len(gt)} (a KITTI file is "
+                                 "matched line by line)", path=args.est)
     else:
         gt, est = associate(gt, est, args.max_time_diff)
-    vertical = VERTICAL_AXIS[args.format] if args.vertical_axis is None else args.vertical_axis
+    vertical = VERTICAL_AXIS[gt_format] if args.vertical_axis is None else args.vertical_axis
     summary = evaluate(gt, est, vertical_axis=vertical)
     if args.plot:
         from hybrid_vio.plots import evaluation_figure

@@ -5,6 +5,8 @@ import os
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.resources import user_config
+from hybrid_vio.threads import add_threads_argument
 
 
 def register(subparsers) -> None:
@@ -14,16 +16,16 @@ def register(subparsers) -> None:
                     "conditions), or images rendered along real KITTI ground truth (--kitti-motion) paired with the "
                     "real IMU of each sequence where its file exists (simulated otherwise).")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--config", help="synthetic dataset config (configs/synthetic/*.yaml)")
+    src.add_argument("--config", type=user_config, help="synthetic dataset config (configs/synthetic/*.yaml)")
     src.add_argument("--kitti-motion", metavar="KITTI_DIR",
                      help="folder with poses/NN.txt (and imu/NN.mat) of real KITTI")
-    p.add_argument("--render-config", metavar="YAML",
+    p.add_argument("--render-config", metavar="YAML", type=user_config,
                    help="with --kitti-motion: rendering config (a KittiMotionConfig: camera, imu, world, conditions, "
                         "seed)")
     p.add_argument("--seqs", nargs="+", metavar="NN", help="with --kitti-motion: sequences to render (e.g. 00 01)")
     p.add_argument("--imu-dir", help="with --kitti-motion: folder of the real NN.mat files (default: imu/ next to "
                                      "poses/)")
-    p.add_argument("--calib", help="with --kitti-motion: IMU timing calibration file (default: "
+    p.add_argument("--calib", type=user_config, help="with --kitti-motion: IMU timing calibration file (default: "
                                    "configs/calibration/kitti_imu.yaml if present, else the data README's values)")
     p.add_argument("--worlds", type=int, default=1,
                    help="with --kitti-motion: render each trajectory in this many worlds (NN, NN_w1, ...: other "
@@ -36,6 +38,7 @@ def register(subparsers) -> None:
                    help="sequences rendered in parallel processes (default: one per CPU core; the files do not "
                         "depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(p, torch=False)
     p.set_defaults(func=run)
 
 

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import json
 
+from hybrid_vio.resources import user_config
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("model-stats", help="parameters and MACs per network block",
                                    description=__doc__.split("\n\n")[1])
-    parser.add_argument("--config", required=True, help="model config YAML (configs/model/*.yaml)")
+    parser.add_argument("--config", required=True, type=user_config, help="model config YAML (configs/model/*.yaml)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--seq-len", type=int, default=None,
                         help="frame pairs per window (default: the config's seq_len)")

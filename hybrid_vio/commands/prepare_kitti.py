@@ -35,7 +35,7 @@ def run(args) -> int:
         raise HybridVioError(f"--rows-per-frame must be >= 1, got {args.rows_per_frame}")
     if not args.gap_factor > 1.0:
         raise HybridVioError(f"--gap-factor must be > 1, got {args.gap_factor}")
-    progress = sys.stderr.isatty()
+    progress = True  # a bar on a terminal, a line every few seconds otherwise (hybrid_vio.progress)
     for seq in args.seqs:
         r = prepare_sequence(args.raw, args.odometry, seq, args.out, rows_per_frame=args.rows_per_frame,
                              gap_factor=args.gap_factor, progress=progress)

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from hybrid_vio.resources import user_checkpoint, user_config
+from hybrid_vio.threads import add_threads_argument
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -19,25 +22,42 @@ def register(subparsers) -> None:
 
 def add_data_arguments(p) -> None:
     p.add_argument("--data", required=True, help="a KITTI-layout folder (real or synthetic) or a EuRoC sequence folder")
-    p.add_argument("--checkpoint", default=None, help="network checkpoint (.pt); required for network and fused")
-    p.add_argument("--graph-config", default=None,
+    p.add_argument("--checkpoint", default=None, type=user_checkpoint,
+                   help="network checkpoint (.pt, or the name of a shipped one: ema_vio_synthetic.pt, "
+                        "ema_vio_kitti_motion.pt); required for network and fused")
+    p.add_argument("--graph-config", default=None, type=user_config,
                    help="estimator YAML (default: configs/graph/synthetic.yaml for simulated IMU, kitti.yaml for "
                         "real KITTI, euroc.yaml for EuRoC)")
-    p.add_argument("--imu-timing", default=None,
+    p.add_argument("--imu-timing", default=None, type=user_config,
                    help="KITTI IMU timing calibration (default for real KITTI without calib.yaml: "
                         "configs/calibration/kitti_imu.yaml when present)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
 
 
 def run(args) -> int:
     from hybrid_vio.reporting import run_and_write
     summary = run_and_write(Path(args.data), args.seq, args.mode, args.checkpoint, args.graph_config,
                             args.imu_timing, Path(args.out), progress=not args.no_progress)
-    metrics = summary.get("metrics") or {}
-    line = f"{summary['sequence']} {args.mode}: {summary['stats']['frames_per_s']:.1f} frames/s " \
-           f"(real-time factor {summary['stats']['real_time_factor']:.1f})"
-    if metrics.get("t_rel_pct") is not None:
-        line += f", t_rel {metrics['t_rel_pct']:.2f} %, r_rel {metrics['r_rel_deg_per_100m']:.2f} deg/100 m"
-    print(line)
+    print(result_line(summary))
     print(f"written to {summary['out_dir']}")
     return 0
+
+
+def result_line(summary: dict) -> str:
+    """Speed, then the metrics that mean something for the sequence: the devkit's t_rel / r_rel where it has
+    segments of 100 m or more (KITTI-like drives), ATE and per-frame RPE always (EuRoC and short sequences have no
+    devkit segments)."""
+    stats = summary["stats"]
+    line = f"{summary['sequence']} {summary['mode']}: {stats['frames_per_s']:.1f} frames/s " \
+           f"(real-time factor {stats['real_time_factor']:.1f})"
+    m = summary.get("metrics")
+    if not m:
+        return line + ", no ground truth"
+    if m.get("t_rel_pct") is not None and m.get("segments"):
+        line += f", t_rel {m['t_rel_pct']:.2f} %, r_rel {m['r_rel_deg_per_100m']:.2f} deg/100 m"
+    if m.get("ate_m") is not None:
+        line += f", ATE {m['ate_m']:.3f} m"
+    if m.get("rpe_trans_m") is not None:
+        line += f", RPE {m['rpe_trans_m']:.4f} m / {m['rpe_rot_deg']:.4f} deg per frame"
+    return line

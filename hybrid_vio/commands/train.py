@@ -1,6 +1,9 @@
 """`hybrid-vio train`: train the network on sequences of a KITTI-layout folder (real or synthetic)."""
 from __future__ import annotations
 
+from hybrid_vio.resources import user_config
+from hybrid_vio.threads import add_threads_argument
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -8,12 +11,13 @@ def register(subparsers) -> None:
         description="ADAM with warm-up + cosine learning rate; validation t_rel each epoch chooses "
                     "checkpoints/best.pt; checkpoints/last.pt every N steps; metrics.csv. Data-parallel with "
                     "`torchrun --nproc_per_node N -m hybrid_vio train ...`.")
-    p.add_argument("--config", required=True, help="training config YAML (configs/train/...)")
+    p.add_argument("--config", required=True, type=user_config, help="training config YAML (configs/train/...)")
     p.add_argument("--data", required=True, help="KITTI-layout folder with the train and validation sequences")
     p.add_argument("--val-data", default=None, help="folder of the validation sequences (default: --data)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv, config.yaml)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 

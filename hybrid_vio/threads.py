@@ -1,0 +1,140 @@
+"""How many CPU threads the computing libraries use: torch (intra- and inter-op), OpenCV and BLAS.
+
+Left alone, torch, OpenCV and OpenBLAS each start one thread per logical CPU, in every process: with a busy
+neighbour on the same cores those threads wait on each other (spin-waiting in OpenMP barriers) and the speed
+collapses (README, "Threads"). `--threads N` sets all of them; the default is `default_threads()`:
+- HYBRID_VIO_THREADS when set (a machine-wide choice, e.g. for CI or the test suite),
+- else the physical cores this process may run on (hyper-threads of one core count once),
+- divided by the processes started side by side, at least 1: torchrun's LOCAL_WORLD_SIZE processes share the
+  machine's cores; `generate --jobs` workers and DataLoader workers use 1 thread each (`limit_worker_threads`).
+
+BLAS: with threadpoolctl installed its pools are limited at run time; without it the usual environment variables
+are set, which OpenBLAS / MKL read when numpy loads (the CLI sets them before any command imports numpy).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+THREADS_ENV = "HYBRID_VIO_THREADS"
+ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+            "NUMEXPR_NUM_THREADS")
+
+
+def available_cpus() -> list[int]:
+    """The logical CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def physical_cores() -> int:
+    """Physical cores among the CPUs this process may run on (Linux sysfs topology; else the logical count)."""
+    cpus = available_cpus()
+    cores = set()
+    for cpu in cpus:
+        try:
+            with open(f"/sys/devices/system/cpu/cpu{cpu}/topology/thread_siblings_list") as handle:
+                cores.add(handle.read().strip())
+        except OSError:
+            return len(cpus)
+    return max(1, len(cores))
+
+
+def parallel_processes() -> int:
+    """Processes of this job that share the machine: torchrun's LOCAL_WORLD_SIZE, else 1."""
+    try:
+        return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        return 1
+
+
+def default_threads() -> int:
+    from_env = os.environ.get(THREADS_ENV, "")
+    if from_env.strip().isdigit() and int(from_env) >= 1:
+        return int(from_env)
+    return max(1, physical_cores() // parallel_processes())
+
+
+def add_threads_argument(parser, torch: bool = True) -> None:
+    """The `--threads N` option of a command that computes (the CLI applies it before the command runs; torch:
+    whether the command uses torch, which is then imported to set its threads)."""
+    parser.set_defaults(threads_torch=torch)
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help=f"CPU threads for torch, OpenCV and BLAS (default: physical cores / parallel "
+                             f"processes, here {default_threads()})")
+
+
+def set_env_threads(n: int) -> None:
+    """The environment variables BLAS and OpenMP read when they load (no effect on libraries already loaded)."""
+    for var in ENV_VARS:
+        os.environ[var] = str(n)
+
+
+def set_threads(n: int | None = None, torch: bool = True) -> int:
+    """Use n threads (default `default_threads()`) in torch (if torch=True or already imported), OpenCV and BLAS.
+    Returns n."""
+    from hybrid_vio.errors import HybridVioError
+    if n is None:
+        n = default_threads()
+    if n < 1:
+        raise HybridVioError(f"--threads must be at least 1, got {n}")
+    set_env_threads(n)
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(limits=n)
+    except ImportError:
+        pass
+    try:
+        import cv2
+        cv2.setNumThreads(n)
+    except ImportError:
+        pass
+    if torch or "torch" in sys.modules:
+        import torch as _torch
+        _torch.set_num_threads(n)
+        try:  # only possible before torch's first inter-op parallel work
+            _torch.set_num_interop_threads(n)
+        except RuntimeError:
+            pass
+    return n
+
+
+@contextlib.contextmanager
+def one_thread_environment():
+    """The environment of worker processes started inside: 1 thread for BLAS / OpenMP from their start."""
+    saved = {var: os.environ.get(var) for var in ENV_VARS}
+    set_env_threads(1)
+    try:
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+def limit_worker_threads() -> None:
+    """In a worker process of a pool (generate --jobs, DataLoader): one thread per library."""
+    set_threads(1, torch=False)
+
+
+def early_threads_from_argv(argv: list[str]) -> None:
+    """Set the BLAS/OpenMP environment variables from `--threads N` (or the default) before numpy is imported.
+
+    Only for commands that take --threads; argparse validates the value later."""
+    n = None
+    for i, arg in enumerate(argv):
+        value = arg.split("=", 1)[1] if arg.startswith("--threads=") else (
+            argv[i + 1] if arg == "--threads" and i + 1 < len(argv) else None)
+        if value is not None:
+            try:
+                n = int(value)
+            except ValueError:
+                return
+    if n is not None and n < 1:
+        return
+    if "numpy" not in sys.modules:
+        set_env_threads(n or default_threads())
