@@ -35,12 +35,13 @@ def main() -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     out = Path(args.out)
-    base = yaml.safe_load((REPO / "configs" / "train" / "kitti_motion_cpu.yaml").read_text())
+    from hybrid_vio.resources import config_path
+    base = yaml.safe_load(config_path("train/kitti_motion_cpu.yaml").read_text())
     results = {}
     for label, name in ROWS:
         run_dir = out / name
         cfg_path = out / f"{name}.train.yaml"
-        cfg = {**base, "model_config": str(REPO / "configs" / "model" / f"{name}.yaml"), "epochs": args.epochs}
+        cfg = {**base, "model_config": str(config_path(f"model/{name}.yaml")), "epochs": args.epochs}
         out.mkdir(parents=True, exist_ok=True)
         cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
         finished = (run_dir / "metrics.csv").is_file() and \
@@ -52,7 +53,7 @@ def main() -> int:
         row = {}
         for seq_name in ["07", *args.test_seqs]:
             seq = load_sequence(Path(args.data), seq_name, None)
-            est = run_sequence(seq, "network", model=net, warn=lambda m: None).trajectory
+            est = run_sequence(seq, "network", model=net).trajectory
             e = kitti_relative_errors(seq.gt, est)
             row[seq_name] = {"t_rel_pct": e.t_rel_pct, "r_rel_deg_per_100m": e.r_rel_deg_per_100m}
         results[label] = row

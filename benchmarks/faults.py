@@ -53,8 +53,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_synthetic.pt"
-DEFAULT_SYNTHETIC = REPO / "configs" / "synthetic" / "default_test.yaml"
+from hybrid_vio.resources import checkpoint_path, config_path  # noqa: E402
+
+DEFAULT_CHECKPOINT = checkpoint_path("ema_vio_synthetic.pt")
+DEFAULT_SYNTHETIC = config_path("synthetic/default_test.yaml")
 FAULT_START_S = 20.0
 IMAGE_FAULT_START_S = 30.0
 SEED = 7
@@ -159,18 +161,20 @@ def gate_split(result, stretch: np.ndarray, threshold: float, gt=None) -> dict:
 
 
 def run_scenario(name, make, model, graph_config, clean_t_rel=None) -> dict:
+    from hybrid_vio.logs import WarningCollector
     from hybrid_vio.metrics import evaluate
     from hybrid_vio.pipeline import run_sequence
     from hybrid_vio.reporting import vertical_axis
-    warnings: list[str] = []
+    collector = WarningCollector()
+    warnings = collector.messages
     row = {"completed": False, "frames_estimated": 0, "frames_total": None, "t_rel_pct": None}
     start = time.perf_counter()
     try:
         seq, measurement_filter, stretch = make()
         row["frames_total"] = len(seq)
         from hybrid_vio.pipeline import NetworkSource
-        source = NetworkSource(model, seq, warnings.append, content_check=not name.endswith(NO_CHECK))
-        result = run_sequence(seq, "fused", source=source, graph_config=graph_config, warn=warnings.append,
+        source = NetworkSource(model, seq, content_check=not name.endswith(NO_CHECK))
+        result = run_sequence(seq, "fused", source=source, graph_config=graph_config,
                               measurement_filter=measurement_filter)
         finite = np.isfinite(result.trajectory.poses).all(axis=(1, 2))
         row.update(completed=True, frames_estimated=int(finite.sum()))
@@ -193,6 +197,7 @@ def run_scenario(name, make, model, graph_config, clean_t_rel=None) -> dict:
     except Exception as err:  # a fault suite reports a crash instead of dying on it
         row["error"] = f"{type(err).__name__}: {err}"
         row["traceback"] = traceback.format_exc(limit=4)
+    collector.close()
     row["warnings"] = len(warnings)
     if warnings:
         row["first_warning"] = warnings[0]

@@ -11,8 +11,9 @@ so no rotation to a z-up frame is needed. The IMU body is the IMU frame: T_world
 """
 from __future__ import annotations
 
-import sys
+import logging
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,12 +21,17 @@ import numpy as np
 
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.logs import EventCounter
+from hybrid_vio.progress import progress_bar
+from hybrid_vio.resources import config_path
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
 from hybrid_vio.windows import imu_for_pair, prepare_image
 
 MODES = ("network", "fused", "imu")
-REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -58,12 +64,12 @@ def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
             from hybrid_vio.datasets.kitti import read_sequence_calib
             entry = read_sequence_calib(calib)
             if entry.graph_config:
-                return REPO_CONFIGS / "graph" / f"{entry.graph_config}.yaml"
+                return config_path(f"graph/{entry.graph_config}.yaml")
             if entry.imu_source == "simulated":
-                return REPO_CONFIGS / "graph" / "synthetic.yaml"
+                return config_path("graph/synthetic.yaml")
     if seq.imu_noise:  # EuRoC's sensor.yaml
-        return REPO_CONFIGS / "graph" / "euroc.yaml"
-    return REPO_CONFIGS / "graph" / "kitti.yaml"
+        return config_path("graph/euroc.yaml")
+    return config_path("graph/kitti.yaml")
 
 
 def load_graph_config(path: Path):
@@ -104,11 +110,6 @@ def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
     return T_world_body[0], v0
 
 
-def warn_stderr(message: str) -> None:
-    """Warnings go to stderr, so that stdout keeps exactly what a command promises (one JSON object with --json)."""
-    print(f"warning: {message}", file=sys.stderr)
-
-
 def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
     """False for a frame that carries no motion information: black or saturated (more than max_clipped of the
     pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
@@ -119,32 +120,48 @@ def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: floa
     return bool(clipped <= max_clipped and image.std() >= min_std)
 
 
+# images store of a sequence -> frames already reported as skipped, so that running several modes on one loaded
+# sequence (compare) reports them once
+_REPORTED = weakref.WeakKeyDictionary()
+
+
 class NetworkSource:
     """Relative-pose measurements from the network: image k is read lazily (resized for the network), and pair
-    (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (a
-    warning, no measurement for its pairs, the window restarts); so is an IMU gap. content_check: frames that fail
-    `image_has_content` count as dropped too."""
+    (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (no
+    measurement for its pairs, the window restarts); so is an IMU gap. Missing image files (data sets drop frames
+    on purpose) are counted and reported in one warning by `report`; the first unreadable images get a warning
+    each. content_check: frames that fail `image_has_content` count as dropped too."""
 
-    def __init__(self, net, seq: Sequence, warn=None, content_check: bool = True):
+    def __init__(self, net, seq: Sequence, content_check: bool = True):
         from hybrid_vio.inference import StreamingPredictor
         self.predictor = StreamingPredictor(net.model, net.variance_scale)
         v = net.cfg.visual
-        self.seq, self.height, self.width, self.n_imu, self.warn = seq, v.image_height, v.image_width, \
-            net.cfg.inertial.n_imu, warn or warn_stderr
+        self.seq, self.height, self.width, self.n_imu = seq, v.image_height, v.image_width, net.cfg.inertial.n_imu
         self.content_check = content_check
         self.blinded = 0  # frames refused as black, saturated or featureless
+        self.skipped = EventCounter()
+        self.unreadable = 0
+        self._reported = _REPORTED.setdefault(seq.images, set()) if seq.images is not None else set()
         self.previous = self._image(0)
 
     def _image(self, k: int):
         if self.seq.images is None:
             return None
         if not self.seq.images.has(k):
-            self.warn(f"skipping missing frame: {self.seq.images.paths[k]}, frame {k}: image file is missing")
+            if k not in self._reported:
+                self._reported.add(k)
+                self.skipped.add("frame(s) skipped, image file missing", f"{self.seq.images.paths[k]}, frame {k}")
             return None
         try:
             image = prepare_image(self.seq.images.read(k), self.height, self.width)
         except HybridVioError as err:
-            self.warn(f"skipping unreadable frame: {err}")
+            if k not in self._reported:
+                self._reported.add(k)
+                self.unreadable += 1
+                if self.unreadable <= UNREADABLE_SHOWN:
+                    logger.warning(f"skipping unreadable frame: {err}")
+                else:
+                    self.skipped.add("more frame(s) skipped, image unreadable", str(err))
             return None
         if self.content_check and not image_has_content(image):
             self.blinded += 1
@@ -165,6 +182,10 @@ class NetworkSource:
             return None
         return self.predictor.push(np.stack([previous, image]), imu)
 
+    def report(self) -> None:
+        """The warning summary of the frames skipped so far (once per frame and loaded sequence)."""
+        self.skipped.report(logger, f"sequence {self.seq.name}: ")
+
 
 class OracleSource:
     """A stand-in for the network: the ground-truth relative pose with seeded Gaussian noise of known sigma on the
@@ -183,7 +204,7 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 warn=None, source=None, measurement_filter=None, fusion_noise=None, on_frame=None) -> RunResult:
+                 source=None, measurement_filter=None, fusion_noise=None, on_frame=None) -> RunResult:
     """Stream one sequence through the chosen mode.
 
     model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
@@ -199,7 +220,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"sequence {seq.name} has no images (no image_0/ or image_2/ folder); mode {mode} needs "
                              "them")
     if source is None and model is not None and mode != "imu":
-        source = NetworkSource(model, seq, warn)
+        source = NetworkSource(model, seq)
     if mode != "imu" and source is None:
         raise HybridVioError(f"mode {mode} needs a network checkpoint")
     if mode != "network" and seq.imu is None:
@@ -222,7 +243,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         covs[0] = first.cov_pose
     else:
         poses[0] = seq.gt.poses[0] if seq.gt is not None else np.eye(4)
-    bar = _bar(n, progress, f"{seq.name} {mode}")
+    bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
     imu_cursor = 0
     for k in range(1, n):
         if estimator is not None:
@@ -254,6 +275,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     wall = time.perf_counter() - start
     if bar is not None:
         bar.close()
+    if hasattr(source, "report"):
+        source.report()
     duration = float(seq.cam_t_s[-1] - seq.cam_t_s[0])
     stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
@@ -310,9 +333,3 @@ def _feed_imu(estimator, seq: Sequence, cursor: int, until_t_s: float) -> int:
         estimator.add_imu(seq.imu.t_s[start:end], seq.imu.accel_m_s2[start:end], seq.imu.gyro_rad_s[start:end])
     return max(end, cursor)
 
-
-def _bar(total: int, enabled: bool, desc: str):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, initial=1, desc=desc, unit="frame", dynamic_ncols=True)

@@ -269,13 +269,13 @@ def lr_factor(step: int, total_steps: int, warmup: int, final_ratio: float) -> f
 
 
 # ---------------------------------------------------------------- data
-def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True, warn=None):
+def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True):
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     out = []
     for name in names:
         seq = load_kitti_odometry(data, name, imu_timing=imu_timing, with_images=with_images)
         out.append((seq, SequenceArrays.build(seq, model_cfg.visual.image_height, model_cfg.visual.image_width,
-                                              model_cfg.inertial.n_imu, warn=warn)))
+                                              model_cfg.inertial.n_imu)))
     return out
 
 
@@ -350,6 +350,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                              path=config_path, key="val_seqs")
     model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
     dist = init_distributed()
+    if not dist.main:  # the other processes of a data-parallel run would repeat the main one's messages
+        logging.getLogger("hybrid_vio").setLevel(logging.ERROR)
     if cfg.batch_size % (dist.world * cfg.micro_batches):
         raise HybridVioError(f"batch_size {cfg.batch_size} is not divisible by {dist.world} processes x "
                              f"{cfg.micro_batches} micro-batches", path=config_path, key="batch_size")
@@ -370,10 +372,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if cfg.imu_timing:
         from hybrid_vio.datasets.kitti import load_imu_timing
         timing = load_imu_timing(cfg.imu_timing)
-    warn = (lambda m: print(f"warning: {m}")) if dist.main else None
-    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, warn=warn)]
+    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing)]
     windows = WindowSet(train_arrays, model_cfg.seq_len, cfg.window_stride)
-    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, warn=warn) if dist.main else []
+    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing) if dist.main else []
     steps_per_epoch = len(epoch_batches(len(windows), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
     if steps_per_epoch == 0:
         raise HybridVioError(f"{len(windows)} training windows are fewer than one batch of {cfg.batch_size}")
@@ -595,10 +596,8 @@ def _write_metrics(path: Path, history: list[dict]) -> None:
 
 
 def _progress(total: int, initial: int, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    return tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
+    from hybrid_vio.progress import progress_bar
+    return progress_bar(total, "train", unit="step", initial=initial, enabled=enabled)
 
 
 class _TensorBoard:

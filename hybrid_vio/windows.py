@@ -6,6 +6,7 @@ and of where the IMU rows happen to sit on the camera clock (the real KITTI rows
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import cv2
@@ -14,6 +15,8 @@ import numpy as np
 from hybrid_vio.conventions import matrix_to_pose6
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import ImuSamples, Sequence
+
+logger = logging.getLogger(__name__)
 
 
 def imu_for_pair(imu: ImuSamples, t0: float, t1: float, n_imu: int) -> np.ndarray:
@@ -48,7 +51,7 @@ class SequenceArrays:
     targets: np.ndarray
 
     @classmethod
-    def build(cls, seq: Sequence, height: int, width: int, n_imu: int, warn=None) -> "SequenceArrays":
+    def build(cls, seq: Sequence, height: int, width: int, n_imu: int) -> "SequenceArrays":
         if seq.images is None:
             raise HybridVioError(f"sequence {seq.name} has no images (sequences/{seq.name}/image_0)")
         if seq.imu is None:
@@ -63,8 +66,7 @@ class SequenceArrays:
                 images[k] = prepare_image(seq.images.read(k), height, width)
                 image_ok[k] = True
             except HybridVioError as err:  # one unreadable frame: skip it, as a dropped frame
-                if warn is not None:
-                    warn(f"skipping unreadable frame: {err}")
+                logger.warning(f"skipping unreadable frame: {err}")
         imu = np.stack([imu_for_pair(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1], n_imu) for k in range(n - 1)])
         pair_ok = image_ok[:-1] & image_ok[1:] & seq.imu_interval_sampled
         targets = (matrix_to_pose6(seq.gt.relative()) if seq.gt is not None else np.full((n - 1, 6), np.nan))

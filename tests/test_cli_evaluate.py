@@ -61,3 +61,35 @@ def test_console_script_prints_a_table(kitti_dir, tmp_path):
     out = subprocess.run([sys.executable, "-m", "hybrid_vio", "evaluate", "--gt", str(gt_path), "--est",
                           str(tmp_path / "est.txt")], capture_output=True, text=True, check=True).stdout
     assert "t_rel (KITTI devkit)" in out and "per segment length" in out
+
+
+def test_dense_ground_truth_pairs_each_estimate_with_the_nearest_truth_pose(tmp_path, capsys):
+    """200 Hz truth, 20 Hz estimate on the truth's own timestamps, 10 m/s: an exact estimate has no error only if
+    each estimate is paired with the truth pose at its own time (not the first one within --max-time-diff)."""
+    t = 100.0 + np.arange(2000) * 0.005
+    p = np.stack([t * 10.0, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    gt = Trajectory(t, make_transform(np.tile(np.eye(3), (len(t), 1, 1)), p))
+    write_tum(tmp_path / "gt.tum", gt)
+    write_tum(tmp_path / "est.tum", gt.subset(np.arange(0, len(t), 10)))
+    assert main(["evaluate", "--gt", str(tmp_path / "gt.tum"), "--est", str(tmp_path / "est.tum"), "--format", "tum",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ate_m"] < 1e-6
+
+
+def test_euroc_ground_truth_against_a_camera_trajectory_in_tum(euroc_clip_dir, tmp_path, capsys):
+    """--gt-format euroc --est-format tum, as for run's trajectory.tum: the loader's camera-0 ground truth written
+    as TUM matches the EuRoC body ground truth moved to cam0 by --gt-sensor; without it the lever arm (T_BS
+    translation, 6.9 cm) is the error."""
+    from hybrid_vio.datasets.euroc import load_euroc, read_T_body_sensor
+    seq = load_euroc(euroc_clip_dir, with_images=False)
+    write_tum(tmp_path / "cam0.tum", seq.gt)
+    gt = euroc_clip_dir / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    sensor = euroc_clip_dir / "mav0" / "cam0" / "sensor.yaml"
+    args = ["evaluate", "--gt", str(gt), "--gt-format", "euroc", "--est", str(tmp_path / "cam0.tum"),
+            "--est-format", "tum", "--json"]
+    assert main(args + ["--gt-sensor", str(sensor)]) == 0
+    moved = json.loads(capsys.readouterr().out)
+    assert moved["ate_m"] < 1e-4 and moved["rpe_rot_deg"] < 1e-3
+    assert main(args) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["ate_m"] == pytest.approx(np.linalg.norm(read_T_body_sensor(sensor)[:3, 3]), rel=1e-3)

@@ -15,7 +15,8 @@ from hybrid_vio import faults as F
 from hybrid_vio.config import from_dict
 from hybrid_vio.datasets.kitti import load_kitti_odometry
 from hybrid_vio.metrics import ate_rmse
-from hybrid_vio.pipeline import REPO_CONFIGS, load_graph_config, run_sequence
+from hybrid_vio.pipeline import load_graph_config, run_sequence
+from hybrid_vio.resources import config_path
 from hybrid_vio.training import LoadedNetwork
 from test_training import TINY_MODEL
 
@@ -47,14 +48,14 @@ def tiny_net():
 
 @pytest.fixture(scope="module")
 def graph_config():
-    return load_graph_config(REPO_CONFIGS / "graph" / "synthetic.yaml")
+    return load_graph_config(config_path("graph/synthetic.yaml"))
 
 
 def test_fused_run_survives_an_imu_gap_and_a_dropped_burst(short_seq, tiny_net, graph_config):
     seq = F.drop_frame_burst(F.remove_imu(short_seq, *GAP), *BURST)
     n = len(seq)
     assert n == 61 and seq.imu_interval_valid.all() == False  # noqa: E712
-    result = run_sequence(seq, "fused", model=tiny_net, graph_config=graph_config, warn=lambda m: None)
+    result = run_sequence(seq, "fused", model=tiny_net, graph_config=graph_config)
 
     assert len(result.trajectory) == n and np.isfinite(result.trajectory.poses).all()
     assert np.isfinite(result.cov_pose_body).all()

@@ -75,6 +75,7 @@ def default_run(kitti_dir):
     return run_kitti(kitti_dir, SEQ)
 
 
+@pytest.mark.slow
 def test_kitti_fused_is_at_most_half_the_better_single_source(default_run):
     """The issue's criterion on a whole training sequence (1101 frames, default noise 0.002 rad, 0.03 m)."""
     r = default_run
@@ -90,9 +91,11 @@ def test_kitti_fused_is_at_most_half_the_better_single_source(default_run):
 
 
 TRAINING_SEQS = ("00", "01", "02", "04", "05", "06", "07", "08")  # 03 has no IMU; 09 and 10 are held back
+SHORT_SEQ = "04"  # 271 frames: the whole-sequence criterion in the default suite; the others under -m slow
 
 
-@pytest.mark.parametrize("seq", TRAINING_SEQS)
+@pytest.mark.parametrize("seq", [s if s == SHORT_SEQ else pytest.param(s, marks=pytest.mark.slow)
+                                 for s in TRAINING_SEQS])
 def test_kitti_fused_is_at_most_half_the_better_single_source_on_every_training_sequence(kitti_dir, seq):
     """The criterion on each training sequence, t_rel averaged over three noise seeds: on a short sequence one draw
     of the measurement noise decides much (04, 271 frames: seed 0 gives online 0.63% where composing the noisy
@@ -103,6 +106,7 @@ def test_kitti_fused_is_at_most_half_the_better_single_source_on_every_training_
     assert r["fused"]["t_rel_pct"] <= 0.5 * best_single, r
 
 
+@pytest.mark.slow
 def test_kitti_outliers_are_gated(kitti_dir, default_run):
     r = run_kitti(kitti_dir, SEQ, outliers=0.05, seed=1)
     assert r["outliers_injected"] > 30

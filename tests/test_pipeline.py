@@ -20,7 +20,7 @@ def synthetic(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     ds = from_dict({"sequences": [{"name": "00", "seed": 11, "duration_s": 15.0},
                                   {"name": "01", "seed": 12, "duration_s": 8.0}]}, SyntheticDatasetConfig)
-    generate_dataset(root, ds, progress=False, log=lambda m: None)
+    generate_dataset(root, ds, progress=False)
     return root
 
 
@@ -121,12 +121,16 @@ def test_compare_json_and_plots(synthetic, tiny_checkpoint, tmp_path, capsys):
         assert open(plot, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_run_on_euroc(euroc_clip_dir, tiny_checkpoint, tmp_path):
+def test_run_on_euroc(euroc_clip_dir, tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "euroc"
     assert main(["run", "--data", str(euroc_clip_dir), "--checkpoint", str(tiny_checkpoint), "--mode", "fused",
                  "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stats"]["frames"] == 185 and summary["metrics"]["ate_m"] is not None
+    # no devkit segment in 9 s of flight: run's line gives ATE and RPE instead of t_rel
+    line = capsys.readouterr().out.splitlines()[0]
+    m = summary["metrics"]
+    assert "t_rel" not in line and f"ATE {m['ate_m']:.3f} m" in line and f"RPE {m['rpe_trans_m']:.4f} m" in line
 
 
 def test_imu_mode_needs_no_checkpoint_and_network_mode_does(synthetic, tmp_path, capsys):
@@ -159,7 +163,7 @@ def test_the_content_check_can_be_left_to_the_network(synthetic, tiny_checkpoint
     seq = F.blackout(load_kitti_odometry(synthetic, "00"), 1.0, 0.05)  # frame 10 only
     black = [k for k in range(len(seq)) if not seq.images.read(k).any()]
     assert black == [10]
-    checked, unchecked = NetworkSource(net, seq, lambda m: None), NetworkSource(net, seq, lambda m: None, False)
+    checked, unchecked = NetworkSource(net, seq), NetworkSource(net, seq, content_check=False)
     got_checked = [checked.measure(k) is not None for k in range(1, 13)]
     got_unchecked = [unchecked.measure(k) is not None for k in range(1, 13)]
     assert got_unchecked == [True] * 12
@@ -170,8 +174,13 @@ def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_c
     import shutil
     data = tmp_path / "data"
     shutil.copytree(synthetic, data)
-    (data / "sequences" / "01" / "image_0" / "000010.png").unlink()
+    for k in (10, 20, 30, 40):
+        (data / "sequences" / "01" / "image_0" / f"{k:06d}.png").unlink()
     assert main(["compare", "--data", str(data), "--seqs", "01", "--checkpoint", str(tiny_checkpoint), "--json"]) == 0
     captured = capsys.readouterr()
     assert json.loads(captured.out)["per_seq"]["01"]["network"]["segments"] == 0  # stdout is only the JSON object
-    assert "000010.png, frame 10: image file is missing" in captured.err
+    # one warning for the sequence, not one per frame and mode: count and first examples
+    warnings = [line for line in captured.err.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 1, captured.err
+    assert "sequence 01: 4 frame(s) skipped, image file missing" in warnings[0]
+    assert "000010.png, frame 10" in warnings[0] and ", ..." in warnings[0]

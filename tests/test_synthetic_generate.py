@@ -140,7 +140,7 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
     out = tmp_path / "km"
     assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "03", "--max-frames", "30",
                  "--out", str(out), "--no-progress"]) == 0
-    said = capsys.readouterr().out
+    said = capsys.readouterr().err  # what it did per sequence: log lines on stderr
     assert "sequence 04: real IMU" in said and "sequence 03: no" in said and "simulated IMU" in said
     from hybrid_vio.datasets.kitti import load_imu_timing
     expected = load_imu_timing(default_imu_timing_file())  # the one source of the real IMU's timing

@@ -42,6 +42,11 @@ def _sensor_transform(yaml_path: Path) -> np.ndarray:
     return T
 
 
+def read_T_body_sensor(yaml_path: str | Path) -> np.ndarray:
+    """T_BS (4, 4) of a sensor.yaml: maps points of that sensor's frame into the body (IMU) frame."""
+    return _sensor_transform(Path(yaml_path))
+
+
 def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
     """(intrinsics, T_body_cam) of cam0."""
     path = mav0 / "cam0" / "sensor.yaml"

@@ -125,11 +125,8 @@ def read_oxts(oxts_folder: str | Path, progress: bool = False) -> OxtsStream:
     if len(files) != len(t_ns):
         raise HybridVioError(f"{len(files)} packet files in {data} but {len(t_ns)} timestamps",
                              path=folder / "timestamps.txt")
-    if progress:
-        from tqdm import tqdm
-        files_iter = tqdm(files, desc=f"OXTS {folder.parent.name}", unit="packet", leave=False)
-    else:
-        files_iter = files
+    from hybrid_vio.progress import progress_iter
+    files_iter = progress_iter(files, desc=f"OXTS {folder.parent.name}", unit="packet", enabled=progress, leave=False)
     packets = np.stack([read_oxts_packet(p) for p in files_iter]) if files else np.zeros((0, len(OXTS_FIELDS)))
     return OxtsStream(t_ns, packets, folder)
 

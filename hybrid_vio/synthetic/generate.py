@@ -17,6 +17,7 @@ summary per sequence).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -32,6 +33,7 @@ from hybrid_vio.datasets.kitti import (KittiImuTiming, default_imu_timing_file, 
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.io_utils import atomic_write, write_json
+from hybrid_vio.progress import progress_bar, progress_iter
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
 from hybrid_vio.synthetic import conditions as cnd
 from hybrid_vio.synthetic.config import (ConditionsConfig, ImuConfig, KittiMotionConfig, SequenceConfig,
@@ -48,6 +50,8 @@ T_RENDER_KITTI = make_transform(R_RENDER_KITTI, np.zeros(3))
 KITTI_CAMERA_HEIGHT_M = 1.65
 GT_SMOOTHING_FRAMES = 1.0  # see _imu_body_motion
 _EXTRINSIC_SEQ = {"kitti_2011_09_30": "05", "kitti_2011_10_03": "00"}
+
+logger = logging.getLogger(__name__)
 
 
 def kitti_extrinsic(name: str) -> np.ndarray:
@@ -78,13 +82,9 @@ def _frames(renderer: Renderer, T_render_cam: Callable[[np.ndarray], np.ndarray]
             cond: ConditionsConfig, dropped: np.ndarray, gains: np.ndarray, rng: np.random.Generator,
             progress: str | None) -> Iterator[tuple[int, np.ndarray | None]]:
     """(k, uint8 image or None) for every frame; motion blur averages renders over the exposure around t_k."""
-    from tqdm import tqdm
-
     blur = cond.motion_blur_exposure_s > 0
     offsets = (np.linspace(-0.5, 0.5, cond.motion_blur_samples) * cond.motion_blur_exposure_s) if blur else [0.0]
-    frames = range(len(t_s))
-    bar = tqdm(frames, desc=progress, unit="frame", leave=True, disable=progress is None, dynamic_ncols=True)
-    for k in bar:
+    for k in progress_iter(range(len(t_s)), desc=progress, unit="frame", enabled=progress is not None):
         if dropped[k]:
             yield k, None
             continue
@@ -170,7 +170,7 @@ def _write_truth(root, name, t_true_s, velocity, imu, dropped, frame_valid) -> N
 
 
 def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: bool = True,
-                     log: Callable[[str], None] = print, source: str = "", overwrite: bool = False,
+                     source: str = "", overwrite: bool = False,
                      jobs: int = 1) -> list[dict]:
     """Write every sequence of ds under root, then root/generation.json; returns the per-sequence summaries.
 
@@ -180,12 +180,13 @@ def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: boo
     root = Path(root)
     prepare_output(root, [s.name for s in ds.sequences], overwrite)
     if jobs > 1 and len(ds.sequences) > 1:
-        summaries = _generate_in_processes(root, ds, min(jobs, len(ds.sequences)), progress, log)
+        tasks = [(generate_sequence, (root, seq, ds, False), {}) for seq in ds.sequences]
+        summaries = _in_processes(tasks, min(jobs, len(ds.sequences)), progress, _describe)
     else:
         summaries = []
         for seq in ds.sequences:
             summaries.append(generate_sequence(root, seq, ds, progress=progress))
-            log(_describe(summaries[-1]))
+            logger.info(_describe(summaries[-1]))
     write_json(root / "generation.json", {"source": source, "config": to_dict(ds), "sequences": summaries})
     return summaries
 
@@ -195,26 +196,28 @@ def _describe(s: dict) -> str:
             f"{s['motion']} motion, {s['conditions']}, simulated IMU; {s['seconds']} s")
 
 
-def _generate_in_processes(root: Path, ds: SyntheticDatasetConfig, jobs: int, progress: bool,
-                           log: Callable[[str], None]) -> list[dict]:
-    """Summaries in config order; one progress bar over sequences (per-frame bars of parallel workers would mix)."""
+def _in_processes(tasks: list[tuple[Callable, tuple, dict]], jobs: int, progress: bool,
+                  describe: Callable[[dict], str]) -> list[dict]:
+    """The summaries of tasks (function, args, kwargs) run in `jobs` processes of one thread each, in task order;
+    one progress bar over them (per-frame bars of parallel workers would mix), each summary logged as it comes."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from tqdm import tqdm
+    from hybrid_vio.threads import limit_worker_threads, one_thread_environment
 
     # spawn, not fork: a forked child would inherit the parent's thread pools (torch, BLAS) in whatever state
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(generate_sequence, root, seq, ds, False): i for i, seq in enumerate(ds.sequences)}
+    with one_thread_environment(), ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                                       initializer=limit_worker_threads) as pool:
+        futures = {pool.submit(fn, *args, **kwargs): i for i, (fn, args, kwargs) in enumerate(tasks)}
         summaries: list[dict | None] = [None] * len(futures)
-        bar = tqdm(total=len(futures), desc=f"sequences ({jobs} processes)", unit="seq", disable=not progress,
-                   dynamic_ncols=True)
+        bar = progress_bar(len(futures), desc=f"sequences ({jobs} processes)", unit="seq", enabled=progress)
         for done in as_completed(futures):
             summaries[futures[done]] = summary = done.result()
-            with tqdm.external_write_mode():  # the caller's log, printed above the bar rather than through it
-                log(_describe(summary))
-            bar.update()
-        bar.close()
+            logger.info(describe(summary))
+            if bar is not None:
+                bar.update()
+        if bar is not None:
+            bar.close()
     return summaries
 
 
@@ -253,8 +256,8 @@ def world_conditions(cfg: KittiMotionConfig, rng: np.random.Generator) -> tuple[
 def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Path, *,
                           imu_dir: str | Path | None = None, calib_file: str | Path | None = None,
                           cfg: KittiMotionConfig = KittiMotionConfig(), max_frames: int | None = None,
-                          progress: bool = True, log: Callable[[str], None] = print,
-                          overwrite: bool = False, worlds: int = 1, jobs: int = 1) -> list[dict]:
+                          progress: bool = True, overwrite: bool = False, worlds: int = 1,
+                          jobs: int = 1) -> list[dict]:
     """Render images along real KITTI ground truth and pair them with the real IMU where a file exists.
 
     kitti_root holds poses/NN.txt; imu_dir (default kitti_root/imu) holds NN.mat; max_frames cuts each sequence
@@ -268,17 +271,18 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
     items = [(seq, w) for seq in seqs for w in range(worlds)]
     prepare_output(out, [world_name(seq, w) for seq, w in items], overwrite)
     timing, timing_from = resolve_kitti_timing(calib_file)
-    log(f"KITTI IMU timing from {timing_from}: frame period {timing.frame_period_s:.6f} s, image k at row 10 k + "
-        f"{timing.image_row_offset:.3f}, rotation correction "
-        f"{np.round(np.array(timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
+    logger.info(f"KITTI IMU timing from {timing_from}: frame period {timing.frame_period_s:.6f} s, image k at row "
+                f"10 k + {timing.image_row_offset:.3f}, rotation correction "
+                f"{np.round(np.array(timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
     job = dict(kitti_root=kitti_root, out=Path(out), imu_dir=imu_dir, timing=timing, cfg=cfg, max_frames=max_frames)
     if jobs > 1 and len(items) > 1:
-        summaries = _kitti_motion_in_processes(items, job, min(jobs, len(items)), progress, log)
+        tasks = [(kitti_motion_sequence, (seq, w), dict(progress=False, **job)) for seq, w in items]
+        summaries = _in_processes(tasks, min(jobs, len(items)), progress, _describe_kitti_motion)
     else:
         summaries = []
         for seq, w in items:
             summaries.append(kitti_motion_sequence(seq, w, progress=progress, **job))
-            log(_describe_kitti_motion(summaries[-1]))
+            logger.info(_describe_kitti_motion(summaries[-1]))
     _update_generation_json(Path(out) / "generation.json", summaries,
                             {"source": "kitti-motion", "kitti_root": str(kitti_root), "imu_dir": str(imu_dir),
                              "config": to_dict(cfg)})
@@ -303,27 +307,6 @@ def _update_generation_json(path: Path, summaries: list[dict], header: dict) -> 
     names = {s["name"] for s in summaries}
     kept = [s for s in previous if isinstance(s, dict) and s.get("name") not in names]
     write_json(path, {**header, "sequences": sorted(kept + summaries, key=lambda s: s["name"])})
-
-
-def _kitti_motion_in_processes(items, job: dict, jobs: int, progress: bool, log) -> list[dict]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(kitti_motion_sequence, seq, w, progress=False, **job): i
-                   for i, (seq, w) in enumerate(items)}
-        summaries: list[dict | None] = [None] * len(futures)
-        bar = tqdm(total=len(futures), desc=f"sequences ({jobs} processes)", unit="seq", disable=not progress,
-                   dynamic_ncols=True)
-        for done in as_completed(futures):
-            summaries[futures[done]] = summary = done.result()
-            with tqdm.external_write_mode():
-                log(_describe_kitti_motion(summary))
-            bar.update()
-        bar.close()
-    return summaries
 
 
 def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, imu_dir: Path,
