@@ -48,15 +48,22 @@ def test_readme_paths_mean_the_shipped_files_from_any_folder(tmp_path, monkeypat
 
 
 def test_every_package_and_config_file_goes_into_the_wheel():
-    """pyproject lists the packages (configs/ is mapped into hybrid_vio): every folder with an __init__.py is
-    listed, and every file under configs/ matches the package-data globs (YAML only)."""
+    """pyproject lists the packages (configs/ is mapped into hybrid_vio): every folder with an __init__.py, every
+    folder of configs/ and of hybrid_vio/data; the package-data globs cover every file there."""
     tomllib = pytest.importorskip("tomllib")
     setup = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
-    found = {p.parent.relative_to(REPO).as_posix().replace("/", ".")
-             for top in ("hybrid_vio", "network", "graph") for p in (REPO / top).rglob("__init__.py")}
-    assert set(setup["packages"]) == found | {"hybrid_vio.configs"}
+
+    def dotted(folder: Path, base: Path = REPO, prefix: str = "") -> str:
+        return prefix + folder.relative_to(base).as_posix().replace("/", ".")
+
+    code = {dotted(p.parent) for top in ("hybrid_vio", "network", "graph") for p in (REPO / top).rglob("__init__.py")}
+    configs = {dotted(d, REPO / "configs", "hybrid_vio.configs.") for d in (REPO / "configs").rglob("*") if d.is_dir()}
+    data = {dotted(p.parent) for p in (REPO / "hybrid_vio" / "data").rglob("*") if p.is_file()}
+    assert set(setup["packages"]) == code | configs | data | {"hybrid_vio.configs"}
     assert setup["package-dir"]["hybrid_vio.configs"] == "configs"
     assert [p for p in (REPO / "configs").rglob("*") if p.is_file() and p.suffix != ".yaml"] == []
+    checkpoint_globs = setup["package-data"]["hybrid_vio.data.checkpoints"]
+    assert all(any(p.match(g) for g in checkpoint_globs) for p in (REPO / "hybrid_vio" / "data").rglob("*.*"))
 
 
 def _copy_checkout(dst: Path) -> Path:

@@ -1,0 +1,69 @@
+"""The shipped checkpoints: they load, README quotes the figures kept next to each (NAME.json, written by
+`benchmarks/checkpoint_figures.py --write`), and (slow) a fresh run on each test set reproduces them."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybrid_vio import resources
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from checkpoint_figures import MODES, TEST_SETS, differences, kitti_motion_data, measure  # noqa: E402
+
+NAMES = sorted(TEST_SETS)
+
+
+def _figures(name: str) -> dict:
+    return json.loads(resources.checkpoint_figures_path(resources.checkpoint_path(name)).read_text())
+
+
+def test_every_shipped_checkpoint_has_its_figures():
+    assert sorted(n.removesuffix(".pt") for n in resources.shipped_checkpoints()) == NAMES
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shipped_checkpoint_loads_with_a_fitted_variance_scale(name):
+    from hybrid_vio.training import load_network
+    net = load_network(resources.checkpoint_path(name))
+    assert net.cfg.visual.image_height == 64 and net.cfg.visual.image_width == 192  # CPU scale
+    assert np.all(np.isfinite(net.variance_scale)) and np.all(net.variance_scale > 0)
+    assert not np.allclose(net.variance_scale, 1.0)  # fitted on the validation sequences
+    expected = _figures(name)
+    assert expected["checkpoint"] == f"{name}.pt" and expected["command"].startswith("hybrid-vio ")
+    assert sorted(expected["figures"]) == TEST_SETS[name]["sequences"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_readme_quotes_the_figures_of_each_checkpoint(name):
+    """Each sequence's README row holds the file's t_rel of every mode, the network's and the fused r_rel and the
+    share of the network's errors in its 95% ellipse."""
+    rows = [line for line in (REPO / "README.md").read_text().splitlines() if line.startswith("| ")]
+    for seq, fig in _figures(name)["figures"].items():
+        wanted = [f"{fig[m]['t_rel_pct']:.2f}" for m in MODES]
+        wanted += [f"{fig[m]['r_rel_deg_per_100m']:.2f}" for m in ("network", "fused")]
+        wanted.append(f"{100 * fig['share_in_95_ellipse']:.1f}%")
+        matching = [r for r in rows if r.startswith(f"| {seq} |")
+                    and all(w in [c.strip() for c in r.split("|")] for w in wanted)]
+        assert matching, (name, seq, wanted)
+
+
+@pytest.mark.slow
+def test_synthetic_checkpoint_reproduces_its_figures(tmp_path):
+    from checkpoint_figures import demo_data
+    expected = _figures("ema_vio_synthetic")
+    got = measure("ema_vio_synthetic", demo_data(tmp_path / "demo_data"))
+    assert differences(expected["figures"], got, expected["tolerance"]) == []
+
+
+@pytest.mark.slow
+def test_kitti_motion_checkpoint_reproduces_its_figures(tmp_path, kitti_dir):
+    """Renders KITTI motion 09 and 10 from the shared ground truth (simulated IMU, as the shipped figures)."""
+    expected = _figures("ema_vio_kitti_motion")
+    got = measure("ema_vio_kitti_motion", kitti_motion_data(kitti_dir, tmp_path / "kitti_motion"))
+    assert differences(expected["figures"], got, expected["tolerance"]) == []
