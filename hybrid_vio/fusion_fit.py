@@ -241,11 +241,10 @@ def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(
 
 
 def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
-    import sys
-
     from tqdm import tqdm
-    bar = tqdm(total=len(models), disable=not (progress and sys.stderr.isatty()), desc="fusion models",
-               unit="model", dynamic_ncols=True)
+
+    from hybrid_vio.progress import progress_bar
+    bar = progress_bar(len(models), "fusion models", unit="model", enabled=progress) or tqdm(disable=True)
     if jobs <= 1:
         rows = []
         for model in models:
@@ -256,9 +255,12 @@ def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    # spawn, not fork: a forked child would inherit torch's thread pools in whatever state they are
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                             initargs=(cached,)) as pool:
+    from hybrid_vio.threads import one_thread_environment
+
+    # spawn, not fork: a forked child would inherit torch's thread pools in whatever state they are; one thread
+    # per worker, the jobs are the parallelism
+    with one_thread_environment(), ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                                       initializer=_worker_init, initargs=(cached,)) as pool:
         rows = []
         for row in pool.map(_worker_evaluate, models):
             rows.append(row)
@@ -271,6 +273,8 @@ _WORKER_CACHED: list[CachedSequence] = []
 
 
 def _worker_init(cached) -> None:
+    from hybrid_vio.threads import limit_worker_threads
+    limit_worker_threads()
     _WORKER_CACHED[:] = cached
 
 

@@ -89,7 +89,7 @@ def folders(tmp_path_factory):
     for name, seed in (("val", 21), ("test", 31)):
         root = tmp_path_factory.mktemp(name)
         ds = from_dict({"sequences": [{"name": "00", "seed": seed, "duration_s": 20.0}]}, SyntheticDatasetConfig)
-        generate_dataset(root, ds, progress=False, log=lambda m: None)
+        generate_dataset(root, ds, progress=False)
         out[name] = root
     return out
 

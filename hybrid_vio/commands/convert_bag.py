@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import logging
 
 
 def register(subparsers) -> None:
@@ -60,12 +60,12 @@ def run(args) -> int:
         intrinsics=tuple(args.intrinsics) if args.intrinsics else None, distortion=tuple(args.distortion),
         imu_noise=read_imu_noise_file(args.imu_noise) if args.imu_noise else None, rectified=args.rectified,
         mono16_bits=args.mono16_bits, clip_to_gt=args.clip_to_gt, overwrite=args.overwrite,
-        progress=not args.no_progress and sys.stderr.isatty())
+        progress=not args.no_progress)
     topics = BagTopics(args.image_topic, args.imu_topic, args.gt_topic, args.camera_info_topic)
     report = convert_bag(args.bag, args.out, topics, options)
 
     for warning in report.warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        logging.getLogger(__name__).warning(warning)
     print(f"converted {report.bag} (ROS {report.ros_version}): {report.messages} messages in {report.wall_s:.1f} s "
           f"({report.messages / max(report.wall_s, 1e-9):.0f} messages/s), {report.span_s:.3f} s of data")
     for t in report.topics:

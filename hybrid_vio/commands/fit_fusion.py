@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from hybrid_vio.threads import add_threads_argument
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -22,6 +24,7 @@ def register(subparsers) -> None:
                    help="replay the candidates in this many processes (default: one per CPU core)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (the table)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 

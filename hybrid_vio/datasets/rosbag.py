@@ -449,8 +449,9 @@ def _convert(reader, bag: str, out: Path, topics: BagTopics, options: ConvertOpt
     warnings: list[str] = []
     total = image_count + imu_count + sum(x[2] for x in (gt, info, tf) if x)
     from tqdm import tqdm
-    bar = tqdm(total=total, desc="convert-bag", unit="msg", disable=not options.progress, dynamic_ncols=True,
-               leave=False)
+
+    from hybrid_vio.progress import progress_bar
+    bar = progress_bar(total, "convert-bag", unit="msg", enabled=options.progress, leave=False) or tqdm(disable=True)
     try:
         small = _read_small_topics(reader, topics, imu_conns, gt, info, tf, info_topic, options, bar, warnings)
         report = _write(reader, bag, out, topics, options, image_conns, image_type, small, bar, warnings)
