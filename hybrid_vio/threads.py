@@ -3,7 +3,8 @@
 Left alone, torch, OpenCV and OpenBLAS each start one thread per logical CPU, in every process: with a busy
 neighbour on the same cores those threads wait on each other (spin-waiting in OpenMP barriers) and the speed
 collapses (README, "Threads"). `--threads N` sets all of them; the default is `default_threads()`:
-- HYBRID_VIO_THREADS when set (a machine-wide choice, e.g. for CI or the test suite),
+- HYBRID_VIO_THREADS when set (a machine-wide choice, e.g. for CI or the test suite), else OMP_NUM_THREADS when
+  set (the usual knob; torchrun sets it to 1 for its processes),
 - else the physical cores this process may run on (hyper-threads of one core count once),
 - divided by the processes started side by side, at least 1: torchrun's LOCAL_WORLD_SIZE processes share the
   machine's cores; `generate --jobs` workers and DataLoader workers use 1 thread each (`limit_worker_threads`).
@@ -18,6 +19,7 @@ import os
 import sys
 
 THREADS_ENV = "HYBRID_VIO_THREADS"
+OMP_AT_START = os.environ.get("OMP_NUM_THREADS")  # the user's (or torchrun's) value, before set_env_threads
 ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
             "NUMEXPR_NUM_THREADS")
 
@@ -51,9 +53,10 @@ def parallel_processes() -> int:
 
 
 def default_threads() -> int:
-    from_env = os.environ.get(THREADS_ENV, "")
-    if from_env.strip().isdigit() and int(from_env) >= 1:
-        return int(from_env)
+    for value in (os.environ.get(THREADS_ENV), OMP_AT_START):
+        value = (value or "").strip()
+        if value.isdigit() and int(value) >= 1:
+            return int(value)
     return max(1, physical_cores() // parallel_processes())
 
 

@@ -108,12 +108,15 @@ def test_set_threads_reaches_torch_opencv_and_blas_environment(monkeypatch):
 def test_default_threads_are_physical_cores_shared_by_parallel_processes(monkeypatch):
     cores = threads.physical_cores()
     assert 1 <= cores <= len(threads.available_cpus())
-    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
-    monkeypatch.delenv(threads.THREADS_ENV, raising=False)
+    for var in ("LOCAL_WORLD_SIZE", threads.THREADS_ENV):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(threads, "OMP_AT_START", None)
     assert threads.default_threads() == cores
     monkeypatch.setenv("LOCAL_WORLD_SIZE", str(2 * cores))  # torchrun with more processes than cores
     assert threads.default_threads() == 1
-    monkeypatch.setenv(threads.THREADS_ENV, "3")  # the machine-wide choice wins
+    monkeypatch.setattr(threads, "OMP_AT_START", "2")  # the user's (or torchrun's) OMP_NUM_THREADS
+    assert threads.default_threads() == 2
+    monkeypatch.setenv(threads.THREADS_ENV, "3")  # the project's own setting wins
     assert threads.default_threads() == 3
 
 
