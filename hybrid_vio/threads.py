@@ -11,6 +11,9 @@ collapses (README, "Threads"). `--threads N` sets all of them; the default is `d
 
 BLAS: with threadpoolctl installed its pools are limited at run time; without it the usual environment variables
 are set, which OpenBLAS / MKL read when numpy loads (the CLI sets them before any command imports numpy).
+OMP_WAIT_POLICY=PASSIVE (unless set already): OpenMP threads that wait for each other sleep instead of spinning,
+which on a busy machine keeps the threads of one parallel region from burning the cores the others need (README,
+"Threads", has the figures of `python benchmarks/pipeline.py --threads-study`).
 """
 from __future__ import annotations
 
@@ -73,6 +76,7 @@ def set_env_threads(n: int) -> None:
     """The environment variables BLAS and OpenMP read when they load (no effect on libraries already loaded)."""
     for var in ENV_VARS:
         os.environ[var] = str(n)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def set_threads(n: int | None = None, torch: bool = True) -> int:
