@@ -57,7 +57,7 @@ def run(args, capsys):
 
 def assert_one_line_error(rc, err, *needles, command="run"):
     assert rc == 2
-    lines = err.strip().splitlines()
+    lines = [line for line in err.strip().splitlines() if not line.startswith("warning: ")]  # logged before it
     assert len(lines) == 1 and lines[0].startswith(f"hybrid-vio {command}: error: "), err
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])

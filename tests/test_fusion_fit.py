@@ -112,6 +112,7 @@ def _cached_with_correlated_errors(root, seed=0):
                            np.tile(sigma ** 2, (len(truth), 1)))]
 
 
+@pytest.mark.slow  # about 20 s of CPU
 def test_fit_is_reproducible_and_reports_every_candidate(folders):
     """Same data, same table, also when the candidates are replayed in two processes."""
     cached = _cached_with_correlated_errors(folders["val"])
@@ -154,6 +155,7 @@ def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_fo
     assert "not one of this checkpoint's validation sequences" in err
 
 
+@pytest.mark.slow  # about 15 s of CPU
 def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint, tmp_path, monkeypatch):
     from hybrid_vio import fusion_fit
     from hybrid_vio.training import load_checkpoint, load_network

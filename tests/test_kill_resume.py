@@ -40,6 +40,7 @@ def setup(tmp_path):
     return cfg, data, tmp_path
 
 
+@pytest.mark.slow  # about 10 s of CPU: three training processes
 def test_sigkill_mid_epoch_then_resume_gives_identical_weights(setup):
     cfg, data, tmp = setup
     assert len(epoch_batches(FRAMES - 3, 4, 11, 0, 0)) == STEPS_PER_EPOCH

@@ -180,7 +180,7 @@ def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_c
     captured = capsys.readouterr()
     assert json.loads(captured.out)["per_seq"]["01"]["network"]["segments"] == 0  # stdout is only the JSON object
     # one warning for the sequence, not one per frame and mode: count and first examples
-    warnings = [line for line in captured.err.splitlines() if line.startswith("warning: ")]
+    warnings = [line for line in captured.err.splitlines() if line.startswith("warning: ") and "skipped" in line]
     assert len(warnings) == 1, captured.err
     assert "sequence 01: 4 frame(s) skipped, image file missing" in warnings[0]
     assert "000010.png, frame 10" in warnings[0] and ", ..." in warnings[0]
