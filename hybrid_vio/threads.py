@@ -1,8 +1,8 @@
 """How many CPU threads the computing libraries use: torch (intra- and inter-op), OpenCV and BLAS.
 
-Left alone, torch, OpenCV and OpenBLAS each start one thread per logical CPU, in every process: with a busy
-neighbour on the same cores those threads wait on each other (spin-waiting in OpenMP barriers) and the speed
-collapses (README, "Threads"). `--threads N` sets all of them; the default is `default_threads()`:
+Left alone, torch, OpenCV and OpenBLAS each start a thread per core in every process: with a busy neighbour on the
+same cores those threads wait on each other (spinning in OpenMP barriers) and the speed collapses (README,
+"Threads"). `--threads N` sets all of them; the default is `default_threads()`:
 - HYBRID_VIO_THREADS when set (a machine-wide choice, e.g. for CI or the test suite), else OMP_NUM_THREADS when
   set (the usual knob; torchrun sets it to 1 for its processes),
 - else the physical cores this process may run on (hyper-threads of one core count once),
@@ -68,8 +68,8 @@ def add_threads_argument(parser, torch: bool = True) -> None:
     whether the command uses torch, which is then imported to set its threads)."""
     parser.set_defaults(threads_torch=torch)
     parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help=f"CPU threads for torch, OpenCV and BLAS (default: physical cores / parallel "
-                             f"processes, here {default_threads()})")
+                        help=f"CPU threads for torch, OpenCV and BLAS (default: ${THREADS_ENV}, else "
+                             f"$OMP_NUM_THREADS, else physical cores / parallel processes; here {default_threads()})")
 
 
 def set_env_threads(n: int) -> None:
