@@ -88,9 +88,11 @@ class RelativePose:
     Correlated errors (optional, for measurements between consecutive frames): the error is then
     xi = c_j + w_j, with w_j ~ N(0, cov) white and c_j a slowly varying offset of the measurement source, carried
     as a state C(j) of the graph: c_j = rho * c_{j-1} + u_j (rho (6,) per tangent component, [rot, trans]),
-    stationary covariance bias_cov (6, 6) camera frame, so u_j ~ N(0, (1 - rho rho^T) * bias_cov). A run of such
-    measurements on consecutive frames forms one chain; the first of a chain (or after a gap, a gated measurement
-    or a rebuild) puts the prior N(0, bias_cov) on its offset. The gate and `stats` see cov + bias_cov.
+    stationary covariance bias_cov (6, 6) camera frame, so u_j ~ N(0, (1 - rho rho^T) * bias_cov). Measurements
+    form a chain: each offset is tied to the newest offset state still in the window, over the frames in between
+    (frames whose measurement was missing or gated are bridged); without one (at the start, after a gap longer
+    than the window, after a rebuild) its offset gets the prior N(0, bias_cov). The gate and `stats` see
+    cov + bias_cov.
     """
 
     t_i_s: float
@@ -152,7 +154,7 @@ class SlidingWindowEstimator:
         self._t0 = None
         self._smoother = None
         self._consecutive_gated = 0
-        self._chain_end = None             # the frame whose offset state C(k) a correlated measurement chains to
+        self._chain_end = None             # the newest frame with an offset state C(k): the next one chains to it
         self._chain_offset = np.zeros(6)   # its estimate when it was added
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
 
@@ -429,7 +431,9 @@ class SlidingWindowEstimator:
 
     def _bias_chain(self, prev: int, j: int, meas: gtsam.Pose3, m: RelativePose) -> "_BiasChain":
         """The factors of a correlated measurement prev -> j: the measurement with offset state C(j), and the offset's
-        AR(1) step from C(prev) when the chain goes on (else its stationary prior)."""
+        AR(1) step from the last offset state C(k) still in the window, over j - k frames (frames without a
+        correlated measurement in between: c_j = rho^(j-k) c_k + u, u ~ N(0, (1 - rho^(2 (j-k))) bias_cov));
+        without one, the offset's stationary prior."""
         cov_w = _sym(m.cov)
         cov_c = _sym(m.bias_cov)
         rho = np.asarray(m.bias_rho, dtype=float).reshape(6)
@@ -439,10 +443,12 @@ class SlidingWindowEstimator:
         if not np.all((rho >= 0) & (rho < 1)):
             raise ValueError(f"bias_rho must lie in [0, 1), got {rho}")
         factors = [_offset_measurement_factor(X(prev), X(j), C(j), meas, self._Ad_cam_body, cov_w)]
-        if self._chain_end == prev:
-            scale = np.sqrt(1.0 - rho ** 2)
-            factors.append(_ar1_factor(C(prev), C(j), rho, scale[:, None] * cov_c * scale[None, :]))
-            guess = rho * self._chain_offset
+        last = self._chain_end
+        if last is not None and last in self._live:
+            rho_k = rho ** (j - last)
+            scale = np.sqrt(1.0 - rho_k ** 2)
+            factors.append(_ar1_factor(C(last), C(j), rho_k, scale[:, None] * cov_c * scale[None, :]))
+            guess = rho_k * self._chain_offset
         else:
             factors.append(gtsam.PriorFactorVector(C(j), np.zeros(6), gtsam.noiseModel.Gaussian.Covariance(cov_c)))
             guess = np.zeros(6)
@@ -531,7 +537,8 @@ class SlidingWindowEstimator:
                     est = dataclasses.replace(est, measurement_offset=self._chain_offset)
             except GTSAM_ERRORS:
                 continue
-            self._chain_end = j if with_chain else None
+            if with_chain:
+                self._chain_end = j
             self._sync_live(j)
             return est
         self._chain_end = None

@@ -401,24 +401,31 @@ def test_correlated_measurements_estimate_their_offset_and_leave_the_trajectory_
     assert ref.online[-1].measurement_offset is None
 
 
-def test_correlated_chain_restarts_after_a_frame_without_measurement():
-    """A frame without a measurement ends the chain: the next measurement gets the stationary prior again, and
-    noise-free correlated measurements still reproduce the truth."""
-    m = Motion(duration_s=6.0)
-    est = make_estimator()
-    cov = np.diag([1e-8] * 3 + [1e-6] * 3)
-    online = run(m, est, cov=cov, measure=lambda k: k % 7 != 0)
-    assert position_errors(m, online).max() < 1e-3
-    est2 = make_estimator()
-    est2.add_imu(m.t_imu, m.acc, m.gyr)
+def test_correlated_chain_bridges_frames_without_measurement():
+    """A frame without a measurement (dropped, gated) does not end the offset's chain: the next offset is tied to
+    the last one over the frames in between (rho^2 over two frames), so the estimated offset carries on across
+    the gap instead of starting again from its prior; and noise-free measurements still reproduce the truth."""
+    m = Motion(duration_s=8.0)
+    offset = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.04])
+    white = np.diag([1e-4 ** 2] * 3 + [0.01 ** 2] * 3)
+    bias = np.diag([1e-3 ** 2] * 3 + [0.05 ** 2] * 3)
     t = m.t_frames
-    est2.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
-    for k in range(1, len(t)):
-        meas = [] if k % 7 == 0 else [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), cov, bias_cov=cov,
-                                                   bias_rho=np.full(6, 0.9))]
-        e = est2.add_frame(t[k], meas)
-        assert (e.measurement_offset is None) == (k % 7 == 0)
-    assert position_errors(m, est2.online).max() < 1e-3
+    found = {}
+    for kind, T_offset in (("exact", np.eye(4)), ("offset", gtsam.Pose3.Expmap(offset).matrix())):
+        est = make_estimator()
+        est.add_imu(m.t_imu, m.acc, m.gyr)
+        est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+        for k in range(1, len(t)):
+            meas = [] if k % 7 == 0 else [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]) @ T_offset, white,
+                                                       bias_cov=bias, bias_rho=np.full(6, 0.999))]
+            e = est.add_frame(t[k], meas)
+            assert (e.measurement_offset is None) == (k % 7 == 0)
+            if e.measurement_offset is not None:
+                found[(kind, k)] = e.measurement_offset[5]
+        if kind == "exact":
+            assert position_errors(m, est.online).max() < 2e-3
+    for k in range(14, len(t), 7):  # the frames right after a gap: their offset follows on from the one before
+        assert abs(found[("offset", k + 1)] - found[("offset", k - 1)]) < 0.05 * found[("offset", k - 1)]
 
 
 def test_relative_covariance_is_the_joint_marginal_of_the_two_poses():
