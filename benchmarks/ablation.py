@@ -25,7 +25,8 @@ def main() -> int:
     from hybrid_vio.datasets import load_sequence
     from hybrid_vio.metrics import kitti_relative_errors
     from hybrid_vio.pipeline import run_sequence
-    from hybrid_vio.training import load_network, train
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.training import train
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)

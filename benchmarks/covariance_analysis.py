@@ -66,7 +66,8 @@ def main(argv=None) -> int:
     from hybrid_vio.conventions import matrix_to_pose6
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.inference import predict_pairs
-    from hybrid_vio.training import load_network, load_sequences
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.training import load_sequences
     try:
         net = load_network(args.checkpoint)
         out = {}

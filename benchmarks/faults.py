@@ -289,7 +289,7 @@ def main(argv=None) -> int:
     from hybrid_vio.datasets import load_sequence
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
-    from hybrid_vio.training import load_network
+    from hybrid_vio.checkpoint import load_network
     torch.set_num_threads(args.threads)
     try:
         checkpoint = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.fusion_fit import cache_network_outputs, evaluate_model
     from hybrid_vio.fusion_noise import FusionNoiseModel
-    from hybrid_vio.training import load_checkpoint, load_network
+    from hybrid_vio.checkpoint import load_checkpoint, load_network
     try:
         ckpt = load_checkpoint(args.checkpoint)
         if "fusion_fit" not in ckpt:

@@ -133,7 +133,7 @@ def main() -> int:
             print(f"{row['busy_neighbours']:>16}{row['threads']:>9}{row['omp_wait_policy']:>17}"
                   f"{row['frames_per_s']:>18.1f}{row['load_average_1min']:>10.2f}")
         return 0
-    from hybrid_vio.training import load_network
+    from hybrid_vio.checkpoint import load_network
     rows = modes(seq, load_network(args.checkpoint), load_graph_config(default_graph_config(seq, data)))
     if args.json:
         print(json.dumps(rows))

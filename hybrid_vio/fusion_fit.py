@@ -98,7 +98,7 @@ def cache_network_outputs(net, data: Path, names, progress: bool = False) -> lis
     from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
     out = []
     for name in names:
-        seq = load_sequence(Path(data), name, None)
+        seq = load_sequence(Path(data), name, None, net.cfg.visual.image_channels)
         if seq.gt is None:
             raise HybridVioError(f"sequence {name} has no ground truth to fit on", path=data)
         result = run_sequence(seq, "network", model=net, progress=progress)
@@ -300,7 +300,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
                    progress: bool = False, grid: Grid = Grid(), jobs: int = 1) -> tuple[FusionNoiseModel, list[dict]]:
     """Fit the fusion noise model of `checkpoint` on its validation sequences in `val_data` and write the checkpoint
     with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences."""
-    from hybrid_vio.training import load_checkpoint, load_network, save_checkpoint
+    from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
     checkpoint, val_data = Path(checkpoint), Path(val_data)
     ckpt = load_checkpoint(checkpoint)
     record = ckpt.get("validation")

@@ -13,33 +13,44 @@ import numpy as np
 import torch
 
 from hybrid_vio.trajectory import Trajectory
-from hybrid_vio.windows import SequenceArrays
+from hybrid_vio.windows import SequenceArrays, channels_first, to_channels
 
 
 class StreamingPredictor:
-    """push(pair images (2, H, W) uint8, imu (n_imu, 6)) -> (pose6 (6,), variance (6,)) of T_ck_ck+1."""
+    """push(pair images, imu (n_imu, 6)) -> (pose6 (6,), variance (6,)) of T_ck_ck+1, on the model's device.
+
+    pair images: uint8 (2, H, W) grey or (2, H, W, 3) RGB at the network's size; converted to the network's
+    channels where they differ (`windows.to_channels`: a grey image in all three channels, RGB to luminance).
+    """
 
     def __init__(self, model: torch.nn.Module, variance_scale=None):
         self.model = model.eval()
         self.variance_scale = np.ones(6) if variance_scale is None else np.asarray(variance_scale, float)
         self.seq_len = model.cfg.seq_len
         self.channels = model.cfg.visual.image_channels
+        self.device = next(model.parameters()).device
         self.tokens: deque[torch.Tensor] = deque(maxlen=self.seq_len)
 
     def reset(self) -> None:
         """Forget the window (after a gap: tokens across it would mix unrelated motion)."""
         self.tokens.clear()
 
+    def _pair_tensor(self, pair_images: np.ndarray) -> torch.Tensor:
+        """(1, 2C, H, W) float in [0, 1] on the device: [frame k; frame k+1] channel-wise."""
+        pair = np.asarray(pair_images)
+        if (pair.ndim == 4) != (self.channels == 3):
+            pair = np.stack([to_channels(image, self.channels) for image in pair])
+        images = torch.from_numpy(channels_first(pair).astype(np.float32) / 255.0)  # (2, C, H, W)
+        return images.reshape(1, 2 * self.channels, *images.shape[2:]).to(self.device)
+
     @torch.no_grad()
     def push(self, pair_images: np.ndarray, imu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        images = torch.from_numpy(np.asarray(pair_images, np.float32) / 255.0)  # (2, H, W)
-        images = images[:, None].repeat(1, self.channels, 1, 1).reshape(1, 2 * self.channels, *images.shape[1:])
-        f_v = self.model.visual_encoder(images)
-        f_i = self.model.inertial_encoder(torch.from_numpy(np.asarray(imu, np.float32))[None])
+        f_v = self.model.visual_encoder(self._pair_tensor(pair_images))
+        f_i = self.model.inertial_encoder(torch.from_numpy(np.asarray(imu, np.float32))[None].to(self.device))
         self.tokens.append(torch.cat([f_v, f_i], dim=-1)[0])
         fused = self.model.fusion(torch.stack(list(self.tokens))[None], causal=True)
         pose, logvar = self.model.pose_regressor(fused[0, -1])
-        return pose.double().numpy(), torch.exp(logvar).double().numpy() * self.variance_scale
+        return pose.double().cpu().numpy(), torch.exp(logvar).double().cpu().numpy() * self.variance_scale
 
 
 def predict_pairs(model: torch.nn.Module, arrays: SequenceArrays,

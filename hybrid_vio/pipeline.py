@@ -26,7 +26,7 @@ from hybrid_vio.progress import progress_bar
 from hybrid_vio.resources import config_path
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
-from hybrid_vio.windows import imu_for_pair, prepare_image
+from hybrid_vio.windows import imu_for_pair, prepare_image, to_channels
 
 MODES = ("network", "fused", "imu")
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
@@ -115,7 +115,11 @@ def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: floa
     pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
     They get no measurement (the graph bridges them with the IMU, as over a dropped frame) unless the source is made
     with content_check=False; a network trained with blinding (`TrainConfig.blind_probability`) then says itself
-    that they carry no motion, by a larger variance (benchmarks/faults.py shows both)."""
+    that they carry no motion, by a larger variance (benchmarks/faults.py shows both).
+    image: uint8 (H, W) grey or (H, W, 3) RGB; a colour image is judged by its luminance (`windows.to_channels`),
+    so a pixel counts as clipped only when all three channels are (within rounding) black or white, and a colour
+    frame gets the verdict of its grey version."""
+    image = to_channels(image, 1)
     clipped = np.mean((image <= 0) | (image >= 255))
     return bool(clipped <= max_clipped and image.std() >= min_std)
 
@@ -137,6 +141,7 @@ class NetworkSource:
         self.predictor = StreamingPredictor(net.model, net.variance_scale)
         v = net.cfg.visual
         self.seq, self.height, self.width, self.n_imu = seq, v.image_height, v.image_width, net.cfg.inertial.n_imu
+        self.channels = v.image_channels
         self.content_check = content_check
         self.blinded = 0  # frames refused as black, saturated or featureless
         self.skipped = EventCounter()
@@ -153,7 +158,7 @@ class NetworkSource:
                 self.skipped.add("frame(s) skipped, image file missing", f"{self.seq.images.paths[k]}, frame {k}")
             return None
         try:
-            image = prepare_image(self.seq.images.read(k), self.height, self.width)
+            image = prepare_image(self.seq.images.read(k), self.height, self.width, self.channels)
         except HybridVioError as err:
             if k not in self._reported:
                 self._reported.add(k)

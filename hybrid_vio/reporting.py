@@ -19,11 +19,17 @@ def vertical_axis(seq) -> int:
     return int(np.argmax(np.abs(seq.gravity_world_m_s2)))
 
 
-def _model(checkpoint):
+def _model(checkpoint, device: str = "cpu"):
+    """The LoadedNetwork of a checkpoint (None for none) on `device` (a --device name)."""
     if checkpoint is None:
         return None
-    from hybrid_vio.training import load_network
-    return load_network(checkpoint)
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.devices import resolve_device
+    return load_network(checkpoint, resolve_device(device))
+
+
+def _channels(net) -> int:
+    return 1 if net is None else net.cfg.visual.image_channels
 
 
 def _graph_config(seq, data: Path, graph_config):
@@ -66,13 +72,14 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
     write_json(out / "summary.json", {**summary, "out_dir": str(out)})
 
 
-def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True) -> dict:
+def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True,
+                  device: str = "cpu") -> dict:
     from hybrid_vio.datasets import load_sequence
     check_output_dir(out)
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
-    seq = load_sequence(data, seq_name, imu_timing)
-    model = _model(checkpoint) if mode != "imu" else None
+    model = _model(checkpoint, device) if mode != "imu" else None
+    seq = load_sequence(data, seq_name, imu_timing, _channels(model))
     result = run_sequence(seq, mode, model=model,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
                           progress=progress)
@@ -83,13 +90,14 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
 
 # ---------------------------------------------------------------- compare
 def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=None, out: Path | None = None,
-            progress=True) -> dict:
+            progress=True, device: str = "cpu") -> dict:
     """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
     from hybrid_vio.datasets import load_sequence
     if out is not None:
         check_output_dir(out)
-    model = _model(checkpoint)
-    sequences = [load_sequence(data, name, imu_timing) for name in seq_names]  # every input checked before work
+    model = _model(checkpoint, device)
+    sequences = [load_sequence(data, name, imu_timing, _channels(model))  # every input checked before work
+                 for name in seq_names]
     configs = []
     for name, seq in zip(seq_names, sequences):
         if seq.gt is None:

@@ -97,18 +97,33 @@ class Calibration:
         object.__setattr__(self, "T_cam_imu", T)
 
 
+def read_grey(path: Path) -> np.ndarray | None:
+    """uint8 (H, W) grey (a colour file is converted by OpenCV), None when the file cannot be decoded."""
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+
+def read_rgb(path: Path) -> np.ndarray | None:
+    """uint8 (H, W, 3) in RGB order (a grey file gives three equal channels), None when it cannot be decoded."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
 class ImageSource:
     """Lazy access to the N camera images of a sequence: nothing is read until `read(k)`.
 
     `paths[k]` may be missing on disk (a dropped frame): `has(k)` tells, `read(k)` raises a HybridVioError naming
-    the file and frame. Images come back as uint8 (H, W) grey, and must have the size of the calibration.
+    the file and frame. Images come back as uint8 (H, W) grey with channels = 1, (H, W, 3) RGB with channels = 3,
+    and must have the size of the calibration.
     """
 
     def __init__(self, paths: list[Path], width: int | None = None, height: int | None = None,
-                 reader: Callable[[Path], np.ndarray | None] | None = None):
+                 reader: Callable[[Path], np.ndarray | None] | None = None, channels: int = 1):
+        if channels not in (1, 3):
+            raise ValueError(f"channels must be 1 or 3, got {channels}")
         self.paths = [Path(p) for p in paths]
         self.width, self.height = width, height
-        self._reader = reader or (lambda p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+        self.channels = channels
+        self._reader = reader or (read_grey if channels == 1 else read_rgb)
 
     def __len__(self) -> int:
         return len(self.paths)

@@ -8,36 +8,43 @@ A run folder holds:
     tensorboard/          the same scalars, when the tensorboard package is installed
 
 Resume (`--resume`) restarts at the exact batch after the last checkpoint: the batch order of an epoch is a
-permutation drawn from (seed, epoch), so a run killed and resumed ends with the same weights as one that was not
-(on CPU, same thread count).
+permutation drawn from (seed, epoch), and every window's augmentation is drawn from (seed, epoch, window id), so a
+run killed and resumed ends with the same weights as one that was not (on CPU, same thread count; on a GPU the
+same batches, up to the nondeterminism of its convolution kernels).
+
+Data: windows are read through a `torch.utils.data` DataLoader (`hybrid_vio.train_data`) with `num_workers`
+processes, from disk, from memory or from a disk cache of prepared frames (`image_cache`). Device: `--device` (auto: the GPU when there is one);
+`precision` bf16 / fp16 runs the visual encoder under autocast on CUDA (fp16 with a gradient scaler).
 
 Data-parallel: under `torchrun --nproc_per_node N -m hybrid_vio train ...` each process takes every N-th sample of
-each global batch (gloo on CPU, nccl on GPU); gradients are averaged by DistributedDataParallel, so N processes
-train the same model as one process with the same global batch.
+each global batch (gloo on CPU, nccl on GPU, one GPU per process by LOCAL_RANK); gradients are averaged by
+DistributedDataParallel, so N processes train the same model as one process with the same global batch.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
-import io
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 import yaml
 
-from hybrid_vio.config import from_dict, load_config, to_dict
+from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
+from hybrid_vio.config import load_config, to_dict
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.io_utils import atomic_write, check_output_dir
+from hybrid_vio.train_data import (Blinding, ChunkSampler, WindowDataset, epoch_batches, make_loader,
+                                   next_batch)
 from hybrid_vio.windows import SequenceArrays
 
-CHECKPOINT_FORMAT = "hybrid-vio-checkpoint"
-CHECKPOINT_VERSION = 1
+PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 @dataclass(frozen=True)
@@ -85,6 +92,20 @@ class TrainConfig:
     fit_fusion: bool = False
     """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio
     fit-fusion` does (needs val_seqs of at least 100 m together)."""
+    num_workers: int = 0
+    """DataLoader worker processes that read, resize and augment windows (per training process; 0: in the
+    training process itself). Each runs one torch thread."""
+    image_cache: Literal["none", "memory", "disk"] = "none"
+    """Where training and validation images come from. "none": read from disk (decoded, resized) when a window is
+    drawn, so memory does not grow with the dataset. "memory": every prepared image held in memory, read once at
+    the start: fastest for small sets (KITTI 00-08 at 192x640 colour would be about 7 GB per process). "disk": as
+    "none", but each frame, once prepared, is kept as a raw array in image_cache_dir and read from there (no
+    decoding and resizing after the first epoch; 00-08 at 192x640 colour: about 7 GB of disk)."""
+    image_cache_dir: str = ""
+    """The folder of the "disk" cache (default: OUT/image_cache); may be shared by runs of the same image size."""
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    """Mixed precision on CUDA: bf16 or fp16 autocast of the visual encoder (fp16 with a gradient scaler); the rest
+    of the network and the loss stay fp32. Off on other devices (a warning says so): fp32 there."""
 
     def __post_init__(self):
         if not self.train_seqs:
@@ -92,6 +113,12 @@ class TrainConfig:
         for name in ("epochs", "batch_size", "window_stride", "checkpoint_every_steps", "micro_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.image_cache not in ("none", "memory", "disk"):
+            raise ValueError(f"image_cache must be none, memory or disk, got {self.image_cache!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if not 0 <= self.seed < 2 ** 32:
             raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         if not 0 < self.lr < 1:
@@ -117,7 +144,11 @@ def resolve_model_config(train_config_path: Path, cfg: TrainConfig):
                          path=train_config_path, key="model_config")
 
 
-# ---------------------------------------------------------------- distributed helpers
+# ---------------------------------------------------------------- devices, processes, precision
+RUNTIME_FIELDS = ("num_workers", "image_cache", "image_cache_dir")
+"""TrainConfig fields that change how data is read, never which windows a step sees: a run may resume with others."""
+
+
 @dataclass(frozen=True)
 class Dist:
     rank: int = 0
@@ -128,88 +159,32 @@ class Dist:
         return self.rank == 0
 
 
-def init_distributed() -> Dist:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
+def init_distributed(device_spec: str = "auto") -> tuple[Dist, torch.device]:
+    """(this process's rank and the world size, its device). Under torchrun (WORLD_SIZE > 1) the process group is
+    started with nccl when the device is a GPU (the one of LOCAL_RANK), else gloo."""
+    from hybrid_vio.devices import distributed_backend, local_rank_from_env, resolve_device
+    local_rank = local_rank_from_env()
+    device = resolve_device(device_spec, local_rank)
+    if local_rank is None:
+        return Dist(), device
     import torch.distributed as dist
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend=backend)
-    return Dist(dist.get_rank(), dist.get_world_size())
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group(backend=distributed_backend(device))
+    return Dist(dist.get_rank(), dist.get_world_size()), device
 
 
-# ---------------------------------------------------------------- checkpoints
-def save_checkpoint(path: Path, payload: dict) -> None:
-    buffer = io.BytesIO()
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buffer)
-    with atomic_write(path, "wb") as handle:
-        handle.write(buffer.getvalue())
+def autocast_dtype(precision: str, device_type: str) -> torch.dtype | None:
+    """The autocast dtype of `precision` on this device type; None: fp32 (always off the GPU)."""
+    if precision == "fp32" or device_type != "cuda":
+        return None
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
 
 
-def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint; a corrupt file or one that is not ours is refused with a HybridVioError."""
-    path = Path(path)
-    if not path.is_file():
-        raise HybridVioError("checkpoint not found", path=path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for truncated / foreign pickles
-        raise HybridVioError(f"not a readable checkpoint (corrupt or truncated file?): {type(err).__name__}",
-                             path=path) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise HybridVioError("not a hybrid-vio checkpoint (foreign file: no 'format: hybrid-vio-checkpoint')",
-                             path=path)
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise HybridVioError(f"checkpoint version {ckpt.get('version')} is not supported "
-                             f"(this code reads version {CHECKPOINT_VERSION})", path=path)
-    return ckpt
-
-
-def model_from_checkpoint(path: str | Path):
-    """(model in eval mode, ModelConfig) from a checkpoint file."""
-    net = load_network(path)
-    return net.model, net.cfg
-
-
-@dataclass
-class LoadedNetwork:
-    """A trained network ready for inference.
-
-    variance_scale (6,): multiplies the predicted variances ([t, psi] order); fitted on the validation sequences
-    after training (the NLL is trained on training windows, where the network's errors are smaller than on unseen
-    data), 1 where no validation was run.
-    """
-
-    model: torch.nn.Module
-    cfg: object
-    variance_scale: np.ndarray
-    fusion_noise: object = None
-    """The `FusionNoiseModel` fitted on the validation sequences (`hybrid-vio fit-fusion`); per-frame when the
-    checkpoint has none."""
-
-
-def load_network(path: str | Path) -> LoadedNetwork:
-    from network.config import ModelConfig
-    from network.model import build_model
-    ckpt = load_checkpoint(path)
-    cfg = from_dict(ckpt["model_config"], ModelConfig, source=f"{path} (model_config)")
-    model = build_model(cfg)
-    mismatch = state_dict_mismatch(model.state_dict(), ckpt["model"])
-    if mismatch:
-        raise HybridVioError(f"the weights do not fit the model config stored with them: {mismatch}", path=path)
-    model.load_state_dict(ckpt["model"])
-    scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float).reshape(6)
-    return LoadedNetwork(model.eval(), cfg, scale, _fusion_noise(ckpt, path))
-
-
-def _fusion_noise(ckpt: dict, path):
-    from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
-    if "fusion_noise" not in ckpt:
-        logging.getLogger(__name__).warning(
-            f"{path}: no fusion noise model (made before `hybrid-vio fit-fusion`); its factors enter the graph "
-            "with the per-frame variances")
-        return PER_FRAME
-    return FusionNoiseModel.from_dict(ckpt["fusion_noise"], source=str(path))
+def make_grad_scaler(dtype: torch.dtype | None):
+    """A gradient scaler, active only for fp16 (bf16 has fp32's range); inactive it passes everything through."""
+    scaler_class = getattr(torch.amp, "GradScaler", None) or torch.cuda.amp.GradScaler
+    return scaler_class("cuda", enabled=dtype == torch.float16)
 
 
 def state_dict_mismatch(expected: dict, found: dict) -> str:
@@ -269,45 +244,18 @@ def lr_factor(step: int, total_steps: int, warmup: int, final_ratio: float) -> f
 
 
 # ---------------------------------------------------------------- data
-def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True):
+def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True, cache="memory", cache_dir=None):
+    """[(Sequence, SequenceArrays)] of sequences `names` of a KITTI-layout folder, images in the network's
+    channels; cache, cache_dir: see `SequenceArrays.build` ("memory": read now, "none" / "disk": when used)."""
     from hybrid_vio.datasets.kitti import load_kitti_odometry
+    v = model_cfg.visual
     out = []
     for name in names:
-        seq = load_kitti_odometry(data, name, imu_timing=imu_timing, with_images=with_images)
-        out.append((seq, SequenceArrays.build(seq, model_cfg.visual.image_height, model_cfg.visual.image_width,
-                                              model_cfg.inertial.n_imu)))
+        seq = load_kitti_odometry(data, name, imu_timing=imu_timing, with_images=with_images,
+                                  image_channels=v.image_channels)
+        out.append((seq, SequenceArrays.build(seq, v.image_height, v.image_width, model_cfg.inertial.n_imu,
+                                              channels=v.image_channels, cache=cache, cache_dir=cache_dir)))
     return out
-
-
-class WindowSet:
-    """All training windows of several sequences, addressable by one index."""
-
-    def __init__(self, arrays: list[SequenceArrays], seq_len: int, stride: int):
-        self.arrays = arrays
-        self.seq_len = seq_len
-        self.index = [(i, int(s)) for i, a in enumerate(arrays) for s in a.window_starts(seq_len, stride)]
-        if not self.index:
-            raise HybridVioError(f"no training window of {seq_len} usable frame pairs in "
-                                 f"{', '.join(a.name for a in arrays)}")
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def batch(self, ids: np.ndarray, channels: int):
-        parts = [self.arrays[i].window(s, self.seq_len) for i, s in (self.index[j] for j in ids)]
-        images = torch.from_numpy(np.stack([p[0] for p in parts]))
-        if channels != 1:
-            images = images.repeat(1, 1, channels, 1, 1)
-        return images, torch.from_numpy(np.stack([p[1] for p in parts])), torch.from_numpy(np.stack([p[2] for p in parts]))
-
-
-def epoch_batches(n_windows: int, batch_size: int, seed: int, epoch: int, max_steps: int) -> list[np.ndarray]:
-    """The global batches of an epoch: a permutation drawn from (seed, epoch), incomplete last batch dropped."""
-    order = np.random.default_rng([seed, epoch]).permutation(n_windows)
-    steps = n_windows // batch_size
-    if max_steps:
-        steps = min(steps, max_steps)
-    return [order[i * batch_size:(i + 1) * batch_size] for i in range(steps)]
 
 
 # ---------------------------------------------------------------- validation
@@ -333,13 +281,16 @@ METRIC_FIELDS = ["epoch", "global_step", "loss", "loss_frame", "loss_seq", "loss
 
 
 def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bool = False,
-          show_progress: bool = True, stop_after_steps: int | None = None, val_data: str | Path | None = None) -> dict:
-    """Train per the config; returns the last epoch's metrics row.
+          show_progress: bool = True, stop_after_steps: int | None = None, val_data: str | Path | None = None,
+          device: str = "auto", max_steps: int | None = None) -> dict:
+    """Train per the config; returns the last epoch's metrics row (or {"stopped_at_step": N}).
 
-    val_data: the folder of the validation sequences (default: data). stop_after_steps: for tests of resume.
+    val_data: the folder of the validation sequences (default: data). device: auto, cpu, cuda, cuda:N or mps
+    (`hybrid_vio.devices`). max_steps: stop once the run has made this many optimizer steps, with
+    checkpoints/last.pt written there (smoke runs; --resume continues). stop_after_steps: stop there without
+    writing anything (tests of resume: a crash).
     """
     from network.loss import vio_loss
-    from network.model import build_model
 
     config_path, data, out = Path(config_path), Path(data), Path(out)
     val_data = data if val_data is None else Path(val_data)
@@ -348,8 +299,10 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if overlap and val_data.resolve() == data.resolve():
         raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and val_seqs",
                              path=config_path, key="val_seqs")
+    if max_steps is not None and max_steps < 1:
+        raise HybridVioError(f"--max-steps must be >= 1, got {max_steps}")
     model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
-    dist = init_distributed()
+    dist, device = init_distributed(device)
     if not dist.main:  # the other processes of a data-parallel run would repeat the main one's messages
         logging.getLogger("hybrid_vio").setLevel(logging.ERROR)
     if cfg.batch_size % (dist.world * cfg.micro_batches):
@@ -365,19 +318,21 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     check_sequences_exist(data, cfg.train_seqs, "train_seqs: sequence", path=config_path, key="train_seqs")
     check_sequences_exist(val_data, cfg.val_seqs, "val_seqs: sequence", path=config_path, key="val_seqs")
 
-    torch.manual_seed(cfg.seed)
-    model = build_model(model_cfg)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model, optimizer, dtype, scaler = _model_and_optimizer(cfg, model_cfg, device)
     timing = None
     if cfg.imu_timing:
         from hybrid_vio.datasets.kitti import load_imu_timing
         timing = load_imu_timing(cfg.imu_timing)
-    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing)]
-    windows = WindowSet(train_arrays, model_cfg.seq_len, cfg.window_stride)
-    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing) if dist.main else []
-    steps_per_epoch = len(epoch_batches(len(windows), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
+    cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
+    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache,
+                                                 cache_dir=cache_dir)]
+    augmentations = (Blinding(cfg.blind_probability),) if cfg.blind_probability > 0 else ()
+    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations)
+    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
+                             cache_dir=cache_dir) if dist.main else []
+    steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
     if steps_per_epoch == 0:
-        raise HybridVioError(f"{len(windows)} training windows are fewer than one batch of {cfg.batch_size}")
+        raise HybridVioError(f"{len(dataset)} training windows are fewer than one batch of {cfg.batch_size}")
     total_steps = steps_per_epoch * cfg.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
@@ -385,56 +340,66 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
              "model_config": to_dict(model_cfg)}
     if resume:
-        state = _restore(resumed, model, optimizer, scheduler)
+        state = _restore(resumed, model, optimizer, scheduler, scaler)
     elif dist.main:
         _write_run_config(out, cfg, model_cfg, model_cfg_path)
 
     ddp_model = model
     if dist.world > 1:
         from torch.nn.parallel import DistributedDataParallel
-        ddp_model = DistributedDataParallel(model)
+        ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    sampler = ChunkSampler(dist.rank, dist.world, cfg.micro_batches)
+    loader = make_loader(dataset, sampler, cfg.num_workers, pin_memory=device.type == "cuda")
+    save_last = lambda: _save_last(last_path, model, optimizer, scheduler, scaler, cfg, state)  # noqa: E731
     logger = _TensorBoard(out / "tensorboard") if dist.main else None
     progress = _progress(total_steps, state["global_step"], show_progress and dist.main)
     start_time = time.time()
     row = {}
     for epoch in range(state["epoch"], cfg.epochs):
         model.train()
-        batches = epoch_batches(len(windows), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
+        batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
         sums = {k: 0.0 for k in ("total", "frame", "seq", "nll")}
         done_in_epoch = 0
         if state["step_in_epoch"] and state.get("epoch_sums"):  # resumed mid-epoch: the epoch's loss so far
             sums, done_in_epoch = dict(state["epoch_sums"]), int(state["epoch_done"])
-        for step in range(state["step_in_epoch"], len(batches)):
-            optimizer.zero_grad(set_to_none=True)
-            terms = _accumulate_gradients(ddp_model, windows, batches[step][dist.rank::dist.world],
-                                          cfg.micro_batches, model_cfg, vio_loss,
-                                          lambda images, ids: blind_windows(images, ids, cfg.blind_probability,
-                                                                            cfg.seed, epoch))
-            if cfg.grad_clip_norm:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-            optimizer.step()
-            scheduler.step()
-            for k in sums:
-                sums[k] += float(terms[k])
-            done_in_epoch += 1
-            state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
-                         epoch_sums=dict(sums), epoch_done=done_in_epoch)
-            if progress is not None:
-                progress.update(1)
-                rate = progress.format_dict.get("rate") or 0.0
-                progress.set_postfix(epoch=epoch, loss=f"{float(terms['total']):.4f}",
-                                     samples_s=f"{rate * cfg.batch_size:.1f}")
-            if dist.main and state["global_step"] % cfg.checkpoint_every_steps == 0:
-                _save_last(last_path, model, optimizer, scheduler, cfg, model_cfg, state)
-            if stop_after_steps is not None and state["global_step"] >= stop_after_steps:
+        sampler.set_epoch(epoch, batches, state["step_in_epoch"])
+        chunks = iter(loader)
+        try:
+            for step in range(state["step_in_epoch"], len(batches)):
+                micro = [next_batch(chunks) for _ in range(cfg.micro_batches)]
+                optimizer.zero_grad(set_to_none=True)
+                terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler)
+                scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
+                if cfg.grad_clip_norm:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+                scaler.step(optimizer)
+                scaler.update()
+                scheduler.step()
+                for k in sums:
+                    sums[k] += float(terms[k])
+                done_in_epoch += 1
+                state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
+                             epoch_sums=dict(sums), epoch_done=done_in_epoch)
                 if progress is not None:
-                    progress.close()
-                return {"stopped_at_step": state["global_step"]}
+                    progress.update(1)
+                    rate = progress.format_dict.get("rate") or 0.0
+                    progress.set_postfix(epoch=epoch, loss=f"{float(terms['total']):.4f}",
+                                         samples_s=f"{rate * cfg.batch_size:.1f}")
+                at_max = max_steps is not None and state["global_step"] >= max_steps
+                if dist.main and (at_max or state["global_step"] % cfg.checkpoint_every_steps == 0):
+                    save_last()
+                if at_max or (stop_after_steps is not None and state["global_step"] >= stop_after_steps):
+                    if progress is not None:
+                        progress.close()
+                    _finish_distributed(dist)
+                    return {"stopped_at_step": state["global_step"]}
+        finally:
+            _stop_workers(chunks)
         state.update(epoch=epoch + 1, step_in_epoch=0, epoch_sums={}, epoch_done=0)
         if dist.main:
             row = _end_of_epoch(out, model, val_set, sums, done_in_epoch, epoch, state, optimizer, start_time,
                                 logger)
-            _save_last(last_path, model, optimizer, scheduler, cfg, model_cfg, state)
+            save_last()
         if dist.world > 1:
             torch.distributed.barrier()
     if progress is not None:
@@ -442,15 +407,14 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if logger is not None:
         logger.close()
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
-        _calibrate_best(ckpt_dir / "best.pt", val_set)
+        _calibrate_best(ckpt_dir / "best.pt", val_set, device)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
             from hybrid_vio.fusion_fit import fit_checkpoint, format_table
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress)
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
-    if dist.world > 1:
-        torch.distributed.destroy_process_group()
+    _finish_distributed(dist)
     return row
 
 
@@ -462,49 +426,60 @@ def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
-def _calibrate_best(path: Path, val_data) -> None:
+def _model_and_optimizer(cfg: TrainConfig, model_cfg, device: torch.device):
+    """(model on device, Adam, autocast dtype or None, gradient scaler). The weights are drawn on the CPU from the
+    seed, so every device starts from the same network."""
+    from network.model import build_model
+    torch.manual_seed(cfg.seed)
+    model = build_model(model_cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    dtype = autocast_dtype(cfg.precision, device.type)
+    if cfg.precision != "fp32" and dtype is None:
+        logging.getLogger(__name__).warning(f"precision {cfg.precision} applies on CUDA only; training in fp32 on "
+                                            f"{device}")
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input sizes: let cuDNN pick its fastest kernels once
+    return model, optimizer, dtype, make_grad_scaler(dtype)
+
+
+def _stop_workers(chunks) -> None:
+    """Shut a DataLoader iterator's worker processes down now (an early return would leave it to the GC)."""
+    shutdown = getattr(chunks, "_shutdown_workers", None)
+    if shutdown is not None:
+        shutdown()
+
+
+def _finish_distributed(dist: Dist) -> None:
+    if dist.world > 1:
+        torch.distributed.destroy_process_group()
+
+
+def _calibrate_best(path: Path, val_data, device: str | torch.device = "cpu") -> None:
     """Store the validation-fitted variance scale in best.pt."""
     best = load_checkpoint(path)
-    net = load_network(path)
+    net = load_network(path, device)
     scale = fit_variance_scale(net.model, val_data)
     best["variance_scale"] = [float(v) for v in scale]
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
-def blind_windows(images: torch.Tensor, ids: np.ndarray, probability: float, seed: int, epoch: int) -> torch.Tensor:
-    """Blinding augmentation, in place: images (B, S+1, C, H, W) in [0, 1] of the windows ids (B,). Each window is
-    blinded with `probability`: a run of 1..S+1 consecutive frames becomes black, or is overexposed (gain 4-10,
-    clipped). Drawn from (seed, epoch, window id) only, so resume, DDP and micro-batches see the same frames."""
-    if probability <= 0.0:
-        return images
-    for b, window_id in enumerate(ids):
-        rng = np.random.default_rng([seed, epoch, int(window_id), 0xB1])
-        if rng.random() >= probability:
-            continue
-        n = images.shape[1]
-        length = int(rng.integers(1, n + 1))
-        start = int(rng.integers(0, n - length + 1))
-        run = images[b, start:start + length]
-        if rng.random() < 0.5:
-            run.zero_()
-        else:
-            run.mul_(float(rng.uniform(4.0, 10.0))).clamp_(max=1.0)
-    return images
-
-
-def _accumulate_gradients(model, windows, ids, micro_batches, model_cfg, loss_fn, augment=None) -> dict:
-    """Backward the mean of the chunk losses of ids[c::micro_batches]; returns the mean loss terms.
-    augment(images, ids) -> images, if given, changes a chunk's images before the forward pass."""
+def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None) -> dict:
+    """Backward the mean of the micro-batch losses (batches: `train_data.Batch`es); returns the mean loss terms.
+    dtype: autocast dtype of the forward pass (None: fp32); scaler: the gradient scaler. Under DDP the gradients
+    are all-reduced once, after the last micro-batch."""
     terms_sum = {}
-    for c in range(micro_batches):
-        images, imu, target = windows.batch(ids[c::micro_batches], model_cfg.visual.image_channels)
-        if augment is not None:
-            images = augment(images, ids[c::micro_batches])
-        pose, logvar = model(images, imu)
-        terms = loss_fn(pose, logvar, target, model_cfg.loss)
-        (terms["total"] / micro_batches).backward()
+    n = len(batches)
+    for c, batch in enumerate(batches):
+        images, imu, target = batch.to(device)
+        accumulate_only = c < n - 1 and hasattr(model, "no_sync")
+        with model.no_sync() if accumulate_only else contextlib.nullcontext():
+            with torch.autocast(device_type=device.type, dtype=dtype, enabled=dtype is not None):
+                pose, logvar = model(images, imu)
+            terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg)
+            loss = terms["total"] / n
+            (scaler.scale(loss) if scaler is not None else loss).backward()
         for k, v in terms.items():
-            terms_sum[k] = terms_sum.get(k, 0.0) + v.detach() / micro_batches
+            terms_sum[k] = terms_sum.get(k, 0.0) + v.detach() / n
     return terms_sum
 
 
@@ -530,19 +505,28 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
     return row
 
 
-def _save_last(path, model, optimizer, scheduler, cfg, model_cfg, state) -> None:
+def _save_last(path, model, optimizer, scheduler, scaler, cfg, state) -> None:
     save_checkpoint(path, {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                           "scheduler": scheduler.state_dict(), "rng": torch.get_rng_state(),
-                           "train_config": to_dict(cfg), **{k: v for k, v in state.items()}})
+                           "scheduler": scheduler.state_dict(), "grad_scaler": scaler.state_dict(),
+                           "rng": torch.get_rng_state(), "train_config": to_dict(cfg),
+                           **{k: v for k, v in state.items()}})
+
+
+def same_training(saved: dict, cfg: TrainConfig) -> bool:
+    """Whether a checkpoint's train_config describes the run of cfg: RUNTIME_FIELDS may differ, and a field the
+    checkpoint predates counts as its default."""
+    defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+                for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    return all(saved.get(k, defaults.get(k)) == v for k, v in to_dict(cfg).items() if k not in RUNTIME_FIELDS)
 
 
 def _resumable(path: Path, cfg, model_cfg, out: Path) -> dict:
-    """The checkpoint to resume from, checked before any work: it exists, it was made with these configs, and the
-    run is not finished (a finished run is reported with its last metrics)."""
+    """The checkpoint to resume from, checked before any work: it exists, it was made with these configs (up to
+    RUNTIME_FIELDS), and the run is not finished (a finished run is reported with its last metrics)."""
     if not path.is_file():
         raise HybridVioError(f"--resume: {out} holds no run to resume (no checkpoints/last.pt)", path=path)
     ckpt = load_checkpoint(path)
-    if ckpt.get("model_config") != to_dict(model_cfg) or ckpt.get("train_config") != to_dict(cfg):
+    if ckpt.get("model_config") != to_dict(model_cfg) or not same_training(ckpt.get("train_config") or {}, cfg):
         raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
                              "config of that run (its config.yaml)", path=path)
     if ckpt.get("epoch", 0) >= cfg.epochs and not ckpt.get("step_in_epoch") and _post_training_done(path, cfg):
@@ -571,10 +555,12 @@ def _metrics_line(row: dict) -> str:
             f"{number('val_t_rel_pct', 2)} %, r_rel {number('val_r_rel_deg_per_100m', 2)} deg/100 m")
 
 
-def _restore(ckpt: dict, model, optimizer, scheduler) -> dict:
+def _restore(ckpt: dict, model, optimizer, scheduler, scaler) -> dict:
     model.load_state_dict(ckpt["model"])
-    optimizer.load_state_dict(ckpt["optimizer"])
+    optimizer.load_state_dict(ckpt["optimizer"])  # moves the optimizer state onto the parameters' device
     scheduler.load_state_dict(ckpt["scheduler"])
+    if ckpt.get("grad_scaler"):
+        scaler.load_state_dict(ckpt["grad_scaler"])
     torch.set_rng_state(ckpt["rng"])
     state = {k: ckpt[k] for k in ("epoch", "step_in_epoch", "global_step", "best_val", "history", "model_config")}
     state.update(epoch_sums=ckpt.get("epoch_sums", {}), epoch_done=ckpt.get("epoch_done", 0))
@@ -622,9 +608,10 @@ class _TensorBoard:
             self.writer.close()
 
 
-def recalibrate(checkpoint: str | Path, data: str | Path, val_seqs, imu_timing=None) -> np.ndarray:
+def recalibrate(checkpoint: str | Path, data: str | Path, val_seqs, imu_timing=None,
+                device: str | torch.device = "cpu") -> np.ndarray:
     """Refit the variance scale of a checkpoint on validation sequences of `data` and store it in the file."""
     net = load_network(checkpoint)
     val_set = load_sequences(Path(data), val_seqs, net.cfg, imu_timing)
-    _calibrate_best(Path(checkpoint), val_set)
+    _calibrate_best(Path(checkpoint), val_set, device)
     return load_network(checkpoint).variance_scale

@@ -11,8 +11,14 @@ Inputs:
   [accel x, y, z (m/s^2), gyro x, y, z (rad/s)] in the IMU frame (scaled inside the inertial encoder).
 Outputs: pose (B, S, 6) [tx, ty, tz, rx, ry, rz] of T_ck_ck+1 and logvar (B, S, 6) in the same order. With the
 default causal fusion, output k depends on pairs <= k only. S may differ from `cfg.seq_len` at run time.
+
+Mixed precision: under `torch.autocast` only the visual encoder (more than 99% of the MACs at paper scale) runs in
+the lower precision; the inertial encoder, the fusion and the regressor always run in float32, because the pose
+and its log-variance need more than bf16's 8-bit mantissa (a 1 m step to 4 mm) and they cost next to nothing.
 """
 from __future__ import annotations
+
+import contextlib
 
 import torch
 from torch import nn
@@ -47,9 +53,17 @@ class VioNet(nn.Module):
         if imu.shape != (B, S, ic.n_imu, 6):
             raise ValueError(f"imu must be (B={B}, S={S}, n_imu={ic.n_imu}, 6), got {tuple(imu.shape)}")
         f_v = self.visual_encoder(stack_pairs(images)).reshape(B, S, -1)
-        f_i = self.inertial_encoder(imu.reshape(B * S, ic.n_imu, 6)).reshape(B, S, -1)
-        fused = self.fusion(torch.cat([f_v, f_i], dim=-1), causal=causal)
-        return self.pose_regressor(fused)
+        with full_precision(images.device.type):
+            f_i = self.inertial_encoder(imu.float().reshape(B * S, ic.n_imu, 6)).reshape(B, S, -1)
+            fused = self.fusion(torch.cat([f_v.float(), f_i], dim=-1), causal=causal)
+            return self.pose_regressor(fused)
+
+
+def full_precision(device_type: str):
+    """A context in which autocast is off on this device type (nothing to switch off on others, e.g. meta)."""
+    if device_type in ("cpu", "cuda", "mps"):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def build_model(cfg: ModelConfig) -> VioNet:

@@ -12,10 +12,13 @@ to F_V. Choices where the paper is vague:
 - He (Kaiming) normal initialisation of the convs, zero biases (FlowNet implementations initialise their convs
   explicitly too): PyTorch's default conv init shrinks the input-dependent signal about 3x per conv + ReLU, which
   leaves F_V nearly the same for every input at initialisation, six layers down.
-- Input normalisation happens here: images come in as floats in [0, 1] and each image (each channel of the
-  pair) is standardised to zero mean and unit variance over its pixels, so that conv1 gets unit-variance input
-  in every lighting (dark, low-contrast images would otherwise barely reach it: docs/experiments.md) and exposure
-  flicker between the two frames, which is not motion, is removed.
+- Input normalisation happens here: images come in as floats in [0, 1] and each image of the pair is
+  standardised to zero mean and unit variance over its pixels (for colour, over its three channels together), so
+  that conv1 gets unit-variance input in every lighting (dark, low-contrast images would otherwise barely reach
+  it: docs/experiments.md) and exposure flicker between the two frames, which is not motion, is removed. Colour
+  images share one mean and std over their channels: exposure is one gain for all channels, and standardising
+  each channel on its own would erase the colour (every image would look grey-balanced) and blow up the noise of
+  a channel with little contrast.
 """
 from __future__ import annotations
 
@@ -48,10 +51,18 @@ class VisualEncoder(nn.Module):
         self.fc = nn.Linear(in_ch * cfg.pool_size[0] * cfg.pool_size[1], cfg.feature_dim)
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
-        mean = pairs.mean(dim=(2, 3), keepdim=True)
-        std = pairs.std(dim=(2, 3), keepdim=True)
-        x = self.convs((pairs - mean) / (std + 1e-3))  # + 1e-3: a uniform (black) image stays finite
+        x = self.convs(standardize_pairs(pairs, self.cfg.image_channels))
         return self.fc(torch.flatten(self.pool(x), 1))
+
+
+def standardize_pairs(pairs: torch.Tensor, channels: int) -> torch.Tensor:
+    """pairs (N, 2C, H, W) -> the same with each of the two images (its C channels together) at zero mean and
+    unit variance over its pixels. With C = 1 this is exactly a per-channel standardisation."""
+    N, C2, H, W = pairs.shape
+    images = pairs.reshape(N, 2, channels, H, W)
+    mean = images.mean(dim=(2, 3, 4), keepdim=True)
+    std = images.std(dim=(2, 3, 4), keepdim=True)
+    return ((images - mean) / (std + 1e-3)).reshape(N, C2, H, W)  # + 1e-3: a uniform (black) image stays finite
 
 
 def stack_pairs(images: torch.Tensor) -> torch.Tensor:

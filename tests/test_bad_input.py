@@ -41,7 +41,7 @@ def kitti(tmp_path):
     """A KITTI-layout folder with sequence 00 (12 frames of 64x32) and a tiny untrained checkpoint."""
     from network.config import ModelConfig
     from network.model import build_model
-    from hybrid_vio.training import save_checkpoint
+    from hybrid_vio.checkpoint import save_checkpoint
     data = tmp_path / "data"
     write_dataset(data, names=("00",), n=N)
     cfg = from_dict(yaml.safe_load(TINY_MODEL), ModelConfig)
@@ -343,7 +343,7 @@ def test_out_naming_an_existing_file_is_refused(kitti, capsys, no_work, tmp_path
 
 
 def test_checkpoint_whose_config_does_not_fit_its_weights_is_one_line(kitti, capsys, no_work):
-    from hybrid_vio.training import load_checkpoint, save_checkpoint
+    from hybrid_vio.checkpoint import load_checkpoint, save_checkpoint
     data, ckpt, out = kitti
     payload = load_checkpoint(ckpt)
     payload["model_config"]["visual"]["feature_dim"] = 24  # the weights were made with 16
@@ -412,7 +412,7 @@ def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_
 
 def test_resume_finishes_a_run_killed_after_its_last_epoch(training_run, capsys):
     """Killed while the variance scale was fitted (best.pt without it): --resume does what was left, no epoch."""
-    from hybrid_vio.training import load_checkpoint, save_checkpoint
+    from hybrid_vio.checkpoint import load_checkpoint, save_checkpoint
     cfg, data, out = training_run
     assert train_cli(cfg, data, out, capsys)[0] == 0
     best = out / "checkpoints" / "best.pt"

@@ -29,7 +29,7 @@ def test_every_shipped_checkpoint_has_its_figures():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_checkpoint_loads_with_a_fitted_variance_scale(name):
-    from hybrid_vio.training import load_network
+    from hybrid_vio.checkpoint import load_network
     net = load_network(resources.checkpoint_path(name))
     assert net.cfg.visual.image_height == 64 and net.cfg.visual.image_width == 192  # CPU scale
     assert np.all(np.isfinite(net.variance_scale)) and np.all(net.variance_scale > 0)

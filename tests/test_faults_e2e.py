@@ -15,9 +15,9 @@ from hybrid_vio import faults as F
 from hybrid_vio.config import from_dict
 from hybrid_vio.datasets.kitti import load_kitti_odometry
 from hybrid_vio.metrics import ate_rmse
+from hybrid_vio.checkpoint import LoadedNetwork
 from hybrid_vio.pipeline import load_graph_config, run_sequence
 from hybrid_vio.resources import config_path
-from hybrid_vio.training import LoadedNetwork
 from test_training import TINY_MODEL
 
 GAP = (2.0, 0.5)     # IMU samples of [2.0 s, 2.5 s) removed

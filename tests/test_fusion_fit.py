@@ -145,7 +145,7 @@ def checkpoint(folders, tmp_path_factory):
 
 
 def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_folder(folders, checkpoint, capsys):
-    from hybrid_vio.training import load_checkpoint
+    from hybrid_vio.checkpoint import load_checkpoint
     record = load_checkpoint(checkpoint)["validation"]
     assert record["sequences"] == {"00": sequence_fingerprint(folders["val"], "00")}
     code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folders["test"]),
@@ -158,7 +158,7 @@ def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_fo
 @pytest.mark.slow  # about 15 s of CPU
 def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint, tmp_path, monkeypatch):
     from hybrid_vio import fusion_fit
-    from hybrid_vio.training import load_checkpoint, load_network
+    from hybrid_vio.checkpoint import load_checkpoint, load_network
     out = tmp_path / "fitted.pt"
     best, table = fit_checkpoint(checkpoint, folders["val"], out=out, grid=SMALL_GRID)
     stored = load_checkpoint(out)
@@ -173,7 +173,7 @@ def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint,
 def test_checkpoint_without_fusion_model_loads_with_a_warning_and_runs_per_frame(folders, checkpoint, caplog):
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     from hybrid_vio.pipeline import run_sequence
-    from hybrid_vio.training import load_network
+    from hybrid_vio.checkpoint import load_network
     with caplog.at_level(logging.WARNING):
         net = load_network(checkpoint)
     assert net.fusion_noise == PER_FRAME

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from conftest import REPO_ROOT
-from hybrid_vio.training import epoch_batches, load_checkpoint
+from hybrid_vio.checkpoint import load_checkpoint
+from hybrid_vio.train_data import epoch_batches
 from test_training import TINY_MODEL, write_dataset
 
 FRAMES = 80          # 77 windows of 3 pairs -> 19 steps of 4 per epoch

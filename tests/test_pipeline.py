@@ -158,7 +158,7 @@ def test_the_content_check_can_be_left_to_the_network(synthetic, tiny_checkpoint
     check its two pairs get none."""
     from hybrid_vio import faults as F
     from hybrid_vio.pipeline import NetworkSource
-    from hybrid_vio.training import load_network
+    from hybrid_vio.checkpoint import load_network
     net = load_network(tiny_checkpoint)
     seq = F.blackout(load_kitti_odometry(synthetic, "00"), 1.0, 0.05)  # frame 10 only
     black = [k for k in range(len(seq)) if not seq.images.read(k).any()]

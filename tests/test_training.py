@@ -13,7 +13,8 @@ from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.datasets.kitti import kitti_calibration, write_kitti_sequence
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
-from hybrid_vio.training import load_checkpoint, model_from_checkpoint, train
+from hybrid_vio.checkpoint import load_checkpoint, model_from_checkpoint
+from hybrid_vio.training import train
 
 TINY_MODEL = """\
 name: tiny
@@ -33,15 +34,16 @@ regressor:
 """
 
 
-def write_dataset(root, names=("00", "01"), n=24, seed=0):
-    """Small KITTI-layout sequences: a moving textured bar (so images relate to motion), IMU from the motion."""
+def write_dataset(root, names=("00", "01"), n=24, seed=0, channels=1):
+    """Small KITTI-layout sequences: a moving textured bar (so images relate to motion), IMU from the motion;
+    grey images in image_0/, or with channels = 3 RGB ones in image_2/."""
     rng = np.random.default_rng(seed)
     calib = Calibration(CameraIntrinsics(50.0, 50.0, 32.0, 16.0, 64, 32), kitti_calibration("05").T_cam_imu, "test")
     for s, name in enumerate(names):
         speed = 0.5 + 0.5 * s
         poses = np.stack([make_transform(so3_exp(np.array([0.0, 0.01 * k, 0.0])), [0.0, 0.0, speed * k])
                           for k in range(n)])
-        base = (rng.random((32, 256)) * 255).astype(np.uint8)
+        base = (rng.random((32, 256) + ((3,) if channels == 3 else ())) * 255).astype(np.uint8)
         images = [(k, np.roll(base, -int(4 * speed * k), axis=1)[:, :64].copy()) for k in range(n)]
         imu = rng.normal(0, 0.1, ((n - 1) * 10 + 1, 6))
         write_kitti_sequence(root, name, cam_t_s=0.1 * np.arange(n), poses_T_world_cam=poses, calib=calib,
@@ -132,10 +134,12 @@ def test_config_errors_name_the_key(run_setup, capsys):
 
 def test_two_process_ddp_equals_one_process(run_setup):
     cfg, data, tmp = run_setup
-    # RMSE over a batch is not a mean over samples: 2 processes = 1 process averaging 2 chunk losses
-    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: []"))
+    # RMSE over a batch is not a mean over samples: 2 processes = 1 process averaging 2 chunk losses; windows
+    # streamed from disk, read by one worker process per DDP process (none in the single process)
+    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: []") + "image_cache: none\n")
     single = tmp / "single.yaml"
     single.write_text(cfg.read_text() + "micro_batches: 2\n")
+    cfg.write_text(cfg.read_text() + "num_workers: 1\n")
     train(single, data, tmp / "single", show_progress=False)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
@@ -150,7 +154,7 @@ def test_two_process_ddp_equals_one_process(run_setup):
 def test_blinding_augmentation_is_seeded_per_window_and_leaves_other_frames_alone():
     import torch
 
-    from hybrid_vio.training import blind_windows
+    from hybrid_vio.train_data import blind_windows
     rng = np.random.default_rng(0)
     clean = torch.from_numpy(rng.uniform(0.05, 0.5, (400, 5, 1, 4, 6)).astype(np.float32))
     ids = np.arange(1000, 1400)

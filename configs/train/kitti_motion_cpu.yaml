@@ -15,3 +15,5 @@ grad_clip_norm: 10.0
 seed: 0
 window_stride: 2
 checkpoint_every_steps: 200
+image_cache: memory             # the 18,507 training frames at 64x192 grey: 0.23 GB in memory
+num_workers: 0                  # cached windows cost nothing to read; a worker would take a core from training

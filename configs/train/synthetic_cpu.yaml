@@ -23,3 +23,5 @@ seed: 0
 window_stride: 2
 checkpoint_every_steps: 200
 blind_probability: 0.2         # blinded frames in 1 of 5 windows: the variance learns to grow on them
+image_cache: memory            # the 38,496 training frames at 64x192 grey: 0.47 GB in memory
+num_workers: 0                 # cached windows cost nothing to read; a worker would take a core from training

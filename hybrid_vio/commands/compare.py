@@ -25,7 +25,8 @@ def run(args) -> int:
     if args.checkpoint is None:
         raise HybridVioError("compare needs --checkpoint (the network of the network and fused modes)")
     report = compare(Path(args.data), args.seqs, args.checkpoint, args.graph_config, args.imu_timing,
-                     Path(args.out) if args.out else None, progress=not (args.no_progress or args.json))
+                     Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
+                     device=args.device)
     if args.json:
         print(json.dumps(report))
     else:

@@ -12,6 +12,7 @@ import json
 import logging
 from pathlib import Path
 
+from hybrid_vio.devices import add_device_argument
 from hybrid_vio.resources import user_checkpoint, user_config
 from hybrid_vio.threads import add_threads_argument
 
@@ -35,6 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (compare's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_threads_argument(p)
+    add_device_argument(p)
     p.set_defaults(func=run)
 
 
@@ -63,10 +65,12 @@ def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
 
 def run(args) -> int:
     from hybrid_vio.config import load_config
+    from hybrid_vio.devices import resolve_device
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.reporting import compare, format_compare_table
     from hybrid_vio.synthetic.config import SyntheticDatasetConfig
     config_path = Path(args.dataset_config)
+    resolve_device(args.device)  # a device that is not there: say so before building the test set
     if not Path(args.checkpoint).is_file():
         raise HybridVioError("checkpoint not found (the package should ship it; reinstall, or pass --checkpoint)",
                              path=args.checkpoint)
@@ -76,7 +80,7 @@ def run(args) -> int:
     ensure_dataset(config_path, out / "data", progress=not (args.no_progress or quiet))
     names = [s.name for s in load_config(config_path, SyntheticDatasetConfig).sequences]
     report = compare(out / "data", names, args.checkpoint, out=out / "compare",
-                     progress=not (args.no_progress or quiet))
+                     progress=not (args.no_progress or quiet), device=args.device)
     if args.json:
         print(json.dumps(report))
         return 0

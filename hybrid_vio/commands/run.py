@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from hybrid_vio.devices import add_device_argument
 from hybrid_vio.resources import user_checkpoint, user_config
 from hybrid_vio.threads import add_threads_argument
 
@@ -33,12 +34,13 @@ def add_data_arguments(p) -> None:
                         "configs/calibration/kitti_imu.yaml when present)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
+    add_device_argument(p)
 
 
 def run(args) -> int:
     from hybrid_vio.reporting import run_and_write
     summary = run_and_write(Path(args.data), args.seq, args.mode, args.checkpoint, args.graph_config,
-                            args.imu_timing, Path(args.out), progress=not args.no_progress)
+                            args.imu_timing, Path(args.out), progress=not args.no_progress, device=args.device)
     print(result_line(summary))
     print(f"written to {summary['out_dir']}")
     return 0

@@ -6,8 +6,10 @@ from pathlib import Path
 from hybrid_vio.errors import HybridVioError
 
 
-def load_sequence(data: Path, seq: str | None, imu_timing: str | None):
+def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_channels: int = 1):
     """A EuRoC folder (holding mav0/) or sequence `seq` of a KITTI-layout folder.
+
+    image_channels: 3 reads a KITTI-layout folder's colour images (image_2) as RGB, 1 grey (EuRoC is grey).
 
     imu_timing: a KITTI IMU timing file; without one, a KITTI sequence without its own calib.yaml (real KITTI)
     gets the shipped calibration (`kitti.default_imu_timing_file()`).
@@ -23,4 +25,4 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None):
         timing = load_imu_timing(imu_timing)
     elif not (data / "sequences" / seq / "calib.yaml").is_file():
         timing = load_imu_timing(default_imu_timing_file())
-    return load_kitti_odometry(data, seq, imu_timing=timing)
+    return load_kitti_odometry(data, seq, imu_timing=timing, image_channels=image_channels)

@@ -4,7 +4,8 @@ Layout under a root folder:
     poses/NN.txt                    T_world_cam0 per frame (KITTI format; world = camera 0 at frame 0)
     imu/NN.mat                      `imu_data_interp` ((N-1)*10+1, 6) rows [accel xyz m/s^2, gyro xyz rad/s], IMU frame
                                     (OXTS: x forward, y left, z up); optional `frame_valid` (N-1,) uint8 (0 = IMU gap)
-    sequences/NN/image_0/%06d.png   grey images (or image_2, colour, read as grey)
+    sequences/NN/image_0/%06d.png   grey images, or image_2/%06d.png colour ones (KITTI's left colour camera);
+                                    read as grey, or as RGB for a network with image_channels = 3
     sequences/NN/times.txt          camera times in seconds (optional: else k * frame_period_s)
     sequences/NN/calib.yaml         the project's calibration of this sequence (optional: else the constants below)
 
@@ -197,7 +198,8 @@ def check_sequences_exist(root: str | Path, names, what: str = "sequence", **whe
 
 
 def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | None = None,
-                        imu_timing: KittiImuTiming | None = None, with_images: bool = True) -> Sequence:
+                        imu_timing: KittiImuTiming | None = None, with_images: bool = True,
+                        image_channels: int = 1) -> Sequence:
     """Load sequence `seq` of a KITTI-layout folder.
 
     imu_dir: where NN.mat is (default root/imu); a missing file means a sequence without IMU.
@@ -207,6 +209,8 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     IMU rows are dropped (one warning); in a real IMU file without a `frame_valid` mask (the public KITTI files),
     rows the data set upsampled (`sanitize.linearly_filled_rows`) make their intervals IMU-invalid
     (`Sequence.imu_interval_upsampled`).
+    image_channels: 1 reads grey images (image_0, else image_2 converted), 3 reads RGB (image_2, else image_0 with
+    its grey level in all three channels).
     """
     root = Path(root)
     if not sequence_exists(root, seq):
@@ -237,7 +241,7 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     cam_t_s = all_t_s[frames]
     gt = None if poses is None else Trajectory(cam_t_s, poses[frames])
 
-    images = _image_source(seq_dir, frames, calib.camera) if with_images else None
+    images = _image_source(seq_dir, frames, calib.camera, image_channels) if with_images else None
     mat_path = Path(imu_dir or root / "imu") / f"{seq}.mat"
     imu, valid, upsampled = None, None, None
     if mat_path.is_file():
@@ -296,13 +300,19 @@ def _calibration(seq: str, calib_file: SequenceCalibFile | None, timing: KittiIm
     return dataclasses.replace(base, T_cam_imu=base.T_cam_imu @ correction)
 
 
-def _image_source(seq_dir: Path, frames: np.ndarray, camera: CameraIntrinsics) -> ImageSource | None:
-    """The images of file frames `frames` (M,) (image k is %06d.png of frame number frames[k])."""
-    for name in ("image_0", "image_2"):
+IMAGE_FOLDERS = {1: ("image_0", "image_2"), 3: ("image_2", "image_0")}  # preferred first, per channel count
+
+
+def _image_source(seq_dir: Path, frames: np.ndarray, camera: CameraIntrinsics, channels: int) -> ImageSource | None:
+    """The images of file frames `frames` (M,) (image k is %06d.png of frame number frames[k]), read with
+    `channels` (1 grey, 3 RGB) from the folder IMAGE_FOLDERS prefers for them."""
+    if channels not in IMAGE_FOLDERS:
+        raise HybridVioError(f"image_channels must be 1 or 3, got {channels}")
+    for name in IMAGE_FOLDERS[channels]:
         folder = seq_dir / name
         if folder.is_dir():
             paths = [folder / f"{int(k):06d}.png" for k in frames]
-            return ImageSource(paths, camera.width, camera.height)
+            return ImageSource(paths, camera.width, camera.height, channels=channels)
     return None
 
 
@@ -370,11 +380,17 @@ def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarra
 
 # ---------------------------------------------------------------- writer
 def write_kitti_image(root: str | Path, seq: str, k: int, image: np.ndarray) -> None:
-    """Write grey image k (uint8 (H, W)) of sequence seq atomically as sequences/NN/image_0/%06d.png."""
-    ok, data = cv2.imencode(".png", np.asarray(image))
+    """Write image k of sequence seq atomically: grey uint8 (H, W) as sequences/NN/image_0/%06d.png, RGB uint8
+    (H, W, 3) as sequences/NN/image_2/%06d.png (KITTI's folder of the left colour camera)."""
+    image = np.asarray(image)
+    colour = image.ndim == 3
+    if colour and image.shape[2] != 3:
+        raise HybridVioError(f"an image must be (H, W) grey or (H, W, 3) RGB, got shape {image.shape}", frame=k)
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if colour else image)
     if not ok:
         raise HybridVioError("PNG encoding failed", frame=k)
-    with atomic_write(Path(root) / "sequences" / seq / "image_0" / f"{k:06d}.png", "wb") as handle:
+    folder = "image_2" if colour else "image_0"
+    with atomic_write(Path(root) / "sequences" / seq / folder / f"{k:06d}.png", "wb") as handle:
         handle.write(data.tobytes())
 
 
@@ -387,8 +403,8 @@ def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, pos
 
     cam_t_s (N,); poses_T_world_cam (N, 4, 4) or None; imu_rows ((N-1)*rows_per_frame+1, 6) [accel, gyro] in the IMU
     frame of calib.T_cam_imu (nominal: the timing's rotation correction is applied on load) or None;
-    frame_valid (N-1,) of the IMU row intervals; images: optional iterable of (k, uint8 image), None for a dropped
-    frame (no file is written).
+    frame_valid (N-1,) of the IMU row intervals; images: optional iterable of (k, uint8 image), grey (H, W) into
+    image_0/ or RGB (H, W, 3) into image_2/, None for a dropped frame (no file is written).
     """
     root = Path(root)
     seq_dir = root / "sequences" / seq

@@ -33,7 +33,8 @@ EXPOSURE = {
 
 def form_image(radiance: np.ndarray, cond: ConditionsConfig, rng: np.random.Generator,
                flicker_gain: float = 1.0) -> np.ndarray:
-    """Grey uint8 image (H, W) from radiance (H, W) under the light setting of cond."""
+    """uint8 image from radiance under the light setting of cond: grey (H, W) from (H, W), RGB (H, W, 3) from
+    (H, W, 3) (each channel exposed and noised alike, its noise drawn on its own)."""
     e = EXPOSURE[cond.light]
     dn = radiance * np.float32(255.0 * e.gain * flicker_gain)
     read = cond.image_noise_std * e.read_noise_factor

@@ -21,7 +21,7 @@ def _check_pair(name: str, pair: tuple[float, float], lo: float, hi: float) -> N
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """Pinhole camera of the rendered images (grey, no distortion) and its timing."""
+    """Pinhole camera of the rendered images (grey or colour, no distortion) and its timing."""
 
     width: int = 192
     """Image width in pixels."""
@@ -35,6 +35,8 @@ class CameraConfig:
     """Camera-IMU extrinsic T_cam_imu: that of KITTI camera 0 and the OXTS IMU on the given recording date."""
     camera_height_m: float = 1.65
     """Height of the camera above the ground for car motion (KITTI: 1.65 m)."""
+    color: bool = False
+    """Render RGB colour images, written to image_2/ (KITTI's colour camera folder); false: grey, to image_0/."""
 
     def __post_init__(self):
         _check_range("width", self.width, 16, 4096)

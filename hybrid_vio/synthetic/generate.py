@@ -70,7 +70,8 @@ def prepare_output(root: str | Path, names: list[str], overwrite: bool) -> None:
         raise HybridVioError(f"sequence(s) {' '.join(existing)} already exist; pass --overwrite to replace them",
                              path=root)
     for n in existing:
-        shutil.rmtree(root / "sequences" / n / "image_0", ignore_errors=True)
+        for folder in ("image_0", "image_2"):
+            shutil.rmtree(root / "sequences" / n / folder, ignore_errors=True)
         (root / "imu" / f"{n}.mat").unlink(missing_ok=True)
 
 
@@ -80,8 +81,9 @@ def _seeds(seed: int, n: int) -> list[np.random.Generator]:
 
 def _frames(renderer: Renderer, T_render_cam: Callable[[np.ndarray], np.ndarray], t_s: np.ndarray,
             cond: ConditionsConfig, dropped: np.ndarray, gains: np.ndarray, rng: np.random.Generator,
-            progress: str | None) -> Iterator[tuple[int, np.ndarray | None]]:
-    """(k, uint8 image or None) for every frame; motion blur averages renders over the exposure around t_k."""
+            progress: str | None, color: bool = False) -> Iterator[tuple[int, np.ndarray | None]]:
+    """(k, uint8 image or None) for every frame, grey (H, W) or with color RGB (H, W, 3); motion blur averages
+    renders over the exposure around t_k."""
     blur = cond.motion_blur_exposure_s > 0
     offsets = (np.linspace(-0.5, 0.5, cond.motion_blur_samples) * cond.motion_blur_exposure_s) if blur else [0.0]
     for k in progress_iter(range(len(t_s)), desc=progress, unit="frame", enabled=progress is not None):
@@ -89,9 +91,10 @@ def _frames(renderer: Renderer, T_render_cam: Callable[[np.ndarray], np.ndarray]
             yield k, None
             continue
         poses = T_render_cam(t_s[k] + np.asarray(offsets))
-        radiance = renderer.render(poses[0])
+        render = renderer.render_color if color else renderer.render
+        radiance = render(poses[0])
         for T in poses[1:]:
-            radiance = radiance + renderer.render(T)
+            radiance = radiance + render(T)
         radiance = radiance * np.float32(1.0 / len(poses))
         yield k, cnd.form_image(radiance, cond, rng, float(gains[k]))
 
@@ -141,11 +144,12 @@ def generate_sequence(root: str | Path, seq: SequenceConfig, ds: SyntheticDatase
     gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
 
     calib = Calibration(cam, T_cam_imu, source=f"synthetic ({cam_cfg.extrinsic} extrinsic, pinhole "
-                                               f"{cam_cfg.width}x{cam_cfg.height}, hfov {cam_cfg.hfov_deg} deg)")
+                                               f"{cam_cfg.width}x{cam_cfg.height}, hfov {cam_cfg.hfov_deg} deg"
+                                               f"{', colour' if cam_cfg.color else ''})")
     timing = KittiImuTiming(frame_period_s=period, image_row_offset=0.0, rows_per_frame=ROWS_PER_FRAME,
                             source="synthetic: exact nominal timing")
     images = _frames(renderer, T_world_cam, t_s, cond, dropped, gains, r_image,
-                     f"seq {seq.name}" if progress else None)
+                     f"seq {seq.name}" if progress else None, color=cam_cfg.color)
     write_kitti_sequence(root, seq.name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                          imu_rows=rows, frame_valid=frame_valid if cond.imu_gaps_per_minute > 0 else None,
                          imu_source="simulated", gravity_world_m_s2=gravity_c0, images=images,
@@ -361,7 +365,7 @@ def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, 
     gains = cnd.flicker_gains(n, cond.exposure_flicker, r_faults)
     calib = Calibration(cam, T_cam_imu, source=f"{base.source}; intrinsics scaled to {cam.width}x{cam.height}")
     images = _frames(renderer, lambda t: cam_motion.pose(np.clip(t, t_s[0], t_s[-1])), t_s, cond, dropped,
-                     gains, r_image, f"seq {name}" if progress else None)
+                     gains, r_image, f"seq {name}" if progress else None, color=cfg.camera.color)
     write_kitti_sequence(out, name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                          imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
                          cond.imu_gaps_per_minute > 0 else None, imu_source=imu_source,

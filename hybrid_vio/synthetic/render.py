@@ -11,6 +11,12 @@ d = K^-1 [u, v, 1], so the ray parameter of a hit is its depth (camera z). Per f
 5. deferred shading: texture lookup (two-level mip by the pixel footprint), albedo x (ambient + sun lambert),
    haze with distance, and the sky (gradient + clouds by direction) where nothing was hit.
 Output: radiance (H, W) float32, about 0..1; `hybrid_vio.synthetic.conditions` turns it into a grey image.
+
+Colour (`render_color`): the same radiance times a chroma per surface (RGB factors of luminance 1, ITU-R BT.601
+weights, so the grey version of a colour image is the grey image), drawn once per world from its texture seed
+from palettes per material (brick, plaster, concrete facades; car paints; asphalt; white and yellow markings; a
+blue sky), and faded towards the sky's colour with the haze. Rendering grey draws nothing of it: grey images do
+not change with the colour option.
 """
 from __future__ import annotations
 
@@ -26,6 +32,36 @@ from hybrid_vio.synthetic.world import Rects, World
 GROUND_ID, SKY_ID, FIRST_RECT_ID = 0, 1, 2
 NEAR_M = 0.05
 F32 = np.float32
+LUMA = np.array([0.299, 0.587, 0.114])  # ITU-R BT.601, as OpenCV's RGB -> grey
+SKY_RGB = (0.78, 0.96, 1.50)
+GROUND_RGB = ((0.96, 0.99, 1.08), (1.04, 1.0, 0.92))  # blue-grey and warm asphalt
+PALETTES = {  # per material name of textures.MATERIAL_NAMES: RGB before normalisation to luminance 1
+    "ground": GROUND_RGB,
+    "facade": ((1.40, 0.86, 0.62), (1.18, 1.00, 0.74), (1.00, 1.00, 1.00), (0.94, 1.00, 1.12), (1.25, 0.95, 0.80)),
+    "facade2": ((0.90, 1.08, 0.92), (1.10, 1.02, 0.80), (0.97, 1.00, 1.06), (1.30, 0.90, 0.75)),
+    "object": ((1.90, 0.62, 0.55), (0.62, 0.92, 2.00), (1.00, 1.00, 1.00), (1.25, 1.12, 0.35), (0.70, 1.20, 0.80),
+               (1.02, 1.00, 0.97)),
+    "pole": ((1.00, 1.00, 1.00), (0.85, 1.10, 0.90)),
+    "marking": ((1.00, 1.00, 1.00), (1.00, 1.00, 1.00), (1.30, 1.08, 0.30)),
+    "marker": ((1.00, 1.00, 1.00),),
+}
+
+
+def _luma_one(rgb) -> np.ndarray:
+    rgb = np.asarray(rgb, dtype=float)
+    return rgb / (rgb @ LUMA)[..., None]
+
+
+def surface_chroma(materials: np.ndarray, seed: int) -> np.ndarray:
+    """(2 + K, 3) float32 chroma of luminance 1 per surface id (ground, sky, then the K rectangles of `materials`),
+    drawn from its own generator of `seed`, with a small jitter per rectangle."""
+    rng = np.random.default_rng([seed, 0xC010])
+    rows = [_luma_one(GROUND_RGB[int(rng.integers(len(GROUND_RGB)))]), _luma_one(SKY_RGB)]
+    for m in materials:
+        palette = PALETTES[tx.MATERIAL_NAMES[int(m)]]
+        rgb = np.asarray(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.95, 1.05, 3)
+        rows.append(_luma_one(rgb))
+    return np.stack(rows).astype(F32)
 
 
 @dataclass(frozen=True)
@@ -116,6 +152,7 @@ class Renderer:
         contrast[FIRST_RECT_ID:][r.material == tx.MARKER] = 1.0  # test markers keep their contrast
         self._contrast = contrast
         self._tpm = tx.TEXELS_PER_M
+        self._chroma = None  # (2 + K, 3), drawn on the first colour frame
 
     # ------------------------------------------------------------ geometry
     def _visible(self, rects: Rects, idx: np.ndarray, o: np.ndarray, R_cw: np.ndarray,
@@ -251,6 +288,17 @@ class Renderer:
     def render(self, T_world_cam: np.ndarray) -> np.ndarray:
         """Radiance (H, W) float32 seen by the camera at pose T_world_cam (4, 4) (render frame, z up)."""
         return self.render_buffers(T_world_cam).radiance
+
+    def render_color(self, T_world_cam: np.ndarray) -> np.ndarray:
+        """RGB radiance (H, W, 3) float32 at pose T_world_cam (4, 4): `render`'s radiance times the chroma of the
+        surface seen, faded to the sky's chroma with the haze (see the module docstring)."""
+        if self._chroma is None:
+            self._chroma = surface_chroma(self.world.rects.material, self.world.texture_seed)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            out, Z, ID = self._render(np.asarray(T_world_cam, dtype=float))
+            haze = np.exp(-np.nan_to_num(Z * self._dnorm, posinf=1e9) * F32(1.0 / self.light.haze_m))[..., None]
+        tint = haze * self._chroma[ID] + (1 - haze) * self._chroma[SKY_ID]
+        return (out[..., None] * tint).astype(F32)
 
     def render_buffers(self, T_world_cam: np.ndarray) -> "RenderBuffers":
         """Radiance, depth and the surface seen at every pixel, for the camera at T_world_cam (4, 4)."""
