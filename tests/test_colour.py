@@ -29,7 +29,7 @@ def colour_data(tmp_path_factory):
                                   {"name": "01", "seed": 5, "duration_s": 2.0,
                                    "conditions": {"light": "low_light", "wet_ground": True}}]},
                    SyntheticDatasetConfig)
-    generate_dataset(root, ds, progress=False, log=lambda m: None)
+    generate_dataset(root, ds, progress=False)
     return root
 
 

@@ -29,7 +29,7 @@ def paper_run(tmp_path_factory):
     ds = from_dict({"camera": {"color": True, "width": 144, "height": 48},
                     "sequences": [{"name": s, "seed": 40 + i, "duration_s": 2.5} for i, s in enumerate(SEQS)]},
                    SyntheticDatasetConfig)
-    generate_dataset(work / "data", ds, progress=False, log=lambda m: None)
+    generate_dataset(work / "data", ds, progress=False)
     model = load_yaml_mapping(CONFIGS / "model" / "ema_vio_paper.yaml")
     assert model["visual"]["image_channels"] == 3
     model["visual"].update(image_height=32, image_width=96, conv_channels=[8, 8, 16, 16, 32, 32], pool_size=[1, 3],
