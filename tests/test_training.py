@@ -176,3 +176,18 @@ def test_blinding_augmentation_is_seeded_per_window_and_leaves_other_frames_alon
     assert torch.equal(again, torch.flip(out, [0]))
     assert not torch.equal(blind_windows(clean.clone(), ids, 0.25, seed=3, epoch=3), out)  # a new draw each epoch
     assert torch.equal(blind_windows(clean.clone(), ids, 0.0, seed=3, epoch=2), clean)
+
+
+def test_resume_accepts_other_data_loading_and_checkpoints_older_than_a_field():
+    import dataclasses
+
+    from hybrid_vio.config import to_dict
+    from hybrid_vio.training import TrainConfig, same_training
+    cfg = TrainConfig(model_config="m.yaml", train_seqs=("00",), precision="bf16")
+    saved = to_dict(cfg)
+    assert same_training(saved, cfg)
+    for field, value in (("num_workers", 4), ("image_cache", "disk"), ("image_cache_dir", "/tmp/x")):
+        assert same_training(saved, dataclasses.replace(cfg, **{field: value}))  # reads data otherwise, same windows
+    assert not same_training(saved, dataclasses.replace(cfg, lr=0.002))
+    older = {k: v for k, v in saved.items() if k != "fit_fusion"}  # a checkpoint from before that field: its default
+    assert same_training(older, cfg) and not same_training(older, dataclasses.replace(cfg, fit_fusion=True))
