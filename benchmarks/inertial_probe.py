@@ -11,7 +11,7 @@ fusion less about translation than the IMU holds. Truth: the KITTI-motion ground
 the IMU origin, ground-truth poses); the IMU is the real one on training sequences.
 
 Usage: python benchmarks/inertial_probe.py --data data/kitti_motion [--train 00 01 02 04 05 06 08] [--val 07]
-       [--steps 3000] [--json]
+       [--steps 3000] [--seeds 3] [--json]   (errors: mean over the seeds, with their spread)
 """
 from __future__ import annotations
 
@@ -88,6 +88,7 @@ def main(argv=None) -> int:
     parser.add_argument("--val", default="07")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--n-imu", type=int, default=11)
+    parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     import torch
@@ -98,17 +99,32 @@ def main(argv=None) -> int:
     val = pair_data(data, args.val, args.n_imu)
     spread = val[1].std(axis=0)
     out = {"val_target_std": {"dv_m_s": spread[:3].tolist(), "rot_mrad": (spread[3:] * 1e3).tolist()},
-           "variants": {name: probe(v, train, val, args.steps) for name, v in VARIANTS.items()}}
+           "variants": {name: _over_seeds([probe(v, train, val, args.steps, seed) for seed in range(args.seeds)])
+                        for name, v in VARIANTS.items()}}
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"validation {args.val}: spread of the targets, velocity change {np.round(spread[:3], 4)} m/s, rotation "
           f"{np.round(spread[3:] * 1e3, 2)} mrad; {len(train[0])} training pairs, {args.steps} steps of 256")
-    print(f"{'encoder':<38}{'dv RMS x y z (m/s)':>28}{'rot RMS x y z (mrad)':>26}{'params':>9}")
+    print(f"{'encoder':<38}{'dv RMS x y z (m/s)':>28}{'rot RMS x y z (mrad)':>26}{'params':>9}"
+          f"{'spread over seeds: dv, rot':>30}")
     for name, r in out["variants"].items():
         print(f"{name:<38}{' '.join(f'{v:8.4f}' for v in r['dv_rms_m_s']):>28}"
-              f"{' '.join(f'{v:7.3f}' for v in r['rot_rms_mrad']):>26}{r['parameters']:>9d}")
+              f"{' '.join(f'{v:7.3f}' for v in r['rot_rms_mrad']):>26}{r['parameters']:>9d}"
+              f"{r['dv_rms_norm_spread_m_s']:>18.4f}{r['rot_rms_norm_spread_mrad']:>12.3f}")
     return 0
+
+
+def _over_seeds(runs: list[dict]) -> dict:
+    """Mean of each error over the seeds; the spread (max - min) of the error norms."""
+    out = {k: np.mean([r[k] for r in runs], axis=0).tolist() for k in ("dv_rms_m_s", "rot_rms_mrad")}
+    for k in ("dv_rms_norm_m_s", "rot_rms_norm_mrad"):
+        values = [r[k] for r in runs]
+        out[k] = float(np.mean(values))
+        out[k.replace("_norm_", "_norm_spread_")] = float(np.max(values) - np.min(values))
+    out["parameters"] = runs[0]["parameters"]
+    out["seeds"] = len(runs)
+    return out
 
 
 if __name__ == "__main__":
