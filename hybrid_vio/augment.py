@@ -20,11 +20,12 @@ slight defocus blur. The network standardises each image (zero mean, unit varian
 would be no augmentation at all: gamma, noise and blur are what survive it. Targets and IMU are untouched.
 
 Every random draw comes from a generator the caller seeds from (seed, epoch, window id), so resume, DDP and
-micro-batches see the same augmented windows.
+micro-batches see the same augmented windows: `TimeReversal` and `Photometric` are the training hooks
+(`hybrid_vio.train_data.Augmentation`) around the two functions.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -68,3 +69,31 @@ def photometric(images: np.ndarray, rng: np.random.Generator, ranges: Photometri
     if noise > 0:
         out = out + rng.normal(0.0, noise, out.shape).astype(np.float32)
     return np.clip(out, 0.0, 1.0, out=out)
+
+
+@dataclass(frozen=True)
+class TimeReversal:
+    """Training hook: with `probability`, the window played backwards (`reverse_window`)."""
+
+    probability: float
+    tag: int = 0x7E5
+
+    def __call__(self, window, rng: np.random.Generator):
+        if rng.random() >= self.probability:
+            return window
+        images, imu, targets = reverse_window(window.images, window.imu, window.targets)
+        return replace(window, images=images, imu=imu, targets=targets)
+
+
+@dataclass(frozen=True)
+class Photometric:
+    """Training hook: with `probability`, the window's images through `photometric`."""
+
+    probability: float
+    ranges: PhotometricRanges = PhotometricRanges()
+    tag: int = 0xF07
+
+    def __call__(self, window, rng: np.random.Generator):
+        if rng.random() >= self.probability:
+            return window
+        return replace(window, images=photometric(window.images, rng, self.ranges))

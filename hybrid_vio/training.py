@@ -85,6 +85,12 @@ class TrainConfig:
     """Share of training windows in which a run of consecutive frames is blinded (all black, or overexposed by a
     gain of 4-10 and clipped), targets unchanged: the network learns that such frames carry no motion and its
     variance grows there (benchmarks/faults.py). 0: off."""
+    reverse_probability: float = 0.0
+    """Share of training windows played backwards, the IMU as the reversed motion reads it (gyro negated, accel
+    kept, both in reverse order) and the relative poses inverted (`hybrid_vio.augment.reverse_window`). 0: off."""
+    photometric_probability: float = 0.0
+    """Share of training windows seen through another camera response (gamma), read noise and defocus blur
+    (`hybrid_vio.augment.photometric`). 0: off."""
     micro_batches: int = 1
     """Each process splits its share of a batch into this many chunks and averages their losses (gradient
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
@@ -128,10 +134,20 @@ class TrainConfig:
         for name in ("warmup_steps", "max_steps_per_epoch"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.blind_probability <= 1.0:
-            raise ValueError(f"blind_probability must be in [0, 1], got {self.blind_probability}")
+        for name in ("blind_probability", "reverse_probability", "photometric_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             raise ValueError("weight_decay and grad_clip_norm must be >= 0")
+
+
+def augmentations(cfg: TrainConfig) -> tuple:
+    """The per-window augmentations a config asks for, in the order they apply: the motion first (time reversal),
+    then the images (blinding, photometric)."""
+    from hybrid_vio.augment import Photometric, TimeReversal
+    chosen = [(TimeReversal, cfg.reverse_probability), (Blinding, cfg.blind_probability),
+              (Photometric, cfg.photometric_probability)]
+    return tuple(kind(p) for kind, p in chosen if p > 0)
 
 
 def resolve_model_config(train_config_path: Path, cfg: TrainConfig):
@@ -326,8 +342,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
     train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache,
                                                  cache_dir=cache_dir)]
-    augmentations = (Blinding(cfg.blind_probability),) if cfg.blind_probability > 0 else ()
-    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations)
+    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations(cfg))
     val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
                              cache_dir=cache_dir) if dist.main else []
     steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))

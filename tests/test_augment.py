@@ -102,3 +102,24 @@ def test_photometric_changes_only_the_images_and_keeps_their_order_and_range(dri
                                                                                   noise_std=(0.0, 0.0),
                                                                                   blur_sigma_px=(0.0, 0.0)))
     np.testing.assert_allclose(gamma_only, images ** 0.5, rtol=1e-6)
+
+
+def test_training_hooks_apply_with_their_probability_in_config_order(drive):
+    from hybrid_vio.augment import Photometric, TimeReversal
+    from hybrid_vio.config import from_dict
+    from hybrid_vio.train_data import Blinding, Window, window_rng
+    from hybrid_vio.training import TrainConfig, augmentations
+    _, _, images, imu, targets = drive
+    window = Window(images, imu, targets)
+    rng = np.random.default_rng(0)
+    assert TimeReversal(0.0)(window, rng) is window and Photometric(0.0)(window, rng) is window
+    reversed_window = TimeReversal(1.0)(window, window_rng(0, 1, 7, TimeReversal.tag))
+    for got, want in zip((reversed_window.images, reversed_window.imu, reversed_window.targets),
+                         reverse_window(images, imu, targets)):
+        np.testing.assert_array_equal(got, want)
+    changed = Photometric(1.0)(window, window_rng(0, 1, 7, Photometric.tag))
+    assert changed.imu is window.imu and changed.targets is window.targets
+    cfg = from_dict({"model_config": "m.yaml", "train_seqs": ["00"], "reverse_probability": 0.5,
+                     "blind_probability": 0.2, "photometric_probability": 0.3}, TrainConfig)
+    assert [type(a) for a in augmentations(cfg)] == [TimeReversal, Blinding, Photometric]
+    assert len({a.tag for a in augmentations(cfg)}) == 3  # each its own random stream
