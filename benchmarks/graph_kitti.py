@@ -14,12 +14,18 @@ each frame time (as a real front end waits for them). The loader's IMU-invalid i
 set filled by linear interpolation from 10 Hz: holes in 00, 02, 05, 06) are passed as `imu_valid=False`, and the
 graph's gap threshold follows the loader's rule (`pipeline.with_imu_gap_rule`), exactly as in `hybrid-vio run`.
 
+The fused estimates come from `hybrid_vio.OnlineVio` (a known start; each measurement given with `push_frame` as a
+`graph.estimator.RelativePose`), the streaming core that `run` uses.
+
 Estimates reported (KITTI devkit t_rel %, r_rel deg/100 m, camera 0 poses):
     imu_only        dead reckoning from the true first state, bias 0, same preintegration as the estimator
     vo_only         the measurements composed from the true first pose
     fused           the estimator's online estimate of each frame, as returned when the frame was added
     fused_smoothed  the estimate of each frame as it left the 3 s window
-Latency: wall time of each `add_frame` call (preintegration, gate, iSAM2 update, marginals), ms.
+Latency: wall time of each graph update (`add_frame`: preintegration, gate, iSAM2 update, marginals), ms, with its
+split: gtsam_update (the smoother's own `update`, the floor), online_marginals (the new state's estimate and
+covariance), smoothed_marginals (the leaving state's smoothed estimate, and its covariance if the graph config
+asks for one); and the same figures in thread CPU time (less disturbed by other processes on a shared machine).
 Creep: median of the last 500 updates / median of the first 500.
 
 Usage: python benchmarks/graph_kitti.py --data ../shared/data/kitti --seq 08 [--imu-dir DIR] [--json]
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -87,12 +94,13 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     '_traj' (camera-0 Trajectory objects: gt, imu_only, vo_only, fused, fused_smoothed) and '_estimator'.
     config: an EstimatorConfig to use instead of the file config_path. noise_free: exact measurements, still stated
     with the covariance of sigma_rot_rad, sigma_trans_m (times cov_scale)."""
-    from graph.estimator import RelativePose, SlidingWindowEstimator
+    from graph.estimator import RelativePose
     from graph.imu import ImuBuffer, dead_reckon
     from hybrid_vio.conventions import se3_inverse
     from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.metrics import kitti_relative_errors
+    from hybrid_vio.online import KnownStart, OnlineVio
     from hybrid_vio.pipeline import load_graph_config, with_imu_gap_rule
     from hybrid_vio.trajectory import Trajectory
 
@@ -132,20 +140,25 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
     for k in range(1, n):
         vo_cam[k] = vo_cam[k - 1] @ meas[k - 1]
 
-    est = SlidingWindowEstimator(config, T_body_cam, g)
+    cpu_s = []
+    vio = OnlineVio(None, T_cam_imu=T_cam_imu, graph_config=config, init=KnownStart(gt_body[0], v0, g, t_s=t[0]),
+                    mode="fused", history=True, smoothed=True)
     fed = int(np.searchsorted(imu.t_s, t[0], side="left")) + 1  # samples up to the first one at/after t[0]
-    est.add_imu(imu.t_s[:fed], imu.accel_m_s2[:fed], imu.gyro_rad_s[:fed])
-    est.initialize(t[0], gt_body[0], v0)
+    vio.push_imu(imu.t_s[:fed], imu.accel_m_s2[:fed], imu.gyro_rad_s[:fed])
+    vio.push_frame(t[0])
     from hybrid_vio.progress import progress_iter
     iterator = progress_iter(range(1, n), desc=f"KITTI {seq}", unit="frame", enabled=progress)
     for k in iterator:
         upto = min(int(np.searchsorted(imu.t_s, t[k], side="left")) + 1, len(imu.t_s))
         if upto > fed:
-            est.add_imu(imu.t_s[fed:upto], imu.accel_m_s2[fed:upto], imu.gyro_rad_s[fed:upto])
+            vio.push_imu(imu.t_s[fed:upto], imu.accel_m_s2[fed:upto], imu.gyro_rad_s[fed:upto])
             fed = upto
-        est.add_frame(t[k], [RelativePose(t[k - 1], meas[k - 1], stated_cov)],
-                      imu_valid=bool(imu_valid[k - 1]))
-    smoothed = est.finalize()
+        cpu = time.thread_time()
+        vio.push_frame(t[k], RelativePose(t[k - 1], meas[k - 1], stated_cov), imu_valid=bool(imu_valid[k - 1]))
+        cpu_s.append(time.thread_time() - cpu)
+    vio.finalize()
+    est = vio.estimator
+    smoothed = est.smoothed()
 
     fused_body = np.stack([e.T_world_body for e in est.online])
     smooth_body = np.stack([e.T_world_body for e in smoothed])
@@ -164,6 +177,9 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
         per_length[name] = err.per_length()
     result["_per_length"] = per_length
     lat_ms = 1e3 * np.asarray(est.stats.latency_s)
+    split = {name: _percentiles(1e3 * np.asarray(v)) for name, v in est.stats.split_s.items()}
+    result["latency_split_ms"] = split
+    result["cpu_ms"] = _percentiles(1e3 * np.asarray(cpu_s))
     rejected = np.zeros(n - 1, bool)  # measurement k-1 ends at frame k
     for (_, j, _, accepted) in est.stats.gate_log:
         rejected[j - 1] = not accepted
@@ -186,6 +202,12 @@ def run_kitti(data: str | Path, seq: str, *, imu_dir=None, calib: str | Path | N
 
 
 ESTIMATES = ("imu_only", "vo_only", "fused", "fused_smoothed")
+
+
+def _percentiles(values_ms: np.ndarray) -> dict:
+    if not len(values_ms):
+        return {"median": None, "p99": None}
+    return {"median": float(np.median(values_ms)), "p99": float(np.percentile(values_ms, 99))}
 
 
 def run_kitti_seeds(data: str | Path, seq: str, seeds, **kwargs) -> dict:
@@ -262,6 +284,10 @@ def main(argv=None) -> int:
     creep = "n/a (< 1000 updates)" if out["creep_ratio"] is None else f"{out['creep_ratio']:.3f}"
     print(f"latency ms: median {out['latency_ms_median']:.2f}, p99 {out['latency_ms_p99']:.2f}, "
           f"max {out['latency_ms_max']:.1f} over {out['updates']} updates; creep (last/first 500 median) {creep}")
+    split = out["latency_split_ms"]
+    print("  of it, median / p99 ms: " + ", ".join(f"{name} {v['median']:.2f} / {v['p99']:.2f}"
+                                                 for name, v in split.items()))
+    print(f"  thread CPU time per frame ms: median {out['cpu_ms']['median']:.2f}, p99 {out['cpu_ms']['p99']:.2f}")
     return 0
 
 

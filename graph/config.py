@@ -48,6 +48,55 @@ class ImuNoiseConfig:
 
 
 @dataclass(frozen=True)
+class InitConfig:
+    """Starting without ground truth: when a start counts as still, and how long a moving start is aligned."""
+
+    static_window_s: float = 1.0
+    """Stillness is judged over this much IMU, up to the frame at which the start is decided, s."""
+    static_block_s: float = 0.2
+    """The spreads are those of means over blocks this long: they average out vibration (an engine, rotors) but
+    keep motion; on EuRoC V1_01, standing with its rotors on, the raw accelerometer spread is about 1 m/s^2, that
+    of 0.2-s means under 0.08 m/s^2, s."""
+    static_accel_spread_m_s2: float = 0.05
+    """Still if the spread (norm of the per-axis standard deviations) of the accelerometer's block means is below
+    this, m/s^2. The default fits a MEMS IMU at rest (white noise alone: about 0.008 m/s^2 at 2e-3
+    m/s^2/sqrt(Hz))."""
+    static_gyro_spread_rad_s: float = 5.0e-3
+    """Still if the spread of the gyro's block means is below this, rad/s (white noise alone: about 7e-4 rad/s at
+    1.7e-4 rad/s/sqrt(Hz))."""
+    static_gravity_tolerance: float = 0.03
+    """Still only if the mean specific force's magnitude is within this fraction of gravity's (a body turning or
+    accelerating steadily has steady, not spread, readings)."""
+    static_max_speed_m_s: float = 0.2
+    """An IMU cannot tell rest from constant velocity: where relative poses of the window's frames are known (the
+    network's), their median speed must also be below this, m/s."""
+    moving_window_s: float = 1.0
+    """A moving start aligns the relative poses of at least this long a run of frames with the IMU, s."""
+    moving_max_window_s: float = 3.0
+    """If the alignment of a run is not consistent (gravity magnitude off), the run grows up to this long, then
+    its first frame is dropped, s."""
+    moving_gravity_tolerance: float = 0.1
+    """The unconstrained alignment's gravity magnitude must be within this fraction of the configured one."""
+    moving_min_tilt_sigma_rad: float = 0.01
+    """Floor of the prior sigma of the aligned tilt (the relative poses' errors are correlated from frame to
+    frame, so the alignment's own covariance is optimistic), rad."""
+    moving_min_vel_sigma_m_s: float = 0.1
+    """Floor of the prior sigma of the aligned velocity (per axis), m/s."""
+
+    def __post_init__(self):
+        for name in ("static_window_s", "static_block_s", "static_accel_spread_m_s2", "static_gyro_spread_rad_s",
+                     "static_gravity_tolerance", "static_max_speed_m_s", "moving_window_s", "moving_max_window_s",
+                     "moving_gravity_tolerance",
+                     "moving_min_tilt_sigma_rad", "moving_min_vel_sigma_m_s"):
+            _positive(name, getattr(self, name))
+        if self.static_block_s * 3 > self.static_window_s:
+            raise ValueError(f"static_window_s ({self.static_window_s}) must hold at least 3 blocks of "
+                             f"static_block_s ({self.static_block_s})")
+        if self.moving_max_window_s < self.moving_window_s:
+            raise ValueError("moving_max_window_s must not be shorter than moving_window_s")
+
+
+@dataclass(frozen=True)
 class EstimatorConfig:
     """The fixed-lag smoother, its initial priors, the measurement gate and the IMU-gap handling."""
 
@@ -55,6 +104,11 @@ class EstimatorConfig:
     """IMU noise model and bias prior."""
     lag_s: float = 3.0
     """Length of the fixed-lag window, seconds; older states are marginalized."""
+    marginalize_every_s: float = 0.5
+    """States leave the window in blocks this long (their timestamps in the smoother are rounded down to it), so
+    the window holds lag_s to lag_s + marginalize_every_s. Between two blocks the smoother marginalizes nothing and
+    keeps the newest state at the root of its Bayes tree, where its marginal is cheap; 0: every state leaves on its
+    own (each update then marginalizes, and the newest state's marginal costs a walk down the tree), s."""
     relinearize_threshold: float = 0.1
     """iSAM2 relinearization threshold on the tangent-space update (one value for all variables; gtsam's default)."""
     relinearize_skip: int = 10
@@ -82,16 +136,24 @@ class EstimatorConfig:
     (docs/experiments.md)."""
     frame_time_tolerance_s: float = 1.0e-3
     """A measurement time matches a frame if within this many seconds."""
-    smoothed_covariance: Literal["full", "pose", "none"] = "full"
-    """Marginals read for each state as it leaves the window: pose, velocity and bias ('full'), the pose only
-    ('pose'), or none ('none', the smoothed mean only). The first marginal of an old state costs about 1 ms (its
-    Bayes-tree shortcut), the other two little, so 'pose' saves little over 'full'."""
+    smoothed_covariance: Literal["full", "pose", "none"] = "none"
+    """Marginals read for each state as it leaves the window, when its smoothed estimate is asked for at all: pose,
+    velocity and bias ('full'), the pose only ('pose'), or none ('none', the smoothed mean only). The first marginal
+    of an old state costs about as much as the whole rest of an update (its Bayes-tree shortcut to the root), the
+    other two little, so 'pose' saves little over 'full'. The online marginals of the newest state are always read
+    (the gate, a rebuild and the IMU fall-back need them): one joint marginal of its keys, near the root."""
+    init: InitConfig = field(default_factory=InitConfig)
+    """Starting without ground truth (static or moving start)."""
 
     def __post_init__(self):
         if not isinstance(self.imu, ImuNoiseConfig):
             raise ValueError(f"imu must be an ImuNoiseConfig, got {type(self.imu).__name__}")
+        if not isinstance(self.init, InitConfig):
+            raise ValueError(f"init must be an InitConfig, got {type(self.init).__name__}")
         if not (isinstance(self.lag_s, (int, float)) and 0.2 <= self.lag_s <= 60.0):
             raise ValueError(f"lag_s must be within [0.2, 60] s, got {self.lag_s!r}")
+        if not (isinstance(self.marginalize_every_s, (int, float)) and 0.0 <= self.marginalize_every_s <= self.lag_s):
+            raise ValueError(f"marginalize_every_s must be within [0, lag_s], got {self.marginalize_every_s!r}")
         _positive("relinearize_threshold", self.relinearize_threshold)
         if not (isinstance(self.relinearize_skip, int) and 1 <= self.relinearize_skip <= 100):
             raise ValueError(f"relinearize_skip must be an integer in [1, 100], got {self.relinearize_skip!r}")

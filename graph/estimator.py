@@ -17,8 +17,13 @@ Frames and conventions:
 Usage: `add_imu(...)` as samples arrive (before the frames they cover), `initialize(...)` or
 `initialize_static(...)` once, then per camera frame `add_frame(t_s, relative_poses=[...])`, which creates the
 new state, adds the measurements that end at it and runs one smoother update; `add_relative_pose(...)` adds a late
-measurement between two frames still in the window. `finalize()` at the end. `online` holds the estimate of each
-frame as returned when it was added, `smoothed()` the estimate as of when the frame left the window (or the end).
+measurement between two frames still in the window. `finalize()` at the end.
+
+Memory: the estimator keeps only the window (its states, their online estimates and times, the IMU samples it
+still needs). History is opt-in: with `history=True`, `online` holds the estimate of each frame as returned when it
+was added, `smoothed()` the estimate as of when the frame left the window (or the end), and `stats` the latency,
+the time split and the gate decision of every update; with `on_smoothed=callable`, each frame's smoothed estimate
+is handed over as it leaves the window instead. Without either, a leaving state is not read at all.
 
 Gate: the squared Mahalanobis distance of Log(T_meas^-1 T_pred), T_pred the IMU prediction of T_bi_bj from
 state i's estimate, with covariance cov_meas + the first-order covariance of the prediction
@@ -33,9 +38,11 @@ estimator rebuild its window from the last good state (priors from its marginals
 if all fails the frame gets the IMU prediction and the window restarts from it. The run does not die and no
 estimate already returned is lost.
 
-Latency (`stats.latency_s`): wall time of each add_frame / add_relative_pose call, including preintegration, the
-gate, the iSAM2 update and the marginals (the online marginals of the new state, and the smoothed ones of the
-state that leaves the window, about 1 ms: see `EstimatorConfig.smoothed_covariance`).
+Latency (`stats.last_latency_s`, every call in `stats.latency_s` with history): wall time of each add_frame /
+add_relative_pose call, including preintegration, the gate, the iSAM2 update and the marginals; its parts
+(`stats.last_split_s`, `stats.split_s`): `gtsam_update` (the smoother's own update), `online_marginals` (the new
+state's estimate and joint marginal), `smoothed_marginals` (the estimate, and the marginals that
+`EstimatorConfig.smoothed_covariance` asks for, of the states leaving the window).
 """
 from __future__ import annotations
 
@@ -43,6 +50,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import gtsam
 import numpy as np
@@ -50,7 +58,8 @@ from gtsam.symbol_shorthand import B, C, V, X
 
 from graph.config import EstimatorConfig
 from graph.imu import ImuBuffer, make_params, preintegrate
-from graph.measurements import camera_to_body, chi2_ppf_even, mahalanobis2, predicted_relative_cov
+from graph.initialization import rotation_between
+from graph.measurements import chi2_ppf_even, mahalanobis2, predicted_relative_cov
 
 GTSAM_ERRORS = (RuntimeError, IndexError)
 
@@ -102,9 +111,14 @@ class RelativePose:
     bias_rho: np.ndarray | None = None
 
 
+SPLIT = ("gtsam_update", "online_marginals", "smoothed_marginals")
+
+
 @dataclass
 class EstimatorStats:
-    """Counters of one run; latency_s holds the wall time of every add_frame / add_relative_pose call."""
+    """Counters of one run. last_latency_s: wall time of the last add_frame / add_relative_pose call, last_split_s
+    its parts (keys SPLIT), updates: how many calls, last_gate: the last gate decision. With history, latency_s,
+    split_s and gate_log hold every call's (else they stay empty)."""
 
     accepted: int = 0
     gated: int = 0
@@ -114,8 +128,13 @@ class EstimatorStats:
     rebuilds: int = 0
     imu_gap_intervals: int = 0
     imu_prediction_frames: int = 0
+    updates: int = 0
+    last_latency_s: float = float("nan")
+    last_split_s: dict = field(default_factory=lambda: dict.fromkeys(SPLIT, 0.0))
+    last_gate: tuple | None = None  # (index_i, index_j, mahalanobis^2, accepted) of the last gated measurement
     gate_log: list = field(default_factory=list)  # (index_i, index_j, mahalanobis^2, accepted)
     latency_s: list = field(default_factory=list)
+    split_s: dict = field(default_factory=lambda: {name: [] for name in SPLIT})
 
 
 def _sym(c: np.ndarray) -> np.ndarray:
@@ -129,14 +148,22 @@ def _bias(vec6: np.ndarray) -> gtsam.imuBias.ConstantBias:
 
 
 class SlidingWindowEstimator:
-    """See the module docstring. T_body_cam (4, 4) camera into IMU body; gravity_nav_m_s2 (3,) world frame."""
+    """See the module docstring. T_body_cam (4, 4) camera into IMU body; gravity_nav_m_s2 (3,) world frame.
 
-    def __init__(self, config: EstimatorConfig, T_body_cam: np.ndarray, gravity_nav_m_s2: np.ndarray):
+    history: keep every frame's online and smoothed estimate and every update's statistics (`online`,
+    `smoothed()`, `stats.latency_s`, ...); on_smoothed: called with each frame's smoothed FrameEstimate as it
+    leaves the window (and at `finalize()` for the frames still in it)."""
+
+    def __init__(self, config: EstimatorConfig, T_body_cam: np.ndarray, gravity_nav_m_s2: np.ndarray, *,
+                 history: bool = False, on_smoothed: Callable[[FrameEstimate], None] | None = None):
         self.config = config
         self.T_body_cam = np.asarray(T_body_cam, dtype=float)
         if self.T_body_cam.shape != (4, 4) or not np.all(np.isfinite(self.T_body_cam)):
             raise ValueError(f"T_body_cam must be a finite 4x4 matrix, got shape {self.T_body_cam.shape}")
-        self._Ad_cam_body = gtsam.Pose3(self.T_body_cam).inverse().AdjointMap()
+        self._T_bc = gtsam.Pose3(self.T_body_cam)  # made once: every measurement is moved through it
+        self._T_cb = self._T_bc.inverse()
+        self._Ad_body_cam = self._T_bc.AdjointMap()
+        self._Ad_cam_body = self._T_cb.AdjointMap()
         g = np.asarray(gravity_nav_m_s2, dtype=float).reshape(3)
         if not 9.0 < np.linalg.norm(g) < 10.5:
             raise ValueError(f"gravity_nav_m_s2 must have Earth's magnitude, got |g| = {np.linalg.norm(g):.3f}")
@@ -146,9 +173,14 @@ class SlidingWindowEstimator:
         self._gate_threshold = chi2_ppf_even(config.gate_probability, 6)
         self.imu = ImuBuffer()
         self.stats = EstimatorStats()
-        self.online: list[FrameEstimate] = []
-        self._smoothed: dict[int, FrameEstimate] = {}
-        self._frame_t: list[float] = []
+        self.history = bool(history)
+        self._on_smoothed = on_smoothed
+        self._online_history: list[FrameEstimate] = []
+        self._smoothed: dict[int, FrameEstimate] = {}  # with history: every frame that has left the window
+        self._emitted: set[int] = set()     # live frames whose smoothed estimate was handed over (a rebuild)
+        self._estimates: dict[int, FrameEstimate] = {}  # online estimates of the live frames (and the newest)
+        self._frame_t: dict[int, float] = {}  # times of the live frames (and the newest)
+        self._newest = -1                   # index of the newest frame
         self._live: list[int] = []          # frame indices in the window, oldest first
         self._pims: dict[int, gtsam.PreintegratedCombinedMeasurements] = {}  # interval (k-1, k) -> pim
         self._t0 = None
@@ -157,6 +189,7 @@ class SlidingWindowEstimator:
         self._chain_end = None             # the newest frame with an offset state C(k): the next one chains to it
         self._chain_offset = np.zeros(6)   # its estimate when it was added
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
+        self._split = dict.fromkeys(SPLIT, 0.0)  # the time split of the call in progress
 
     # ------------------------------------------------------------------ input
     def add_imu(self, t_s, accel_m_s2, gyro_rad_s) -> None:
@@ -168,28 +201,56 @@ class SlidingWindowEstimator:
         return self._smoother is not None
 
     @property
+    def online(self) -> list[FrameEstimate]:
+        """Every frame's online estimate, as returned when it was added (only with history=True)."""
+        if not self.history:
+            raise ValueError("the estimator keeps no history: make it with history=True (or use `latest`)")
+        return self._online_history
+
+    @property
+    def latest(self) -> FrameEstimate | None:
+        """The online estimate of the newest frame (None before initialisation)."""
+        return self._estimates.get(self._newest)
+
+    @property
+    def newest_t_s(self) -> float | None:
+        """The time of the newest frame (None before initialisation)."""
+        return self._frame_t.get(self._newest)
+
+    @property
     def gate_threshold(self) -> float:
         """Chi-square threshold (6 dof) a measurement's squared Mahalanobis innovation must not exceed."""
         return self._gate_threshold
 
     def initialize(self, t_s: float, T_world_body: np.ndarray, v_world_m_s: np.ndarray,
-                   bias_acc_gyro: np.ndarray | None = None) -> FrameEstimate:
-        """Create frame 0 at t_s with priors on its pose, velocity (config sigmas) and bias (IMU spec sigmas)."""
+                   bias_acc_gyro: np.ndarray | None = None, *, cov_pose: np.ndarray | None = None,
+                   cov_vel: np.ndarray | None = None, cov_bias: np.ndarray | None = None) -> FrameEstimate:
+        """Create frame 0 at t_s with priors on its pose, velocity (config sigmas) and bias (IMU spec sigmas);
+        cov_pose (6, 6) [rot, trans], cov_vel (3, 3) world, cov_bias (6, 6) [acc, gyro] replace them if given."""
         if self.initialized:
             raise ValueError("the estimator is already initialized")
         cfg = self.config
         bias = np.zeros(6) if bias_acc_gyro is None else np.asarray(bias_acc_gyro, dtype=float).reshape(6)
-        cov_pose = np.diag([cfg.init_rot_sigma_rad ** 2] * 3 + [cfg.init_pos_sigma_m ** 2] * 3)
-        cov_vel = np.eye(3) * cfg.init_vel_sigma_m_s ** 2
-        cov_bias = np.diag([cfg.imu.accel_bias_prior_sigma_m_s2 ** 2] * 3
-                           + [cfg.imu.gyro_bias_prior_sigma_rad_s ** 2] * 3)
+        if cov_pose is None:
+            cov_pose = np.diag([cfg.init_rot_sigma_rad ** 2] * 3 + [cfg.init_pos_sigma_m ** 2] * 3)
+        if cov_vel is None:
+            cov_vel = np.eye(3) * cfg.init_vel_sigma_m_s ** 2
+        if cov_bias is None:
+            cov_bias = np.diag([cfg.imu.accel_bias_prior_sigma_m_s2 ** 2] * 3
+                               + [cfg.imu.gyro_bias_prior_sigma_rad_s ** 2] * 3)
+        for name, c, n in (("cov_pose", cov_pose, 6), ("cov_vel", cov_vel, 3), ("cov_bias", cov_bias, 6)):
+            c = np.asarray(c, dtype=float)
+            if c.shape != (n, n) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(_sym(c))) <= 0:
+                raise ValueError(f"{name} must be a positive definite {n}x{n} matrix")
         self._t0 = float(t_s)
-        self._frame_t.append(float(t_s))
+        self._frame_t[0] = float(t_s)
+        self._newest = 0
         seed = FrameEstimate(0, float(t_s), np.asarray(T_world_body, dtype=float),
-                             np.asarray(v_world_m_s, float).reshape(3), bias, cov_pose, cov_vel, cov_bias)
+                             np.asarray(v_world_m_s, float).reshape(3), bias, np.asarray(cov_pose, float),
+                             np.asarray(cov_vel, float), np.asarray(cov_bias, float))
         self._new_smoother()
         est = self._seed_window(seed)
-        self.online.append(est)
+        self._record_online(est)
         self._live = [0]
         self.imu.discard_before(float(t_s))
         return est
@@ -210,7 +271,7 @@ class SlidingWindowEstimator:
         f_mean = acc.mean(axis=0)
         up_body = f_mean / np.linalg.norm(f_mean)
         up_world = -self.gravity_nav_m_s2 / np.linalg.norm(self.gravity_nav_m_s2)
-        R_world_body = _rotation_between(up_body, up_world)
+        R_world_body = rotation_between(up_body, up_world)
         T = np.eye(4)
         T[:3, :3] = R_world_body
         if position_world_m is not None:
@@ -231,12 +292,12 @@ class SlidingWindowEstimator:
         if not self.initialized:
             raise ValueError("initialize the estimator before adding frames")
         t_s = float(t_s)
-        prev = len(self._frame_t) - 1
+        prev = self._newest
         if not t_s > self._frame_t[prev]:
             raise ValueError(f"frame time {t_s!r} must be after the previous frame's {self._frame_t[prev]!r}")
-        start = time.perf_counter()
+        start = self._start_call()
         j = prev + 1
-        est_prev = self.online[prev]
+        est_prev = self._estimates[prev]
         seg = self.imu.segments(self._frame_t[prev], t_s, self.config.imu_gap_s)
         gap = seg.max_gap_s > 0 or not imu_valid
         self.stats.imu_gap_intervals += int(gap)
@@ -244,7 +305,7 @@ class SlidingWindowEstimator:
         pim = preintegrate(self._params_gap if gap else self._params, bias_prev, seg)
         nav_prev = gtsam.NavState(gtsam.Pose3(est_prev.T_world_body), est_prev.v_world_m_s)
         nav_pred = pim.predict(nav_prev, bias_prev)
-        self._frame_t.append(t_s)
+        self._frame_t[j] = t_s
         self._pims[j] = pim
 
         imu_factor = gtsam.CombinedImuFactor(X(prev), V(prev), X(j), V(j), B(prev), B(j), pim)
@@ -265,17 +326,19 @@ class SlidingWindowEstimator:
             else:
                 between.append(gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b)))
         est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim, chain)
-        self.online.append(est)
+        self._newest = j
+        self._record_online(est)
         self.imu.discard_before(self._frame_t[self._live[0]])
         self._pims.pop(prev, None)  # only the newest interval's preintegration is needed (by the gate)
-        self.stats.latency_s.append(time.perf_counter() - start)
+        self._prune()
+        self._end_call(start)
         return est
 
     def add_relative_pose(self, t_i_s: float, t_j_s: float, T_ci_cj: np.ndarray, cov: np.ndarray) -> bool:
         """A measurement between two frames already added (both must still be in the window, else it is counted
         as late and dropped). Gated like the others; runs one smoother update. Returns whether the graph holds it:
         False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it)."""
-        start = time.perf_counter()
+        start = self._start_call()
         j = self._frame_index(t_j_s)
         if j is None or j not in self._live:
             self.stats.late += 1
@@ -297,7 +360,7 @@ class SlidingWindowEstimator:
                 self._rebuild(self._live[-1])
             except GTSAM_ERRORS:
                 pass
-        self.stats.latency_s.append(time.perf_counter() - start)
+        self._end_call(start)
         return added
 
     def window_estimate(self, t_s: float, with_covariance: bool = False) -> FrameEstimate:
@@ -327,17 +390,62 @@ class SlidingWindowEstimator:
         cov = A @ joint.at(X(i), X(i)) @ A.T + A @ S_ij + S_ij.T @ A.T + joint.at(X(j), X(j))
         return T_ij.matrix(), _sym(cov)
 
-    def finalize(self) -> list[FrameEstimate]:
-        """Read the smoothed estimate of every frame still in the window; returns `smoothed()`."""
-        self._save_leaving([k for k in self._live if k not in self._smoothed])
-        return self.smoothed()
+    def finalize(self) -> list[FrameEstimate] | None:
+        """Hand over the smoothed estimate of every frame still in the window (to `on_smoothed`, and to the
+        history); returns `smoothed()` with history, else None."""
+        self._save_leaving([k for k in self._live if k not in self._emitted])
+        return self.smoothed() if self.history else None
 
     def smoothed(self) -> list[FrameEstimate]:
         """Per frame, the estimate as of when it left the window (after `finalize()`: every frame); frames not
-        yet out of the window are absent."""
+        yet out of the window are absent. Only with history=True."""
+        if not self.history:
+            raise ValueError("the estimator keeps no history: make it with history=True (or pass on_smoothed)")
         return [self._smoothed[k] for k in sorted(self._smoothed)]
 
     # ------------------------------------------------------------------ internals
+    @property
+    def _wants_smoothed(self) -> bool:
+        return self.history or self._on_smoothed is not None
+
+    def _record_online(self, est: FrameEstimate) -> None:
+        self._estimates[est.index] = est
+        if self.history:
+            self._online_history.append(est)
+
+    def _emit_smoothed(self, est: FrameEstimate) -> None:
+        self._emitted.add(est.index)
+        if self.history:
+            self._smoothed[est.index] = est
+        if self._on_smoothed is not None:
+            self._on_smoothed(est)
+
+    def _prune(self) -> None:
+        """Forget what belongs to frames that have left the window: the memory stays that of the window."""
+        keep = set(self._live)
+        keep.add(self._newest)
+        for store in (self._estimates, self._frame_t):
+            for k in [k for k in store if k not in keep]:
+                del store[k]
+        self._emitted &= keep
+
+    def _start_call(self) -> float:
+        self._split = dict.fromkeys(SPLIT, 0.0)
+        return time.perf_counter()
+
+    def _end_call(self, start: float) -> None:
+        s = self.stats
+        s.updates += 1
+        s.last_latency_s = time.perf_counter() - start
+        s.last_split_s = self._split
+        if self.history:
+            s.latency_s.append(s.last_latency_s)
+            for name, value in self._split.items():
+                s.split_s[name].append(value)
+
+    def _timed(self, name: str, start: float) -> None:
+        self._split[name] += time.perf_counter() - start
+
     def _frame_index(self, t_s: float) -> int | None:
         """The live frame at time t_s (within the tolerance), else None."""
         best = min(self._live, key=lambda k: abs(self._frame_t[k] - t_s), default=None)
@@ -346,7 +454,12 @@ class SlidingWindowEstimator:
         return best
 
     def _stamp(self, t_s: float) -> float:
-        return float(t_s) - self._t0
+        """The smoother's timestamp of a frame at t_s: its time since frame 0, rounded down to a block of
+        `marginalize_every_s` (multiples of it are exact in binary for 0.5, 0.25, ...: the leaving rule below
+        matches gtsam's strict `<` exactly)."""
+        block = self.config.marginalize_every_s
+        rel = float(t_s) - self._t0
+        return math.floor(rel / block + 1e-9) * block if block > 0 else rel
 
     def _new_smoother(self) -> None:
         params = gtsam.ISAM2Params()
@@ -375,24 +488,31 @@ class SlidingWindowEstimator:
         return self._read(k)
 
     def _read(self, k: int, source: str = "smoother") -> FrameEstimate:
+        """The estimate of live frame k with its pose, velocity and bias covariance: one joint marginal of its
+        three keys (one Bayes-tree query instead of three)."""
         s = self._smoother
         pose = s.calculateEstimatePose3(X(k))
         vel = s.calculateEstimateVector(V(k))
         bias = s.calculateEstimateConstantBias(B(k))
+        joint = s.getISAM2().jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)]))
         return FrameEstimate(k, self._frame_t[k], pose.matrix(), np.asarray(vel, float).copy(),
-                             np.asarray(bias.vector(), float).copy(), _sym(s.marginalCovariance(X(k))),
-                             _sym(s.marginalCovariance(V(k))), _sym(s.marginalCovariance(B(k))), source)
+                             np.asarray(bias.vector(), float).copy(), _sym(joint.at(X(k), X(k))),
+                             _sym(joint.at(V(k), V(k))), _sym(joint.at(B(k), B(k))), source)
 
     def _read_or_online(self, k: int) -> FrameEstimate:
         try:
             return self._read(k)
         except GTSAM_ERRORS:
-            return self.online[k]
+            return self._estimates[k]
 
     def _run_update(self, graph, values, stamps) -> None:
         if self._fault_hook is not None:
             self._fault_hook(graph)
-        self._smoother.update(graph, values, stamps)
+        start = time.perf_counter()
+        try:
+            self._smoother.update(graph, values, stamps)
+        finally:
+            self._timed("gtsam_update", start)
 
     def _gated_measurement(self, t_i_s: float, j: int, T_ci_cj, cov_cam, pred_j):
         """(frame index i, T_bi_bj as a Pose3, its covariance (6, 6)) of a measurement i -> j in the body frame,
@@ -409,16 +529,22 @@ class SlidingWindowEstimator:
         cov_cam = np.asarray(cov_cam, dtype=float)
         if T_ci_cj.shape != (4, 4) or cov_cam.shape != (6, 6) or not np.all(np.isfinite(cov_cam)):
             raise ValueError("a relative pose needs T_ci_cj (4, 4) and a finite covariance (6, 6)")
-        T_b, cov_b = camera_to_body(self.T_body_cam, T_ci_cj, cov_cam)
-        if np.min(np.linalg.eigvalsh(cov_b)) <= 0:
-            raise ValueError("the covariance of a relative pose must be positive definite")
-        meas = gtsam.Pose3(T_b)
+        # camera -> body as `measurements.camera_to_body`, with the extrinsic's Pose3 and adjoint made once
+        meas = self._T_bc.compose(gtsam.Pose3(T_ci_cj)).compose(self._T_cb)
+        cov_b = self._Ad_body_cam @ cov_cam @ self._Ad_body_cam.T
+        cov_b = 0.5 * (cov_b + cov_b.T)
+        try:
+            np.linalg.cholesky(cov_b)  # cheaper than the eigenvalues, and enough to tell positive definite
+        except np.linalg.LinAlgError:
+            raise ValueError("the covariance of a relative pose must be positive definite") from None
         if self.config.gate_enabled:
             d2 = self._innovation(i, j, meas, cov_b, pred_j)
             accepted = d2 <= self._gate_threshold
             limit = self.config.gate_max_consecutive
             forced = not accepted and limit > 0 and self._consecutive_gated >= limit
-            self.stats.gate_log.append((i, j, d2, bool(accepted or forced)))
+            self.stats.last_gate = (i, j, d2, bool(accepted or forced))
+            if self.history:
+                self.stats.gate_log.append(self.stats.last_gate)
             if forced:
                 self.stats.gate_forced += 1
             elif not accepted:
@@ -456,7 +582,7 @@ class SlidingWindowEstimator:
 
     def _innovation(self, i: int, j: int, meas: gtsam.Pose3, cov_meas: np.ndarray, pred_j) -> float:
         """Squared Mahalanobis distance of the measurement from the IMU prediction of T_bi_bj."""
-        est_i = self.online[i]
+        est_i = self._estimates[i]
         if pred_j is not None and pred_j[0] == i:
             pim = self._pims[j]
             nav_i = gtsam.NavState(gtsam.Pose3(est_i.T_world_body), est_i.v_world_m_s)
@@ -482,27 +608,37 @@ class SlidingWindowEstimator:
         return mahalanobis2(residual, cov_meas + cov_pred)
 
     def _leaving(self, t_new_s: float) -> list[int]:
-        """Live frames that the next update (newest time t_new_s) will marginalize."""
-        limit = t_new_s - self.config.lag_s + 1e-6  # a little early rather than too late: gtsam may use <=
+        """Live frames that the next update (newest time t_new_s) will marginalize: gtsam's rule, stamp < newest
+        stamp - lag (without blocks a little early rather than too late)."""
+        if self.config.marginalize_every_s > 0:
+            limit = self._stamp(t_new_s) - self.config.lag_s
+            return [k for k in self._live if self._stamp(self._frame_t[k]) < limit]
+        limit = t_new_s - self.config.lag_s + 1e-6
         return [k for k in self._live if self._frame_t[k] < limit]
 
     def _save_leaving(self, leaving: list[int]) -> None:
+        """Hand over the smoothed estimates of the frames in `leaving` (if anybody asked for them)."""
+        if not self._wants_smoothed:
+            return
+        start = time.perf_counter()
         mode = self.config.smoothed_covariance
         for k in leaving:
-            if k in self._smoothed:
+            if k in self._emitted:
                 continue
             if mode == "full":
-                self._smoothed[k] = self._read_or_online(k)
+                self._emit_smoothed(self._read_or_online(k))
                 continue
             try:
                 s = self._smoother
-                self._smoothed[k] = FrameEstimate(
+                est = FrameEstimate(
                     k, self._frame_t[k], s.calculateEstimatePose3(X(k)).matrix(),
                     np.asarray(s.calculateEstimateVector(V(k)), float).copy(),
                     np.asarray(s.calculateEstimateConstantBias(B(k)).vector(), float).copy(),
                     _sym(s.marginalCovariance(X(k))) if mode == "pose" else None, None, None)
             except GTSAM_ERRORS:
-                self._smoothed[k] = self.online[k]
+                est = self._estimates[k]
+            self._emit_smoothed(est)
+        self._timed("smoothed_marginals", start)
 
     def _update_new_frame(self, j, t_s, imu_factor, between, values, nav_pred, pim, chain=None) -> FrameEstimate:
         """One smoother update for a new frame; on a gtsam error rebuild from the last good state and retry with
@@ -531,7 +667,9 @@ class SlidingWindowEstimator:
                     self.stats.dropped_on_rebuild += len(attempts[n - 1]) - len(factors)
                     self._rebuild(prev)
                 self._run_update(graph, new_values, stamps)
+                read_start = time.perf_counter()
                 est = self._read(j)
+                self._timed("online_marginals", read_start)
                 if with_chain:
                     self._chain_offset = np.asarray(self._smoother.calculateEstimateVector(chain.key), float).copy()
                     est = dataclasses.replace(est, measurement_offset=self._chain_offset)
@@ -539,16 +677,17 @@ class SlidingWindowEstimator:
                 continue
             if with_chain:
                 self._chain_end = j
-            self._sync_live(j)
+            self._sync_live(j, leaving if n == 0 else None)
             return est
         self._chain_end = None
         # the smoother failed three times: propagate the covariance with the IMU alone and restart from there
         self.stats.imu_prediction_frames += 1
-        est_prev = self.online[prev]
+        est_prev = self._estimates[prev]
         est = _imu_prediction(j, t_s, nav_pred, est_prev, pim)
-        for k in self._live:
-            if k not in self._smoothed:
-                self._smoothed[k] = self.online[k]
+        if self._wants_smoothed:
+            for k in self._live:
+                if k not in self._emitted:
+                    self._emit_smoothed(self._estimates[k])
         self._new_smoother()
         try:
             self._seed_window(est)
@@ -562,17 +701,25 @@ class SlidingWindowEstimator:
         self.stats.rebuilds += 1
         self._chain_end = None
         # the failed smoother may be half-updated: keep the online estimates of the frames it held
-        for k in self._live:
-            if k not in self._smoothed and k != seed_index:
-                self._smoothed[k] = self.online[k]
+        if self._wants_smoothed:
+            for k in self._live:
+                if k not in self._emitted and k != seed_index:
+                    self._emit_smoothed(self._estimates[k])
         self._live = [seed_index]
         self._new_smoother()
-        self._seed_window(self.online[seed_index])
+        self._seed_window(self._estimates[seed_index])
 
-    def _sync_live(self, j: int) -> None:
-        """After a successful update: the live frames are those whose keys the smoother still holds."""
-        stamps = self._smoother.timestamps()
-        self._live = [k for k in self._live + [j] if X(k) in stamps]
+    def _sync_live(self, j: int, leaving: list[int] | None = None) -> None:
+        """After a successful update: the live frames are those whose keys the smoother still holds. leaving: the
+        frames that this update could have marginalized (`_leaving`, a little early rather than late: no other frame
+        can have left); None after a rebuild: ask the smoother for all of them."""
+        if leaving is None:
+            stamps = self._smoother.timestamps()
+            self._live = [k for k in self._live + [j] if X(k) in stamps]
+            return
+        isam = self._smoother.getISAM2()
+        gone = {k for k in leaving if not isam.valueExists(X(k))}
+        self._live = [k for k in self._live if k not in gone] + [j]
 
 
 def _first_key(factor) -> int:
@@ -637,18 +784,3 @@ def _imu_prediction(j, t_s, nav_pred, est_prev: FrameEstimate, pim) -> FrameEsti
     return FrameEstimate(j, t_s, nav_pred.pose().matrix(), np.asarray(nav_pred.velocity(), float).copy(),
                          est_prev.bias_acc_gyro.copy(), _sym(cov_pose), _sym(cov_vel), _sym(cov_bias),
                          "imu_prediction")
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation R (3, 3) with R a = b for unit vectors a, b (3,)."""
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    s = float(np.linalg.norm(v))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        axis = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(a, [0.0, 1.0, 0.0])
-        return gtsam.Rot3.Rodrigues(axis / np.linalg.norm(axis) * math.pi).matrix()
-    return gtsam.Rot3.Rodrigues(v / s * math.atan2(s, c)).matrix()

@@ -97,6 +97,11 @@ class ImuBuffer:
         self._gyr[self._end:self._end + len(t)] = gyr
         self._end += len(t)
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views t_s (M,), accel_m_s2 (M, 3), gyro_rad_s (M, 3) of the samples held (valid until the next add)."""
+        return (self._t[self._start:self._end], self._acc[self._start:self._end],
+                self._gyr[self._start:self._end])
+
     def discard_before(self, t_s: float) -> None:
         """Drop samples older than t_s, keeping the last one at or before t_s (needed to interpolate at t_s)."""
         t = self._t[self._start:self._end]
@@ -116,13 +121,24 @@ class ImuBuffer:
         inside = t[lo:hi]
         edges = np.concatenate([[t0_s], inside, [t1_s]])
         mid = 0.5 * (edges[:-1] + edges[1:])
-        acc = np.stack([np.interp(mid, t, self._acc[self._start:self._end, i]) for i in range(3)], axis=1)
-        gyr = np.stack([np.interp(mid, t, self._gyr[self._start:self._end, i]) for i in range(3)], axis=1)
-        support = np.concatenate([[t[lo - 1] if lo > 0 else t0_s], inside, [t[hi] if hi < len(t) else t1_s]])
-        spacing = float(np.max(np.diff(support)))
-        # the ends of the support may reach outside [t0, t1]; a gap counts only if longer than the threshold
-        max_gap = spacing if spacing > gap_s else 0.0
-        return ImuSegments(acc, gyr, np.diff(edges), max_gap, len(inside))
+        # only the samples bracketing the interval take part (the same values as interpolating over all of them)
+        a, b = self._start + max(lo - 1, 0), self._start + min(hi + 1, len(t))
+        near = self._t[a:b]
+        acc = np.stack([np.interp(mid, near, self._acc[a:b, i]) for i in range(3)], axis=1)
+        gyr = np.stack([np.interp(mid, near, self._gyr[a:b, i]) for i in range(3)], axis=1)
+        return ImuSegments(acc, gyr, np.diff(edges), max_gap(t, t0_s, t1_s, gap_s), len(inside))
+
+
+def max_gap(t_s: np.ndarray, t0_s: float, t1_s: float, gap_s: float) -> float:
+    """The IMU-gap rule: the longest spacing of the samples t_s (M,) (increasing) that bracket [t0_s, t1_s] (the
+    last one at or before t0_s, those inside, the first one at or after t1_s; an end without a sample counts from
+    the interval's end), if longer than gap_s; else 0."""
+    lo = int(np.searchsorted(t_s, t0_s, side="right"))
+    hi = int(np.searchsorted(t_s, t1_s, side="left"))
+    support = np.concatenate([[t_s[lo - 1] if lo > 0 else t0_s], t_s[lo:hi], [t_s[hi] if hi < len(t_s) else t1_s]])
+    spacing = float(np.max(np.diff(support)))
+    # the ends of the support may reach outside [t0, t1]; a gap counts only if longer than the threshold
+    return spacing if spacing > gap_s else 0.0
 
 
 def preintegrate(params: gtsam.PreintegrationCombinedParams, bias: gtsam.imuBias.ConstantBias,

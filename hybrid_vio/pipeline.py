@@ -1,13 +1,15 @@
 """The hybrid: the network's relative poses and learned covariances as factors in the GTSAM sliding window.
 
-One streaming loop per sequence, frame by frame, causal:
+`run_sequence` streams one recorded sequence, frame by frame and causally, through `hybrid_vio.online.OnlineVio`
+(the one streaming core, also the public API for live use):
     image k and the IMU up to t_k arrive
     network mode : the network's relative pose of pair (k-1, k) is composed onto the previous pose
-    fused mode   : the same relative pose, with its covariance moved into GTSAM's tangent order, becomes a
-                   BetweenFactorPose3 next to the CombinedImuFactor of the interval (chi-square gated)
+    fused mode   : the same relative pose, turned into a factor by the fusion noise model (its covariance in GTSAM's
+                   tangent order), next to the CombinedImuFactor of the interval (chi-square gated)
     imu mode     : the graph with IMU factors only (dead reckoning with priors), the baseline
-The world is the ground truth's world; its gravity vector comes with the sequence (`Sequence.gravity_world_m_s2`),
-so no rotation to a z-up frame is needed. The IMU body is the IMU frame: T_world_body = T_world_cam @ T_cam_imu.
+With `init='gt'` the world is the ground truth's world, its gravity vector from the sequence
+(`Sequence.gravity_world_m_s2`); started without it (static / moving) the world is gravity-aligned, z up, the first
+camera at the origin (`graph.initialization`). The IMU body is the IMU frame: T_world_body = T_world_cam @ T_cam_imu.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ from hybrid_vio.progress import progress_bar
 from hybrid_vio.resources import config_path
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
-from hybrid_vio.windows import imu_for_pair, prepare_image, to_channels
+from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
@@ -97,17 +99,49 @@ def with_imu_gap_rule(graph_config, seq: Sequence):
 
 
 def initial_state(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
-    """T_world_body (4, 4) and v_world (3,) at frame 0 from the ground truth (second-order forward difference)."""
+    """T_world_body (4, 4) and v_world (3,) at frame 0 from the ground truth: the loader's ground-truth velocity
+    where it has one (EuRoC), else the derivative of the parabola through the first three body positions."""
     if seq.gt is None or len(seq) < 3:
         raise HybridVioError(f"sequence {seq.name}: the graph needs ground truth for its first pose (or a static "
                              "start)")
     T_world_body = seq.gt.poses @ seq.calib.T_cam_imu
+    if "velocity_world_m_s" in seq.gt_states:
+        return T_world_body[0], np.asarray(seq.gt_states["velocity_world_m_s"][0], float)
     p = T_world_body[:3, :3, 3]
     t = seq.cam_t_s[:3]
-    # derivative at t0 of the parabola through the first three body positions
     h1, h2 = t[1] - t[0], t[2] - t[0]
     v0 = (-(h1 + h2) / (h1 * h2)) * p[0] + (h2 / (h1 * (h2 - h1))) * p[1] - (h1 / (h2 * (h2 - h1))) * p[2]
     return T_world_body[0], v0
+
+
+def initial_bias(seq: Sequence, config) -> tuple[np.ndarray, str]:
+    """The best IMU bias (6,) [acc, gyro] the data offers at frame 0, and where it came from: the loader's
+    ground-truth biases (EuRoC); else, if the IMU is still over `config.init.static_window_s` before frame 0, its
+    mean gyro (the accelerometer bias cannot be told from tilt at rest: 0); else 0."""
+    states = seq.gt_states
+    if "accel_bias_m_s2" in states and "gyro_bias_rad_s" in states:
+        return np.concatenate([states["accel_bias_m_s2"][0], states["gyro_bias_rad_s"][0]]), "ground-truth bias"
+    if seq.imu is not None:
+        from graph.initialization import stillness
+        t0 = seq.cam_t_s[0]
+        sel = (seq.imu.t_s >= t0 - config.init.static_window_s) & (seq.imu.t_s <= t0)
+        if sel.any() and seq.imu.t_s[sel][-1] - seq.imu.t_s[sel][0] >= config.init.static_window_s * 0.99:
+            still = stillness(seq.imu.t_s[sel], seq.imu.accel_m_s2[sel], seq.imu.gyro_rad_s[sel], config.init,
+                              float(np.linalg.norm(seq.gravity_world_m_s2)))
+            if still.still:
+                gyro = seq.imu.gyro_rad_s[sel].mean(axis=0)
+                return np.concatenate([np.zeros(3), gyro]), "gyro bias from the still IMU before frame 0"
+    return np.zeros(6), "zero bias"
+
+
+def known_start(seq: Sequence, config):
+    """The `online.KnownStart` of `--init gt`: the ground-truth pose and velocity at frame 0, in the ground truth's
+    world (its gravity from the sequence), with the best bias the data offers (`initial_bias`)."""
+    from hybrid_vio.online import KnownStart
+    T0, v0 = initial_state(seq)
+    bias, how = initial_bias(seq, config) if config is not None else (np.zeros(6), "zero bias")
+    return KnownStart(T0, v0, np.asarray(seq.gravity_world_m_s2, float), bias, float(seq.cam_t_s[0]),
+                      f"ground truth at frame 0, {how}")
 
 
 def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
@@ -130,24 +164,28 @@ _REPORTED = weakref.WeakKeyDictionary()
 
 
 class NetworkSource:
-    """Relative-pose measurements from the network: image k is read lazily (resized for the network), and pair
-    (k-1, k) with its IMU goes through the causal window. A missing or unreadable image is a dropped frame (no
-    measurement for its pairs, the window restarts); so is an IMU gap. Missing image files (data sets drop frames
-    on purpose) are counted and reported in one warning by `report`; the first unreadable images get a warning
-    each. content_check: frames that fail `image_has_content` count as dropped too."""
+    """Relative-pose measurements from the network for a `Sequence`, by frame index: image k is read lazily, and
+    pair (k-1, k) with its IMU goes through the network front end that `OnlineVio` uses (`online.NetworkFrontEnd`:
+    resized for the network, causal window). A missing or unreadable image is a dropped frame (no measurement for
+    its pairs, the window restarts); so is an IMU gap (the loader's, and with imu_gap_s the same rule on the
+    samples, as `OnlineVio` applies it live). Missing image files (data sets drop frames on purpose) are counted and
+    reported in one warning by `report`; the first unreadable images get a warning each. content_check: frames that
+    fail `image_has_content` count as dropped too."""
 
-    def __init__(self, net, seq: Sequence, content_check: bool = True):
-        from hybrid_vio.inference import StreamingPredictor
-        self.predictor = StreamingPredictor(net.model, net.variance_scale)
-        v = net.cfg.visual
-        self.seq, self.height, self.width, self.n_imu = seq, v.image_height, v.image_width, net.cfg.inertial.n_imu
-        self.channels = v.image_channels
-        self.content_check = content_check
-        self.blinded = 0  # frames refused as black, saturated or featureless
+    def __init__(self, net, seq: Sequence, content_check: bool = True, imu_gap_s: float | None = None):
+        from hybrid_vio.online import NetworkFrontEnd
+        self.front = NetworkFrontEnd(net, content_check, imu_gap_s)
+        self.seq = seq
         self.skipped = EventCounter()
         self.unreadable = 0
         self._reported = _REPORTED.setdefault(seq.images, set()) if seq.images is not None else set()
-        self.previous = self._image(0)
+        self._imu = None if seq.imu is None else (seq.imu.t_s, seq.imu.accel_m_s2, seq.imu.gyro_rad_s)
+        self.front.measure(float(seq.cam_t_s[0]), self._image(0), self._imu)
+
+    @property
+    def blinded(self) -> int:
+        """Frames refused as black, saturated or featureless."""
+        return self.front.blinded
 
     def _image(self, k: int):
         if self.seq.images is None:
@@ -158,7 +196,7 @@ class NetworkSource:
                 self.skipped.add("frame(s) skipped, image file missing", f"{self.seq.images.paths[k]}, frame {k}")
             return None
         try:
-            image = prepare_image(self.seq.images.read(k), self.height, self.width, self.channels)
+            return self.front.prepare(self.seq.images.read(k))
         except HybridVioError as err:
             if k not in self._reported:
                 self._reported.add(k)
@@ -168,24 +206,11 @@ class NetworkSource:
                 else:
                     self.skipped.add("more frame(s) skipped, image unreadable", str(err))
             return None
-        if self.content_check and not image_has_content(image):
-            self.blinded += 1
-            return None
-        return image
-
-    def _pair_imu(self, k: int) -> np.ndarray | None:
-        if self.seq.imu is None or not self.seq.imu_interval_sampled[k - 1]:  # upsampled IMU is still an input
-            return None
-        return imu_for_pair(self.seq.imu, self.seq.cam_t_s[k - 1], self.seq.cam_t_s[k], self.n_imu)
 
     def measure(self, k: int):
         """(pose6 (6,), variance (6,)) of T_ck-1_ck, or None."""
-        image, imu = self._image(k), self._pair_imu(k)
-        previous, self.previous = self.previous, image
-        if image is None or previous is None or imu is None:
-            self.predictor.reset()
-            return None
-        return self.predictor.push(np.stack([previous, image]), imu)
+        return self.front.measure(float(self.seq.cam_t_s[k]), self._image(k), self._imu,
+                                  bool(self.seq.imu_interval_sampled[k - 1]))  # upsampled IMU is still an input
 
     def report(self) -> None:
         """The warning summary of the frames skipped so far (once per frame and loaded sequence)."""
@@ -209,95 +234,138 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 source=None, measurement_filter=None, fusion_noise=None, on_frame=None) -> RunResult:
-    """Stream one sequence through the chosen mode.
+                 source=None, measurement_filter=None, fusion_noise=None, init=None, on_frame=None) -> RunResult:
+    """Stream one sequence through the chosen mode: a driver of `OnlineVio`, fed in time order (the IMU up to the
+    first sample after each frame, then the frame).
 
     model: a LoadedNetwork, the measurement source of the network / fused modes; or `source`: any object with
-    `measure(k) -> (pose6, variance) | None` for pair (k-1, k) (e.g. OracleSource). measurement_filter: optional
-    callable (k, pose6, variance) -> (pose6, variance) | None between source and graph (fault injection).
-    graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU). fusion_noise: the
-    `FusionNoiseModel` that turns measurements into factors (default: the model's own, else per-frame).
+    `measure(k) -> (pose6, variance) | None` for pair (k-1, k) (e.g. OracleSource, a replay of cached outputs).
+    measurement_filter: optional callable (k, pose6, variance) -> (pose6, variance) | None between source and graph
+    (fault injection). graph_config: an EstimatorConfig (fused / imu; default from the sequence's IMU).
+    fusion_noise: the `FusionNoiseModel` that turns measurements into factors (default: the model's own, else
+    per-frame). init: 'gt' (the ground-truth first state, `known_start`), 'static', 'moving', 'auto' (default:
+    'gt' where the sequence has ground truth, else 'auto') or an `online.KnownStart`. Frames before the graph's
+    first state (a moving start that had to skip frames) get the network's relative poses composed backwards from
+    it (or its pose).
     on_frame: optional callable (k, estimator) after frame k's graph update (graph modes; diagnostics).
     """
+    from hybrid_vio.online import OnlineVio
     if mode not in MODES:
         raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
     if source is None and model is not None and mode != "imu" and seq.images is None:
         raise HybridVioError(f"sequence {seq.name} has no images (no image_0/ or image_2/ folder); mode {mode} needs "
                              "them")
-    if source is None and model is not None and mode != "imu":
-        source = NetworkSource(model, seq)
-    if mode != "imu" and source is None:
+    if mode != "imu" and source is None and model is None:
         raise HybridVioError(f"mode {mode} needs a network checkpoint")
     if mode != "network" and seq.imu is None:
         raise HybridVioError(f"mode {mode} needs IMU data, and sequence {seq.name} has none")
+    init = init or ("gt" if seq.gt is not None else "auto")
+    if init == "gt" and seq.gt is None:
+        raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
+                             "or auto)")
+    if mode != "network":
+        graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
+    if source is None and model is not None and mode != "imu":
+        # one IMU-gap rule for the network in every mode, so that cached network outputs replay as run does
+        gap_s = (graph_config or with_imu_gap_rule(load_graph_config(default_graph_config(seq)), seq)).imu_gap_s
+        source = NetworkSource(model, seq, imu_gap_s=gap_s)
     if fusion_noise is None:
         from hybrid_vio.fusion_noise import PER_FRAME
         fusion_noise = getattr(model, "fusion_noise", None) or PER_FRAME
+    start = known_start(seq, graph_config) if init == "gt" else init
     n = len(seq)
+    t = seq.cam_t_s
     net_pose6, net_var = np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan)
-    estimator = _make_estimator(seq, graph_config) if mode != "network" else None
-    T_body_cam = se3_inverse(seq.calib.T_cam_imu)
+    poses = np.full((n, 4, 4), np.nan)
+    covs = np.full((n, 6, 6), np.nan) if mode != "network" else None
+    smoothed_poses = np.full((n, 4, 4), np.nan) if mode != "network" else None
 
-    poses = np.empty((n, 4, 4))
-    covs = np.full((n, 6, 6), np.nan) if estimator is not None else None
-    T0_body, v0 = initial_state(seq) if seq.gt is not None else (None, None)
-    start = time.perf_counter()
-    if estimator is not None:
-        first = _initialize(estimator, seq, T0_body, v0)
-        poses[0] = first.T_world_body @ T_body_cam
-        covs[0] = first.cov_pose
-    else:
-        poses[0] = seq.gt.poses[0] if seq.gt is not None else np.eye(4)
+    def frame_of(t_s: float) -> int:
+        return int(np.searchsorted(t, t_s - 1e-9))
+
+    def on_estimate(est) -> None:
+        k = frame_of(est.t_s)
+        poses[k] = est.T_world_cam
+        if covs is not None and est.cov_pose_body is not None:
+            covs[k] = est.cov_pose_body
+
+    def on_smoothed(est) -> None:
+        smoothed_poses[frame_of(est.t_s)] = est.T_world_cam
+
+    vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
+                    gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
+                    fusion_noise=fusion_noise, history=True, on_estimate=on_estimate,
+                    on_smoothed=on_smoothed if mode != "network" else None)
+    wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
-    imu_cursor = 0
-    for k in range(1, n):
-        if estimator is not None:
-            imu_cursor = _feed_imu(estimator, seq, imu_cursor, seq.cam_t_s[k])
-        measurement = source.measure(k) if source is not None else None
+    fed = 0
+    for k in range(n):
+        if seq.imu is not None:
+            fed = _feed_imu(vio, seq, fed, t[k])
+        measurement = source.measure(k) if source is not None and k > 0 else None
         if measurement is not None and measurement_filter is not None:
             measurement = measurement_filter(k, *measurement)
         if measurement is not None:
             net_pose6[k - 1], net_var[k - 1] = measurement
-        if estimator is not None:
-            rel = []
-            if measurement is not None and mode == "fused":
-                rel.append(fusion_noise.relative_pose(seq.cam_t_s[k - 1], *measurement))
-            est = estimator.add_frame(float(seq.cam_t_s[k]), rel, imu_valid=bool(seq.imu_interval_valid[k - 1]))
-            if on_frame is not None:
-                on_frame(k, estimator)
-            poses[k] = est.T_world_body @ T_body_cam
-            covs[k] = est.cov_pose
-        if bar is not None:
+        vio.push_frame(float(t[k]), measurement if mode != "imu" else None,
+                       imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
+        if on_frame is not None and vio.estimator is not None and vio.estimator.newest_t_s == t[k]:
+            on_frame(k, vio.estimator)
+        if bar is not None and k > 0:
             bar.update(1)
+    vio.finalize()
+    first = _first_estimated(poses)
+    if first is None:
+        raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
+    _fill_before_start(poses, net_pose6, first)
+    trajectory = _nearest_rotations(t, poses)
     smoothed = None
-    if estimator is None:  # network mode: dead reckoning, constant velocity over pairs without a measurement
-        from hybrid_vio.inference import compose_network_trajectory
-        trajectory = compose_network_trajectory(seq.cam_t_s, net_pose6, poses[0])
-    else:
-        trajectory = _nearest_rotations(seq.cam_t_s, poses)
-        smoothed_states = estimator.finalize()
-        smoothed = Trajectory(seq.cam_t_s, np.stack([s.T_world_body @ T_body_cam for s in smoothed_states]))
-    wall = time.perf_counter() - start
+    if smoothed_poses is not None:
+        _fill_before_start(smoothed_poses, net_pose6, first)
+        smoothed = Trajectory(t, smoothed_poses)
+    wall = time.perf_counter() - wall_start
     if bar is not None:
         bar.close()
     if hasattr(source, "report"):
         source.report()
-    duration = float(seq.cam_t_s[-1] - seq.cam_t_s[0])
+    duration = float(t[-1] - t[0])
     stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
-             "frames_without_content": int(getattr(source, "blinded", 0))}
+             "frames_without_content": int(getattr(source, "blinded", 0)),
+             "init": {"requested": init if isinstance(init, str) else "known", "used": vio.init_used,
+                      "how": vio.init_message,
+                      "frames_before_start": first}}
     gate_log = None
-    if estimator is not None:
-        s = estimator.stats
-        latency = np.array(s.latency_s) * 1e3
+    if vio.estimator is not None:
+        s = vio.estimator.stats
         stats.update(accepted=s.accepted, gated=s.gated, rebuilds=s.rebuilds, imu_gap_intervals=s.imu_gap_intervals,
-                     latency_ms_median=float(np.median(latency)) if len(latency) else None,
-                     latency_ms_p99=float(np.percentile(latency, 99)) if len(latency) else None)
+                     **_latency_stats(s.latency_s))
         gate_log = np.array(s.gate_log, dtype=float).reshape(-1, 4)
+        gate_log[:, :2] += first  # the graph counts frames from its first state
     has_source = source is not None
     return RunResult(seq.name, mode, trajectory, smoothed, covs,
                      net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
+
+
+def _latency_stats(latency_s) -> dict:
+    latency = np.asarray(latency_s, float) * 1e3
+    return {"latency_ms_median": float(np.median(latency)) if len(latency) else None,
+            "latency_ms_p99": float(np.percentile(latency, 99)) if len(latency) else None}
+
+
+def _first_estimated(poses: np.ndarray) -> int | None:
+    ok = np.flatnonzero(np.isfinite(poses).all(axis=(1, 2)))
+    return int(ok[0]) if len(ok) else None
+
+
+def _fill_before_start(poses: np.ndarray, net_pose6: np.ndarray, first: int) -> None:
+    """Frames before the first estimate: the network's relative poses composed backwards from it (a pair without
+    one repeats the pose)."""
+    from hybrid_vio.conventions import pose6_to_matrix
+    for k in range(first - 1, -1, -1):
+        rel = net_pose6[k]
+        poses[k] = poses[k + 1] @ se3_inverse(pose6_to_matrix(rel)) if np.isfinite(rel).all() else poses[k + 1]
 
 
 def _nearest_rotations(t_s, poses) -> Trajectory:
@@ -308,33 +376,10 @@ def _nearest_rotations(t_s, poses) -> Trajectory:
     return Trajectory(t_s, poses)
 
 
-def _make_estimator(seq: Sequence, graph_config):
-    from graph.estimator import SlidingWindowEstimator
-    if graph_config is None:
-        graph_config = load_graph_config(default_graph_config(seq))
-    return SlidingWindowEstimator(with_imu_gap_rule(graph_config, seq), se3_inverse(seq.calib.T_cam_imu),
-                                  seq.gravity_world_m_s2)
-
-
-def _initialize(estimator, seq: Sequence, T0_body, v0):
-    t0 = float(seq.cam_t_s[0])
-    upto = int(np.searchsorted(seq.imu.t_s, t0, side="right"))
-    if T0_body is None:  # no ground truth: a static start on the IMU samples before frame 0
-        if upto < 10:
-            raise HybridVioError(f"sequence {seq.name}: no ground truth and under 10 IMU samples before frame 0 "
-                                 "for a static initialisation")
-        return estimator.initialize_static(seq.imu.t_s[:upto], seq.imu.accel_m_s2[:upto], seq.imu.gyro_rad_s[:upto])
-    if upto:
-        estimator.add_imu(seq.imu.t_s[:upto], seq.imu.accel_m_s2[:upto], seq.imu.gyro_rad_s[:upto])
-    return estimator.initialize(t0, T0_body, v0)
-
-
-def _feed_imu(estimator, seq: Sequence, cursor: int, until_t_s: float) -> int:
-    """Give the estimator the IMU samples after the cursor up to until_t_s (+ one past it, which preintegration
-    needs to cover the interval's end). Returns the new cursor."""
+def _feed_imu(vio, seq: Sequence, cursor: int, until_t_s: float) -> int:
+    """Give `vio` the IMU samples after the cursor up to until_t_s (+ one past it, which preintegration needs to
+    cover the interval's end). Returns the new cursor."""
     end = min(int(np.searchsorted(seq.imu.t_s, until_t_s, side="right")) + 1, len(seq.imu))
-    start = max(cursor, int(np.searchsorted(seq.imu.t_s, seq.cam_t_s[0], side="right")))
-    if end > start:
-        estimator.add_imu(seq.imu.t_s[start:end], seq.imu.accel_m_s2[start:end], seq.imu.gyro_rad_s[start:end])
+    if end > cursor:
+        vio.push_imu(seq.imu.t_s[cursor:end], seq.imu.accel_m_s2[cursor:end], seq.imu.gyro_rad_s[cursor:end])
     return max(end, cursor)
-

@@ -73,16 +73,19 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
 
 
 def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True,
-                  device: str = "cpu") -> dict:
+                  device: str = "cpu", init=None) -> dict:
     from hybrid_vio.datasets import load_sequence
     check_output_dir(out)
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
     model = _model(checkpoint, device) if mode != "imu" else None
     seq = load_sequence(data, seq_name, imu_timing, _channels(model))
+    if init == "gt" and seq.gt is None:
+        raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
+                             "or auto)", path=data)
     result = run_sequence(seq, mode, model=model,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
-                          progress=progress)
+                          progress=progress, init=init)
     summary = summarize(seq, result)
     write_run(out, seq, result, summary)
     return {**summary, "out_dir": str(out)}

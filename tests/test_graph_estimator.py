@@ -50,7 +50,7 @@ class Motion:
 
 
 def make_estimator(config=None):
-    return SlidingWindowEstimator(config or EstimatorConfig(), T_BODY_CAM, GRAVITY)
+    return SlidingWindowEstimator(config or EstimatorConfig(), T_BODY_CAM, GRAVITY, history=True)
 
 
 def run(motion: Motion, est: SlidingWindowEstimator, *, acc=None, gyr=None, t_imu=None, measure=None,
@@ -257,6 +257,37 @@ def test_late_measurement_between_window_frames():
     assert est.add_relative_pose(t[-3], t[-1], m.rel_cam(t[-3], t[-1]), np.diag([1e-6] * 3 + [1e-4] * 3))
     assert not est.add_relative_pose(t[0], t[-1], m.rel_cam(t[0], t[-1]), np.eye(6) * 1e-4)
     assert est.stats.late == 1 and est.stats.accepted == 1
+
+
+def test_without_history_only_the_window_is_kept_and_smoothed_estimates_are_handed_over():
+    """Memory-bounded mode: the estimator holds the window's frames only, keeps no per-update statistics, and
+    hands each frame's smoothed estimate to on_smoothed once, equal to what the history keeps."""
+    m = Motion(duration_s=10.0)
+    with_history = make_estimator()
+    run(m, with_history)
+    kept = with_history.finalize()
+    handed = []
+    bounded = SlidingWindowEstimator(EstimatorConfig(), T_BODY_CAM, GRAVITY, on_smoothed=handed.append)
+    bounded.add_imu(m.t_imu, m.acc, m.gyr)
+    t = m.t_frames
+    bounded.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+    cov = np.diag([SIG_ROT ** 2] * 3 + [SIG_TRANS ** 2] * 3)
+    for k in range(1, len(t)):
+        bounded.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), cov)])
+        assert len(bounded._estimates) == len(bounded._frame_t) <= len(bounded._live) + 1 <= 37
+        np.testing.assert_array_equal(bounded.latest.T_world_body, with_history.online[k].T_world_body)
+    assert bounded.finalize() is None
+    assert [e.index for e in handed] == list(range(len(t)))
+    # smoothed_covariance 'none' (the default): nobody asked for a smoothed covariance, none was computed
+    assert all(e.cov_pose is None and e.cov_vel is None for e in handed)
+    assert all(len(v) == 0 for v in bounded.stats.split_s.values()) and bounded.stats.last_split_s["gtsam_update"] > 0
+    for a, b in zip(handed, kept):
+        np.testing.assert_array_equal(a.T_world_body, b.T_world_body)
+    assert bounded.stats.latency_s == [] and bounded.stats.gate_log == [] and bounded.stats.updates == len(t) - 1
+    assert all(len(v) == 0 for v in bounded.stats.split_s.values())
+    assert len(with_history.stats.latency_s) == len(t) - 1
+    with pytest.raises(ValueError):
+        bounded.smoothed()
 
 
 # ---------------------------------------------------------------- static initialisation

@@ -50,7 +50,7 @@ def test_euroc_whole_clip_static_start_gap_and_flight(clip, config):
     gt_cam = clip.gt.poses
     gt_body_traj = clip.gt.with_frame(T_cam_imu)
     t_init = t_cam[0] + 3.0
-    est = SlidingWindowEstimator(config, np.linalg.inv(T_cam_imu), clip.gravity_world_m_s2)
+    est = SlidingWindowEstimator(config, np.linalg.inv(T_cam_imu), clip.gravity_world_m_s2, history=True)
     static = imu.t_s <= t_init
     e0 = est.initialize_static(imu.t_s[static], imu.accel_m_s2[static], imu.gyro_rad_s[static])
     fed = int(static.sum())
@@ -128,7 +128,7 @@ def test_euroc_flight_from_the_true_state(clip, config):
     gt_body = gt_cam @ T_cam_imu
     v = clip.gt_states["velocity_world_m_s"][sel]
     bias0 = np.concatenate([clip.gt_states["accel_bias_m_s2"][sel][0], clip.gt_states["gyro_bias_rad_s"][sel][0]])
-    est = SlidingWindowEstimator(config, np.linalg.inv(T_cam_imu), clip.gravity_world_m_s2)
+    est = SlidingWindowEstimator(config, np.linalg.inv(T_cam_imu), clip.gravity_world_m_s2, history=True)
     fed = _feed(est, imu, 0, t[0])
     est.initialize(t[0], gt_body[0], v[0], bias0)
     rng = np.random.default_rng(4)

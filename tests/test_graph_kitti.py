@@ -52,7 +52,7 @@ def test_kitti_noise_free_measurements_reproduce_ground_truth(kitti_dir):
     gt_cam = seq.gt.poses[:n]
     T_cam_imu = seq.calib.T_cam_imu
     gt_body = gt_cam @ T_cam_imu
-    est = SlidingWindowEstimator(cfg, np.linalg.inv(T_cam_imu), seq.gravity_world_m_s2)
+    est = SlidingWindowEstimator(cfg, np.linalg.inv(T_cam_imu), seq.gravity_world_m_s2, history=True)
     est.add_imu(seq.imu.t_s, seq.imu.accel_m_s2, seq.imu.gyro_rad_s)
     est.initialize(t[0], gt_body[0], initial_velocity(t, gt_body[:, :3, 3]))
     cov = np.diag([1e-10] * 3 + [1e-8] * 3)

@@ -325,8 +325,14 @@ def test_load_euroc_reads_the_same_sequence(name, convert_variant, source):
 
 
 def test_run_imu_on_the_conversion_gives_the_source_trajectory(source, convert_variant, tmp_path):
+    """Against the source with its ground truth cut to what a bag holds (poses): `run --init gt` starts from the
+    ground truth's velocity and IMU biases where the file has them."""
     _, out = convert_variant("ros1")
-    for data, name in ((source, "src"), (out, "bag")):
+    poses_only = tmp_path / "poses_only"
+    shutil.copytree(source, poses_only, symlinks=True)
+    gt = poses_only / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    _write_rows(gt, [r[:8] for r in _csv_rows(gt)])
+    for data, name in ((poses_only, "src"), (out, "bag")):
         assert main(["run", "--data", str(data), "--mode", "imu", "--out", str(tmp_path / name), "--no-progress"]) == 0
     a, b = (np.loadtxt(tmp_path / name / "trajectory.tum") for name in ("src", "bag"))
     assert a.shape == (N_FRAMES, 8)

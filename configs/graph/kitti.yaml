@@ -12,6 +12,7 @@ imu:
   accel_bias_prior_sigma_m_s2: 0.05
   gyro_bias_prior_sigma_rad_s: 1.0e-4
 lag_s: 3.0
+marginalize_every_s: 0.5             # states leave in 0.5-s blocks: the newest stays at the root, cheap to read
 relinearize_threshold: 0.1
 relinearize_skip: 10
 gate_enabled: true
@@ -22,4 +23,18 @@ init_pos_sigma_m: 1.0e-3
 init_vel_sigma_m_s: 0.05
 gap_noise_inflation: 100.0
 frame_time_tolerance_s: 1.0e-3
-smoothed_covariance: full
+smoothed_covariance: none           # nothing that run writes uses it; full / pose read it for each leaving state
+init:
+  static_window_s: 1.0
+  static_block_s: 0.2
+  # 0.2-s means over 1 s: OXTS at rest with the engine running (07 frames 682-703, 05 2341-2365): 0.002-0.02
+  # m/s^2, 1e-4-1.2e-3 rad/s; cruising straight at 8.6 m/s (00, frame 0): 0.16 m/s^2, 5.5e-3 rad/s
+  static_accel_spread_m_s2: 0.05
+  static_gyro_spread_rad_s: 3.0e-3
+  static_gravity_tolerance: 0.03
+  static_max_speed_m_s: 0.2
+  moving_window_s: 1.0
+  moving_max_window_s: 3.0
+  moving_gravity_tolerance: 0.1
+  moving_min_tilt_sigma_rad: 0.01
+  moving_min_vel_sigma_m_s: 0.1

@@ -17,6 +17,10 @@ def register(subparsers) -> None:
     add_data_arguments(p)
     p.add_argument("--seq", default=None, help="sequence name (KITTI layout: NN); not needed for a EuRoC folder")
     p.add_argument("--mode", choices=("network", "fused", "imu"), default="fused")
+    p.add_argument("--init", choices=("gt", "static", "moving", "auto"), default=None,
+                   help="the first state: from the ground truth (gt, the default where there is one), from a still "
+                        "IMU (static), from the network's first relative poses aligned with the IMU (moving), or "
+                        "whichever the data allows (auto, the default without ground truth)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -40,8 +44,12 @@ def add_data_arguments(p) -> None:
 def run(args) -> int:
     from hybrid_vio.reporting import run_and_write
     summary = run_and_write(Path(args.data), args.seq, args.mode, args.checkpoint, args.graph_config,
-                            args.imu_timing, Path(args.out), progress=not args.no_progress, device=args.device)
+                            args.imu_timing, Path(args.out), progress=not args.no_progress, device=args.device,
+                            init=args.init)
     print(result_line(summary))
+    start = summary["stats"].get("init") or {}
+    if start.get("used"):
+        print(f"start: {start['used']} ({start['how']})")
     print(f"written to {summary['out_dir']}")
     return 0
 

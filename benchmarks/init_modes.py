@@ -1,0 +1,135 @@
+"""Starting without ground truth, against starting from it: fused t_rel with `--init moving` beside `--init gt`, and
+the IMU-bias start on the EuRoC clip.
+
+KITTI layout (`--data`, default the project's KITTI motion 07 09 10 with the shipped KITTI-motion checkpoint): per
+sequence `run --mode fused` twice, from the ground-truth first state (`--init gt`) and from a moving start (the
+network's first relative poses aligned with the IMU, `--init moving`; its world is gravity-aligned with the first
+camera at the origin, which the devkit's relative metrics do not see), plus what `--init auto` chose. Figures:
+devkit t_rel % and r_rel deg/100 m, the ratio moving / gt, and how the moving start went (frames before the start,
+its message).
+
+EuRoC (`--euroc CLIP`): IMU-only runs from frame 0, the drone standing still for its first 4.7 s:
+    zero_bias   the ground-truth pose, velocity from the ground-truth positions, bias 0 (the start before the bias
+                start was fixed)
+    gt          `--init gt` now: ground-truth pose and velocity, the loader's ground-truth biases
+    static      without ground truth (`--init static`): tilt and gyro bias from the still IMU, accelerometer bias 0
+Figures: the drift over the still stretch (translation of (GT_0^-1 GT_k)^-1 (EST_0^-1 EST_k), k the last frame before the image gap, m) and the ATE
+over the clip (m; no alignment for the ground-truth world, SE(3)-aligned for all).
+
+Usage: python benchmarks/init_modes.py [--data DIR --seqs 07 09 10 --checkpoint CKPT] [--euroc CLIP] [--json]
+       [--skip-kitti]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+DEFAULT_DATA = REPO / "data" / "kitti_motion"
+DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
+
+
+def kitti_modes(data: Path, seqs, checkpoint) -> dict:
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.metrics import kitti_relative_errors
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    from hybrid_vio.checkpoint import load_network
+    net = load_network(checkpoint)
+    out = {}
+    for name in seqs:
+        seq = load_sequence(data, name, None)
+        cfg = load_graph_config(default_graph_config(seq, data))
+        row = {}
+        for init in ("gt", "moving", "auto"):
+            r = run_sequence(seq, "fused", model=net, graph_config=cfg, init=init)
+            err = kitti_relative_errors(seq.gt, r.trajectory)
+            row[init] = {"t_rel_pct": err.t_rel_pct, "r_rel_deg_per_100m": err.r_rel_deg_per_100m,
+                         "init": r.stats["init"]}
+        row["moving_over_gt"] = row["moving"]["t_rel_pct"] / row["gt"]["t_rel_pct"]
+        out[name] = row
+    return out
+
+
+def euroc_bias(clip: Path) -> dict:
+    from hybrid_vio.datasets.euroc import load_euroc
+    from hybrid_vio.metrics import ate_rmse, evaluate
+    from hybrid_vio.online import KnownStart
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    seq = load_euroc(clip, with_images=False)
+    cfg = load_graph_config(default_graph_config(seq))
+    without_gt = dataclasses.replace(seq, gt=None, gt_states={})
+    still_end = int(np.argmax(np.diff(seq.cam_t_s)))  # the last frame before the image gap
+    T0 = seq.gt.poses[0] @ seq.calib.T_cam_imu
+    p = (seq.gt.poses[:3] @ seq.calib.T_cam_imu)[:, :3, 3]
+    t = seq.cam_t_s[:3]
+    h1, h2 = t[1] - t[0], t[2] - t[0]
+    v_parabola = (-(h1 + h2) / (h1 * h2)) * p[0] + (h2 / (h1 * (h2 - h1))) * p[1] - (h1 / (h2 * (h2 - h1))) * p[2]
+    zero = KnownStart(T0, v_parabola, seq.gravity_world_m_s2, np.zeros(6), float(seq.cam_t_s[0]),
+                      "ground-truth pose, velocity from positions, bias 0")
+    runs = {"zero_bias": (seq, zero), "gt": (seq, "gt"), "static": (without_gt, "static")}
+    out = {}
+    for name, (s, init) in runs.items():
+        r = run_sequence(s, "imu", graph_config=cfg, init=init)
+        m = evaluate(seq.gt, r.trajectory, 2).as_dict()
+        E = np.linalg.inv(np.linalg.inv(seq.gt.poses[0]) @ seq.gt.poses[still_end]) @ (
+            np.linalg.inv(r.trajectory.poses[0]) @ r.trajectory.poses[still_end])
+        out[name] = {"still_drift_m": float(np.linalg.norm(E[:3, 3])),
+                     "still_s": float(seq.cam_t_s[still_end] - seq.cam_t_s[0]),
+                     "ate_m": float(ate_rmse(seq.gt, r.trajectory)) if s.gt is not None else None,
+                     "ate_se3_m": m["ate_se3_m"], "init": r.stats["init"]}
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=str(DEFAULT_DATA), help="KITTI-layout folder (default: data/kitti_motion)")
+    parser.add_argument("--seqs", nargs="+", default=["07", "09", "10"])
+    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    parser.add_argument("--euroc", default=None, help="a EuRoC clip (e.g. ../shared/data/euroc/V1_01_clip)")
+    parser.add_argument("--skip-kitti", action="store_true", help="only the EuRoC part")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    import torch
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.ERROR)
+    report = {}
+    if not args.skip_kitti:
+        report["kitti"] = kitti_modes(Path(args.data), args.seqs, args.checkpoint)
+    if args.euroc:
+        report["euroc"] = euroc_bias(Path(args.euroc))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    if "kitti" in report:
+        print(f"fused, {args.data}: t_rel % / r_rel deg/100 m")
+        print(f"{'seq':<5}{'--init gt':>18}{'--init moving':>18}{'moving/gt':>11}  moving start; auto chose")
+        for name, row in report["kitti"].items():
+            g, m = row["gt"], row["moving"]
+            print(f"{name:<5}{g['t_rel_pct']:>10.2f} / {g['r_rel_deg_per_100m']:<5.2f}"
+                  f"{m['t_rel_pct']:>10.2f} / {m['r_rel_deg_per_100m']:<5.2f}{row['moving_over_gt']:>11.2f}  "
+                  f"{m['init']['frames_before_start']} frames before it, {m['init']['how']}; "
+                  f"auto: {row['auto']['init']['used']}")
+        ratios = [row["moving_over_gt"] for row in report["kitti"].values()]
+        print(f"mean t_rel: gt {np.mean([r['gt']['t_rel_pct'] for r in report['kitti'].values()]):.2f}, moving "
+              f"{np.mean([r['moving']['t_rel_pct'] for r in report['kitti'].values()]):.2f}; worst ratio "
+              f"{max(ratios):.2f}")
+    if "euroc" in report:
+        print(f"EuRoC {args.euroc}: drift over the still stretch and ATE")
+        for name, row in report["euroc"].items():
+            ate = "-" if row["ate_m"] is None else f"{row['ate_m']:.2f}"
+            print(f"  {name:<13} drift {row['still_drift_m']:7.3f} m in {row['still_s']:.1f} s, ATE {ate:>7} m, "
+                  f"ATE SE(3)-aligned {row['ate_se3_m']:.2f} m  ({row['init']['how']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

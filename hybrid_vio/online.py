@@ -1,0 +1,666 @@
+"""`OnlineVio`: the one streaming core of hybrid-vio, for a robot's loop, a bag, or a recorded sequence.
+
+Push IMU samples and camera images by time, in any interleaving, from a plain loop (no threads):
+
+    vio = OnlineVio("ema_vio.pt", T_cam_imu=T_cam_imu, graph_config="configs/graph/euroc.yaml", init="auto")
+    vio.push_imu(t_s, accel_m_s2, gyro_rad_s)        # one sample, or arrays (M,), (M, 3), (M, 3)
+    estimate = vio.push_image(t_s, image)              # a VioEstimate, or None while initialising
+
+What happens to a frame: its image is converted to what the network takes (grey or RGB) and resized; once the IMU has
+reached the frame's time (a sample at or after it: preintegration and the network both need the interval's end),
+the network predicts the relative pose of the pair (previous frame, this frame) with its variance, the fusion
+noise model turns it into a graph factor, and the sliding-window graph adds the frame's state next to the IMU
+preintegration of the interval. A frame whose IMU has not arrived waits (its estimate then comes from the
+`push_imu` call that completes it, and through `on_estimate`). Input that goes back in time or repeats a time is
+dropped with a warning; so are IMU samples that are not finite.
+
+Modes: 'fused' (network + graph; the default with a checkpoint), 'imu' (the graph with IMU factors only; the
+default without one), 'network' (the network's relative poses composed, no graph).
+
+Initialisation (`init`): a `KnownStart` (ground truth or an external fix, in its own world), or without one the
+world is gravity-aligned, z up, with the first camera at the origin (`graph.initialization`):
+    'static'  the IMU over `init.static_window_s` up to the deciding frame must be still (spreads of 0.1-s means
+              below the graph config's thresholds, and the network's speed if measured); refused with a
+              HybridVioError otherwise. Gravity direction and gyro bias from the still stretch.
+    'moving'  the network's first relative poses (metric) aligned with IMU preintegration (VINS-Mono's linear
+              alignment with the scale known): gravity direction and velocity.
+    'auto'    'static' if the data is still, else 'moving' (fused mode), and says which (`init_used`,
+              `init_message`, an INFO log line).
+Frames seen while initialising are replayed into the graph once it starts, so they get estimates too (through
+`on_estimate` and `history`); the graph's first state is the first frame of the still or aligned stretch.
+
+Memory: bounded by the window; history only where asked (`history=True`: every online estimate in `history`;
+`smoothed=True`: every smoothed estimate, returned by `finalize()`; or the `on_estimate` / `on_smoothed`
+callbacks).
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
+from hybrid_vio.errors import HybridVioError
+
+log = logging.getLogger(__name__)
+
+MODES = ("fused", "imu", "network")
+INIT_MODES = ("static", "moving", "auto")
+
+
+@dataclass(frozen=True)
+class KnownStart:
+    """A known first state: T_world_body (4, 4) (body = IMU frame), v_world_m_s (3,), gravity_world_m_s2 (3,) the
+    gravity vector in that world, bias_acc_gyro (6,) [acc m/s^2, gyro rad/s] (None: zero), t_s the time it holds at
+    (None: the first frame; earlier frames are dropped)."""
+
+    T_world_body: np.ndarray
+    v_world_m_s: np.ndarray
+    gravity_world_m_s2: np.ndarray
+    bias_acc_gyro: np.ndarray | None = None
+    t_s: float | None = None
+    how: str = "known start"
+
+
+@dataclass(frozen=True)
+class VioEstimate:
+    """The estimate of one frame.
+
+    t_s: frame time; T_world_cam (4, 4): the camera in the world; cov_pose (6, 6): covariance of xi in
+    `T_world_cam * Exp(xi)` (right perturbation, camera frame), order [rotation rad, translation m] (GTSAM's);
+    T_world_body, cov_pose_body: the same for the IMU body; v_world_m_s (3,) world frame; bias_acc_gyro (6,)
+    [accelerometer m/s^2, gyro rad/s]; initialized: the graph (or, in network mode, the composition) is running;
+    mode: 'fused', 'imu' or 'network'; source: 'smoother', 'imu_prediction' (the smoother failed on this frame and
+    the IMU carried it), 'network' (network mode); smoothed: a smoothed estimate (after the frame left the
+    window) rather than an online one; measurement_offset (6,) [rot, trans] camera frame: the graph's estimate of
+    the slowly varying error of the relative pose that ended at this frame (correlated fusion noise models only).
+    In network mode the covariances, velocity and biases are None.
+    """
+
+    t_s: float
+    T_world_cam: np.ndarray
+    cov_pose: np.ndarray | None
+    T_world_body: np.ndarray
+    cov_pose_body: np.ndarray | None
+    v_world_m_s: np.ndarray | None
+    bias_acc_gyro: np.ndarray | None
+    initialized: bool
+    mode: str
+    source: str
+    smoothed: bool = False
+    measurement_offset: np.ndarray | None = None
+
+
+def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
+    """A camera image as the project's images are: uint8 grey (H, W) or RGB (H, W, 3). Takes grey (H, W) or
+    (H, W, 1), colour (H, W, 3) in `color_order` ('rgb', the project's order, or 'bgr' as OpenCV reads) or (H, W, 4)
+    with alpha; uint8, uint16 (full range) or float in [0, 1]."""
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    elif np.issubdtype(image.dtype, np.floating):
+        image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        image = image[:, :, :3]
+        if color_order == "bgr":
+            image = image[:, :, ::-1]
+        return np.ascontiguousarray(image)
+    if image.ndim != 2 or min(image.shape) < 1:
+        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    return image
+
+
+def pair_imu(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, t0: float, t1: float, n_imu: int) -> np.ndarray:
+    """The network's IMU input (n_imu, 6) [accel, gyro] of pair [t0, t1]: n_imu evenly spaced instants, both ends
+    included, linearly interpolated (`hybrid_vio.windows.imu_for_pair` on arrays)."""
+    t = np.linspace(t0, t1, n_imu)
+    return np.stack([np.interp(t, t_s, accel[:, i]) for i in range(3)]
+                    + [np.interp(t, t_s, gyro[:, i]) for i in range(3)], axis=1)
+
+
+class NetworkFrontEnd:
+    """The network between frames: per frame, its grey image resized for the network (or None: a dropped,
+    unreadable or blinded frame); per pair (previous frame, this frame) with both images, IMU samples covering it
+    and no IMU gap, the relative pose and its variance through the causal window of `StreamingPredictor`. Anything
+    else gives no measurement and restarts the window.
+
+    content_check: frames failing `pipeline.image_has_content` count as dropped (counted in `blinded`).
+    imu_gap_s: with a value, a pair whose IMU has a gap longer than that (`graph.imu.max_gap`, the graph's rule)
+    gets no measurement; None: only the caller's imu_valid flag counts."""
+
+    def __init__(self, net, content_check: bool = True, imu_gap_s: float | None = None, color_order: str = "rgb"):
+        from hybrid_vio.inference import StreamingPredictor
+        self.predictor = StreamingPredictor(net.model, net.variance_scale)
+        v = net.cfg.visual
+        self.height, self.width, self.n_imu = v.image_height, v.image_width, net.cfg.inertial.n_imu
+        self.channels = v.image_channels
+        self.content_check, self.imu_gap_s, self.color_order = content_check, imu_gap_s, color_order
+        self.blinded = 0
+        self.previous: tuple[float, np.ndarray | None] | None = None
+
+    def prepare(self, image: np.ndarray | None) -> np.ndarray | None:
+        """uint8 (height, width) grey or (height, width, 3) RGB, as the network takes it, or None (no image, or no
+        content)."""
+        from hybrid_vio.pipeline import image_has_content
+        from hybrid_vio.windows import prepare_image
+        if image is None:
+            return None
+        image = prepare_image(camera_image(image, self.color_order), self.height, self.width, self.channels)
+        if self.content_check and not image_has_content(image):
+            self.blinded += 1
+            return None
+        return image
+
+    def skip(self, t_s: float) -> None:
+        """A frame without image at t_s: no pair spans it."""
+        self.previous = (float(t_s), None)
+        self.predictor.reset()
+
+    def measure(self, t_s: float, prepared: np.ndarray | None, imu, imu_valid: bool = True):
+        """(pose6 (6,), variance (6,)) of T_c(prev)_c(this), or None. imu: (t_s (M,), accel (M, 3), gyro (M, 3))
+        covering the pair, or None."""
+        from graph.imu import max_gap
+        previous, self.previous = self.previous, (float(t_s), prepared)
+        usable = prepared is not None and previous is not None and previous[1] is not None and imu_valid \
+            and imu is not None and len(imu[0]) > 0
+        if usable and self.imu_gap_s is not None:
+            usable = max_gap(imu[0], previous[0], t_s, self.imu_gap_s) == 0.0
+        if not usable:
+            self.predictor.reset()
+            return None
+        inputs = pair_imu(imu[0], imu[1], imu[2], previous[0], float(t_s), self.n_imu)
+        return self.predictor.push(np.stack([previous[1], prepared]), inputs)
+
+
+@dataclass
+class _Frame:
+    t_s: float
+    image: np.ndarray | None         # prepared for the network
+    measurement: object | None       # given from outside: (pose6, var) or graph.estimator.RelativePose
+    external: bool
+    imu_valid: bool
+
+
+class OnlineVio:
+    """The streaming estimator (see the module docstring).
+
+    checkpoint: a network checkpoint path (loaded on `device`) or a loaded network (`hybrid_vio.checkpoint.
+    LoadedNetwork`), or None.
+    T_cam_imu (4, 4): IMU-frame points into the camera frame. graph_config: an `EstimatorConfig`, a YAML path, or
+    None (the defaults of `graph.config`, a MEMS IMU). init: 'static', 'moving', 'auto' or a `KnownStart`.
+    mode: 'fused', 'imu' or 'network' (default: fused with a checkpoint, imu without). fusion_noise: the
+    `FusionNoiseModel` of the network's factors (default: the checkpoint's, else per-frame).
+    history / smoothed: keep every online / smoothed estimate (`history`, `finalize()`; history also keeps the
+    graph's per-update statistics, `estimator.stats`: latency, its split, gate decisions); on_estimate /
+    on_smoothed: callables given each VioEstimate as it is made. content_check: refuse black, saturated or
+    featureless images. color_order: of colour images, 'rgb' (the project's) or 'bgr' (OpenCV's).
+    max_pending_frames: frames waiting for their IMU beyond this many are processed with what there is (the graph
+    treats missing IMU as a gap).
+    gravity_m_s2: gravity's magnitude in a world started without a known start (default
+    `hybrid_vio.sequence.GRAVITY_M_S2`). imu_period_s: the IMU's nominal sample period; the graph's IMU-gap
+    threshold follows from it by the loaders' rule (`hybrid_vio.sanitize.imu_gap_threshold_s`); without it, from the
+    median spacing of the first 20 samples. A graph config given as an `EstimatorConfig` keeps its own imu_gap_s.
+    """
+
+    def __init__(self, checkpoint=None, *, T_cam_imu: np.ndarray, graph_config=None, init="auto",
+                 mode: str | None = None, fusion_noise=None, history: bool = False, smoothed: bool = False,
+                 on_estimate: Callable[[VioEstimate], None] | None = None,
+                 on_smoothed: Callable[[VioEstimate], None] | None = None, content_check: bool = True,
+                 color_order: str = "rgb", max_pending_frames: int = 16, gravity_m_s2: float | None = None,
+                 imu_period_s: float | None = None, device: str = "cpu"):
+        net = _load_network(checkpoint, device)
+        self.mode = mode or ("fused" if net is not None else "imu")
+        if self.mode not in MODES:
+            raise HybridVioError(f"unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
+        if isinstance(init, str) and init not in INIT_MODES:
+            raise HybridVioError(f"unknown initialisation {init!r}; allowed: {', '.join(INIT_MODES)} or a KnownStart"
+                                 " (the CLI's 'gt')")
+        if not isinstance(init, (str, KnownStart)):
+            raise HybridVioError(f"init must be one of {', '.join(INIT_MODES)} or a KnownStart, got {init!r}")
+        if color_order not in ("bgr", "rgb"):
+            raise HybridVioError(f"color_order must be 'bgr' or 'rgb', got {color_order!r}")
+        T = np.asarray(T_cam_imu, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise HybridVioError(f"T_cam_imu must be a finite 4x4 matrix, got shape {T.shape}")
+        self.T_cam_imu = T
+        self.T_body_cam = se3_inverse(T)
+        self._Ad_cam_body = adjoint(T)
+        from hybrid_vio.sequence import GRAVITY_M_S2
+        self.gravity_m_s2 = float(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2)
+        self.config = _graph_config(graph_config)
+        # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
+        self._gap_from_rate = not _is_config_object(graph_config)
+        if self._gap_from_rate and imu_period_s is not None:
+            self._apply_gap_rule(imu_period_s)
+        self.init_requested = init if isinstance(init, str) else "known"
+        self._known = init if isinstance(init, KnownStart) else None
+        self._init_mode = init if isinstance(init, str) else None
+        if self.mode == "imu" and self._init_mode == "moving":
+            raise HybridVioError("a moving start needs relative poses (a network or measurements): not in IMU-only "
+                                 "mode; use init 'static' or a known start")
+        if fusion_noise is None:
+            from hybrid_vio.fusion_noise import PER_FRAME
+            fusion_noise = getattr(net, "fusion_noise", None) or PER_FRAME
+        self.fusion_noise = fusion_noise
+        self._front = (NetworkFrontEnd(net, content_check, self.config.imu_gap_s, color_order)
+                       if net is not None and self.mode != "imu" else None)
+        self.history: list[VioEstimate] | None = [] if history else None
+        self._smoothed: list[VioEstimate] | None = [] if smoothed else None
+        self._on_estimate, self._on_smoothed = on_estimate, on_smoothed
+        self.max_pending_frames = int(max_pending_frames)
+
+        from graph.imu import ImuBuffer
+        self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
+        self._pending: deque[_Frame] = deque()
+        self._init_frames: list[tuple[_Frame, object]] = []   # (frame, measurement) seen before the start
+        self._last_frame_t = -np.inf
+        self.estimator = None
+        self.init_used: str | None = None
+        self.init_message = ""
+        self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
+        self._net_last = np.zeros(6)
+        self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_order": 0,
+                       "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0}
+        self._skipped_before_imu = False
+        self._latest: VioEstimate | None = None
+        self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
+
+    # ------------------------------------------------------------------ input
+    def push_imu(self, t_s, accel_m_s2, gyro_rad_s) -> list[VioEstimate]:
+        """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
+        (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        acc = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3) if np.size(accel_m_s2) else np.zeros((0, 3))
+        gyr = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3) if np.size(gyro_rad_s) else np.zeros((0, 3))
+        if t.ndim != 1 or acc.shape != (len(t), 3) or gyr.shape != (len(t), 3):
+            raise HybridVioError(f"IMU samples must be t (M,), accel (M, 3), gyro (M, 3); got {t.shape}, "
+                                 f"{np.shape(accel_m_s2)}, {np.shape(gyro_rad_s)}")
+        finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
+        t_f = np.where(finite, t, -np.inf)
+        before = np.maximum.accumulate(np.concatenate([[self._imu.last_t_s], t_f]))[:-1]
+        ordered = finite & (t > before)
+        n_nan, n_order = int((~finite).sum()), int((finite & ~ordered).sum())
+        if n_nan or n_order:
+            self.counts["imu_dropped_not_finite"] += n_nan
+            self.counts["imu_dropped_out_of_order"] += n_order
+            log.warning("dropped %d of %d IMU samples (%d not finite, %d not after the previous sample)",
+                        n_nan + n_order, len(t), n_nan, n_order)
+        if ordered.any():
+            t, acc, gyr = t[ordered], acc[ordered], gyr[ordered]
+            self._imu.add(t, acc, gyr)
+            if self._gap_from_rate and len(self._imu) >= 20 and self.estimator is None and self._net_pose is None:
+                self._apply_gap_rule(float(np.median(np.diff(self._imu.arrays()[0][-20:]))))
+            self.counts["imu_samples"] += len(t)
+            if self.estimator is not None:
+                self.estimator.add_imu(t, acc, gyr)
+            self._trim_imu()
+        return self._drain()
+
+    def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
+        """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
+        image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
+        this frame's estimate, or None while initialising or while its IMU has not arrived."""
+        t = float(t_s)
+        if not self._accept_frame_time(t):
+            return None
+        prepared = self._front.prepare(image) if self._front is not None else None
+        return self._push(_Frame(t, prepared, None, False, bool(imu_valid)))
+
+    def push_frame(self, t_s: float, measurement=None, imu_valid: bool = True) -> VioEstimate | None:
+        """A frame at t_s with a relative pose from outside instead of an image: measurement is the pair (previous
+        frame, this frame) as (pose6 (6,), variance (6,)) of T_c(prev)_c(this) in the network's convention (turned
+        into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
+        only). Returns as `push_image`."""
+        t = float(t_s)
+        if not self._accept_frame_time(t):
+            return None
+        return self._push(_Frame(t, None, measurement, True, bool(imu_valid)))
+
+    def finalize(self) -> list[VioEstimate] | None:
+        """Process the frames still waiting for IMU, hand over the smoothed estimates of the frames still in the
+        window, and return every smoothed estimate if made with smoothed=True (else None)."""
+        while self._pending:
+            self._process(self._pending.popleft())
+        if self.estimator is not None:
+            self.estimator.finalize()
+        return list(self._smoothed) if self._smoothed is not None else None
+
+    @property
+    def initialized(self) -> bool:
+        return self.estimator is not None or self._net_pose is not None
+
+    @property
+    def latest(self) -> VioEstimate | None:
+        """The newest frame's online estimate."""
+        return self._latest
+
+    def _apply_gap_rule(self, period_s: float) -> None:
+        import dataclasses
+
+        from hybrid_vio.sanitize import imu_gap_threshold_s
+        self.config = dataclasses.replace(self.config, imu_gap_s=imu_gap_threshold_s(period_s))
+        if self._front is not None:
+            self._front.imu_gap_s = self.config.imu_gap_s
+        self._gap_from_rate = False
+
+    # ------------------------------------------------------------------ frames
+    def _accept_frame_time(self, t: float) -> bool:
+        if not np.isfinite(t):
+            log.warning("dropped a frame with time %r (not finite)", t)
+            self.counts["frames_dropped_out_of_order"] += 1
+            return False
+        if t <= self._last_frame_t:
+            what = "repeats" if t == self._last_frame_t else "is before"
+            log.warning("dropped the frame at t=%.6f s: it %s the previous frame's time %.6f s", t, what,
+                        self._last_frame_t)
+            self.counts["frames_dropped_out_of_order"] += 1
+            return False
+        self._last_frame_t = t
+        self.counts["frames"] += 1
+        return True
+
+    def _push(self, frame: _Frame) -> VioEstimate | None:
+        self._pending.append(frame)
+        done = self._drain()
+        return done[-1] if done and done[-1].t_s == frame.t_s else None
+
+    def _needs_imu(self, frame: _Frame) -> bool:
+        return self.mode != "network" or not frame.external
+
+    def _drain(self) -> list[VioEstimate]:
+        out = []
+        while self._pending:
+            frame = self._pending[0]
+            if self._needs_imu(frame) and self._imu.last_t_s < frame.t_s \
+                    and len(self._pending) <= self.max_pending_frames:
+                break
+            self._pending.popleft()
+            est = self._process(frame)
+            if est is not None:
+                out.append(est)
+        return out
+
+    def _process(self, frame: _Frame) -> VioEstimate | None:
+        if frame.external:
+            measurement = frame.measurement
+            if self._front is not None:
+                self._front.skip(frame.t_s)  # a frame without image: the network's next pair must not span it
+        elif self._front is not None:
+            measurement = self._front.measure(frame.t_s, frame.image, self._imu.arrays() if len(self._imu) else None,
+                                              frame.imu_valid)
+        else:
+            measurement = None
+        if self.mode == "network":
+            return self._network_step(frame.t_s, measurement)
+        if self.estimator is None:
+            return self._init_step(frame, measurement)
+        return self._graph_step(frame.t_s, measurement, frame.imu_valid)
+
+    def _graph_step(self, t_s: float, measurement, imu_valid: bool) -> VioEstimate:
+        rel = []
+        if measurement is not None and self.mode == "fused":
+            rel.append(self._relative_pose(self.estimator.newest_t_s, measurement))
+        est = self.estimator.add_frame(t_s, rel, imu_valid=imu_valid)
+        self._trim_imu()
+        return self._deliver(est)
+
+    def _relative_pose(self, t_prev: float, measurement):
+        from graph.estimator import RelativePose
+        if isinstance(measurement, RelativePose):
+            return measurement
+        pose6, var = measurement
+        return self.fusion_noise.relative_pose(t_prev, pose6, var)
+
+    def _network_step(self, t_s: float, measurement) -> VioEstimate:
+        """Dead reckoning of the network: a pair without a measurement repeats the last one (constant velocity),
+        as `inference.compose_network_trajectory`."""
+        from hybrid_vio.trajectory import nearest_rotation
+        if self._net_pose is None:
+            self._net_pose = (self._known.T_world_body @ self.T_body_cam) if self._known is not None else np.eye(4)
+            self.init_used, self.init_message = ("known", self._known.how) if self._known is not None else \
+                ("identity", "network mode: the first camera at the world origin")
+        else:
+            if measurement is not None:
+                self._net_last = _pose6(measurement)
+            pose = self._net_pose @ pose6_to_matrix(self._net_last)
+            pose[:3, :3] = nearest_rotation(pose[:3, :3])
+            self._net_pose = pose
+        est = VioEstimate(t_s, self._net_pose.copy(), None, self._net_pose @ self.T_cam_imu, None, None, None, True,
+                          "network", "network")
+        return self._emit(est)
+
+    # ------------------------------------------------------------------ start
+    def _init_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        if self._known is not None:
+            return self._known_step(frame, measurement)
+        if len(self._imu) == 0 or frame.t_s < self._imu.first_t_s:
+            if not self._skipped_before_imu:
+                log.warning("frames before the first IMU sample are skipped (the start needs the IMU)")
+                self._skipped_before_imu = True
+            self.counts["frames_before_start"] += 1
+            return None
+        self._init_frames.append((frame, measurement))
+        if self._init_mode in ("static", "auto"):
+            return self._try_static()
+        return self._try_moving()
+
+    def _known_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        k = self._known
+        tol = self.config.frame_time_tolerance_s
+        if k.t_s is not None and frame.t_s < k.t_s - tol:
+            self.counts["frames_before_start"] += 1
+            return None
+        if k.t_s is not None and frame.t_s > k.t_s + tol:
+            raise HybridVioError(f"the known start is at t={k.t_s:.6f} s but the first frame after it is at "
+                                 f"t={frame.t_s:.6f} s")
+        self.init_used, self.init_message = "known", k.how
+        return self._start_graph(frame.t_s, k.T_world_body, k.v_world_m_s, k.bias_acc_gyro, None,
+                                 k.gravity_world_m_s2, [])
+
+    def _try_static(self) -> VioEstimate | None:
+        """Decide on a still start once the IMU covers the window; the moving start takes over in 'auto'."""
+        from graph.initialization import static_start, stillness
+        cfg = self.config.init
+        frames = [f for f, _ in self._init_frames]
+        t0, tk = frames[0].t_s, frames[-1].t_s
+        if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9:
+            self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            return None  # not enough IMU yet
+        t, acc, gyr = self._imu.arrays()
+        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
+        still = stillness(t[sel], acc[sel], gyr[sel], cfg, self.gravity_m_s2)
+        speed = self._median_speed()
+        why = still.describe(cfg)
+        if speed is not None:
+            why += f", relative poses' median speed {speed:.3g} m/s (still below {cfg.static_max_speed_m_s:g})"
+        if still.still and (speed is None or speed < cfg.static_max_speed_m_s):
+            start = static_start(acc[sel], gyr[sel], self.T_body_cam, self.config, self.gravity_m_s2)
+            self.init_used = "static"
+            self.init_message = f"{start.how}; {why}"
+            if self.init_requested == "auto":
+                log.info("initialisation: auto chose a still start (%s)", why)
+            return self._start_from(start, 0)
+        if self._init_mode == "static":
+            raise HybridVioError(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
+        if self.mode != "fused":
+            raise HybridVioError(f"no known start and the IMU is not still at t={tk:.3f} s ({why}): without "
+                                 "relative poses only a still start is possible (or a known one, --init gt)")
+        log.info("initialisation: auto found the start moving (%s); aligning the first relative poses with the IMU",
+                 why)
+        self._init_mode = "moving"
+        return self._try_moving()
+
+    def _median_speed(self) -> float | None:
+        speeds = []
+        for (a, _), (b, m) in zip(self._init_frames[:-1], self._init_frames[1:]):
+            T_rel = self._measurement_matrix(m)
+            if T_rel is not None:
+                speeds.append(np.linalg.norm(T_rel[0][:3, 3]) / (b.t_s - a.t_s))
+        return float(np.median(speeds)) if speeds else None
+
+    def _measurement_matrix(self, m):
+        """(T_ci_cj (4, 4), covariance of its translation (3, 3)) of a measurement, or None."""
+        from graph.estimator import RelativePose
+        if m is None:
+            return None
+        if isinstance(m, RelativePose):
+            R = m.T_ci_cj[:3, :3]
+            cov = m.cov + (m.bias_cov if m.bias_cov is not None else 0.0)
+            return m.T_ci_cj, R @ cov[3:, 3:] @ R.T
+        pose6, var = m
+        var = self.fusion_noise.marginal_variance(var)
+        return pose6_to_matrix(pose6), np.diag(np.asarray(var, float)[:3])
+
+    def _try_moving(self) -> VioEstimate | None:
+        """Align the last run of frames whose pairs all have relative poses, once it is long enough."""
+        from graph.initialization import align_moving
+        cfg = self.config.init
+        self._keep_measured_run()
+        frames = [f for f, _ in self._init_frames]
+        span = frames[-1].t_s - frames[0].t_s
+        if span < cfg.moving_window_s - 1e-9 or len(frames) < 3:
+            return None
+        mats = [self._measurement_matrix(m) for _, m in self._init_frames[1:]]
+        rel = np.stack([m[0] for m in mats])
+        cov = np.stack([m[1] for m in mats])
+        alignment = align_moving(np.array([f.t_s for f in frames]), rel, cov, self._imu, self.T_body_cam,
+                                 self.config, self.gravity_m_s2)
+        if alignment.start is None:
+            if span >= cfg.moving_max_window_s - 1e-9:
+                log.info("moving start: the alignment of %.2f s from t=%.3f s is not consistent (%s); trying from "
+                         "the next frame", span, frames[0].t_s, alignment.reason)
+                self._init_frames = self._init_frames[1:]
+                self.counts["frames_before_start"] += 1
+            return None
+        self.init_used = "moving"
+        self.init_message = alignment.start.how
+        if self.init_requested == "auto":
+            log.info("initialisation: %s", alignment.start.how)
+        return self._start_from(alignment.start, 0)
+
+    def _keep_measured_run(self) -> None:
+        """Keep in the start buffer only the last run of frames whose pairs all have measurements (and valid IMU):
+        frames before it can never be part of one."""
+        first = len(self._init_frames) - 1
+        while first > 0 and self._init_frames[first][1] is not None and self._init_frames[first][0].imu_valid:
+            first -= 1
+        if first > 0:
+            self.counts["frames_before_start"] += first
+            self._init_frames = self._init_frames[first:]
+
+    def _drop_old_init_frames(self, keep_s: float) -> None:
+        if not self._init_frames:
+            return
+        tk = self._init_frames[-1][0].t_s
+        while len(self._init_frames) > 1 and tk - self._init_frames[0][0].t_s > keep_s:
+            self._init_frames.pop(0)
+            self.counts["frames_before_start"] += 1
+
+    def _start_from(self, start, first: int) -> VioEstimate:
+        self.counts["frames_before_start"] += first
+        frames = self._init_frames[first:]
+        self._init_frames = []
+        f0 = frames[0][0]
+        return self._start_graph(f0.t_s, start.T_world_body, start.v_world_m_s, start.bias_acc_gyro,
+                                 (start.cov_pose, start.cov_vel, start.cov_bias), start.gravity_world_m_s2,
+                                 frames[1:])
+
+    def _start_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, replay) -> VioEstimate:
+        from graph.estimator import SlidingWindowEstimator
+        self.estimator = SlidingWindowEstimator(
+            self.config, self.T_body_cam, np.asarray(gravity, float), history=self.history is not None,
+            on_smoothed=self._smoothed_hook if (self._smoothed is not None or self._on_smoothed) else None)
+        t, acc, gyr = self._imu.arrays()
+        if len(t):
+            self.estimator.add_imu(t.copy(), acc.copy(), gyr.copy())
+        kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
+        est = self._deliver(self.estimator.initialize(t0, T_world_body, v_world, bias, **kwargs))
+        for frame, measurement in replay:
+            est = self._graph_step(frame.t_s, measurement, frame.imu_valid)
+        return est
+
+    # ------------------------------------------------------------------ output
+    def _trim_imu(self) -> None:
+        """Keep the raw IMU that the network's next pair and the start still need: after the start, from the newest
+        frame on; before it, from a still window before the first frame waiting (or, before any frame, the last
+        `imu_lookback_s`)."""
+        if self.estimator is not None or self._net_pose is not None:
+            newest = self.estimator.newest_t_s if self.estimator is not None else self._latest.t_s
+            self._imu.discard_before(newest)
+            return
+        cfg = self.config.init
+        if self._init_frames:
+            first = self._init_frames[0][0].t_s
+        elif self._pending:
+            first = self._pending[0].t_s
+        else:
+            first = self._imu.last_t_s - max(self.imu_lookback_s, cfg.static_window_s)
+        self._imu.discard_before(first - cfg.static_window_s - cfg.static_block_s)
+
+    def _deliver(self, est) -> VioEstimate:
+        return self._emit(self._to_vio(est, smoothed=False))
+
+    def _to_vio(self, est, smoothed: bool) -> VioEstimate:
+        cov_cam = None
+        if est.cov_pose is not None:
+            cov_cam = self._Ad_cam_body @ est.cov_pose @ self._Ad_cam_body.T
+            cov_cam = 0.5 * (cov_cam + cov_cam.T)
+        return VioEstimate(est.t_s, est.T_world_body @ self.T_body_cam, cov_cam, est.T_world_body, est.cov_pose,
+                           est.v_world_m_s, est.bias_acc_gyro, True, self.mode, est.source, smoothed,
+                           est.measurement_offset)
+
+    def _emit(self, est: VioEstimate) -> VioEstimate:
+        self._latest = est
+        if self.history is not None:
+            self.history.append(est)
+        if self._on_estimate is not None:
+            self._on_estimate(est)
+        return est
+
+    def _smoothed_hook(self, est) -> None:
+        vio = self._to_vio(est, smoothed=True)
+        if self._smoothed is not None:
+            self._smoothed.append(vio)
+        if self._on_smoothed is not None:
+            self._on_smoothed(vio)
+
+
+def _pose6(measurement) -> np.ndarray:
+    """The pose 6-vector (6,) of a (pose6, var) pair or of a `graph.estimator.RelativePose`."""
+    from graph.estimator import RelativePose
+    if isinstance(measurement, RelativePose):
+        from hybrid_vio.conventions import matrix_to_pose6
+        return matrix_to_pose6(np.asarray(measurement.T_ci_cj, float))
+    return np.asarray(measurement[0], float)
+
+
+def _load_network(checkpoint, device):
+    if checkpoint is None:
+        return None
+    if isinstance(checkpoint, (str, Path)):
+        from hybrid_vio.checkpoint import load_network
+        return load_network(checkpoint, device)
+    return checkpoint
+
+
+def _is_config_object(graph_config) -> bool:
+    from graph.config import EstimatorConfig
+    return isinstance(graph_config, EstimatorConfig)
+
+
+def _graph_config(graph_config):
+    from graph.config import EstimatorConfig
+    if graph_config is None:
+        return EstimatorConfig()
+    if isinstance(graph_config, EstimatorConfig):
+        return graph_config
+    from hybrid_vio.pipeline import load_graph_config
+    return load_graph_config(Path(graph_config))

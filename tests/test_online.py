@@ -1,0 +1,241 @@
+"""hybrid_vio.OnlineVio, the streaming core: a sequence streamed by hand (IMU in chunks, images late, of another
+size, in colour) gives `run`'s trajectory; input out of order, repeated or not finite is dropped with a warning and
+changes nothing; images of any size and kind reach the network as the loader's would; without history the memory
+stays that of the window."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import gtsam
+import numpy as np
+import pytest
+
+from graph.config import EstimatorConfig
+from graph.estimator import RelativePose
+from hybrid_vio import OnlineVio
+from hybrid_vio.config import from_dict
+from hybrid_vio.datasets.kitti import load_kitti_odometry
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.online import KnownStart, NetworkFrontEnd, camera_image
+from hybrid_vio.pipeline import default_graph_config, known_start, load_graph_config, run_sequence, with_imu_gap_rule
+from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+from hybrid_vio.synthetic.generate import generate_dataset
+from hybrid_vio.checkpoint import load_network
+
+CHECKPOINT = "hybrid_vio/data/checkpoints/ema_vio_synthetic.pt"
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    ds = from_dict({"sequences": [{"name": "00", "seed": 21, "duration_s": 8.0}]}, SyntheticDatasetConfig)
+    generate_dataset(root, ds, progress=False, log=lambda m: None)
+    return root
+
+
+@pytest.fixture(scope="module")
+def seq(synthetic):
+    return load_kitti_odometry(synthetic, "00")
+
+
+@pytest.fixture(scope="module")
+def graph_cfg(synthetic, seq):
+    return load_graph_config(default_graph_config(seq, synthetic))
+
+
+@pytest.fixture(scope="module")
+def net():
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield load_network(Path(__file__).resolve().parents[1] / CHECKPOINT)
+    torch.set_num_threads(threads)
+
+
+def _stream_by_hand(seq, vio, rng, alter_image=None):
+    """Events in arrival order: IMU in chunks of 1-40 samples (each arriving at its last sample's time), each image
+    0-30 ms after its time; returns nothing, the estimates are in vio.history."""
+    imu = seq.imu
+    events, i = [], 0
+    while i < len(imu):
+        j = min(len(imu), i + int(rng.integers(1, 41)))
+        events.append((imu.t_s[j - 1], 0, i, j))
+        i = j
+    for k in range(len(seq)):
+        events.append((seq.cam_t_s[k] + rng.uniform(0.0, 0.03), 1, k, k))
+    for _, kind, a, b in sorted(events):
+        if kind == 0:
+            vio.push_imu(imu.t_s[a:b], imu.accel_m_s2[a:b], imu.gyro_rad_s[a:b])
+        else:
+            image = seq.images.read(a)
+            vio.push_image(seq.cam_t_s[a], alter_image(a, image) if alter_image else image)
+    vio.finalize()
+
+
+def _bigger_in_colour(k, image):
+    """Every third image twice the size and as BGR colour, every third one as RGB: the network must see the same."""
+    if k % 3 == 0:
+        return image
+    big = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    colour = cv2.cvtColor(big, cv2.COLOR_GRAY2BGR)
+    return colour if k % 3 == 1 else colour[:, :, ::-1]
+
+
+def test_streaming_by_hand_gives_the_trajectory_of_run(synthetic, seq, graph_cfg, net):
+    run = run_sequence(seq, "fused", model=net, graph_config=graph_cfg)
+    # the config as a file, as a live user gives it: the IMU-gap threshold then follows from the IMU's rate
+    vio = OnlineVio(net, T_cam_imu=seq.calib.T_cam_imu, graph_config=default_graph_config(seq, synthetic),
+                    init=known_start(seq, graph_cfg), history=True, smoothed=True)
+    _stream_by_hand(seq, vio, np.random.default_rng(0), _bigger_in_colour)
+    assert [e.t_s for e in vio.history] == list(seq.cam_t_s)
+    online = np.stack([e.T_world_cam for e in vio.history])
+    assert np.abs(online[:, :3, 3] - run.trajectory.poses[:, :3, 3]).max() < 1e-3
+    assert np.abs(online[:, :3, :3] - run.trajectory.poses[:, :3, :3]).max() < 1e-6
+    smoothed = np.stack([e.T_world_cam for e in sorted(vio.finalize(), key=lambda e: e.t_s)])
+    assert np.abs(smoothed[:, :3, 3] - run.smoothed.poses[:, :3, 3]).max() < 1e-3
+    # the graph used the network's measurements, so the test is not one of dead reckoning alone
+    assert run.stats["accepted"] > 0.9 * (len(seq) - 1)
+    assert vio.config.imu_gap_s == pytest.approx(with_imu_gap_rule(graph_cfg, seq).imu_gap_s, rel=1e-9)
+    # the camera covariance is the body's moved through the extrinsic (same frame of the perturbation: camera)
+    e = vio.history[-1]
+    A = gtsam.Pose3(seq.calib.T_cam_imu).AdjointMap()
+    np.testing.assert_allclose(e.cov_pose, A @ e.cov_pose_body @ A.T, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(e.cov_pose_body, run.cov_pose_body[-1], rtol=1e-6, atol=1e-12)
+
+
+def _imu_only_stream(seq, cfg, faulty: bool):
+    vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=cfg, init=known_start(seq, cfg), history=True)
+    imu = seq.imu
+    cut = np.linspace(0, len(imu), 60).astype(int)
+    for n, (a, b) in enumerate(zip(cut[:-1], cut[1:])):
+        t, acc, gyr = imu.t_s[a:b], imu.accel_m_s2[a:b], imu.gyro_rad_s[a:b]
+        if faulty and n % 5 == 2:  # the chunk again, an old sample inside a new chunk, and a NaN sample between two
+            vio.push_imu(t, acc, gyr)
+            mid = (t[0] + t[1]) / 2
+            t = np.concatenate([[t[0], mid], t[1:], [t[0] - 0.5]])
+            acc = np.concatenate([[acc[0], [np.nan] * 3], acc[1:], [acc[0]]])
+            gyr = np.concatenate([[gyr[0], gyr[0]], gyr[1:], [gyr[0]]])
+        vio.push_imu(t, acc, gyr)
+        for k in np.flatnonzero((seq.cam_t_s <= imu.t_s[b - 1]) & (seq.cam_t_s > (imu.t_s[a - 1] if a else -1))):
+            vio.push_frame(seq.cam_t_s[k])
+            if faulty and k % 7 == 3:
+                vio.push_frame(seq.cam_t_s[k])                 # the same frame again
+                vio.push_frame(seq.cam_t_s[k] - 0.05)          # a frame from the past
+    vio.finalize()
+    return vio
+
+
+def test_out_of_order_repeated_and_nan_input_is_dropped_with_a_warning(seq, graph_cfg, caplog):
+    clean = _imu_only_stream(seq, graph_cfg, faulty=False)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        faulty = _imu_only_stream(seq, graph_cfg, faulty=True)
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("not finite" in m for m in messages) and any("repeats the previous frame" in m for m in messages)
+    assert any("is before the previous frame" in m for m in messages)
+    c = faulty.counts
+    assert c["imu_dropped_not_finite"] > 0 and c["imu_dropped_out_of_order"] > 0
+    assert c["frames_dropped_out_of_order"] == 2 * len([k for k in range(len(seq)) if k % 7 == 3])
+    a = np.stack([e.T_world_body for e in clean.history])
+    b = np.stack([e.T_world_body for e in faulty.history])
+    assert a.shape == b.shape == (len(seq), 4, 4)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_images_of_any_size_and_kind_reach_the_network_as_the_loaders(seq, net):
+    front = NetworkFrontEnd(net)
+    image = seq.images.read(5)
+    expected = front.prepare(image)
+    assert expected.shape == (net.cfg.visual.image_height, net.cfg.visual.image_width)
+    big = cv2.resize(image, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    bgr = cv2.cvtColor(big, cv2.COLOR_GRAY2BGR)
+    for variant in (big, big[:, :, None], bgr, np.ascontiguousarray(bgr[:, :, ::-1]),
+                    cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA), big.astype(np.uint16) * 257, big / 255.0):
+        np.testing.assert_array_equal(front.prepare(variant), expected)
+    # colour order matters where the channels differ: the standard weights 0.299 R + 0.587 G + 0.114 B
+    rgb = np.zeros((4, 4, 3), np.uint8)
+    rgb[..., 0] = 200
+    from hybrid_vio.windows import to_channels
+    assert abs(int(to_channels(camera_image(rgb, "rgb"), 1)[0, 0]) - round(0.299 * 200)) <= 1
+    assert abs(int(to_channels(camera_image(rgb, "bgr"), 1)[0, 0]) - round(0.114 * 200)) <= 1
+    with pytest.raises(HybridVioError):
+        camera_image(np.zeros((4, 4, 2), np.uint8))
+
+
+class _Drive:
+    """A constant-twist drive with exact IMU (gtsam's scenario) and exact relative camera poses."""
+
+    T_BODY_CAM = gtsam.Pose3(gtsam.Rot3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])),
+                             np.array([0.3, -0.1, 0.2])).matrix()
+
+    def __init__(self, duration_s: float, rate_hz: float = 200.0):
+        self.scenario = gtsam.ConstantTwistScenario(np.array([0.0, 0.0, 0.2]), np.array([8.0, 0.0, 0.0]))
+        runner = gtsam.ScenarioRunner(self.scenario, gtsam.PreintegrationCombinedParams.MakeSharedU(9.81),
+                                      1.0 / rate_hz, gtsam.imuBias.ConstantBias())
+        self.t_imu = np.arange(0.0, duration_s + 0.2, 1.0 / rate_hz)
+        self.acc = np.array([runner.actualSpecificForce(t) for t in self.t_imu])
+        self.gyr = np.array([self.scenario.omega_b(t) for t in self.t_imu])
+        self.t_frames = np.arange(1, int(duration_s * 10)) * 0.1 + 0.003
+
+    def rel(self, ti, tj):
+        a = self.scenario.pose(ti).matrix() @ self.T_BODY_CAM
+        b = self.scenario.pose(tj).matrix() @ self.T_BODY_CAM
+        return np.linalg.inv(a) @ b
+
+
+def _stream_drive(drive: _Drive, vio: OnlineVio, probe=None):
+    cov = np.diag([1e-6] * 3 + [1e-4] * 3)
+    fed = 0
+    for k, t in enumerate(drive.t_frames):
+        upto = int(np.searchsorted(drive.t_imu, t)) + 1
+        vio.push_imu(drive.t_imu[fed:upto], drive.acc[fed:upto], drive.gyr[fed:upto])
+        fed = upto
+        m = RelativePose(drive.t_frames[k - 1], drive.rel(drive.t_frames[k - 1], t), cov) if k else None
+        vio.push_frame(t, m)
+        if probe is not None:
+            probe(k, vio)
+
+
+def test_without_history_the_memory_stays_that_of_the_window():
+    """Fused mode, 60 s at 10 Hz: what the core and its graph hold does not grow with the frames."""
+    drive = _Drive(60.0)
+    cfg = EstimatorConfig()
+    start = KnownStart(drive.scenario.pose(drive.t_frames[0]).matrix(), drive.scenario.velocity_n(drive.t_frames[0]),
+                       np.array([0.0, 0.0, -9.81]))
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=cfg, init=start, mode="fused",
+                    on_estimate=seen.append)
+
+    sizes = {}
+
+    def probe(k, v):
+        if k in (300, 590):
+            est = v.estimator
+            sizes[k] = (len(est._estimates), len(est._frame_t), len(est.imu), len(v._imu),
+                        est._smoother.getFactors().size(), len(est._smoother.timestamps()))
+
+    _stream_drive(drive, vio, probe)
+    est = vio.estimator
+    assert np.all(np.abs(np.subtract(sizes[300], sizes[590])) <= 2), sizes
+    assert sizes[590][0] <= 37 and sizes[590][2] <= 3.7 * 200  # the window (3-3.5 s), its IMU
+    assert vio.history is None and vio.finalize() is None
+    assert est.stats.latency_s == [] and est.stats.gate_log == [] and est._smoothed == {}
+    assert est.stats.updates == len(drive.t_frames) - 1 and np.isfinite(est.stats.last_latency_s)
+    with pytest.raises(ValueError):
+        est.online
+    # and it still estimates: the callback saw every frame, on the truth
+    assert len(seen) == len(drive.t_frames)
+    err = np.linalg.norm(seen[-1].T_world_body[:3, 3] - drive.scenario.pose(drive.t_frames[-1]).translation())
+    assert err < 0.05
+
+
+def test_bad_construction_is_refused():
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(3))
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(4), init="gt")  # 'gt' is the CLI's; the API takes a KnownStart
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(4), init="moving")  # IMU-only has no relative poses to align
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(4)).push_imu([0.0, 0.1], np.zeros((3, 3)), np.zeros((2, 3)))

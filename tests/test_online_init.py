@@ -1,0 +1,253 @@
+"""Starting without ground truth: the still start and its refusal of a moving one, the moving start (linear
+visual-inertial alignment) on exact synthetic motion with a closed-form answer (gtsam's scenarios) and on the real
+EuRoC flight, `auto` choosing between them, the bias start of `--init gt`, and `run --init` through the CLI."""
+from __future__ import annotations
+
+import json
+import logging
+
+import gtsam
+import numpy as np
+import pytest
+
+from graph.config import EstimatorConfig
+from graph.imu import ImuBuffer
+from graph.initialization import align_moving, stillness
+from hybrid_vio.cli import main
+from hybrid_vio.conventions import matrix_to_pose6
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.online import OnlineVio
+
+G = 9.81
+RATE_HZ = 200.0
+# camera in body: optical axis along body x (forward), image x right (-body y), a lever arm
+T_BODY_CAM = gtsam.Pose3(gtsam.Rot3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+                         .compose(gtsam.Rot3.RzRyRx(0.02, -0.01, 0.03)), np.array([0.3, -0.1, 0.2])).matrix()
+TILTED = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.1, -0.15, 0.7), np.array([1.0, 2.0, 3.0]))
+
+
+class Scenario:
+    """Exact IMU (specific force and rate, 200 Hz) and exact relative camera poses of a gtsam scenario."""
+
+    def __init__(self, scenario, duration_s: float, frame_dt_s: float = 0.1, t_frame0: float = 0.0013):
+        self.scenario = scenario
+        runner = gtsam.ScenarioRunner(scenario, gtsam.PreintegrationCombinedParams.MakeSharedU(G), 1.0 / RATE_HZ,
+                                      gtsam.imuBias.ConstantBias())
+        self.t_imu = np.arange(0.0, duration_s + 0.1, 1.0 / RATE_HZ)
+        self.acc = np.array([runner.actualSpecificForce(t) for t in self.t_imu])
+        self.gyr = np.array([scenario.omega_b(t) for t in self.t_imu])
+        self.t_frames = t_frame0 + np.arange(int(duration_s / frame_dt_s)) * frame_dt_s
+
+    def T_world_cam(self, t):
+        return self.scenario.pose(float(t)).matrix() @ T_BODY_CAM
+
+    def rel(self, ti, tj):
+        return np.linalg.inv(self.T_world_cam(ti)) @ self.T_world_cam(tj)
+
+    def gravity_in_body(self, t):
+        return self.scenario.pose(float(t)).rotation().unrotate(np.array([0.0, 0.0, -G]))
+
+    def velocity_in_body(self, t):
+        return self.scenario.pose(float(t)).rotation().unrotate(self.scenario.velocity_n(float(t)))
+
+
+def drive():
+    """Turning and climbing at constant twist from a tilted, yawed start."""
+    return Scenario(gtsam.ConstantTwistScenario(np.array([0.02, -0.01, 0.25]), np.array([6.0, 0.0, 0.1]), TILTED),
+                    8.0)
+
+
+def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr=None):
+    """IMU up to the first sample after each frame, then the frame with the exact relative pose as (pose6, var)."""
+    acc = s.acc if acc is None else acc
+    gyr = s.gyr if gyr is None else gyr
+    var = np.array([1e-4] * 3 + [1e-6] * 3)
+    fed = 0
+    for k, t in enumerate(s.t_frames):
+        upto = int(np.searchsorted(s.t_imu, t)) + 1
+        vio.push_imu(s.t_imu[fed:upto], acc[fed:upto], gyr[fed:upto])
+        fed = upto
+        m = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k and measurements else None
+        vio.push_frame(t, m)
+    vio.finalize()
+
+
+def _angle(a, b):
+    return float(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))
+
+
+def test_alignment_recovers_gravity_and_velocity_exactly_on_exact_motion():
+    s = drive()
+    buf = ImuBuffer()
+    buf.add(s.t_imu, s.acc, s.gyr)
+    tf = s.t_frames[:11]
+    rel = np.stack([s.rel(a, b) for a, b in zip(tf[:-1], tf[1:])])
+    r = align_moving(tf, rel, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
+    assert abs(r.gravity_norm_m_s2 - G) < 1e-5
+    R = r.start.T_world_body[:3, :3]
+    assert _angle(R.T @ np.array([0.0, 0.0, -G]), s.gravity_in_body(tf[0])) < 1e-6
+    np.testing.assert_allclose(R.T @ r.start.v_world_m_s, s.velocity_in_body(tf[0]), atol=1e-5)
+    # every frame's velocity, not only the first
+    for k in (3, 10):
+        R_k = R @ s.scenario.pose(tf[0]).rotation().between(s.scenario.pose(tf[k]).rotation()).matrix()
+        np.testing.assert_allclose(R_k.T @ r.velocities_world_m_s[k], s.velocity_in_body(tf[k]), atol=1e-4)
+    # the world: gravity along -z, the first camera at the origin looking along +x (projected)
+    T_world_cam = r.start.T_world_body @ T_BODY_CAM
+    np.testing.assert_allclose(T_world_cam[:3, 3], 0.0, atol=1e-12)
+    axis = T_world_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert abs(axis[1]) < 1e-9 and axis[0] > 0
+
+
+def test_moving_start_streams_on_the_truth():
+    s = drive()
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", history=True)
+    stream(s, vio)
+    assert vio.init_used == "moving"
+    first = vio.history[0]
+    assert first.t_s == s.t_frames[0] and len(vio.history) == len(s.t_frames)  # the aligned frames replayed
+    R0 = first.T_world_body[:3, :3]
+    assert _angle(R0.T @ np.array([0.0, 0.0, -G]), s.gravity_in_body(s.t_frames[0])) < 1e-5
+    np.testing.assert_allclose(R0.T @ first.v_world_m_s, s.velocity_in_body(s.t_frames[0]), atol=1e-4)
+    # the motion since the start, in the first body frame, follows the truth
+    last = vio.history[-1]
+    est = np.linalg.inv(first.T_world_body) @ last.T_world_body
+    true = np.linalg.inv(s.scenario.pose(s.t_frames[0]).matrix()) @ s.scenario.pose(s.t_frames[-1]).matrix()
+    assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < 0.01
+
+
+def _still_imu(seconds: float, rng, tilt=TILTED.rotation(), bias_gyro=(0.01, -0.02, 0.005)):
+    t = np.arange(0.0, seconds, 1.0 / RATE_HZ)
+    acc = tilt.unrotate(np.array([0.0, 0.0, G])) + rng.normal(0, 0.02, (len(t), 3))
+    gyr = np.asarray(bias_gyro) + rng.normal(0, 0.002, (len(t), 3))
+    return t, acc, gyr
+
+
+def test_still_start_finds_tilt_and_gyro_bias_and_replays_the_frames_it_waited_for(caplog):
+    rng = np.random.default_rng(3)
+    t, acc, gyr = _still_imu(4.0, rng)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="auto",
+                    history=True)
+    frames = np.arange(0.0, 3.5, 0.1) + 0.002  # the IMU starts with the frames: the start waits for 1 s of it
+    fed = 0
+    returned = []
+    with caplog.at_level(logging.INFO, logger="hybrid_vio.online"):
+        for tf in frames:
+            upto = int(np.searchsorted(t, tf)) + 1
+            vio.push_imu(t[fed:upto], acc[fed:upto], gyr[fed:upto])
+            fed = upto
+            returned.append(vio.push_frame(tf))
+    assert vio.init_used == "static" and "auto chose a still start" in caplog.text
+    assert returned[0] is None and returned[-1] is not None  # None while it waited for a still second
+    assert [e.t_s for e in vio.history] == list(frames)
+    first = vio.history[0]
+    g_est = first.T_world_body[:3, :3].T @ np.array([0.0, 0.0, -G])
+    assert _angle(g_est, TILTED.rotation().unrotate(np.array([0.0, 0.0, -G]))) < 3e-3
+    np.testing.assert_allclose(first.bias_acc_gyro[3:], [0.01, -0.02, 0.005], atol=1e-3)
+    np.testing.assert_allclose(first.T_world_cam[:3, 3], 0.0, atol=1e-9)
+    assert max(np.linalg.norm(e.T_world_cam[:3, 3]) for e in vio.history) < 0.02  # and it stays put
+
+
+def test_still_start_refuses_a_moving_start():
+    # accelerating and turning (the IMU reads steady but not still), as a car leaving with 0.1 s of IMU before it
+    s = Scenario(gtsam.AcceleratingScenario(gtsam.Rot3.Rz(0.3), np.zeros(3), np.array([2.0, 0.0, 0.0]),
+                                            np.array([1.5, 0.3, 0.0]), np.array([0.0, 0.0, 0.3])), 3.0,
+                 t_frame0=0.1)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static")
+    with pytest.raises(HybridVioError, match="not still"):
+        stream(s, vio, measurements=False)
+    # IMU only, without a known start, only a still start is possible: auto says so
+    with pytest.raises(HybridVioError, match="only a still start"):
+        stream(s, OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="auto"),
+               measurements=False)
+
+
+def test_auto_aligns_a_moving_start_and_says_so(caplog):
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="auto",
+                    mode="fused")
+    with caplog.at_level(logging.INFO, logger="hybrid_vio.online"):
+        stream(drive(), vio)
+    assert vio.init_used == "moving" and "auto found the start moving" in caplog.text
+    assert "moving start" in vio.init_message
+
+
+def test_stillness_blocks_average_out_vibration():
+    """A still body whose IMU vibrates at 80 Hz with 1 m/s^2 (rotors): still; the same with a 0.5 m/s^2 swing over
+    a second: not."""
+    rng = np.random.default_rng(0)
+    t, acc, gyr = _still_imu(1.0, rng)
+    cfg = EstimatorConfig().init
+    vib = np.sin(2 * np.pi * 80 * t)[:, None] * np.array([1.0, 0.5, 0.8])
+    assert not np.linalg.norm((acc + vib).std(axis=0)) < cfg.static_accel_spread_m_s2  # raw samples look moving
+    assert stillness(t, acc + vib, gyr, cfg, G).still
+    swing = np.sin(2 * np.pi * t)[:, None] * np.array([0.5, 0.0, 0.0])
+    assert not stillness(t, acc + swing, gyr, cfg, G).still
+
+
+# ---------------------------------------------------------------- real data
+@pytest.fixture(scope="module")
+def clip(euroc_clip_dir):
+    from hybrid_vio.datasets.euroc import load_euroc
+    return load_euroc(euroc_clip_dir, with_images=False)
+
+
+def test_alignment_on_the_real_euroc_flight(clip):
+    """Relative poses from the ground truth with 2 mrad / 5 mm noise over the flight's first second: gravity and
+    velocity against the Vicon ground truth (its world is gravity-aligned). The unmodelled accelerometer bias
+    (0.066 m/s^2) alone tilts gravity by about 0.4 deg."""
+    from hybrid_vio.pipeline import REPO_CONFIGS, load_graph_config
+    cfg = load_graph_config(REPO_CONFIGS / "graph" / "euroc.yaml")
+    buf = ImuBuffer()
+    buf.add(clip.imu.t_s, clip.imu.accel_m_s2, clip.imu.gyro_rad_s)
+    a = int(np.argmax(np.diff(clip.cam_t_s))) + 1  # the flight's first image
+    rng = np.random.default_rng(5)
+    for start in (a, a + 20, a + 40):
+        P = clip.gt.poses[start:start + 21]
+        rel = np.stack([T @ gtsam.Pose3.Expmap(np.concatenate([rng.normal(0, 0.002, 3),
+                                                               rng.normal(0, 0.005, 3)])).matrix()
+                        for T in np.linalg.inv(P[:-1]) @ P[1:]])
+        r = align_moving(clip.cam_t_s[start:start + 21], rel, np.tile(np.eye(3) * 0.005 ** 2, (20, 1, 1)), buf,
+                         np.linalg.inv(clip.calib.T_cam_imu), cfg, float(np.linalg.norm(clip.gravity_world_m_s2)),
+                         gyro_bias_rad_s=clip.gt_states["gyro_bias_rad_s"][start])
+        R_true = (P[0] @ clip.calib.T_cam_imu)[:3, :3]
+        R = r.start.T_world_body[:3, :3]
+        assert np.degrees(_angle(R.T @ np.array([0.0, 0.0, -G]), R_true.T @ np.array([0.0, 0.0, -G]))) < 2.0
+        v_true = R_true.T @ clip.gt_states["velocity_world_m_s"][start]
+        assert np.linalg.norm(R.T @ r.start.v_world_m_s - v_true) < 0.15
+
+
+def _clip_without_ground_truth(euroc_clip_dir, tmp_path):
+    mav0 = tmp_path / "clip" / "mav0"
+    mav0.mkdir(parents=True)
+    for name in ("cam0", "imu0"):
+        (mav0 / name).symlink_to(euroc_clip_dir / "mav0" / name)
+    return mav0.parent
+
+
+def test_euroc_clip_without_ground_truth_runs_through_a_still_start(euroc_clip_dir, tmp_path, capsys):
+    data = _clip_without_ground_truth(euroc_clip_dir, tmp_path)
+    out = tmp_path / "imu"
+    assert main(["run", "--data", str(data), "--mode", "imu", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["init"]["requested"] == "auto" and summary["stats"]["init"]["used"] == "static"
+    assert summary["stats"]["init"]["frames_before_start"] == 0
+    assert main(["run", "--data", str(data), "--mode", "imu", "--init", "static", "--out", str(tmp_path / "s"),
+                 "--no-progress"]) == 0
+    assert main(["run", "--data", str(data), "--mode", "imu", "--init", "gt", "--out", str(tmp_path / "g"),
+                 "--no-progress"]) == 2
+    assert "needs ground truth" in capsys.readouterr().err
+
+
+def test_gt_start_takes_the_loaders_ground_truth_bias(euroc_clip_dir, tmp_path):
+    out = tmp_path / "gt"
+    assert main(["run", "--data", str(euroc_clip_dir), "--mode", "imu", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["init"]["used"] == "known" and "ground-truth bias" in summary["stats"]["init"]["how"]
+
+
+def test_real_kitti_moving_start_is_refused_as_still(kitti_dir, tmp_path, capsys):
+    """KITTI 07 starts driving off with 0.07 s of IMU before frame 0: `--init static` refuses it in one line."""
+    assert main(["run", "--data", str(kitti_dir), "--seq", "07", "--mode", "imu", "--init", "static", "--out",
+                 str(tmp_path / "s"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not still" in err[0]
