@@ -31,7 +31,7 @@ CHECKPOINT = "hybrid_vio/data/checkpoints/ema_vio_synthetic.pt"
 def synthetic(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     ds = from_dict({"sequences": [{"name": "00", "seed": 21, "duration_s": 8.0}]}, SyntheticDatasetConfig)
-    generate_dataset(root, ds, progress=False, log=lambda m: None)
+    generate_dataset(root, ds, progress=False)
     return root
 
 

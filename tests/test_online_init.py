@@ -195,8 +195,9 @@ def test_alignment_on_the_real_euroc_flight(clip):
     """Relative poses from the ground truth with 2 mrad / 5 mm noise over the flight's first second: gravity and
     velocity against the Vicon ground truth (its world is gravity-aligned). The unmodelled accelerometer bias
     (0.066 m/s^2) alone tilts gravity by about 0.4 deg."""
-    from hybrid_vio.pipeline import REPO_CONFIGS, load_graph_config
-    cfg = load_graph_config(REPO_CONFIGS / "graph" / "euroc.yaml")
+    from hybrid_vio.pipeline import load_graph_config
+    from hybrid_vio.resources import config_path
+    cfg = load_graph_config(config_path("graph/euroc.yaml"))
     buf = ImuBuffer()
     buf.add(clip.imu.t_s, clip.imu.accel_m_s2, clip.imu.gyro_rad_s)
     a = int(np.argmax(np.diff(clip.cam_t_s))) + 1  # the flight's first image
