@@ -111,13 +111,13 @@ def write_poses(odom: Path, seq: str, n: int) -> Path:
 
 
 def expected_mask(frame_t_ns: np.ndarray, raw_t_ns: np.ndarray) -> np.ndarray:
-    """Brute force: interval i is bad when it overlaps the hole or the span the backwards sample leaves."""
+    """Brute force: interval i is bad when it overlaps the hole (the backwards sample, dropped, leaves a spacing of
+    2 periods, which the loaders' rule bridges)."""
     t = raw_t_ns.astype(np.int64)
     holes = []
     before = t[t < BASE_NS + int(HOLE_S[0] * 1e9)].max()
     after = t[t > BASE_NS + int(HOLE_S[1] * 1e9)].min()
     holes.append((before, after))
-    holes.append((t[BACKWARDS_INDEX - 1], t[BACKWARDS_INDEX + 1]))
     valid = []
     for a, b in zip(frame_t_ns[:-1], frame_t_ns[1:]):
         valid.append(all(max(a, h0) >= min(b, h1) for h0, h1 in holes))
@@ -198,7 +198,7 @@ def test_report_printed(tmp_path, capsys):
     text = capsys.readouterr().out
     n_valid = int(expected_mask(frame_t_ns[:271], raw_t_ns).sum())
     assert "seq 04: 271 frames" in text
-    assert "2 gaps found (1 samples with non-increasing time dropped)" in text
+    assert "1 gaps found (1 samples with non-increasing time dropped)" in text
     assert f"{n_valid}/270 intervals valid ({100 * n_valid / 270:.1f}%)" in text
 
 

@@ -24,8 +24,6 @@ def register(subparsers) -> None:
     p.add_argument("--seqs", required=True, nargs="+", metavar="NN", help="odometry sequences, e.g. 00 01 02")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (KITTI odometry layout)")
     p.add_argument("--rows-per-frame", type=int, default=10, help="IMU rows per frame interval (default 10)")
-    p.add_argument("--gap-factor", type=float, default=1.5,
-                   help="raw samples further apart than this times 10 ms make a gap (default 1.5)")
     p.set_defaults(func=run)
 
 
@@ -33,12 +31,10 @@ def run(args) -> int:
     from hybrid_vio.datasets.kitti_raw import prepare_sequence
     if args.rows_per_frame < 1:
         raise HybridVioError(f"--rows-per-frame must be >= 1, got {args.rows_per_frame}")
-    if not args.gap_factor > 1.0:
-        raise HybridVioError(f"--gap-factor must be > 1, got {args.gap_factor}")
     progress = True  # a bar on a terminal, a line every few seconds otherwise (hybrid_vio.progress)
     for seq in args.seqs:
         r = prepare_sequence(args.raw, args.odometry, seq, args.out, rows_per_frame=args.rows_per_frame,
-                             gap_factor=args.gap_factor, progress=progress)
+                             progress=progress)
         share = r["valid_intervals"] / r["intervals"]
         print(f"seq {seq}: {r['frames']} frames ({r['drive']} sync frames {r['first']}-{r['last']}, mean period "
               f"{r['frame_period_s'] * 1e3:.3f} ms), {r['raw_samples']} raw IMU samples, {r['gaps']} gaps found "

@@ -25,6 +25,7 @@ import numpy as np
 from hybrid_vio.conventions import make_transform
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_table
+from hybrid_vio.sanitize import imu_gap_threshold_s
 from hybrid_vio.sequence import CameraIntrinsics
 from hybrid_vio.trajectory import check_rotations
 
@@ -287,13 +288,13 @@ class AlignedImu:
 
 
 def align_imu_to_frames(raw_t_ns: np.ndarray, raw_values: np.ndarray, frame_t_ns: np.ndarray,
-                        rows_per_frame: int = 10, nominal_dt_s: float = 0.01,
-                        gap_factor: float = 1.5) -> AlignedImu:
+                        rows_per_frame: int = 10, nominal_dt_s: float = 0.01) -> AlignedImu:
     """Resample a raw IMU stream onto camera frames by timestamp (linear interpolation per column).
 
     raw_t_ns (M,) int64 as recorded; raw_values (M, C); frame_t_ns (N,) strictly increasing.
-    A raw sample whose time does not exceed every earlier one is dropped (the stream is kept monotonic); the pair
-    of kept samples around dropped ones is a gap, as is a pair further apart than gap_factor * nominal_dt_s.
+    A raw sample whose time does not exceed every earlier one is dropped (the stream is kept monotonic); kept samples
+    further apart than the loaders' rule allows (`hybrid_vio.sanitize.imu_gap_threshold_s`: 2.5 nominal periods, so
+    a lone dropped sample is bridged, two in a row make a gap) are a gap.
     A frame interval [t_i, t_i+1] is invalid when it overlaps a gap or reaches outside the stream.
     """
     raw_t_ns = np.asarray(raw_t_ns, dtype=np.int64)
@@ -309,8 +310,7 @@ def align_imu_to_frames(raw_t_ns: np.ndarray, raw_values: np.ndarray, frame_t_ns
     kept = np.flatnonzero(keep)
     t = (raw_t_ns[kept] - t0) * 1e-9
     v = values[kept]
-    dropped_between = np.diff(kept) > 1
-    gap_pair = dropped_between | (np.diff(t) > gap_factor * nominal_dt_s)
+    gap_pair = np.diff(t) > imu_gap_threshold_s(nominal_dt_s)
 
     tf = (frame_t_ns - t0) * 1e-9
     frac = np.arange(rows_per_frame) / rows_per_frame
@@ -336,7 +336,7 @@ NOMINAL_IMU_DT_S = 0.01  # the OXTS stream's nominal sample period
 
 def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, out: str | Path, *,
                      drive: tuple[str, str, int, int] | None = None, rows_per_frame: int = 10,
-                     gap_factor: float = 1.5, progress: bool = False) -> dict:
+                     progress: bool = False) -> dict:
     """The 100 Hz IMU of KITTI raw, aligned by timestamp to the frames of odometry sequence `seq`, written to `out`
     in the layout that `hybrid_vio.datasets.kitti.load_kitti_odometry` reads; returns a report dict.
 
@@ -344,7 +344,7 @@ def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, 
     raw drive and the range of its synced frames that the sequence is. The frame times are the synced drive's
     image_00 timestamps (its OXTS timestamps where there are no images); the IMU is the unsynced `_extract`
     drive's OXTS stream, resampled by linear interpolation at rows_per_frame evenly spaced instants per frame
-    interval (raw samples further apart than gap_factor x 10 ms make a gap). Written:
+    interval (raw samples further apart than 2.5 x 10 ms make a gap: the loaders' rule). Written:
 
         OUT/imu/NN.mat               imu_data_interp ((N-1)*10+1, 6) [ax ay az wx wy wz], IMU frame; frame_valid (N-1,)
         OUT/sequences/NN/times.txt   frame times, seconds from the first frame
@@ -410,7 +410,7 @@ def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, 
         raise HybridVioError(f"the OXTS stream does not overlap the {n} frames of sequence {seq} in time "
                              "(wrong drive?)", path=stream.folder / "timestamps.txt")
     aligned = align_imu_to_frames(stream.t_ns, np.concatenate([stream.accel_m_s2, stream.gyro_rad_s], axis=1),
-                                  frame_t_ns, rows_per_frame, NOMINAL_IMU_DT_S, gap_factor)
+                                  frame_t_ns, rows_per_frame, NOMINAL_IMU_DT_S)
 
     calib = Calibration(raw_calib.cam0_rect, raw_calib.T_cam0_imu,
                         source=f"KITTI raw calibration files of {date} (P_rect_00, T_cam0_velo @ T_velo_imu)")
