@@ -645,9 +645,10 @@ def _pose6(measurement) -> np.ndarray:
 def _load_network(checkpoint, device):
     if checkpoint is None:
         return None
-    if isinstance(checkpoint, (str, Path)):
+    if isinstance(checkpoint, (str, Path)):  # a path, or a shipped checkpoint's name (as the CLI takes them)
         from hybrid_vio.checkpoint import load_network
-        return load_network(checkpoint, device)
+        from hybrid_vio.resources import user_checkpoint
+        return load_network(user_checkpoint(str(checkpoint)), device)
     return checkpoint
 
 
@@ -663,4 +664,5 @@ def _graph_config(graph_config):
     if isinstance(graph_config, EstimatorConfig):
         return graph_config
     from hybrid_vio.pipeline import load_graph_config
-    return load_graph_config(Path(graph_config))
+    from hybrid_vio.resources import user_config
+    return load_graph_config(Path(user_config(str(graph_config))))

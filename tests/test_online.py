@@ -239,3 +239,14 @@ def test_bad_construction_is_refused():
         OnlineVio(None, T_cam_imu=np.eye(4), init="moving")  # IMU-only has no relative poses to align
     with pytest.raises(HybridVioError):
         OnlineVio(None, T_cam_imu=np.eye(4)).push_imu([0.0, 0.1], np.zeros((3, 3)), np.zeros((2, 3)))
+
+
+def test_shipped_checkpoint_and_config_by_name_from_any_folder(tmp_path, monkeypatch):
+    """README's live example names the shipped files as the CLI does, so it works from an installed wheel too."""
+    from hybrid_vio.resources import checkpoint_path, config_path
+    monkeypatch.chdir(tmp_path)
+    vio = OnlineVio("ema_vio_kitti_motion.pt", T_cam_imu=np.eye(4), graph_config="graph/kitti.yaml")
+    assert vio.config == load_graph_config(config_path("graph/kitti.yaml"))
+    shipped = load_network(checkpoint_path("ema_vio_kitti_motion.pt"))
+    assert vio.mode == "fused" and vio.fusion_noise == shipped.fusion_noise
+    assert (vio._front.height, vio._front.width) == (shipped.cfg.visual.image_height, shipped.cfg.visual.image_width)
