@@ -87,6 +87,8 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
                           progress=progress, init=init)
     summary = summarize(seq, result)
+    if mode == "fused":
+        summary["fusion_noise"] = _fusion_noise_of(model).to_dict()
     write_run(out, seq, result, summary)
     return {**summary, "out_dir": str(out)}
 
@@ -120,10 +122,17 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
                 write_run(out / seq.name / mode, seq, r, summaries[mode])
     report = {mode: _average([per_seq[s][mode] for s in per_seq]) for mode in MODES}
     report["per_seq"] = per_seq
+    report["fusion_noise"] = _fusion_noise_of(model).to_dict()
     if out is not None:
         report["plots"] = write_compare_plots(out, runs, per_seq)
         write_json(out / "compare.json", report)
     return report
+
+
+def _fusion_noise_of(model):
+    """The fusion noise model that fused mode used with this network (`pipeline.run_sequence`'s default)."""
+    from hybrid_vio.fusion_noise import PER_FRAME
+    return getattr(model, "fusion_noise", None) or PER_FRAME
 
 
 def _row(summary: dict) -> dict:
@@ -167,6 +176,9 @@ def format_compare_table(report: dict) -> str:
                  + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13))
     lines.append("t_rel in %, r_rel in deg/100 m (KITTI devkit, no alignment); avg = mean over sequences as in the "
                  "paper; cov in 95% = share of the network's relative-pose errors inside its 95% ellipse")
+    if "fusion_noise" in report:
+        noise = report["fusion_noise"]
+        lines.append(f"fused with the checkpoint's fusion noise model: {noise['label'] or noise['kind']}")
     return "\n".join(lines)
 
 

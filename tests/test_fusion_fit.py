@@ -3,6 +3,7 @@ the factors each model makes, the statistics the fit rests on (against closed fo
 sequences only, that an old checkpoint still loads and runs, and that the fit is reproducible."""
 from __future__ import annotations
 
+import json
 import logging
 
 import numpy as np
@@ -165,6 +166,10 @@ def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint,
     assert FusionNoiseModel.from_dict(stored["fusion_noise"]) == best
     assert [r["name"] for r in stored["fusion_fit"]["table"]] == [r["name"] for r in table]
     assert load_network(out).fusion_noise == best
+    run_dir = tmp_path / "run"  # run says which model it fused with
+    assert main(["run", "--data", str(folders["val"]), "--seq", "00", "--checkpoint", str(out), "--mode", "fused",
+                 "--out", str(run_dir), "--no-progress"]) == 0
+    assert json.loads((run_dir / "summary.json").read_text())["fusion_noise"]["label"] == best.name
     monkeypatch.setattr(fusion_fit, "sequence_fingerprint", lambda data, name: "another sequence")
     with pytest.raises(HybridVioError, match="validation sequences"):
         fit_checkpoint(out, folders["val"], grid=SMALL_GRID)
