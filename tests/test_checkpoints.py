@@ -41,12 +41,13 @@ def test_shipped_checkpoint_loads_with_a_fitted_variance_scale(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_readme_quotes_the_figures_of_each_checkpoint(name):
-    """Each sequence's README row holds the file's t_rel of every mode, the network's and the fused r_rel and the
-    share of the network's errors in its 95% ellipse."""
+    """Each sequence's README row holds the file's t_rel of every mode, the network's r_rel (2 decimals), the fused
+    r_rel (3 decimals: with the gyro it is a few hundredths of a degree per 100 m) and the share of the network's
+    errors in its 95% ellipse."""
     rows = [line for line in (REPO / "README.md").read_text().splitlines() if line.startswith("| ")]
     for seq, fig in _figures(name)["figures"].items():
         wanted = [f"{fig[m]['t_rel_pct']:.2f}" for m in MODES]
-        wanted += [f"{fig[m]['r_rel_deg_per_100m']:.2f}" for m in ("network", "fused")]
+        wanted += [f"{fig['network']['r_rel_deg_per_100m']:.2f}", f"{fig['fused']['r_rel_deg_per_100m']:.3f}"]
         wanted.append(f"{100 * fig['share_in_95_ellipse']:.1f}%")
         matching = [r for r in rows if r.startswith(f"| {seq} |")
                     and all(w in [c.strip() for c in r.split("|")] for w in wanted)]

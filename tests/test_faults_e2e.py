@@ -107,3 +107,23 @@ def test_gate_rejects_injected_outliers_of_an_accurate_source(short_seq, graph_c
     assert log[~bad, 3].mean() >= 0.95                 # good ones pass (chi-square 99.9%, plus IMU drift)
     a_clean, a_faulty = ate_rmse(short_seq.gt, clean.trajectory), ate_rmse(short_seq.gt, faulty.trajectory)
     assert a_faulty <= 1.2 * a_clean + 0.02, (a_clean, a_faulty)
+
+
+def test_fault_suite_fuses_with_the_networks_noise_model(short_seq, tiny_net, graph_config):
+    """benchmarks/faults.py runs fused mode as `run` does: with the fusion noise model the checkpoint carries."""
+    import dataclasses
+    import sys
+    from pathlib import Path
+    from hybrid_vio.fusion_noise import FusionNoiseModel
+    from hybrid_vio.metrics import evaluate
+    from hybrid_vio.reporting import vertical_axis
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from faults import run_scenario
+    net = dataclasses.replace(tiny_net, fusion_noise=FusionNoiseModel("inflated", scale=(1000.0,) * 6))
+    row = run_scenario("clean", lambda: (short_seq, None, None), net, graph_config)
+    expected = evaluate(short_seq.gt, run_sequence(short_seq, "fused", model=net, graph_config=graph_config).trajectory,
+                        vertical_axis(short_seq)).as_dict()
+    per_frame = evaluate(short_seq.gt, run_sequence(short_seq, "fused", model=tiny_net, graph_config=graph_config)
+                         .trajectory, vertical_axis(short_seq)).as_dict()
+    assert row["ate_m"] == pytest.approx(expected["ate_m"], rel=1e-9)
+    assert abs(expected["ate_m"] - per_frame["ate_m"]) > 1e-6  # the model matters on this sequence

@@ -24,7 +24,7 @@ seed: 0
 window_stride: 1              # every window; real images, unlike rendered ones, cannot be made in any number
 checkpoint_every_steps: 500   # last.pt about twice an epoch (resume restarts at the exact batch)
 blind_probability: 0.2        # as at CPU scale: the learned variance grows on black / overexposed frames
-precision: bf16               # visual encoder autocast on Ampere or newer GPUs (fp16 on older); fp32 off CUDA
+precision: bf16               # visual encoder autocast, for Ampere or newer GPUs (say fp16 on older); fp32 off CUDA
 image_cache: disk             # memory stays flat; each frame decoded and resized once, kept as a 192x640 array
                               # in OUT/image_cache (~7 GB for 00-08; image_cache_dir shares one between runs)
 num_workers: 8                # per GPU; the first epoch decodes full-size PNGs, 5 per window (benchmarks/gpu_cost.py)
