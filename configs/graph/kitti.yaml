@@ -33,7 +33,8 @@ init:
   static_gyro_spread_rad_s: 3.0e-3
   static_gravity_tolerance: 0.03
   static_max_speed_m_s: 0.2
-  moving_window_s: 1.0
+  # 2 s of the network's relative poses for the moving start: moving/gt t_rel on 07 1.09 (1.11 with 1 s; docs/experiments.md)
+  moving_window_s: 2.0
   moving_max_window_s: 3.0
   moving_gravity_tolerance: 0.1
   moving_min_tilt_sigma_rad: 0.01
