@@ -101,3 +101,9 @@ class FusionNoiseModel:
 
 
 PER_FRAME = FusionNoiseModel()
+
+
+def for_network(net) -> FusionNoiseModel:
+    """The model a network's factors get unless one is given: the one its checkpoint carries (`LoadedNetwork.
+    fusion_noise`), else per frame (no network, or a checkpoint made before fitting existed)."""
+    return getattr(net, "fusion_noise", None) or PER_FRAME

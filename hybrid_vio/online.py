@@ -247,8 +247,8 @@ class OnlineVio:
             raise HybridVioError("a moving start needs relative poses (a network or measurements): not in IMU-only "
                                  "mode; use init 'static' or a known start")
         if fusion_noise is None:
-            from hybrid_vio.fusion_noise import PER_FRAME
-            fusion_noise = getattr(net, "fusion_noise", None) or PER_FRAME
+            from hybrid_vio.fusion_noise import for_network
+            fusion_noise = for_network(net)
         self.fusion_noise = fusion_noise
         self._front = (NetworkFrontEnd(net, content_check, self.config.imu_gap_s, color_order)
                        if net is not None and self.mode != "imu" else None)

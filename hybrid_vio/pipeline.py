@@ -270,8 +270,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         gap_s = (graph_config or with_imu_gap_rule(load_graph_config(default_graph_config(seq)), seq)).imu_gap_s
         source = NetworkSource(model, seq, imu_gap_s=gap_s)
     if fusion_noise is None:
-        from hybrid_vio.fusion_noise import PER_FRAME
-        fusion_noise = getattr(model, "fusion_noise", None) or PER_FRAME
+        from hybrid_vio.fusion_noise import for_network
+        fusion_noise = for_network(model)
     start = known_start(seq, graph_config) if init == "gt" else init
     n = len(seq)
     t = seq.cam_t_s

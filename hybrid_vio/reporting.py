@@ -7,6 +7,7 @@ import numpy as np
 
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
+from hybrid_vio.fusion_noise import for_network
 from hybrid_vio.io_utils import check_output_dir, write_json
 from hybrid_vio.pipeline import MODES, RunResult, default_graph_config, load_graph_config, run_sequence
 
@@ -88,7 +89,7 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
                           progress=progress, init=init)
     summary = summarize(seq, result)
     if mode == "fused":
-        summary["fusion_noise"] = _fusion_noise_of(model).to_dict()
+        summary["fusion_noise"] = for_network(model).to_dict()
     write_run(out, seq, result, summary)
     return {**summary, "out_dir": str(out)}
 
@@ -122,17 +123,11 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
                 write_run(out / seq.name / mode, seq, r, summaries[mode])
     report = {mode: _average([per_seq[s][mode] for s in per_seq]) for mode in MODES}
     report["per_seq"] = per_seq
-    report["fusion_noise"] = _fusion_noise_of(model).to_dict()
+    report["fusion_noise"] = for_network(model).to_dict()
     if out is not None:
         report["plots"] = write_compare_plots(out, runs, per_seq)
         write_json(out / "compare.json", report)
     return report
-
-
-def _fusion_noise_of(model):
-    """The fusion noise model that fused mode used with this network (`pipeline.run_sequence`'s default)."""
-    from hybrid_vio.fusion_noise import PER_FRAME
-    return getattr(model, "fusion_noise", None) or PER_FRAME
 
 
 def _row(summary: dict) -> dict:

@@ -203,28 +203,6 @@ def make_grad_scaler(dtype: torch.dtype | None):
     return scaler_class("cuda", enabled=dtype == torch.float16)
 
 
-def state_dict_mismatch(expected: dict, found: dict) -> str:
-    """One line on the first difference between a model's state dict (what its config builds) and a checkpoint's
-    weights: a tensor of another shape, then a missing one, then an unexpected one (and how many more); "" if they
-    fit."""
-    def shape(tensor) -> str:
-        return "(" + ", ".join(str(int(d)) for d in tensor.shape) + ")"
-    wrong = [k for k in expected if k in found and tuple(expected[k].shape) != tuple(found[k].shape)]
-    missing = [k for k in expected if k not in found]
-    unexpected = [k for k in found if k not in expected]
-    problems = len(wrong) + len(missing) + len(unexpected)
-    if not problems:
-        return ""
-    if wrong:
-        k = wrong[0]
-        first = f"tensor '{k}' is {shape(found[k])} in the checkpoint, the config builds {shape(expected[k])}"
-    elif missing:
-        first = f"tensor '{missing[0]}' of the config's model is not in the checkpoint"
-    else:
-        first = f"the checkpoint holds tensor '{unexpected[0]}', which the config's model has not"
-    return first + (f" ({problems - 1} more tensors differ)" if problems > 1 else "")
-
-
 def fit_variance_scale(model, val_data) -> np.ndarray:
     """A per-component scale (6,) of the predicted variances, fitted on the validation sequences (never on test).
 

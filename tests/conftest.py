@@ -44,6 +44,18 @@ def euroc_clip_dir() -> Path:
     return _require(shared_data_dir() / "euroc" / "V1_01_clip")
 
 
+@pytest.fixture
+def euroc_clip_copy(tmp_path, euroc_clip_dir) -> Path:
+    """A copy of the real EuRoC clip's text files, for editing (the image folders linked, not copied)."""
+    import shutil
+    src, dst = euroc_clip_dir / "mav0", tmp_path / "clip" / "mav0"
+    for sub in ("cam0", "imu0", "state_groundtruth_estimate0"):
+        shutil.copytree(src / sub, dst / sub, ignore=shutil.ignore_patterns("data"))
+        if (src / sub / "data").is_dir():
+            (dst / sub / "data").symlink_to(src / sub / "data")
+    return dst.parent
+
+
 def pytest_configure(config):
     from hybrid_vio.threads import default_threads, set_threads
     set_threads(default_threads(), torch=True)

@@ -220,14 +220,9 @@ def test_unknown_kitti_sequence_error_names_the_missing_calibration_file(kitti, 
 
 
 @pytest.fixture
-def euroc(tmp_path, euroc_clip_dir):
-    """A copy of the real EuRoC clip's text files (the images linked, not copied)."""
-    src, dst = euroc_clip_dir / "mav0", tmp_path / "clip" / "mav0"
-    for sub in ("cam0", "imu0", "state_groundtruth_estimate0"):
-        shutil.copytree(src / sub, dst / sub, ignore=shutil.ignore_patterns("data"))
-        if (src / sub / "data").is_dir():
-            (dst / sub / "data").symlink_to(src / sub / "data")
-    return dst.parent, tmp_path / "out"
+def euroc(tmp_path, euroc_clip_copy):
+    """A copy of the real EuRoC clip's text files (conftest's `euroc_clip_copy`) and an output folder."""
+    return euroc_clip_copy, tmp_path / "out"
 
 
 def _edit_line(path, index, edit):

@@ -69,18 +69,6 @@ def test_missing_camera_calibration(tmp_path):
         load_euroc(tmp_path)
 
 
-@pytest.fixture
-def clip_copy(tmp_path, euroc_clip_dir):
-    """The clip's text files copied (images linked), for editing."""
-    import shutil
-    src, dst = euroc_clip_dir / "mav0", tmp_path / "clip" / "mav0"
-    for sub in ("cam0", "imu0", "state_groundtruth_estimate0"):
-        shutil.copytree(src / sub, dst / sub, ignore=shutil.ignore_patterns("data"))
-        if (src / sub / "data").is_dir():
-            (dst / sub / "data").symlink_to(src / sub / "data")
-    return dst.parent
-
-
 def _lines(path):
     return path.read_text().splitlines()
 
@@ -90,8 +78,8 @@ def _boundary_messages(caplog):
 
 
 @pytest.mark.parametrize("kind", ["duplicated", "decreasing"])
-def test_non_increasing_image_rows_are_dropped_and_the_rest_stays_aligned(clip_copy, clip, caplog, kind):
-    csv = clip_copy / "mav0" / "cam0" / "data.csv"
+def test_non_increasing_image_rows_are_dropped_and_the_rest_stays_aligned(euroc_clip_copy, clip, caplog, kind):
+    csv = euroc_clip_copy / "mav0" / "cam0" / "data.csv"
     lines = _lines(csv)  # line 0 is the header
     if kind == "duplicated":
         lines.insert(11, lines[10])               # image 9 listed twice
@@ -99,7 +87,7 @@ def test_non_increasing_image_rows_are_dropped_and_the_rest_stays_aligned(clip_c
         lines.insert(21, lines[5])                # an old row (image 4) between images 19 and 20
     csv.write_text("\n".join(lines) + "\n")
     caplog.set_level("WARNING", logger="hybrid_vio.sanitize")
-    seq = load_euroc(clip_copy)
+    seq = load_euroc(euroc_clip_copy)
     np.testing.assert_array_equal(seq.cam_t_s, clip.cam_t_s)
     assert [p.name for p in seq.images.paths] == [p.name for p in clip.images.paths]
     np.testing.assert_allclose(seq.gt.poses, clip.gt.poses, atol=1e-12)
@@ -110,8 +98,8 @@ def test_non_increasing_image_rows_are_dropped_and_the_rest_stays_aligned(clip_c
 
 
 @pytest.mark.parametrize("rows, gap_intervals", [((43,), 0), ((43, 44), 1)])  # images at samples 0, 10, 20, ...
-def test_nan_imu_rows_are_dropped_and_only_runs_make_a_gap(clip_copy, clip, caplog, rows, gap_intervals):
-    csv = clip_copy / "mav0" / "imu0" / "data.csv"
+def test_nan_imu_rows_are_dropped_and_only_runs_make_a_gap(euroc_clip_copy, clip, caplog, rows, gap_intervals):
+    csv = euroc_clip_copy / "mav0" / "imu0" / "data.csv"
     lines = _lines(csv)
     for r in rows:
         fields = lines[r + 1].split(",")
@@ -119,7 +107,7 @@ def test_nan_imu_rows_are_dropped_and_only_runs_make_a_gap(clip_copy, clip, capl
         lines[r + 1] = ",".join(fields)
     csv.write_text("\n".join(lines) + "\n")
     caplog.set_level("WARNING", logger="hybrid_vio.sanitize")
-    seq = load_euroc(clip_copy, with_images=False)
+    seq = load_euroc(euroc_clip_copy, with_images=False)
     assert len(seq.imu) == len(clip.imu) - len(rows)
     np.testing.assert_array_equal(seq.imu.t_s, np.delete(clip.imu.t_s, list(rows)))
     (message,) = _boundary_messages(caplog)

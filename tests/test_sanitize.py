@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hybrid_vio import sanitize as S
+from test_faults import brute_force_valid  # the same brute-force oracle of the gap rule
 
 
 @pytest.fixture
@@ -56,19 +57,6 @@ def test_no_warning_when_nothing_is_dropped(boundary_log):
     assert boundary_log() == []
 
 
-def brute_coverage(imu_t, cam_t, period):
-    """Interval k is valid iff samples exist at or before t_k and at or after t_k+1 and no spacing of more than
-    2.5 periods overlaps (t_k, t_k+1)."""
-    valid = []
-    for a, b in zip(cam_t[:-1], cam_t[1:]):
-        ok = imu_t[0] <= a and imu_t[-1] >= b
-        for s0, s1 in zip(imu_t[:-1], imu_t[1:]):
-            if s1 - s0 > 2.5 * period and s0 < b and s1 > a:
-                ok = False
-        valid.append(ok)
-    return np.array(valid)
-
-
 @pytest.mark.parametrize("seed", range(4))
 def test_gap_rule_against_brute_force(seed):
     rng = np.random.default_rng(seed)
@@ -76,7 +64,8 @@ def test_gap_rule_against_brute_force(seed):
     imu_t = np.arange(-0.05, 3.07, period)
     imu_t = imu_t[rng.random(len(imu_t)) > 0.15]  # single and runs of missing samples
     cam_t = np.sort(rng.uniform(-0.2, 3.3, 40))
-    np.testing.assert_array_equal(S.imu_interval_coverage(imu_t, cam_t, period), brute_coverage(imu_t, cam_t, period))
+    np.testing.assert_array_equal(S.imu_interval_coverage(imu_t, cam_t, period),
+                                  brute_force_valid(imu_t, cam_t, period))
 
 
 def test_one_missing_sample_is_bridged_two_make_a_gap():
