@@ -57,8 +57,9 @@ def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
     parser.add_argument("--seqs", nargs="+", required=True)
     parser.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")

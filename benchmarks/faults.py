@@ -273,9 +273,11 @@ def format_table(rows: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object keyed by scenario")
-    p.add_argument("--checkpoint", default=None, help=f"network checkpoint (default: {DEFAULT_CHECKPOINT})")
+    p.add_argument("--checkpoint", default=None, type=user_checkpoint,
+                   help=f"network checkpoint (default: {DEFAULT_CHECKPOINT})")
     p.add_argument("--data", default=None, help="KITTI-layout folder (default: generate default_test.yaml's "
                                                 "sequence into ~/.cache/hybrid-vio/faults)")
     p.add_argument("--seq", default="00")

@@ -34,8 +34,9 @@ def summary_rows(table: list[dict]) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True)
     parser.add_argument("--seqs", nargs="+", required=True)
     parser.add_argument("--models", choices=("summary", "all"), default="summary")

@@ -6,7 +6,12 @@ the smoothed bias estimates of the frames give, per sequence, the mean accelerom
 their spread within the sequence. The twin draws one initial bias per sequence: its initial-bias sigmas
 (`synthetic.config.kitti_oxts_imu`) should be the RMS over sequences of those means.
 
-Part 2, dead reckoning on the same motion: IMU-only odometry (the graph with IMU factors only, from the true first
+Part 2, gyro scale-factor errors (training sequences with a real IMU only): per sequence, the scale error of the
+real gyro against the ground truth over 10-frame windows, with the calibrated timing (`calibration.
+gyro_scale_errors`); the twin's mean scale error should be their mean over sequences (weighted by windows) and its
+per-sequence sigma their spread about it.
+
+Part 3, dead reckoning on the same motion: IMU-only odometry (the graph with IMU factors only, from the true first
 state, as `hybrid-vio run --mode imu`) with the real IMU, and with the twin simulated along the same ground truth
 (seeds 0 .. K-1): devkit t_rel and r_rel side by side. A twin that drifts far more than the real IMU makes the IMU
 look weaker than it is on 09/10.
@@ -43,6 +48,28 @@ def bias_levels(data: Path, seqs) -> dict:
         out[name] = {"accel_mean_m_s2": bias[:, :3].mean(0).tolist(), "accel_std_m_s2": bias[:, :3].std(0).tolist(),
                      "gyro_mean_rad_s": bias[:, 3:].mean(0).tolist(), "gyro_std_rad_s": bias[:, 3:].std(0).tolist()}
     return out
+
+
+def scale_errors(data: Path, seqs) -> dict:
+    """Per sequence: the real gyro's scale-factor error (3,) and its number of windows."""
+    from hybrid_vio.calibration import gyro_scale_errors, sequence_window_data
+    from hybrid_vio.synthetic.generate import resolve_kitti_timing
+    timing, _ = resolve_kitti_timing(None)
+    out = {}
+    for name in seqs:
+        windows = sequence_window_data(data, name)
+        scale = gyro_scale_errors(windows, timing.frame_period_s, timing.image_row_offset,
+                                  np.array(timing.rotation_correction_rad))
+        out[name] = {"scale_error": scale.tolist(), "windows": len(windows.starts)}
+    return out
+
+
+def pooled_scale_error(per_seq: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Window-weighted mean (3,) over sequences of the scale errors and their weighted spread (3,) about it."""
+    s = np.array([v["scale_error"] for v in per_seq.values()])
+    w = np.array([v["windows"] for v in per_seq.values()], dtype=float)[:, None]
+    mean = np.sum(w * s, axis=0) / w.sum()
+    return mean, np.sqrt(np.sum(w * (s - mean) ** 2, axis=0) / w.sum())
 
 
 def rms_over_sequences(levels: dict, key: str) -> float:
@@ -100,10 +127,14 @@ def main(argv=None) -> int:
         return 2
     data = Path(args.data)
     levels = bias_levels(data, args.bias_seqs)
+    scales = scale_errors(data, args.bias_seqs)
+    scale_mean, scale_spread = pooled_scale_error(scales)
     twin = kitti_oxts_imu()
     reckoning = dead_reckoning(data, args.seqs, args.seeds, twin)
     report = {"bias": levels, "accel_bias_rms_m_s2": rms_over_sequences(levels, "accel_mean_m_s2"),
               "gyro_bias_rms_rad_s": rms_over_sequences(levels, "gyro_mean_rad_s"),
+              "gyro_scale_error": scales, "gyro_scale_error_mean": scale_mean.tolist(),
+              "gyro_scale_error_spread": scale_spread.tolist(),
               "twin": dataclasses.asdict(twin), "dead_reckoning": reckoning}
     if args.json:
         print(json.dumps(report))
@@ -116,6 +147,13 @@ def main(argv=None) -> int:
     print(f"RMS of the means: accel {report['accel_bias_rms_m_s2']:.4f} m/s^2, gyro "
           f"{report['gyro_bias_rms_rad_s'] * 1e6:.1f} urad/s; twin's initial-bias sigmas: accel "
           f"{twin.accel_bias_init_sigma:.4f} m/s^2, gyro {twin.gyro_bias_init_sigma * 1e6:.1f} urad/s")
+    print("gyro scale-factor error of the real IMU against the ground truth, axes x / y / z, %:")
+    for name, v in scales.items():
+        print(f"  {name}: {' / '.join(f'{100 * x:+.2f}' for x in v['scale_error'])}   ({v['windows']} windows)")
+    print(f"mean {' / '.join(f'{100 * x:+.2f}' for x in scale_mean)}, spread "
+          f"{' / '.join(f'{100 * x:.2f}' for x in scale_spread)}; twin's mean "
+          f"{' / '.join(f'{100 * x:+.2f}' for x in twin.gyro_scale_error)}, sigma "
+          f"{' / '.join(f'{100 * x:.2f}' for x in twin.gyro_scale_error_sigma)}")
     print(f"IMU-only t_rel % / r_rel deg/100 m, real IMU vs twin (mean of {args.seeds} seeds):")
     for name, v in reckoning.items():
         per = " ".join(f"{t:.2f}" for t, _ in v["twin_per_seed"])

@@ -90,10 +90,11 @@ def euroc_bias(clip: Path) -> dict:
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA), help="KITTI-layout folder (default: data/kitti_motion)")
     parser.add_argument("--seqs", nargs="+", default=["07", "09", "10"])
-    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--euroc", default=None, help="a EuRoC clip (e.g. ../shared/data/euroc/V1_01_clip)")
     parser.add_argument("--skip-kitti", action="store_true", help="only the EuRoC part")
     parser.add_argument("--json", action="store_true")

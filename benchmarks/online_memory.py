@@ -113,13 +113,14 @@ def run(data: Path, seq_name: str, first: int, last: int, frames: int, checkpoin
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA))
     parser.add_argument("--seq", default="07")
     parser.add_argument("--first", type=int, default=704)
     parser.add_argument("--last", type=int, default=1100)
     parser.add_argument("--frames", type=int, default=30000)
-    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     out = run(Path(args.data), args.seq, args.first, args.last, args.frames, Path(args.checkpoint),

@@ -133,6 +133,24 @@ def window_residuals(data: GyroWindowData, frame_period_s: float, image_row_offs
     return Rotation.from_matrix(np.swapaxes(R_gt_data, 1, 2) @ R_gyro).as_rotvec()
 
 
+def gyro_scale_errors(data: GyroWindowData, frame_period_s: float, image_row_offset: float,
+                      rotation_correction_rad: np.ndarray, outlier_mrad: float = 20.0) -> np.ndarray:
+    """Scale-factor error s (3,) per data-frame axis of the gyro against the ground truth, on the windows of `data`
+    with the timing applied: the least-squares fit of residual = s * theta_gt + b (b a constant rate times the window
+    length: bias, Earth rate), axis by axis, theta_gt the window's ground-truth rotation vector (data frame); exact to
+    first order in s (the residual couples the axes at second order).
+    Windows with a residual over outlier_mrad (an upsampled stretch of the recording) are left out."""
+    res = window_residuals(data, frame_period_s, image_row_offset, rotation_correction_rad)
+    Q = Rotation.from_rotvec(np.asarray(rotation_correction_rad, dtype=float)).as_matrix()
+    theta = Rotation.from_matrix(Q.T @ data.R_imu_rel @ Q).as_rotvec()
+    keep = np.abs(res).max(axis=1) < outlier_mrad * 1e-3
+    scale = np.zeros(3)
+    for axis in range(3):
+        X = np.stack([theta[keep, axis], np.ones(keep.sum())], axis=1)
+        scale[axis] = np.linalg.lstsq(X, res[keep, axis], rcond=None)[0][0]
+    return scale
+
+
 def windows_for_offsets(n_frames: int, n_rows: int, rows_per_frame: int, window_frames: int,
                         max_offset_rows: float, interval_valid: np.ndarray | None = None) -> np.ndarray:
     """First frames (K,) of the windows usable for every offset in [-max_offset_rows, max_offset_rows].

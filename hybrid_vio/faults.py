@@ -205,8 +205,9 @@ def jitter_timestamps(seq: Sequence, sigma_s: float, seed: int) -> Sequence:
     covered = np.ones(len(t) - 1, bool)
     if seq.imu is not None:
         covered = imu_interval_coverage(seq.imu.t_s, t, seq.imu_period_s)
-    return dataclasses.replace(seq, cam_t_s=t, gt=gt, imu_interval_valid=seq.imu_interval_valid & covered,
-                               imu_interval_upsampled=seq.imu_interval_upsampled & covered)
+    valid = covered if seq.imu_interval_valid is None else seq.imu_interval_valid & covered
+    upsampled = None if seq.imu_interval_upsampled is None else seq.imu_interval_upsampled & covered
+    return dataclasses.replace(seq, cam_t_s=t, gt=gt, imu_interval_valid=valid, imu_interval_upsampled=upsampled)
 
 
 @dataclass(frozen=True)

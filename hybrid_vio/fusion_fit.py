@@ -10,7 +10,12 @@ step of `hybrid-vio train`).
    (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
    per-group scales (translation x rotation); and the correlated model (an offset state per frame, its share of the
    variance and its per-frame correlation fitted to the validation errors' autocorrelation function, on a grid of
-   per-group scales). The best score wins.
+   per-group scales). The best score wins among the robust candidates.
+4. Robust: each candidate is replayed once more with the validation camera stamps jittered by 10 ms (the fault
+   suite's `jitter_timestamps`; the images, and so the cached network outputs, stay: only the IMU intervals move),
+   and a candidate whose t_rel there exceeds twice its clean t_rel (the fault suite's `ok` rule) is fragile and
+   not chosen (unless every candidate is). The correlated models were the fragile ones: a model that calls most of
+   the network's error a slow offset trusts white errors, which timing faults make, far too much.
 
 It never reads a test sequence: a checkpoint records the fingerprints of its validation sequences (the bytes of
 their ground truth) when it is trained, and fitting refuses any other sequence. A checkpoint that records none (made
@@ -37,6 +42,9 @@ CORRELATED_TRANS_SCALES = (1.0, 3.0, 10.0, 30.0)
 CORRELATED_ROT_SCALES = (10.0, 100.0)
 ACF_FIT_LAGS = (20, 50, 100)  # frames: the offset process is fitted over lags 1..L, one candidate family per L
 CONSISTENCY_LAG_FRAMES = 10
+ROBUSTNESS_JITTER_S = 0.010  # the fault suite's 10 ms timestamp jitter
+ROBUSTNESS_MAX_RATIO = 2.0  # the fault suite's ok: t_rel within 2x the clean run's
+ROBUSTNESS_SEED = 0
 
 
 # ---------------------------------------------------------------- validation sequences and their record
@@ -155,6 +163,22 @@ def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consis
     return out
 
 
+def jittered(cached: list[CachedSequence]) -> list[CachedSequence]:
+    """The validation sequences with their camera stamps jittered by ROBUSTNESS_JITTER_S (network outputs kept)."""
+    from hybrid_vio.faults import jitter_timestamps
+    return [dataclasses.replace(c, seq=jitter_timestamps(c.seq, ROBUSTNESS_JITTER_S, ROBUSTNESS_SEED)) for c in cached]
+
+
+def score_candidate(cached: list[CachedSequence], cached_jittered: list[CachedSequence],
+                    model: FusionNoiseModel) -> dict:
+    """`evaluate_model` on the validation sequences, with the fused t_rel under 10 ms stamp jitter and whether
+    the candidate is robust (that t_rel within ROBUSTNESS_MAX_RATIO of the clean one)."""
+    row = evaluate_model(cached, model)
+    jitter = evaluate_model(cached_jittered, model)["t_rel_pct"]
+    row.update(jitter_t_rel_pct=jitter, robust=bool(jitter <= ROBUSTNESS_MAX_RATIO * row["t_rel_pct"]))
+    return row
+
+
 def segment_lengths(cached: list[CachedSequence]) -> tuple[float, ...]:
     """The devkit's segment lengths (100 ... 800 m), or a tenth of them (10 ... 80 m) when the validation
     sequences hold no 100 m segment (short sequences, e.g. a drone's): the same for every candidate."""
@@ -228,12 +252,15 @@ def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[
 
 def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(), jobs: int = 1
         ) -> tuple[FusionNoiseModel, list[dict]]:
-    """Score every candidate (in `jobs` processes); returns the best model and the table (one dict per candidate,
-    best first), the baseline and the best with the graph's relative-motion consistency. The replays are
-    deterministic, so the table does not depend on jobs."""
+    """Score every candidate (in `jobs` processes); returns the best robust model and the table (one dict per
+    candidate, robust ones first, each part by score), the baseline and the best with the graph's relative-motion
+    consistency. The replays are deterministic, so the table does not depend on jobs."""
     models = candidate_models(cached, grid)
     table = _evaluate_all(cached, models, progress, jobs)
-    table.sort(key=lambda row: row["score"])
+    table.sort(key=lambda row: (not row["robust"], row["score"]))
+    if not table[0]["robust"]:
+        log.warning("every fusion model candidate is fragile under 10 ms timestamp jitter: taking the best score")
+        table.sort(key=lambda row: row["score"])
     best = FusionNoiseModel.from_dict(table[0]["model"])
     for row in (table[0], next(r for r in table if r["name"] == "per_frame")):
         row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
@@ -245,10 +272,11 @@ def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
 
     from hybrid_vio.progress import progress_bar
     bar = progress_bar(len(models), "fusion models", unit="model", enabled=progress) or tqdm(disable=True)
+    cached_jittered = jittered(cached)
     if jobs <= 1:
         rows = []
         for model in models:
-            rows.append(evaluate_model(cached, model))
+            rows.append(score_candidate(cached, cached_jittered, model))
             bar.update()
         bar.close()
         return rows
@@ -260,7 +288,8 @@ def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
     # spawn, not fork: a forked child would inherit torch's thread pools in whatever state they are; one thread
     # per worker, the jobs are the parallelism
     with one_thread_environment(), ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                                                       initializer=_worker_init, initargs=(cached,)) as pool:
+                                                       initializer=_worker_init,
+                                                       initargs=(cached, cached_jittered)) as pool:
         rows = []
         for row in pool.map(_worker_evaluate, models):
             rows.append(row)
@@ -269,28 +298,32 @@ def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
     return rows
 
 
-_WORKER_CACHED: list[CachedSequence] = []
+_WORKER_CACHED: dict = {}
 
 
-def _worker_init(cached) -> None:
+def _worker_init(cached, cached_jittered) -> None:
     from hybrid_vio.threads import limit_worker_threads
     limit_worker_threads()
-    _WORKER_CACHED[:] = cached
+    _WORKER_CACHED.update(clean=cached, jittered=cached_jittered)
 
 
 def _worker_evaluate(model: FusionNoiseModel) -> dict:
-    return evaluate_model(_WORKER_CACHED, model)
+    return score_candidate(_WORKER_CACHED["clean"], _WORKER_CACHED["jittered"], model)
 
 
 def format_table(table: list[dict]) -> str:
-    lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'score':>9}{'net in 95%':>12}{'graph 1 s in 95%':>18}"]
+    lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'score':>9}{'jitter t_rel':>14}{'net in 95%':>12}"
+             f"{'graph 1 s in 95%':>18}"]
     for row in table:
         graph = row.get("graph_relative_in_95_ellipse")
+        jitter = row.get("jitter_t_rel_pct")
+        jitter_text = "-" if jitter is None else f"{jitter:.3f}" + ("" if row.get("robust", True) else " !")
         lines.append(f"{row['name']:<28}{row['t_rel_pct']:>9.3f}{row['r_rel_deg_per_100m']:>9.3f}"
-                     f"{row['score']:>9.3f}{100 * row['network_errors_in_95_ellipse']:>11.1f}%"
+                     f"{row['score']:>9.3f}{jitter_text:>14}{100 * row['network_errors_in_95_ellipse']:>11.1f}%"
                      + (f"{100 * graph:>17.1f}%" if graph is not None else f"{'-':>18}"))
     lines.append("fused online, validation segments pooled; score = t_rel % + r_rel deg/100 m (lower is better); "
-                 "net in 95% = share of the network's errors inside the 95% ellipse of the variance the model "
+                 "jitter t_rel = t_rel with the camera stamps jittered by 10 ms, ! = fragile (over 2x the clean "
+                 "t_rel: not chosen); net in 95% = share of the network's errors inside the 95% ellipse of the variance the model "
                  "implies; graph 1 s = share of 10-frame relative motions inside the graph's 95% ellipse")
     return "\n".join(lines)
 
@@ -318,6 +351,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
     best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid, jobs)
     ckpt.update(fusion_noise=best.to_dict(), validation=record,
                 fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": "t_rel_pct + r_rel_deg_per_100m",
+                            "robustness": f"jitter_t_rel_pct <= {ROBUSTNESS_MAX_RATIO:g} x t_rel_pct",
                             "table": table})
     save_checkpoint(Path(out) if out is not None else checkpoint,
                     {k: v for k, v in ckpt.items() if k not in ("format", "version")})

@@ -10,7 +10,7 @@ import scipy.io
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.calibration import (
-    fit_timing, integrate_gyro, make_window_data, residual_stats_mrad, sequence_window_data)
+    fit_timing, gyro_scale_errors, integrate_gyro, make_window_data, residual_stats_mrad, sequence_window_data)
 from hybrid_vio.cli import main
 from hybrid_vio.datasets.kitti import kitti_calibration, load_imu_timing
 from hybrid_vio.formats import write_kitti_poses
@@ -125,6 +125,22 @@ def test_fit_recovers_a_negative_offset_and_other_period():
     assert abs(fit.frame_period_s - 0.0987) < 2e-7
     assert abs(fit.image_row_offset + 13.3) < 2e-3
     np.testing.assert_allclose(fit.rotation_correction_rad, [0.02, -0.01, 0.0], atol=2e-5)
+
+
+def test_gyro_scale_errors_recover_a_known_scale_under_a_bias():
+    """A gyro that reads (1 + s) times the true rate plus a constant bias: the per-axis fit gives s back to first
+    order (the window residual couples the axes at second order: 6e-4 on this drive that yaws 1.3 rad in a 10-frame
+    window, against the real sequences' spread of 3e-3 to 1.2e-2)."""
+    poses, rows = synthetic_kitti()
+    scale, bias = np.array([-0.01, -0.03, 0.004]), np.array([2e-4, -1e-4, 3e-4])
+    gyro = (1.0 + scale) * rows[:, 3:] + bias
+    R_world_imu = poses[:, :3, :3] @ kitti_calibration("05").T_cam_imu[:3, :3]
+    data = make_window_data("syn", R_world_imu, gyro)
+    np.testing.assert_allclose(gyro_scale_errors(data, TRUE_PERIOD_S, TRUE_OFFSET_ROWS, TRUE_ROTATION_RAD), scale,
+                               atol=1e-3)
+    exact = make_window_data("syn", R_world_imu, rows[:, 3:])
+    np.testing.assert_allclose(gyro_scale_errors(exact, TRUE_PERIOD_S, TRUE_OFFSET_ROWS, TRUE_ROTATION_RAD), 0.0,
+                               atol=1e-5)
 
 
 def test_calibrate_command_on_synthetic_layout_with_a_masked_gap(tmp_path, capsys):
@@ -259,3 +275,16 @@ def test_the_simulated_kitti_imu_has_the_white_noise_of_the_real_training_imu(ki
     assert 0.5 < sim.gyro_noise_density / np.median(gyr) < 2.0
     # the graph's noise model (configs/graph/kitti.yaml, 1 s prediction errors) is far above the samples' noise
     assert np.median(acc) < 0.05 / 10 and np.median(gyr) < 8.75e-4 / 5
+
+
+def test_the_simulated_kitti_imu_has_the_gyro_scale_error_of_the_real_training_imu(kitti_dir):
+    """The twin's mean gyro scale error (synthetic.config.kitti_oxts_imu) against the real OXTS of two training
+    sequences: each sequence's measured scale error lies within 3 of the twin's per-sequence sigmas of its mean."""
+    from hybrid_vio.synthetic.config import kitti_oxts_imu
+    from hybrid_vio.synthetic.generate import resolve_kitti_timing
+    timing, _ = resolve_kitti_timing(None)
+    twin = kitti_oxts_imu()
+    for name in ("01", "06"):
+        real = gyro_scale_errors(sequence_window_data(kitti_dir, name), timing.frame_period_s,
+                                 timing.image_row_offset, np.array(timing.rotation_correction_rad))
+        assert np.all(np.abs(real - np.array(twin.gyro_scale_error)) < 3 * np.array(twin.gyro_scale_error_sigma)), name

@@ -123,12 +123,37 @@ def test_fit_is_reproducible_and_reports_every_candidate(folders):
     assert [(r["name"], r["score"]) for r in table] == [(r["name"], r["score"]) for r in table_again]
     assert {r["name"] for r in table} == {"per_frame", "autocorrelation", "grid t1 r1", "grid t1 r100",
                                           "grid t30 r1", "grid t30 r100", "correlated L20 t3 r10"}
-    assert table[0]["score"] == min(r["score"] for r in table) and best.name == table[0]["name"]
+    robust = [r for r in table if r["robust"]]
+    assert robust and table[0]["score"] == min(r["score"] for r in robust) and best.name == table[0]["name"]
+    assert all(r["robust"] == (r["jitter_t_rel_pct"] <= 2.0 * r["t_rel_pct"]) for r in table)
     assert "graph_relative_in_95_ellipse" in table[0]
     # the fitted offset process resembles the one the errors were made with (rho 0.95, share 0.8; 200 pairs only)
     correlated = next(r for r in table if r["name"].startswith("correlated"))["model"]
     assert np.all((np.array(correlated["rho"]) > 0.75) & (np.array(correlated["rho"]) < 0.995))
     assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) <= 0.99))
+
+
+def test_fit_takes_the_best_robust_candidate_and_the_best_score_when_none_is_robust(monkeypatch, caplog):
+    """A candidate whose t_rel under 10 ms stamp jitter exceeds twice its clean t_rel is not chosen, however well
+    it scores; when every candidate is fragile the best score wins, with a warning."""
+    import hybrid_vio.fusion_fit as fusion_fit
+    models = [PER_FRAME.replace(label="per_frame"), FusionNoiseModel("inflated", scale=(30.0,) * 6, label="wide"),
+              FusionNoiseModel("correlated", correlated_share=(0.9,) * 6, rho=(0.9,) * 6, label="offsets")]
+    scores = {"per_frame": (3.0, 3.1), "wide": (2.0, 2.2), "offsets": (1.0, 9.0)}  # (clean t_rel, jittered t_rel)
+
+    def rows(cached, models, progress, jobs, factor=1.0):
+        return [{"name": m.name, "model": m.to_dict(), "score": scores[m.name][0], "t_rel_pct": scores[m.name][0],
+                 "jitter_t_rel_pct": factor * scores[m.name][1],
+                 "robust": factor * scores[m.name][1] <= 2.0 * scores[m.name][0]} for m in models]
+    monkeypatch.setattr(fusion_fit, "candidate_models", lambda cached, grid: models)
+    monkeypatch.setattr(fusion_fit, "evaluate_model", lambda cached, model, consistency=False: {})
+    monkeypatch.setattr(fusion_fit, "_evaluate_all", rows)
+    best, table = fusion_fit.fit([])
+    assert best.name == "wide" and [r["name"] for r in table] == ["wide", "per_frame", "offsets"]
+    monkeypatch.setattr(fusion_fit, "_evaluate_all", lambda *a: rows(*a, factor=10.0))
+    with caplog.at_level(logging.WARNING):
+        best, _ = fusion_fit.fit([])
+    assert best.name == "offsets" and "fragile" in caplog.text
 
 
 # ---------------------------------------------------------------- validation only, old checkpoints

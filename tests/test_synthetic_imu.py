@@ -123,3 +123,47 @@ def test_noise_and_bias_random_walk_have_the_configured_densities():
     ideal = simulate_imu(motion, motion_t, G_WORLD, None)
     resid = s.gyro_rad_s - ideal.gyro_rad_s - s.gyro_bias_rad_s
     assert resid.std() == pytest.approx(cfg.gyro_noise_density * np.sqrt(rate), rel=0.03)
+
+
+def test_gyro_scale_error_multiplies_the_true_rate_and_is_drawn_once_per_sequence():
+    """gyro = (1 + s) w + b + n with s = mean + sigma * N(0, 1) per axis, one draw per sequence; on a circle at a
+    constant yaw rate without noise or bias the reading is exactly (1 + s_z) omega about z."""
+    radius, omega = 20.0, 0.4
+    tk = np.linspace(0.0, 20.0, 2001)
+    yaw = omega * tk
+    T = make_transform(Rotation.from_euler("z", yaw[:, None]).as_matrix(),
+                       np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), np.zeros_like(yaw)], axis=1))
+    quiet = dict(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
+                 gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0)
+    t = np.linspace(5.0, 15.0, 101)
+    fixed = ImuConfig(**quiet, gyro_scale_error=(0.01, -0.02, 0.003))
+    imu = simulate_imu(SplineMotion(tk, T), t, G_WORLD, fixed, np.random.default_rng(0))
+    assert np.allclose(imu.gyro_rad_s, [0.0, 0.0, 1.003 * omega], atol=1e-6)
+    np.testing.assert_allclose(imu.gyro_scale_error, [0.01, -0.02, 0.003])
+    varying = ImuConfig(**quiet, gyro_scale_error=(0.0, 0.0, 0.002), gyro_scale_error_sigma=(0.0, 0.0, 0.004))
+    draws = np.array([simulate_imu(SplineMotion(tk, T), t, G_WORLD, varying, np.random.default_rng(s)).gyro_scale_error
+                      for s in range(400)])
+    assert draws[:, 2].mean() == pytest.approx(0.002, abs=3 * 0.004 / np.sqrt(400))
+    assert draws[:, 2].std() == pytest.approx(0.004, rel=0.15)
+    assert np.all(draws[:, :2] == 0.0)
+
+
+def test_a_config_without_varying_scale_error_draws_the_same_samples_as_before():
+    """The scale error is drawn last and only when it varies: the other draws of a seed stay what they were."""
+    motion = _constant(np.eye(4), span_s=10.0)
+    t = np.arange(0.0, 10.0, 0.01)
+    plain = simulate_imu(motion, t, G_WORLD, ImuConfig(), np.random.default_rng(5))
+    scaled = simulate_imu(motion, t, G_WORLD, ImuConfig(gyro_scale_error_sigma=(0.0, 0.0, 0.01)),
+                          np.random.default_rng(5))
+    np.testing.assert_array_equal(plain.gyro_rad_s, scaled.gyro_rad_s)  # at rest the scale has nothing to scale
+    np.testing.assert_array_equal(plain.accel_m_s2, scaled.accel_m_s2)
+    assert scaled.gyro_scale_error[2] != 0.0
+
+
+def test_gyro_scale_error_values_are_checked():
+    with pytest.raises(ValueError, match="gyro_scale_error"):
+        ImuConfig(gyro_scale_error=(0.0, 0.5, 0.0))
+    with pytest.raises(ValueError, match="gyro_scale_error_sigma"):
+        ImuConfig(gyro_scale_error_sigma=(0.0, -0.01, 0.0))
+    with pytest.raises(ValueError, match="3 values"):
+        ImuConfig(gyro_scale_error=(0.0, 0.0))

@@ -66,6 +66,11 @@ class ImuConfig:
     """Standard deviation of the initial accelerometer bias per axis, m/s^2."""
     gyro_bias_init_sigma: float = 0.002
     """Standard deviation of the initial gyroscope bias per axis, rad/s."""
+    gyro_scale_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Mean scale-factor error of the gyro per IMU axis (the gyro reads (1 + s) times the true rate, plus bias and
+    noise); dimensionless."""
+    gyro_scale_error_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Standard deviation per axis of the scale-factor error drawn once per sequence about gyro_scale_error."""
     gravity_m_s2: float = 9.80665
     """Magnitude of gravity in the simulated world, m/s^2 (standard gravity). A property of the generated data: it
     goes into each sequence's calib.yaml (gravity_world_m_s2), which the loader reads; the value that loaders assume
@@ -75,6 +80,12 @@ class ImuConfig:
         for name in ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk",
                      "gyro_bias_random_walk", "accel_bias_init_sigma", "gyro_bias_init_sigma"):
             _check_range(name, getattr(self, name), 0.0, 10.0)
+        for name, lo in (("gyro_scale_error", -0.2), ("gyro_scale_error_sigma", 0.0)):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+            if len(getattr(self, name)) != 3:
+                raise ValueError(f"{name} must have 3 values (IMU axes x, y, z), got {list(getattr(self, name))}")
+            for v in getattr(self, name):
+                _check_range(name, v, lo, 0.2)
         _check_range("gravity_m_s2", self.gravity_m_s2, 9.7, 9.9)
 
 
@@ -240,9 +251,13 @@ def kitti_oxts_imu() -> ImuConfig:
     docs/experiments.md). Bias random walks as in configs/graph/kitti.yaml. Initial biases: the RMS over the
     training sequences 00-08 of the real IMU's per-sequence mean bias, as the graph estimates it with ground-truth
     relative poses (`python benchmarks/imu_twin.py`: 0.0064 m/s^2, 14.5 urad/s; the output is bias-compensated).
+    Gyro scale-factor error: the window-weighted mean over the training sequences 00-06, 08 of the real gyro's scale
+    error against the ground truth, and their spread as the per-sequence sigma (same benchmark). Without it the twin
+    dead-reckoned rotation 5-20 times better than the real IMU does.
     """
     return ImuConfig(accel_noise_density=2.5e-3, gyro_noise_density=1.0e-4, accel_bias_random_walk=1.67e-4,
-                     gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.0064, gyro_bias_init_sigma=1.45e-5)
+                     gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.0064, gyro_bias_init_sigma=1.45e-5,
+                     gyro_scale_error=(-0.0102, -0.0265, 0.0016), gyro_scale_error_sigma=(0.0034, 0.0116, 0.0026))
 
 
 @dataclass(frozen=True)

@@ -1,15 +1,16 @@
 """IMU simulation from continuous-time motion: specific force and angular rate in the IMU (body) frame.
 
     accel_m_s2(t) = R_world_imu(t)^T (a_world(t) - g_world) + b_a(t) + n_a
-    gyro_rad_s(t) = w_body(t) + b_g(t) + n_g
+    gyro_rad_s(t) = (1 + s_g) * w_body(t) + b_g(t) + n_g
 
-White noise of density sigma (unit/sqrt(Hz)) has per-sample standard deviation sigma * sqrt(rate); the biases are
+s_g (3,) is a per-axis scale-factor error drawn once per sequence (the real KITTI gyro reads turns a few tenths of a
+percent off the ground truth, and roll / pitch by 1-3%: `calibration.gyro_scale_errors`). White noise of density sigma (unit/sqrt(Hz)) has per-sample standard deviation sigma * sqrt(rate); the biases are
 random walks with per-sample step sigma_rw * sqrt(dt), started from N(0, init sigma). Samples are instantaneous
 (point samples of the continuous signals at the sample times), as the KITTI OXTS rows are.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -20,13 +21,15 @@ from hybrid_vio.synthetic.motion import SplineMotion
 @dataclass(frozen=True)
 class SimulatedImu:
     """t_s (M,); accel_m_s2, gyro_rad_s (M, 3) measured (with noise and bias); accel_bias_m_s2, gyro_bias_rad_s (M, 3)
-    the true biases at each sample; all in the IMU frame."""
+    the true biases at each sample; gyro_scale_error (3,) the sequence's gyro scale-factor error; all in the IMU
+    frame."""
 
     t_s: np.ndarray
     accel_m_s2: np.ndarray
     gyro_rad_s: np.ndarray
     accel_bias_m_s2: np.ndarray
     gyro_bias_rad_s: np.ndarray
+    gyro_scale_error: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def rows(self) -> np.ndarray:
         """(M, 6) [accel xyz, gyro xyz], the column order of the KITTI .mat files."""
@@ -64,7 +67,10 @@ def simulate_imu(motion: SplineMotion, t_s: np.ndarray, gravity_world_m_s2: np.n
     b_g = random_walk(cfg.gyro_bias_init_sigma, cfg.gyro_bias_random_walk)
     n_a = rng.normal(0.0, cfg.accel_noise_density * np.sqrt(rate), (m, 3))
     n_g = rng.normal(0.0, cfg.gyro_noise_density * np.sqrt(rate), (m, 3))
-    return SimulatedImu(t_s, accel + b_a + n_a, gyro + b_g + n_g, b_a, b_g)
+    # drawn last and only when it varies, so that a config without it gives the same samples as before it existed
+    sigma = np.asarray(cfg.gyro_scale_error_sigma)
+    s_g = np.asarray(cfg.gyro_scale_error) + (sigma * rng.normal(0.0, 1.0, 3) if sigma.any() else 0.0)
+    return SimulatedImu(t_s, accel + b_a + n_a, (1.0 + s_g) * gyro + b_g + n_g, b_a, b_g, s_g)
 
 
 def imu_noise_sigmas(cfg: ImuConfig) -> dict:
