@@ -23,12 +23,15 @@ if str(REPO) not in sys.path:
 
 
 def summary_rows(table: list[dict]) -> list[dict]:
-    """The rows of the validation table (sorted best first) that summarise the comparison."""
+    """The rows of the validation table (the chosen one first) that summarise the comparison: the chosen, the
+    baselines, and per family (grid, correlated) the best score and the best robust score."""
     picks = [table[0]]
     for wanted in ("per_frame", "autocorrelation"):
         picks += [r for r in table if r["name"] == wanted]
     for prefix in ("grid", "correlated"):
-        picks += [next(r for r in table if r["name"].startswith(prefix))]
+        family = [r for r in table if r["name"].startswith(prefix)]
+        picks += [min(family, key=lambda r: r["score"])]
+        picks += [min((r for r in family if r.get("robust", True)), key=lambda r: r["score"], default=family[0])]
     unique = {r["name"]: r for r in picks}
     return list(unique.values())
 
@@ -74,7 +77,7 @@ def main(argv=None) -> int:
         print(f"{r['name']:<26}{v['t_rel_pct']:>10.3f}{v['r_rel_deg_per_100m']:>10.3f}" + "".join(
             f"{e['per_seq'][s]['t_rel_pct']:>10.3f}{e['per_seq'][s]['r_rel_deg_per_100m']:>10.3f}" for s in seqs)
             + f"{100 * e['network_errors_in_95_ellipse']:>11.1f}%{100 * e['graph_relative_in_95_ellipse']:>17.1f}%")
-    print(f"first row: the model fit-fusion chose (best validation score); evaluated on {' '.join(seqs)} of "
+    print(f"first row: the model fit-fusion chose (best validation score among the robust candidates); evaluated on {' '.join(seqs)} of "
           f"{args.data}: fused online devkit t_rel % / r_rel deg/100 m")
     return 0
 

@@ -6,7 +6,8 @@ sequence `run --mode fused` twice, from the ground-truth first state (`--init gt
 network's first relative poses aligned with the IMU, `--init moving`; its world is gravity-aligned with the first
 camera at the origin, which the devkit's relative metrics do not see), plus what `--init auto` chose. Figures:
 devkit t_rel % and r_rel deg/100 m, the ratio moving / gt, and how the moving start went (frames before the start,
-its message).
+its message); and where the two differ (`--by-start`): the mean rotation error (deg) and translation error (% of the
+distance) of the 50-frame relative motions, by the frame they start at.
 
 EuRoC (`--euroc CLIP`): IMU-only runs from frame 0, the drone standing still for its first 4.7 s:
     zero_bias   the ground-truth pose, velocity from the ground-truth positions, bias 0 (the start before the bias
@@ -17,7 +18,7 @@ Figures: the drift over the still stretch (translation of (GT_0^-1 GT_k)^-1 (EST
 over the clip (m; no alignment for the ground-truth world, SE(3)-aligned for all).
 
 Usage: python benchmarks/init_modes.py [--data DIR --seqs 07 09 10 --checkpoint CKPT] [--euroc CLIP] [--json]
-       [--skip-kitti]
+       [--skip-kitti] [--by-start]
 """
 from __future__ import annotations
 
@@ -36,6 +37,23 @@ if str(REPO) not in sys.path:
 
 DEFAULT_DATA = REPO / "data" / "kitti_motion"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
+BY_START_WINDOW = 50
+BY_START_BINS = (0, 50, 100, 200, 400, 800, 1600, 6400)
+
+
+def errors_by_start(gt_poses: np.ndarray, est_poses: np.ndarray, window: int = BY_START_WINDOW,
+                    bins=BY_START_BINS) -> list[dict]:
+    """Per bin [a, b) of start frames: mean rotation error (deg) and translation error (% of the true distance,
+    at least 1 m) of the relative motions T_k^-1 T_k+window, estimate (N, 4, 4) against ground truth (N, 4, 4)."""
+    from scipy.spatial.transform import Rotation
+    n = len(gt_poses) - window
+    rel_gt = np.linalg.inv(gt_poses[:n]) @ gt_poses[window:window + n]
+    rel_est = np.linalg.inv(est_poses[:n]) @ est_poses[window:window + n]
+    d = np.linalg.inv(rel_gt) @ rel_est
+    rot = np.degrees(np.linalg.norm(Rotation.from_matrix(d[:, :3, :3]).as_rotvec(), axis=1))
+    trans = 100 * np.linalg.norm(d[:, :3, 3], axis=1) / np.maximum(np.linalg.norm(rel_gt[:, :3, 3], axis=1), 1.0)
+    return [{"frames": [a, min(b, n)], "rot_deg": float(rot[a:b].mean()), "trans_pct": float(trans[a:b].mean())}
+            for a, b in zip(bins[:-1], bins[1:]) if a < n]
 
 
 def kitti_modes(data: Path, seqs, checkpoint) -> dict:
@@ -53,7 +71,7 @@ def kitti_modes(data: Path, seqs, checkpoint) -> dict:
             r = run_sequence(seq, "fused", model=net, graph_config=cfg, init=init)
             err = kitti_relative_errors(seq.gt, r.trajectory)
             row[init] = {"t_rel_pct": err.t_rel_pct, "r_rel_deg_per_100m": err.r_rel_deg_per_100m,
-                         "init": r.stats["init"]}
+                         "init": r.stats["init"], "by_start": errors_by_start(seq.gt.poses, r.trajectory.poses)}
         row["moving_over_gt"] = row["moving"]["t_rel_pct"] / row["gt"]["t_rel_pct"]
         out[name] = row
     return out
@@ -97,6 +115,7 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--euroc", default=None, help="a EuRoC clip (e.g. ../shared/data/euroc/V1_01_clip)")
     parser.add_argument("--skip-kitti", action="store_true", help="only the EuRoC part")
+    parser.add_argument("--by-start", action="store_true", help="also the errors by start frame, gt and moving")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     import torch
@@ -123,6 +142,12 @@ def main(argv=None) -> int:
         print(f"mean t_rel: gt {np.mean([r['gt']['t_rel_pct'] for r in report['kitti'].values()]):.2f}, moving "
               f"{np.mean([r['moving']['t_rel_pct'] for r in report['kitti'].values()]):.2f}; worst ratio "
               f"{max(ratios):.2f}")
+        if args.by_start:
+            print(f"{BY_START_WINDOW}-frame relative motions by start frame: rotation error deg / translation error %")
+            for name, row in report["kitti"].items():
+                for g, m in zip(row["gt"]["by_start"], row["moving"]["by_start"]):
+                    print(f"  {name} frames {g['frames'][0]:>4}-{g['frames'][1]:<4}  gt {g['rot_deg']:.2f} / "
+                          f"{g['trans_pct']:.2f}   moving {m['rot_deg']:.2f} / {m['trans_pct']:.2f}")
     if "euroc" in report:
         print(f"EuRoC {args.euroc}: drift over the still stretch and ATE")
         for name, row in report["euroc"].items():
