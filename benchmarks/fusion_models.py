@@ -77,8 +77,8 @@ def main(argv=None) -> int:
         print(f"{r['name']:<26}{v['t_rel_pct']:>10.3f}{v['r_rel_deg_per_100m']:>10.3f}" + "".join(
             f"{e['per_seq'][s]['t_rel_pct']:>10.3f}{e['per_seq'][s]['r_rel_deg_per_100m']:>10.3f}" for s in seqs)
             + f"{100 * e['network_errors_in_95_ellipse']:>11.1f}%{100 * e['graph_relative_in_95_ellipse']:>17.1f}%")
-    print(f"first row: the model fit-fusion chose (best validation score among the robust candidates); evaluated on {' '.join(seqs)} of "
-          f"{args.data}: fused online devkit t_rel % / r_rel deg/100 m")
+    print(f"first row: the model fit-fusion chose (best validation score among the robust candidates); evaluated "
+          f"on {' '.join(seqs)} of {args.data}: fused online devkit t_rel % / r_rel deg/100 m")
     return 0
 
 

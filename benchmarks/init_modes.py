@@ -121,11 +121,16 @@ def main(argv=None) -> int:
     import torch
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.ERROR)
+    from hybrid_vio.errors import HybridVioError
     report = {}
-    if not args.skip_kitti:
-        report["kitti"] = kitti_modes(Path(args.data), args.seqs, args.checkpoint)
-    if args.euroc:
-        report["euroc"] = euroc_bias(Path(args.euroc))
+    try:
+        if not args.skip_kitti:
+            report["kitti"] = kitti_modes(Path(args.data), args.seqs, args.checkpoint)
+        if args.euroc:
+            report["euroc"] = euroc_bias(Path(args.euroc))
+    except HybridVioError as err:
+        print(f"init_modes: {err}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(report))
         return 0

@@ -123,8 +123,13 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    out = run(Path(args.data), args.seq, args.first, args.last, args.frames, Path(args.checkpoint),
-              progress=not args.json)
+    from hybrid_vio.errors import HybridVioError
+    try:
+        out = run(Path(args.data), args.seq, args.first, args.last, args.frames, Path(args.checkpoint),
+                  progress=not args.json)
+    except HybridVioError as err:
+        print(f"online_memory: {err}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(out))
         return 0

@@ -323,8 +323,8 @@ def format_table(table: list[dict]) -> str:
                      + (f"{100 * graph:>17.1f}%" if graph is not None else f"{'-':>18}"))
     lines.append("fused online, validation segments pooled; score = t_rel % + r_rel deg/100 m (lower is better); "
                  "jitter t_rel = t_rel with the camera stamps jittered by 10 ms, ! = fragile (over 2x the clean "
-                 "t_rel: not chosen); net in 95% = share of the network's errors inside the 95% ellipse of the variance the model "
-                 "implies; graph 1 s = share of 10-frame relative motions inside the graph's 95% ellipse")
+                 "t_rel: not chosen); net in 95% = share of the network's errors inside the 95% ellipse of the "
+                 "variance the model implies; graph 1 s = share of 10-frame relative motions inside the graph's 95% ellipse")
     return "\n".join(lines)
 
 

@@ -4,9 +4,10 @@
     gyro_rad_s(t) = (1 + s_g) * w_body(t) + b_g(t) + n_g
 
 s_g (3,) is a per-axis scale-factor error drawn once per sequence (the real KITTI gyro reads turns a few tenths of a
-percent off the ground truth, and roll / pitch by 1-3%: `calibration.gyro_scale_errors`). White noise of density sigma (unit/sqrt(Hz)) has per-sample standard deviation sigma * sqrt(rate); the biases are
-random walks with per-sample step sigma_rw * sqrt(dt), started from N(0, init sigma). Samples are instantaneous
-(point samples of the continuous signals at the sample times), as the KITTI OXTS rows are.
+percent off the ground truth, and roll / pitch by 1-3%: `calibration.gyro_scale_errors`). White noise of density
+sigma (unit/sqrt(Hz)) has per-sample standard deviation sigma * sqrt(rate); the biases are random walks with
+per-sample step sigma_rw * sqrt(dt), started from N(0, init sigma). Samples are instantaneous (point samples of the
+continuous signals at the sample times), as the KITTI OXTS rows are.
 """
 from __future__ import annotations
 

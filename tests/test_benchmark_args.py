@@ -1,0 +1,23 @@
+"""The benchmarks' command lines as README writes them."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("script", ["covariance_analysis", "fusion_models", "init_modes", "online_memory", "faults"])
+def test_benchmarks_take_the_shipped_checkpoint_names_that_readme_uses(script, tmp_path):
+    """README runs the benchmarks with `--checkpoint ema_vio_kitti_motion.pt` from the repository root; the name
+    must resolve to the shipped file (the run then stops at the empty data folder, not at the checkpoint)."""
+    args = [sys.executable, str(REPO / "benchmarks" / f"{script}.py"), "--checkpoint", "ema_vio_kitti_motion.pt",
+            "--data", str(tmp_path)]
+    if script in ("covariance_analysis", "fusion_models", "init_modes"):
+        args += ["--seqs", "09"]
+    done = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert "checkpoint not found" not in done.stderr
+    assert done.returncode == 2 and "no sequence" in done.stderr and "Traceback" not in done.stderr
