@@ -58,7 +58,7 @@ def figures(report: dict) -> dict:
 
 
 def _round(value):
-    return None if value is None else round(float(value), 4)
+    return None if value is None else round(float(value), 5)  # 5: README quotes 3 decimals, rounded once
 
 
 def differences(expected: dict, got: dict, tolerance: dict) -> list[str]:
