@@ -172,10 +172,11 @@ def run_scenario(name, make, model, graph_config, clean_t_rel=None) -> dict:
     try:
         seq, measurement_filter, stretch = make()
         row["frames_total"] = len(seq)
+        from hybrid_vio.fusion_noise import for_network
         from hybrid_vio.pipeline import NetworkSource
         source = NetworkSource(model, seq, content_check=not name.endswith(NO_CHECK))
         result = run_sequence(seq, "fused", source=source, graph_config=graph_config,
-                              measurement_filter=measurement_filter, fusion_noise=model.fusion_noise)
+                              measurement_filter=measurement_filter, fusion_noise=for_network(model))
         finite = np.isfinite(result.trajectory.poses).all(axis=(1, 2))
         row.update(completed=True, frames_estimated=int(finite.sum()))
         m = evaluate(seq.gt, result.trajectory, vertical_axis(seq)).as_dict()

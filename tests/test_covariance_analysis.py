@@ -45,4 +45,3 @@ def test_a_constant_forward_prediction_has_slope_minus_one_and_twice_the_sigma_n
     missing = pred.copy()
     missing[:10] = np.nan
     assert analyse(missing, np.full((n, 6), 1e-6), gt)["pairs"] == n - 10
-
