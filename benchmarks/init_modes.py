@@ -6,8 +6,10 @@ sequence `run --mode fused` twice, from the ground-truth first state (`--init gt
 network's first relative poses aligned with the IMU, `--init moving`; its world is gravity-aligned with the first
 camera at the origin, which the devkit's relative metrics do not see), plus what `--init auto` chose. Figures:
 devkit t_rel % and r_rel deg/100 m, the ratio moving / gt, and how the moving start went (frames before the start,
-its message); and where the two differ (`--by-start`): the mean rotation error (deg) and translation error (% of the
-distance) of the 50-frame relative motions, by the frame they start at.
+its message); where the two differ (`--by-start`): the mean rotation error (deg) and translation error (% of the
+distance) of the 50-frame relative motions, by the frame they start at; and how long the alignment must be
+(`--align-windows S ...`): the tilt error of the alignment's start (deg, against the ground truth's gravity) and
+the tilt sigma it states, for alignments of S seconds from several start frames.
 
 EuRoC (`--euroc CLIP`): IMU-only runs from frame 0, the drone standing still for its first 4.7 s:
     zero_bias   the ground-truth pose, velocity from the ground-truth positions, bias 0 (the start before the bias
@@ -18,7 +20,7 @@ Figures: the drift over the still stretch (translation of (GT_0^-1 GT_k)^-1 (EST
 over the clip (m; no alignment for the ground-truth world, SE(3)-aligned for all).
 
 Usage: python benchmarks/init_modes.py [--data DIR --seqs 07 09 10 --checkpoint CKPT] [--euroc CLIP] [--json]
-       [--skip-kitti] [--by-start]
+       [--skip-kitti] [--by-start] [--align-windows 2 10 20]
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ DEFAULT_DATA = REPO / "data" / "kitti_motion"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
 BY_START_WINDOW = 50
 BY_START_BINS = (0, 50, 100, 200, 400, 800, 1600, 6400)
+ALIGN_STARTS = (0, 150, 300, 450, 600, 750)  # start frames of the alignment study
 
 
 def errors_by_start(gt_poses: np.ndarray, est_poses: np.ndarray, window: int = BY_START_WINDOW,
@@ -74,6 +77,62 @@ def kitti_modes(data: Path, seqs, checkpoint) -> dict:
                          "init": r.stats["init"], "by_start": errors_by_start(seq.gt.poses, r.trajectory.poses)}
         row["moving_over_gt"] = row["moving"]["t_rel_pct"] / row["gt"]["t_rel_pct"]
         out[name] = row
+    return out
+
+
+def tilt_error_deg(T_world_body: np.ndarray, T_world_body_gt: np.ndarray, gravity_world_gt: np.ndarray) -> float:
+    """Angle (deg) between the up direction (-gravity) seen in the body frame by an estimate in the z-up world of
+    `graph.initialization` and by the ground truth in its own world; yaw and position do not enter."""
+    up_est = T_world_body[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    up_gt = T_world_body_gt[:3, :3].T @ (-np.asarray(gravity_world_gt, float))
+    cos = up_est @ up_gt / np.linalg.norm(up_gt)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def alignment_tilts(data: Path, seqs, checkpoint, windows_s, starts=ALIGN_STARTS) -> dict:
+    """Per sequence and start frame: the tilt error and stated tilt sigma (deg) of `align_moving` over each window
+    (s) of the network's relative poses, weighted as `OnlineVio` weights them (the checkpoint's fusion model)."""
+    import dataclasses as dc
+
+    from graph.imu import ImuBuffer
+    from graph.initialization import align_moving
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.conventions import pose6_to_matrix, se3_inverse
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.fusion_noise import for_network
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    net = load_network(checkpoint)
+    model = for_network(net)
+    out = {}
+    for name in seqs:
+        seq = load_sequence(data, name, None)
+        cfg = load_graph_config(default_graph_config(seq, data))
+        cfg = dc.replace(cfg, init=dc.replace(cfg.init, moving_min_tilt_sigma_rad=1e-9))  # the sigma as computed
+        net_run = run_sequence(seq, "network", model=net)
+        imu = ImuBuffer(len(seq.imu.t_s) + 1)
+        imu.add(seq.imu.t_s, seq.imu.accel_m_s2, seq.imu.gyro_rad_s)
+        T_body_cam = se3_inverse(seq.calib.T_cam_imu)
+        gravity = float(np.linalg.norm(seq.gravity_world_m_s2))
+        period = float(np.median(np.diff(seq.cam_t_s)))
+        rows = {}
+        for start in starts:
+            row = {}
+            for w in windows_s:
+                idx = np.arange(start, start + int(round(w / period)) + 1)
+                if idx[-1] >= len(seq.cam_t_s):
+                    continue
+                rel = np.stack([pose6_to_matrix(net_run.net_pose6[k]) for k in idx[:-1]])
+                cov = np.stack([np.diag(model.marginal_variance(net_run.net_var[k])[:3]) for k in idx[:-1]])
+                a = align_moving(seq.cam_t_s[idx], rel, cov, imu, T_body_cam, cfg, gravity)
+                if a.start is None:
+                    row[w] = None
+                    continue
+                sigma = np.degrees(np.sqrt(np.linalg.eigvalsh(a.start.cov_pose[:3, :3])[-2]))  # the tilt axes
+                row[w] = (tilt_error_deg(a.start.T_world_body, seq.gt.poses[start] @ seq.calib.T_cam_imu,
+                                         seq.gravity_world_m_s2), float(sigma))
+            if row:
+                rows[start] = row
+        out[name] = rows
     return out
 
 
@@ -116,6 +175,8 @@ def main(argv=None) -> int:
     parser.add_argument("--euroc", default=None, help="a EuRoC clip (e.g. ../shared/data/euroc/V1_01_clip)")
     parser.add_argument("--skip-kitti", action="store_true", help="only the EuRoC part")
     parser.add_argument("--by-start", action="store_true", help="also the errors by start frame, gt and moving")
+    parser.add_argument("--align-windows", nargs="+", type=float, default=None, metavar="S",
+                        help="also the alignment's tilt error for windows of S seconds (instead of the runs)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     import torch
@@ -124,7 +185,9 @@ def main(argv=None) -> int:
     from hybrid_vio.errors import HybridVioError
     report = {}
     try:
-        if not args.skip_kitti:
+        if args.align_windows:
+            report["alignment"] = alignment_tilts(Path(args.data), args.seqs, args.checkpoint, args.align_windows)
+        elif not args.skip_kitti:
             report["kitti"] = kitti_modes(Path(args.data), args.seqs, args.checkpoint)
         if args.euroc:
             report["euroc"] = euroc_bias(Path(args.euroc))
@@ -153,6 +216,13 @@ def main(argv=None) -> int:
                 for g, m in zip(row["gt"]["by_start"], row["moving"]["by_start"]):
                     print(f"  {name} frames {g['frames'][0]:>4}-{g['frames'][1]:<4}  gt {g['rot_deg']:.2f} / "
                           f"{g['trans_pct']:.2f}   moving {m['rot_deg']:.2f} / {m['trans_pct']:.2f}")
+    if "alignment" in report:
+        print("moving-start alignment: tilt error deg (stated tilt sigma deg) by window, per start frame")
+        for name, rows in report["alignment"].items():
+            for start, row in rows.items():
+                cells = "  ".join(f"{w:g} s " + ("fail" if v is None else f"{v[0]:.2f} ({v[1]:.2f})")
+                                  for w, v in row.items())
+                print(f"  {name} frame {start:>4}  {cells}")
     if "euroc" in report:
         print(f"EuRoC {args.euroc}: drift over the still stretch and ATE")
         for name, row in report["euroc"].items():

@@ -71,7 +71,8 @@ class InitConfig:
     """An IMU cannot tell rest from constant velocity: where relative poses of the window's frames are known (the
     network's), their median speed must also be below this, m/s."""
     moving_window_s: float = 1.0
-    """A moving start aligns the relative poses of at least this long a run of frames with the IMU, s."""
+    """A moving start aligns the relative poses of at least this long a run of frames with the IMU, s (a stream that
+    ends sooner is aligned over what it has, at its end)."""
     moving_max_window_s: float = 3.0
     """If the alignment of a run is not consistent (gravity magnitude off), the run grows up to this long, then
     its first frame is dropped, s."""

@@ -329,6 +329,8 @@ class OnlineVio:
         window, and return every smoothed estimate if made with smoothed=True (else None)."""
         while self._pending:
             self._process(self._pending.popleft())
+        if self.estimator is None and self._init_mode == "moving" and len(self._init_frames) >= 3:
+            self._start_at_stream_end()
         if self.estimator is not None:
             self.estimator.finalize()
         return list(self._smoothed) if self._smoothed is not None else None
@@ -519,14 +521,24 @@ class OnlineVio:
         var = self.fusion_noise.marginal_variance(var)
         return pose6_to_matrix(pose6), np.diag(np.asarray(var, float)[:3])
 
-    def _try_moving(self) -> VioEstimate | None:
-        """Align the last run of frames whose pairs all have relative poses, once it is long enough."""
+    def _start_at_stream_end(self) -> None:
+        """A stream that ended before the moving start's window was full: align what it has rather than nothing."""
+        frames = [f for f, _ in self._init_frames]
+        log.warning("the stream ended %.2f s after its first frame, before the moving start's window of %g s was "
+                    "full: aligning the frames it has", frames[-1].t_s - frames[0].t_s,
+                    self.config.init.moving_window_s)
+        self._try_moving(min_span_s=0.0)
+
+    def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
+        """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
+        the config's moving window)."""
         from graph.initialization import align_moving
         cfg = self.config.init
         self._keep_measured_run()
         frames = [f for f, _ in self._init_frames]
         span = frames[-1].t_s - frames[0].t_s
-        if span < cfg.moving_window_s - 1e-9 or len(frames) < 3:
+        min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
+        if span < min_span_s - 1e-9 or len(frames) < 3:
             return None
         mats = [self._measurement_matrix(m) for _, m in self._init_frames[1:]]
         rel = np.stack([m[0] for m in mats])

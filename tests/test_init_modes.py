@@ -1,4 +1,4 @@
-"""benchmarks/init_modes.py's error-by-start-frame breakdown against closed-form cases."""
+"""benchmarks/init_modes.py's error-by-start-frame breakdown and its tilt error against closed-form cases."""
 from __future__ import annotations
 
 import sys
@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from init_modes import errors_by_start  # noqa: E402
+from init_modes import errors_by_start, tilt_error_deg  # noqa: E402
 
 
 def _drive(n: int) -> np.ndarray:
@@ -39,3 +39,18 @@ def test_a_rotation_error_at_the_start_shows_only_in_the_windows_that_span_it():
     rows = errors_by_start(gt, est, window=50, bins=(0, 20, 100, 300))
     assert abs(rows[0]["rot_deg"] - 1.0) < 1e-9  # every window starting in frames 0-19 starts on a tilted frame
     assert rows[1]["rot_deg"] < 1e-9 and rows[2]["rot_deg"] < 1e-9
+
+
+def test_tilt_error_is_the_angle_between_the_up_directions_whatever_the_yaw_and_the_worlds():
+    # ground truth in a y-down world (KITTI's camera world: gravity along +y), body tilted 0.3 deg about its x axis
+    g_world_gt = np.array([0.0, 9.81, 0.0])
+    R_gt_level = Rotation.from_euler("x", 90, degrees=True)  # body z -> world -y, up in the y-down world
+    T_gt = np.eye(4)
+    T_gt[:3, :3] = (R_gt_level * Rotation.from_euler("x", 0.3, degrees=True)).as_matrix()
+    T_gt[:3, 3] = [5.0, -2.0, 7.0]
+    for yaw_deg, tilt_deg in ((0.0, 0.0), (73.0, 0.0), (-20.0, 1.5)):
+        T_est = np.eye(4)
+        T_est[:3, :3] = (Rotation.from_euler("z", yaw_deg, degrees=True)
+                         * Rotation.from_euler("y", tilt_deg, degrees=True)).as_matrix()
+        expected = np.hypot(0.3, tilt_deg)  # small orthogonal tilts add in quadrature
+        assert abs(tilt_error_deg(T_est, T_gt, g_world_gt) - expected) < 1e-3

@@ -1,15 +1,16 @@
 # Sliding-window backend for real KITTI (OXTS RT3003 IMU, 100 Hz, bias-compensated output).
 # White noise: 5 x the sigmas of gtsam's gtsam/Data/KittiEquivBiasedImu_metadata.txt (those are 4-5 times too
 # optimistic over 1 s predictions on this data); bias random walks and the gyro-bias prior as the metadata and the
-# bias-compensated output allow. How each was measured: docs/experiments.md. The IMU-gap threshold is not set here:
-# it follows from the IMU's rate (hybrid_vio.pipeline.with_imu_gap_rule); gravity comes with the sequence.
+# bias-compensated output allow; the accelerometer-bias prior 3 x the real OXTS's RMS bias on 00-08 (0.0064 m/s^2).
+# How each was measured: docs/experiments.md. The IMU-gap threshold is not set here: it follows from the IMU's rate
+# (hybrid_vio.pipeline.with_imu_gap_rule); gravity comes with the sequence.
 imu:
   accel_noise_density: 0.05          # m/s^2/sqrt(Hz)  = 5 x 0.01
   gyro_noise_density: 8.75e-4        # rad/s/sqrt(Hz)  = 5 x 1.75e-4
   accel_bias_random_walk: 1.67e-4    # m/s^3/sqrt(Hz)  metadata
   gyro_bias_random_walk: 2.91e-6     # rad/s^2/sqrt(Hz) metadata
   integration_sigma: 1.0e-4          # metadata says 0; a small value keeps the factor well conditioned
-  accel_bias_prior_sigma_m_s2: 0.05
+  accel_bias_prior_sigma_m_s2: 0.02
   gyro_bias_prior_sigma_rad_s: 1.0e-4
 lag_s: 3.0
 marginalize_every_s: 0.5             # states leave in 0.5-s blocks: the newest stays at the root, cheap to read
@@ -33,9 +34,10 @@ init:
   static_gyro_spread_rad_s: 3.0e-3
   static_gravity_tolerance: 0.03
   static_max_speed_m_s: 0.2
-  # 2 s of the network's relative poses for the moving start: moving/gt t_rel on 07 1.09 (1.11 with 1 s; docs/experiments.md)
-  moving_window_s: 2.0
-  moving_max_window_s: 3.0
+  # 20 s of the network's relative poses for the moving start: its tilt needs that much driving to be known to
+  # ~0.1 deg (moving/gt t_rel on 07 1.00; 1.09 with 2 s; docs/experiments.md); a stream ends sooner: aligned at its end
+  moving_window_s: 20.0
+  moving_max_window_s: 25.0
   moving_gravity_tolerance: 0.1
   moving_min_tilt_sigma_rad: 0.01
   moving_min_vel_sigma_m_s: 0.1
