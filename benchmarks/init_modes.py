@@ -95,7 +95,7 @@ def alignment_tilts(data: Path, seqs, checkpoint, windows_s, starts=ALIGN_STARTS
     import dataclasses as dc
 
     from graph.imu import ImuBuffer
-    from graph.initialization import align_moving
+    from graph.initialization import _tangent_basis, align_moving
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.conventions import pose6_to_matrix, se3_inverse
     from hybrid_vio.datasets import load_sequence
@@ -114,24 +114,29 @@ def alignment_tilts(data: Path, seqs, checkpoint, windows_s, starts=ALIGN_STARTS
         T_body_cam = se3_inverse(seq.calib.T_cam_imu)
         gravity = float(np.linalg.norm(seq.gravity_world_m_s2))
         period = float(np.median(np.diff(seq.cam_t_s)))
-        rows = {}
+        rows = []
         for start in starts:
-            row = {}
             for w in windows_s:
-                idx = np.arange(start, start + int(round(w / period)) + 1)
+                idx = np.arange(start, start + max(int(round(w / period)), 2) + 1)
+                pairs = idx[:-1]  # pair k: frame k -> k + 1
                 if idx[-1] >= len(seq.cam_t_s):
                     continue
-                rel = np.stack([pose6_to_matrix(net_run.net_pose6[k]) for k in idx[:-1]])
-                cov = np.stack([np.diag(model.marginal_variance(net_run.net_var[k])[:3]) for k in idx[:-1]])
+                row = {"start_frame": int(start), "window_s": float(w)}
+                if not (np.isfinite(net_run.net_pose6[pairs]).all() and seq.imu_interval_valid[pairs].all()):
+                    rows.append({**row, "skipped": "a pair without a measurement or with an IMU gap"})
+                    continue
+                rel = np.stack([pose6_to_matrix(net_run.net_pose6[k]) for k in pairs])
+                cov = np.stack([np.diag(model.marginal_variance(net_run.net_var[k])[:3]) for k in pairs])
                 a = align_moving(seq.cam_t_s[idx], rel, cov, imu, T_body_cam, cfg, gravity)
                 if a.start is None:
-                    row[w] = None
+                    rows.append({**row, "skipped": a.reason})
                     continue
-                sigma = np.degrees(np.sqrt(np.linalg.eigvalsh(a.start.cov_pose[:3, :3])[-2]))  # the tilt axes
-                row[w] = (tilt_error_deg(a.start.T_world_body, seq.gt.poses[start] @ seq.calib.T_cam_imu,
-                                         seq.gravity_world_m_s2), float(sigma))
-            if row:
-                rows[start] = row
+                up = a.start.T_world_body[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+                B = _tangent_basis(up)  # the two tilt axes (the yaw prior is separate)
+                sigma = np.degrees(np.sqrt(np.linalg.eigvalsh(B.T @ a.start.cov_pose[:3, :3] @ B)[-1]))
+                rows.append({**row, "tilt_error_deg": tilt_error_deg(
+                    a.start.T_world_body, seq.gt.poses[start] @ seq.calib.T_cam_imu, seq.gravity_world_m_s2),
+                    "tilt_sigma_deg": float(sigma)})
         out[name] = rows
     return out
 
@@ -176,7 +181,7 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-kitti", action="store_true", help="only the EuRoC part")
     parser.add_argument("--by-start", action="store_true", help="also the errors by start frame, gt and moving")
     parser.add_argument("--align-windows", nargs="+", type=float, default=None, metavar="S",
-                        help="also the alignment's tilt error for windows of S seconds (instead of the runs)")
+                        help="only the alignment's tilt error for windows of S seconds (no runs, no --by-start)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     import torch
@@ -219,9 +224,10 @@ def main(argv=None) -> int:
     if "alignment" in report:
         print("moving-start alignment: tilt error deg (stated tilt sigma deg) by window, per start frame")
         for name, rows in report["alignment"].items():
-            for start, row in rows.items():
-                cells = "  ".join(f"{w:g} s " + ("fail" if v is None else f"{v[0]:.2f} ({v[1]:.2f})")
-                                  for w, v in row.items())
+            for start in dict.fromkeys(r["start_frame"] for r in rows):
+                cells = "  ".join(f"{r['window_s']:g} s " + (
+                    "skipped" if "skipped" in r else f"{r['tilt_error_deg']:.2f} ({r['tilt_sigma_deg']:.2f})")
+                    for r in rows if r["start_frame"] == start)
                 print(f"  {name} frame {start:>4}  {cells}")
     if "euroc" in report:
         print(f"EuRoC {args.euroc}: drift over the still stretch and ATE")

@@ -73,6 +73,8 @@ class InitConfig:
     moving_window_s: float = 1.0
     """A moving start aligns the relative poses of at least this long a run of frames with the IMU, s (a stream that
     ends sooner is aligned over what it has, at its end)."""
+    moving_min_window_s: float = 1.0
+    """A stream that ends before `moving_window_s` is full is aligned over what it has if that spans at least this, s."""
     moving_max_window_s: float = 3.0
     """If the alignment of a run is not consistent (gravity magnitude off), the run grows up to this long, then
     its first frame is dropped, s."""
@@ -86,7 +88,8 @@ class InitConfig:
 
     def __post_init__(self):
         for name in ("static_window_s", "static_block_s", "static_accel_spread_m_s2", "static_gyro_spread_rad_s",
-                     "static_gravity_tolerance", "static_max_speed_m_s", "moving_window_s", "moving_max_window_s",
+                     "static_gravity_tolerance", "static_max_speed_m_s", "moving_window_s", "moving_min_window_s",
+                     "moving_max_window_s",
                      "moving_gravity_tolerance",
                      "moving_min_tilt_sigma_rad", "moving_min_vel_sigma_m_s"):
             _positive(name, getattr(self, name))
@@ -95,6 +98,8 @@ class InitConfig:
                              f"static_block_s ({self.static_block_s})")
         if self.moving_max_window_s < self.moving_window_s:
             raise ValueError("moving_max_window_s must not be shorter than moving_window_s")
+        if self.moving_min_window_s > self.moving_window_s:
+            raise ValueError("moving_min_window_s must not be longer than moving_window_s")
 
 
 @dataclass(frozen=True)

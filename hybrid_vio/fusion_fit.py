@@ -8,7 +8,8 @@ step of `hybrid-vio train`).
    (%) plus r_rel (deg/100 m), all validation segments pooled as the devkit pools them.
 3. The candidates (`candidate_models`): the per-frame calibration (baseline); independent factors inflated by
    (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
-   per-group scales (translation x rotation); and the correlated model (an offset state per frame, its share of the
+   per-group scales (translation across the optical axis, t_x t_y, x translation along it, t_z, x rotation: the
+   network's error along the axis, its speed error, is the large one); and the correlated model (an offset state per frame, its share of the
    variance and its per-frame correlation fitted to the validation errors' autocorrelation function, on a grid of
    per-group scales). The best score wins among the robust candidates.
 4. Robust: each candidate is replayed once more with the validation camera stamps jittered by 10 ms (the fault
@@ -222,13 +223,22 @@ def fit_offset_process(acf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class Grid:
-    """The per-group scales (translation, rotation) the candidates are built on."""
+    """The per-group scales the candidates are built on: translation across the optical axis (t_x, t_y), along it
+    (t_z; None: the same scale as across it), rotation."""
 
     trans_scales: tuple[float, ...] = TRANS_SCALES
+    along_axis_scales: tuple[float, ...] | None = TRANS_SCALES
     rot_scales: tuple[float, ...] = ROT_SCALES
     correlated_trans_scales: tuple[float, ...] = CORRELATED_TRANS_SCALES
     correlated_rot_scales: tuple[float, ...] = CORRELATED_ROT_SCALES
     acf_fit_lags: tuple[int, ...] = ACF_FIT_LAGS
+
+
+def grid_model(across: float, along: float, rot: float) -> FusionNoiseModel:
+    """The inflated model with scale `across` on t_x, t_y, `along` on t_z and `rot` on the rotations; labelled
+    'grid tA rR' when across == along, else 'grid txyA tzB rR'."""
+    label = f"grid t{across:g} r{rot:g}" if across == along else f"grid txy{across:g} tz{along:g} r{rot:g}"
+    return FusionNoiseModel("inflated", scale=(across, across, along, rot, rot, rot), label=label)
 
 
 def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[FusionNoiseModel]:
@@ -238,8 +248,9 @@ def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[
     models = [PER_FRAME.replace(label="per_frame"),
               FusionNoiseModel("inflated", scale=tuple((1 + lag1) / (1 - lag1)), label="autocorrelation")]
     for ts in grid.trans_scales:
-        for rs in grid.rot_scales:
-            models.append(FusionNoiseModel("inflated", scale=(ts,) * 3 + (rs,) * 3, label=f"grid t{ts:g} r{rs:g}"))
+        for tz in (ts,) if grid.along_axis_scales is None else grid.along_axis_scales:
+            for rs in grid.rot_scales:
+                models.append(grid_model(ts, tz, rs))
     for max_lag in grid.acf_fit_lags:
         share, rho = fit_offset_process(acf[:max_lag])
         for ts in grid.correlated_trans_scales:

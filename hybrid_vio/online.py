@@ -22,8 +22,10 @@ world is gravity-aligned, z up, with the first camera at the origin (`graph.init
     'static'  the IMU over `init.static_window_s` up to the deciding frame must be still (spreads of 0.1-s means
               below the graph config's thresholds, and the network's speed if measured); refused with a
               HybridVioError otherwise. Gravity direction and gyro bias from the still stretch.
-    'moving'  the network's first relative poses (metric) aligned with IMU preintegration (VINS-Mono's linear
-              alignment with the scale known): gravity direction and velocity.
+    'moving'  the network's first relative poses (metric) over `init.moving_window_s` aligned with IMU
+              preintegration (VINS-Mono's linear alignment with the scale known): gravity direction and velocity;
+              a stream that ends sooner is aligned at its end over what it has (at least
+              `init.moving_min_window_s`).
     'auto'    'static' if the data is still, else 'moving' (fused mode), and says which (`init_used`,
               `init_message`, an INFO log line).
 Frames seen while initialising are replayed into the graph once it starts, so they get estimates too (through
@@ -37,7 +39,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -265,6 +267,7 @@ class OnlineVio:
         self.estimator = None
         self.init_used: str | None = None
         self.init_message = ""
+        self._init_failure = ""  # why the last moving alignment was refused
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
         self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_order": 0,
@@ -325,11 +328,12 @@ class OnlineVio:
         return self._push(_Frame(t, None, measurement, True, bool(imu_valid)))
 
     def finalize(self) -> list[VioEstimate] | None:
-        """Process the frames still waiting for IMU, hand over the smoothed estimates of the frames still in the
-        window, and return every smoothed estimate if made with smoothed=True (else None)."""
+        """Process the frames still waiting for IMU, start a moving start that the stream ended short of, hand over
+        the smoothed estimates of the frames still in the window, and return every smoothed estimate if made with
+        smoothed=True (else None)."""
         while self._pending:
             self._process(self._pending.popleft())
-        if self.estimator is None and self._init_mode == "moving" and len(self._init_frames) >= 3:
+        if self.estimator is None and self._init_mode == "moving" and self._init_frames:
             self._start_at_stream_end()
         if self.estimator is not None:
             self.estimator.finalize()
@@ -449,7 +453,7 @@ class OnlineVio:
                 self._skipped_before_imu = True
             self.counts["frames_before_start"] += 1
             return None
-        self._init_frames.append((frame, measurement))
+        self._init_frames.append((replace(frame, image=None), measurement))  # measured: the image is not needed
         if self._init_mode in ("static", "auto"):
             return self._try_static()
         return self._try_moving()
@@ -522,12 +526,26 @@ class OnlineVio:
         return pose6_to_matrix(pose6), np.diag(np.asarray(var, float)[:3])
 
     def _start_at_stream_end(self) -> None:
-        """A stream that ended before the moving start's window was full: align what it has rather than nothing."""
-        frames = [f for f, _ in self._init_frames]
-        log.warning("the stream ended %.2f s after its first frame, before the moving start's window of %g s was "
-                    "full: aligning the frames it has", frames[-1].t_s - frames[0].t_s,
-                    self.config.init.moving_window_s)
-        self._try_moving(min_span_s=0.0)
+        """A stream that ended before the moving start's window was full: align what it has (if it spans at least
+        `init.moving_min_window_s`) rather than nothing, and say why where it cannot."""
+        cfg = self.config.init
+        self._keep_measured_run()
+        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        if span >= cfg.moving_window_s - 1e-9:
+            self.init_message = self._init_failure or "the moving start's alignment was never consistent"
+        elif span < cfg.moving_min_window_s - 1e-9 or len(self._init_frames) < 3:
+            self.init_message = (f"the stream ended with {span:.2f} s of measured frames, under the moving start's "
+                                 f"minimum of {cfg.moving_min_window_s:g} s")
+        else:
+            log.warning("the stream ended %.2f s into the moving start's window of %g s: aligning what it has",
+                        span, cfg.moving_window_s)
+            self._try_moving(min_span_s=span)
+            if self.estimator is not None:
+                self.init_message += f" (at the stream's end, short of the {cfg.moving_window_s:g}-s window)"
+            else:
+                self.init_message = self._init_failure
+        if self.estimator is None:
+            log.warning("no moving start: %s", self.init_message)
 
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
         """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
@@ -546,6 +564,7 @@ class OnlineVio:
         alignment = align_moving(np.array([f.t_s for f in frames]), rel, cov, self._imu, self.T_body_cam,
                                  self.config, self.gravity_m_s2)
         if alignment.start is None:
+            self._init_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
             if span >= cfg.moving_max_window_s - 1e-9:
                 log.info("moving start: the alignment of %.2f s from t=%.3f s is not consistent (%s); trying from "
                          "the next frame", span, frames[0].t_s, alignment.reason)

@@ -13,16 +13,16 @@ from hybrid_vio.cli import main
 from hybrid_vio.config import from_dict
 from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.fusion_fit import (CachedSequence, Grid, autocorrelation, fit, fit_checkpoint, fit_offset_process,
-                                   sequence_fingerprint)
+from hybrid_vio.fusion_fit import (CachedSequence, Grid, autocorrelation, candidate_models, fit, fit_checkpoint,
+                                   fit_offset_process, grid_model, sequence_fingerprint)
 from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
 from hybrid_vio.synthetic.config import SyntheticDatasetConfig
 from hybrid_vio.synthetic.generate import generate_dataset
 
 POSE6 = np.array([0.02, -0.01, 1.1, 0.002, 0.03, -0.001])
 VAR = np.array([1e-4, 2e-4, 4e-3, 1e-6, 4e-6, 2e-6])
-SMALL_GRID = Grid(trans_scales=(1.0, 30.0), rot_scales=(1.0, 100.0), correlated_trans_scales=(3.0,),
-                  correlated_rot_scales=(10.0,), acf_fit_lags=(20,))
+SMALL_GRID = Grid(trans_scales=(1.0, 30.0), along_axis_scales=None, rot_scales=(1.0, 100.0),
+                  correlated_trans_scales=(3.0,), correlated_rot_scales=(10.0,), acf_fit_lags=(20,))
 
 
 # ---------------------------------------------------------------- the models' factors
@@ -35,6 +35,29 @@ def test_per_frame_and_inflated_factors():
     inflated = FusionNoiseModel("inflated", scale=tuple(scale)).relative_pose(1.5, POSE6, VAR)
     np.testing.assert_allclose(inflated.cov, pose6_cov_to_tangent_cov(POSE6, np.diag(VAR * scale)))
 
+
+
+def test_grid_model_scales_the_translation_along_the_optical_axis_on_its_own():
+    """Without rotation the factor's translation block (GTSAM tangent [rot, trans], camera i frame) is the scaled
+    variance itself: t_x, t_y by `across`, t_z (the optical axis) by `along`."""
+    no_rotation = np.array([0.02, -0.01, 1.1, 0.0, 0.0, 0.0])
+    m = grid_model(10.0, 300.0, 100.0).relative_pose(0.0, no_rotation, VAR)
+    np.testing.assert_allclose(np.diag(m.cov)[3:], [10.0 * VAR[0], 10.0 * VAR[1], 300.0 * VAR[2]], rtol=1e-12)
+    np.testing.assert_allclose(m.cov[3:, 3:], np.diag(np.diag(m.cov)[3:]), atol=1e-15)
+    assert grid_model(10.0, 300.0, 100.0).name == "grid txy10 tz300 r100"
+    assert grid_model(30.0, 30.0, 1.0) == FusionNoiseModel("inflated", scale=(30.0,) * 3 + (1.0,) * 3,
+                                                           label="grid t30 r1")
+
+
+def test_the_grid_crosses_across_and_along_axis_scales_unless_tied(monkeypatch):
+    import hybrid_vio.fusion_fit as ff
+    monkeypatch.setattr(ff, "normalised_errors", lambda cached: [np.random.default_rng(0).normal(size=(50, 6))])
+    grid = Grid(trans_scales=(1.0, 30.0), along_axis_scales=(1.0, 300.0), rot_scales=(100.0,), acf_fit_lags=(20,))
+    names = [m.name for m in candidate_models([], grid) if m.name.startswith("grid")]
+    assert names == ["grid t1 r100", "grid txy1 tz300 r100", "grid txy30 tz1 r100", "grid txy30 tz300 r100"]
+    tied = Grid(trans_scales=(1.0, 30.0), along_axis_scales=None, rot_scales=(100.0,), acf_fit_lags=(20,))
+    assert [m.name for m in candidate_models([], tied) if m.name.startswith("grid")] == ["grid t1 r100",
+                                                                                         "grid t30 r100"]
 
 def test_correlated_factor_splits_the_scaled_variance_and_orders_rho_like_gtsam():
     share = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4)

@@ -54,3 +54,11 @@ def test_tilt_error_is_the_angle_between_the_up_directions_whatever_the_yaw_and_
                          * Rotation.from_euler("y", tilt_deg, degrees=True)).as_matrix()
         expected = np.hypot(0.3, tilt_deg)  # small orthogonal tilts add in quadrature
         assert abs(tilt_error_deg(T_est, T_gt, g_world_gt) - expected) < 1e-3
+    # about the same axis the sign counts; a heading change of the ground truth (about its world's up, -y) does not
+    headed = T_gt.copy()
+    headed[:3, :3] = Rotation.from_euler("y", 40, degrees=True).as_matrix() @ T_gt[:3, :3]
+    for tilt_deg, expected in ((0.3, 0.0), (-0.3, 0.6)):
+        T_est = np.eye(4)
+        T_est[:3, :3] = Rotation.from_euler("x", tilt_deg, degrees=True).as_matrix()
+        for truth in (T_gt, headed):
+            assert abs(tilt_error_deg(T_est, truth, g_world_gt) - expected) < 1e-6

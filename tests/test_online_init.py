@@ -116,7 +116,6 @@ def test_moving_start_streams_on_the_truth():
     assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < 0.01
 
 
-
 def test_a_stream_shorter_than_the_moving_window_starts_at_its_end(caplog):
     """8 s of driving against a 20-s window: finalize aligns the 8 s it has, and every frame gets its estimate."""
     import dataclasses
@@ -127,10 +126,26 @@ def test_a_stream_shorter_than_the_moving_window_starts_at_its_end(caplog):
                     history=True)
     with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
         stream(s, vio)
-    assert "before the moving start's window of 20 s was full" in caplog.text
+    assert "into the moving start's window of 20 s: aligning what it has" in caplog.text
     assert vio.init_used == "moving" and [e.t_s for e in vio.history] == list(s.t_frames)
+    assert "at the stream's end" in vio.init_message
     R0 = vio.history[0].T_world_body[:3, :3]
     assert _angle(R0.T @ np.array([0.0, 0.0, -G]), s.gravity_in_body(s.t_frames[0])) < 1e-5
+
+
+def test_a_stream_shorter_than_the_moving_minimum_gets_no_start_and_says_why(caplog):
+    import dataclasses
+    s = drive()
+    cfg = EstimatorConfig()
+    cfg = dataclasses.replace(cfg, init=dataclasses.replace(cfg.init, moving_window_s=20.0, moving_min_window_s=10.0,
+                                                            moving_max_window_s=25.0))
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="moving", mode="fused",
+                    history=True)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        stream(s, vio)
+    assert not vio.initialized and not vio.history
+    assert "under the moving start's minimum of 10 s" in vio.init_message and "no moving start" in caplog.text
+
 
 def _still_imu(seconds: float, rng, tilt=TILTED.rotation(), bias_gyro=(0.01, -0.02, 0.005)):
     t = np.arange(0.0, seconds, 1.0 / RATE_HZ)

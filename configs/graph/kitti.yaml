@@ -35,8 +35,10 @@ init:
   static_gravity_tolerance: 0.03
   static_max_speed_m_s: 0.2
   # 20 s of the network's relative poses for the moving start: its tilt needs that much driving to be known to
-  # ~0.1 deg (moving/gt t_rel on 07 1.00; 1.09 with 2 s; docs/experiments.md); a stream ends sooner: aligned at its end
+  # ~0.1 deg (moving/gt t_rel on 07 1.03; 1.09 with 2 s; docs/experiments.md); a stream that ends sooner is aligned
+  # at its end if it has at least moving_min_window_s
   moving_window_s: 20.0
+  moving_min_window_s: 2.0
   moving_max_window_s: 25.0
   moving_gravity_tolerance: 0.1
   moving_min_tilt_sigma_rad: 0.01
