@@ -89,9 +89,8 @@ class InitConfig:
     def __post_init__(self):
         for name in ("static_window_s", "static_block_s", "static_accel_spread_m_s2", "static_gyro_spread_rad_s",
                      "static_gravity_tolerance", "static_max_speed_m_s", "moving_window_s", "moving_min_window_s",
-                     "moving_max_window_s",
-                     "moving_gravity_tolerance",
-                     "moving_min_tilt_sigma_rad", "moving_min_vel_sigma_m_s"):
+                     "moving_max_window_s", "moving_gravity_tolerance", "moving_min_tilt_sigma_rad",
+                     "moving_min_vel_sigma_m_s"):
             _positive(name, getattr(self, name))
         if self.static_block_s * 3 > self.static_window_s:
             raise ValueError(f"static_window_s ({self.static_window_s}) must hold at least 3 blocks of "

@@ -8,8 +8,8 @@ step of `hybrid-vio train`).
    (%) plus r_rel (deg/100 m), all validation segments pooled as the devkit pools them.
 3. The candidates (`candidate_models`): the per-frame calibration (baseline); independent factors inflated by
    (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
-   per-group scales (translation across the optical axis, t_x t_y, x translation along it, t_z, x rotation: the
-   network's error along the axis, its speed error, is the large one); and the correlated model (an offset state per frame, its share of the
+   per-group scales, translation across the optical axis (t_x, t_y) x translation along it (t_z: the network's
+   speed error, the large one) x rotation; and the correlated model (an offset state per frame, its share of the
    variance and its per-frame correlation fitted to the validation errors' autocorrelation function, on a grid of
    per-group scales). The best score wins among the robust candidates.
 4. Robust: each candidate is replayed once more with the validation camera stamps jittered by 10 ms (the fault

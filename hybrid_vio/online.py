@@ -529,7 +529,7 @@ class OnlineVio:
         """A stream that ended before the moving start's window was full: align what it has (if it spans at least
         `init.moving_min_window_s`) rather than nothing, and say why where it cannot."""
         cfg = self.config.init
-        self._keep_measured_run()
+        self._keep_measured_run()  # the run _try_moving would align
         span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
         if span >= cfg.moving_window_s - 1e-9:
             self.init_message = self._init_failure or "the moving start's alignment was never consistent"
@@ -539,7 +539,7 @@ class OnlineVio:
         else:
             log.warning("the stream ended %.2f s into the moving start's window of %g s: aligning what it has",
                         span, cfg.moving_window_s)
-            self._try_moving(min_span_s=span)
+            self._try_moving(min_span_s=0.0)
             if self.estimator is not None:
                 self.init_message += f" (at the stream's end, short of the {cfg.moving_window_s:g}-s window)"
             else:
@@ -566,8 +566,7 @@ class OnlineVio:
         if alignment.start is None:
             self._init_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
             if span >= cfg.moving_max_window_s - 1e-9:
-                log.info("moving start: the alignment of %.2f s from t=%.3f s is not consistent (%s); trying from "
-                         "the next frame", span, frames[0].t_s, alignment.reason)
+                log.info("moving start: %s; trying from the next frame", self._init_failure)
                 self._init_frames = self._init_frames[1:]
                 self.counts["frames_before_start"] += 1
             return None
