@@ -36,7 +36,8 @@ def train_variant(model_name: str, seed: int, args, base: dict) -> Path:
     run_dir = out / f"{model_name}_seed{seed}"
     cfg_path = out / f"{model_name}_seed{seed}.train.yaml"
     cfg = {**base, "model_config": str(config_path(f"model/{model_name}.yaml")), "epochs": args.epochs,
-           "seed": seed, "train_seqs": list(args.train_seqs), "fit_fusion": False}
+           "seed": seed, "train_seqs": list(args.train_seqs), "fit_fusion": False,
+           "calibration_seqs": []}  # the ablation compares t_rel and r_rel only: no variance scale over 07's worlds
     out.mkdir(parents=True, exist_ok=True)
     cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     metrics = run_dir / "metrics.csv"

@@ -9,7 +9,11 @@ spread of the true forward motion. a near -1 means the network predicts about th
 speed, so its error grows with how much the speed varies in the sequence. The scale that would put 95% of this
 sequence's errors inside the ellipse is printed too (never fit it on test sequences: it is a diagnosis).
 
-Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02 [--json]
+--leave-one-out (validation sequences only, e.g. 07 in six worlds) asks instead whether a variance scale carries
+over to a sequence it was not fitted on: for each sequence, the share inside the 95% ellipse with the scale fitted
+(`training.fit_variance_scale`) on all the others, next to the share with the checkpoint's own scale.
+
+Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02 [--json | --leave-one-out]
 """
 from __future__ import annotations
 
@@ -31,19 +35,24 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 and a.std() > 0 and b.std() > 0 else float("nan")
 
 
-def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
-    """pose6, var, gt_pose6 (N-1, 6) [t, psi]; pairs without a prediction (NaN) are left out."""
-    from scipy.stats import chi2
+def _valid_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray):
+    """Errors, variances and true poses (K, 6) of the pairs with a prediction; angle errors wrapped."""
     err = pose6 - gt_pose6
     err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
     ok = np.isfinite(err).all(axis=1) & np.isfinite(var).all(axis=1)
-    e, v, truth = err[ok], var[ok], gt_pose6[ok]
+    return err[ok], var[ok], gt_pose6[ok]
+
+
+def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
+    """pose6, var, gt_pose6 (N-1, 6) [t, psi]; pairs without a prediction (NaN) are left out."""
+    from scipy.stats import chi2
+    e, v, truth = _valid_errors(pose6, var, gt_pose6)
     z2 = e ** 2 / v
     nees = z2.sum(axis=1)
     threshold = chi2.ppf(0.95, 6)
     a, b = np.polyfit(truth[:, 2], e[:, 2], 1)
     return {
-        "pairs": int(ok.sum()),
+        "pairs": len(e),
         "share_in_95_ellipse": float(np.mean(nees <= threshold)),
         "scale_for_95": float(np.quantile(nees, 0.95) / threshold),
         "mean_z2": z2.mean(axis=0).tolist(),
@@ -56,14 +65,48 @@ def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
     }
 
 
+def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
+    """Share of the errors with squared normalised errors z2 (N, 6) (e^2 / raw variance) inside the 95% ellipse
+    of the variance scaled by scale (6,)."""
+    from scipy.stats import chi2
+    return float(np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6)))
+
+
+def leave_one_out(z2: dict, own_scale: np.ndarray) -> dict:
+    """{name: (share with the checkpoint's scale, share with the scale fitted on the other sequences)}; z2:
+    {name: (N, 6) e^2 / raw variance}."""
+    from hybrid_vio.training import scale_from_normalised_errors
+    return {name: (share_in_95_ellipse(z, own_scale),
+                   share_in_95_ellipse(z, scale_from_normalised_errors(
+                       np.concatenate([o for other, o in z2.items() if other != name]))))
+            for name, z in z2.items()}
+
+
+def _normalised_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
+    e, v, _ = _valid_errors(pose6, var, gt_pose6)
+    return e ** 2 / v
+
+
+def _print_leave_one_out(result: dict) -> None:
+    print("share inside the 95% ellipse: with the checkpoint's variance scale / with the scale fitted on the "
+          "other sequences")
+    for name, (own, other) in result.items():
+        print(f"  {name:10s} {100 * own:5.1f}% / {100 * other:5.1f}%")
+
+
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
     parser.add_argument("--seqs", nargs="+", required=True)
-    parser.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
+    mode.add_argument("--leave-one-out", action="store_true",
+                      help="the share in the ellipse of each sequence with a scale fitted on the others")
     args = parser.parse_args(argv)
+    if args.leave_one_out and len(args.seqs) < 2:
+        parser.error("--leave-one-out needs at least two sequences")
     from hybrid_vio.conventions import matrix_to_pose6
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.inference import predict_pairs
@@ -71,15 +114,20 @@ def main(argv=None) -> int:
     from hybrid_vio.training import load_sequences
     try:
         net = load_network(args.checkpoint)
-        out = {}
+        out, z2 = {}, {}
         for seq, arrays in load_sequences(Path(args.data), args.seqs, net.cfg):
             if seq.gt is None:
                 raise HybridVioError(f"sequence {seq.name} has no ground truth", path=args.data)
-            pose6, var, _ = predict_pairs(net.model, arrays, net.variance_scale)
-            out[seq.name] = analyse(pose6, var, matrix_to_pose6(seq.gt.relative()))
+            pose6, raw_var, _ = predict_pairs(net.model, arrays)
+            gt_pose6 = matrix_to_pose6(seq.gt.relative())
+            out[seq.name] = analyse(pose6, raw_var * net.variance_scale, gt_pose6)
+            z2[seq.name] = _normalised_errors(pose6, raw_var, gt_pose6)
     except HybridVioError as err:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
+    if args.leave_one_out:
+        _print_leave_one_out(leave_one_out(z2, net.variance_scale))
+        return 0
     if args.json:
         print(json.dumps(out))
         return 0

@@ -57,6 +57,11 @@ class TrainConfig:
     """Sequences of --data to train on."""
     val_seqs: tuple[str, ...] = ()
     """Validation sequences: t_rel each epoch, chooses best.pt. Never the test sequences."""
+    calibration_seqs: tuple[str, ...] = ()
+    """Sequences of the validation folder that best.pt's variance scale is fitted on (empty: val_seqs). The
+    validation trajectories rendered in more worlds (07, 07_w1, ...): how large the network's error is against
+    its predicted variance depends on the scene, and a scale fitted in one scene is that scene's. Never test or
+    training sequences."""
     epochs: int = 10
     """Passes over the training windows."""
     batch_size: int = 8
@@ -210,8 +215,6 @@ def fit_variance_scale(model, val_data) -> np.ndarray:
     more factor so that 95% of the validation errors lie inside the 95% ellipse (chi-square, 6 dof): the errors
     have heavier tails than a Gaussian, and a mean-matched scale leaves too many of them outside.
     """
-    from scipy.stats import chi2
-
     from hybrid_vio.inference import predict_pairs
     from hybrid_vio.uncertainty import pose6_errors
     z2 = []
@@ -220,7 +223,12 @@ def fit_variance_scale(model, val_data) -> np.ndarray:
         err = pose6_errors(pose6, seq.gt)
         ok = np.isfinite(err).all(axis=1)
         z2.append(err[ok] ** 2 / var[ok])
-    z2 = np.concatenate(z2)
+    return scale_from_normalised_errors(np.concatenate(z2))
+
+
+def scale_from_normalised_errors(z2: np.ndarray) -> np.ndarray:
+    """The variance scale (6,) of `fit_variance_scale` from squared normalised errors z2 (N, 6) = e^2 / var."""
+    from scipy.stats import chi2
     if not len(z2):
         return np.ones(6)
     shape = z2.mean(axis=0)
@@ -311,6 +319,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     from hybrid_vio.datasets.kitti import check_sequences_exist
     check_sequences_exist(data, cfg.train_seqs, "train_seqs: sequence", path=config_path, key="train_seqs")
     check_sequences_exist(val_data, cfg.val_seqs, "val_seqs: sequence", path=config_path, key="val_seqs")
+    calibration_seqs = _calibration_seqs(cfg, config_path, data, val_data)
 
     model, optimizer, dtype, scaler = _model_and_optimizer(cfg, model_cfg, device)
     timing = None
@@ -374,10 +383,12 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                 state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
                              epoch_sums=dict(sums), epoch_done=done_in_epoch)
                 if progress is not None:
-                    progress.update(1)
                     rate = progress.format_dict.get("rate") or 0.0
+                    # refresh=False: the bar shows it at its next refresh; a refresh per step would write a log
+                    # line per step off a terminal
                     progress.set_postfix(epoch=epoch, loss=f"{float(terms['total']):.4f}",
-                                         samples_s=f"{rate * cfg.batch_size:.1f}")
+                                         samples_s=f"{rate * cfg.batch_size:.1f}", refresh=False)
+                    progress.update(1)
                 at_max = max_steps is not None and state["global_step"] >= max_steps
                 if dist.main and (at_max or state["global_step"] % cfg.checkpoint_every_steps == 0):
                     save_last()
@@ -400,15 +411,36 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if logger is not None:
         logger.close()
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
-        _calibrate_best(ckpt_dir / "best.pt", val_set, device)
+        calibration_set = val_set if calibration_seqs == cfg.val_seqs else load_sequences(
+            val_data, calibration_seqs, model_cfg, timing)
+        _calibrate_best(ckpt_dir / "best.pt", calibration_set, device)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
             from hybrid_vio.fusion_fit import fit_checkpoint, format_table
-            _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress)
+            # in as many processes as training had threads: the cores are free now
+            _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
+                                      jobs=torch.get_num_threads())
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
     _finish_distributed(dist)
     return row
+
+
+def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data: Path) -> tuple[str, ...]:
+    """The sequences the variance scale is fitted on (`TrainConfig.calibration_seqs`), checked before training."""
+    if not cfg.calibration_seqs:
+        return cfg.val_seqs
+    if not cfg.val_seqs:
+        raise HybridVioError("calibration_seqs needs val_seqs (there is no best.pt to calibrate without them)",
+                             path=config_path, key="calibration_seqs")
+    overlap = set(cfg.train_seqs) & set(cfg.calibration_seqs)
+    if overlap and val_data.resolve() == data.resolve():
+        raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and calibration_seqs",
+                             path=config_path, key="calibration_seqs")
+    from hybrid_vio.datasets.kitti import check_sequences_exist
+    check_sequences_exist(val_data, cfg.calibration_seqs, "calibration_seqs: sequence", path=config_path,
+                          key="calibration_seqs")
+    return cfg.calibration_seqs
 
 
 def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
@@ -448,11 +480,13 @@ def _finish_distributed(dist: Dist) -> None:
 
 
 def _calibrate_best(path: Path, val_data, device: str | torch.device = "cpu") -> None:
-    """Store the validation-fitted variance scale in best.pt."""
+    """Store the variance scale fitted on val_data ([(Sequence, SequenceArrays)]) in best.pt, with the names of
+    the sequences it was fitted on."""
     best = load_checkpoint(path)
     net = load_network(path, device)
     scale = fit_variance_scale(net.model, val_data)
     best["variance_scale"] = [float(v) for v in scale]
+    best["variance_scale_seqs"] = [seq.name for seq, _ in val_data]
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 

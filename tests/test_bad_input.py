@@ -390,6 +390,25 @@ def test_val_seqs_naming_a_missing_sequence_says_so(training_run, capsys, no_wor
     assert "calib" not in err
 
 
+@pytest.mark.parametrize("lines, message", [
+    ("calibration_seqs: ['01', '07']\n", "key 'calibration_seqs': calibration_seqs: sequence 07 is not in"),
+    ("calibration_seqs: ['00']\n", "key 'calibration_seqs': sequences ['00'] of"),
+])
+def test_calibration_seqs_are_checked_before_training(training_run, capsys, no_work, lines, message):
+    cfg, data, out = training_run
+    cfg.write_text(cfg.read_text() + lines)
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, f"{cfg}, {message}", command="train")
+
+
+def test_calibration_seqs_without_val_seqs_are_refused(training_run, capsys, no_work):
+    cfg, data, out = training_run
+    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: []") + "calibration_seqs: ['01']\n")
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'calibration_seqs': calibration_seqs needs val_seqs",
+                          command="train")
+
+
 def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_run, capsys, monkeypatch):
     cfg, data, out = training_run
     rc, stdout, err = train_cli(cfg, data, out, capsys)

@@ -8,7 +8,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from covariance_analysis import analyse  # noqa: E402
+from covariance_analysis import analyse, leave_one_out, share_in_95_ellipse  # noqa: E402
 
 
 def _truth(n, rng):
@@ -45,3 +45,17 @@ def test_a_constant_forward_prediction_has_slope_minus_one_and_twice_the_sigma_n
     missing = pred.copy()
     missing[:10] = np.nan
     assert analyse(missing, np.full((n, 6), 1e-6), gt)["pairs"] == n - 10
+
+
+def test_leave_one_out_fits_the_scale_on_the_other_sequences():
+    """Three sequences of Gaussian errors, raw variance 1: two with variance 1, one with variance 4. Left out, the
+    variance-4 one sees the others' scale of about 1 (so far fewer than 95% inside: the share of a chi-square
+    variable with 6 dof below 12.59 / 4), and each variance-1 one a pooled scale between 1 and 4."""
+    from scipy.stats import chi2
+    rng = np.random.default_rng(2)
+    z2 = {"a": rng.normal(size=(40000, 6)) ** 2, "b": rng.normal(size=(40000, 6)) ** 2,
+          "c": (2 * rng.normal(size=(40000, 6))) ** 2}
+    result = leave_one_out(z2, np.ones(6))
+    assert result["c"][0] == share_in_95_ellipse(z2["c"], np.ones(6))
+    assert abs(result["c"][1] - chi2.cdf(chi2.ppf(0.95, 6) / 4, 6)) < 0.01
+    assert abs(result["a"][0] - 0.95) < 0.005 and result["a"][1] > 0.97

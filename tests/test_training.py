@@ -83,6 +83,48 @@ def test_resume_after_interruption_gives_identical_weights(run_setup):
     assert mcfg.seq_len == 3
 
 
+def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
+    """best.pt's variance scale is the one `fit_variance_scale` gives on calibration_seqs (not on val_seqs), and
+    the checkpoint names them."""
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.training import fit_variance_scale, load_sequences
+    data = tmp_path / "data"
+    write_dataset(data, names=("00", "01", "02"))
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\ncalibration_seqs: ['01', '02']\n"
+                   "epochs: 1\nbatch_size: 4\nlr: 0.003\nwarmup_steps: 2\nseed: 5\n")
+    train(cfg, data, tmp_path / "run", show_progress=False)
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    assert load_checkpoint(best)["variance_scale_seqs"] == ["01", "02"]
+    net = load_network(best)
+    both = fit_variance_scale(net.model, load_sequences(data, ["01", "02"], net.cfg))
+    only_val = fit_variance_scale(net.model, load_sequences(data, ["01"], net.cfg))
+    np.testing.assert_allclose(net.variance_scale, both, rtol=1e-12)
+    assert not np.allclose(both, only_val, rtol=1e-3)
+
+
+def test_variance_scale_of_gaussian_errors_is_their_variance_and_of_heavy_tails_covers_95_percent():
+    from scipy.stats import chi2
+    from hybrid_vio.training import scale_from_normalised_errors
+    rng = np.random.default_rng(0)
+    true_var = np.array([4.0, 1.0, 9.0, 0.25, 2.0, 1.0])
+    z2 = rng.normal(0.0, np.sqrt(true_var), (200_000, 6)) ** 2  # predicted variance 1
+    np.testing.assert_allclose(scale_from_normalised_errors(z2), true_var, rtol=0.02)
+    heavy = (rng.standard_t(3, (200_000, 6)) * np.sqrt(true_var)) ** 2
+    nees = (heavy / scale_from_normalised_errors(heavy)).sum(axis=1)
+    assert np.mean(nees <= chi2.ppf(0.95, 6)) == pytest.approx(0.95, abs=1e-3)
+
+
+def test_training_progress_off_a_terminal_keeps_to_its_interval(run_setup, capsys, monkeypatch):
+    """Off a terminal the bar writes a line per interval, not per step (the loss in its postfix changes each step)."""
+    from hybrid_vio import progress
+    monkeypatch.setattr(progress, "LINE_INTERVAL_S", 1000.0)
+    cfg, data, tmp = run_setup
+    train(cfg, data, tmp / "run", show_progress=True)
+    assert "train: " not in capsys.readouterr().err
+
+
 def test_training_reduces_the_loss(run_setup):
     cfg, data, tmp = run_setup
     cfg.write_text(cfg.read_text().replace("epochs: 2", "epochs: 12"))
