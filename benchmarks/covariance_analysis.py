@@ -37,8 +37,8 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 def _valid_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray):
     """Errors, variances and true poses (K, 6) of the pairs with a prediction; angle errors wrapped."""
-    err = pose6 - gt_pose6
-    err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    from hybrid_vio.uncertainty import pose6_difference
+    err = pose6_difference(pose6, gt_pose6)
     ok = np.isfinite(err).all(axis=1) & np.isfinite(var).all(axis=1)
     return err[ok], var[ok], gt_pose6[ok]
 

@@ -297,10 +297,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     config_path, data, out = Path(config_path), Path(data), Path(out)
     val_data = data if val_data is None else Path(val_data)
     cfg = load_config(config_path, TrainConfig)
-    overlap = set(cfg.train_seqs) & set(cfg.val_seqs)
-    if overlap and val_data.resolve() == data.resolve():
-        raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and val_seqs",
-                             path=config_path, key="val_seqs")
+    _refuse_training_seqs(cfg, "val_seqs", config_path, data, val_data)
     if max_steps is not None and max_steps < 1:
         raise HybridVioError(f"--max-steps must be >= 1, got {max_steps}")
     model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
@@ -426,6 +423,14 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     return row
 
 
+def _refuse_training_seqs(cfg: TrainConfig, key: str, config_path: Path, data: Path, val_data: Path) -> None:
+    """A validation-side sequence list (`key` of cfg) must not name training sequences of the same folder."""
+    overlap = set(cfg.train_seqs) & set(getattr(cfg, key))
+    if overlap and val_data.resolve() == data.resolve():
+        raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and {key}",
+                             path=config_path, key=key)
+
+
 def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data: Path) -> tuple[str, ...]:
     """The sequences the variance scale is fitted on (`TrainConfig.calibration_seqs`), checked before training."""
     if not cfg.calibration_seqs:
@@ -433,10 +438,7 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
     if not cfg.val_seqs:
         raise HybridVioError("calibration_seqs needs val_seqs (there is no best.pt to calibrate without them)",
                              path=config_path, key="calibration_seqs")
-    overlap = set(cfg.train_seqs) & set(cfg.calibration_seqs)
-    if overlap and val_data.resolve() == data.resolve():
-        raise HybridVioError(f"sequences {sorted(overlap)} of {data} are in both train_seqs and calibration_seqs",
-                             path=config_path, key="calibration_seqs")
+    _refuse_training_seqs(cfg, "calibration_seqs", config_path, data, val_data)
     from hybrid_vio.datasets.kitti import check_sequences_exist
     check_sequences_exist(val_data, cfg.calibration_seqs, "calibration_seqs: sequence", path=config_path,
                           key="calibration_seqs")

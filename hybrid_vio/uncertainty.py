@@ -17,11 +17,16 @@ from hybrid_vio.trajectory import Trajectory
 K_SIGMAS = (1.0, 2.0, 3.0)
 
 
-def pose6_errors(pred_pose6: np.ndarray, gt: Trajectory) -> np.ndarray:
-    """(N-1, 6) prediction minus truth of the relative pose 6-vectors, angles wrapped to (-pi, pi]."""
-    err = pred_pose6 - matrix_to_pose6(gt.relative())
+def pose6_difference(pred_pose6: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
+    """(N, 6) prediction minus truth of pose 6-vectors, angles wrapped to (-pi, pi]."""
+    err = pred_pose6 - gt_pose6
     err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
     return err
+
+
+def pose6_errors(pred_pose6: np.ndarray, gt: Trajectory) -> np.ndarray:
+    """(N-1, 6) prediction minus truth of the relative pose 6-vectors of trajectory gt, angles wrapped."""
+    return pose6_difference(pred_pose6, matrix_to_pose6(gt.relative()))
 
 
 def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
