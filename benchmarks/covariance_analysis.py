@@ -13,7 +13,8 @@ sequence's errors inside the ellipse is printed too (never fit it on test sequen
 over to a sequence it was not fitted on: for each sequence, the share inside the 95% ellipse with the scale fitted
 (`training.fit_variance_scale`) on all the others, next to the share with the checkpoint's own scale.
 
-Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02 [--json | --leave-one-out]
+Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02
+       [--json | --leave-one-out [--level pooled | every_sequence]]
 """
 from __future__ import annotations
 
@@ -72,13 +73,13 @@ def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
     return float(np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6)))
 
 
-def leave_one_out(z2: dict, own_scale: np.ndarray) -> dict:
+def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled") -> dict:
     """{name: (share with the checkpoint's scale, share with the scale fitted on the other sequences)}; z2:
-    {name: (N, 6) e^2 / raw variance}."""
+    {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level."""
     from hybrid_vio.training import scale_from_normalised_errors
     return {name: (share_in_95_ellipse(z, own_scale),
                    share_in_95_ellipse(z, scale_from_normalised_errors(
-                       np.concatenate([o for other, o in z2.items() if other != name]))))
+                       [o for other, o in z2.items() if other != name], level)))
             for name, z in z2.items()}
 
 
@@ -104,6 +105,9 @@ def main(argv=None) -> int:
     mode.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
     mode.add_argument("--leave-one-out", action="store_true",
                       help="the share in the ellipse of each sequence with a scale fitted on the others")
+    parser.add_argument("--level", choices=("pooled", "every_sequence"), default="pooled",
+                        help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
+                             "variance_scale_level)")
     args = parser.parse_args(argv)
     if args.leave_one_out and len(args.seqs) < 2:
         parser.error("--leave-one-out needs at least two sequences")
@@ -126,7 +130,7 @@ def main(argv=None) -> int:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
     if args.leave_one_out:
-        _print_leave_one_out(leave_one_out(z2, net.variance_scale))
+        _print_leave_one_out(leave_one_out(z2, net.variance_scale, args.level))
         return 0
     if args.json:
         print(json.dumps(out))

@@ -24,12 +24,15 @@ if str(REPO) not in sys.path:
 
 def summary_rows(table: list[dict]) -> list[dict]:
     """The rows of the validation table (the chosen one first) that summarise the comparison: the chosen, the
-    baselines, and per family (grid, correlated) the best score and the best robust score."""
+    baselines, and per family (grid, correlated) the best score and the best robust score (a family the fit's
+    grid did not hold, as the decades grid holds no correlated models, is left out)."""
     picks = [table[0]]
     for wanted in ("per_frame", "autocorrelation"):
         picks += [r for r in table if r["name"] == wanted]
     for prefix in ("grid", "correlated"):
         family = [r for r in table if r["name"].startswith(prefix)]
+        if not family:
+            continue
         picks += [min(family, key=lambda r: r["score"])]
         picks += [min((r for r in family if r.get("robust", True)), key=lambda r: r["score"], default=family[0])]
     unique = {r["name"]: r for r in picks}

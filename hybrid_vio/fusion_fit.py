@@ -234,6 +234,17 @@ class Grid:
     acf_fit_lags: tuple[int, ...] = ACF_FIT_LAGS
 
 
+DECADES = (1.0, 10.0, 100.0, 1000.0)
+GRIDS = {
+    "full": Grid(),
+    # the same span at a decade per step and no correlated models (fragile in every fit so far): 66 candidates
+    # instead of 222, for the fit at the end of `hybrid-vio train` on CPU
+    "decades": Grid(trans_scales=DECADES, along_axis_scales=DECADES, rot_scales=DECADES,
+                    correlated_trans_scales=(), correlated_rot_scales=()),
+}
+"""The named candidate grids (`hybrid-vio fit-fusion --grid`, the train config's fusion_grid)."""
+
+
 def grid_model(across: float, along: float, rot: float) -> FusionNoiseModel:
     """The inflated model with scale `across` on t_x, t_y, `along` on t_z and `rot` on the rotations; labelled
     'grid tA rR' when across == along, else 'grid txyA tzB rR'."""

@@ -45,6 +45,8 @@ from hybrid_vio.train_data import (Blinding, ChunkSampler, WindowDataset, epoch_
 from hybrid_vio.windows import SequenceArrays
 
 PRECISIONS = ("fp32", "bf16", "fp16")
+VARIANCE_SCALE_LEVELS = ("pooled", "every_sequence")
+FUSION_GRIDS = ("full", "decades")  # the keys of hybrid_vio.fusion_fit.GRIDS, as `fit-fusion --grid` names them
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,10 @@ class TrainConfig:
     validation trajectories rendered in more worlds (07, 07_w1, ...): how large the network's error is against
     its predicted variance depends on the scene, and a scale fitted in one scene is that scene's. Never test or
     training sequences."""
+    variance_scale_level: Literal["pooled", "every_sequence"] = "pooled"
+    """How the level of the variance scale is set on the calibration sequences: "pooled", 95% of all their errors
+    inside the 95% ellipse; "every_sequence", at least 95% inside in each of them (the largest level any one
+    needs), so that a scene harder than the average one is covered too (`scale_from_normalised_errors`)."""
     epochs: int = 10
     """Passes over the training windows."""
     batch_size: int = 8
@@ -103,6 +109,9 @@ class TrainConfig:
     fit_fusion: bool = False
     """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio
     fit-fusion` does (needs val_seqs of at least 100 m together)."""
+    fusion_grid: Literal["full", "decades"] = "full"
+    """The candidates of that fit (`hybrid_vio.fusion_fit.GRIDS`): "full", as `hybrid-vio fit-fusion`; "decades",
+    the per-group scales 1, 10, 100, 1000 and no correlated models (66 candidates instead of 222)."""
     num_workers: int = 0
     """DataLoader worker processes that read, resize and augment windows (per training process; 0: in the
     training process itself). Each runs one torch thread."""
@@ -126,6 +135,11 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.variance_scale_level not in VARIANCE_SCALE_LEVELS:
+            raise ValueError(f"variance_scale_level must be one of {', '.join(VARIANCE_SCALE_LEVELS)}, "
+                             f"got {self.variance_scale_level!r}")
+        if self.fusion_grid not in FUSION_GRIDS:
+            raise ValueError(f"fusion_grid must be one of {', '.join(FUSION_GRIDS)}, got {self.fusion_grid!r}")
         if self.image_cache not in ("none", "memory", "disk"):
             raise ValueError(f"image_cache must be none, memory or disk, got {self.image_cache!r}")
         if self.precision not in PRECISIONS:
@@ -208,8 +222,9 @@ def make_grad_scaler(dtype: torch.dtype | None):
     return scaler_class("cuda", enabled=dtype == torch.float16)
 
 
-def fit_variance_scale(model, val_data) -> np.ndarray:
-    """A per-component scale (6,) of the predicted variances, fitted on the validation sequences (never on test).
+def fit_variance_scale(model, val_data, level: str = "pooled") -> np.ndarray:
+    """A per-component scale (6,) of the predicted variances, fitted on the validation sequences (never on test);
+    level: `TrainConfig.variance_scale_level`.
 
     Shape: the mean squared normalised error of each component (makes E[(e / sigma)^2] = 1 there). Level: one
     more factor so that 95% of the validation errors lie inside the 95% ellipse (chi-square, 6 dof): the errors
@@ -223,17 +238,23 @@ def fit_variance_scale(model, val_data) -> np.ndarray:
         err = pose6_errors(pose6, seq.gt)
         ok = np.isfinite(err).all(axis=1)
         z2.append(err[ok] ** 2 / var[ok])
-    return scale_from_normalised_errors(np.concatenate(z2))
+    return scale_from_normalised_errors(z2, level)
 
 
-def scale_from_normalised_errors(z2: np.ndarray) -> np.ndarray:
-    """The variance scale (6,) of `fit_variance_scale` from squared normalised errors z2 (N, 6) = e^2 / var."""
+def scale_from_normalised_errors(z2_per_seq: list[np.ndarray], level: str = "pooled") -> np.ndarray:
+    """The variance scale (6,) of `fit_variance_scale` from each sequence's squared normalised errors (N_i, 6) =
+    e^2 / var. level "pooled": 95% of all errors inside the 95% ellipse; "every_sequence": at least 95% of each
+    sequence's errors inside (the shape is the pooled one either way)."""
     from scipy.stats import chi2
-    if not len(z2):
+    if level not in VARIANCE_SCALE_LEVELS:
+        raise ValueError(f"level must be one of {', '.join(VARIANCE_SCALE_LEVELS)}, got {level!r}")
+    z2_per_seq = [z for z in z2_per_seq if len(z)]
+    if not z2_per_seq:
         return np.ones(6)
-    shape = z2.mean(axis=0)
-    nees = (z2 / shape).sum(axis=1)
-    return shape * max(1.0, float(np.quantile(nees, 0.95) / chi2.ppf(0.95, 6)))
+    shape = np.concatenate(z2_per_seq).mean(axis=0)
+    groups = z2_per_seq if level == "every_sequence" else [np.concatenate(z2_per_seq)]
+    needed = [float(np.quantile((z / shape).sum(axis=1), 0.95) / chi2.ppf(0.95, 6)) for z in groups]
+    return shape * max(1.0, *needed)
 
 
 # ---------------------------------------------------------------- the schedule
@@ -410,13 +431,14 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
         calibration_set = val_set if calibration_seqs == cfg.val_seqs else load_sequences(
             val_data, calibration_seqs, model_cfg, timing)
-        _calibrate_best(ckpt_dir / "best.pt", calibration_set, device)
+        _calibrate_best(ckpt_dir / "best.pt", calibration_set, device, cfg.variance_scale_level)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
             from hybrid_vio.fusion_fit import fit_checkpoint, format_table
             # in as many processes as training had threads: the cores are free now
+            from hybrid_vio.fusion_fit import GRIDS
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
-                                      jobs=torch.get_num_threads())
+                                      grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads())
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
     _finish_distributed(dist)
@@ -481,14 +503,15 @@ def _finish_distributed(dist: Dist) -> None:
         torch.distributed.destroy_process_group()
 
 
-def _calibrate_best(path: Path, val_data, device: str | torch.device = "cpu") -> None:
+def _calibrate_best(path: Path, val_data, device: str | torch.device = "cpu", level: str = "pooled") -> None:
     """Store the variance scale fitted on val_data ([(Sequence, SequenceArrays)]) in best.pt, with the names of
-    the sequences it was fitted on."""
+    the sequences it was fitted on and its level rule (`fit_variance_scale`)."""
     best = load_checkpoint(path)
     net = load_network(path, device)
-    scale = fit_variance_scale(net.model, val_data)
+    scale = fit_variance_scale(net.model, val_data, level)
     best["variance_scale"] = [float(v) for v in scale]
     best["variance_scale_seqs"] = [seq.name for seq, _ in val_data]
+    best["variance_scale_level"] = level
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 
@@ -638,9 +661,10 @@ class _TensorBoard:
 
 
 def recalibrate(checkpoint: str | Path, data: str | Path, val_seqs, imu_timing=None,
-                device: str | torch.device = "cpu") -> np.ndarray:
-    """Refit the variance scale of a checkpoint on validation sequences of `data` and store it in the file."""
+                device: str | torch.device = "cpu", level: str = "pooled") -> np.ndarray:
+    """Refit the variance scale of a checkpoint on validation sequences of `data` (level: see
+    `fit_variance_scale`) and store it in the file."""
     net = load_network(checkpoint)
     val_set = load_sequences(Path(data), val_seqs, net.cfg, imu_timing)
-    _calibrate_best(Path(checkpoint), val_set, device)
+    _calibrate_best(Path(checkpoint), val_set, device, level)
     return load_network(checkpoint).variance_scale

@@ -59,6 +59,26 @@ def test_the_grid_crosses_across_and_along_axis_scales_unless_tied(monkeypatch):
     assert [m.name for m in candidate_models([], tied) if m.name.startswith("grid")] == ["grid t1 r100",
                                                                                          "grid t30 r100"]
 
+
+def test_the_decades_grid_keeps_the_full_span_without_correlated_models(monkeypatch):
+    """The named grids: "decades" is the full grid's span at a decade per step (4 x 4 x 4 crossed scales, the
+    baseline and the autocorrelation inflation: 66 candidates), and the names match train's and fit-fusion's."""
+    import hybrid_vio.fusion_fit as ff
+    from hybrid_vio.commands.fit_fusion import register
+    from hybrid_vio.training import FUSION_GRIDS
+    monkeypatch.setattr(ff, "normalised_errors", lambda cached: [np.random.default_rng(0).normal(size=(50, 6))])
+    models = candidate_models([], ff.GRIDS["decades"])
+    assert len(models) == 66 and not any(m.name.startswith("correlated") for m in models)
+    scales = {m.scale for m in models if m.name.startswith("grid")}
+    assert (1.0, 1.0, 1000.0, 10.0, 10.0, 10.0) in scales and (1000.0,) * 6 in scales
+    assert max(max(s) for s in scales) == max(ff.TRANS_SCALES[-1], ff.ROT_SCALES[-1])
+    assert len(candidate_models([], ff.GRIDS["full"])) == 222
+    import argparse
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    grid_arg = next(a for a in sub.choices["fit-fusion"]._actions if a.dest == "grid")
+    assert tuple(ff.GRIDS) == FUSION_GRIDS == tuple(grid_arg.choices)
+
 def test_correlated_factor_splits_the_scaled_variance_and_orders_rho_like_gtsam():
     share = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4)
     rho = (0.91, 0.92, 0.93, 0.94, 0.95, 0.96)

@@ -84,8 +84,8 @@ def test_resume_after_interruption_gives_identical_weights(run_setup):
 
 
 def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
-    """best.pt's variance scale is the one `fit_variance_scale` gives on calibration_seqs (not on val_seqs), and
-    the checkpoint names them."""
+    """best.pt's variance scale is the one `fit_variance_scale` gives on calibration_seqs (not on val_seqs) at the
+    config's level rule, and the checkpoint names both."""
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.training import fit_variance_scale, load_sequences
     data = tmp_path / "data"
@@ -93,13 +93,14 @@ def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
     (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
     cfg = tmp_path / "train.yaml"
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\ncalibration_seqs: ['01', '02']\n"
-                   "epochs: 1\nbatch_size: 4\nlr: 0.003\nwarmup_steps: 2\nseed: 5\n")
+                   "variance_scale_level: every_sequence\nepochs: 1\nbatch_size: 4\nlr: 0.003\nwarmup_steps: 2\nseed: 5\n")
     train(cfg, data, tmp_path / "run", show_progress=False)
     best = tmp_path / "run" / "checkpoints" / "best.pt"
-    assert load_checkpoint(best)["variance_scale_seqs"] == ["01", "02"]
+    stored = load_checkpoint(best)
+    assert stored["variance_scale_seqs"] == ["01", "02"] and stored["variance_scale_level"] == "every_sequence"
     net = load_network(best)
-    both = fit_variance_scale(net.model, load_sequences(data, ["01", "02"], net.cfg))
-    only_val = fit_variance_scale(net.model, load_sequences(data, ["01"], net.cfg))
+    both = fit_variance_scale(net.model, load_sequences(data, ["01", "02"], net.cfg), "every_sequence")
+    only_val = fit_variance_scale(net.model, load_sequences(data, ["01"], net.cfg), "every_sequence")
     np.testing.assert_allclose(net.variance_scale, both, rtol=1e-12)
     assert not np.allclose(both, only_val, rtol=1e-3)
 
@@ -110,10 +111,35 @@ def test_variance_scale_of_gaussian_errors_is_their_variance_and_of_heavy_tails_
     rng = np.random.default_rng(0)
     true_var = np.array([4.0, 1.0, 9.0, 0.25, 2.0, 1.0])
     z2 = rng.normal(0.0, np.sqrt(true_var), (200_000, 6)) ** 2  # predicted variance 1
-    np.testing.assert_allclose(scale_from_normalised_errors(z2), true_var, rtol=0.02)
+    np.testing.assert_allclose(scale_from_normalised_errors([z2]), true_var, rtol=0.02)
     heavy = (rng.standard_t(3, (200_000, 6)) * np.sqrt(true_var)) ** 2
-    nees = (heavy / scale_from_normalised_errors(heavy)).sum(axis=1)
+    nees = (heavy / scale_from_normalised_errors([heavy])).sum(axis=1)
     assert np.mean(nees <= chi2.ppf(0.95, 6)) == pytest.approx(0.95, abs=1e-3)
+
+
+def test_every_sequence_level_covers_the_hardest_sequence():
+    """Gaussian errors, predicted variance 1, in an easy sequence (variance 1) and a hard one (variance 4), equal
+    sizes. Pooled: the shape is their mean variance, 2.5, and the hard sequence falls short of 95%. Every sequence:
+    the level is the hard one's own, so its scale is 4 (in closed form: the 95% quantile of 4 * chi-square(6) is 4
+    times chi-square(6)'s), and 95% of it lies inside."""
+    from scipy.stats import chi2
+    from hybrid_vio.training import scale_from_normalised_errors
+    rng = np.random.default_rng(1)
+    easy, hard = rng.normal(size=(100_000, 6)) ** 2, (2 * rng.normal(size=(100_000, 6))) ** 2
+
+    def inside(z2, scale):
+        return np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6))
+
+    pooled = scale_from_normalised_errors([easy, hard])
+    assert inside(np.concatenate([easy, hard]), pooled) == pytest.approx(0.95, abs=1e-3)
+    assert inside(hard, pooled) < 0.92
+    every = scale_from_normalised_errors([easy, hard], "every_sequence")
+    np.testing.assert_allclose(every, 4.0, rtol=0.02)
+    assert inside(hard, every) == pytest.approx(0.95, abs=1e-3) and inside(easy, every) > 0.999
+    np.testing.assert_array_equal(scale_from_normalised_errors([hard], "every_sequence"),
+                                  scale_from_normalised_errors([hard]))
+    with pytest.raises(ValueError, match="level must be one of pooled, every_sequence"):
+        scale_from_normalised_errors([hard], "worst")
 
 
 def test_training_progress_off_a_terminal_keeps_to_its_interval(run_setup, capsys, monkeypatch):
@@ -172,6 +198,12 @@ def test_config_errors_name_the_key(run_setup, capsys):
     cfg.write_text(cfg.read_text().replace("epoch: 3\n", "").replace("val_seqs: ['01']", "val_seqs: ['00']"))
     assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
     assert "in both train_seqs and val_seqs" in capsys.readouterr().err
+    for key, value in (("variance_scale_level", "worst"), ("fusion_grid", "coarse")):
+        cfg.write_text(cfg.read_text().replace("val_seqs: ['00']", "val_seqs: ['01']") + f"{key}: {value}\n")
+        assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
+        err = capsys.readouterr().err
+        assert key in err and value in err, err
+        cfg.write_text(cfg.read_text().replace(f"{key}: {value}\n", ""))
 
 
 def test_two_process_ddp_equals_one_process(run_setup):

@@ -13,8 +13,9 @@ train_seqs: ["00", "00_w1", "00_w2", "00_w3", "00_w4", "00_w5", "01", "01_w1", "
              "08", "08_w1", "08_w2", "08_w3", "08_w4", "08_w5"]
 val_seqs: ["07"]
 calibration_seqs: ["07", "07_w1", "07_w2", "07_w3", "07_w4", "07_w5"]  # the variance scale: 07 in six scenes
+variance_scale_level: every_sequence  # at least 95% inside in each of the six, not only over all of them
 epochs: 5
-max_steps_per_epoch: 2400      # 38,400 of the 55,500 windows per epoch, a new draw each epoch: 12,000 steps in all
+max_steps_per_epoch: 2000      # 32,000 of the 55,500 windows per epoch, a new draw each epoch: 10,000 steps in all
 batch_size: 16
 lr: 1.0e-3
 lr_final_ratio: 0.05
@@ -25,6 +26,7 @@ window_stride: 2
 checkpoint_every_steps: 500
 reverse_probability: 0.25       # a quarter of the windows driven backwards: speed from the images, not a habit
 photometric_probability: 0.3    # other camera responses, read noise and defocus
-fit_fusion: true                # then the fusion noise model on 07 (as hybrid-vio fit-fusion)
+fit_fusion: true                # then the fusion noise model on 07 (as hybrid-vio fit-fusion --grid decades)
+fusion_grid: decades
 image_cache: memory             # the 111,042 training frames at 64x192 grey: 1.4 GB in memory
 num_workers: 0                  # cached windows cost nothing to read; a worker would take a core from training

@@ -20,6 +20,9 @@ def register(subparsers) -> None:
     p.add_argument("--seqs", nargs="+", default=None,
                    help="validation sequences (default: those the checkpoint records)")
     p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place)")
+    p.add_argument("--grid", choices=("full", "decades"), default="full",
+                   help="the candidates: full, or decades (scales 1, 10, 100, 1000, no correlated models; the "
+                        "train config's fusion_grid)")
     p.add_argument("--jobs", type=int, default=None,
                    help="replay the candidates in this many processes (default: one per CPU core)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (the table)")
@@ -32,13 +35,13 @@ def run(args) -> int:
     import os
 
     from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.fusion_fit import fit_checkpoint, format_table
+    from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
     jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
     if jobs < 1:
         raise HybridVioError(f"--jobs must be >= 1, got {jobs}")
     best, table = fit_checkpoint(Path(args.checkpoint), Path(args.val_data), args.seqs,
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
-                                 jobs=jobs)
+                                 grid=GRIDS[args.grid], jobs=jobs)
     if args.json:
         print(json.dumps({"best": best.to_dict(), "table": table}))
         return 0
