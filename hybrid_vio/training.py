@@ -434,9 +434,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         _calibrate_best(ckpt_dir / "best.pt", calibration_set, device, cfg.variance_scale_level)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
-            from hybrid_vio.fusion_fit import fit_checkpoint, format_table
+            from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
             # in as many processes as training had threads: the cores are free now
-            from hybrid_vio.fusion_fit import GRIDS
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
                                       grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads())
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
