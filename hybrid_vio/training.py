@@ -429,8 +429,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if logger is not None:
         logger.close()
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
-        calibration_set = val_set if calibration_seqs == cfg.val_seqs else load_sequences(
-            val_data, calibration_seqs, model_cfg, timing)
+        calibration_set = _calibration_set(val_set, calibration_seqs, val_data, model_cfg, timing)
         _calibrate_best(ckpt_dir / "best.pt", calibration_set, device, cfg.variance_scale_level)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
@@ -464,6 +463,15 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
     check_sequences_exist(val_data, cfg.calibration_seqs, "calibration_seqs: sequence", path=config_path,
                           key="calibration_seqs")
     return cfg.calibration_seqs
+
+
+def _calibration_set(val_set, names, val_data: Path, model_cfg, timing) -> list:
+    """[(Sequence, SequenceArrays)] of `names`, in that order: the validation sequences already loaded are reused,
+    the others read from val_data."""
+    loaded = {seq.name: (seq, arrays) for seq, arrays in val_set}
+    missing = [name for name in names if name not in loaded]
+    loaded.update((seq.name, (seq, arrays)) for seq, arrays in load_sequences(val_data, missing, model_cfg, timing))
+    return [loaded[name] for name in names]
 
 
 def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
@@ -657,13 +665,3 @@ class _TensorBoard:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
-
-
-def recalibrate(checkpoint: str | Path, data: str | Path, val_seqs, imu_timing=None,
-                device: str | torch.device = "cpu", level: str = "pooled") -> np.ndarray:
-    """Refit the variance scale of a checkpoint on validation sequences of `data` (level: see
-    `fit_variance_scale`) and store it in the file."""
-    net = load_network(checkpoint)
-    val_set = load_sequences(Path(data), val_seqs, net.cfg, imu_timing)
-    _calibrate_best(Path(checkpoint), val_set, device, level)
-    return load_network(checkpoint).variance_scale

@@ -79,6 +79,7 @@ def test_the_decades_grid_keeps_the_full_span_without_correlated_models(monkeypa
     grid_arg = next(a for a in sub.choices["fit-fusion"]._actions if a.dest == "grid")
     assert tuple(ff.GRIDS) == FUSION_GRIDS == tuple(grid_arg.choices)
 
+
 def test_correlated_factor_splits_the_scaled_variance_and_orders_rho_like_gtsam():
     share = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4)
     rho = (0.91, 0.92, 0.93, 0.94, 0.95, 0.96)
