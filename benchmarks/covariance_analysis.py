@@ -6,7 +6,10 @@ normalised error (1 when calibrated), RMS error against RMS predicted sigma, the
 (does the variance follow the error?), the lag-1 autocorrelation of the error (independent from frame to frame, as
 the graph assumes?); and the forward-motion fit: error of t_z = a * (true t_z) + b, with the correlation and the
 spread of the true forward motion. a near -1 means the network predicts about the same forward motion whatever the
-speed, so its error grows with how much the speed varies in the sequence. The scale that would put 95% of this
+speed, so its error grows with how much the speed varies in the sequence. And by turn rate (the true rotation about the camera's
+vertical axis per frame, |ry|: below 0.005 rad, 0.005-0.02, above 0.02): the share inside the ellipse and the mean
+squared normalised t_z error, since a covariance head can learn from its training trajectories that turns come
+with easy forward motion (slow, in town) and be wrong where a road turns at speed. The scale that would put 95% of this
 sequence's errors inside the ellipse is printed too (never fit it on test sequences: it is a diagnosis).
 
 --leave-one-out (validation sequences only, e.g. 07 in six worlds) asks instead whether a variance scale carries
@@ -30,6 +33,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 COMPONENTS = ("tx", "ty", "tz", "rx", "ry", "rz")  # hybrid_vio.conventions pose 6-vector order
+TURN_BINS_RAD = (0.005, 0.02)  # |ry| per frame: straight, bend, turn
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -63,7 +67,21 @@ def analyse(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> dict:
         "lag1_autocorr": [_corr(e[:-1, i], e[1:, i]) for i in range(6)],
         "forward_fit": {"slope": float(a), "offset_m": float(b), "corr": _corr(truth[:, 2], e[:, 2]),
                         "true_forward_std_m": float(truth[:, 2].std())},
+        "by_turn": by_turn(nees <= threshold, z2[:, 2], np.abs(truth[:, 4])),
     }
+
+
+def by_turn(inside: np.ndarray, z2_tz: np.ndarray, turn_rad: np.ndarray) -> list[dict]:
+    """Per turn-rate bin (TURN_BINS_RAD of |ry| per frame): pairs, share inside the 95% ellipse, mean z^2 of t_z.
+    inside, z2_tz, turn_rad (K,)."""
+    edges = (0.0,) + TURN_BINS_RAD + (np.inf,)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (turn_rad >= lo) & (turn_rad < hi)
+        out.append({"from_rad": lo, "to_rad": hi, "pairs": int(m.sum()),
+                    "share_in_95_ellipse": float(inside[m].mean()) if m.any() else float("nan"),
+                    "mean_z2_tz": float(z2_tz[m].mean()) if m.any() else float("nan")})
+    return out
 
 
 def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
@@ -144,6 +162,9 @@ def main(argv=None) -> int:
         for key, label in (("mean_z2", "mean (e/sigma)^2"), ("rms_error", "rms error"), ("rms_sigma", "rms sigma"),
                            ("corr_abs_error_sigma", "corr(|e|, sigma)"), ("lag1_autocorr", "lag-1 autocorr")):
             print(f"  {label:22s}" + "".join(f" {x:10.4g}" for x in r[key]))
+        print("  by turn rate |ry| per frame: " + "; ".join(
+            f"{b['from_rad']:g}-{b['to_rad']:g} rad: {b['pairs']} pairs, {100 * b['share_in_95_ellipse']:.1f}% "
+            f"inside, t_z mean z^2 {b['mean_z2_tz']:.2f}" for b in r["by_turn"]))
     return 0
 
 

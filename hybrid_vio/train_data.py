@@ -11,6 +11,10 @@ Augmentation hook: `WindowDataset(augmentations=[...])` applies each augmentatio
 returns: `augmentation(window, rng) -> window`, with rng = `window_rng(seed, epoch, window_id, augmentation.tag)`
 (its own stream per augmentation: adding one does not change the draws of another). `Blinding` is the first; the
 functions of `hybrid_vio.augment` work on the same numpy arrays. Augmentation runs in the worker processes.
+
+Variance hold-out (`VarianceHoldout`): blocks of each training sequence whose windows train only the covariance
+head (`network.loss.vio_loss`'s variance_only), never the means. The blocks are chosen by frame number alone, so a
+trajectory rendered in several worlds has the same motion held out in every world.
 """
 from __future__ import annotations
 
@@ -34,6 +38,34 @@ class Window:
     images: np.ndarray
     imu: np.ndarray
     targets: np.ndarray
+    variance_only: bool = False
+    """A window of a held-out block (`VarianceHoldout`): its errors train the variances only."""
+
+
+@dataclass(frozen=True)
+class VarianceHoldout:
+    """Every round(1 / share)-th block of block_frames frames of a sequence is held out of the means' loss (the
+    middle block of each period, so a short sequence keeps its start); share 0: nothing held out."""
+
+    share: float = 0.0
+    block_frames: int = 200
+
+    def pair_blocks(self, n_pairs: int) -> np.ndarray:
+        """(n_pairs,) bool: pair k (frames k, k+1) lies in a held-out block."""
+        if self.share <= 0.0:
+            return np.zeros(n_pairs, bool)
+        period = max(1, round(1.0 / self.share))
+        block = np.arange(n_pairs) // self.block_frames
+        return block % period == period // 2
+
+    def split(self, starts: np.ndarray, n_pairs: int, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
+        """Window starts (K,) -> (kept starts, their variance_only flags): a window wholly in a held-out block is
+        variance-only, one wholly outside trains both, one across a block's edge is dropped (it would show the
+        means part of a held-out block)."""
+        held = self.pair_blocks(n_pairs).astype(int)
+        inside = np.convolve(held, np.ones(seq_len, int), mode="valid")[starts]
+        keep = (inside == 0) | (inside == seq_len)
+        return starts[keep], inside[keep] == seq_len
 
 
 class Augmentation(Protocol):
@@ -86,12 +118,16 @@ class WindowDataset(Dataset):
     """All training windows of several sequences. `dataset[(epoch, window_id)]` -> the augmented `Window`."""
 
     def __init__(self, arrays: list[SequenceArrays], seq_len: int, stride: int, seed: int = 0,
-                 augmentations: tuple[Augmentation, ...] = ()):
+                 augmentations: tuple[Augmentation, ...] = (), holdout: VarianceHoldout = VarianceHoldout()):
         self.arrays = arrays
         self.seq_len = seq_len
         self.seed = seed
         self.augmentations = tuple(augmentations)
-        self.index = [(i, int(s)) for i, a in enumerate(arrays) for s in a.window_starts(seq_len, stride)]
+        self.index, self.variance_only = [], []
+        for i, a in enumerate(arrays):
+            starts, flags = holdout.split(a.window_starts(seq_len, stride), len(a.pair_ok), seq_len)
+            self.index += [(i, int(s)) for s in starts]
+            self.variance_only += flags.tolist()
         if not self.index:
             raise HybridVioError(f"no training window of {seq_len} usable frame pairs in "
                                  f"{', '.join(a.name for a in arrays)}")
@@ -102,7 +138,7 @@ class WindowDataset(Dataset):
     def window(self, window_id: int) -> Window:
         """The window as recorded, before augmentation."""
         i, start = self.index[window_id]
-        return Window(*self.arrays[i].window(start, self.seq_len))
+        return Window(*self.arrays[i].window(start, self.seq_len), variance_only=self.variance_only[window_id])
 
     def __getitem__(self, key: tuple[int, int]) -> Window:
         epoch, window_id = key
@@ -149,11 +185,12 @@ class ChunkSampler:
 
 
 class Batch(NamedTuple):
-    """images (B, S+1, C, H, W), imu (B, S, n_imu, 6), targets (B, S, 6), float32."""
+    """images (B, S+1, C, H, W), imu (B, S, n_imu, 6), targets (B, S, 6), float32; variance_only (B,) bool."""
 
     images: torch.Tensor
     imu: torch.Tensor
     targets: torch.Tensor
+    variance_only: torch.Tensor
 
     def to(self, device: torch.device) -> "Batch":
         return Batch(*(t.to(device, non_blocking=True) for t in self))
@@ -182,7 +219,7 @@ def collate_windows(windows: list) -> Batch | LoadFailure:
         if isinstance(w, LoadFailure):
             return w
     return Batch(*(torch.from_numpy(np.stack([getattr(w, name) for w in windows]))
-                   for name in ("images", "imu", "targets")))
+                   for name in ("images", "imu", "targets", "variance_only")))
 
 
 def _one_thread_per_worker(worker_id: int) -> None:

@@ -40,8 +40,8 @@ from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
 from hybrid_vio.config import load_config, to_dict
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.io_utils import atomic_write, check_output_dir
-from hybrid_vio.train_data import (Blinding, ChunkSampler, WindowDataset, epoch_batches, make_loader,
-                                   next_batch)
+from hybrid_vio.train_data import (Blinding, ChunkSampler, VarianceHoldout, WindowDataset, epoch_batches,
+                                   make_loader, next_batch)
 from hybrid_vio.windows import SequenceArrays
 
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -102,6 +102,14 @@ class TrainConfig:
     photometric_probability: float = 0.0
     """Share of training windows seen through another camera response (gamma), read noise and defocus blur
     (`hybrid_vio.augment.photometric`). 0: off."""
+    variance_holdout_share: float = 0.0
+    """Share of each training sequence, in blocks of variance_holdout_block_frames frames (the same frames in every
+    world of a trajectory), whose windows train only the covariance head and never the means
+    (`train_data.VarianceHoldout`). The means fit their training windows, so on those the errors are smaller than on
+    motion never seen and a covariance head trained there learns too small a variance where the training motion
+    was easy to fit. 0: every window trains both, as the paper's loss plus the NLL."""
+    variance_holdout_block_frames: int = 200
+    """Length in frames of the blocks of variance_holdout_share."""
     micro_batches: int = 1
     """Each process splits its share of a batch into this many chunks and averages their losses (gradient
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
@@ -156,6 +164,10 @@ class TrainConfig:
         for name in ("blind_probability", "reverse_probability", "photometric_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 <= self.variance_holdout_share <= 0.5:
+            raise ValueError(f"variance_holdout_share must be in [0, 0.5], got {self.variance_holdout_share}")
+        if self.variance_holdout_block_frames < 1:
+            raise ValueError(f"variance_holdout_block_frames must be >= 1, got {self.variance_holdout_block_frames}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             raise ValueError("weight_decay and grad_clip_norm must be >= 0")
 
@@ -347,7 +359,12 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
     train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache,
                                                  cache_dir=cache_dir)]
-    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations(cfg))
+    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations(cfg),
+                            VarianceHoldout(cfg.variance_holdout_share, cfg.variance_holdout_block_frames))
+    if cfg.variance_holdout_share > 0 and not any(dataset.variance_only):
+        raise HybridVioError(f"no held-out window: blocks of {cfg.variance_holdout_block_frames} frames hold no "
+                             f"window of {model_cfg.seq_len} pairs, or no training sequence is long enough",
+                             path=config_path, key="variance_holdout_block_frames")
     val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
                              cache_dir=cache_dir) if dist.main else []
     steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
@@ -529,12 +546,12 @@ def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None,
     terms_sum = {}
     n = len(batches)
     for c, batch in enumerate(batches):
-        images, imu, target = batch.to(device)
+        images, imu, target, variance_only = batch.to(device)
         accumulate_only = c < n - 1 and hasattr(model, "no_sync")
         with model.no_sync() if accumulate_only else contextlib.nullcontext():
             with torch.autocast(device_type=device.type, dtype=dtype, enabled=dtype is not None):
                 pose, logvar = model(images, imu)
-            terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg)
+            terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg, variance_only)
             loss = terms["total"] / n
             (scaler.scale(loss) if scaler is not None else loss).backward()
         for k, v in terms.items():

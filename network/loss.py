@@ -12,6 +12,11 @@ L_nll: the mean over all pairs and the 6 components of the Gaussian negative log
     0.5 * (log(2 pi) + logvar + r^2 exp(-logvar)),   r = (pose - gt) DETACHED,
 so its gradient reaches only the log-variances: the means are trained by the paper's loss alone (an NLL on the
 means would down-weight the hard pairs the paper's loss is meant to fit).
+
+variance_only (B,) bool splits a batch: the paper's terms over the other windows, L_nll over these only. The
+training windows of a trajectory are fitted by the means, so their errors are smaller than on motion the network has
+never seen; windows held out of the paper's loss show the covariance head errors the size of those (the train
+config's variance_holdout_share).
 """
 from __future__ import annotations
 
@@ -53,17 +58,30 @@ def gaussian_nll(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor) -> 
     return 0.5 * (math.log(2.0 * math.pi) + logvar + resid.pow(2) * torch.exp(-logvar)).mean()
 
 
-def vio_loss(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor,
-             cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """The total loss and its terms. pose, logvar, gt (B, S, 6). Returns {"total", "frame", "seq", "nll"}."""
+def _in_graph_zero(x: torch.Tensor) -> torch.Tensor:
+    """0 that depends on x: a term over no window keeps every parameter in the graph (DDP expects that)."""
+    return x.sum() * 0.0
+
+
+def vio_loss(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor, cfg: LossConfig,
+             variance_only: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The total loss and its terms. pose, logvar, gt (B, S, 6); variance_only (B,) bool or None (every window
+    trains both). Returns {"total", "frame", "seq", "nll"}; a term over no window is 0."""
     if pose.shape != gt.shape or logvar.shape != gt.shape or gt.ndim != 3 or gt.shape[-1] != 6:
         raise ValueError(f"pose, logvar, gt must all be (B, S, 6); got {tuple(pose.shape)}, "
                          f"{tuple(logvar.shape)}, {tuple(gt.shape)}")
-    terms = {"frame": frame_loss(pose, gt, cfg.lambda_1)}
-    if cfg.kind == "frame+seq":
-        terms["seq"] = seq_loss(pose, gt, cfg.lambda_2)
+    if variance_only is None:
+        mean_rows = nll_rows = torch.ones(gt.shape[0], dtype=torch.bool, device=gt.device)
     else:
-        terms["seq"] = torch.zeros((), dtype=pose.dtype, device=pose.device)
-    terms["nll"] = gaussian_nll(pose, logvar, gt)
+        if variance_only.shape != gt.shape[:1]:
+            raise ValueError(f"variance_only must be ({gt.shape[0]},), got {tuple(variance_only.shape)}")
+        mean_rows, nll_rows = ~variance_only, variance_only
+    terms = {"frame": _in_graph_zero(pose), "seq": _in_graph_zero(pose), "nll": _in_graph_zero(logvar)}
+    if mean_rows.any():
+        terms["frame"] = frame_loss(pose[mean_rows], gt[mean_rows], cfg.lambda_1)
+        if cfg.kind == "frame+seq":
+            terms["seq"] = seq_loss(pose[mean_rows], gt[mean_rows], cfg.lambda_2)
+    if nll_rows.any():
+        terms["nll"] = gaussian_nll(pose[nll_rows], logvar[nll_rows], gt[nll_rows])
     terms["total"] = terms["frame"] + cfg.seq_weight * terms["seq"] + cfg.nll_weight * terms["nll"]
     return terms

@@ -59,3 +59,20 @@ def test_leave_one_out_fits_the_scale_on_the_other_sequences():
     assert result["c"][0] == share_in_95_ellipse(z2["c"], np.ones(6))
     assert abs(result["c"][1] - chi2.cdf(chi2.ppf(0.95, 6) / 4, 6)) < 0.01
     assert abs(result["a"][0] - 0.95) < 0.005 and result["a"][1] > 0.97
+
+
+def test_turns_with_twice_the_forward_error_show_in_their_bin_only():
+    rng = np.random.default_rng(3)
+    n = 30000
+    gt = _truth(n, rng)
+    gt[:, 4] = rng.choice([0.001, 0.01, 0.05], n)  # straight, bend, turn (rad per frame about the vertical axis)
+    sigma = np.array([0.01, 0.01, 0.1, 1e-3, 2e-3, 1e-3])
+    err = rng.normal(size=(n, 6)) * sigma
+    turn = gt[:, 4] > 0.02
+    err[turn, 2] *= 2.0  # the forward error doubles in turns; the stated sigma does not
+    bins = analyse(gt + err, np.tile(sigma ** 2, (n, 1)), gt)["by_turn"]
+    assert [b["to_rad"] for b in bins] == [0.005, 0.02, np.inf]
+    assert sum(b["pairs"] for b in bins) == n
+    for b, z2 in zip(bins, (1.0, 1.0, 4.0)):
+        assert abs(b["mean_z2_tz"] - z2) < 0.06 * z2
+    assert abs(bins[0]["share_in_95_ellipse"] - 0.95) < 0.01 and bins[2]["share_in_95_ellipse"] < 0.85

@@ -113,3 +113,33 @@ def test_loss_gradient_is_finite_at_zero_error():
 def test_vio_loss_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="B, S, 6"):
         vio_loss(torch.zeros(2, 3, 6), torch.zeros(2, 3, 6), torch.zeros(2, 4, 6), LossConfig())
+
+
+def test_variance_only_windows_train_the_variances_and_the_others_the_means():
+    pred, logvar, gt = _data(6, B=4)
+    held = torch.tensor([False, True, False, True])
+    cfg = LossConfig(kind="frame+seq", lambda_1=30.0, lambda_2=40.0, nll_weight=2.0)
+    p, lv = torch.from_numpy(pred).requires_grad_(True), torch.from_numpy(logvar).requires_grad_(True)
+    terms = vio_loss(p, lv, torch.from_numpy(gt), cfg, variance_only=held)
+    rest, both = [0, 2], [1, 3]
+    assert terms["frame"].item() == pytest.approx(
+        frame_loss(torch.from_numpy(pred[rest]), torch.from_numpy(gt[rest]), 30.0).item(), rel=1e-12)
+    assert terms["seq"].item() == pytest.approx(
+        seq_loss(torch.from_numpy(pred[rest]), torch.from_numpy(gt[rest]), 40.0).item(), rel=1e-12)
+    assert terms["nll"].item() == pytest.approx(gaussian_nll(
+        torch.from_numpy(pred[both]), torch.from_numpy(logvar[both]), torch.from_numpy(gt[both])).item(), rel=1e-12)
+    terms["total"].backward()
+    assert torch.count_nonzero(p.grad[both]) == 0 and torch.count_nonzero(p.grad[rest]) > 0
+    assert torch.count_nonzero(lv.grad[rest]) == 0 and torch.count_nonzero(lv.grad[both]) > 0
+
+
+def test_a_batch_of_variance_only_windows_has_no_mean_loss_but_keeps_the_graph():
+    pred, logvar, gt = _data(7, B=2)
+    p = torch.from_numpy(pred).requires_grad_(True)
+    terms = vio_loss(p, torch.from_numpy(logvar), torch.from_numpy(gt), LossConfig(kind="frame+seq"),
+                     variance_only=torch.tensor([True, True]))
+    assert terms["frame"].item() == 0.0 and terms["seq"].item() == 0.0 and terms["nll"].item() != 0.0
+    terms["total"].backward()
+    assert p.grad is not None and torch.count_nonzero(p.grad) == 0
+    with pytest.raises(ValueError, match="variance_only"):
+        vio_loss(p, torch.from_numpy(logvar), torch.from_numpy(gt), LossConfig(), variance_only=torch.ones(3).bool())

@@ -204,6 +204,10 @@ def test_config_errors_name_the_key(run_setup, capsys):
         err = capsys.readouterr().err
         assert key in err and value in err, err
         cfg.write_text(cfg.read_text().replace(f"{key}: {value}\n", ""))
+    # held-out blocks of 2 frames hold no window of the tiny model's pairs: said before any training
+    cfg.write_text(cfg.read_text() + "variance_holdout_share: 0.1\nvariance_holdout_block_frames: 2\n")
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
+    assert "key 'variance_holdout_block_frames': no held-out window" in capsys.readouterr().err
 
 
 def test_two_process_ddp_equals_one_process(run_setup):
