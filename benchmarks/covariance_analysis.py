@@ -84,17 +84,11 @@ def by_turn(inside: np.ndarray, z2_tz: np.ndarray, turn_rad: np.ndarray) -> list
     return out
 
 
-def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
-    """Share of the errors with squared normalised errors z2 (N, 6) (e^2 / raw variance) inside the 95% ellipse
-    of the variance scaled by scale (6,)."""
-    from scipy.stats import chi2
-    return float(np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6)))
-
-
 def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled") -> dict:
     """{name: (share with the checkpoint's scale, share with the scale fitted on the other sequences)}; z2:
     {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level."""
     from hybrid_vio.training import scale_from_normalised_errors
+    from hybrid_vio.uncertainty import share_in_95_ellipse
     return {name: (share_in_95_ellipse(z, own_scale),
                    share_in_95_ellipse(z, scale_from_normalised_errors(
                        [o for other, o in z2.items() if other != name], level)))

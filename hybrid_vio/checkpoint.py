@@ -5,7 +5,8 @@ A checkpoint is one `torch.save`d dict, written atomically:
     model                 the network's state_dict
     model_config          the ModelConfig as a plain dict (the weights are rebuilt from it)
     variance_scale        optional (6,): validation-fitted factors of the predicted variances ([t, psi] order)
-    variance_scale_seqs   optional: the names of the sequences variance_scale was fitted on
+    variance_scale_seqs   optional: the names of the calibration sets variance_scale was fitted on (a sequence's
+                          name, or "blocks of NN": the held-out blocks of training trajectory NN in all its worlds)
     variance_scale_level  optional: its level rule, "pooled" or "every_sequence" (`training.fit_variance_scale`)
     fusion_noise          optional: the FusionNoiseModel fitted on the validation sequences (`hybrid-vio fit-fusion`)
     validation            optional: which sequences validated the checkpoint (their fingerprints, `fusion_fit`)

@@ -12,9 +12,10 @@ returns: `augmentation(window, rng) -> window`, with rng = `window_rng(seed, epo
 (its own stream per augmentation: adding one does not change the draws of another). `Blinding` is the first; the
 functions of `hybrid_vio.augment` work on the same numpy arrays. Augmentation runs in the worker processes.
 
-Variance hold-out (`VarianceHoldout`): blocks of each training sequence whose windows train only the covariance
-head (`network.loss.vio_loss`'s variance_only), never the means. The blocks are chosen by frame number alone, so a
-trajectory rendered in several worlds has the same motion held out in every world.
+Hold-outs (`BlockHoldout`): blocks of each training sequence chosen by frame number alone, so that a trajectory
+rendered in several worlds has the same motion held out in every world. A variance hold-out's windows train only the
+covariance head (`network.loss.vio_loss`'s variance_only), never the means; a calibration hold-out's windows train
+nothing, and the variance scale is fitted on them after training (`training.fit_variance_scale`).
 """
 from __future__ import annotations
 
@@ -39,13 +40,13 @@ class Window:
     imu: np.ndarray
     targets: np.ndarray
     variance_only: bool = False
-    """A window of a held-out block (`VarianceHoldout`): its errors train the variances only."""
+    """A window of a variance hold-out's block (`BlockHoldout.split`): its errors train the variances only."""
 
 
 @dataclass(frozen=True)
-class VarianceHoldout:
-    """Every round(1 / share)-th block of block_frames frames of a sequence is held out of the means' loss (the
-    middle block of each period, so a short sequence keeps its start); share 0: nothing held out."""
+class BlockHoldout:
+    """Every round(1 / share)-th block of block_frames frames of a sequence is held out (the middle block of each
+    period, so a short sequence keeps its start); share 0: nothing held out."""
 
     share: float = 0.0
     block_frames: int = 200
@@ -66,6 +67,16 @@ class VarianceHoldout:
         inside = np.convolve(held, np.ones(seq_len, int), mode="valid")[starts]
         keep = (inside == 0) | (inside == seq_len)
         return starts[keep], inside[keep] == seq_len
+
+    def outside(self, starts: np.ndarray, n_pairs: int, seq_len: int) -> np.ndarray:
+        """The window starts (K,) of those windows with no pair in a held-out block."""
+        held = self.pair_blocks(n_pairs).astype(int)
+        return starts[np.convolve(held, np.ones(seq_len, int), mode="valid")[starts] == 0]
+
+    def blocks_only(self, arrays: SequenceArrays) -> SequenceArrays:
+        """The sequence with every pair outside the held-out blocks marked unusable: streamed
+        (`inference.predict_pairs`), each block starts with an empty window, as a sequence of its own."""
+        return replace(arrays, pair_ok=arrays.pair_ok & self.pair_blocks(len(arrays.pair_ok)))
 
 
 class Augmentation(Protocol):
@@ -118,14 +129,18 @@ class WindowDataset(Dataset):
     """All training windows of several sequences. `dataset[(epoch, window_id)]` -> the augmented `Window`."""
 
     def __init__(self, arrays: list[SequenceArrays], seq_len: int, stride: int, seed: int = 0,
-                 augmentations: tuple[Augmentation, ...] = (), holdout: VarianceHoldout = VarianceHoldout()):
+                 augmentations: tuple[Augmentation, ...] = (), holdout: BlockHoldout = BlockHoldout(),
+                 excluded: BlockHoldout = BlockHoldout()):
+        """holdout: the variance hold-out (its windows are variance-only); excluded: the calibration hold-out (its
+        windows are left out)."""
         self.arrays = arrays
         self.seq_len = seq_len
         self.seed = seed
         self.augmentations = tuple(augmentations)
         self.index, self.variance_only = [], []
         for i, a in enumerate(arrays):
-            starts, flags = holdout.split(a.window_starts(seq_len, stride), len(a.pair_ok), seq_len)
+            starts = excluded.outside(a.window_starts(seq_len, stride), len(a.pair_ok), seq_len)
+            starts, flags = holdout.split(starts, len(a.pair_ok), seq_len)
             self.index += [(i, int(s)) for s in starts]
             self.variance_only += flags.tolist()
         if not self.index:

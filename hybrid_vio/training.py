@@ -40,7 +40,7 @@ from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
 from hybrid_vio.config import load_config, to_dict
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.io_utils import atomic_write, check_output_dir
-from hybrid_vio.train_data import (Blinding, ChunkSampler, VarianceHoldout, WindowDataset, epoch_batches,
+from hybrid_vio.train_data import (Blinding, BlockHoldout, ChunkSampler, WindowDataset, epoch_batches,
                                    make_loader, next_batch)
 from hybrid_vio.windows import SequenceArrays
 
@@ -103,13 +103,20 @@ class TrainConfig:
     """Share of training windows seen through another camera response (gamma), read noise and defocus blur
     (`hybrid_vio.augment.photometric`). 0: off."""
     variance_holdout_share: float = 0.0
-    """Share of each training sequence, in blocks of variance_holdout_block_frames frames (the same frames in every
-    world of a trajectory), whose windows train only the covariance head and never the means
-    (`train_data.VarianceHoldout`). The means fit their training windows, so on those the errors are smaller than on
-    motion never seen and a covariance head trained there learns too small a variance where the training motion
-    was easy to fit. 0: every window trains both, as the paper's loss plus the NLL."""
-    variance_holdout_block_frames: int = 200
-    """Length in frames of the blocks of variance_holdout_share."""
+    """Share of each training sequence, in blocks of holdout_block_frames frames (the same frames in every world of
+    a trajectory), whose windows train only the covariance head and never the means (`train_data.BlockHoldout`).
+    The means fit their training windows, so on those the errors are smaller than on motion never seen and a
+    covariance head trained there learns too small a variance where the training motion was easy to fit. 0: every
+    window trains both, as the paper's loss plus the NLL."""
+    calibration_holdout_share: float = 0.0
+    """Share of each training sequence, in blocks of holdout_block_frames frames (the same frames in every world),
+    that trains nothing: after training, best.pt's variance scale is fitted on these blocks too, next to
+    calibration_seqs, each training trajectory's blocks (over all its worlds) as one calibration sequence of
+    variance_scale_level. The blocks bring the motion of every training trajectory, unseen by the network, to a
+    scale that calibration_seqs alone would fit on one validation trajectory. 0: none (exclusive with
+    variance_holdout_share, whose blocks are the same ones)."""
+    holdout_block_frames: int = 200
+    """Length in frames of the blocks of variance_holdout_share and calibration_holdout_share."""
     micro_batches: int = 1
     """Each process splits its share of a batch into this many chunks and averages their losses (gradient
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
@@ -164,10 +171,14 @@ class TrainConfig:
         for name in ("blind_probability", "reverse_probability", "photometric_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if not 0.0 <= self.variance_holdout_share <= 0.5:
-            raise ValueError(f"variance_holdout_share must be in [0, 0.5], got {self.variance_holdout_share}")
-        if self.variance_holdout_block_frames < 1:
-            raise ValueError(f"variance_holdout_block_frames must be >= 1, got {self.variance_holdout_block_frames}")
+        for name in ("variance_holdout_share", "calibration_holdout_share"):
+            if not 0.0 <= getattr(self, name) <= 0.5:
+                raise ValueError(f"{name} must be in [0, 0.5], got {getattr(self, name)}")
+        if self.variance_holdout_share > 0 and self.calibration_holdout_share > 0:
+            raise ValueError("calibration_holdout_share and variance_holdout_share cannot both be > 0: they would "
+                             "hold out the same blocks")
+        if self.holdout_block_frames < 1:
+            raise ValueError(f"holdout_block_frames must be >= 1, got {self.holdout_block_frames}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
             raise ValueError("weight_decay and grad_clip_norm must be >= 0")
 
@@ -234,23 +245,29 @@ def make_grad_scaler(dtype: torch.dtype | None):
     return scaler_class("cuda", enabled=dtype == torch.float16)
 
 
-def fit_variance_scale(model, val_data, level: str = "pooled") -> np.ndarray:
-    """A per-component scale (6,) of the predicted variances, fitted on the validation sequences (never on test);
-    level: `TrainConfig.variance_scale_level`.
+def fit_variance_scale(model, calibration: list, level: str = "pooled") -> np.ndarray:
+    """A per-component scale (6,) of the predicted variances, fitted on calibration sets (never on test):
+    [(name, [(Sequence, SequenceArrays), ...])], each set one "sequence" of level (`TrainConfig.variance_scale_level`).
 
     Shape: the mean squared normalised error of each component (makes E[(e / sigma)^2] = 1 there). Level: one
-    more factor so that 95% of the validation errors lie inside the 95% ellipse (chi-square, 6 dof): the errors
+    more factor so that 95% of the calibration errors lie inside the 95% ellipse (chi-square, 6 dof): the errors
     have heavier tails than a Gaussian, and a mean-matched scale leaves too many of them outside.
     """
+    return scale_from_normalised_errors([normalised_errors(model, members) for _, members in calibration], level)
+
+
+def normalised_errors(model, members: list) -> np.ndarray:
+    """(N, 6) squared normalised errors e^2 / raw variance of the network's relative poses over all the usable
+    pairs of members [(Sequence, SequenceArrays)]."""
     from hybrid_vio.inference import predict_pairs
     from hybrid_vio.uncertainty import pose6_errors
     z2 = []
-    for seq, arrays in val_data:
+    for seq, arrays in members:
         pose6, var, _ = predict_pairs(model, arrays)
         err = pose6_errors(pose6, seq.gt)
         ok = np.isfinite(err).all(axis=1)
         z2.append(err[ok] ** 2 / var[ok])
-    return scale_from_normalised_errors(z2, level)
+    return np.concatenate(z2) if z2 else np.zeros((0, 6))
 
 
 def scale_from_normalised_errors(z2_per_seq: list[np.ndarray], level: str = "pooled") -> np.ndarray:
@@ -357,14 +374,17 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         from hybrid_vio.datasets.kitti import load_imu_timing
         timing = load_imu_timing(cfg.imu_timing)
     cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
-    train_arrays = [a for _, a in load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache,
-                                                 cache_dir=cache_dir)]
-    dataset = WindowDataset(train_arrays, model_cfg.seq_len, cfg.window_stride, cfg.seed, augmentations(cfg),
-                            VarianceHoldout(cfg.variance_holdout_share, cfg.variance_holdout_block_frames))
-    if cfg.variance_holdout_share > 0 and not any(dataset.variance_only):
-        raise HybridVioError(f"no held-out window: blocks of {cfg.variance_holdout_block_frames} frames hold no "
-                             f"window of {model_cfg.seq_len} pairs, or no training sequence is long enough",
-                             path=config_path, key="variance_holdout_block_frames")
+    train_set = load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache, cache_dir=cache_dir)
+    calibration_holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
+    dataset = WindowDataset([a for _, a in train_set], model_cfg.seq_len, cfg.window_stride, cfg.seed,
+                            augmentations(cfg), BlockHoldout(cfg.variance_holdout_share, cfg.holdout_block_frames),
+                            calibration_holdout)
+    holdout_groups = _holdout_groups(train_set, calibration_holdout)
+    if (cfg.variance_holdout_share > 0 and not any(dataset.variance_only)) or \
+            (cfg.calibration_holdout_share > 0 and not holdout_groups):
+        raise HybridVioError(f"no held-out window: blocks of {cfg.holdout_block_frames} frames hold no window of "
+                             f"{model_cfg.seq_len} pairs, or no training sequence is long enough",
+                             path=config_path, key="holdout_block_frames")
     val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
                              cache_dir=cache_dir) if dist.main else []
     steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
@@ -447,7 +467,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         logger.close()
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
         calibration_set = _calibration_set(val_set, calibration_seqs, val_data, model_cfg, timing)
-        _calibrate_best(ckpt_dir / "best.pt", calibration_set, device, cfg.variance_scale_level)
+        _calibrate_best(ckpt_dir / "best.pt", calibration_set + holdout_groups, device, cfg.variance_scale_level)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
         if cfg.fit_fusion:
             from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
@@ -483,12 +503,26 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
 
 
 def _calibration_set(val_set, names, val_data: Path, model_cfg, timing) -> list:
-    """[(Sequence, SequenceArrays)] of `names`, in that order: the validation sequences already loaded are reused,
-    the others read from val_data."""
+    """The calibration sets of `fit_variance_scale`, one per sequence of `names`, in that order: the validation
+    sequences already loaded are reused, the others read from val_data."""
     loaded = {seq.name: (seq, arrays) for seq, arrays in val_set}
     missing = [name for name in names if name not in loaded]
     loaded.update((seq.name, (seq, arrays)) for seq, arrays in load_sequences(val_data, missing, model_cfg, timing))
-    return [loaded[name] for name in names]
+    return [(name, [loaded[name]]) for name in names]
+
+
+def _holdout_groups(train_set, holdout: BlockHoldout) -> list:
+    """The calibration sets of a calibration hold-out: per training trajectory, the held-out blocks of all its worlds
+    ('00', '00_w1', ... together, as 'blocks of 00'); a trajectory without a usable held-out pair has none."""
+    from hybrid_vio.synthetic.generate import trajectory_name
+    if holdout.share <= 0:
+        return []
+    groups = {}
+    for seq, arrays in train_set:
+        blocks = holdout.blocks_only(arrays)
+        if blocks.pair_ok.any():
+            groups.setdefault(f"blocks of {trajectory_name(seq.name)}", []).append((seq, blocks))
+    return list(groups.items())
 
 
 def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
@@ -527,16 +561,22 @@ def _finish_distributed(dist: Dist) -> None:
         torch.distributed.destroy_process_group()
 
 
-def _calibrate_best(path: Path, val_data, device: str | torch.device = "cpu", level: str = "pooled") -> None:
-    """Store the variance scale fitted on val_data ([(Sequence, SequenceArrays)]) in best.pt, with the names of
-    the sequences it was fitted on and its level rule (`fit_variance_scale`)."""
+def _calibrate_best(path: Path, calibration: list, device: str | torch.device = "cpu", level: str = "pooled") -> None:
+    """Store the variance scale fitted on the calibration sets of `fit_variance_scale` in best.pt, with their names
+    and the level rule, and log each set's share inside the 95% ellipse with it."""
+    from hybrid_vio.uncertainty import share_in_95_ellipse
     best = load_checkpoint(path)
     net = load_network(path, device)
-    scale = fit_variance_scale(net.model, val_data, level)
+    z2 = [normalised_errors(net.model, members) for _, members in calibration]
+    scale = scale_from_normalised_errors(z2, level)
     best["variance_scale"] = [float(v) for v in scale]
-    best["variance_scale_seqs"] = [seq.name for seq, _ in val_data]
+    best["variance_scale_seqs"] = [name for name, _ in calibration]
     best["variance_scale_level"] = level
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
+    shares = ", ".join(f"{name} {100 * share_in_95_ellipse(z, scale):.1f}% of {len(z)}"
+                       for (name, _), z in zip(calibration, z2))
+    logging.getLogger(__name__).info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% "
+                                     f"ellipse with it: {shares}")
 
 
 def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None) -> dict:

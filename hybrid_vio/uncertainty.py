@@ -29,6 +29,12 @@ def pose6_errors(pred_pose6: np.ndarray, gt: Trajectory) -> np.ndarray:
     return pose6_difference(pred_pose6, matrix_to_pose6(gt.relative()))
 
 
+def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
+    """Share of the errors with squared normalised errors z2 (N, 6) (e^2 / raw variance) inside the 95% ellipse
+    of the variance scaled by scale (6,)."""
+    return float(np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6)))
+
+
 def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
     """Share of errors in the 95% ellipse, mean NEES, and per-component shares within k sigma (with the Gaussian
     expectation). Pairs without a prediction (NaN) are left out."""

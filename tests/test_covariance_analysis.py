@@ -8,7 +8,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from covariance_analysis import analyse, leave_one_out, share_in_95_ellipse  # noqa: E402
+from covariance_analysis import analyse, leave_one_out  # noqa: E402
+from hybrid_vio.uncertainty import share_in_95_ellipse  # noqa: E402
 
 
 def _truth(n, rng):

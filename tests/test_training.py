@@ -99,8 +99,9 @@ def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
     stored = load_checkpoint(best)
     assert stored["variance_scale_seqs"] == ["01", "02"] and stored["variance_scale_level"] == "every_sequence"
     net = load_network(best)
-    both = fit_variance_scale(net.model, load_sequences(data, ["01", "02"], net.cfg), "every_sequence")
-    only_val = fit_variance_scale(net.model, load_sequences(data, ["01"], net.cfg), "every_sequence")
+    both = fit_variance_scale(net.model, [(s.name, [(s, a)]) for s, a in load_sequences(data, ["01", "02"], net.cfg)],
+                              "every_sequence")
+    only_val = fit_variance_scale(net.model, [("01", load_sequences(data, ["01"], net.cfg))], "every_sequence")
     np.testing.assert_allclose(net.variance_scale, both, rtol=1e-12)
     assert not np.allclose(both, only_val, rtol=1e-3)
 
@@ -205,9 +206,9 @@ def test_config_errors_name_the_key(run_setup, capsys):
         assert key in err and value in err, err
         cfg.write_text(cfg.read_text().replace(f"{key}: {value}\n", ""))
     # held-out blocks of 2 frames hold no window of the tiny model's pairs: said before any training
-    cfg.write_text(cfg.read_text() + "variance_holdout_share: 0.1\nvariance_holdout_block_frames: 2\n")
+    cfg.write_text(cfg.read_text() + "variance_holdout_share: 0.1\nholdout_block_frames: 2\n")
     assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "x")]) == 2
-    assert "key 'variance_holdout_block_frames': no held-out window" in capsys.readouterr().err
+    assert "key 'holdout_block_frames': no held-out window" in capsys.readouterr().err
 
 
 def test_two_process_ddp_equals_one_process(run_setup):

@@ -1,8 +1,8 @@
 # The second shipped checkpoint (hybrid_vio/data/checkpoints/ema_vio_kitti_motion.pt): EMA-VIO at CPU scale, with
 # WaveNet's output stack, on KITTI motion (images rendered along the real ground truth, real IMU), the paper's
 # split: train on 00-08 without 03 (no IMU) and without 07 (our validation sequence), each trajectory rendered in
-# six worlds (NN, NN_w1 ... NN_w5); validate on 07 and fit the variance scale on 07 in six worlds, test on 09 and 10
-# (one world each, never seen). Reproduce:
+# six worlds (NN, NN_w1 ... NN_w5); validate on 07; fit the variance scale on 07 in six worlds and on blocks of the
+# training trajectories that train nothing; test on 09 and 10 (one world each, never seen). Reproduce:
 #   hybrid-vio generate --kitti-motion ../shared/data/kitti --seqs 00 01 02 04 05 06 07 08 --worlds 6 --out data/kitti_motion_6w
 #   hybrid-vio generate --kitti-motion ../shared/data/kitti --seqs 09 10 --out data/kitti_motion_6w
 #   hybrid-vio train --config configs/train/kitti_motion_cpu.yaml --data data/kitti_motion_6w --out runs/kitti_motion_cpu
@@ -13,9 +13,10 @@ train_seqs: ["00", "00_w1", "00_w2", "00_w3", "00_w4", "00_w5", "01", "01_w1", "
              "08", "08_w1", "08_w2", "08_w3", "08_w4", "08_w5"]
 val_seqs: ["07"]
 calibration_seqs: ["07", "07_w1", "07_w2", "07_w3", "07_w4", "07_w5"]  # the variance scale: 07 in six scenes
-variance_scale_level: every_sequence  # at least 95% inside in each of the six, not only over all of them
+variance_scale_level: every_sequence  # at least 95% inside in each calibration set, not only over all of them
+calibration_holdout_share: 0.1  # a 200-frame block in ten of each training trajectory: its unseen motion calibrates too
 epochs: 5
-max_steps_per_epoch: 2000      # 32,000 of the 55,500 windows per epoch, a new draw each epoch: 10,000 steps in all
+max_steps_per_epoch: 2000      # 32,000 of the 50,616 windows per epoch, a new draw each epoch: 10,000 steps in all
 batch_size: 16
 lr: 1.0e-3
 lr_final_ratio: 0.05

@@ -240,6 +240,12 @@ def world_name(seq: str, world: int) -> str:
     return seq if world == 0 else f"{seq}_w{world}"
 
 
+def trajectory_name(name: str) -> str:
+    """The inverse of `world_name` for the trajectory: '07' for '07' and for '07_w1', '07_w2', ..."""
+    stem, _, world = name.rpartition("_w")
+    return stem if stem and world.isdigit() else name
+
+
 def world_conditions(cfg: KittiMotionConfig, rng: np.random.Generator) -> tuple[ConditionsConfig, WorldConfig]:
     """The conditions and scene settings of one extra world, drawn with `cfg.world_variation`'s probabilities."""
     v = cfg.world_variation

@@ -1,0 +1,117 @@
+"""train_data.BlockHoldout: which blocks of a training sequence train only the covariance head (variance hold-out),
+or nothing and calibrate the variance scale (calibration hold-out)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hybrid_vio.checkpoint import load_checkpoint, load_network
+from hybrid_vio.synthetic.generate import trajectory_name, world_name
+from hybrid_vio.train_data import BlockHoldout, WindowDataset, collate_windows
+from hybrid_vio.training import (TrainConfig, load_sequences, normalised_errors, scale_from_normalised_errors,
+                                 train)
+from hybrid_vio.windows import SequenceArrays
+
+
+def test_every_tenth_block_is_held_out_from_its_middle_one():
+    held = BlockHoldout(0.1, 200).pair_blocks(4100)
+    # period 10, the middle block of each period: blocks 5 and 15 (pairs 1000-1199 and 3000-3199)
+    expected = np.zeros(4100, bool)
+    expected[1000:1200] = expected[3000:3200] = True
+    assert np.array_equal(held, expected)
+    assert not BlockHoldout(0.0).pair_blocks(4100).any()
+    assert np.flatnonzero(BlockHoldout(0.5, 3).pair_blocks(12)).tolist() == [3, 4, 5, 9, 10, 11]
+
+
+def test_windows_across_a_block_edge_are_dropped():
+    seq_len, n_pairs = 10, 2100
+    starts = np.arange(n_pairs - seq_len + 1)
+    kept, flags = BlockHoldout(0.1, 200).split(starts, n_pairs, seq_len)
+    # pairs 1000-1199 held out: windows starting 1000..1190 lie inside, 991..999 and 1191..1199 straddle an edge
+    assert np.array_equal(kept[flags], np.arange(1000, 1191))
+    assert set(starts) - set(kept) == set(range(991, 1000)) | set(range(1191, 1200))
+    assert not flags[kept < 991].any() and not flags[kept > 1199].any()
+
+
+def _arrays(name, n, rng):
+    return SequenceArrays(name, rng.integers(0, 255, (n, 4, 6), dtype=np.uint8), np.ones(n, bool),
+                          rng.normal(size=(n - 1, 3, 6)).astype(np.float32), np.ones(n - 1, bool),
+                          rng.normal(size=(n - 1, 6)).astype(np.float32))
+
+
+def test_two_worlds_of_a_trajectory_hold_out_the_same_frames_and_batches_carry_the_flag():
+    rng = np.random.default_rng(0)
+    ds = WindowDataset([_arrays("00", 61, rng), _arrays("00_w1", 61, rng)], seq_len=4, stride=1,
+                       holdout=BlockHoldout(0.5, 10))
+    starts = {name: [(s, f) for (i, s), f in zip(ds.index, ds.variance_only) if i == k]
+              for k, name in enumerate(("00", "00_w1"))}
+    assert starts["00"] == starts["00_w1"]
+    held = [s for s, f in starts["00"] if f]
+    assert held == [10, 11, 12, 13, 14, 15, 16, 30, 31, 32, 33, 34, 35, 36, 50, 51, 52, 53, 54, 55, 56]
+    batch = collate_windows([ds[(0, j)] for j in range(len(ds))])
+    assert batch.variance_only.dtype.is_floating_point is False
+    assert batch.variance_only.tolist() == ds.variance_only
+
+
+def test_holdout_share_is_checked():
+    with pytest.raises(ValueError, match="variance_holdout_share"):
+        TrainConfig(model_config="m.yaml", train_seqs=("00",), variance_holdout_share=0.6)
+    with pytest.raises(ValueError, match="calibration_holdout_share"):
+        TrainConfig(model_config="m.yaml", train_seqs=("00",), calibration_holdout_share=-0.1)
+    with pytest.raises(ValueError, match="holdout_block_frames"):
+        TrainConfig(model_config="m.yaml", train_seqs=("00",), holdout_block_frames=0)
+    with pytest.raises(ValueError, match="cannot both be > 0"):
+        TrainConfig(model_config="m.yaml", train_seqs=("00",), variance_holdout_share=0.1,
+                    calibration_holdout_share=0.1)
+
+
+def test_a_calibration_holdout_leaves_out_every_window_that_touches_a_block():
+    rng = np.random.default_rng(1)
+    ds = WindowDataset([_arrays("00", 61, rng)], seq_len=4, stride=1, excluded=BlockHoldout(0.5, 10))
+    # pairs 10-19, 30-39, 50-59 held out; a window k covers pairs k .. k+3
+    expected = [k for k in range(57) if not any(10 <= p < 20 or 30 <= p < 40 or 50 <= p < 60
+                                                for p in range(k, k + 4))]
+    assert [s for _, s in ds.index] == expected and not any(ds.variance_only)
+
+
+def test_blocks_only_streams_just_the_held_out_pairs():
+    arrays = _arrays("00", 61, np.random.default_rng(2))
+    arrays.pair_ok[12] = False
+    blocks = BlockHoldout(0.5, 10).blocks_only(arrays)
+    assert np.flatnonzero(blocks.pair_ok).tolist() == [10, 11] + list(range(13, 20)) + list(range(30, 40)) + \
+        list(range(50, 60))
+    assert arrays.pair_ok.sum() == 59 and blocks.images is arrays.images
+
+
+def test_trajectory_name_inverts_world_name():
+    for seq in ("00", "07", "seq_a", "a_wb"):
+        for world in (0, 1, 5, 12):
+            assert trajectory_name(world_name(seq, world)) == seq
+    assert trajectory_name("_w1") == "_w1" and trajectory_name("x_w") == "x_w"
+
+
+def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path):
+    """best.pt's scale: the calibration sequence 01, plus the blocks of trajectory 00 in its two worlds as one set,
+    recomputed here from a mask written out by hand."""
+    from test_training import TINY_MODEL, write_dataset
+    data = tmp_path / "data"
+    write_dataset(data, names=("00", "00_w1", "01"), n=24)
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
+                   "batch_size: 2\nlr: 0.003\nwarmup_steps: 2\nseed: 3\ncalibration_holdout_share: 0.5\n"
+                   "holdout_block_frames: 5\nvariance_scale_level: every_sequence\n")
+    train(cfg, data, tmp_path / "run", show_progress=False)
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    assert load_checkpoint(best)["variance_scale_seqs"] == ["01", "blocks of 00"]
+    net = load_network(best)
+    loaded = load_sequences(data, ["00", "00_w1", "01"], net.cfg)
+    in_blocks = np.zeros(23, bool)
+    in_blocks[5:10] = in_blocks[15:20] = True  # period 2 of 5-frame blocks: the second block of each period
+    blocks = [(seq, replace(arrays, pair_ok=arrays.pair_ok & in_blocks)) for seq, arrays in loaded[:2]]
+    z2 = [normalised_errors(net.model, loaded[2:]), normalised_errors(net.model, blocks)]
+    assert len(z2[1]) == 20
+    np.testing.assert_allclose(net.variance_scale, scale_from_normalised_errors(z2, "every_sequence"), rtol=1e-12)
+    assert not np.allclose(net.variance_scale, scale_from_normalised_errors(z2[:1], "every_sequence"), rtol=1e-3)
