@@ -425,7 +425,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
             for step in range(state["step_in_epoch"], len(batches)):
                 micro = [next_batch(chunks) for _ in range(cfg.micro_batches)]
                 optimizer.zero_grad(set_to_none=True)
-                terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler)
+                terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler,
+                                              variance_holdout=cfg.variance_holdout_share > 0)
                 scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
                 if cfg.grad_clip_norm:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
@@ -579,10 +580,13 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
                                      f"ellipse with it: {shares}")
 
 
-def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None) -> dict:
+def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None,
+                          variance_holdout: bool = False) -> dict:
     """Backward the mean of the micro-batch losses (batches: `train_data.Batch`es); returns the mean loss terms.
-    dtype: autocast dtype of the forward pass (None: fp32); scaler: the gradient scaler. Under DDP the gradients
-    are all-reduced once, after the last micro-batch."""
+    dtype: autocast dtype of the forward pass (None: fp32); scaler: the gradient scaler; variance_holdout: the
+    batches' variance_only flags split the loss (without a variance hold-out every window trains the NLL too, and
+    the flags, all False, are not passed on). Under DDP the gradients are all-reduced once, after the last
+    micro-batch."""
     terms_sum = {}
     n = len(batches)
     for c, batch in enumerate(batches):
@@ -591,7 +595,8 @@ def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None,
         with model.no_sync() if accumulate_only else contextlib.nullcontext():
             with torch.autocast(device_type=device.type, dtype=dtype, enabled=dtype is not None):
                 pose, logvar = model(images, imu)
-            terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg, variance_only)
+            terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg,
+                            variance_only if variance_holdout else None)
             loss = terms["total"] / n
             (scaler.scale(loss) if scaler is not None else loss).backward()
         for k, v in terms.items():

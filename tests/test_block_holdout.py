@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from hybrid_vio.checkpoint import load_checkpoint, load_network
 from hybrid_vio.synthetic.generate import trajectory_name, world_name
@@ -13,6 +14,7 @@ from hybrid_vio.train_data import BlockHoldout, WindowDataset, collate_windows
 from hybrid_vio.training import (TrainConfig, load_sequences, normalised_errors, scale_from_normalised_errors,
                                  train)
 from hybrid_vio.windows import SequenceArrays
+from network.loss import vio_loss
 
 
 def test_every_tenth_block_is_held_out_from_its_middle_one():
@@ -104,6 +106,9 @@ def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_
                    "batch_size: 2\nlr: 0.003\nwarmup_steps: 2\nseed: 3\ncalibration_holdout_share: 0.5\n"
                    "holdout_block_frames: 5\nvariance_scale_level: every_sequence\n")
     train(cfg, data, tmp_path / "run", show_progress=False)
+    metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    nll = float(metrics[1].split(",")[metrics[0].split(",").index("loss_nll")])
+    assert nll != 0.0  # no variance hold-out: every training window trains the covariance head too
     best = tmp_path / "run" / "checkpoints" / "best.pt"
     assert load_checkpoint(best)["variance_scale_seqs"] == ["01", "blocks of 00"]
     net = load_network(best)
@@ -115,3 +120,27 @@ def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_
     assert len(z2[1]) == 20
     np.testing.assert_allclose(net.variance_scale, scale_from_normalised_errors(z2, "every_sequence"), rtol=1e-12)
     assert not np.allclose(net.variance_scale, scale_from_normalised_errors(z2[:1], "every_sequence"), rtol=1e-3)
+
+
+def test_the_variance_only_flags_split_the_loss_only_under_a_variance_holdout():
+    """Batches always carry the flags (all False without a hold-out); only with a variance hold-out do they take
+    the windows out of the NLL, so without one the covariance head (the logvar rows of the regressor's last layer)
+    gets its gradient."""
+    import yaml
+    from network.config import LossConfig, ModelConfig
+    from network.model import build_model
+    from test_training import TINY_MODEL
+    from hybrid_vio.config import from_dict
+    from hybrid_vio.train_data import Batch
+    from hybrid_vio.training import _accumulate_gradients
+    torch.manual_seed(0)
+    model = build_model(from_dict(yaml.safe_load(TINY_MODEL), ModelConfig))
+    batch = Batch(torch.rand(2, 4, 1, 32, 64), torch.randn(2, 3, 11, 6), torch.randn(2, 3, 6) * 0.1,
+                  torch.zeros(2, dtype=torch.bool))
+    head = dict(model.named_parameters())["pose_regressor.fc2.weight"]
+    for holdout, trained in ((False, True), (True, False)):
+        model.zero_grad()
+        terms = _accumulate_gradients(model, [batch], torch.device("cpu"), vio_loss, LossConfig(),
+                                      variance_holdout=holdout)
+        assert (float(terms["nll"]) != 0.0) == trained
+        assert bool(head.grad[6:].abs().sum() > 0) == trained
