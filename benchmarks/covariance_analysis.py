@@ -14,10 +14,15 @@ sequence's errors inside the ellipse is printed too (never fit it on test sequen
 
 --leave-one-out (validation sequences only, e.g. 07 in six worlds) asks instead whether a variance scale carries
 over to a sequence it was not fitted on: for each sequence, the share inside the 95% ellipse with the scale fitted
-(`training.fit_variance_scale`) on all the others, next to the share with the checkpoint's own scale.
+(`training.fit_variance_scale`) on all the others, next to the share with the checkpoint's own scale. With
+--calibration-of TRAIN_CONFIG instead of --seqs it does so over the calibration sets that `train` with that config
+fitted the scale on (its calibration sequences and the held-out blocks of each training trajectory; --data holds
+them all), at the config's variance_scale_level unless --level says otherwise.
 
 Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02
        [--json | --leave-one-out [--level pooled | every_sequence]]
+       python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --calibration-of TRAIN_CONFIG
+       --leave-one-out [--level pooled | every_sequence]
 """
 from __future__ import annotations
 
@@ -87,12 +92,10 @@ def by_turn(inside: np.ndarray, z2_tz: np.ndarray, turn_rad: np.ndarray) -> list
 def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled") -> dict:
     """{name: (share with the checkpoint's scale, share with the scale fitted on the other sequences)}; z2:
     {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level."""
-    from hybrid_vio.training import scale_from_normalised_errors
+    from hybrid_vio.training import leave_one_set_out
     from hybrid_vio.uncertainty import share_in_95_ellipse
-    return {name: (share_in_95_ellipse(z, own_scale),
-                   share_in_95_ellipse(z, scale_from_normalised_errors(
-                       [o for other, o in z2.items() if other != name], level)))
-            for name, z in z2.items()}
+    left_out = leave_one_set_out(z2, level)
+    return {name: (share_in_95_ellipse(z, own_scale), left_out[name]) for name, z in z2.items()}
 
 
 def _normalised_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
@@ -104,7 +107,30 @@ def _print_leave_one_out(result: dict) -> None:
     print("share inside the 95% ellipse: with the checkpoint's variance scale / with the scale fitted on the "
           "other sequences")
     for name, (own, other) in result.items():
-        print(f"  {name:10s} {100 * own:5.1f}% / {100 * other:5.1f}%")
+        print(f"  {name:12s} {100 * own:5.1f}% / {100 * other:5.1f}%")
+
+
+def _calibration_sets_left_out(args) -> int:
+    """--leave-one-out over the calibration sets of the train config --calibration-of."""
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.config import load_config
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.training import TrainConfig, config_calibration_sets, normalised_errors
+    try:
+        net = load_network(args.checkpoint)
+        level = args.level or load_config(Path(args.calibration_of), TrainConfig).variance_scale_level
+        sets = config_calibration_sets(args.calibration_of, args.data, net.cfg)
+        z2 = {name: normalised_errors(net.model, members) for name, members in sets}
+    except HybridVioError as err:
+        print(f"covariance_analysis: {err}", file=sys.stderr)
+        return 2
+    if len(z2) < 2:
+        print(f"covariance_analysis: {args.calibration_of} has {len(z2)} calibration set(s); --leave-one-out needs "
+              "two or more", file=sys.stderr)
+        return 2
+    print(f"{len(z2)} calibration sets of {args.calibration_of}, level {level}")
+    _print_leave_one_out(leave_one_out(z2, net.variance_scale, level))
+    return 0
 
 
 def main(argv=None) -> int:
@@ -112,15 +138,22 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
-    parser.add_argument("--seqs", nargs="+", required=True)
+    sets = parser.add_mutually_exclusive_group(required=True)
+    sets.add_argument("--seqs", nargs="+")
+    sets.add_argument("--calibration-of", metavar="TRAIN_CONFIG",
+                      help="--leave-one-out over the calibration sets of this train config instead of --seqs")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
     mode.add_argument("--leave-one-out", action="store_true",
                       help="the share in the ellipse of each sequence with a scale fitted on the others")
-    parser.add_argument("--level", choices=("pooled", "every_sequence"), default="pooled",
+    parser.add_argument("--level", choices=("pooled", "every_sequence"),
                         help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
-                             "variance_scale_level)")
+                             "variance_scale_level; default: --calibration-of's, else pooled)")
     args = parser.parse_args(argv)
+    if args.calibration_of:
+        if not args.leave_one_out:
+            parser.error("--calibration-of needs --leave-one-out")
+        return _calibration_sets_left_out(args)
     if args.leave_one_out and len(args.seqs) < 2:
         parser.error("--leave-one-out needs at least two sequences")
     from hybrid_vio.conventions import matrix_to_pose6
@@ -142,7 +175,7 @@ def main(argv=None) -> int:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
     if args.leave_one_out:
-        _print_leave_one_out(leave_one_out(z2, net.variance_scale, args.level))
+        _print_leave_one_out(leave_one_out(z2, net.variance_scale, args.level or "pooled"))
         return 0
     if args.json:
         print(json.dumps(out))

@@ -286,6 +286,33 @@ def scale_from_normalised_errors(z2_per_seq: list[np.ndarray], level: str = "poo
     return shape * max(1.0, *needed)
 
 
+def leave_one_set_out(z2: dict, level: str = "pooled") -> dict:
+    """Does the variance scale carry over to a set it was not fitted on? {name: share of that set's errors inside
+    the 95% ellipse with the scale fitted (`scale_from_normalised_errors`, level) on all the other sets}; z2: {name:
+    (N, 6) e^2 / raw variance}, two sets or more."""
+    from hybrid_vio.uncertainty import share_in_95_ellipse
+    return {name: share_in_95_ellipse(z, scale_from_normalised_errors(
+                [other for other_name, other in z2.items() if other_name != name], level))
+            for name, z in z2.items()}
+
+
+def config_calibration_sets(config_path: str | Path, data: str | Path, model_cfg, val_data=None) -> list:
+    """The calibration sets that `train` with this train config fits best.pt's variance scale on, read again:
+    [(name, [(Sequence, SequenceArrays)])], its calibration (or validation) sequences from val_data (default: data),
+    then the held-out blocks of its training sequences in data (`calibration_holdout_share`), all with the images
+    of model_cfg (the checkpoint's). For a diagnosis of a trained checkpoint (benchmarks/covariance_analysis.py)."""
+    config_path, data = Path(config_path), Path(data)
+    val_data = Path(val_data) if val_data else data
+    cfg = load_config(config_path, TrainConfig)
+    timing = _imu_timing(cfg)
+    names = _calibration_seqs(cfg, config_path, data, val_data)
+    sets = _calibration_set([], names, val_data, model_cfg, timing)
+    holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
+    if holdout.share > 0:
+        sets += _holdout_groups(load_sequences(data, cfg.train_seqs, model_cfg, timing), holdout)
+    return sets
+
+
 # ---------------------------------------------------------------- the schedule
 def lr_factor(step: int, total_steps: int, warmup: int, final_ratio: float) -> float:
     """Linear warm-up to 1, then cosine decay to final_ratio at total_steps."""
@@ -369,10 +396,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     calibration_seqs = _calibration_seqs(cfg, config_path, data, val_data)
 
     model, optimizer, dtype, scaler = _model_and_optimizer(cfg, model_cfg, device)
-    timing = None
-    if cfg.imu_timing:
-        from hybrid_vio.datasets.kitti import load_imu_timing
-        timing = load_imu_timing(cfg.imu_timing)
+    timing = _imu_timing(cfg)
     cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
     train_set = load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache, cache_dir=cache_dir)
     calibration_holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
@@ -503,6 +527,14 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
     return cfg.calibration_seqs
 
 
+def _imu_timing(cfg: TrainConfig):
+    """The KITTI IMU timing of cfg.imu_timing, or None."""
+    if not cfg.imu_timing:
+        return None
+    from hybrid_vio.datasets.kitti import load_imu_timing
+    return load_imu_timing(cfg.imu_timing)
+
+
 def _calibration_set(val_set, names, val_data: Path, model_cfg, timing) -> list:
     """The calibration sets of `fit_variance_scale`, one per sequence of `names`, in that order: the validation
     sequences already loaded are reused, the others read from val_data."""
@@ -576,8 +608,12 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
     shares = ", ".join(f"{name} {100 * share_in_95_ellipse(z, scale):.1f}% of {len(z)}"
                        for (name, _), z in zip(calibration, z2))
-    logging.getLogger(__name__).info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% "
-                                     f"ellipse with it: {shares}")
+    log = logging.getLogger(__name__)
+    log.info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% ellipse with it: {shares}")
+    if len(calibration) > 1:
+        left_out = leave_one_set_out({name: z for (name, _), z in zip(calibration, z2)}, level)
+        log.info("each calibration set left out in turn, inside the 95% ellipse with the scale fitted on the "
+                 "others: " + ", ".join(f"{name} {100 * share:.1f}%" for name, share in left_out.items()))
 
 
 def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None,

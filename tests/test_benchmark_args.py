@@ -21,3 +21,15 @@ def test_benchmarks_take_the_shipped_checkpoint_names_that_readme_uses(script, t
     done = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert "checkpoint not found" not in done.stderr
     assert done.returncode == 2 and "no sequence" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_covariance_analysis_reads_a_train_configs_calibration_sets_and_says_what_is_missing(tmp_path):
+    """--calibration-of names the shipped KITTI-motion train config; with an empty data folder the run stops at the
+    first missing calibration sequence with a one-line error, and without --leave-one-out it is a usage error."""
+    base = [sys.executable, str(REPO / "benchmarks" / "covariance_analysis.py"), "--checkpoint",
+            "ema_vio_kitti_motion.pt", "--data", str(tmp_path), "--calibration-of",
+            str(REPO / "configs" / "train" / "kitti_motion_cpu.yaml")]
+    done = subprocess.run(base + ["--leave-one-out"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "calibration_seqs" in done.stderr and "Traceback" not in done.stderr
+    usage = subprocess.run(base, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert usage.returncode == 2 and "needs --leave-one-out" in usage.stderr

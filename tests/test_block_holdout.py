@@ -11,8 +11,9 @@ import torch
 from hybrid_vio.checkpoint import load_checkpoint, load_network
 from hybrid_vio.synthetic.generate import trajectory_name, world_name
 from hybrid_vio.train_data import BlockHoldout, WindowDataset, collate_windows
-from hybrid_vio.training import (TrainConfig, load_sequences, normalised_errors, scale_from_normalised_errors,
-                                 train)
+from hybrid_vio.training import (TrainConfig, config_calibration_sets, fit_variance_scale, leave_one_set_out,
+                                 load_sequences, normalised_errors, scale_from_normalised_errors, train)
+from hybrid_vio.uncertainty import share_in_95_ellipse
 from hybrid_vio.windows import SequenceArrays
 from network.loss import vio_loss
 
@@ -94,9 +95,10 @@ def test_trajectory_name_inverts_world_name():
     assert trajectory_name("_w1") == "_w1" and trajectory_name("x_w") == "x_w"
 
 
-def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path):
+def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path, caplog):
     """best.pt's scale: the calibration sequence 01, plus the blocks of trajectory 00 in its two worlds as one set,
-    recomputed here from a mask written out by hand."""
+    recomputed here from a mask written out by hand; config_calibration_sets reads the same sets again, and the log
+    gives each set's share with the scale fitted on the other one."""
     from test_training import TINY_MODEL, write_dataset
     data = tmp_path / "data"
     write_dataset(data, names=("00", "00_w1", "01"), n=24)
@@ -105,7 +107,8 @@ def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
                    "batch_size: 2\nlr: 0.003\nwarmup_steps: 2\nseed: 3\ncalibration_holdout_share: 0.5\n"
                    "holdout_block_frames: 5\nvariance_scale_level: every_sequence\n")
-    train(cfg, data, tmp_path / "run", show_progress=False)
+    with caplog.at_level("INFO", logger="hybrid_vio.training"):
+        train(cfg, data, tmp_path / "run", show_progress=False)
     metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     nll = float(metrics[1].split(",")[metrics[0].split(",").index("loss_nll")])
     assert nll != 0.0  # no variance hold-out: every training window trains the covariance head too
@@ -120,6 +123,13 @@ def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_
     assert len(z2[1]) == 20
     np.testing.assert_allclose(net.variance_scale, scale_from_normalised_errors(z2, "every_sequence"), rtol=1e-12)
     assert not np.allclose(net.variance_scale, scale_from_normalised_errors(z2[:1], "every_sequence"), rtol=1e-3)
+    again = config_calibration_sets(cfg, data, net.cfg)
+    assert [name for name, _ in again] == ["01", "blocks of 00"]
+    np.testing.assert_allclose(fit_variance_scale(net.model, again, "every_sequence"), net.variance_scale, rtol=1e-12)
+    left_out = leave_one_set_out({"01": z2[0], "blocks of 00": z2[1]}, "every_sequence")
+    assert left_out["01"] == share_in_95_ellipse(z2[0], scale_from_normalised_errors(z2[1:], "every_sequence"))
+    assert (f"blocks of 00 {100 * left_out['blocks of 00']:.1f}%" in caplog.text and
+            f"01 {100 * left_out['01']:.1f}%" in caplog.text.split("left out in turn")[1])
 
 
 def test_the_variance_only_flags_split_the_loss_only_under_a_variance_holdout():
