@@ -17,12 +17,20 @@ over to a sequence it was not fitted on: for each sequence, the share inside the
 (`training.fit_variance_scale`) on all the others, next to the share with the checkpoint's own scale. With
 --calibration-of TRAIN_CONFIG instead of --seqs it does so over the calibration sets that `train` with that config
 fitted the scale on (its calibration sequences and the held-out blocks of each training trajectory; --data holds
-them all), at the config's variance_scale_level unless --level says otherwise.
+them all), at the config's variance_scale_level unless --level says otherwise. --by-trajectory leaves each real
+trajectory out with all its worlds and held-out blocks (07, 07_w1 ... or 'blocks of 02' together): its worlds share
+its motion and its real IMU, and a scale fitted on five of them says little about a road it never saw.
+
+--held-out-blocks TRAIN_CONFIG analyses, of the --seqs that the train config trains on, only the blocks it held out
+of training (`calibration_holdout_share`): errors on motion the network never fitted. With a copy of --data rendered
+with a simulated IMU (`hybrid-vio generate --kitti-motion ... --imu-dir EMPTY_DIR`) it tells which errors come from
+the real IMU and which from the motion or the images.
 
 Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02
-       [--json | --leave-one-out [--level pooled | every_sequence]]
+       [--held-out-blocks TRAIN_CONFIG] [--json | --leave-one-out [--by-trajectory]
+       [--level pooled | every_sequence]]
        python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --calibration-of TRAIN_CONFIG
-       --leave-one-out [--level pooled | every_sequence]
+       --leave-one-out [--by-trajectory] [--level pooled | every_sequence]
 """
 from __future__ import annotations
 
@@ -89,13 +97,16 @@ def by_turn(inside: np.ndarray, z2_tz: np.ndarray, turn_rad: np.ndarray) -> list
     return out
 
 
-def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled") -> dict:
-    """{name: (share with the checkpoint's scale, share with the scale fitted on the other sequences)}; z2:
-    {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level."""
+def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled", group_of=None) -> dict:
+    """{group: (share with the checkpoint's scale, share with the scale fitted on the other groups)}; z2:
+    {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level; group_of(name) -> group
+    (default: each sequence or set its own; `training.trajectory_of_set`: by trajectory)."""
     from hybrid_vio.training import leave_one_set_out
     from hybrid_vio.uncertainty import share_in_95_ellipse
-    left_out = leave_one_set_out(z2, level)
-    return {name: (share_in_95_ellipse(z, own_scale), left_out[name]) for name, z in z2.items()}
+    group_of = group_of or (lambda name: name)
+    left_out = leave_one_set_out(z2, level, group_of)
+    return {group: (share_in_95_ellipse(np.concatenate([z for name, z in z2.items() if group_of(name) == group]),
+                                        own_scale), share) for group, share in left_out.items()}
 
 
 def _normalised_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
@@ -103,9 +114,10 @@ def _normalised_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray)
     return e ** 2 / v
 
 
-def _print_leave_one_out(result: dict) -> None:
-    print("share inside the 95% ellipse: with the checkpoint's variance scale / with the scale fitted on the "
-          "other sequences")
+def _print_leave_one_out(result: dict, by_trajectory: bool = False) -> None:
+    others = "trajectories (each left out with all its worlds and blocks)" if by_trajectory else "sequences"
+    print(f"share inside the 95% ellipse: with the checkpoint's variance scale / with the scale fitted on the "
+          f"other {others}")
     for name, (own, other) in result.items():
         print(f"  {name:12s} {100 * own:5.1f}% / {100 * other:5.1f}%")
 
@@ -124,13 +136,42 @@ def _calibration_sets_left_out(args) -> int:
     except HybridVioError as err:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
-    if len(z2) < 2:
-        print(f"covariance_analysis: {args.calibration_of} has {len(z2)} calibration set(s); --leave-one-out needs "
-              "two or more", file=sys.stderr)
+    groups = _groups(z2, args.by_trajectory)
+    if groups < 2:
+        unit = "trajectories" if args.by_trajectory else "sets"
+        print(f"covariance_analysis: {args.calibration_of}: {groups} calibration {unit} to leave out; "
+              "--leave-one-out needs two or more", file=sys.stderr)
         return 2
     print(f"{len(z2)} calibration sets of {args.calibration_of}, level {level}")
-    _print_leave_one_out(leave_one_out(z2, net.variance_scale, level))
+    _print_leave_one_out(leave_one_out(z2, net.variance_scale, level, _group_of(args)), args.by_trajectory)
     return 0
+
+
+def _group_of(args):
+    from hybrid_vio.training import trajectory_of_set
+    return trajectory_of_set if args.by_trajectory else None
+
+
+def _groups(z2: dict, by_trajectory: bool) -> int:
+    from hybrid_vio.training import trajectory_of_set
+    return len({trajectory_of_set(name) for name in z2}) if by_trajectory else len(z2)
+
+
+def _held_out_blocks(config_path: str, loaded: list) -> list:
+    """--held-out-blocks: each of the loaded [(Sequence, SequenceArrays)] that is a world of a training trajectory
+    of the train config, cut to the blocks that its calibration_holdout_share kept out of training."""
+    from hybrid_vio.config import load_config
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.synthetic.generate import trajectory_name
+    from hybrid_vio.train_data import BlockHoldout
+    from hybrid_vio.training import TrainConfig
+    cfg = load_config(Path(config_path), TrainConfig)
+    if cfg.calibration_holdout_share <= 0:
+        raise HybridVioError("holds out no blocks (calibration_holdout_share is 0)", path=config_path)
+    holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
+    trained = {trajectory_name(name) for name in cfg.train_seqs}
+    return [(seq, holdout.blocks_only(arrays) if trajectory_name(seq.name) in trained else arrays)
+            for seq, arrays in loaded]
 
 
 def main(argv=None) -> int:
@@ -146,16 +187,26 @@ def main(argv=None) -> int:
     mode.add_argument("--json", action="store_true", help="print one JSON object keyed by sequence")
     mode.add_argument("--leave-one-out", action="store_true",
                       help="the share in the ellipse of each sequence with a scale fitted on the others")
+    parser.add_argument("--by-trajectory", action="store_true",
+                        help="--leave-one-out: leave each trajectory out with all its worlds and blocks (07, 07_w1 "
+                             "... and 'blocks of 07' together), so that no twin of its motion fits the scale")
+    parser.add_argument("--held-out-blocks", metavar="TRAIN_CONFIG",
+                        help="with --seqs: analyse only the held-out blocks (calibration_holdout_share) of those of "
+                             "--seqs that this train config trains on, the others whole")
     parser.add_argument("--level", choices=("pooled", "every_sequence"),
                         help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
                              "variance_scale_level; default: --calibration-of's, else pooled)")
     args = parser.parse_args(argv)
+    if args.by_trajectory and not args.leave_one_out:
+        parser.error("--by-trajectory needs --leave-one-out")
     if args.calibration_of:
         if not args.leave_one_out:
             parser.error("--calibration-of needs --leave-one-out")
+        if args.held_out_blocks:
+            parser.error("--held-out-blocks goes with --seqs (--calibration-of holds out its own blocks)")
         return _calibration_sets_left_out(args)
-    if args.leave_one_out and len(args.seqs) < 2:
-        parser.error("--leave-one-out needs at least two sequences")
+    if args.leave_one_out and _groups(dict.fromkeys(args.seqs), args.by_trajectory) < 2:
+        parser.error(f"--leave-one-out needs at least two {'trajectories' if args.by_trajectory else 'sequences'}")
     from hybrid_vio.conventions import matrix_to_pose6
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.inference import predict_pairs
@@ -164,7 +215,10 @@ def main(argv=None) -> int:
     try:
         net = load_network(args.checkpoint)
         out, z2 = {}, {}
-        for seq, arrays in load_sequences(Path(args.data), args.seqs, net.cfg):
+        loaded = load_sequences(Path(args.data), args.seqs, net.cfg)
+        if args.held_out_blocks:
+            loaded = _held_out_blocks(args.held_out_blocks, loaded)
+        for seq, arrays in loaded:
             if seq.gt is None:
                 raise HybridVioError(f"sequence {seq.name} has no ground truth", path=args.data)
             pose6, raw_var, _ = predict_pairs(net.model, arrays)
@@ -175,7 +229,8 @@ def main(argv=None) -> int:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
     if args.leave_one_out:
-        _print_leave_one_out(leave_one_out(z2, net.variance_scale, args.level or "pooled"))
+        _print_leave_one_out(leave_one_out(z2, net.variance_scale, args.level or "pooled", _group_of(args)),
+                             args.by_trajectory)
         return 0
     if args.json:
         print(json.dumps(out))

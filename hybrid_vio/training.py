@@ -46,6 +46,7 @@ from hybrid_vio.windows import SequenceArrays
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 VARIANCE_SCALE_LEVELS = ("pooled", "every_sequence")
+HOLDOUT_SET_PREFIX = "blocks of "  # a calibration set of held-out blocks: "blocks of 00" holds those of 00, 00_w1, ...
 FUSION_GRIDS = ("full", "decades")  # the keys of hybrid_vio.fusion_fit.GRIDS, as `fit-fusion --grid` names them
 
 
@@ -286,14 +287,26 @@ def scale_from_normalised_errors(z2_per_seq: list[np.ndarray], level: str = "poo
     return shape * max(1.0, *needed)
 
 
-def leave_one_set_out(z2: dict, level: str = "pooled") -> dict:
-    """Does the variance scale carry over to a set it was not fitted on? {name: share of that set's errors inside
-    the 95% ellipse with the scale fitted (`scale_from_normalised_errors`, level) on all the other sets}; z2: {name:
-    (N, 6) e^2 / raw variance}, two sets or more."""
+def leave_one_set_out(z2: dict, level: str = "pooled", group_of=None) -> dict:
+    """Does the variance scale carry over to a set it was not fitted on? {group: share of that group's errors
+    inside the 95% ellipse with the scale fitted (`scale_from_normalised_errors`, level) on the sets of all the other
+    groups}; z2: {name: (N, 6) e^2 / raw variance}, two groups or more. group_of(name) -> group (default: each set
+    its own group): sets of one group leave together, e.g. a trajectory's worlds (`trajectory_of_set`), which share
+    its motion and real IMU and so would otherwise calibrate each other."""
     from hybrid_vio.uncertainty import share_in_95_ellipse
-    return {name: share_in_95_ellipse(z, scale_from_normalised_errors(
-                [other for other_name, other in z2.items() if other_name != name], level))
-            for name, z in z2.items()}
+    group_of = group_of or (lambda name: name)
+    groups = {}
+    for name in z2:
+        groups.setdefault(group_of(name), []).append(name)
+    return {group: share_in_95_ellipse(np.concatenate([z2[name] for name in names]), scale_from_normalised_errors(
+                [z for name, z in z2.items() if name not in names], level))
+            for group, names in groups.items()}
+
+
+def trajectory_of_set(name: str) -> str:
+    """The real trajectory of a calibration set: '07' for '07', '07_w3' and 'blocks of 07'."""
+    from hybrid_vio.synthetic.generate import trajectory_name
+    return trajectory_name(name.removeprefix(HOLDOUT_SET_PREFIX))
 
 
 def config_calibration_sets(config_path: str | Path, data: str | Path, model_cfg, val_data=None) -> list:
@@ -554,7 +567,7 @@ def _holdout_groups(train_set, holdout: BlockHoldout) -> list:
     for seq, arrays in train_set:
         blocks = holdout.blocks_only(arrays)
         if blocks.pair_ok.any():
-            groups.setdefault(f"blocks of {trajectory_name(seq.name)}", []).append((seq, blocks))
+            groups.setdefault(HOLDOUT_SET_PREFIX + trajectory_name(seq.name), []).append((seq, blocks))
     return list(groups.items())
 
 
@@ -610,10 +623,11 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
                        for (name, _), z in zip(calibration, z2))
     log = logging.getLogger(__name__)
     log.info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% ellipse with it: {shares}")
-    if len(calibration) > 1:
-        left_out = leave_one_set_out({name: z for (name, _), z in zip(calibration, z2)}, level)
-        log.info("each calibration set left out in turn, inside the 95% ellipse with the scale fitted on the "
-                 "others: " + ", ".join(f"{name} {100 * share:.1f}%" for name, share in left_out.items()))
+    left_out = leave_one_set_out({name: z for (name, _), z in zip(calibration, z2)}, level, trajectory_of_set)
+    if len(left_out) > 1:
+        log.info("each calibration trajectory left out in turn (all its sets), inside the 95% ellipse with the "
+                 "scale fitted on the others: " + ", ".join(f"{name} {100 * share:.1f}%"
+                                                            for name, share in left_out.items()))
 
 
 def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None, scaler=None,

@@ -33,3 +33,24 @@ def test_covariance_analysis_reads_a_train_configs_calibration_sets_and_says_wha
     assert done.returncode == 2 and "calibration_seqs" in done.stderr and "Traceback" not in done.stderr
     usage = subprocess.run(base, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert usage.returncode == 2 and "needs --leave-one-out" in usage.stderr
+
+
+def test_covariance_analysis_refuses_by_trajectory_without_leave_one_out_and_blocks_with_calibration_of(tmp_path):
+    script = [sys.executable, str(REPO / "benchmarks" / "covariance_analysis.py"), "--checkpoint",
+              "ema_vio_kitti_motion.pt", "--data", str(tmp_path)]
+    config = str(REPO / "configs" / "train" / "kitti_motion_cpu.yaml")
+    for extra, says in ((["--seqs", "07", "09", "--by-trajectory"], "--by-trajectory needs --leave-one-out"),
+                        (["--calibration-of", config, "--leave-one-out", "--held-out-blocks", config],
+                         "--held-out-blocks goes with --seqs"),
+                        (["--seqs", "07", "07_w1", "--leave-one-out", "--by-trajectory"],
+                         "at least two trajectories")):
+        done = subprocess.run(script + extra, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and says in done.stderr, (extra, done.stderr)
+
+
+def test_variance_refit_reads_the_calibration_sets_and_says_what_is_missing(tmp_path):
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "variance_refit.py"), "--checkpoint",
+                           "ema_vio_kitti_motion.pt", "--data", str(tmp_path), "--calibration-of",
+                           str(REPO / "configs" / "train" / "kitti_motion_cpu.yaml")],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "calibration_seqs" in done.stderr and "Traceback" not in done.stderr

@@ -12,7 +12,8 @@ from hybrid_vio.checkpoint import load_checkpoint, load_network
 from hybrid_vio.synthetic.generate import trajectory_name, world_name
 from hybrid_vio.train_data import BlockHoldout, WindowDataset, collate_windows
 from hybrid_vio.training import (TrainConfig, config_calibration_sets, fit_variance_scale, leave_one_set_out,
-                                 load_sequences, normalised_errors, scale_from_normalised_errors, train)
+                                 load_sequences, normalised_errors, scale_from_normalised_errors, train,
+                                 trajectory_of_set)
 from hybrid_vio.uncertainty import share_in_95_ellipse
 from hybrid_vio.windows import SequenceArrays
 from network.loss import vio_loss
@@ -95,6 +96,28 @@ def test_trajectory_name_inverts_world_name():
     assert trajectory_name("_w1") == "_w1" and trajectory_name("x_w") == "x_w"
 
 
+def test_trajectory_of_set_names_the_real_trajectory_of_worlds_and_blocks():
+    assert [trajectory_of_set(name) for name in ("07", "07_w3", "blocks of 02", "blocks of seq_a")] == \
+        ["07", "07", "02", "seq_a"]
+
+
+def test_a_trajectory_left_out_takes_all_its_worlds_with_it():
+    """07 in two worlds with errors of variance 4, the blocks of 00 with variance 1 (raw variance 1 everywhere).
+    By trajectory, 07 is left out whole: the scale comes from the blocks of 00 (about 1), so the share inside is that
+    of a chi-square variable (6 dof) below 12.59 / 4. Set by set, 07's twin world stays in and lifts the scale."""
+    from scipy.stats import chi2
+    rng = np.random.default_rng(4)
+    z2 = {"07": (2 * rng.normal(size=(40000, 6))) ** 2, "07_w1": (2 * rng.normal(size=(40000, 6))) ** 2,
+          "blocks of 00": rng.normal(size=(40000, 6)) ** 2}
+    by_trajectory = leave_one_set_out(z2, "pooled", trajectory_of_set)
+    assert set(by_trajectory) == {"07", "00"}
+    assert abs(by_trajectory["07"] - chi2.cdf(chi2.ppf(0.95, 6) / 4, 6)) < 0.01
+    pooled_07 = share_in_95_ellipse(np.concatenate([z2["07"], z2["07_w1"]]),
+                                    scale_from_normalised_errors([z2["blocks of 00"]], "pooled"))
+    assert by_trajectory["07"] == pooled_07
+    assert leave_one_set_out(z2, "pooled")["07"] > by_trajectory["07"] + 0.3
+
+
 def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path, caplog):
     """best.pt's scale: the calibration sequence 01, plus the blocks of trajectory 00 in its two worlds as one set,
     recomputed here from a mask written out by hand; config_calibration_sets reads the same sets again, and the log
@@ -126,10 +149,11 @@ def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_
     again = config_calibration_sets(cfg, data, net.cfg)
     assert [name for name, _ in again] == ["01", "blocks of 00"]
     np.testing.assert_allclose(fit_variance_scale(net.model, again, "every_sequence"), net.variance_scale, rtol=1e-12)
-    left_out = leave_one_set_out({"01": z2[0], "blocks of 00": z2[1]}, "every_sequence")
+    left_out = leave_one_set_out({"01": z2[0], "blocks of 00": z2[1]}, "every_sequence", trajectory_of_set)
     assert left_out["01"] == share_in_95_ellipse(z2[0], scale_from_normalised_errors(z2[1:], "every_sequence"))
-    assert (f"blocks of 00 {100 * left_out['blocks of 00']:.1f}%" in caplog.text and
-            f"01 {100 * left_out['01']:.1f}%" in caplog.text.split("left out in turn")[1])
+    assert left_out["00"] == share_in_95_ellipse(z2[1], scale_from_normalised_errors(z2[:1], "every_sequence"))
+    logged = caplog.text.split("left out in turn")[1]
+    assert f"01 {100 * left_out['01']:.1f}%" in logged and f"00 {100 * left_out['00']:.1f}%" in logged
 
 
 def test_the_variance_only_flags_split_the_loss_only_under_a_variance_holdout():

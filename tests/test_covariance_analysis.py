@@ -77,3 +77,62 @@ def test_turns_with_twice_the_forward_error_show_in_their_bin_only():
     for b, z2 in zip(bins, (1.0, 1.0, 4.0)):
         assert abs(b["mean_z2_tz"] - z2) < 0.06 * z2
     assert abs(bins[0]["share_in_95_ellipse"] - 0.95) < 0.01 and bins[2]["share_in_95_ellipse"] < 0.85
+
+
+def test_leave_one_out_by_trajectory_reports_each_trajectory_over_all_its_worlds():
+    from hybrid_vio.training import trajectory_of_set
+    rng = np.random.default_rng(5)
+    z2 = {"07": rng.normal(size=(5000, 6)) ** 2, "07_w1": (3 * rng.normal(size=(5000, 6))) ** 2,
+          "blocks of 00": rng.normal(size=(5000, 6)) ** 2}
+    result = leave_one_out(z2, np.full(6, 2.0), "pooled", trajectory_of_set)
+    assert set(result) == {"07", "00"}
+    assert result["07"][0] == share_in_95_ellipse(np.concatenate([z2["07"], z2["07_w1"]]), np.full(6, 2.0))
+    assert result["00"][0] == share_in_95_ellipse(z2["blocks of 00"], np.full(6, 2.0))
+
+
+def test_held_out_blocks_cut_only_the_training_trajectories(tmp_path):
+    """A config that trains on 00 and holds out every second 5-frame block: 00 and its world 00_w1 keep only pairs
+    5-9 and 15-19 (the middle block of each period of two), 07 stays whole; a config holding out nothing is an
+    error that names it."""
+    from types import SimpleNamespace
+
+    import pytest
+    from covariance_analysis import _held_out_blocks
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.windows import SequenceArrays
+    n = 21
+    def loaded(name):
+        arrays = SequenceArrays(name, np.zeros((n, 2, 2), np.uint8), np.ones(n, bool),
+                                np.zeros((n - 1, 3, 6), np.float32), np.ones(n - 1, bool),
+                                np.zeros((n - 1, 6), np.float32))
+        return SimpleNamespace(name=name), arrays
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['07']\n"
+                   "calibration_holdout_share: 0.5\nholdout_block_frames: 5\n")
+    cut = _held_out_blocks(str(cfg), [loaded("00"), loaded("00_w1"), loaded("07")])
+    for _, arrays in cut[:2]:
+        assert np.flatnonzero(arrays.pair_ok).tolist() == list(range(5, 10)) + list(range(15, 20))
+    assert cut[2][1].pair_ok.all()
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['07']\n")
+    with pytest.raises(HybridVioError, match="holds out no blocks"):
+        _held_out_blocks(str(cfg), [loaded("00")])
+
+
+def test_a_refit_on_the_feature_that_sets_the_variance_carries_over_and_a_scale_does_not():
+    """Three trajectories whose error variance is exp(phi) per pair, phi drawn around a different level in each
+    (-1, 0, +1). The log-linear fit recovers exp(phi); left out in turn, each trajectory has 95% of its errors inside
+    with the refit (pooled level), while one scale fitted on the other two misses the outer trajectories."""
+    from variance_refit import fit_log_linear, refit_left_out
+    rng = np.random.default_rng(6)
+    sets = {}
+    for name, level in (("a", -1.0), ("b", 0.0), ("blocks of c", 1.0)):
+        phi = rng.normal(level, 0.5, (30000, 1))
+        sets[name] = (rng.normal(size=(30000, 6)) ** 2 * np.exp(phi), phi)
+    z2 = np.concatenate([z for z, _ in sets.values()])
+    phi = np.concatenate([p for _, p in sets.values()])
+    np.testing.assert_allclose(fit_log_linear(z2, phi, ridge=0.0)(np.array([[0.0], [1.0]])),
+                               np.exp([[0.0] * 6, [1.0] * 6]), rtol=0.03)
+    refit = refit_left_out(sets, "pooled")
+    assert set(refit) == {"a", "b", "c"} and all(abs(s - 0.95) < 0.01 for s in refit.values())
+    scale_only = refit_left_out({name: (z, np.zeros((len(z), 0))) for name, (z, _) in sets.items()}, "pooled")
+    assert scale_only["a"] > 0.99 and scale_only["c"] < 0.8

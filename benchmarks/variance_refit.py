@@ -1,0 +1,160 @@
+"""Would a refit of the network's variances on features seen at inference carry over to a trajectory it never saw?
+
+The shipped variance scale is one factor per component; the trajectories need very different ones (`python
+benchmarks/covariance_analysis.py ... --calibration-of TRAIN_CONFIG --leave-one-out --by-trajectory`). A refit
+var' = var * exp(w_k . phi) per component k, with features phi of each pair that the network has at inference,
+could follow those differences if the features tell the hard stretches from the easy ones. Fitted here on the
+calibration sets of a train config (its calibration sequences and held-out blocks, never the test sequences) by the
+Gaussian negative log-likelihood of the errors, then lifted by the config's variance_scale_level rule, each real
+trajectory left out in turn (all its worlds and blocks together). Feature sets:
+
+- scale: none (w_k is the log of a per-component scale: the shipped rule, as a baseline);
+- imu: per IMU channel (accel xyz, gyro xyz) of the pair's samples, log standard deviation and log mean absolute
+  second difference (vibration: a rough road shakes the IMU);
+- hidden: the first 16 principal components (whitened) of the pose regressor's hidden layer, the network's own
+  summary of the pair and its window.
+
+The output is a table: for each feature set, each trajectory's share inside the 95% ellipse with the refit fitted on
+the others, and how many land in 93-97%. A diagnosis; nothing here changes a checkpoint.
+
+Usage: python benchmarks/variance_refit.py --checkpoint CKPT --data DIR --calibration-of TRAIN_CONFIG
+       [--level pooled | every_sequence]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+FEATURE_SETS = ("scale", "imu", "hidden")
+HIDDEN_COMPONENTS = 16
+RIDGE = 1e-2  # per pair, on the standardised features; 1e-3 ... 1e-1 moved the shares by under a point
+
+
+def imu_features(imu: np.ndarray) -> np.ndarray:
+    """(K, 12) log std and log mean |second difference| per channel of the pairs' IMU samples imu (K, n_imu, 6)."""
+    std = imu.std(axis=1) + 1e-4
+    rough = np.abs(np.diff(imu, 2, axis=1)).mean(axis=1) + 1e-5
+    return np.log(np.hstack([std, rough]))
+
+
+def fit_log_linear(z2: np.ndarray, phi: np.ndarray, ridge: float = RIDGE, iterations: int = 60):
+    """The multiplier exp(w0_k + w_k . x) of each component's variance that minimises the Gaussian NLL of
+    squared normalised errors z2 (N, 6) (e^2 / var) with features phi (N, F), x = phi standardised. Returns
+    predict(phi) -> (N, 6) multipliers. Newton's method on the convex NLL sum(x.w + z2 exp(-x.w)); ridge * N on the
+    feature weights (not the offset)."""
+    mean, std = phi.mean(axis=0), phi.std(axis=0) + 1e-12
+    design = lambda p: np.hstack([np.ones((len(p), 1)), (p - mean) / std])  # noqa: E731
+    x = design(phi)
+    penalty = ridge * len(x) * np.diag([0.0] + [1.0] * phi.shape[1])
+    weights = []
+    for k in range(z2.shape[1]):
+        w = np.zeros(x.shape[1])
+        w[0] = np.log(z2[:, k].mean())
+        for _ in range(iterations):
+            q = z2[:, k] * np.exp(-x @ w)
+            step = np.linalg.solve((x * q[:, None]).T @ x + penalty, x.T @ (1.0 - q) + penalty @ w)
+            w -= step
+            if np.abs(step).max() < 1e-9:
+                break
+        weights.append(w)
+    weights = np.stack(weights, axis=1)
+    return lambda p: np.exp(design(p) @ weights)
+
+
+def refit_left_out(sets: dict, level: str) -> dict:
+    """{trajectory: share of its errors inside the 95% ellipse with the refit fitted on the other trajectories};
+    sets: {name: (z2 (N, 6), phi (N, F))}; the level rule of `training.scale_from_normalised_errors` on the refit
+    errors."""
+    from hybrid_vio.training import scale_from_normalised_errors, trajectory_of_set
+    from hybrid_vio.uncertainty import share_in_95_ellipse
+    out = {}
+    for trajectory in dict.fromkeys(trajectory_of_set(name) for name in sets):
+        others = [v for name, v in sets.items() if trajectory_of_set(name) != trajectory]
+        mine = [v for name, v in sets.items() if trajectory_of_set(name) == trajectory]
+        predict = fit_log_linear(np.concatenate([z for z, _ in others]), np.concatenate([p for _, p in others]))
+        level_scale = scale_from_normalised_errors([z / predict(p) for z, p in others], level)
+        z, p = (np.concatenate(parts) for parts in zip(*mine))
+        out[trajectory] = share_in_95_ellipse(z / predict(p), level_scale)
+    return out
+
+
+def _pairs(model, members: list, hidden: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """z2 (K, 6), IMU features (K, 12), hidden-layer outputs (K, H) of the usable pairs of members."""
+    from hybrid_vio.inference import predict_pairs
+    from hybrid_vio.uncertainty import pose6_errors
+    z2, imu, hid = [], [], []
+    for seq, arrays in members:
+        hidden.clear()
+        pose6, var, _ = predict_pairs(model, arrays)
+        predicted = np.isfinite(pose6).all(axis=1)
+        h = np.full((len(pose6), model.pose_regressor.fc1.out_features), np.nan)
+        if hidden:
+            h[predicted] = np.stack(hidden)
+        err = pose6_errors(pose6, seq.gt)
+        ok = np.isfinite(err).all(axis=1)
+        z2.append(err[ok] ** 2 / var[ok])
+        imu.append(imu_features(arrays.imu[ok].astype(float)))
+        hid.append(h[ok])
+    return np.concatenate(z2), np.concatenate(imu), np.concatenate(hid)
+
+
+def _whiten(hidden: np.ndarray, components: int) -> np.ndarray:
+    """The first `components` principal components of hidden (N, H), unit variance (fitted on all the calibration
+    pairs: the features are the network's, no error enters them)."""
+    centred = hidden - hidden.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    return centred @ vt[:components].T / (s[:components] / np.sqrt(len(hidden)))
+
+
+def main(argv=None) -> int:
+    from hybrid_vio.resources import user_checkpoint
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
+    parser.add_argument("--data", required=True, help="KITTI-layout folder with the config's calibration sets")
+    parser.add_argument("--calibration-of", required=True, metavar="TRAIN_CONFIG")
+    parser.add_argument("--level", choices=("pooled", "every_sequence"),
+                        help="the level rule on the refit errors (default: the train config's variance_scale_level)")
+    args = parser.parse_args(argv)
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.config import load_config
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.training import TrainConfig, config_calibration_sets, trajectory_of_set
+    try:
+        net = load_network(args.checkpoint)
+        level = args.level or load_config(Path(args.calibration_of), TrainConfig).variance_scale_level
+        sets = config_calibration_sets(args.calibration_of, args.data, net.cfg)
+    except HybridVioError as err:
+        print(f"variance_refit: {err}", file=sys.stderr)
+        return 2
+    if len({trajectory_of_set(name) for name, _ in sets}) < 2:
+        print(f"variance_refit: {args.calibration_of}: fewer than two calibration trajectories", file=sys.stderr)
+        return 2
+    hidden: list = []
+    import torch
+    net.model.pose_regressor.fc1.register_forward_hook(
+        lambda module, inputs, output: hidden.append(torch.relu(output).double().cpu().numpy()))
+    pairs = {name: _pairs(net.model, members, hidden) for name, members in sets}
+    sizes = np.cumsum([0] + [len(z) for z, _, _ in pairs.values()])
+    pcs = _whiten(np.concatenate([h for _, _, h in pairs.values()]), HIDDEN_COMPONENTS)
+    features = {"scale": lambda i, z, imu: np.zeros((len(z), 0)), "imu": lambda i, z, imu: imu,
+                "hidden": lambda i, z, imu: pcs[sizes[i]:sizes[i + 1]]}
+    print(f"{len(sets)} calibration sets of {args.calibration_of}, level {level}; share inside the 95% ellipse of "
+          "each trajectory with the refit fitted on the others")
+    for feature_set in FEATURE_SETS:
+        chosen = {name: (z, features[feature_set](i, z, imu)) for i, (name, (z, imu, _)) in enumerate(pairs.items())}
+        shares = refit_left_out(chosen, level)
+        in_band = sum(0.93 <= s <= 0.97 for s in shares.values())
+        print(f"  {feature_set:7s} " + "  ".join(f"{t} {100 * s:5.1f}%" for t, s in shares.items()) +
+              f"   in 93-97%: {in_band} of {len(shares)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
