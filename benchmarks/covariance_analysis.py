@@ -21,10 +21,10 @@ them all), at the config's variance_scale_level unless --level says otherwise. -
 trajectory out with all its worlds and held-out blocks (07, 07_w1 ... or 'blocks of 02' together): its worlds share
 its motion and its real IMU, and a scale fitted on five of them says little about a road it never saw.
 
---held-out-blocks TRAIN_CONFIG analyses, of the --seqs that the train config trains on, only the blocks it held out
-of training (`calibration_holdout_share`): errors on motion the network never fitted. With a copy of --data rendered
-with a simulated IMU (`hybrid-vio generate --kitti-motion ... --imu-dir EMPTY_DIR`) it tells which errors come from
-the real IMU and which from the motion or the images.
+--held-out-blocks TRAIN_CONFIG analyses, of the --seqs that are worlds of a trajectory the train config trains on,
+only the blocks it held out of training (`calibration_holdout_share`): errors on motion the network never fitted.
+With a copy of --data rendered with a simulated IMU (`hybrid-vio generate --kitti-motion ... --imu-dir EMPTY_DIR`)
+it tells which errors come from the real IMU and which from the motion or the images.
 
 Usage: python benchmarks/covariance_analysis.py --checkpoint CKPT --data DIR --seqs 00 01 02
        [--held-out-blocks TRAIN_CONFIG] [--json | --leave-one-out [--by-trajectory]
@@ -170,12 +170,20 @@ def _held_out_blocks(config_path: str, loaded: list) -> list:
         raise HybridVioError("holds out no blocks (calibration_holdout_share is 0)", path=config_path)
     holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
     trained = {trajectory_name(name) for name in cfg.train_seqs}
-    return [(seq, holdout.blocks_only(arrays) if trajectory_name(seq.name) in trained else arrays)
-            for seq, arrays in loaded]
+    out = []
+    for seq, arrays in loaded:
+        if trajectory_name(seq.name) in trained:
+            arrays = holdout.blocks_only(arrays)
+            if not arrays.pair_ok.any():
+                raise HybridVioError(f"sequence {seq.name} has no held-out pair (shorter than its first held-out "
+                                     "block)", path=config_path)
+        out.append((seq, arrays))
+    return out
 
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
+    from hybrid_vio.threads import add_threads_argument, set_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
@@ -192,11 +200,15 @@ def main(argv=None) -> int:
                              "... and 'blocks of 07' together), so that no twin of its motion fits the scale")
     parser.add_argument("--held-out-blocks", metavar="TRAIN_CONFIG",
                         help="with --seqs: analyse only the held-out blocks (calibration_holdout_share) of those of "
-                             "--seqs that this train config trains on, the others whole")
+                             "--seqs that are worlds of a trajectory this train config trains on, the others whole")
     parser.add_argument("--level", choices=("pooled", "every_sequence"),
                         help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
                              "variance_scale_level; default: --calibration-of's, else pooled)")
+    add_threads_argument(parser)
     args = parser.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be at least 1, got {args.threads}")
+    set_threads(args.threads)
     if args.by_trajectory and not args.leave_one_out:
         parser.error("--by-trajectory needs --leave-one-out")
     if args.calibration_of:

@@ -298,6 +298,8 @@ def leave_one_set_out(z2: dict, level: str = "pooled", group_of=None) -> dict:
     groups = {}
     for name in z2:
         groups.setdefault(group_of(name), []).append(name)
+    if len(groups) < 2:
+        raise ValueError(f"leaving one out needs two groups of sets or more, got {list(groups)}")
     return {group: share_in_95_ellipse(np.concatenate([z2[name] for name in names]), scale_from_normalised_errors(
                 [z for name, z in z2.items() if name not in names], level))
             for group, names in groups.items()}
@@ -623,8 +625,9 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
                        for (name, _), z in zip(calibration, z2))
     log = logging.getLogger(__name__)
     log.info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% ellipse with it: {shares}")
-    left_out = leave_one_set_out({name: z for (name, _), z in zip(calibration, z2)}, level, trajectory_of_set)
-    if len(left_out) > 1:
+    named = {name: z for (name, _), z in zip(calibration, z2)}
+    if len({trajectory_of_set(name) for name in named}) > 1:
+        left_out = leave_one_set_out(named, level, trajectory_of_set)
         log.info("each calibration trajectory left out in turn (all its sets), inside the 95% ellipse with the "
                  "scale fitted on the others: " + ", ".join(f"{name} {100 * share:.1f}%"
                                                             for name, share in left_out.items()))

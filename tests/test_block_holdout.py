@@ -116,6 +116,8 @@ def test_a_trajectory_left_out_takes_all_its_worlds_with_it():
                                     scale_from_normalised_errors([z2["blocks of 00"]], "pooled"))
     assert by_trajectory["07"] == pooled_07
     assert leave_one_set_out(z2, "pooled")["07"] > by_trajectory["07"] + 0.3
+    with pytest.raises(ValueError, match="two groups"):
+        leave_one_set_out({"07": z2["07"], "07_w1": z2["07_w1"]}, "pooled", trajectory_of_set)
 
 
 def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path, caplog):

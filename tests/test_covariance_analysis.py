@@ -80,20 +80,25 @@ def test_turns_with_twice_the_forward_error_show_in_their_bin_only():
 
 
 def test_leave_one_out_by_trajectory_reports_each_trajectory_over_all_its_worlds():
+    """07 in two worlds with error variance 9, the blocks of 00 with variance 1 (raw variance 1). 07 left out whole
+    gets the scale of 00 alone (about 1): 1/9 of the 95% ellipse's chi-square threshold. With the checkpoint's scale
+    9, 07 is calibrated (95% inside) and 00 has nearly everything inside."""
+    from scipy.stats import chi2
     from hybrid_vio.training import trajectory_of_set
     rng = np.random.default_rng(5)
-    z2 = {"07": rng.normal(size=(5000, 6)) ** 2, "07_w1": (3 * rng.normal(size=(5000, 6))) ** 2,
-          "blocks of 00": rng.normal(size=(5000, 6)) ** 2}
-    result = leave_one_out(z2, np.full(6, 2.0), "pooled", trajectory_of_set)
+    z2 = {"07": (3 * rng.normal(size=(40000, 6))) ** 2, "07_w1": (3 * rng.normal(size=(40000, 6))) ** 2,
+          "blocks of 00": rng.normal(size=(40000, 6)) ** 2}
+    result = leave_one_out(z2, np.full(6, 9.0), "pooled", trajectory_of_set)
     assert set(result) == {"07", "00"}
-    assert result["07"][0] == share_in_95_ellipse(np.concatenate([z2["07"], z2["07_w1"]]), np.full(6, 2.0))
-    assert result["00"][0] == share_in_95_ellipse(z2["blocks of 00"], np.full(6, 2.0))
+    assert abs(result["07"][0] - 0.95) < 0.005 and result["00"][0] > 0.999
+    assert abs(result["07"][1] - chi2.cdf(chi2.ppf(0.95, 6) / 9, 6)) < 0.01
 
 
 def test_held_out_blocks_cut_only_the_training_trajectories(tmp_path):
     """A config that trains on 00 and holds out every second 5-frame block: 00 and its world 00_w1 keep only pairs
     5-9 and 15-19 (the middle block of each period of two), 07 stays whole; a config holding out nothing is an
     error that names it."""
+    from dataclasses import replace
     from types import SimpleNamespace
 
     import pytest
@@ -113,6 +118,8 @@ def test_held_out_blocks_cut_only_the_training_trajectories(tmp_path):
     for _, arrays in cut[:2]:
         assert np.flatnonzero(arrays.pair_ok).tolist() == list(range(5, 10)) + list(range(15, 20))
     assert cut[2][1].pair_ok.all()
+    with pytest.raises(HybridVioError, match="00 has no held-out pair"):  # 4 pairs: all in the first block
+        _held_out_blocks(str(cfg), [(SimpleNamespace(name="00"), replace(loaded("00")[1], pair_ok=np.ones(4, bool)))])
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['07']\n")
     with pytest.raises(HybridVioError, match="holds out no blocks"):
         _held_out_blocks(str(cfg), [loaded("00")])
@@ -136,3 +143,12 @@ def test_a_refit_on_the_feature_that_sets_the_variance_carries_over_and_a_scale_
     assert set(refit) == {"a", "b", "c"} and all(abs(s - 0.95) < 0.01 for s in refit.values())
     scale_only = refit_left_out({name: (z, np.zeros((len(z), 0))) for name, (z, _) in sets.items()}, "pooled")
     assert scale_only["a"] > 0.99 and scale_only["c"] < 0.8
+
+
+def test_whitening_gives_unit_variance_components_and_leaves_out_dead_units():
+    from variance_refit import whitening
+    rng = np.random.default_rng(7)
+    hidden = np.hstack([rng.normal(size=(5000, 3)) * [1.0, 5.0, 0.2], np.zeros((5000, 2))])  # two units never fire
+    reduced = whitening(hidden, components=16)(hidden)
+    assert reduced.shape == (5000, 3)
+    np.testing.assert_allclose(np.cov(reduced.T, bias=True), np.eye(3), atol=1e-9)
