@@ -101,12 +101,11 @@ def leave_one_out(z2: dict, own_scale: np.ndarray, level: str = "pooled", group_
     """{group: (share with the checkpoint's scale, share with the scale fitted on the other groups)}; z2:
     {name: (N, 6) e^2 / raw variance}; level: the train config's variance_scale_level; group_of(name) -> group
     (default: each sequence or set its own; `training.trajectory_of_set`: by trajectory)."""
-    from hybrid_vio.training import leave_one_set_out
+    from hybrid_vio.training import group_sets, leave_one_set_out
     from hybrid_vio.uncertainty import share_in_95_ellipse
-    group_of = group_of or (lambda name: name)
     left_out = leave_one_set_out(z2, level, group_of)
-    return {group: (share_in_95_ellipse(np.concatenate([z for name, z in z2.items() if group_of(name) == group]),
-                                        own_scale), share) for group, share in left_out.items()}
+    return {group: (share_in_95_ellipse(np.concatenate([z2[name] for name in names]), own_scale), left_out[group])
+            for group, names in group_sets(z2, group_of).items()}
 
 
 def _normalised_errors(pose6: np.ndarray, var: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
@@ -127,7 +126,7 @@ def _calibration_sets_left_out(args) -> int:
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.config import load_config
     from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.training import TrainConfig, config_calibration_sets, normalised_errors
+    from hybrid_vio.training import TrainConfig, config_calibration_sets, group_sets, normalised_errors
     try:
         net = load_network(args.checkpoint)
         level = args.level or load_config(Path(args.calibration_of), TrainConfig).variance_scale_level
@@ -136,7 +135,7 @@ def _calibration_sets_left_out(args) -> int:
     except HybridVioError as err:
         print(f"covariance_analysis: {err}", file=sys.stderr)
         return 2
-    groups = _groups(z2, args.by_trajectory)
+    groups = len(group_sets(z2, _group_of(args)))
     if groups < 2:
         unit = "trajectories" if args.by_trajectory else "sets"
         print(f"covariance_analysis: {args.calibration_of}: {groups} calibration {unit} to leave out; "
@@ -150,11 +149,6 @@ def _calibration_sets_left_out(args) -> int:
 def _group_of(args):
     from hybrid_vio.training import trajectory_of_set
     return trajectory_of_set if args.by_trajectory else None
-
-
-def _groups(z2: dict, by_trajectory: bool) -> int:
-    from hybrid_vio.training import trajectory_of_set
-    return len({trajectory_of_set(name) for name in z2}) if by_trajectory else len(z2)
 
 
 def _held_out_blocks(config_path: str, loaded: list) -> list:
@@ -206,9 +200,11 @@ def main(argv=None) -> int:
                              "variance_scale_level; default: --calibration-of's, else pooled)")
     add_threads_argument(parser)
     args = parser.parse_args(argv)
-    if args.threads is not None and args.threads < 1:
-        parser.error(f"--threads must be at least 1, got {args.threads}")
-    set_threads(args.threads)
+    from hybrid_vio.errors import HybridVioError
+    try:
+        set_threads(args.threads)
+    except HybridVioError as err:  # --threads 0: a usage error
+        parser.error(str(err))
     if args.by_trajectory and not args.leave_one_out:
         parser.error("--by-trajectory needs --leave-one-out")
     if args.calibration_of:
@@ -217,13 +213,12 @@ def main(argv=None) -> int:
         if args.held_out_blocks:
             parser.error("--held-out-blocks goes with --seqs (--calibration-of holds out its own blocks)")
         return _calibration_sets_left_out(args)
-    if args.leave_one_out and _groups(dict.fromkeys(args.seqs), args.by_trajectory) < 2:
+    from hybrid_vio.training import group_sets, load_sequences
+    if args.leave_one_out and len(group_sets(args.seqs, _group_of(args))) < 2:
         parser.error(f"--leave-one-out needs at least two {'trajectories' if args.by_trajectory else 'sequences'}")
     from hybrid_vio.conventions import matrix_to_pose6
-    from hybrid_vio.errors import HybridVioError
     from hybrid_vio.inference import predict_pairs
     from hybrid_vio.checkpoint import load_network
-    from hybrid_vio.training import load_sequences
     try:
         net = load_network(args.checkpoint)
         out, z2 = {}, {}

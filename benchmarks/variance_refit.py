@@ -78,12 +78,12 @@ def refit_left_out(sets: dict, level: str, reduce=None) -> dict:
     """{trajectory: share of its errors inside the 95% ellipse with the refit fitted on the other trajectories};
     sets: {name: (z2 (N, 6), phi (N, F))}; the level rule of `training.scale_from_normalised_errors` on the refit
     errors. reduce(phi of the others) -> a map of phi (e.g. `whitening`), fitted on the others too."""
-    from hybrid_vio.training import scale_from_normalised_errors, trajectory_of_set
+    from hybrid_vio.training import group_sets, scale_from_normalised_errors, trajectory_of_set
     from hybrid_vio.uncertainty import share_in_95_ellipse
     out = {}
-    for trajectory in dict.fromkeys(trajectory_of_set(name) for name in sets):
-        others = [v for name, v in sets.items() if trajectory_of_set(name) != trajectory]
-        mine = [v for name, v in sets.items() if trajectory_of_set(name) == trajectory]
+    for trajectory, names in group_sets(sets, trajectory_of_set).items():
+        others = [v for name, v in sets.items() if name not in names]
+        mine = [sets[name] for name in names]
         train_phi = np.concatenate([p for _, p in others])
         features = reduce(train_phi) if reduce else (lambda p: p)
         predict = fit_log_linear(np.concatenate([z for z, _ in others]), features(train_phi))
@@ -133,13 +133,14 @@ def main(argv=None) -> int:
                         help="the level rule on the refit errors (default: the train config's variance_scale_level)")
     add_threads_argument(parser)
     args = parser.parse_args(argv)
-    if args.threads is not None and args.threads < 1:
-        parser.error(f"--threads must be at least 1, got {args.threads}")
-    set_threads(args.threads)
+    from hybrid_vio.errors import HybridVioError
+    try:
+        set_threads(args.threads)
+    except HybridVioError as err:  # --threads 0: a usage error
+        parser.error(str(err))
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.config import load_config
-    from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.training import TrainConfig, config_calibration_sets, trajectory_of_set
+    from hybrid_vio.training import TrainConfig, config_calibration_sets, group_sets, trajectory_of_set
     try:
         net = load_network(args.checkpoint)
         level = args.level or load_config(Path(args.calibration_of), TrainConfig).variance_scale_level
@@ -147,7 +148,7 @@ def main(argv=None) -> int:
     except HybridVioError as err:
         print(f"variance_refit: {err}", file=sys.stderr)
         return 2
-    if len({trajectory_of_set(name) for name, _ in sets}) < 2:
+    if len(group_sets([name for name, _ in sets], trajectory_of_set)) < 2:
         print(f"variance_refit: {args.calibration_of}: fewer than two calibration trajectories", file=sys.stderr)
         return 2
     hidden: list = []

@@ -294,15 +294,21 @@ def leave_one_set_out(z2: dict, level: str = "pooled", group_of=None) -> dict:
     its own group): sets of one group leave together, e.g. a trajectory's worlds (`trajectory_of_set`), which share
     its motion and real IMU and so would otherwise calibrate each other."""
     from hybrid_vio.uncertainty import share_in_95_ellipse
-    group_of = group_of or (lambda name: name)
-    groups = {}
-    for name in z2:
-        groups.setdefault(group_of(name), []).append(name)
+    groups = group_sets(z2, group_of)
     if len(groups) < 2:
         raise ValueError(f"leaving one out needs two groups of sets or more, got {list(groups)}")
     return {group: share_in_95_ellipse(np.concatenate([z2[name] for name in names]), scale_from_normalised_errors(
                 [z for name, z in z2.items() if name not in names], level))
             for group, names in groups.items()}
+
+
+def group_sets(names, group_of=None) -> dict:
+    """{group: [name, ...]} of the calibration set names, in the order first seen; group_of(name) -> group
+    (default: each set its own group; `trajectory_of_set`: by real trajectory)."""
+    groups = {}
+    for name in names:
+        groups.setdefault(group_of(name) if group_of else name, []).append(name)
+    return groups
 
 
 def trajectory_of_set(name: str) -> str:
@@ -626,7 +632,7 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
     log = logging.getLogger(__name__)
     log.info(f"variance scale {np.round(scale, 3).tolist()} ({level}); inside the 95% ellipse with it: {shares}")
     named = {name: z for (name, _), z in zip(calibration, z2)}
-    if len({trajectory_of_set(name) for name in named}) > 1:
+    if len(group_sets(named, trajectory_of_set)) > 1:
         left_out = leave_one_set_out(named, level, trajectory_of_set)
         log.info("each calibration trajectory left out in turn (all its sets), inside the 95% ellipse with the "
                  "scale fitted on the others: " + ", ".join(f"{name} {100 * share:.1f}%"

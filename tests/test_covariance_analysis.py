@@ -98,19 +98,15 @@ def test_held_out_blocks_cut_only_the_training_trajectories(tmp_path):
     """A config that trains on 00 and holds out every second 5-frame block: 00 and its world 00_w1 keep only pairs
     5-9 and 15-19 (the middle block of each period of two), 07 stays whole; a config holding out nothing is an
     error that names it."""
-    from dataclasses import replace
     from types import SimpleNamespace
 
     import pytest
     from covariance_analysis import _held_out_blocks
     from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.windows import SequenceArrays
-    n = 21
-    def loaded(name):
-        arrays = SequenceArrays(name, np.zeros((n, 2, 2), np.uint8), np.ones(n, bool),
-                                np.zeros((n - 1, 3, 6), np.float32), np.ones(n - 1, bool),
-                                np.zeros((n - 1, 6), np.float32))
-        return SimpleNamespace(name=name), arrays
+    from test_block_holdout import _arrays
+    rng = np.random.default_rng(8)
+    def loaded(name, n=21):
+        return SimpleNamespace(name=name), _arrays(name, n, rng)
     cfg = tmp_path / "train.yaml"
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['07']\n"
                    "calibration_holdout_share: 0.5\nholdout_block_frames: 5\n")
@@ -119,7 +115,7 @@ def test_held_out_blocks_cut_only_the_training_trajectories(tmp_path):
         assert np.flatnonzero(arrays.pair_ok).tolist() == list(range(5, 10)) + list(range(15, 20))
     assert cut[2][1].pair_ok.all()
     with pytest.raises(HybridVioError, match="00 has no held-out pair"):  # 4 pairs: all in the first block
-        _held_out_blocks(str(cfg), [(SimpleNamespace(name="00"), replace(loaded("00")[1], pair_ok=np.ones(4, bool)))])
+        _held_out_blocks(str(cfg), [loaded("00", n=5)])
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['07']\n")
     with pytest.raises(HybridVioError, match="holds out no blocks"):
         _held_out_blocks(str(cfg), [loaded("00")])
