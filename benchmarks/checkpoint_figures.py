@@ -12,6 +12,10 @@ Usage: python benchmarks/checkpoint_figures.py ema_vio_synthetic [--data DIR] [-
        a folder with KITTI-motion sequences 09 and 10, or --kitti ../shared/data/kitti to render them into
        runs/checkpoint_figures/kitti_motion first). Without --write: the run against the file, exit 1 on a
        difference beyond the tolerance. --write: replace the file's figures by this run's.
+
+The figures hold for the IMU the file names (`imu_source`: the simulated one for both test sets here). --kitti
+renders 09 and 10 with the simulated IMU even where the KITTI folder holds their real IMU (the acceptance
+machines); --data with another IMU than the file's is not compared (exit 2) and --json prints its figures instead.
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ TEST_SETS = {
                    "--json",
         "data": "KITTI motion 09 and 10: rendered images along the real ground truth, simulated IMU"},
 }
+IMU_SOURCE = "simulated"  # the IMU of both test sets' figures (calib.yaml imu_source of each sequence)
 # Same code, same data: the figures repeat to the digit with 1 or 2 threads here; the tolerance leaves room for
 # other CPUs and library builds (a different last bit can flip one gate decision).
 TOLERANCE = {"relative": 0.03, "absolute": 0.03}
@@ -101,22 +106,34 @@ def demo_data(root: Path) -> Path:
     return root
 
 
+def imu_sources(data: Path, seqs) -> dict:
+    """{seq: 'real' | 'simulated' | 'none'} from each sequence's calib.yaml in data ('none' without one)."""
+    from hybrid_vio.datasets.kitti import read_sequence_calib
+    paths = {seq: data / "sequences" / seq / "calib.yaml" for seq in seqs}
+    return {seq: read_sequence_calib(path).imu_source if path.is_file() else "none" for seq, path in paths.items()}
+
+
 def kitti_motion_data(kitti_dir: Path, root: Path) -> Path:
+    """KITTI motion 09 and 10 rendered into root with the simulated IMU, as the file's figures, whatever
+    kitti_dir/imu holds (an empty folder stands in for it); an earlier render there is reused if it matches."""
     from hybrid_vio.synthetic.generate import generate_kitti_motion
     seqs = TEST_SETS["ema_vio_kitti_motion"]["sequences"]
-    if not all((root / "poses" / f"{s}.txt").is_file() for s in seqs):
-        generate_kitti_motion(kitti_dir, seqs, root, progress=False, overwrite=True)
+    rendered = all((root / "poses" / f"{s}.txt").is_file() for s in seqs)
+    if not rendered or set(imu_sources(root, seqs).values()) != {IMU_SOURCE}:
+        no_imu = root / "no_real_imu"
+        no_imu.mkdir(parents=True, exist_ok=True)
+        generate_kitti_motion(kitti_dir, seqs, root, imu_dir=no_imu, progress=False, overwrite=True)
     return root
 
 
-def main() -> int:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("name", choices=sorted(TEST_SETS))
     parser.add_argument("--data", default=None, help="folder holding the test sequences")
     parser.add_argument("--kitti", default=None, help="KITTI folder (poses/) to render KITTI motion 09/10 from")
     parser.add_argument("--write", action="store_true", help="write this run's figures into NAME.json")
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.data:
         data = Path(args.data)
     elif args.name == "ema_vio_synthetic":
@@ -125,19 +142,27 @@ def main() -> int:
         data = kitti_motion_data(Path(args.kitti), REPO / "runs" / "checkpoint_figures" / "kitti_motion")
     else:
         parser.error("ema_vio_kitti_motion needs --data or --kitti")
+    seqs = TEST_SETS[args.name]["sequences"]
+    sources = imu_sources(data, seqs)
+    other_imu = {seq: source for seq, source in sources.items() if source != IMU_SOURCE}
+    if other_imu and (args.write or not args.json):
+        print(f"checkpoint_figures: {' '.join(f'{s} ({src} IMU)' for s, src in other_imu.items())} in {data}: the "
+              f"figures of {args.name}.json are for the {IMU_SOURCE} IMU, so there is nothing to compare or write "
+              "(--json prints this data's figures)", file=sys.stderr)
+        return 2
     got = measure(args.name, data)
     path = figures_path(args.name)
     if args.write:
         from hybrid_vio.io_utils import write_json
         write_json(path, {"checkpoint": f"{args.name}.pt", "command": TEST_SETS[args.name]["command"],
-                          "data": TEST_SETS[args.name]["data"],
+                          "data": TEST_SETS[args.name]["data"], "imu_source": sources,
                           "measured": datetime.date.today().isoformat(), "tolerance": TOLERANCE, "figures": got})
         print(f"wrote {path}")
         return 0
     expected = json.loads(path.read_text())
-    diff = differences(expected["figures"], got, expected["tolerance"])
+    diff = differences(expected["figures"], got, expected["tolerance"]) if not other_imu else None
     if args.json:
-        print(json.dumps({"figures": got, "differences": diff}))
+        print(json.dumps({"figures": got, "imu_source": sources, "differences": diff}))
     else:
         print("\n".join(diff) if diff else f"{args.name}: every figure of {path.name} reproduced")
     return 1 if diff else 0

@@ -177,7 +177,7 @@ def _held_out_blocks(config_path: str, loaded: list) -> list:
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
-    from hybrid_vio.threads import add_threads_argument, set_threads
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
@@ -199,12 +199,8 @@ def main(argv=None) -> int:
                         help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
                              "variance_scale_level; default: --calibration-of's, else pooled)")
     add_threads_argument(parser)
-    args = parser.parse_args(argv)
+    args = parse_args_setting_threads(parser, argv)
     from hybrid_vio.errors import HybridVioError
-    try:
-        set_threads(args.threads)
-    except HybridVioError as err:  # --threads 0: a usage error
-        parser.error(str(err))
     if args.by_trajectory and not args.leave_one_out:
         parser.error("--by-trajectory needs --leave-one-out")
     if args.calibration_of:

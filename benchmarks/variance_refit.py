@@ -124,7 +124,7 @@ def _pairs(model, members: list, hidden: list) -> tuple[np.ndarray, np.ndarray, 
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
-    from hybrid_vio.threads import add_threads_argument, set_threads
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder with the config's calibration sets")
@@ -132,12 +132,8 @@ def main(argv=None) -> int:
     parser.add_argument("--level", choices=("pooled", "every_sequence"),
                         help="the level rule on the refit errors (default: the train config's variance_scale_level)")
     add_threads_argument(parser)
-    args = parser.parse_args(argv)
+    args = parse_args_setting_threads(parser, argv)
     from hybrid_vio.errors import HybridVioError
-    try:
-        set_threads(args.threads)
-    except HybridVioError as err:  # --threads 0: a usage error
-        parser.error(str(err))
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.config import load_config
     from hybrid_vio.training import TrainConfig, config_calibration_sets, group_sets, trajectory_of_set

@@ -156,21 +156,30 @@ def _fmt(value, width: int, digits: int = 2) -> str:
     return f"{value:>{width}.{digits}f}" if value is not None and np.isfinite(value) else f"{'-':>{width}}"
 
 
+def _fmt_share(covariance: dict) -> str:
+    """'  97.9%  (96.5-99.0)' from a `consistency` dict; '-' where the run had no network covariances."""
+    share, interval = covariance.get("share_in_95_ellipse"), covariance.get("share_in_95_ellipse_interval")
+    if share is None:
+        return f"{'-':>12}{'':16}"
+    bounds = f"({100 * interval[0]:.1f}-{100 * interval[1]:.1f})" if interval else "-"
+    return f"{share * 100:>11.1f}%{bounds:>16}"
+
+
 def format_compare_table(report: dict) -> str:
     header = f"{'seq':<6}" + "".join(f"{m + ' t_rel%':>15}{m + ' r_rel':>14}" for m in MODES) + \
-             f"{'fused ATE m':>13}{'fused HPE m':>13}{'cov in 95%':>12}"
+             f"{'fused ATE m':>13}{'fused HPE m':>13}{'cov in 95%':>12}{'(95% interval)':>16}"
     lines = [header, "-" * len(header)]
     for name, row in report["per_seq"].items():
-        cov = (row.get("network_covariance") or {}).get("share_in_95_ellipse")
         lines.append(f"{name:<6}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
                                              for m in MODES)
                      + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
-                     + (f"{cov * 100:>11.1f}%" if cov is not None else f"{'-':>12}"))
+                     + _fmt_share(row.get("network_covariance") or {}))
     lines.append(f"{'avg':<6}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
                                          for m in MODES)
                  + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13))
     lines.append("t_rel in %, r_rel in deg/100 m (KITTI devkit, no alignment); avg = mean over sequences as in the "
-                 "paper; cov in 95% = share of the network's relative-pose errors inside its 95% ellipse")
+                 "paper; cov in 95% = share of the network's relative-pose errors inside its 95% ellipse, with "
+                 "its 95% interval (block bootstrap, `uncertainty.share_interval`)")
     if "fusion_noise" in report:
         noise = report["fusion_noise"]
         lines.append(f"fused with the checkpoint's fusion noise model: {noise['label'] or noise['kind']}")

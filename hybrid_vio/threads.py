@@ -108,6 +108,18 @@ def set_threads(n: int | None = None, torch: bool = True) -> int:
     return n
 
 
+def parse_args_setting_threads(parser, argv=None):
+    """parser.parse_args(argv), then `set_threads(args.threads)` with a bad count (--threads 0) as a usage error
+    (one line, exit 2): the start of a benchmark script that took `add_threads_argument`."""
+    from hybrid_vio.errors import HybridVioError
+    args = parser.parse_args(argv)
+    try:
+        set_threads(args.threads, torch=getattr(args, "threads_torch", True))
+    except HybridVioError as err:
+        parser.error(str(err))
+    return args
+
+
 @contextlib.contextmanager
 def one_thread_environment():
     """The environment of worker processes started inside: 1 thread for BLAS / OpenMP from their start."""

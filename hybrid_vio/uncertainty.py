@@ -35,6 +35,32 @@ def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
     return float(np.mean((z2 / scale).sum(axis=1) <= chi2.ppf(0.95, 6)))
 
 
+SHARE_INTERVAL_BLOCK_PAIRS = 50
+"""Block length of `share_interval`'s bootstrap: 50 pairs, about 5 s of driving at 10 Hz. A network's errors come in
+stretches (a rough road, a fast turn) far longer than their lag-1 correlation says, and a block must hold such a
+stretch for the interval to count it as one piece of evidence, not as many."""
+
+
+def share_interval(inside: np.ndarray, level: float = 0.95, block: int = SHARE_INTERVAL_BLOCK_PAIRS,
+                   draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Two-sided `level` interval of the share of True in inside (K,) bool, one entry per frame pair in time order:
+    a moving-block bootstrap (blocks of `block` consecutive pairs drawn with replacement, percentile interval).
+    Errors of consecutive pairs are not independent, so the binomial interval of K independent trials would be too
+    narrow; with block = 1 this is that interval's bootstrap. Fixed seed: the same data give the same interval."""
+    inside = np.asarray(inside, dtype=float)
+    n = len(inside)
+    if n == 0:
+        raise ValueError("share_interval needs at least one pair")
+    block = int(min(max(block, 1), n))
+    starts = np.random.default_rng(seed).integers(0, n - block + 1, size=(draws, -(-n // block)))
+    cumulative = np.concatenate([[0.0], np.cumsum(inside)])
+    sums = (cumulative[starts + block] - cumulative[starts]).sum(axis=1)
+    shares = sums / (starts.shape[1] * block)
+    tail = 100 * (1 - level) / 2
+    lo, hi = np.percentile(shares, [tail, 100 - tail])
+    return float(lo), float(hi)
+
+
 def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
     """Share of errors in the 95% ellipse, mean NEES, and per-component shares within k sigma (with the Gaussian
     expectation). Pairs without a prediction (NaN) are left out."""
@@ -48,6 +74,7 @@ def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict
     within = {f"{k:g}": float(np.mean(np.abs(z) <= k)) for k in K_SIGMAS}
     return {"pairs": int(len(err)),
             "share_in_95_ellipse": float(np.mean(nees <= chi2.ppf(0.95, 6))),
+            "share_in_95_ellipse_interval": list(share_interval(nees <= chi2.ppf(0.95, 6))),
             "nees_mean": float(nees.mean()), "nees_expected": 6.0,
             "share_within_k_sigma": within,
             "share_within_k_sigma_expected": {f"{k:g}": math.erf(k / math.sqrt(2)) for k in K_SIGMAS},

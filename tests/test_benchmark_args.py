@@ -54,3 +54,14 @@ def test_variance_refit_reads_the_calibration_sets_and_says_what_is_missing(tmp_
                            str(REPO / "configs" / "train" / "kitti_motion_cpu.yaml")],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "calibration_seqs" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("script, args", [
+    ("covariance_analysis", ["--checkpoint", "ema_vio_kitti_motion.pt", "--seqs", "09"]),
+    ("variance_refit", ["--checkpoint", "ema_vio_kitti_motion.pt", "--calibration-of", "x.yaml"]),
+    ("acceptance_kitti_motion", [])])
+def test_a_thread_count_below_one_is_a_usage_error(script, args, tmp_path):
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{script}.py"), "--data", str(tmp_path),
+                           "--threads", "0"] + args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--threads must be at least 1, got 0" in done.stderr
+    assert "Traceback" not in done.stderr

@@ -14,7 +14,7 @@ from hybrid_vio import resources
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from checkpoint_figures import MODES, TEST_SETS, differences, kitti_motion_data, measure  # noqa: E402
+from checkpoint_figures import IMU_SOURCE, MODES, TEST_SETS, differences, kitti_motion_data, measure  # noqa: E402
 
 NAMES = sorted(TEST_SETS)
 
@@ -52,6 +52,56 @@ def test_readme_quotes_the_figures_of_each_checkpoint(name):
         matching = [r for r in rows if r.startswith(f"| {seq} |")
                     and all(w in [c.strip() for c in r.split("|")] for w in wanted)]
         assert matching, (name, seq, wanted)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_figures_name_the_imu_they_were_measured_with(name):
+    assert _figures(name)["imu_source"] == {seq: IMU_SOURCE for seq in TEST_SETS[name]["sequences"]}
+
+
+def _calib_files(root: Path, sources: dict) -> None:
+    from hybrid_vio.datasets.kitti import KittiImuTiming, kitti_calibration, write_sequence_calib
+    for seq, source in sources.items():
+        write_sequence_calib(root, seq, kitti_calibration(seq), KittiImuTiming(), source)
+
+
+def test_test_sequences_with_their_real_imu_are_neither_compared_nor_written(tmp_path, capsys):
+    """On the acceptance machines 09 and 10 come with their real IMU: a mismatch against the simulated-IMU figures
+    would read as a regression, so the script says why it does not compare, in one line."""
+    from checkpoint_figures import main
+    _calib_files(tmp_path, {"09": "real", "10": "simulated"})
+    before = resources.checkpoint_figures_path(resources.checkpoint_path("ema_vio_kitti_motion")).read_bytes()
+    for extra in ([], ["--write"]):
+        assert main(["ema_vio_kitti_motion", "--data", str(tmp_path)] + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "09 (real IMU)" in err and "10 (" not in err
+    assert resources.checkpoint_figures_path(resources.checkpoint_path("ema_vio_kitti_motion")).read_bytes() == before
+
+
+def test_rendering_the_test_set_ignores_a_real_imu_in_the_kitti_folder(tmp_path, monkeypatch):
+    import hybrid_vio.synthetic.generate as generate
+    kitti = tmp_path / "kitti"
+    (kitti / "imu").mkdir(parents=True)
+    for seq in ("09", "10"):
+        (kitti / "imu" / f"{seq}.mat").write_bytes(b"real IMU of the acceptance machines")
+    calls = []
+
+    def fake_generate(kitti_root, seqs, out, *, imu_dir=None, **kwargs):
+        calls.append(imu_dir)
+        assert imu_dir is not None and not any(Path(imu_dir).iterdir())
+        for seq in seqs:
+            (Path(out) / "poses").mkdir(parents=True, exist_ok=True)
+            (Path(out) / "poses" / f"{seq}.txt").write_text("")
+        _calib_files(Path(out), {seq: "simulated" for seq in seqs})
+
+    monkeypatch.setattr(generate, "generate_kitti_motion", fake_generate)
+    root = tmp_path / "render"
+    kitti_motion_data(kitti, root)
+    kitti_motion_data(kitti, root)  # rendered, simulated: reused
+    assert len(calls) == 1
+    _calib_files(root, {"09": "real"})  # an earlier render with the real IMU is not reused
+    kitti_motion_data(kitti, root)
+    assert len(calls) == 2
 
 
 @pytest.mark.slow
