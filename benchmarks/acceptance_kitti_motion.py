@@ -3,8 +3,9 @@
 One network pass per sequence (`run_sequence(mode="network")`, the ground-truth start, as `hybrid-vio compare`),
 then the targets:
 - mean t_rel over 09 and 10 at most 7%, mean r_rel at most 3 deg/100 m (KITTI devkit, no alignment);
-- the forward error's slope against the true forward motion (`covariance_analysis.analyse`) within +-0.15 on 07,
-  09 and 10 (-1: the network predicts one speed whatever the true one);
+- the forward error's slope against the true forward motion (`covariance_analysis.analyse`, here on the pairs of
+  the network run, as compare has them) within +-0.15 on 07, 09 and 10 (-1: the network predicts one speed
+  whatever the true one);
 - 93-97% of the network's relative-pose errors inside its 95% ellipse on 09 and on 10. Printed with the share's
   95% interval (`uncertainty.share_interval`): a road of 1,200-1,600 pairs measures the share to about +-2 points.
 Each sequence's IMU is named (calib.yaml `imu_source`): on these machines 09 and 10 carry the simulated IMU, and the
@@ -47,24 +48,27 @@ def measure(data: Path, checkpoint: str, seqs=VALIDATION + TEST) -> dict:
     """{seq: {'imu_source', 't_rel_pct', 'r_rel_deg_per_100m', 'forward_slope', 'share_in_95_ellipse',
     'share_interval'}} of the network alone on each sequence of data."""
     from covariance_analysis import analyse
-    from checkpoint_figures import imu_sources
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.conventions import matrix_to_pose6
     from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.datasets.kitti import imu_source
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import run_sequence
     from hybrid_vio.reporting import summarize
     net = load_network(checkpoint)
     sequences = [load_sequence(data, name, None, net.cfg.visual.image_channels) for name in seqs]
     out = {}
-    for name, seq, source in zip(seqs, sequences, imu_sources(data, seqs).values()):
+    for name, seq in zip(seqs, sequences):
         if seq.gt is None:
             raise HybridVioError(f"sequence {name} has no ground truth", path=data)
         result = run_sequence(seq, "network", model=net)
         summary = summarize(seq, result)
-        fit = analyse(result.net_pose6, result.net_var, matrix_to_pose6(seq.gt.relative()))["forward_fit"]
         cov = summary["network_covariance"]
-        out[name] = {"imu_source": source, "t_rel_pct": summary["metrics"]["t_rel_pct"],
+        if summary["metrics"]["t_rel_pct"] is None or cov["pairs"] < 3:
+            raise HybridVioError(f"sequence {name} is too short for the targets ({cov['pairs']} network pairs; "
+                                 "the drift needs 100 m of it)", path=data)
+        fit = analyse(result.net_pose6, result.net_var, matrix_to_pose6(seq.gt.relative()))["forward_fit"]
+        out[name] = {"imu_source": imu_source(data, name), "t_rel_pct": summary["metrics"]["t_rel_pct"],
                      "r_rel_deg_per_100m": summary["metrics"]["r_rel_deg_per_100m"], "forward_slope": fit["slope"],
                      "share_in_95_ellipse": cov["share_in_95_ellipse"],
                      "share_interval": cov["share_in_95_ellipse_interval"]}

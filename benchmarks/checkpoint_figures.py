@@ -42,7 +42,7 @@ TEST_SETS = {
                    "--json",
         "data": "KITTI motion 09 and 10: rendered images along the real ground truth, simulated IMU"},
 }
-IMU_SOURCE = "simulated"  # the IMU of both test sets' figures (calib.yaml imu_source of each sequence)
+IMU_SOURCE = "simulated"  # the IMU --kitti renders 09 and 10 with: that of the shipped figures
 # Same code, same data: the figures repeat to the digit with 1 or 2 threads here; the tolerance leaves room for
 # other CPUs and library builds (a different last bit can flip one gate decision).
 TOLERANCE = {"relative": 0.03, "absolute": 0.03}
@@ -107,10 +107,11 @@ def demo_data(root: Path) -> Path:
 
 
 def imu_sources(data: Path, seqs) -> dict:
-    """{seq: 'real' | 'simulated' | 'none'} from each sequence's calib.yaml in data ('none' without one)."""
-    from hybrid_vio.datasets.kitti import read_sequence_calib
-    paths = {seq: data / "sequences" / seq / "calib.yaml" for seq in seqs}
-    return {seq: read_sequence_calib(path).imu_source if path.is_file() else "none" for seq, path in paths.items()}
+    """{seq: 'real' | 'simulated' | 'none'} of the sequences of data (`datasets.kitti.imu_source`); HybridVioError
+    naming the first one data does not hold."""
+    from hybrid_vio.datasets.kitti import check_sequences_exist, imu_source
+    check_sequences_exist(data, seqs, "test sequence")
+    return {seq: imu_source(data, seq) for seq in seqs}
 
 
 def kitti_motion_data(kitti_dir: Path, root: Path) -> Path:
@@ -142,16 +143,22 @@ def main(argv=None) -> int:
         data = kitti_motion_data(Path(args.kitti), REPO / "runs" / "checkpoint_figures" / "kitti_motion")
     else:
         parser.error("ema_vio_kitti_motion needs --data or --kitti")
-    seqs = TEST_SETS[args.name]["sequences"]
-    sources = imu_sources(data, seqs)
-    other_imu = {seq: source for seq, source in sources.items() if source != IMU_SOURCE}
+    from hybrid_vio.errors import HybridVioError
+    path = figures_path(args.name)
+    expected = json.loads(path.read_text())
+    try:
+        sources = imu_sources(data, TEST_SETS[args.name]["sequences"])
+    except HybridVioError as err:
+        print(f"checkpoint_figures: {err}", file=sys.stderr)
+        return 2
+    other_imu = {seq: source for seq, source in sources.items() if source != expected["imu_source"][seq]}
     if other_imu and (args.write or not args.json):
-        print(f"checkpoint_figures: {' '.join(f'{s} ({src} IMU)' for s, src in other_imu.items())} in {data}: the "
-              f"figures of {args.name}.json are for the {IMU_SOURCE} IMU, so there is nothing to compare or write "
-              "(--json prints this data's figures)", file=sys.stderr)
+        found = " ".join(f"{seq} ({source} IMU)" for seq, source in other_imu.items())
+        wanted = " ".join(f"{seq} {expected['imu_source'][seq]}" for seq in other_imu)
+        print(f"checkpoint_figures: {found} in {data}: the figures of {path.name} are for another IMU ({wanted}), so "
+              "there is nothing to compare or write (--json prints this data's figures)", file=sys.stderr)
         return 2
     got = measure(args.name, data)
-    path = figures_path(args.name)
     if args.write:
         from hybrid_vio.io_utils import write_json
         write_json(path, {"checkpoint": f"{args.name}.pt", "command": TEST_SETS[args.name]["command"],
@@ -159,7 +166,6 @@ def main(argv=None) -> int:
                           "measured": datetime.date.today().isoformat(), "tolerance": TOLERANCE, "figures": got})
         print(f"wrote {path}")
         return 0
-    expected = json.loads(path.read_text())
     diff = differences(expected["figures"], got, expected["tolerance"]) if not other_imu else None
     if args.json:
         print(json.dumps({"figures": got, "imu_source": sources, "differences": diff}))

@@ -36,29 +36,41 @@ def share_in_95_ellipse(z2: np.ndarray, scale: np.ndarray) -> float:
 
 
 SHARE_INTERVAL_BLOCK_PAIRS = 50
-"""Block length of `share_interval`'s bootstrap: 50 pairs, about 5 s of driving at 10 Hz. A network's errors come in
-stretches (a rough road, a fast turn) far longer than their lag-1 correlation says, and a block must hold such a
-stretch for the interval to count it as one piece of evidence, not as many."""
+"""Block length of `share_interval`'s bootstrap: 50 pairs, about 5 s of driving at 10 Hz. On KITTI motion 07 the
+interval stops widening at blocks of about 10 pairs (docs/experiments.md); 50 leaves room for longer stretches of
+bad errors (a rough road, a fast turn) to stay in one block."""
+SHARE_INTERVAL_MIN_BLOCKS = 4
+"""Fewer blocks than this in a series: no interval (a resample of one or two blocks is the series again)."""
 
 
 def share_interval(inside: np.ndarray, level: float = 0.95, block: int = SHARE_INTERVAL_BLOCK_PAIRS,
-                   draws: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """Two-sided `level` interval of the share of True in inside (K,) bool, one entry per frame pair in time order:
-    a moving-block bootstrap (blocks of `block` consecutive pairs drawn with replacement, percentile interval).
-    Errors of consecutive pairs are not independent, so the binomial interval of K independent trials would be too
-    narrow; with block = 1 this is that interval's bootstrap. Fixed seed: the same data give the same interval."""
+                   draws: int = 2000, seed: int = 0) -> tuple[float, float] | None:
+    """Two-sided `level` interval of the share of True in inside (K,) bool, one entry per frame pair in time order,
+    or None for K below SHARE_INTERVAL_MIN_BLOCKS blocks. A circular block bootstrap: each resample strings
+    together blocks of `block` consecutive pairs, starting anywhere and wrapping round the end (so that the first
+    and last pairs count as much as the others), cut to K pairs; the interval is the resamples' percentiles.
+    Errors of consecutive pairs are not independent, so the binomial interval of K independent trials would be
+    too narrow; with block = 1 this is that interval's bootstrap. Near a share of 0 or 1 a percentile interval is
+    too narrow (no block with a miss, no spread): read 99.6-100.0 as "almost no misses", not as a precise bound.
+    Fixed seed: the same data give the same interval."""
     inside = np.asarray(inside, dtype=float)
-    n = len(inside)
-    if n == 0:
-        raise ValueError("share_interval needs at least one pair")
-    block = int(min(max(block, 1), n))
-    starts = np.random.default_rng(seed).integers(0, n - block + 1, size=(draws, -(-n // block)))
-    cumulative = np.concatenate([[0.0], np.cumsum(inside)])
-    sums = (cumulative[starts + block] - cumulative[starts]).sum(axis=1)
-    shares = sums / (starts.shape[1] * block)
+    n, block = len(inside), max(int(block), 1)
+    if n < SHARE_INTERVAL_MIN_BLOCKS * block:
+        return None
+    blocks = -(-n // block)
+    last = n - (blocks - 1) * block  # the last block is cut so that each resample has n pairs
+    starts = np.random.default_rng(seed).integers(0, n, size=(draws, blocks))
+    cumulative = np.concatenate([[0.0], np.cumsum(np.concatenate([inside, inside[:block]]))])  # wrapped round
+    lengths = np.full(blocks, block)
+    lengths[-1] = last
+    shares = (cumulative[starts + lengths] - cumulative[starts]).sum(axis=1) / n
     tail = 100 * (1 - level) / 2
     lo, hi = np.percentile(shares, [tail, 100 - tail])
     return float(lo), float(hi)
+
+
+def _as_list(interval):
+    return None if interval is None else list(interval)
 
 
 def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
@@ -74,7 +86,7 @@ def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict
     within = {f"{k:g}": float(np.mean(np.abs(z) <= k)) for k in K_SIGMAS}
     return {"pairs": int(len(err)),
             "share_in_95_ellipse": float(np.mean(nees <= chi2.ppf(0.95, 6))),
-            "share_in_95_ellipse_interval": list(share_interval(nees <= chi2.ppf(0.95, 6))),
+            "share_in_95_ellipse_interval": _as_list(share_interval(nees <= chi2.ppf(0.95, 6))),
             "nees_mean": float(nees.mean()), "nees_expected": 6.0,
             "share_within_k_sigma": within,
             "share_within_k_sigma_expected": {f"{k:g}": math.erf(k / math.sqrt(2)) for k in K_SIGMAS},

@@ -14,7 +14,8 @@ from hybrid_vio import resources
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from checkpoint_figures import IMU_SOURCE, MODES, TEST_SETS, differences, kitti_motion_data, measure  # noqa: E402
+from checkpoint_figures import (IMU_SOURCE, MODES, TEST_SETS, differences, imu_sources,  # noqa: E402
+                                kitti_motion_data, measure)
 
 NAMES = sorted(TEST_SETS)
 
@@ -55,14 +56,19 @@ def test_readme_quotes_the_figures_of_each_checkpoint(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_the_figures_name_the_imu_they_were_measured_with(name):
+def test_the_figures_name_the_imu_of_each_test_sequence_that_a_fresh_render_gives(name):
+    """Both test sets are rendered with the simulated IMU (the demo's synthetic one; --kitti's for 09 and 10,
+    whatever the KITTI folder holds); the slow tests check a fresh render against the file."""
     assert _figures(name)["imu_source"] == {seq: IMU_SOURCE for seq in TEST_SETS[name]["sequences"]}
 
 
 def _calib_files(root: Path, sources: dict) -> None:
+    """A KITTI-layout folder whose sequences' calib.yaml and imu/NN.mat say `sources` ({seq: 'real' | ...})."""
     from hybrid_vio.datasets.kitti import KittiImuTiming, kitti_calibration, write_sequence_calib
+    (root / "imu").mkdir(parents=True, exist_ok=True)
     for seq, source in sources.items():
         write_sequence_calib(root, seq, kitti_calibration(seq), KittiImuTiming(), source)
+        (root / "imu" / f"{seq}.mat").write_bytes(b"")
 
 
 def test_test_sequences_with_their_real_imu_are_neither_compared_nor_written(tmp_path, capsys):
@@ -74,8 +80,15 @@ def test_test_sequences_with_their_real_imu_are_neither_compared_nor_written(tmp
     for extra in ([], ["--write"]):
         assert main(["ema_vio_kitti_motion", "--data", str(tmp_path)] + extra) == 2
         err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and "09 (real IMU)" in err and "10 (" not in err
+        assert len(err.splitlines()) == 1 and "09 (real IMU)" in err and "(09 simulated)" in err and "10 (" not in err
     assert resources.checkpoint_figures_path(resources.checkpoint_path("ema_vio_kitti_motion")).read_bytes() == before
+
+
+def test_a_data_folder_without_the_test_sequences_is_one_line(tmp_path, capsys):
+    from checkpoint_figures import main
+    assert main(["ema_vio_kitti_motion", "--data", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "test sequence 09 is not in" in err
 
 
 def test_rendering_the_test_set_ignores_a_real_imu_in_the_kitti_folder(tmp_path, monkeypatch):
@@ -89,8 +102,8 @@ def test_rendering_the_test_set_ignores_a_real_imu_in_the_kitti_folder(tmp_path,
     def fake_generate(kitti_root, seqs, out, *, imu_dir=None, **kwargs):
         calls.append(imu_dir)
         assert imu_dir is not None and not any(Path(imu_dir).iterdir())
+        (Path(out) / "poses").mkdir(parents=True, exist_ok=True)
         for seq in seqs:
-            (Path(out) / "poses").mkdir(parents=True, exist_ok=True)
             (Path(out) / "poses" / f"{seq}.txt").write_text("")
         _calib_files(Path(out), {seq: "simulated" for seq in seqs})
 
@@ -108,7 +121,9 @@ def test_rendering_the_test_set_ignores_a_real_imu_in_the_kitti_folder(tmp_path,
 def test_synthetic_checkpoint_reproduces_its_figures(tmp_path):
     from checkpoint_figures import demo_data
     expected = _figures("ema_vio_synthetic")
-    got = measure("ema_vio_synthetic", demo_data(tmp_path / "demo_data"))
+    data = demo_data(tmp_path / "demo_data")
+    assert imu_sources(data, TEST_SETS["ema_vio_synthetic"]["sequences"]) == expected["imu_source"]
+    got = measure("ema_vio_synthetic", data)
     assert differences(expected["figures"], got, expected["tolerance"]) == []
 
 
@@ -116,5 +131,7 @@ def test_synthetic_checkpoint_reproduces_its_figures(tmp_path):
 def test_kitti_motion_checkpoint_reproduces_its_figures(tmp_path, kitti_dir):
     """Renders KITTI motion 09 and 10 from the shared ground truth (simulated IMU, as the shipped figures)."""
     expected = _figures("ema_vio_kitti_motion")
-    got = measure("ema_vio_kitti_motion", kitti_motion_data(kitti_dir, tmp_path / "kitti_motion"))
+    data = kitti_motion_data(kitti_dir, tmp_path / "kitti_motion")
+    assert imu_sources(data, TEST_SETS["ema_vio_kitti_motion"]["sequences"]) == expected["imu_source"]
+    got = measure("ema_vio_kitti_motion", data)
     assert differences(expected["figures"], got, expected["tolerance"]) == []

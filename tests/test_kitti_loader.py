@@ -268,3 +268,14 @@ def test_a_missing_sequence_is_named_as_such(tmp_path):
     write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib)
     with pytest.raises(HybridVioError, match=r"no sequence 07 here \(no poses/07.txt, no sequences/07/\)"):
         load_kitti_odometry(tmp_path, "07")
+
+
+def test_imu_source_says_what_the_loader_takes_the_imu_for(tmp_path):
+    from hybrid_vio.datasets.kitti import imu_source, write_sequence_calib
+    assert imu_source(tmp_path, "09") == "none"  # no imu/09.mat
+    (tmp_path / "imu").mkdir()
+    (tmp_path / "imu" / "09.mat").write_bytes(b"")
+    assert imu_source(tmp_path, "09") == "real"  # a KITTI folder of its own: no calib.yaml
+    for source in ("simulated", "real"):
+        write_sequence_calib(tmp_path, "09", kitti_calibration("09"), KittiImuTiming(), source)
+        assert imu_source(tmp_path, "09") == source

@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
-
 from hybrid_vio.uncertainty import share_interval
 
 
@@ -40,8 +38,29 @@ def test_all_inside_gives_a_point_and_the_seed_fixes_the_interval():
     assert share_interval(inside, seed=1) != share_interval(inside, seed=2)
 
 
-def test_a_block_longer_than_the_series_is_the_series_itself():
-    inside = np.array([True, False, True, True])
-    assert share_interval(inside, block=10) == (0.75, 0.75)
-    with pytest.raises(ValueError):
-        share_interval(np.array([], bool))
+def test_misses_at_the_ends_count_as_much_as_in_the_middle():
+    """The bootstrap wraps round the series' end: moving the same misses from its start to its middle gives the
+    same interval (without the wrap, pairs near the ends fall in fewer blocks and the interval leans to 100%)."""
+    inside = np.ones(1300, bool)
+    inside[:40] = False  # 96.9% inside, every miss in the first 40 pairs
+    at_start, in_middle = share_interval(inside), share_interval(np.roll(inside, 600))
+    assert np.allclose(at_start, in_middle, atol=0.01)  # without the wrap: 94.4 against 91.1 at the low end
+    assert at_start[0] < inside.mean() < at_start[1]
+
+
+def test_a_series_of_fewer_than_four_blocks_has_no_interval():
+    assert share_interval(np.ones(199, bool), block=50) is None
+    assert share_interval(np.ones(200, bool), block=50) == (1.0, 1.0)
+    assert share_interval(np.array([], bool)) is None
+
+
+def test_the_compare_table_prints_the_share_with_its_interval_or_a_dash():
+    from hybrid_vio.reporting import MODES, format_compare_table
+    metrics = {"t_rel_pct": 1.0, "r_rel_deg_per_100m": 0.1, "ate_m": 2.0, "hpe_m": 1.5}
+    per_seq = {"07": {m: dict(metrics) for m in MODES}, "09": {m: dict(metrics) for m in MODES}}
+    per_seq["07"]["network_covariance"] = {"share_in_95_ellipse": 0.979, "share_in_95_ellipse_interval": [0.958, 0.994]}
+    per_seq["09"]["network_covariance"] = {"share_in_95_ellipse": 0.95, "share_in_95_ellipse_interval": None}
+    report = {m: dict(metrics) for m in MODES} | {"per_seq": per_seq}
+    rows = {line.split()[0]: line for line in format_compare_table(report).splitlines()[2:4]}
+    assert rows["07"].split()[-2:] == ["97.9%", "(95.8-99.4)"]
+    assert rows["09"].split()[-2:] == ["95.0%", "-"]

@@ -197,6 +197,16 @@ def check_sequences_exist(root: str | Path, names, what: str = "sequence", **whe
                                                            if missing[1:] else ""), **where)
 
 
+def imu_source(root: str | Path, seq: str) -> str:
+    """'real', 'simulated' or 'none': the IMU `load_kitti_odometry` gives sequence seq of root (without imu_dir):
+    none without imu/NN.mat, else calib.yaml's imu_source, else (a KITTI folder of its own) real."""
+    root = Path(root)
+    if not (root / "imu" / f"{seq}.mat").is_file():
+        return "none"
+    calib = _calib_path(root, seq)
+    return read_sequence_calib(calib).imu_source if calib.is_file() else "real"
+
+
 def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | None = None,
                         imu_timing: KittiImuTiming | None = None, with_images: bool = True,
                         image_channels: int = 1) -> Sequence:
