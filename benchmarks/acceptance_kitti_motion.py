@@ -83,16 +83,18 @@ def check(figures: dict, targets: Targets = Targets()) -> list[dict]:
     rows = [{"target": "mean t_rel 09, 10", "value": f"{mean_t:.2f}%", "wanted": f"<= {targets.max_mean_t_rel_pct:g}%",
              "met": mean_t <= targets.max_mean_t_rel_pct},
             {"target": "mean r_rel 09, 10", "value": f"{mean_r:.2f} deg/100 m",
-             "wanted": f"<= {targets.max_mean_r_rel_deg_per_100m:g}", "met": mean_r <= targets.max_mean_r_rel_deg_per_100m}]
+             "wanted": f"<= {targets.max_mean_r_rel_deg_per_100m:g}",
+             "met": mean_r <= targets.max_mean_r_rel_deg_per_100m}]
     for seq in VALIDATION + TEST:
         slope = figures[seq]["forward_slope"]
         rows.append({"target": f"forward slope {seq}", "value": f"{slope:+.2f}",
                      "wanted": f"within +-{targets.max_abs_forward_slope:g}",
                      "met": abs(slope) <= targets.max_abs_forward_slope})
     for seq in TEST:
-        share, (s_lo, s_hi) = figures[seq]["share_in_95_ellipse"], figures[seq]["share_interval"]
-        rows.append({"target": f"in 95% ellipse {seq}",
-                     "value": f"{100 * share:.1f}% (95% interval {100 * s_lo:.1f}-{100 * s_hi:.1f})",
+        share, interval = figures[seq]["share_in_95_ellipse"], figures[seq]["share_interval"]
+        bounds = (f"95% interval {100 * interval[0]:.1f}-{100 * interval[1]:.1f}" if interval
+                  else "too short for an interval")
+        rows.append({"target": f"in 95% ellipse {seq}", "value": f"{100 * share:.1f}% ({bounds})",
                      "wanted": f"{100 * lo:g}-{100 * hi:g}%", "met": lo <= share <= hi})
     return rows
 

@@ -178,6 +178,7 @@ def _held_out_blocks(config_path: str, loaded: list) -> list:
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
     from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
+    from hybrid_vio.training import VARIANCE_SCALE_LEVELS
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder")
@@ -195,7 +196,7 @@ def main(argv=None) -> int:
     parser.add_argument("--held-out-blocks", metavar="TRAIN_CONFIG",
                         help="with --seqs: analyse only the held-out blocks (calibration_holdout_share) of those of "
                              "--seqs that are worlds of a trajectory this train config trains on, the others whole")
-    parser.add_argument("--level", choices=("pooled", "every_sequence"),
+    parser.add_argument("--level", choices=VARIANCE_SCALE_LEVELS,
                         help="--leave-one-out: how the scale's level is fitted on the others (the train config's "
                              "variance_scale_level; default: --calibration-of's, else pooled)")
     add_threads_argument(parser)

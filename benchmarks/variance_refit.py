@@ -125,11 +125,12 @@ def _pairs(model, members: list, hidden: list) -> tuple[np.ndarray, np.ndarray, 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
     from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
+    from hybrid_vio.training import VARIANCE_SCALE_LEVELS
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True, type=user_checkpoint)
     parser.add_argument("--data", required=True, help="KITTI-layout folder with the config's calibration sets")
     parser.add_argument("--calibration-of", required=True, metavar="TRAIN_CONFIG")
-    parser.add_argument("--level", choices=("pooled", "every_sequence"),
+    parser.add_argument("--level", choices=VARIANCE_SCALE_LEVELS,
                         help="the level rule on the refit errors (default: the train config's variance_scale_level)")
     add_threads_argument(parser)
     args = parse_args_setting_threads(parser, argv)

@@ -69,10 +69,6 @@ def share_interval(inside: np.ndarray, level: float = 0.95, block: int = SHARE_I
     return float(lo), float(hi)
 
 
-def _as_list(interval):
-    return None if interval is None else list(interval)
-
-
 def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict:
     """Share of errors in the 95% ellipse, mean NEES, and per-component shares within k sigma (with the Gaussian
     expectation). Pairs without a prediction (NaN) are left out."""
@@ -83,10 +79,11 @@ def consistency(pred_pose6: np.ndarray, var: np.ndarray, gt: Trajectory) -> dict
         return {"pairs": 0}
     z = err / np.sqrt(var)
     nees = np.sum(z ** 2, axis=1)
+    inside = nees <= chi2.ppf(0.95, 6)
     within = {f"{k:g}": float(np.mean(np.abs(z) <= k)) for k in K_SIGMAS}
     return {"pairs": int(len(err)),
-            "share_in_95_ellipse": float(np.mean(nees <= chi2.ppf(0.95, 6))),
-            "share_in_95_ellipse_interval": _as_list(share_interval(nees <= chi2.ppf(0.95, 6))),
+            "share_in_95_ellipse": float(np.mean(inside)),
+            "share_in_95_ellipse_interval": share_interval(inside),
             "nees_mean": float(nees.mean()), "nees_expected": 6.0,
             "share_within_k_sigma": within,
             "share_within_k_sigma_expected": {f"{k:g}": math.erf(k / math.sqrt(2)) for k in K_SIGMAS},

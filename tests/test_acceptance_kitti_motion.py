@@ -36,6 +36,13 @@ def test_each_target_is_missed_just_past_its_bound():
     assert _missed(_figures(share_in_95_ellipse=("09", 0.97))) == []
 
 
+def test_a_test_sequence_too_short_for_an_interval_is_judged_on_its_share():
+    rows = {row["target"]: row for row in check(_figures(share_interval=("10", None)))}
+    assert rows["in 95% ellipse 10"]["value"] == "93.0% (too short for an interval)"
+    assert rows["in 95% ellipse 10"]["met"]
+    assert rows["in 95% ellipse 09"]["value"] == "93.0% (95% interval 91.0-95.0)"
+
+
 def test_missing_sequences_are_one_line_and_exit_2(tmp_path, capsys):
     assert main(["--data", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
