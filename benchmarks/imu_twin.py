@@ -16,8 +16,15 @@ state, as `hybrid-vio run --mode imu`) with the real IMU, and with the twin simu
 (seeds 0 .. K-1): devkit t_rel and r_rel side by side. A twin that drifts far more than the real IMU makes the IMU
 look weaker than it is on 09/10.
 
+Part 4, per-pair disagreement with the ground truth (sequences with a real IMU): per frame pair, the rotation the
+gyro integrates against KITTI's ground-truth relative rotation (`calibration.pair_disagreement_mrad`), RMS per
+100-pair stretch and axis; median and 90th percentile over the stretches, real against the twin for each
+--rotation-smoothing width, and the correlation over the stretches (does the twin miss where the real IMU misses?).
+The ground truth jitters from frame to frame and the real gyro does not follow it; a twin simulated along the raw
+ground truth would.
+
 Usage: python benchmarks/imu_twin.py --data ../shared/data/kitti [--bias-seqs 00 01 ...] [--seqs 01 04 06 07]
-       [--seeds 3] [--json]
+       [--seeds 3] [--disagreement-seqs 00 ... 08] [--rotation-smoothing 0 0.6] [--disagreement-only] [--json]
 """
 from __future__ import annotations
 
@@ -112,30 +119,91 @@ def dead_reckoning(data: Path, seqs, seeds: int, imu_cfg) -> dict:
     return out
 
 
+def pair_disagreement(data: Path, seqs, widths, imu_cfg) -> dict:
+    """Per sequence: the real gyro's and, per smoothing width, the twin's per-pair disagreement with the ground truth
+    (median and 90th percentile over 100-pair stretches (3,), mrad) and the twin's stretch correlation (3,)."""
+    import scipy.io
+    from hybrid_vio.calibration import pair_disagreement_mrad
+    from hybrid_vio.datasets.kitti import kitti_calibration
+    from hybrid_vio.formats import read_kitti_poses
+    from hybrid_vio.synthetic.generate import resolve_kitti_timing, simulate_kitti_imu
+    timing, _ = resolve_kitti_timing(None)
+    out = {}
+    for name in seqs:
+        poses = read_kitti_poses(data / "poses" / f"{name}.txt")
+        T_cam_imu = kitti_calibration(name).T_cam_imu
+        R_world_imu = poses[:, :3, :3] @ T_cam_imu[:3, :3]
+        real_rows = scipy.io.loadmat(str(data / "imu" / f"{name}.mat"))["imu_data_interp"]
+        real = pair_disagreement_mrad(R_world_imu, real_rows[:, 3:], timing)
+        entry = {"real": _quantiles(real), "twin": {}}
+        for width in widths:
+            imu, _ = simulate_kitti_imu(poses, T_cam_imu, timing, imu_cfg, np.random.default_rng(int(name)),
+                                        rotation_smoothing_frames=width)
+            twin = pair_disagreement_mrad(R_world_imu, imu.gyro_rad_s, timing)
+            corr = [float(np.corrcoef(real[:, i], twin[:, i])[0, 1]) if len(real) > 2 else float("nan")
+                    for i in range(3)]
+            entry["twin"][str(width)] = {**_quantiles(twin), "stretch_corr": corr}
+        out[name] = entry
+    return out
+
+
+def _quantiles(per_stretch: np.ndarray) -> dict:
+    return {"median_mrad": np.median(per_stretch, axis=0).tolist(),
+            "p90_mrad": np.percentile(per_stretch, 90, axis=0).tolist()}
+
+
+def _print_disagreement(report: dict) -> None:
+    print("per-pair gyro disagreement with the ground truth, mrad, axes x / y / z (median, p90 over 100-pair "
+          "stretches; corr: twin against real over the stretches):")
+    fmt = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    for name, v in report.items():
+        print(f"  {name}: real {fmt(v['real']['median_mrad'])}, p90 {fmt(v['real']['p90_mrad'])}")
+        for width, t in v["twin"].items():
+            print(f"      twin, rotations smoothed {width} frames: {fmt(t['median_mrad'])}, p90 {fmt(t['p90_mrad'])}, "
+                  f"corr {fmt(t['stretch_corr'])}")
+
+
 def main(argv=None) -> int:
+    from hybrid_vio.synthetic.generate import GT_ROTATION_SMOOTHING_FRAMES
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, help="KITTI folder with poses/ and imu/")
     parser.add_argument("--bias-seqs", nargs="+", default=list(TRAINING_WITH_IMU))
     parser.add_argument("--seqs", nargs="+", default=["01", "04", "06", "07"], help="dead-reckoning comparison")
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--disagreement-seqs", nargs="+", default=list(TRAINING_WITH_IMU),
+                        help="part 4's sequences")
+    parser.add_argument("--rotation-smoothing", nargs="+", type=float, default=[0.0, GT_ROTATION_SMOOTHING_FRAMES],
+                        metavar="FRAMES", help="part 4: the twin's rotation-smoothing widths to compare")
+    parser.add_argument("--disagreement-only", action="store_true", help="part 4 only (seconds, not minutes)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     from hybrid_vio.synthetic.config import kitti_oxts_imu
-    held_back = sorted(set(args.bias_seqs + args.seqs) - set(TRAINING_WITH_IMU))
+    used = args.disagreement_seqs + ([] if args.disagreement_only else args.bias_seqs + args.seqs)
+    held_back = sorted(set(used) - set(TRAINING_WITH_IMU))
     if held_back:
         print(f"imu_twin: {' '.join(held_back)} are not training sequences with a real IMU", file=sys.stderr)
         return 2
+    if any(w < 0 for w in args.rotation_smoothing):
+        print("imu_twin: --rotation-smoothing widths must be >= 0 frames", file=sys.stderr)
+        return 2
     data = Path(args.data)
+    twin = kitti_oxts_imu()
+    disagreement = pair_disagreement(data, args.disagreement_seqs, args.rotation_smoothing, twin)
+    if args.disagreement_only:
+        if args.json:
+            print(json.dumps({"pair_disagreement": disagreement}))
+        else:
+            _print_disagreement(disagreement)
+        return 0
     levels = bias_levels(data, args.bias_seqs)
     scales = scale_errors(data, args.bias_seqs)
     scale_mean, scale_spread = pooled_scale_error(scales)
-    twin = kitti_oxts_imu()
     reckoning = dead_reckoning(data, args.seqs, args.seeds, twin)
     report = {"bias": levels, "accel_bias_rms_m_s2": rms_over_sequences(levels, "accel_mean_m_s2"),
               "gyro_bias_rms_rad_s": rms_over_sequences(levels, "gyro_mean_rad_s"),
               "gyro_scale_error": scales, "gyro_scale_error_mean": scale_mean.tolist(),
               "gyro_scale_error_spread": scale_spread.tolist(),
-              "twin": dataclasses.asdict(twin), "dead_reckoning": reckoning}
+              "twin": dataclasses.asdict(twin), "dead_reckoning": reckoning, "pair_disagreement": disagreement}
     if args.json:
         print(json.dumps(report))
         return 0
@@ -159,6 +227,7 @@ def main(argv=None) -> int:
         per = " ".join(f"{t:.2f}" for t, _ in v["twin_per_seed"])
         print(f"  {name}: real {v['real'][0]:.2f} / {v['real'][1]:.3f}   twin {v['twin_mean'][0]:.2f} / "
               f"{v['twin_mean'][1]:.3f}   (t_rel per seed {per})")
+    _print_disagreement(disagreement)
     return 0
 
 

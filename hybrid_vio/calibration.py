@@ -262,6 +262,22 @@ def residual_stats_mrad(datasets: list[GyroWindowData], frame_period_s: float, i
     return np.sqrt(np.mean(res ** 2, axis=0)), np.mean(np.abs(res), axis=0)
 
 
+def pair_disagreement_mrad(R_world_imu: np.ndarray, gyro_rad_s: np.ndarray, timing, stretch_pairs: int = 100,
+                           rows_per_frame: int = 10) -> np.ndarray:
+    """How far the gyro misses the ground truth frame pair by frame pair: RMS (K, 3), mrad, per data-frame axis and
+    per stretch of `stretch_pairs` consecutive pairs, of Log(R_gt_data^T R_gyro) over one frame interval.
+
+    R_world_imu (N, 3, 3): ground-truth orientations in the nominal IMU frame; gyro_rad_s (M, 3): the IMU rows
+    (data frame, rows_per_frame per interval); timing: a `KittiImuTiming` (its clock and rotation correction).
+    Pairs with a window cut off by the rows' ends are left out; K = usable pairs // stretch_pairs.
+    """
+    data = make_window_data("pairs", R_world_imu, gyro_rad_s, rows_per_frame, window_frames=1)
+    r = window_residuals(data, timing.frame_period_s, timing.image_row_offset,
+                         np.asarray(timing.rotation_correction_rad, dtype=float))
+    k = len(r) // stretch_pairs
+    return 1e3 * np.sqrt(np.mean(r[:k * stretch_pairs].reshape(k, stretch_pairs, 3) ** 2, axis=1))
+
+
 # ---------------------------------------------------------------- data in the KITTI odometry layout
 def sequence_window_data(root, seq: str, *, imu_dir=None, rows_per_frame: int = 10,
                          window_frames: int = DEFAULT_WINDOW_FRAMES, max_offset_rows: float = 20.0,

@@ -162,8 +162,9 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
         images = [seq.images.read(k) for k in range(30)]
         assert all(im.std() > 5 and im[32:].std() > 2 for im in images)  # texture in every frame, ground too
         assert not np.array_equal(images[0], images[-1])
-    # the simulated IMU of 03 (noise like KITTI's OXTS: 8.75e-4 rad/s/sqrt(Hz), 0.016 deg per frame) agrees with
-    # its truth as the real KITTI IMU does with its ground truth (0.10 deg per frame on average, data README)
+    # the simulated IMU of 03 agrees with its ground truth no worse than the real KITTI IMU does with its own (0.10
+    # deg per frame on average, data README); it does not follow the ground truth's frame-to-frame jitter either
+    # (tests/test_kitti_twin.py)
     seq = load_kitti_odometry(out, "03")
     R_world_imu = seq.gt.poses[:, :3, :3] @ seq.calib.T_cam_imu[:3, :3]
     errors = []
@@ -171,7 +172,7 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
         R_gt = Rotation.from_matrix(R_world_imu[k].T @ R_world_imu[k + 1])
         R_imu = _gyro_rotation(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1])
         errors.append(np.rad2deg((R_imu.inv() * R_gt).magnitude()))
-    assert np.mean(errors) < 0.05 and np.max(errors) < 0.1
+    assert np.mean(errors) < 0.1 and np.max(errors) < 0.3
 
 
 def test_kitti_motion_with_an_empty_imu_dir_simulates_and_a_missing_calib_file_is_an_error(kitti_dir, tmp_path,

@@ -253,7 +253,8 @@ def kitti_oxts_imu() -> ImuConfig:
     relative poses (`python benchmarks/imu_twin.py`: 0.0064 m/s^2, 14.5 urad/s; the output is bias-compensated).
     Gyro scale-factor error: the window-weighted mean over the training sequences 00-06, 08 of the real gyro's scale
     error against the ground truth, and their spread as the per-sequence sigma (same benchmark). Without it the twin
-    dead-reckoned rotation 4.5-20 times better than the real IMU does.
+    dead-reckoned rotation 4.5-20 times better than the real IMU does. The motion it reads is the ground truth
+    smoothed as the real IMU reads it (`generate._imu_body_motion`).
     """
     return ImuConfig(accel_noise_density=2.5e-3, gyro_noise_density=1.0e-4, accel_bias_random_walk=1.67e-4,
                      gyro_bias_random_walk=2.91e-6, accel_bias_init_sigma=0.0064, gyro_bias_init_sigma=1.45e-5,

@@ -25,6 +25,7 @@ from typing import Callable, Iterator
 import numpy as np
 import scipy.io
 from scipy.ndimage import gaussian_filter1d
+from scipy.spatial.transform import Rotation
 
 from hybrid_vio.config import to_dict
 from hybrid_vio.conventions import make_transform, se3_inverse, so3_exp
@@ -48,7 +49,8 @@ ROWS_PER_FRAME = 10
 R_RENDER_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 T_RENDER_KITTI = make_transform(R_RENDER_KITTI, np.zeros(3))
 KITTI_CAMERA_HEIGHT_M = 1.65
-GT_SMOOTHING_FRAMES = 1.0  # see _imu_body_motion
+GT_POSITION_SMOOTHING_FRAMES = 1.0  # see _imu_body_motion
+GT_ROTATION_SMOOTHING_FRAMES = 0.6  # see _imu_body_motion
 _EXTRINSIC_SEQ = {"kitti_2011_09_30": "05", "kitti_2011_10_03": "00"}
 
 logger = logging.getLogger(__name__)
@@ -388,28 +390,36 @@ def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, 
 
 
 def simulate_kitti_imu(poses_T_world_cam: np.ndarray, T_cam_imu: np.ndarray, timing: KittiImuTiming, imu: ImuConfig,
-                       rng: np.random.Generator) -> tuple[SimulatedImu, np.ndarray]:
+                       rng: np.random.Generator, rotation_smoothing_frames: float = GT_ROTATION_SMOOTHING_FRAMES,
+                       ) -> tuple[SimulatedImu, np.ndarray]:
     """The simulated twin of the KITTI OXTS along ground-truth camera-0 poses (N, 4, 4) (KITTI world): the rows of
     imu/NN.mat ((N-1) * 10 + 1) on the real IMU's clock (`timing`) and in its data frame (T_cam_imu with the timing's
     rotation correction). Returns the simulated IMU (times on the camera clock, from the first row) and gravity (3,)
-    in the KITTI world frame."""
+    in the KITTI world frame. rotation_smoothing_frames: see `_imu_body_motion` (0: the raw ground-truth rotations,
+    for comparisons)."""
     n = len(poses_T_world_cam)
     period = timing.frame_period_s
     t_s = np.arange(n) * period
     T_cam_imu_data = T_cam_imu @ make_transform(so3_exp(np.array(timing.rotation_correction_rad)), np.zeros(3))
     row_t = (np.arange((n - 1) * ROWS_PER_FRAME + 1) - timing.image_row_offset) * (period / ROWS_PER_FRAME)
-    body = _imu_body_motion(t_s, T_RENDER_KITTI @ poses_T_world_cam @ T_cam_imu_data, row_t[0])
+    body = _imu_body_motion(t_s, T_RENDER_KITTI @ poses_T_world_cam @ T_cam_imu_data, row_t[0],
+                            rotation_smoothing_frames)
     g_render = np.array([0.0, 0.0, -imu.gravity_m_s2])
     return simulate_imu(body, row_t, g_render, imu, rng), R_RENDER_KITTI.T @ g_render
 
 
-def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float):
+def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float, rotation_smoothing_frames: float):
     """The motion a simulated IMU follows through ground-truth body poses (K, 4, 4) at t_s, from t_first_s <= t_s[0]
     (IMU rows before the first image: the first frame interval's motion repeated backwards).
 
-    Positions are smoothed with a Gaussian of GT_SMOOTHING_FRAMES frames first: a spline through KITTI's 10 Hz
-    ground truth turns its centimetre jitter into a zigzag acceleration that no real IMU reads (one frame matched
-    the real IMU best: docs/experiments.md). Rotations stay exact (the real gyro agrees with them).
+    KITTI's 10 Hz ground truth jitters from frame to frame, and a real IMU does not read that jitter, so the poses
+    are smoothed first (both widths matched the real IMU of the training sequences: docs/experiments.md):
+    - positions by a Gaussian of GT_POSITION_SMOOTHING_FRAMES frames: a spline through the raw positions turns
+      their centimetre jitter into a zigzag acceleration;
+    - rotations by a Gaussian of rotation_smoothing_frames (GT_ROTATION_SMOOTHING_FRAMES in the twin;
+      `smooth_rotations`): the real gyro
+      disagrees with the raw ground truth by a few tenths of a mrad per frame in roll and pitch, however many
+      frames it integrates over.
     """
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
@@ -418,8 +428,29 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     for _ in range(back):
         before.insert(0, (before[0] if before else T_world_body[0]) @ step)
     T = np.concatenate([np.stack(before), T_world_body]) if before else np.array(T_world_body, dtype=float)
-    T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_SMOOTHING_FRAMES, axis=0, mode="nearest")
+    T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_POSITION_SMOOTHING_FRAMES, axis=0, mode="nearest")
+    T[:, :3, :3] = smooth_rotations(T[:, :3, :3], rotation_smoothing_frames)
     return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s)), T)
+
+
+def smooth_rotations(R: np.ndarray, sigma_frames: float, truncate: float = 4.0) -> np.ndarray:
+    """Rotations (K, 3, 3) smoothed by a Gaussian of sigma_frames samples in each rotation's tangent space:
+    R_k Exp(sum_j w_j Log(R_k^T R_{k+j})), with scipy's `gaussian_filter1d` weights and radius and its "nearest"
+    edges (sigma_frames 0: unchanged). About one fixed axis this is that filter applied to the angle; a
+    constant-rate rotation is unchanged away from the ends."""
+    R = np.asarray(R, dtype=float)
+    if sigma_frames == 0:
+        return R.copy()
+    radius = int(truncate * sigma_frames + 0.5)
+    offsets = np.arange(-radius, radius + 1)
+    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
+    weights /= weights.sum()
+    k = np.arange(len(R))
+    mean_step = np.zeros((len(R), 3))
+    for offset, weight in zip(offsets, weights):
+        other = R[np.clip(k + offset, 0, len(R) - 1)]
+        mean_step += weight * Rotation.from_matrix(np.swapaxes(R, 1, 2) @ other).as_rotvec()
+    return R @ Rotation.from_rotvec(mean_step).as_matrix()
 
 
 def _read_real_imu(path: Path, n_frames: int) -> np.ndarray:
