@@ -177,16 +177,24 @@ def main(argv=None) -> int:
     parser.add_argument("--disagreement-only", action="store_true", help="part 4 only (seconds, not minutes)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    from hybrid_vio.synthetic.config import kitti_oxts_imu
     used = args.disagreement_seqs + ([] if args.disagreement_only else args.bias_seqs + args.seqs)
     held_back = sorted(set(used) - set(TRAINING_WITH_IMU))
     if held_back:
         print(f"imu_twin: {' '.join(held_back)} are not training sequences with a real IMU", file=sys.stderr)
         return 2
-    if any(w < 0 for w in args.rotation_smoothing):
-        print("imu_twin: --rotation-smoothing widths must be >= 0 frames", file=sys.stderr)
+    if not all(np.isfinite(w) and w >= 0 for w in args.rotation_smoothing):
+        print("imu_twin: --rotation-smoothing widths must be finite and >= 0 frames", file=sys.stderr)
         return 2
-    data = Path(args.data)
+    from hybrid_vio.errors import HybridVioError
+    try:
+        return _run(Path(args.data), args)
+    except HybridVioError as err:
+        print(f"imu_twin: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(data: Path, args) -> int:
+    from hybrid_vio.synthetic.config import kitti_oxts_imu
     twin = kitti_oxts_imu()
     disagreement = pair_disagreement(data, args.disagreement_seqs, args.rotation_smoothing, twin)
     if args.disagreement_only:

@@ -65,3 +65,15 @@ def test_a_thread_count_below_one_is_a_usage_error(script, args, tmp_path):
                            "--threads", "0"] + args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--threads must be at least 1, got 0" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("extra, said", [(["--rotation-smoothing", "nan"], "finite and >= 0"),
+                                         (["--rotation-smoothing", "-1"], "finite and >= 0"),
+                                         (["--disagreement-seqs", "09"], "not training sequences"),
+                                         ([], "poses")])
+def test_imu_twin_refuses_bad_widths_held_back_sequences_and_a_missing_folder_in_one_line(extra, said, tmp_path):
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "imu_twin.py"), "--data", str(tmp_path / "none"),
+                           "--disagreement-only", "--disagreement-seqs", "07", *extra],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and said in done.stderr and "Traceback" not in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1

@@ -81,3 +81,27 @@ def test_the_twin_disagrees_with_the_ground_truth_as_much_as_the_real_gyro_does(
     np.testing.assert_allclose(twin[:2], real[:2], rtol=0.25)
     unsmoothed = _per_pair_disagreement_mrad(kitti_dir, "07", _twin_gyro(kitti_dir, "07", rotation_smoothing_frames=0))
     assert np.all(unsmoothed[:2] < 0.4 * real[:2])
+
+
+def test_a_constant_turn_reads_a_constant_gyro_up_to_the_last_row():
+    """Noise-free twin along a constant-rate turn: both smoothings run over poses extrapolated past the ends, so the
+    gyro reads the same rate in every row, the last ones included (with 'nearest' edges the last frames were pulled
+    back by about a sixth of a frame's rotation)."""
+    from hybrid_vio.conventions import se3_exp
+    from hybrid_vio.synthetic.config import ImuConfig
+    quiet = ImuConfig(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
+                      gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0)
+    twist = np.array([0.0, 0.15, 0.0, 0.0, 0.0, 1.0])  # per frame, [rotation, translation] in camera axes: yaw 0.15 rad, forward 1 m
+    poses = np.array([se3_exp(k * twist) for k in range(30)])
+    timing, _ = resolve_kitti_timing(None)
+    imu, _ = simulate_kitti_imu(poses, kitti_calibration("07").T_cam_imu, timing, quiet, np.random.default_rng(0))
+    rate = np.linalg.norm(imu.gyro_rad_s, axis=1)
+    np.testing.assert_allclose(rate, 0.15 / timing.frame_period_s, rtol=1e-6)
+    np.testing.assert_allclose(imu.gyro_rad_s, np.broadcast_to(imu.gyro_rad_s[0], imu.gyro_rad_s.shape), atol=1e-6)
+
+
+def test_the_smoothing_width_must_be_finite_and_not_negative():
+    R = np.tile(np.eye(3), (5, 1, 1))
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="sigma_frames"):
+            smooth_rotations(R, bad)

@@ -172,7 +172,7 @@ def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kit
         R_gt = Rotation.from_matrix(R_world_imu[k].T @ R_world_imu[k + 1])
         R_imu = _gyro_rotation(seq.imu, seq.cam_t_s[k], seq.cam_t_s[k + 1])
         errors.append(np.rad2deg((R_imu.inv() * R_gt).magnitude()))
-    assert np.mean(errors) < 0.1 and np.max(errors) < 0.3
+    assert np.mean(errors) < 0.05 and np.max(errors) < 0.2
 
 
 def test_kitti_motion_with_an_empty_imu_dir_simulates_and_a_missing_calib_file_is_an_error(kitti_dir, tmp_path,

@@ -417,20 +417,32 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     - positions by a Gaussian of GT_POSITION_SMOOTHING_FRAMES frames: a spline through the raw positions turns
       their centimetre jitter into a zigzag acceleration;
     - rotations by a Gaussian of rotation_smoothing_frames (GT_ROTATION_SMOOTHING_FRAMES in the twin;
-      `smooth_rotations`): the real gyro
-      disagrees with the raw ground truth by a few tenths of a mrad per frame in roll and pitch, however many
-      frames it integrates over.
+      `smooth_rotations`): the real gyro disagrees with the raw ground truth by a few tenths of a mrad per frame
+      in roll and pitch, however many frames it integrates over.
+    Both filters run over poses extrapolated past the ends, so that a sequence's first and last frames (or a cut of
+    it) are smoothed as the others are.
     """
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
-    step = se3_inverse(T_world_body[1]) @ T_world_body[0]  # T_b1_b0: one interval backwards
-    before = []
-    for _ in range(back):
-        before.insert(0, (before[0] if before else T_world_body[0]) @ step)
-    T = np.concatenate([np.stack(before), T_world_body]) if before else np.array(T_world_body, dtype=float)
+    # both filters' radius of extrapolated poses at each end, so that neither sees an edge inside the rows
+    edge = int(4.0 * max(GT_POSITION_SMOOTHING_FRAMES, rotation_smoothing_frames) + 0.5)
+    T = _extrapolate(np.array(T_world_body, dtype=float), back + edge, edge)
     T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_POSITION_SMOOTHING_FRAMES, axis=0, mode="nearest")
     T[:, :3, :3] = smooth_rotations(T[:, :3, :3], rotation_smoothing_frames)
-    return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s)), T)
+    return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s)), T[edge:len(T) - edge])
+
+
+def _extrapolate(T: np.ndarray, before: int, after: int) -> np.ndarray:
+    """Poses (K, 4, 4) with `before` poses prepended and `after` appended, each end's interval repeated (in the body
+    frame) as constant motion."""
+    step_back = se3_inverse(T[1]) @ T[0]  # T_b1_b0: one interval backwards
+    step_on = se3_inverse(T[-2]) @ T[-1]
+    head, tail = [T[0]], [T[-1]]
+    for _ in range(before):
+        head.insert(0, head[0] @ step_back)
+    for _ in range(after):
+        tail.append(tail[-1] @ step_on)
+    return np.concatenate([np.array(head[:-1]).reshape(-1, 4, 4), T, np.array(tail[1:]).reshape(-1, 4, 4)])
 
 
 def smooth_rotations(R: np.ndarray, sigma_frames: float, truncate: float = 4.0) -> np.ndarray:
@@ -439,6 +451,8 @@ def smooth_rotations(R: np.ndarray, sigma_frames: float, truncate: float = 4.0) 
     edges (sigma_frames 0: unchanged). About one fixed axis this is that filter applied to the angle; a
     constant-rate rotation is unchanged away from the ends."""
     R = np.asarray(R, dtype=float)
+    if not (np.isfinite(sigma_frames) and sigma_frames >= 0):
+        raise ValueError(f"sigma_frames must be finite and >= 0, got {sigma_frames}")
     if sigma_frames == 0:
         return R.copy()
     radius = int(truncate * sigma_frames + 0.5)
