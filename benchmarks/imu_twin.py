@@ -122,18 +122,17 @@ def dead_reckoning(data: Path, seqs, seeds: int, imu_cfg) -> dict:
 def pair_disagreement(data: Path, seqs, widths, imu_cfg) -> dict:
     """Per sequence: the real gyro's and, per smoothing width, the twin's per-pair disagreement with the ground truth
     (median and 90th percentile over 100-pair stretches (3,), mrad) and the twin's stretch correlation (3,)."""
-    import scipy.io
     from hybrid_vio.calibration import pair_disagreement_mrad
     from hybrid_vio.datasets.kitti import kitti_calibration
     from hybrid_vio.formats import read_kitti_poses
-    from hybrid_vio.synthetic.generate import resolve_kitti_timing, simulate_kitti_imu
+    from hybrid_vio.synthetic.generate import _read_real_imu, resolve_kitti_timing, simulate_kitti_imu
     timing, _ = resolve_kitti_timing(None)
     out = {}
     for name in seqs:
         poses = read_kitti_poses(data / "poses" / f"{name}.txt")
         T_cam_imu = kitti_calibration(name).T_cam_imu
         R_world_imu = poses[:, :3, :3] @ T_cam_imu[:3, :3]
-        real_rows = scipy.io.loadmat(str(data / "imu" / f"{name}.mat"))["imu_data_interp"]
+        real_rows = _read_real_imu(data / "imu" / f"{name}.mat", len(poses))  # checks the rows against the poses
         real = pair_disagreement_mrad(R_world_imu, real_rows[:, 3:], timing)
         entry = {"real": _quantiles(real), "twin": {}}
         for width in widths:

@@ -425,7 +425,7 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
     # both filters' radius of extrapolated poses at each end, so that neither sees an edge inside the rows
-    edge = int(4.0 * max(GT_POSITION_SMOOTHING_FRAMES, rotation_smoothing_frames) + 0.5)
+    edge = _gaussian_radius(max(GT_POSITION_SMOOTHING_FRAMES, rotation_smoothing_frames))
     T = _extrapolate(np.array(T_world_body, dtype=float), back + edge, edge)
     T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_POSITION_SMOOTHING_FRAMES, axis=0, mode="nearest")
     T[:, :3, :3] = smooth_rotations(T[:, :3, :3], rotation_smoothing_frames)
@@ -445,6 +445,12 @@ def _extrapolate(T: np.ndarray, before: int, after: int) -> np.ndarray:
     return np.concatenate([np.array(head[:-1]).reshape(-1, 4, 4), T, np.array(tail[1:]).reshape(-1, 4, 4)])
 
 
+def _gaussian_radius(sigma: float, truncate: float = 4.0) -> int:
+    """Samples on each side of a Gaussian kernel of std sigma, as scipy's `gaussian_filter1d` cuts it (its default
+    truncate)."""
+    return int(truncate * sigma + 0.5)
+
+
 def smooth_rotations(R: np.ndarray, sigma_frames: float, truncate: float = 4.0) -> np.ndarray:
     """Rotations (K, 3, 3) smoothed by a Gaussian of sigma_frames samples in each rotation's tangent space:
     R_k Exp(sum_j w_j Log(R_k^T R_{k+j})), with scipy's `gaussian_filter1d` weights and radius and its "nearest"
@@ -455,7 +461,7 @@ def smooth_rotations(R: np.ndarray, sigma_frames: float, truncate: float = 4.0) 
         raise ValueError(f"sigma_frames must be finite and >= 0, got {sigma_frames}")
     if sigma_frames == 0:
         return R.copy()
-    radius = int(truncate * sigma_frames + 0.5)
+    radius = _gaussian_radius(sigma_frames, truncate)
     offsets = np.arange(-radius, radius + 1)
     weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
     weights /= weights.sum()
