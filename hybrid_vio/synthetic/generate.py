@@ -321,13 +321,22 @@ def _update_generation_json(path: Path, summaries: list[dict], header: dict) -> 
     write_json(path, {**header, "sequences": sorted(kept + summaries, key=lambda s: s["name"])})
 
 
+def world_rngs(cfg: KittiMotionConfig, seq: str, world: int) -> list[np.random.Generator]:
+    """The random generators of world `world` of KITTI sequence `seq`, in the order scene, IMU, faults, image noise,
+    light (and, for world > 0, the world's variation): world 0 draws from seed + int(seq) exactly as a single-world
+    dataset does, world w > 0 from (seed + int(seq), w)."""
+    if world == 0:
+        return _seeds(cfg.seed + int(seq), 5)
+    return [np.random.default_rng(s) for s in np.random.SeedSequence([cfg.seed + int(seq), world]).spawn(6)]
+
+
 def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, imu_dir: Path,
                           timing: KittiImuTiming, cfg: KittiMotionConfig, max_frames: int | None,
                           progress: bool) -> dict:
     """Render world `world` of KITTI sequence `seq` into out (as `world_name(seq, world)`); returns its summary.
 
-    World 0 draws from seed + int(seq) exactly as a single-world dataset does; world w > 0 from (seed + int(seq),
-    w), with conditions and scene settings of `world_conditions`."""
+    Its random draws come from `world_rngs`; a world w > 0 has the conditions and scene settings of
+    `world_conditions`."""
     start = time.perf_counter()
     name = world_name(seq, world)
     poses_path = kitti_root / "poses" / f"{seq}.txt"
@@ -337,13 +346,11 @@ def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, 
     if n < 4:
         raise HybridVioError(f"sequence {seq} needs at least 4 frames, has {n}", path=poses_path)
     poses = poses[:n]
+    r_world, r_imu, r_faults, r_image, r_light, *r_variation = world_rngs(cfg, seq, world)
     if world == 0:
-        r_world, r_imu, r_faults, r_image, r_light = _seeds(cfg.seed + int(seq), 5)
         cond, world_cfg = cfg.conditions, cfg.world
     else:
-        r_world, r_imu, r_faults, r_image, r_light, r_variation = [
-            np.random.default_rng(s) for s in np.random.SeedSequence([cfg.seed + int(seq), world]).spawn(6)]
-        cond, world_cfg = world_conditions(cfg, r_variation)
+        cond, world_cfg = world_conditions(cfg, r_variation[0])
     base = kitti_calibration(seq)
     T_cam_imu = base.T_cam_imu
     mat_path = imu_dir / f"{seq}.mat"
