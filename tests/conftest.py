@@ -6,6 +6,8 @@ reason, when it is absent; under CI (CI=true) a missing data folder is an error 
 """
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import os
 from pathlib import Path
 
@@ -59,3 +61,30 @@ def euroc_clip_copy(tmp_path, euroc_clip_dir) -> Path:
 def pytest_configure(config):
     from hybrid_vio.threads import default_threads, set_threads
     set_threads(default_threads(), torch=True)
+
+
+@dataclasses.dataclass
+class ScriptRun:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def run_benchmark(monkeypatch, capsys):
+    """Run benchmarks/NAME.py's main(args) in this process from folder cwd, as `python benchmarks/NAME.py ARGS` would
+    run there: its exit status (argparse's usage errors included) and what it printed. A new interpreter per call
+    would spend seconds importing torch for what the tests check, the scripts' argument handling. An exception the
+    script does not catch fails the test, as a traceback would."""
+    def run(name: str, args: list[str], cwd: Path) -> ScriptRun:
+        monkeypatch.chdir(cwd)
+        monkeypatch.syspath_prepend(str(REPO_ROOT / "benchmarks"))
+        module = importlib.import_module(name)
+        capsys.readouterr()
+        try:
+            code = module.main([str(a) for a in args])
+        except SystemExit as done:
+            code = done.code if isinstance(done.code, int) else 1
+        out = capsys.readouterr()
+        return ScriptRun(code or 0, out.out, out.err)
+    return run

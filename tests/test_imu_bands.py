@@ -1,7 +1,6 @@
 """benchmarks/imu_bands.py: the band split that decides which part of the real IMU the twin lacks, and its inputs."""
 from __future__ import annotations
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -59,13 +58,11 @@ def test_additions_name_channels_groups_and_a_band():
             parse_addition(bad)
 
 
-def test_the_script_answers_bad_input_in_one_line(tmp_path):
-    script = [sys.executable, str(REPO / "benchmarks" / "imu_bands.py"), "--checkpoint", "ema_vio_kitti_motion.pt",
-              "--data", str(tmp_path)]
-    usage = subprocess.run(script + ["--add", "accel_q:0-1"], cwd=tmp_path, capture_output=True, text=True,
-                           timeout=120)
+def test_the_script_answers_bad_input_in_one_line(tmp_path, run_benchmark):
+    script = ["--checkpoint", "ema_vio_kitti_motion.pt", "--data", tmp_path]
+    usage = run_benchmark("imu_bands", script + ["--add", "accel_q:0-1"], cwd=tmp_path)
     assert usage.returncode == 2 and "unknown channel 'accel_q'" in usage.stderr
-    missing = subprocess.run(script, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    missing = run_benchmark("imu_bands", script, cwd=tmp_path)
     assert "checkpoint not found" not in missing.stderr
     assert missing.returncode == 2 and "07" in missing.stderr and "Traceback" not in missing.stderr
 
