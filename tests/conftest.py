@@ -84,7 +84,7 @@ def run_benchmark(monkeypatch, capsys):
         try:
             code = module.main([str(a) for a in args])
         except SystemExit as done:
-            code = done.code if isinstance(done.code, int) else 1
+            code = done.code if isinstance(done.code, int) or done.code is None else 1  # sys.exit(message): 1
         out = capsys.readouterr()
         return ScriptRun(code or 0, out.out, out.err)
     return run
