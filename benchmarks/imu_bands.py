@@ -4,7 +4,8 @@ The twin stands in for the held-back 09/10 IMU, so the network should meet it as
 takes one sequence rendered with its real IMU (a validation sequence such as 07 of `generate --kitti-motion`) and
 runs the network on the same images with IMU rows that differ:
 - real: the rows of the rendered folder;
-- twin: the simulated IMU exactly as `generate` draws it for that sequence (world 0, `kitti_oxts_imu`);
+- twin: the simulated IMU exactly as `generate` draws it for that sequence (world 0, with the render config of the
+  folder's generation.json and the IMU clock of the sequence's calib.yaml);
 - twin + a band of the real residual: the twin plus the part of (real - noise-free twin) in a frequency band, on
   some channels (--add CHANNELS:LO-HI, e.g. accel_y:0-5.5). The residual is what the real IMU reads that the
   smoothed ground truth does not give; which band of it moves the network's errors from the twin's to the real
@@ -61,7 +62,8 @@ def band_of(x: np.ndarray, rate_hz: float, lo_hz: float, hi_hz: float) -> np.nda
 
 
 def parse_addition(text: str) -> tuple[tuple[str, ...], float, float]:
-    """'accel_y,gyro_z:0-5.5' -> (channels, lo_hz, hi_hz); groups accel, gyro, all; 'inf' for the Nyquist end."""
+    """'accel_y,gyro_z:0-5.5' -> (channels, lo_hz, hi_hz); groups accel, gyro, all; 'inf' for the Nyquist end
+    (plain decimals: the '-' separates the two)."""
     try:
         names, band = text.split(":")
         lo, hi = (float(v) for v in band.split("-"))
@@ -78,42 +80,59 @@ def parse_addition(text: str) -> tuple[tuple[str, ...], float, float]:
     return tuple(dict.fromkeys(channels)), lo, hi
 
 
+def dataset_twin(data: Path, seq: str):
+    """(KittiMotionConfig, KittiImuTiming) with which `generate --kitti-motion` made data: the config in
+    data/generation.json (its defaults where that file is missing) and the IMU clock in the sequence's calib.yaml."""
+    import json as json_module
+    from hybrid_vio.config import from_dict
+    from hybrid_vio.datasets.kitti import read_sequence_calib
+    from hybrid_vio.synthetic.config import KittiMotionConfig
+    generation = data / "generation.json"
+    cfg = KittiMotionConfig()
+    if generation.is_file():
+        header = json_module.loads(generation.read_text())
+        if header.get("source") == "kitti-motion":
+            cfg = from_dict(header["config"], KittiMotionConfig, source=str(generation))
+    return cfg, read_sequence_calib(data / "sequences" / seq / "calib.yaml").imu_timing
+
+
 def twin_rows(data: Path, seq: str, noise: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The twin IMU rows ((N-1) * 10 + 1, 6) of sequence seq as `generate --kitti-motion` draws them (world 0,
-    default config), or without noise, bias and scale error; and gravity (3,) in the KITTI world frame."""
+    """The twin IMU rows ((N-1) * 10 + 1, 6) of sequence seq of data as `generate --kitti-motion` draws them (world
+    0, `dataset_twin`), or without noise, bias and scale error; and gravity (3,) in the KITTI world frame."""
     from hybrid_vio.datasets.kitti import kitti_calibration
     from hybrid_vio.formats import read_kitti_poses
-    from hybrid_vio.synthetic.config import KittiMotionConfig
-    from hybrid_vio.synthetic.generate import resolve_kitti_timing, simulate_kitti_imu, world_rngs
-    cfg = KittiMotionConfig()
+    from hybrid_vio.synthetic.generate import simulate_kitti_imu, world_rngs
+    cfg, timing = dataset_twin(data, seq)
     poses = read_kitti_poses(data / "poses" / f"{seq}.txt")
-    timing, _ = resolve_kitti_timing(None)
-    imu_cfg = cfg.imu if noise else dataclasses.replace(
-        cfg.imu, accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
-        gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0,
-        gyro_scale_error=(0.0, 0.0, 0.0), gyro_scale_error_sigma=(0.0, 0.0, 0.0))
+    imu_cfg = cfg.imu if noise else cfg.imu.without_errors()
     imu, gravity = simulate_kitti_imu(poses, kitti_calibration(seq).T_cam_imu, timing, imu_cfg,
                                       world_rngs(cfg, seq, 0)[1])
     return imu.rows(), gravity
 
 
-def variant_rows(data: Path, seq: str, additions: list[str]) -> dict[str, np.ndarray]:
+def variant_rows(data: Path, seq: str, additions: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """IMU rows per variant name: real, twin, and twin + each addition's (`parse_addition`) band of the real
-    residual."""
-    from hybrid_vio.synthetic.generate import _read_real_imu, resolve_kitti_timing
-    timing, _ = resolve_kitti_timing(None)
+    residual; and the twin's gravity (3,), KITTI world frame."""
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.synthetic.generate import _read_real_imu
+    _, timing = dataset_twin(data, seq)
     twin, _ = twin_rows(data, seq, noise=True)
-    real = _read_real_imu(data / "imu" / f"{seq}.mat", (len(twin) - 1) // timing.rows_per_frame + 1)
-    residual = real - twin_rows(data, seq, noise=False)[0]
+    clean, gravity = twin_rows(data, seq, noise=False)
+    n_frames = (len(twin) - 1) // timing.rows_per_frame + 1
+    real = _read_real_imu(data / "imu" / f"{seq}.mat", n_frames)
     rate = timing.rows_per_frame / timing.frame_period_s
     out = {"real": real, "twin": twin}
-    for text in additions:
+    for text in dict.fromkeys(additions):  # a repeated --add once
         channels, lo, hi = parse_addition(text)
         columns = [CHANNELS.index(c) for c in channels]
+        try:
+            band = band_of((real - clean)[:, columns], rate, lo, hi)
+        except ValueError as err:
+            raise HybridVioError(f"--add {text}: {err}") from None
         rows = twin.copy()
-        rows[:, columns] += band_of(residual[:, columns], rate, lo, hi)
+        rows[:, columns] += band
         out[f"twin + real {text.split(':')[0]} {lo:g}-{hi:g} Hz"] = rows
-    return out
+    return out, gravity
 
 
 def _variant_folder(data: Path, seq: str, rows: np.ndarray, gravity: np.ndarray, folder: Path) -> Path:
@@ -182,9 +201,8 @@ def _run(data: Path, seq: str, additions, args) -> int:
     check_sequences_exist(data, [seq], path=data)
     if imu_source(data, seq) != "real":
         raise HybridVioError(f"sequence {seq} has no real IMU here (imu_source: {imu_source(data, seq)})", path=data)
+    rows, gravity = variant_rows(data, seq, additions)
     net = load_network(args.checkpoint)
-    rows = variant_rows(data, seq, additions)
-    _, gravity = twin_rows(data, seq, noise=False)
     report = {"real": network_errors(net, data, seq)}
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, variant) in enumerate(rows.items()):

@@ -71,20 +71,39 @@ class ScriptRun:
 
 
 @pytest.fixture
-def run_benchmark(monkeypatch, capsys):
+def run_benchmark(monkeypatch, capsys, caplog):
     """Run benchmarks/NAME.py's main(args) in this process from folder cwd, as `python benchmarks/NAME.py ARGS` would
-    run there: its exit status (argparse's usage errors included) and what it printed. A new interpreter per call
-    would spend seconds importing torch for what the tests check, the scripts' argument handling. An exception the
-    script does not catch fails the test, as a traceback would."""
+    run there: its exit status (argparse's usage errors included) and what it printed, with the warnings and the
+    log records of WARNING and above that a terminal would show added to stderr. A new interpreter per call would
+    spend seconds importing torch for what the tests check, the scripts' argument handling. An exception the
+    script does not catch fails the test, as a traceback would. The thread settings that a script makes (torch's
+    and the environment's) are undone afterwards."""
+    import logging
+    import warnings
+
+    import torch
+    threads, environ = torch.get_num_threads(), dict(os.environ)
+
     def run(name: str, args: list[str], cwd: Path) -> ScriptRun:
         monkeypatch.chdir(cwd)
         monkeypatch.syspath_prepend(str(REPO_ROOT / "benchmarks"))
         module = importlib.import_module(name)
         capsys.readouterr()
-        try:
-            code = module.main([str(a) for a in args])
-        except SystemExit as done:
-            code = done.code if isinstance(done.code, int) or done.code is None else 1  # sys.exit(message): 1
+        caplog.clear()
+        message = ""
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                code = module.main([str(a) for a in args])
+            except SystemExit as done:
+                code = done.code if isinstance(done.code, int) or done.code is None else 1
+                message = "" if isinstance(done.code, int) or done.code is None else f"{done.code}\n"
         out = capsys.readouterr()
-        return ScriptRun(code or 0, out.out, out.err)
-    return run
+        shown = [f"{r.levelname}: {r.getMessage()}" for r in caplog.records if r.levelno >= logging.WARNING]
+        shown += [f"{w.category.__name__}: {w.message}" for w in caught]
+        return ScriptRun(code or 0, out.out, out.err + message + "".join(line + "\n" for line in shown))
+
+    yield run
+    torch.set_num_threads(threads)
+    os.environ.clear()
+    os.environ.update(environ)

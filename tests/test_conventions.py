@@ -76,6 +76,19 @@ def test_euler_right_jacobian_against_finite_differences():
         np.testing.assert_allclose(cv.euler_right_jacobian(psi), numeric, atol=1e-8)
 
 
+def _se3_log_many(T: np.ndarray) -> np.ndarray:
+    """SE(3) logs (K, 6), [rotation, translation], of K transforms (K, 4, 4) with nonzero rotations: scipy's rotation
+    vector and the closed-form inverse of the left Jacobian (an implementation independent of conventions')."""
+    w = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    theta = np.linalg.norm(w, axis=1)[:, None, None]
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W -= np.swapaxes(W, 1, 2)
+    c = (1.0 - theta * np.sin(theta) / (2.0 * (1.0 - np.cos(theta)))) / theta ** 2
+    V_inv = np.eye(3) - 0.5 * W + c * W @ W
+    return np.concatenate([w, np.einsum("kij,kj->ki", V_inv, T[:, :3, 3])], axis=1)
+
+
 def test_pose6_covariance_to_tangent_by_monte_carlo():
     pose6 = np.array([1.0, -0.2, 3.0, 0.05, 0.4, -0.1])
     sigma = np.array([0.02, 0.01, 0.05, 0.01, 0.02, 0.005])
@@ -83,7 +96,9 @@ def test_pose6_covariance_to_tangent_by_monte_carlo():
     predicted = cv.pose6_cov_to_tangent_cov(pose6, cov6)
     T_inv = np.linalg.inv(cv.pose6_to_matrix(pose6))
     samples = pose6 + RNG.normal(size=(20000, 6)) * sigma
-    xi = np.array([cv.se3_log(T_inv @ cv.pose6_to_matrix(s)) for s in samples])
+    xi = _se3_log_many(T_inv @ cv.pose6_to_matrix(samples))
+    for k in range(5):  # the batch log is the one of conventions (and of gtsam.Pose3.Logmap)
+        np.testing.assert_allclose(xi[k], cv.se3_log(T_inv @ cv.pose6_to_matrix(samples[k])), atol=1e-10)
     np.testing.assert_allclose(np.cov(xi.T), predicted, atol=3e-5 * 0.05 + 0.03 * np.abs(predicted).max())
 
 

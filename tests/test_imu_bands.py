@@ -64,7 +64,26 @@ def test_the_script_answers_bad_input_in_one_line(tmp_path, run_benchmark):
     assert usage.returncode == 2 and "unknown channel 'accel_q'" in usage.stderr
     missing = run_benchmark("imu_bands", script, cwd=tmp_path)
     assert "checkpoint not found" not in missing.stderr
-    assert missing.returncode == 2 and "07" in missing.stderr and "Traceback" not in missing.stderr
+    assert missing.returncode == 2 and "sequence 07 is not in" in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
+
+
+def test_a_band_above_the_nyquist_frequency_is_one_line_before_the_network_loads(kitti_dir, tmp_path, run_benchmark):
+    from hybrid_vio.synthetic.generate import generate_kitti_motion
+    generate_kitti_motion(kitti_dir, ["07"], tmp_path / "data", max_frames=12, progress=False)  # its real IMU
+    done = run_benchmark("imu_bands", ["--checkpoint", "no_such.pt", "--data", tmp_path / "data", "--add",
+                                       "accel_y:50-60"], cwd=tmp_path)
+    assert done.returncode == 2 and "--add accel_y:50-60" in done.stderr and "Nyquist" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_the_script_runs_as_a_command(tmp_path):
+    """One run as README's command line runs it (a new interpreter, the script's own import path set-up)."""
+    import subprocess
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "imu_bands.py"), "--checkpoint",
+                           "ema_vio_kitti_motion.pt", "--data", str(tmp_path), "--add", "accel_q:0-1"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "unknown channel 'accel_q'" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_the_twin_variant_is_the_imu_that_generate_writes(kitti_dir, tmp_path):

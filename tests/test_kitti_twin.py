@@ -89,8 +89,7 @@ def test_a_constant_turn_reads_a_constant_gyro_up_to_the_last_row():
     back by about a sixth of a frame's rotation)."""
     from hybrid_vio.conventions import se3_exp
     from hybrid_vio.synthetic.config import ImuConfig
-    quiet = ImuConfig(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
-                      gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0)
+    quiet = ImuConfig().without_errors()
     twist = np.array([0.0, 0.15, 0.0, 0.0, 0.0, 1.0])  # per frame, [rotation, translation] in camera axes: yaw 0.15 rad, forward 1 m
     poses = np.array([se3_exp(k * twist) for k in range(30)])
     timing, _ = resolve_kitti_timing(None)

@@ -1,4 +1,6 @@
 """IMU simulation: gtsam preintegration of noise-free samples reproduces the motion; closed forms; noise statistics."""
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -133,15 +135,15 @@ def test_gyro_scale_error_multiplies_the_true_rate_and_is_drawn_once_per_sequenc
     yaw = omega * tk
     T = make_transform(Rotation.from_euler("z", yaw[:, None]).as_matrix(),
                        np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), np.zeros_like(yaw)], axis=1))
-    quiet = dict(accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
-                 gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0)
+    quiet = ImuConfig().without_errors()
     t = np.linspace(5.0, 15.0, 101)
-    fixed = ImuConfig(**quiet, gyro_scale_error=(0.01, -0.02, 0.003))
-    imu = simulate_imu(SplineMotion(tk, T), t, G_WORLD, fixed, np.random.default_rng(0))
+    fixed = dataclasses.replace(quiet, gyro_scale_error=(0.01, -0.02, 0.003))
+    motion = SplineMotion(tk, T)
+    imu = simulate_imu(motion, t, G_WORLD, fixed, np.random.default_rng(0))
     assert np.allclose(imu.gyro_rad_s, [0.0, 0.0, 1.003 * omega], atol=1e-6)
     np.testing.assert_allclose(imu.gyro_scale_error, [0.01, -0.02, 0.003])
-    varying = ImuConfig(**quiet, gyro_scale_error=(0.0, 0.0, 0.002), gyro_scale_error_sigma=(0.0, 0.0, 0.004))
-    draws = np.array([simulate_imu(SplineMotion(tk, T), t, G_WORLD, varying, np.random.default_rng(s)).gyro_scale_error
+    varying = dataclasses.replace(quiet, gyro_scale_error=(0.0, 0.0, 0.002), gyro_scale_error_sigma=(0.0, 0.0, 0.004))
+    draws = np.array([simulate_imu(motion, t, G_WORLD, varying, np.random.default_rng(s)).gyro_scale_error
                       for s in range(400)])
     assert draws[:, 2].mean() == pytest.approx(0.002, abs=3 * 0.004 / np.sqrt(400))
     assert draws[:, 2].std() == pytest.approx(0.004, rel=0.15)

@@ -5,7 +5,7 @@ its sequences, and a list of sequences, each with its own seed, motion and condi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 
@@ -87,6 +87,12 @@ class ImuConfig:
             for v in getattr(self, name):
                 _check_range(name, v, lo, 0.2)
         _check_range("gravity_m_s2", self.gravity_m_s2, 9.7, 9.9)
+
+    def without_errors(self) -> ImuConfig:
+        """This IMU without noise, bias or scale-factor error: it reads the motion exactly (same gravity)."""
+        return replace(self, accel_noise_density=0.0, gyro_noise_density=0.0, accel_bias_random_walk=0.0,
+                       gyro_bias_random_walk=0.0, accel_bias_init_sigma=0.0, gyro_bias_init_sigma=0.0,
+                       gyro_scale_error=(0.0, 0.0, 0.0), gyro_scale_error_sigma=(0.0, 0.0, 0.0))
 
 
 @dataclass(frozen=True)
