@@ -34,6 +34,8 @@ for path in (REPO, REPO / "benchmarks"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 
+from covariance_analysis import COMPONENTS, analyse  # noqa: E402
+
 CHANNELS = ("accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z")  # columns of imu/NN.mat, IMU frame
 CHANNEL_GROUPS = {"accel": CHANNELS[:3], "gyro": CHANNELS[3:], "all": CHANNELS}
 FILTER_ORDER = 4
@@ -83,31 +85,31 @@ def parse_addition(text: str) -> tuple[tuple[str, ...], float, float]:
 def dataset_twin(data: Path, seq: str):
     """(KittiMotionConfig, KittiImuTiming) with which `generate --kitti-motion` made data: the config in
     data/generation.json (its defaults where that file is missing) and the IMU clock in the sequence's calib.yaml."""
-    import json as json_module
     from hybrid_vio.config import from_dict
     from hybrid_vio.datasets.kitti import read_sequence_calib
     from hybrid_vio.synthetic.config import KittiMotionConfig
     generation = data / "generation.json"
     cfg = KittiMotionConfig()
     if generation.is_file():
-        header = json_module.loads(generation.read_text())
+        header = json.loads(generation.read_text())
         if header.get("source") == "kitti-motion":
             cfg = from_dict(header["config"], KittiMotionConfig, source=str(generation))
     return cfg, read_sequence_calib(data / "sequences" / seq / "calib.yaml").imu_timing
 
 
-def twin_rows(data: Path, seq: str, noise: bool) -> tuple[np.ndarray, np.ndarray]:
+def twin_rows(data: Path, seq: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The twin IMU rows ((N-1) * 10 + 1, 6) of sequence seq of data as `generate --kitti-motion` draws them (world
-    0, `dataset_twin`), or without noise, bias and scale error; and gravity (3,) in the KITTI world frame."""
+    0, `dataset_twin`), the same rows without noise, bias and scale error, and gravity (3,) in the KITTI world
+    frame."""
     from hybrid_vio.datasets.kitti import kitti_calibration
     from hybrid_vio.formats import read_kitti_poses
     from hybrid_vio.synthetic.generate import simulate_kitti_imu, world_rngs
     cfg, timing = dataset_twin(data, seq)
     poses = read_kitti_poses(data / "poses" / f"{seq}.txt")
-    imu_cfg = cfg.imu if noise else cfg.imu.without_errors()
-    imu, gravity = simulate_kitti_imu(poses, kitti_calibration(seq).T_cam_imu, timing, imu_cfg,
-                                      world_rngs(cfg, seq, 0)[1])
-    return imu.rows(), gravity
+    T_cam_imu = kitti_calibration(seq).T_cam_imu
+    twin, _ = simulate_kitti_imu(poses, T_cam_imu, timing, cfg.imu, world_rngs(cfg, seq, 0)[1])
+    clean, gravity = simulate_kitti_imu(poses, T_cam_imu, timing, cfg.imu.without_errors(), world_rngs(cfg, seq, 0)[1])
+    return twin.rows(), clean.rows(), gravity
 
 
 def variant_rows(data: Path, seq: str, additions: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -116,8 +118,7 @@ def variant_rows(data: Path, seq: str, additions: list[str]) -> tuple[dict[str, 
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.synthetic.generate import _read_real_imu
     _, timing = dataset_twin(data, seq)
-    twin, _ = twin_rows(data, seq, noise=True)
-    clean, gravity = twin_rows(data, seq, noise=False)
+    twin, clean, gravity = twin_rows(data, seq)
     n_frames = (len(twin) - 1) // timing.rows_per_frame + 1
     real = _read_real_imu(data / "imu" / f"{seq}.mat", n_frames)
     rate = timing.rows_per_frame / timing.frame_period_s
@@ -159,7 +160,6 @@ def _variant_folder(data: Path, seq: str, rows: np.ndarray, gravity: np.ndarray,
 
 def network_errors(net, folder: Path, seq: str) -> dict:
     """`covariance_analysis.analyse` of the network on sequence seq of folder."""
-    from covariance_analysis import analyse
     from hybrid_vio.conventions import matrix_to_pose6
     from hybrid_vio.inference import predict_pairs
     from hybrid_vio.training import load_sequences
@@ -199,8 +199,9 @@ def _run(data: Path, seq: str, additions, args) -> int:
     from hybrid_vio.datasets.kitti import check_sequences_exist, imu_source
     from hybrid_vio.errors import HybridVioError
     check_sequences_exist(data, [seq], path=data)
-    if imu_source(data, seq) != "real":
-        raise HybridVioError(f"sequence {seq} has no real IMU here (imu_source: {imu_source(data, seq)})", path=data)
+    source = imu_source(data, seq)
+    if source != "real":
+        raise HybridVioError(f"sequence {seq} has no real IMU here (imu_source: {source})", path=data)
     rows, gravity = variant_rows(data, seq, additions)
     net = load_network(args.checkpoint)
     report = {"real": network_errors(net, data, seq)}
@@ -214,7 +215,7 @@ def _run(data: Path, seq: str, additions, args) -> int:
         return 0
     print(f"sequence {seq}, the same images; network errors with each IMU (camera frame; t in m, r in rad):")
     print(f"  {'IMU':44s} {'in 95%':>7s} {'scale95':>8s} {'slope':>6s}" + "".join(
-        f" {'rms ' + c:>9s}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")))
+        f" {'rms ' + c:>9s}" for c in COMPONENTS))
     for name, r in report.items():
         print(f"  {name:44s} {100 * r['share_in_95_ellipse']:6.1f}% {r['scale_for_95']:8.2f} "
               f"{r['forward_fit']['slope']:+6.2f}" + "".join(f" {x:9.3g}" for x in r["rms_error"]))

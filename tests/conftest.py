@@ -95,9 +95,9 @@ def run_benchmark(monkeypatch, capsys, caplog):
             warnings.simplefilter("always")
             try:
                 code = module.main([str(a) for a in args])
-            except SystemExit as done:
-                code = done.code if isinstance(done.code, int) or done.code is None else 1
-                message = "" if isinstance(done.code, int) or done.code is None else f"{done.code}\n"
+            except SystemExit as done:  # sys.exit(message) prints the message and exits with 1
+                plain = done.code is None or isinstance(done.code, int)
+                code, message = (done.code, "") if plain else (1, f"{done.code}\n")
         out = capsys.readouterr()
         shown = [f"{r.levelname}: {r.getMessage()}" for r in caplog.records if r.levelno >= logging.WARNING]
         shown += [f"{w.category.__name__}: {w.message}" for w in caught]

@@ -97,9 +97,8 @@ def test_the_twin_variant_is_the_imu_that_generate_writes(kitti_dir, tmp_path):
     generate_kitti_motion(kitti_dir, ["07"], tmp_path / "data", imu_dir=tmp_path / "no_imu", max_frames=12,
                           progress=False)
     written = scipy.io.loadmat(str(tmp_path / "data" / "imu" / "07.mat"))["imu_data_interp"]
-    twin, _ = twin_rows(tmp_path / "data", "07", noise=True)
+    twin, clean, gravity = twin_rows(tmp_path / "data", "07")
     np.testing.assert_array_equal(twin, written)
-    clean, gravity = twin_rows(tmp_path / "data", "07", noise=False)
     assert KittiMotionConfig().imu == kitti_oxts_imu()
     accel_sigma = kitti_oxts_imu().accel_noise_density * np.sqrt(96.0)
     assert 0.5 * accel_sigma < np.std(twin[:, :3] - clean[:, :3]) < 2.0 * accel_sigma
