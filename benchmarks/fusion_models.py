@@ -63,7 +63,7 @@ def main(argv=None) -> int:
         for row in rows:
             result = evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True)
             out.append({"name": row["name"], "validation": {k: row.get(k) for k in (
-                "t_rel_pct", "r_rel_deg_per_100m", "score", "network_errors_in_95_ellipse",
+                "t_rel_pct", "r_rel_deg_per_100m", "step_error_pct", "score", "network_errors_in_95_ellipse",
                 "graph_relative_in_95_ellipse")}, "evaluated": result})
     except HybridVioError as err:
         print(f"fusion_models: {err}", file=sys.stderr)
@@ -72,16 +72,19 @@ def main(argv=None) -> int:
         print(json.dumps(out))
         return 0
     seqs = list(out[0]["evaluated"]["per_seq"])
-    header = f"{'model':<26}{'val t_rel':>10}{'val r_rel':>10}" + "".join(
-        f"{s + ' t_rel':>10}{s + ' r_rel':>10}" for s in seqs) + f"{'net in 95%':>12}{'graph 1 s in 95%':>18}"
+    header = f"{'model':<26}{'val t_rel':>10}{'val r_rel':>10}{'val step':>10}" + "".join(
+        f"{s + ' t_rel':>10}{s + ' r_rel':>10}{s + ' step':>10}" for s in seqs) + f"{'net in 95%':>12}{'graph 1 s in 95%':>18}"
     print(header)
     for r in out:
         v, e = r["validation"], r["evaluated"]
-        print(f"{r['name']:<26}{v['t_rel_pct']:>10.3f}{v['r_rel_deg_per_100m']:>10.3f}" + "".join(
-            f"{e['per_seq'][s]['t_rel_pct']:>10.3f}{e['per_seq'][s]['r_rel_deg_per_100m']:>10.3f}" for s in seqs)
+        val_step = "-" if v["step_error_pct"] is None else f"{v['step_error_pct']:.3f}"  # older tables lack it
+        print(f"{r['name']:<26}{v['t_rel_pct']:>10.3f}{v['r_rel_deg_per_100m']:>10.3f}{val_step:>10}" + "".join(
+            f"{e['per_seq'][s]['t_rel_pct']:>10.3f}{e['per_seq'][s]['r_rel_deg_per_100m']:>10.3f}"
+            f"{e['per_seq'][s]['step_error_pct']:>10.3f}" for s in seqs)
             + f"{100 * e['network_errors_in_95_ellipse']:>11.1f}%{100 * e['graph_relative_in_95_ellipse']:>17.1f}%")
     print(f"first row: the model fit-fusion chose (best validation score among the robust candidates); evaluated "
-          f"on {' '.join(seqs)} of {args.data}: fused online devkit t_rel % / r_rel deg/100 m")
+          f"on {' '.join(seqs)} of {args.data}: fused online devkit t_rel % / r_rel deg/100 m / step error % "
+          f"(frame-to-frame translation error over the distance per frame)")
     return 0
 
 

@@ -5,7 +5,10 @@ step of `hybrid-vio train`).
    (`cache_network_outputs`): its relative pose and variance per frame pair.
 2. The fused graph is replayed from these cached outputs under every candidate noise model (`ReplaySource`: seconds
    per sequence instead of minutes), and each candidate is scored on the fused online trajectory: the devkit t_rel
-   (%) plus r_rel (deg/100 m), all validation segments pooled as the devkit pools them.
+   (%) plus r_rel (deg/100 m), all validation segments pooled as the devkit pools them, plus its step error (%): the
+   RMS translation error of its frame-to-frame motion over the mean distance per frame, all validation pairs
+   pooled (`metrics.step_error_pct`). Without it a model that gives up the network's forward translation wins on
+   drift while its online steps are off by a quarter of the motion on a fast road (docs/experiments.md).
 3. The candidates (`candidate_models`): the per-frame calibration (baseline); independent factors inflated by
    (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
    per-group scales, translation across the optical axis (t_x, t_y) x translation along it (t_z: the network's
@@ -46,6 +49,7 @@ CONSISTENCY_LAG_FRAMES = 10
 ROBUSTNESS_JITTER_S = 0.010  # the fault suite's 10 ms timestamp jitter
 ROBUSTNESS_MAX_RATIO = 2.0  # the fault suite's ok: t_rel within 2x the clean run's
 ROBUSTNESS_SEED = 0
+SCORE = "t_rel_pct + r_rel_deg_per_100m + step_error_pct"
 
 
 # ---------------------------------------------------------------- validation sequences and their record
@@ -133,18 +137,22 @@ def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consis
     1 s relative-motion consistency."""
     from scipy.stats import chi2
 
-    from hybrid_vio.metrics import KittiSegmentErrors, kitti_relative_errors
+    from hybrid_vio.metrics import KittiSegmentErrors, frame_step_errors, kitti_relative_errors, step_error_pct
     from hybrid_vio.pipeline import run_sequence
     from hybrid_vio.uncertainty import RelativeMotionConsistency, pose6_errors
     lengths = segment_lengths(cached)
-    parts, per_seq, nees, relative = [], {}, [], []
+    parts, per_seq, nees, relative, steps, distances = [], {}, [], [], [], []
     for c in cached:
         check = RelativeMotionConsistency(c.seq, CONSISTENCY_LAG_FRAMES) if consistency else None
         result = run_sequence(c.seq, "fused", graph_config=c.graph_config, source=ReplaySource(c.pose6, c.var),
                               fusion_noise=model, on_frame=check)
         errors = kitti_relative_errors(c.seq.gt, result.trajectory, lengths)
         parts.append(errors)
+        step, distance = frame_step_errors(c.seq.gt, result.trajectory)
+        steps.append(step)
+        distances.append(distance)
         per_seq[c.seq.name] = {"t_rel_pct": errors.t_rel_pct, "r_rel_deg_per_100m": errors.r_rel_deg_per_100m,
+                               "step_error_pct": step_error_pct(step, distance),
                                "segments": errors.segments, "gated": result.stats["gated"]}
         err = pose6_errors(c.pose6, c.seq.gt)
         ok = np.isfinite(err).all(axis=1)
@@ -152,10 +160,11 @@ def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consis
         if check is not None:
             relative.append(check.nees)
     pooled = KittiSegmentErrors.concatenate(parts)
+    step = step_error_pct(np.concatenate(steps), np.concatenate(distances))
     out = {"model": model.to_dict(), "name": model.name, "segment_lengths_m": list(lengths),
            "t_rel_pct": pooled.t_rel_pct,
-           "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m,
-           "score": pooled.t_rel_pct + pooled.r_rel_deg_per_100m, "per_seq": per_seq,
+           "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m, "step_error_pct": step,
+           "score": pooled.t_rel_pct + pooled.r_rel_deg_per_100m + step, "per_seq": per_seq,
            "network_errors_in_95_ellipse": float(np.mean(np.concatenate(nees) <= chi2.ppf(0.95, 6)))}
     if consistency:
         all_nees = np.concatenate(relative)
@@ -334,16 +343,19 @@ def _worker_evaluate(model: FusionNoiseModel) -> dict:
 
 
 def format_table(table: list[dict]) -> str:
-    lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'score':>9}{'jitter t_rel':>14}{'net in 95%':>12}"
+    lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'step %':>9}{'score':>9}{'jitter t_rel':>14}{'net in 95%':>12}"
              f"{'graph 1 s in 95%':>18}"]
     for row in table:
         graph = row.get("graph_relative_in_95_ellipse")
         jitter = row.get("jitter_t_rel_pct")
         jitter_text = "-" if jitter is None else f"{jitter:.3f}" + ("" if row.get("robust", True) else " !")
+        step = row.get("step_error_pct")  # tables stored before the score had it
         lines.append(f"{row['name']:<28}{row['t_rel_pct']:>9.3f}{row['r_rel_deg_per_100m']:>9.3f}"
-                     f"{row['score']:>9.3f}{jitter_text:>14}{100 * row['network_errors_in_95_ellipse']:>11.1f}%"
+                     + (f"{step:>9.3f}" if step is not None else f"{'-':>9}")
+                     + f"{row['score']:>9.3f}{jitter_text:>14}{100 * row['network_errors_in_95_ellipse']:>11.1f}%"
                      + (f"{100 * graph:>17.1f}%" if graph is not None else f"{'-':>18}"))
-    lines.append("fused online, validation segments pooled; score = t_rel % + r_rel deg/100 m (lower is better); "
+    lines.append("fused online, validation segments pooled; step % = RMS frame-to-frame translation error over the "
+                 "mean distance per frame; score = t_rel % + r_rel deg/100 m + step % (lower is better); "
                  "jitter t_rel = t_rel with the camera stamps jittered by 10 ms, ! = fragile (over 2x the clean "
                  "t_rel: not chosen); net in 95% = share of the network's errors inside the 95% ellipse of the "
                  "variance the model implies; graph 1 s = share of 10-frame relative motions inside the graph's 95% ellipse")
@@ -372,7 +384,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
     net = load_network(checkpoint)
     best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid, jobs)
     ckpt.update(fusion_noise=best.to_dict(), validation=record,
-                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": "t_rel_pct + r_rel_deg_per_100m",
+                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": SCORE,
                             "robustness": f"jitter_t_rel_pct <= {ROBUSTNESS_MAX_RATIO:g} x t_rel_pct",
                             "table": table})
     save_checkpoint(Path(out) if out is not None else checkpoint,

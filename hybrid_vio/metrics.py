@@ -162,6 +162,23 @@ def rpe(gt: Trajectory, est: Trajectory, delta: float = 1, unit: str = "frames",
     return RpeResult(float(np.sqrt(np.mean(trans ** 2))), float(np.sqrt(np.mean(rot ** 2))), len(pairs))
 
 
+def frame_step_errors(gt: Trajectory, est: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """Per consecutive frame pair (N-1,): the translation error (m) of the estimate's relative pose, as `rpe` over
+    one frame, and the ground-truth distance (m) between the two frames. NaN where either pose is missing."""
+    _check_same_length(gt, est)
+    E = se3_inverse(gt.relative()) @ est.relative()
+    return np.linalg.norm(E[:, :3, 3], axis=1), np.linalg.norm(np.diff(gt.positions, axis=0), axis=1)
+
+
+def step_error_pct(errors_m: np.ndarray, distances_m: np.ndarray) -> float:
+    """The local counterpart of t_rel: RMS of per-frame translation errors (m) over the mean distance per frame, in
+    %, pairs with a finite error only (pool several trajectories by concatenating their `frame_step_errors`)."""
+    ok = np.isfinite(errors_m) & np.isfinite(distances_m)
+    if not ok.any() or distances_m[ok].mean() <= 0:
+        return float("nan")
+    return float(100.0 * np.sqrt(np.mean(errors_m[ok] ** 2)) / distances_m[ok].mean())
+
+
 def _rpe_pairs(gt: Trajectory, delta: float, unit: str, all_pairs: bool) -> list[tuple[int, int]]:
     n = len(gt)
     if unit == "frames":
@@ -206,6 +223,7 @@ class EvaluationSummary:
     ate_sim3_m: float
     rpe_trans_m: float
     rpe_rot_deg: float
+    step_error_pct: float
     hpe_m: float
     path_length_m: float
     per_length: dict = field(default_factory=dict)
@@ -223,7 +241,7 @@ def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2) -> Evaluat
     return EvaluationSummary(
         t_rel_pct=kitti.t_rel_pct, r_rel_deg_per_100m=kitti.r_rel_deg_per_100m, segments=kitti.segments,
         ate_m=ate_rmse(gt, est, "none"), ate_se3_m=ate_rmse(gt, est, "se3"), ate_sim3_m=ate_rmse(gt, est, "sim3"),
-        rpe_trans_m=step.trans_m, rpe_rot_deg=step.rot_deg,
+        rpe_trans_m=step.trans_m, rpe_rot_deg=step.rot_deg, step_error_pct=step_error_pct(*frame_step_errors(gt, est)),
         hpe_m=horizontal_position_error(gt, est, vertical_axis),
         path_length_m=float(gt.path_length()[-1]), per_length=kitti.per_length())
 

@@ -132,7 +132,7 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
 
 def _row(summary: dict) -> dict:
     m = summary["metrics"]
-    row = {k: m[k] for k in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "segments")}
+    row = {k: m[k] for k in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct", "segments")}
     row["per_length"] = m["per_length"]
     for k in ("frames_per_s", "real_time_factor", "gated", "accepted", "latency_ms_median"):
         if k in summary["stats"]:
@@ -144,10 +144,10 @@ def _row(summary: dict) -> dict:
 
 def _average(rows: list[dict]) -> dict:
     """The paper's 'average' row: the mean of the per-sequence values (not the devkit's pooled segments)."""
-    keys = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m")
+    keys = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
     out = {}
     for k in keys:
-        values = [r[k] for r in rows if r[k] is not None]
+        values = [r[k] for r in rows if r.get(k) is not None]
         out[k] = float(np.mean(values)) if values else None
     return out
 
@@ -167,18 +167,22 @@ def _fmt_share(covariance: dict) -> str:
 
 def format_compare_table(report: dict) -> str:
     header = f"{'seq':<6}" + "".join(f"{m + ' t_rel%':>15}{m + ' r_rel':>14}" for m in MODES) + \
-             f"{'fused ATE m':>13}{'fused HPE m':>13}{'cov in 95%':>12}{'(95% interval)':>16}"
+             f"{'fused ATE m':>13}{'fused HPE m':>13}{'network step%':>15}{'fused step%':>13}{'cov in 95%':>12}" \
+             f"{'(95% interval)':>16}"
     lines = [header, "-" * len(header)]
     for name, row in report["per_seq"].items():
         lines.append(f"{name:<6}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
                                              for m in MODES)
                      + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
+                     + _fmt(row["network"].get("step_error_pct"), 15) + _fmt(row["fused"].get("step_error_pct"), 13)
                      + _fmt_share(row.get("network_covariance") or {}))
     lines.append(f"{'avg':<6}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
                                          for m in MODES)
-                 + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13))
+                 + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13)
+                 + _fmt(report["network"].get("step_error_pct"), 15) + _fmt(report["fused"].get("step_error_pct"), 13))
     lines.append("t_rel in %, r_rel in deg/100 m (KITTI devkit, no alignment); avg = mean over sequences as in the "
-                 "paper; cov in 95% = share of the network's relative-pose errors inside its 95% ellipse, with "
+                 "paper; step% = RMS frame-to-frame translation error over the mean distance per frame "
+                 "(`metrics.step_error_pct`); cov in 95% = share of the network's relative-pose errors inside its 95% ellipse, with "
                  "its 95% interval (block bootstrap, `uncertainty.share_interval`)")
     if "fusion_noise" in report:
         noise = report["fusion_noise"]

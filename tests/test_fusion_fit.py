@@ -177,6 +177,29 @@ def test_fit_is_reproducible_and_reports_every_candidate(folders):
     assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) <= 0.99))
 
 
+def test_the_score_adds_the_fused_step_error_to_the_drift(folders):
+    """score = t_rel + r_rel + step error, the step error being evo's 1-frame RPE of the fused online trajectory over
+    the mean distance per frame: a model that drifts little but jitters from frame to frame does not win."""
+    from evo.core import metrics as evo_metrics
+    from evo.core.trajectory import PosePath3D
+
+    from hybrid_vio.fusion_fit import ReplaySource, evaluate_model
+    from hybrid_vio.pipeline import run_sequence
+    cached = _cached_with_correlated_errors(folders["val"])
+    row = evaluate_model(cached, PER_FRAME)
+    c = cached[0]
+    fused = run_sequence(c.seq, "fused", graph_config=c.graph_config, source=ReplaySource(c.pose6, c.var),
+                         fusion_noise=PER_FRAME).trajectory
+    rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=1, delta_unit=evo_metrics.Unit.frames,
+                          all_pairs=True)
+    rpe.process_data((PosePath3D(poses_se3=list(c.seq.gt.poses)), PosePath3D(poses_se3=list(fused.poses))))
+    distance = np.linalg.norm(np.diff(c.seq.gt.positions, axis=0), axis=1).mean()
+    expected = 100 * rpe.get_statistic(evo_metrics.StatisticsType.rmse) / distance
+    assert row["step_error_pct"] == pytest.approx(expected, rel=1e-9) and row["step_error_pct"] > 0
+    assert row["per_seq"]["00"]["step_error_pct"] == pytest.approx(expected, rel=1e-9)
+    assert row["score"] == pytest.approx(row["t_rel_pct"] + row["r_rel_deg_per_100m"] + row["step_error_pct"])
+
+
 def test_fit_takes_the_best_robust_candidate_and_the_best_score_when_none_is_robust(monkeypatch, caplog):
     """A candidate whose t_rel under 10 ms stamp jitter exceeds twice its clean t_rel is not chosen, however well
     it scores; when every candidate is fragile the best score wins, with a warning."""

@@ -8,8 +8,9 @@ from evo.core.trajectory import PosePath3D
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.conventions import make_transform, so3_exp
-from hybrid_vio.metrics import (DEVKIT_LENGTHS_M, KittiSegmentErrors, ate_rmse, evaluate,
-                                horizontal_position_error, kitti_relative_errors, rpe, umeyama_alignment)
+from hybrid_vio.metrics import (DEVKIT_LENGTHS_M, KittiSegmentErrors, ate_rmse, evaluate, frame_step_errors,
+                                horizontal_position_error, kitti_relative_errors, rpe, step_error_pct,
+                                umeyama_alignment)
 from hybrid_vio.trajectory import Trajectory
 
 
@@ -108,6 +109,34 @@ def test_rpe_matches_evo(delta, unit):
         assert ours.pairs == len(metric.error)
 
 
+def test_step_error_closed_form_on_a_jittering_line():
+    # 1 m per frame; the estimate's positions alternate 0.1 m ahead and on the truth, so every frame-to-frame
+    # motion is 0.1 m off (1.1 m, 0.9 m, ...) while it never drifts: step error 10 %, t_rel about 0
+    n = 301
+    gt = straight_line(n)
+    P = gt.poses.copy()
+    P[1::2, 2, 3] += 0.1
+    est = Trajectory(gt.t_s, P)
+    errors, distances = frame_step_errors(gt, est)
+    np.testing.assert_allclose(errors, 0.1, atol=1e-12)
+    np.testing.assert_allclose(distances, 1.0, atol=1e-12)
+    assert step_error_pct(errors, distances) == pytest.approx(10.0)
+    assert kitti_relative_errors(gt, est).t_rel_pct < 0.11
+    # a pair without an estimate is left out; none at all: NaN
+    errors[5] = np.nan
+    assert step_error_pct(errors, distances) == pytest.approx(10.0)
+    assert np.isnan(step_error_pct(np.full(3, np.nan), np.ones(3)))
+
+
+def test_step_errors_are_evos_one_frame_rpe():
+    gt, est = random_walk(), noisy_copy(random_walk())
+    errors, _ = frame_step_errors(gt, est)
+    metric = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=1, delta_unit=evo_metrics.Unit.frames,
+                             all_pairs=True)
+    metric.process_data((to_evo(gt), to_evo(est)))
+    np.testing.assert_allclose(errors, metric.error, rtol=1e-9, atol=1e-12)
+
+
 def test_umeyama_recovers_a_known_similarity():
     rng = np.random.default_rng(5)
     src = rng.normal(0, 10, (100, 3))
@@ -134,6 +163,10 @@ def test_ate_and_horizontal_error_closed_form():
 def test_evaluate_summary_keys_and_values():
     gt, est = random_walk(1200), noisy_copy(random_walk(1200))
     summary = evaluate(gt, est).as_dict()
-    for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rpe_trans_m", "rpe_rot_deg", "hpe_m", "segments"):
+    for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rpe_trans_m", "rpe_rot_deg", "step_error_pct", "hpe_m",
+                "segments"):
         assert key in summary
     assert summary["segments"] == kitti_relative_errors(gt, est).segments > 0
+    # the step error is the 1-frame RPE over the mean distance per frame
+    distance = np.linalg.norm(np.diff(gt.positions, axis=0), axis=1).mean()
+    assert summary["step_error_pct"] == pytest.approx(100 * summary["rpe_trans_m"] / distance, rel=1e-9)

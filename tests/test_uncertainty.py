@@ -54,13 +54,14 @@ def test_a_series_of_fewer_than_four_blocks_has_no_interval():
     assert share_interval(np.array([], bool)) is None
 
 
-def test_the_compare_table_prints_the_share_with_its_interval_or_a_dash():
+def test_the_compare_table_prints_the_step_errors_and_the_share_with_its_interval_or_a_dash():
     from hybrid_vio.reporting import MODES, format_compare_table
     metrics = {"t_rel_pct": 1.0, "r_rel_deg_per_100m": 0.1, "ate_m": 2.0, "hpe_m": 1.5}
     per_seq = {"07": {m: dict(metrics) for m in MODES}, "09": {m: dict(metrics) for m in MODES}}
     per_seq["07"]["network_covariance"] = {"share_in_95_ellipse": 0.979, "share_in_95_ellipse_interval": [0.958, 0.994]}
     per_seq["09"]["network_covariance"] = {"share_in_95_ellipse": 0.95, "share_in_95_ellipse_interval": None}
+    per_seq["07"]["network"]["step_error_pct"], per_seq["07"]["fused"]["step_error_pct"] = 9.5, 4.1
     report = {m: dict(metrics) for m in MODES} | {"per_seq": per_seq}
     rows = {line.split()[0]: line for line in format_compare_table(report).splitlines()[2:4]}
-    assert rows["07"].split()[-2:] == ["97.9%", "(95.8-99.4)"]
-    assert rows["09"].split()[-2:] == ["95.0%", "-"]
+    assert rows["07"].split()[-4:] == ["9.50", "4.10", "97.9%", "(95.8-99.4)"]
+    assert rows["09"].split()[-4:] == ["-", "-", "95.0%", "-"]  # no step error (a report made before it existed)

@@ -79,6 +79,7 @@ def format_table(summary) -> str:
         ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m"),
         ("RPE per frame, translation", f"{summary.rpe_trans_m:.4f} m"),
         ("RPE per frame, rotation", f"{summary.rpe_rot_deg:.4f} deg"),
+        ("step error", f"{summary.step_error_pct:.2f} % (RPE per frame / distance per frame)"),
         ("horizontal position error", f"{summary.hpe_m:.3f} m"),
         ("path length", f"{summary.path_length_m:.1f} m"),
     ]
