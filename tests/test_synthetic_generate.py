@@ -209,6 +209,7 @@ def test_existing_sequences_need_overwrite_which_leaves_no_stale_images(tmp_path
     assert dropped.any() and present == (~dropped).tolist()
 
 
+@pytest.mark.slow  # renders in two processes: about 9 s
 def test_parallel_generation_writes_the_same_sequences_as_one_process(tmp_path):
     cfg = _write(tmp_path, """\
         sequences:

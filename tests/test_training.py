@@ -211,6 +211,7 @@ def test_config_errors_name_the_key(run_setup, capsys):
     assert "key 'holdout_block_frames': no held-out window" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two processes that each import torch: about 20 s
 def test_two_process_ddp_equals_one_process(run_setup):
     cfg, data, tmp = run_setup
     # RMSE over a batch is not a mean over samples: 2 processes = 1 process averaging 2 chunk losses; windows
