@@ -49,7 +49,7 @@ CONSISTENCY_LAG_FRAMES = 10
 ROBUSTNESS_JITTER_S = 0.010  # the fault suite's 10 ms timestamp jitter
 ROBUSTNESS_MAX_RATIO = 2.0  # the fault suite's ok: t_rel within 2x the clean run's
 ROBUSTNESS_SEED = 0
-SCORE = "t_rel_pct + r_rel_deg_per_100m + step_error_pct"
+SCORE_TERMS = ("t_rel_pct", "r_rel_deg_per_100m", "step_error_pct")  # summed, one point of each alike
 
 
 # ---------------------------------------------------------------- validation sequences and their record
@@ -163,9 +163,9 @@ def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consis
     step = step_error_pct(np.concatenate(steps), np.concatenate(distances))
     out = {"model": model.to_dict(), "name": model.name, "segment_lengths_m": list(lengths),
            "t_rel_pct": pooled.t_rel_pct,
-           "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m, "step_error_pct": step,
-           "score": pooled.t_rel_pct + pooled.r_rel_deg_per_100m + step, "per_seq": per_seq,
+           "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m, "step_error_pct": step, "per_seq": per_seq,
            "network_errors_in_95_ellipse": float(np.mean(np.concatenate(nees) <= chi2.ppf(0.95, 6)))}
+    out["score"] = sum(out[k] for k in SCORE_TERMS)
     if consistency:
         all_nees = np.concatenate(relative)
         out["graph_relative_in_95_ellipse"] = float(np.mean(all_nees <= chi2.ppf(0.95, 6)))
@@ -384,7 +384,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
     net = load_network(checkpoint)
     best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid, jobs)
     ckpt.update(fusion_noise=best.to_dict(), validation=record,
-                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": SCORE,
+                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": " + ".join(SCORE_TERMS),
                             "robustness": f"jitter_t_rel_pct <= {ROBUSTNESS_MAX_RATIO:g} x t_rel_pct",
                             "table": table})
     save_checkpoint(Path(out) if out is not None else checkpoint,

@@ -147,7 +147,7 @@ def _average(rows: list[dict]) -> dict:
     keys = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
     out = {}
     for k in keys:
-        values = [r[k] for r in rows if r.get(k) is not None]
+        values = [r[k] for r in rows if r[k] is not None]
         out[k] = float(np.mean(values)) if values else None
     return out
 
