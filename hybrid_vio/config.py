@@ -19,6 +19,8 @@ import yaml
 from hybrid_vio.errors import HybridVioError
 
 T = TypeVar("T")
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser where PyYAML has it: the same
+# documents and line marks, several times faster on the long synthetic configs
 
 
 def load_yaml_mapping(path: str | Path) -> dict:
@@ -30,7 +32,7 @@ def load_yaml_mapping(path: str | Path) -> dict:
     if text.startswith("%YAML:"):  # OpenCV/EuRoC files: PyYAML only knows '%YAML 1.x'
         text = text.split("\n", 1)[1] if "\n" in text else ""
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=SAFE_LOADER)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         line = None if mark is None else mark.line + 1

@@ -4,6 +4,7 @@ value in it is refused with a HybridVioError that names the file, the key and wh
 Each file is edited in memory (one change at a time) and written to a temporary file; the refusal comes from
 `hybrid_vio.config.load_config`, exactly as the CLI would load the file.
 """
+import copy
 import dataclasses
 import importlib
 import re
@@ -58,7 +59,7 @@ def scalar_fields(cls, prefix=()):
 
 
 def with_value(data: dict, key: tuple, value) -> dict:
-    data = yaml.safe_load(yaml.safe_dump(data))  # a deep copy
+    data = copy.deepcopy(data)
     node = data
     for part in key[:-1]:
         node = node.setdefault(part, {})
@@ -68,7 +69,7 @@ def with_value(data: dict, key: tuple, value) -> dict:
 
 def load_edited(tmp_path, data, cls):
     path = tmp_path / "edited.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    path.write_text(yaml.dump(data, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False))
     return load_config(path, cls), path
 
 
