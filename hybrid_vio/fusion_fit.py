@@ -24,6 +24,13 @@ step of `hybrid-vio train`).
 It never reads a test sequence: a checkpoint records the fingerprints of its validation sequences (the bytes of
 their ground truth) when it is trained, and fitting refuses any other sequence. A checkpoint that records none (made
 before this existed) gets the given sequences recorded as its validation set, with a warning.
+
+Held-out blocks (`--held-out-blocks`): a network trained with a calibration hold-out (`calibration_holdout_share`)
+never fitted the blocks of its training trajectories that the hold-out kept out, so they are validation data too:
+motion of every training trajectory next to the one or few validation roads. Each block (one world per trajectory)
+is replayed after BLOCK_WARMUP_S of the training frames before it and scored on the block alone. The checkpoint
+records the hold-out's training sequences by fingerprint as it records its validation sequences, and fitting refuses
+blocks of any other sequence.
 """
 from __future__ import annotations
 
@@ -50,6 +57,10 @@ ROBUSTNESS_JITTER_S = 0.010  # the fault suite's 10 ms timestamp jitter
 ROBUSTNESS_MAX_RATIO = 2.0  # the fault suite's ok: t_rel within 2x the clean run's
 ROBUSTNESS_SEED = 0
 SCORE_TERMS = ("t_rel_pct", "r_rel_deg_per_100m", "step_error_pct")  # summed, one point of each alike
+BLOCK_WARMUP_S = 20.0
+"""The graph (and the network's window) runs this long over the training frames before each held-out block, which is
+scored alone: from a cold start on every block the start's transient (no bias estimate yet) would weigh ten times
+what it weighs on a whole road, and the fit would choose for starts."""
 
 
 # ---------------------------------------------------------------- validation sequences and their record
@@ -81,16 +92,76 @@ def check_validation(record: dict | None, data: Path, names) -> None:
                                  path=data)
 
 
+def holdout_record(data: Path, names, share: float, block_frames: int) -> dict:
+    """What a checkpoint stores about its calibration hold-out: the training folder, the fingerprint of one world of
+    each training trajectory (the first of names: the one whose blocks the fit replays; every world of a trajectory
+    holds the same blocks of the same motion), and the blocks' share and length."""
+    from hybrid_vio.synthetic.generate import trajectory_name
+    first_world = {}
+    for name in names:
+        first_world.setdefault(trajectory_name(name), name)
+    return {"data": str(data), "share": float(share), "block_frames": int(block_frames),
+            "sequences": {name: sequence_fingerprint(data, name) for name in first_world.values()}}
+
+
+@dataclass(frozen=True)
+class HeldOutBlocks:
+    """The calibration hold-out's blocks to fit on: one world of each training trajectory (seqs) of data."""
+
+    data: Path
+    seqs: tuple[str, ...]
+    share: float
+    block_frames: int
+
+
+def held_out_blocks(record: dict | None, data: Path | None = None) -> HeldOutBlocks:
+    """The blocks of a checkpoint's recorded calibration hold-out, read from data (default: the recorded folder),
+    whose sequences must be the recorded ones (by content)."""
+    if not record:
+        raise HybridVioError("the checkpoint records no calibration hold-out (it was trained without "
+                             "calibration_holdout_share, or before checkpoints recorded it): no held-out blocks to fit on")
+    data = Path(data if data is not None else record["data"])
+    for name in record["sequences"]:
+        if sequence_fingerprint(data, name) != record["sequences"][name]:
+            raise HybridVioError(f"sequence {name} of {data} is not the training sequence {name} that this "
+                                 f"checkpoint held blocks of (its ground truth differs from that recorded at training "
+                                 f"in {record['data']})", path=data)
+    return HeldOutBlocks(data, tuple(record["sequences"]), record["share"], record["block_frames"])
+
+
+def holdout_from_train_config(ckpt: dict, config_path: Path, data: Path) -> dict:
+    """The calibration hold-out record of a checkpoint trained before checkpoints recorded it, from the train config
+    it was trained with: its training sequences whose blocks the checkpoint's variance scale was fitted on (by the
+    calibration sets it names), with the config's share and block length."""
+    from hybrid_vio.config import load_config
+    from hybrid_vio.synthetic.generate import trajectory_name
+    from hybrid_vio.training import HOLDOUT_SET_PREFIX, TrainConfig
+    cfg = load_config(config_path, TrainConfig)
+    if cfg.calibration_holdout_share <= 0:
+        raise HybridVioError("holds out no blocks (calibration_holdout_share is 0)", path=config_path)
+    named = {n.removeprefix(HOLDOUT_SET_PREFIX) for n in ckpt.get("variance_scale_seqs", ())
+             if n.startswith(HOLDOUT_SET_PREFIX)}
+    unknown = sorted(named - {trajectory_name(n) for n in cfg.train_seqs})
+    if not named or unknown:
+        raise HybridVioError("the checkpoint's variance scale was not fitted on this config's held-out blocks (it "
+                             f"names blocks of {', '.join(sorted(named)) or 'no trajectory'}; train_seqs "
+                             f"{' '.join(cfg.train_seqs)})", path=config_path, key="train_seqs")
+    names = [n for n in cfg.train_seqs if trajectory_name(n) in named]
+    return holdout_record(data, names, cfg.calibration_holdout_share, cfg.holdout_block_frames)
+
+
 # ---------------------------------------------------------------- cached network outputs and their replay
 @dataclass
 class CachedSequence:
     """One validation sequence without images, the graph config that `run` uses on it, and the network's outputs:
-    pose6 / var (N-1, 6) [t, psi] of T_ck_ck+1 (NaN where `run` had no measurement)."""
+    pose6 / var (N-1, 6) [t, psi] of T_ck_ck+1 (NaN where `run` had no measurement). Frames before scored_from are
+    the graph's warm-up (a held-out block's training frames before it): replayed, not scored."""
 
     seq: object
     graph_config: object
     pose6: np.ndarray
     var: np.ndarray
+    scored_from: int = 0
 
 
 class ReplaySource:
@@ -107,26 +178,52 @@ class ReplaySource:
 
 def cache_network_outputs(net, data: Path, names, progress: bool = False) -> list[CachedSequence]:
     """Run the network over each sequence as `run --mode network` does and keep its outputs."""
-    from hybrid_vio.datasets import load_sequence
     from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
     out = []
     for name in names:
-        seq = load_sequence(Path(data), name, None, net.cfg.visual.image_channels)
-        if seq.gt is None:
-            raise HybridVioError(f"sequence {name} has no ground truth to fit on", path=data)
+        seq = _load_with_truth(net, Path(data), name)
         result = run_sequence(seq, "network", model=net, progress=progress)
         config = load_graph_config(default_graph_config(seq, Path(data)))
         out.append(CachedSequence(dataclasses.replace(seq, images=None), config, result.net_pose6, result.net_var))
     return out
 
 
+def cache_held_out_blocks(net, blocks: HeldOutBlocks, progress: bool = False) -> list[CachedSequence]:
+    """The network's outputs over each held-out block and the BLOCK_WARMUP_S before it, streamed as a sequence of
+    its own (so its window starts empty at the warm-up's first frame), as `cache_network_outputs` does."""
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    from hybrid_vio.train_data import BlockHoldout
+    holdout = BlockHoldout(blocks.share, blocks.block_frames)
+    out = []
+    for name in blocks.seqs:
+        seq = _load_with_truth(net, blocks.data, name)
+        config = load_graph_config(default_graph_config(seq, blocks.data))
+        warmup = int(round(BLOCK_WARMUP_S / np.median(np.diff(seq.cam_t_s))))
+        for first, end in holdout.block_spans(len(seq) - 1):
+            start = max(0, first - warmup)
+            part = seq.frames(start, end + 1)
+            result = run_sequence(part, "network", model=net, progress=progress)
+            out.append(CachedSequence(dataclasses.replace(part, images=None), config, result.net_pose6,
+                                      result.net_var, scored_from=first - start))
+    return out
+
+
+def _load_with_truth(net, data: Path, name: str):
+    from hybrid_vio.datasets import load_sequence
+    seq = load_sequence(data, name, None, net.cfg.visual.image_channels)
+    if seq.gt is None:
+        raise HybridVioError(f"sequence {name} has no ground truth to fit on", path=data)
+    return seq
+
+
 # ---------------------------------------------------------------- scoring a candidate
 def normalised_errors(cached: list[CachedSequence]) -> list[np.ndarray]:
-    """Per sequence (M, 6): the network's errors divided by its predicted sigma, pairs with a prediction only."""
+    """Per sequence (M, 6): the network's errors divided by its predicted sigma, scored pairs with a prediction
+    only."""
     from hybrid_vio.uncertainty import pose6_errors
     out = []
     for c in cached:
-        z = pose6_errors(c.pose6, c.seq.gt) / np.sqrt(c.var)
+        z = (pose6_errors(c.pose6, c.seq.gt) / np.sqrt(c.var))[c.scored_from:]
         out.append(z[np.isfinite(z).all(axis=1)])
     return out
 
@@ -134,7 +231,7 @@ def normalised_errors(cached: list[CachedSequence]) -> list[np.ndarray]:
 def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consistency: bool = False) -> dict:
     """Fused online devkit errors of the replayed sequences (pooled and per sequence), the score, the share of the
     network's errors inside the 95% ellipse of the variance the model implies, and (if asked) the graph's own
-    1 s relative-motion consistency."""
+    1 s relative-motion consistency; each over the scored frames of each sequence (`CachedSequence.scored_from`)."""
     from scipy.stats import chi2
 
     from hybrid_vio.metrics import KittiSegmentErrors, frame_step_errors, kitti_relative_errors, step_error_pct
@@ -143,20 +240,22 @@ def evaluate_model(cached: list[CachedSequence], model: FusionNoiseModel, consis
     lengths = segment_lengths(cached)
     parts, per_seq, nees, relative, steps, distances = [], {}, [], [], [], []
     for c in cached:
-        check = RelativeMotionConsistency(c.seq, CONSISTENCY_LAG_FRAMES) if consistency else None
+        check = RelativeMotionConsistency(c.seq, CONSISTENCY_LAG_FRAMES, c.scored_from) if consistency else None
         result = run_sequence(c.seq, "fused", graph_config=c.graph_config, source=ReplaySource(c.pose6, c.var),
                               fusion_noise=model, on_frame=check)
-        errors = kitti_relative_errors(c.seq.gt, result.trajectory, lengths)
+        scored = slice(c.scored_from, None)
+        gt, fused = c.seq.gt.subset(scored), result.trajectory.subset(scored)
+        errors = kitti_relative_errors(gt, fused, lengths)
         parts.append(errors)
-        step, distance = frame_step_errors(c.seq.gt, result.trajectory)
+        step, distance = frame_step_errors(gt, fused)
         steps.append(step)
         distances.append(distance)
         per_seq[c.seq.name] = {"t_rel_pct": errors.t_rel_pct, "r_rel_deg_per_100m": errors.r_rel_deg_per_100m,
                                "step_error_pct": step_error_pct(step, distance),
                                "segments": errors.segments, "gated": result.stats["gated"]}
-        err = pose6_errors(c.pose6, c.seq.gt)
+        err, var = pose6_errors(c.pose6, c.seq.gt)[scored], c.var[scored]
         ok = np.isfinite(err).all(axis=1)
-        nees.append(np.sum(err[ok] ** 2 / model.marginal_variance(c.var[ok]), axis=1))
+        nees.append(np.sum(err[ok] ** 2 / model.marginal_variance(var[ok]), axis=1))
         if check is not None:
             relative.append(check.nees)
     pooled = KittiSegmentErrors.concatenate(parts)
@@ -364,9 +463,13 @@ def format_table(table: list[dict]) -> str:
 
 # ---------------------------------------------------------------- the checkpoint entry
 def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None = None,
-                   progress: bool = False, grid: Grid = Grid(), jobs: int = 1) -> tuple[FusionNoiseModel, list[dict]]:
+                   progress: bool = False, grid: Grid = Grid(), jobs: int = 1, blocks: bool = False,
+                   train_data: Path | None = None, train_config: Path | None = None
+                   ) -> tuple[FusionNoiseModel, list[dict]]:
     """Fit the fusion noise model of `checkpoint` on its validation sequences in `val_data` and write the checkpoint
-    with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences."""
+    with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences. blocks: fit on
+    the held-out blocks of its calibration hold-out too, read from train_data (default: the recorded folder);
+    train_config: the hold-out of a checkpoint that records none (`holdout_from_train_config`)."""
     from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
     checkpoint, val_data = Path(checkpoint), Path(val_data)
     ckpt = load_checkpoint(checkpoint)
@@ -381,12 +484,27 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
         log.warning(f"{checkpoint} records no validation sequences: recording {' '.join(seqs)} of {val_data} as its "
                     "validation set (fit-fusion will refuse any other sequence from now on)")
         record = validation_record(val_data, seqs)
+    holdout = ckpt.get("calibration_holdout")
+    if blocks and not holdout and train_config is not None:
+        holdout = holdout_from_train_config(ckpt, Path(train_config), Path(train_data or val_data))
+        log.warning(f"{checkpoint} records no calibration hold-out: recording that of {train_config} "
+                    f"({' '.join(holdout['sequences'])} of {holdout['data']})")
+    held = held_out_blocks(holdout, train_data) if blocks else None
     net = load_network(checkpoint)
-    best, table = fit(cache_network_outputs(net, val_data, seqs, progress), progress, grid, jobs)
+    cached = cache_network_outputs(net, val_data, seqs, progress)
+    if held is not None:
+        cached += cache_held_out_blocks(net, held, progress)
+    best, table = fit(cached, progress, grid, jobs)
+    fitted_on = {"sequences": list(seqs), "data": str(val_data)}
+    if held is not None:
+        fitted_on["held_out_blocks"] = {"data": str(held.data), "sequences": list(held.seqs),
+                                        "warmup_s": BLOCK_WARMUP_S, "blocks": [c.seq.name for c in cached[len(seqs):]]}
     ckpt.update(fusion_noise=best.to_dict(), validation=record,
-                fusion_fit={"sequences": list(seqs), "data": str(val_data), "score": " + ".join(SCORE_TERMS),
+                fusion_fit={**fitted_on, "score": " + ".join(SCORE_TERMS),
                             "robustness": f"jitter_t_rel_pct <= {ROBUSTNESS_MAX_RATIO:g} x t_rel_pct",
                             "table": table})
+    if holdout:
+        ckpt["calibration_holdout"] = holdout
     save_checkpoint(Path(out) if out is not None else checkpoint,
                     {k: v for k, v in ckpt.items() if k not in ("format", "version")})
     return best, table

@@ -8,7 +8,7 @@ Frames and units:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -143,6 +143,26 @@ class ImageSource:
                                  f"{self.width}x{self.height}", path=path, frame=k)
         return image
 
+    def frames(self, start: int, stop: int) -> "ImageSource":
+        """Images start..stop-1 as a source of their own (its image k is image start + k here, and its errors name
+        frame start + k)."""
+        return _ImageRange(self, start, stop)
+
+
+class _ImageRange(ImageSource):
+    """A view of frames start..stop-1 of another image source, whatever kind it is (file-backed, faulty)."""
+
+    def __init__(self, base: ImageSource, start: int, stop: int):
+        self.base, self.start = base, start
+        self.paths = base.paths[start:stop]
+        self.width, self.height, self.channels = base.width, base.height, base.channels
+
+    def has(self, k: int) -> bool:
+        return self.base.has(self.start + k)
+
+    def read(self, k: int) -> np.ndarray:
+        return self.base.read(self.start + k)
+
 
 @dataclass(frozen=True)
 class Sequence:
@@ -195,6 +215,22 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.cam_t_s)
+
+    def frames(self, start: int, stop: int, imu_margin_s: float = 1.0) -> "Sequence":
+        """Frames start..stop-1 as a sequence of their own (named 'NAME[start:stop]'): their images, ground truth
+        and IMU intervals, and the IMU samples from imu_margin_s before the first frame to imu_margin_s after the
+        last (the samples around each frame that a network window or a graph start reads)."""
+        if not 0 <= start < stop - 1 < len(self):
+            raise HybridVioError(f"sequence {self.name}: frames {start}..{stop - 1} are not two or more of its "
+                                 f"{len(self)} frames")
+        t = self.cam_t_s[start:stop]
+        imu = None if self.imu is None else self.imu.between(t[0] - imu_margin_s, t[-1] + imu_margin_s)
+        return replace(self, name=f"{self.name}[{start}:{stop}]", cam_t_s=t,
+                       images=None if self.images is None else self.images.frames(start, stop), imu=imu,
+                       gt=None if self.gt is None else self.gt.subset(slice(start, stop)),
+                       imu_interval_valid=self.imu_interval_valid[start:stop - 1],
+                       imu_interval_upsampled=self.imu_interval_upsampled[start:stop - 1],
+                       gt_states={k: v[start:stop] for k, v in self.gt_states.items()})
 
     @property
     def imu_interval_sampled(self) -> np.ndarray:

@@ -59,6 +59,14 @@ class BlockHoldout:
         block = np.arange(n_pairs) // self.block_frames
         return block % period == period // 2
 
+    def block_spans(self, n_pairs: int) -> list[tuple[int, int]]:
+        """The held-out blocks as pair ranges [first, end): pairs first..end-1, frames first..end."""
+        held = np.flatnonzero(self.pair_blocks(n_pairs))
+        if held.size == 0:
+            return []
+        runs = np.split(held, np.flatnonzero(np.diff(held) > 1) + 1)
+        return [(int(r[0]), int(r[-1]) + 1) for r in runs]
+
     def split(self, starts: np.ndarray, n_pairs: int, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
         """Window starts (K,) -> (kept starts, their variance_only flags): a window wholly in a held-out block is
         variance-only, one wholly outside trains both, one across a block's edge is dropped (it would show the

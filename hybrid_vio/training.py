@@ -123,8 +123,9 @@ class TrainConfig:
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
     with micro_batches = N."""
     fit_fusion: bool = False
-    """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio
-    fit-fusion` does (needs val_seqs of at least 100 m together)."""
+    """After training, fit the fusion noise model of best.pt on the validation sequences, and on the held-out blocks
+    of a calibration hold-out, as `hybrid-vio fit-fusion [--held-out-blocks]` does (needs val_seqs of at least 100 m
+    together)."""
     fusion_grid: Literal["full", "decades"] = "full"
     """The candidates of that fit (`hybrid_vio.fusion_fit.GRIDS`): "full", as `hybrid-vio fit-fusion`; "decades",
     the per-group scales 1, 10, 100, 1000 and no correlated models (66 candidates instead of 222)."""
@@ -514,12 +515,13 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     if dist.main and val_set and (ckpt_dir / "best.pt").is_file():
         calibration_set = _calibration_set(val_set, calibration_seqs, val_data, model_cfg, timing)
         _calibrate_best(ckpt_dir / "best.pt", calibration_set + holdout_groups, device, cfg.variance_scale_level)
-        _record_validation(ckpt_dir / "best.pt", val_data, cfg.val_seqs)
+        _record_validation(ckpt_dir / "best.pt", val_data, cfg, data)
         if cfg.fit_fusion:
             from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
             # in as many processes as training had threads: the cores are free now
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
-                                      grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads())
+                                      grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads(),
+                                      blocks=cfg.calibration_holdout_share > 0, train_data=data)
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
     _finish_distributed(dist)
@@ -579,11 +581,15 @@ def _holdout_groups(train_set, holdout: BlockHoldout) -> list:
     return list(groups.items())
 
 
-def _record_validation(path: Path, val_data: Path, val_seqs) -> None:
-    """Store which sequences validated this checkpoint (their fingerprints): fit-fusion refuses any other."""
-    from hybrid_vio.fusion_fit import validation_record
+def _record_validation(path: Path, val_data: Path, cfg: TrainConfig, data: Path) -> None:
+    """Store which sequences validated this checkpoint, and of which the calibration hold-out kept blocks out (their
+    fingerprints): fit-fusion refuses any other."""
+    from hybrid_vio.fusion_fit import holdout_record, validation_record
     best = load_checkpoint(path)
-    best["validation"] = validation_record(val_data, val_seqs)
+    best["validation"] = validation_record(val_data, cfg.val_seqs)
+    if cfg.calibration_holdout_share > 0:
+        best["calibration_holdout"] = holdout_record(data, cfg.train_seqs, cfg.calibration_holdout_share,
+                                                     cfg.holdout_block_frames)
     save_checkpoint(path, {k: v for k, v in best.items() if k not in ("format", "version")})
 
 

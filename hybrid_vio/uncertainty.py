@@ -97,18 +97,19 @@ class RelativeMotionConsistency:
     the graph's current estimate of the body motion over the last `lag` frames with its covariance (joint marginal,
     `SlidingWindowEstimator.relative_covariance`) and the NEES of its error against the ground truth. For a
     consistent estimator the NEES is chi-square with 6 dof (95% of them <= 12.59). Relative, because the absolute
-    pose of an odometry drifts without bound in its unobservable directions."""
+    pose of an odometry drifts without bound in its unobservable directions. Motions that start before first_frame
+    (a warm-up) are not taken."""
 
-    def __init__(self, seq, lag: int):
+    def __init__(self, seq, lag: int, first_frame: int = 0):
         from hybrid_vio.conventions import se3_inverse
-        self.lag = int(lag)
+        self.lag, self.first_frame = int(lag), int(first_frame)
         self.t_s = seq.cam_t_s
         self.T_world_body = seq.gt.poses @ seq.calib.T_cam_imu
         self._inv = se3_inverse
         self.nees: list[float] = []
 
     def __call__(self, k: int, estimator) -> None:
-        if k < self.lag or k % self.lag:
+        if k - self.lag < self.first_frame or k % self.lag:
             return
         from hybrid_vio.conventions import se3_log
         try:

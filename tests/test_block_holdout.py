@@ -180,3 +180,86 @@ def test_the_variance_only_flags_split_the_loss_only_under_a_variance_holdout():
                                       variance_holdout=holdout)
         assert (float(terms["nll"]) != 0.0) == trained
         assert bool(head.grad[6:].abs().sum() > 0) == trained
+
+
+def test_block_spans_are_the_runs_of_the_held_out_pairs():
+    """KITTI 00 (4,540 pairs) at share 0.1: the middle 200-frame block of each 2,000 frames; 01 (1,100 pairs) keeps
+    the part of its middle block that it has."""
+    holdout = BlockHoldout(0.1, 200)
+    assert holdout.block_spans(4540) == [(1000, 1200), (3000, 3200)]
+    assert holdout.block_spans(1100) == [(1000, 1100)]
+    assert holdout.block_spans(999) == [] and BlockHoldout().block_spans(4540) == []
+    for n in (23, 100, 4540):
+        mask = np.zeros(n, bool)
+        for first, end in BlockHoldout(0.5, 5).block_spans(n):
+            mask[first:end] = True
+        np.testing.assert_array_equal(mask, BlockHoldout(0.5, 5).pair_blocks(n))
+
+
+def test_training_records_its_hold_out_and_the_fusion_fit_replays_each_block_after_its_warm_up(tmp_path,
+                                                                                               monkeypatch):
+    """A checkpoint trained with a calibration hold-out records one world of each training trajectory by
+    fingerprint; the fusion fit's blocks are that world's held-out pairs, each after BLOCK_WARMUP_S of the frames
+    before it, with the ground truth of those frames; the network, causal, gives on a cut that starts at frame 0
+    what it gives on the whole sequence. A folder whose sequence differs is refused."""
+    from test_training import TINY_MODEL, write_dataset
+    from hybrid_vio import fusion_fit
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.pipeline import run_sequence
+    data = tmp_path / "data"
+    write_dataset(data, names=("00", "00_w1", "01"), n=24)
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
+                   "batch_size: 2\nmax_steps_per_epoch: 2\ncalibration_holdout_share: 0.5\nholdout_block_frames: 5\n")
+    train(cfg, data, tmp_path / "run", show_progress=False)
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    record = load_checkpoint(best)["calibration_holdout"]
+    assert record == {"data": str(data), "share": 0.5, "block_frames": 5,
+                      "sequences": {"00": fusion_fit.sequence_fingerprint(data, "00")}}  # one world per trajectory
+    blocks = fusion_fit.held_out_blocks(record)
+    assert blocks.seqs == ("00",)
+    net = load_network(best)
+    seq = load_kitti_odometry(data, "00")
+    monkeypatch.setattr(fusion_fit, "BLOCK_WARMUP_S", 0.3)  # three frames at 10 Hz
+    cached = fusion_fit.cache_held_out_blocks(net, blocks)
+    assert [(c.seq.name, c.scored_from) for c in cached] == [("00[2:11]", 3), ("00[12:21]", 3)]
+    for c, (start, stop) in zip(cached, ((2, 11), (12, 21))):
+        np.testing.assert_array_equal(c.seq.gt.poses, seq.gt.poses[start:stop])
+        assert c.pose6.shape == (stop - start - 1, 6) and c.seq.images is None
+    monkeypatch.setattr(fusion_fit, "BLOCK_WARMUP_S", 100.0)  # longer than the sequence: from its first frame
+    cached = fusion_fit.cache_held_out_blocks(net, blocks)
+    assert [(c.seq.name, c.scored_from) for c in cached] == [("00[0:11]", 5), ("00[0:21]", 15)]
+    whole = run_sequence(seq, "network", model=net)
+    np.testing.assert_allclose(cached[1].pose6, whole.net_pose6[:20], rtol=1e-6, atol=1e-7)
+    grid = fusion_fit.Grid(trans_scales=(1.0,), along_axis_scales=None, rot_scales=(1.0,), correlated_trans_scales=(),
+                           correlated_rot_scales=())
+    fitted = tmp_path / "fitted.pt"
+    _, table = fusion_fit.fit_checkpoint(best, data, out=fitted, grid=grid, blocks=True)
+    stored = load_checkpoint(fitted)
+    assert stored["fusion_fit"]["held_out_blocks"] == {"data": str(data), "sequences": ["00"], "warmup_s": 100.0,
+                                                       "blocks": ["00[0:11]", "00[0:21]"]}
+    assert set(table[0]["per_seq"]) == {"01", "00[0:11]", "00[0:21]"} and stored["calibration_holdout"] == record
+    monkeypatch.setattr(fusion_fit, "sequence_fingerprint", lambda folder, name: "another sequence")
+    with pytest.raises(HybridVioError, match="not the training sequence 00"):
+        fusion_fit.held_out_blocks(record)
+
+
+def test_an_old_checkpoints_hold_out_comes_from_its_train_config_only_where_its_scale_names_the_blocks(tmp_path):
+    from test_training import write_dataset
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.fusion_fit import holdout_from_train_config, holdout_record
+    data = tmp_path / "data"
+    write_dataset(data, names=("00", "00_w1", "09"), n=12)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1', '09']\ncalibration_holdout_share: 0.1\n")
+    ckpt = {"variance_scale_seqs": ["07", "blocks of 00"]}
+    # 09's blocks were not in the calibration, so they are not taken as held out
+    assert holdout_from_train_config(ckpt, cfg, data) == holdout_record(data, ["00"], 0.1, 200)
+    for named in (["07"], ["blocks of 00", "blocks of 05"]):
+        with pytest.raises(HybridVioError, match="not fitted on this config's held-out blocks"):
+            holdout_from_train_config({"variance_scale_seqs": named}, cfg, data)
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\n")
+    with pytest.raises(HybridVioError, match="holds out no blocks"):
+        holdout_from_train_config(ckpt, cfg, data)

@@ -200,6 +200,63 @@ def test_the_score_adds_the_fused_step_error_to_the_drift(folders):
     assert row["score"] == pytest.approx(row["t_rel_pct"] + row["r_rel_deg_per_100m"] + row["step_error_pct"])
 
 
+def test_frames_of_a_sequence_are_a_sequence_of_their_own(folders):
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
+    seq = load_kitti_odometry(folders["val"], "00")
+    part = seq.frames(50, 120)
+    assert part.name == "00[50:120]" and len(part) == 70
+    np.testing.assert_array_equal(part.cam_t_s, seq.cam_t_s[50:120])
+    np.testing.assert_array_equal(part.gt.poses, seq.gt.poses[50:120])
+    for k in (0, 69):
+        np.testing.assert_array_equal(part.images.read(k), seq.images.read(50 + k))
+    np.testing.assert_array_equal(part.imu_interval_valid, seq.imu_interval_valid[50:119])
+    np.testing.assert_array_equal(part.imu_interval_upsampled, seq.imu_interval_upsampled[50:119])
+    inside = (seq.imu.t_s >= seq.cam_t_s[50] - 1.0) & (seq.imu.t_s <= seq.cam_t_s[119] + 1.0)
+    np.testing.assert_array_equal(part.imu.t_s, seq.imu.t_s[inside])
+    np.testing.assert_array_equal(part.imu.gyro_rad_s, seq.imu.gyro_rad_s[inside])
+    for start, stop in ((10, 11), (0, len(seq) + 1), (-1, 5)):
+        with pytest.raises(HybridVioError, match="are not two or more"):
+            seq.frames(start, stop)
+
+
+def test_only_the_scored_pairs_count_after_a_warm_up(folders):
+    """Frames before scored_from are replayed, not scored: warm-up measurements 10 sigma off stay out of the share
+    inside the ellipse (chi-square, 6 dof), and the devkit errors and the step error (evo's 1-frame RPE) are those
+    of the scored frames of the fused trajectory."""
+    import dataclasses
+
+    from evo.core import metrics as evo_metrics
+    from evo.core.trajectory import PosePath3D
+    from scipy.stats import chi2
+
+    from hybrid_vio.fusion_fit import ReplaySource, evaluate_model
+    from hybrid_vio.metrics import kitti_relative_errors
+    from hybrid_vio.pipeline import run_sequence
+    from hybrid_vio.uncertainty import pose6_errors
+    c = _cached_with_correlated_errors(folders["val"])[0]
+    s0 = 60
+    pose6 = c.pose6.copy()
+    pose6[:s0] += 10 * np.sqrt(c.var[:s0])
+    warm = dataclasses.replace(c, pose6=pose6, scored_from=s0)
+    row = evaluate_model([warm], PER_FRAME)
+    nees = np.sum(pose6_errors(pose6, c.seq.gt) ** 2 / c.var, axis=1)
+    limit = chi2.ppf(0.95, 6)
+    assert np.all(nees[:s0] > limit) and np.mean(nees[s0:] <= limit) > 0.8
+    assert row["network_errors_in_95_ellipse"] == pytest.approx(np.mean(nees[s0:] <= limit), rel=1e-12)
+    fused = run_sequence(c.seq, "fused", graph_config=c.graph_config, source=ReplaySource(pose6, c.var),
+                         fusion_noise=PER_FRAME).trajectory
+    gt, est = c.seq.gt.subset(slice(s0, None)), fused.subset(slice(s0, None))
+    errors = kitti_relative_errors(gt, est, row["segment_lengths_m"])
+    assert errors.segments > 0 and row["per_seq"]["00"]["segments"] == errors.segments
+    assert row["t_rel_pct"] == pytest.approx(errors.t_rel_pct, rel=1e-9)
+    rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=1, delta_unit=evo_metrics.Unit.frames,
+                          all_pairs=True)
+    rpe.process_data((PosePath3D(poses_se3=list(gt.poses)), PosePath3D(poses_se3=list(est.poses))))
+    distance = np.linalg.norm(np.diff(gt.positions, axis=0), axis=1).mean()
+    assert row["step_error_pct"] == pytest.approx(100 * rpe.get_statistic(evo_metrics.StatisticsType.rmse)
+                                                  / distance, rel=1e-9)
+
+
 def test_fit_takes_the_best_robust_candidate_and_the_best_score_when_none_is_robust(monkeypatch, caplog):
     """A candidate whose t_rel under 10 ms stamp jitter exceeds twice its clean t_rel is not chosen, however well
     it scores; when every candidate is fragile the best score wins, with a warning."""
@@ -246,6 +303,14 @@ def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_fo
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
     assert "not one of this checkpoint's validation sequences" in err
+    code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folders["val"]), "--train-data",
+                 str(folders["test"]), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "go with --held-out-blocks" in err
+    code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folders["val"]),
+                 "--held-out-blocks", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "records no calibration hold-out" in err
 
 
 @pytest.mark.slow  # about 15 s of CPU

@@ -14,11 +14,20 @@ def register(subparsers) -> None:
                     "outputs under every candidate noise model (per-frame, autocorrelation inflation, a grid of "
                     "per-group scales, correlated offsets), prints the table and stores the best one in the "
                     "checkpoint, which run, compare, demo and the fault suite then use. Refuses sequences that are "
-                    "not the checkpoint's validation sequences.")
+                    "not the checkpoint's validation sequences, and blocks of sequences it did not hold out.")
     p.add_argument("--checkpoint", required=True, help="network checkpoint (.pt)")
     p.add_argument("--val-data", required=True, help="folder holding the validation sequences")
     p.add_argument("--seqs", nargs="+", default=None,
                    help="validation sequences (default: those the checkpoint records)")
+    p.add_argument("--held-out-blocks", action="store_true",
+                   help="fit on the held-out blocks of the checkpoint's training trajectories too (a network trained "
+                        "with calibration_holdout_share never fitted them), each after 20 s of the frames before it")
+    p.add_argument("--train-data", default=None,
+                   help="with --held-out-blocks: folder holding the training sequences (default: the one recorded at "
+                        "training)")
+    p.add_argument("--train-config", default=None,
+                   help="with --held-out-blocks, for a checkpoint that records no calibration hold-out (trained "
+                        "before checkpoints recorded it): the train config it was trained with")
     p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place)")
     p.add_argument("--grid", choices=("full", "decades"), default="full",
                    help="the candidates: full, or decades (scales 1, 10, 100, 1000, no correlated models; the "
@@ -39,9 +48,13 @@ def run(args) -> int:
     jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
     if jobs < 1:
         raise HybridVioError(f"--jobs must be >= 1, got {jobs}")
+    if (args.train_data or args.train_config) and not args.held_out_blocks:
+        raise HybridVioError("--train-data and --train-config go with --held-out-blocks")
     best, table = fit_checkpoint(Path(args.checkpoint), Path(args.val_data), args.seqs,
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
-                                 grid=GRIDS[args.grid], jobs=jobs)
+                                 grid=GRIDS[args.grid], jobs=jobs, blocks=args.held_out_blocks,
+                                 train_data=Path(args.train_data) if args.train_data else None,
+                                 train_config=Path(args.train_config) if args.train_config else None)
     if args.json:
         print(json.dumps({"best": best.to_dict(), "table": table}))
         return 0
