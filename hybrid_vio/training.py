@@ -123,9 +123,11 @@ class TrainConfig:
     accumulation). The paper's RMSE is not a mean over samples, so N DDP processes train exactly like one process
     with micro_batches = N."""
     fit_fusion: bool = False
-    """After training, fit the fusion noise model of best.pt on the validation sequences, and on the held-out blocks
-    of a calibration hold-out, as `hybrid-vio fit-fusion [--held-out-blocks]` does (needs val_seqs of at least 100 m
-    together)."""
+    """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio fit-fusion`
+    does (needs val_seqs of at least 100 m together)."""
+    fit_fusion_on_blocks: bool = False
+    """With fit_fusion and a calibration hold-out: fit on its held-out blocks too, as `hybrid-vio fit-fusion
+    --held-out-blocks` does (on KITTI motion about four times the replays of 07 alone)."""
     fusion_grid: Literal["full", "decades"] = "full"
     """The candidates of that fit (`hybrid_vio.fusion_fit.GRIDS`): "full", as `hybrid-vio fit-fusion`; "decades",
     the per-group scales 1, 10, 100, 1000 and no correlated models (66 candidates instead of 222)."""
@@ -179,6 +181,8 @@ class TrainConfig:
         if self.variance_holdout_share > 0 and self.calibration_holdout_share > 0:
             raise ValueError("calibration_holdout_share and variance_holdout_share cannot both be > 0: they would "
                              "hold out the same blocks")
+        if self.fit_fusion_on_blocks and not (self.fit_fusion and self.calibration_holdout_share > 0):
+            raise ValueError("fit_fusion_on_blocks needs fit_fusion: true and calibration_holdout_share > 0")
         if self.holdout_block_frames < 1:
             raise ValueError(f"holdout_block_frames must be >= 1, got {self.holdout_block_frames}")
         if self.weight_decay < 0 or self.grad_clip_norm < 0:
@@ -521,7 +525,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
             # in as many processes as training had threads: the cores are free now
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
                                       grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads(),
-                                      blocks=cfg.calibration_holdout_share > 0, train_data=data)
+                                      blocks=cfg.fit_fusion_on_blocks, train_data=data)
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
     _finish_distributed(dist)

@@ -212,8 +212,13 @@ def test_training_records_its_hold_out_and_the_fusion_fit_replays_each_block_aft
     (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
     cfg = tmp_path / "train.yaml"
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
-                   "batch_size: 2\nmax_steps_per_epoch: 2\ncalibration_holdout_share: 0.5\nholdout_block_frames: 5\n")
+                   "batch_size: 2\nmax_steps_per_epoch: 2\ncalibration_holdout_share: 0.5\nholdout_block_frames: 5\n"
+                   "fit_fusion: true\nfit_fusion_on_blocks: true\n")
+    calls = []  # train's own fit, seen here; the real one is run below on a small grid
+    monkeypatch.setattr(fusion_fit, "fit_checkpoint", lambda *a, **k: calls.append(k) or (None, []))
     train(cfg, data, tmp_path / "run", show_progress=False)
+    monkeypatch.undo()
+    assert len(calls) == 1 and calls[0]["blocks"] is True and calls[0]["train_data"] == data
     best = tmp_path / "run" / "checkpoints" / "best.pt"
     record = load_checkpoint(best)["calibration_holdout"]
     assert record == {"data": str(data), "share": 0.5, "block_frames": 5,
@@ -263,3 +268,11 @@ def test_an_old_checkpoints_hold_out_comes_from_its_train_config_only_where_its_
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\n")
     with pytest.raises(HybridVioError, match="holds out no blocks"):
         holdout_from_train_config(ckpt, cfg, data)
+
+
+def test_fitting_on_the_blocks_needs_the_fusion_fit_and_a_calibration_hold_out():
+    TrainConfig(model_config="m.yaml", train_seqs=("00",), fit_fusion=True, fit_fusion_on_blocks=True,
+                calibration_holdout_share=0.1)
+    for other in ({"fit_fusion": False, "calibration_holdout_share": 0.1}, {"fit_fusion": True}):
+        with pytest.raises(ValueError, match="fit_fusion_on_blocks needs"):
+            TrainConfig(model_config="m.yaml", train_seqs=("00",), fit_fusion_on_blocks=True, **other)

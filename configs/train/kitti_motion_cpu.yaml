@@ -27,7 +27,8 @@ window_stride: 2
 checkpoint_every_steps: 500
 reverse_probability: 0.25       # a quarter of the windows driven backwards: speed from the images, not a habit
 photometric_probability: 0.3    # other camera responses, read noise and defocus
-fit_fusion: true                # then the fusion model on 07 and the held-out blocks (fit-fusion --held-out-blocks)
+fit_fusion: true                # then the fusion noise model on 07 (as hybrid-vio fit-fusion --grid decades)
+fit_fusion_on_blocks: false     # the held-out blocks too: fit-fusion --held-out-blocks after train (keeps train in its hour)
 fusion_grid: decades
 image_cache: memory             # the 111,042 training frames at 64x192 grey: 1.4 GB in memory
 num_workers: 0                  # cached windows cost nothing to read; a worker would take a core from training
