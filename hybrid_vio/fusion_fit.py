@@ -124,8 +124,8 @@ def held_out_blocks(record: dict | None, data: Path | None = None) -> HeldOutBlo
     for name in record["sequences"]:
         if sequence_fingerprint(data, name) != record["sequences"][name]:
             raise HybridVioError(f"sequence {name} of {data} is not the training sequence {name} that this "
-                                 f"checkpoint held blocks of (its ground truth differs from that recorded at training "
-                                 f"in {record['data']})", path=data)
+                                 f"checkpoint held blocks of (its ground truth differs from the one the checkpoint "
+                                 f"records, of {record['data']})", path=data)
     return HeldOutBlocks(data, tuple(record["sequences"]), record["share"], record["block_frames"])
 
 
@@ -141,11 +141,11 @@ def holdout_from_train_config(ckpt: dict, config_path: Path, data: Path) -> dict
         raise HybridVioError("holds out no blocks (calibration_holdout_share is 0)", path=config_path)
     named = {n.removeprefix(HOLDOUT_SET_PREFIX) for n in ckpt.get("variance_scale_seqs", ())
              if n.startswith(HOLDOUT_SET_PREFIX)}
-    unknown = sorted(named - {trajectory_name(n) for n in cfg.train_seqs})
-    if not named or unknown:
+    trained = sorted({trajectory_name(n) for n in cfg.train_seqs})
+    if not named or named - set(trained):
         raise HybridVioError("the checkpoint's variance scale was not fitted on this config's held-out blocks (it "
-                             f"names blocks of {', '.join(sorted(named)) or 'no trajectory'}; train_seqs "
-                             f"{' '.join(cfg.train_seqs)})", path=config_path, key="train_seqs")
+                             f"names blocks of {', '.join(sorted(named)) or 'no trajectory'}; train_seqs are worlds of "
+                             f"{' '.join(trained)})", path=config_path, key="train_seqs")
     names = [n for n in cfg.train_seqs if trajectory_name(n) in named]
     return holdout_record(data, names, cfg.calibration_holdout_share, cfg.holdout_block_frames)
 
