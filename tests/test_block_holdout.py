@@ -199,7 +199,8 @@ def test_block_spans_are_the_runs_of_the_held_out_pairs():
 def test_training_records_its_hold_out_and_the_fusion_fit_replays_each_block_after_its_warm_up(tmp_path,
                                                                                                monkeypatch):
     """A checkpoint trained with a calibration hold-out records one world of each training trajectory by
-    fingerprint; the fusion fit's blocks are that world's held-out pairs, each after BLOCK_WARMUP_S of the frames
+    fingerprint, and train's own fusion fit asks for the blocks where fit_fusion_on_blocks says so; the fusion fit's
+    blocks are that world's held-out pairs, each after BLOCK_WARMUP_S of the frames
     before it, with the ground truth of those frames; the network, causal, gives on a cut that starts at frame 0
     what it gives on the whole sequence. A folder whose sequence differs is refused."""
     from test_training import TINY_MODEL, write_dataset
