@@ -250,9 +250,7 @@ def sanitize_camera_stream(stream: CameraStream) -> Sequence:
     if np.any(np.diff(src) <= 0):
         raise HybridVioError(f"sequence {seq.name}: the kept frames do not show increasing source frames")
     t_kept = t[keep]
-    images = None
-    if seq.images is not None:
-        images = _SubsetImages(seq.images, src)
+    images = None if seq.images is None else seq.images.subset(src)
     gt = None if seq.gt is None else Trajectory(t_kept, seq.gt.poses[src])
     spans = list(zip(src[:-1], src[1:]))
     valid = np.array([seq.imu_interval_valid[a:b].all() for a, b in spans], dtype=bool)
@@ -263,20 +261,6 @@ def sanitize_camera_stream(stream: CameraStream) -> Sequence:
     gt_states = {name: v[src] for name, v in seq.gt_states.items()}
     return dataclasses.replace(seq, cam_t_s=t_kept, images=images, gt=gt, imu_interval_valid=valid,
                                imu_interval_upsampled=sampled & ~valid, gt_states=gt_states)
-
-
-class _SubsetImages(ImageSource):
-    """Frames `index` (M,) of an ImageSource, renumbered 0..M-1."""
-
-    def __init__(self, base: ImageSource, index: np.ndarray):
-        super().__init__([base.paths[k] for k in index], base.width, base.height)
-        self.base, self.index = base, np.asarray(index, int)
-
-    def has(self, k: int) -> bool:
-        return self.base.has(int(self.index[k]))
-
-    def read(self, k: int) -> np.ndarray:
-        return self.base.read(int(self.index[k]))
 
 
 # ---------------------------------------------------------------- measurements

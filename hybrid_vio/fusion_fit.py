@@ -39,11 +39,15 @@ import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
+
+if TYPE_CHECKING:  # train_data loads torch: imported where it is used
+    from hybrid_vio.train_data import BlockHoldout
 
 log = logging.getLogger(__name__)
 
@@ -110,8 +114,7 @@ class HeldOutBlocks:
 
     data: Path
     seqs: tuple[str, ...]
-    share: float
-    block_frames: int
+    holdout: BlockHoldout
 
 
 def held_out_blocks(record: dict | None, data: Path | None = None) -> HeldOutBlocks:
@@ -126,7 +129,8 @@ def held_out_blocks(record: dict | None, data: Path | None = None) -> HeldOutBlo
             raise HybridVioError(f"sequence {name} of {data} is not the training sequence {name} that this "
                                  f"checkpoint held blocks of (its ground truth differs from the one the checkpoint "
                                  f"records, of {record['data']})", path=data)
-    return HeldOutBlocks(data, tuple(record["sequences"]), record["share"], record["block_frames"])
+    from hybrid_vio.train_data import BlockHoldout
+    return HeldOutBlocks(data, tuple(record["sequences"]), BlockHoldout(record["share"], record["block_frames"]))
 
 
 def holdout_from_train_config(ckpt: dict, config_path: Path, data: Path) -> dict:
@@ -178,34 +182,35 @@ class ReplaySource:
 
 def cache_network_outputs(net, data: Path, names, progress: bool = False) -> list[CachedSequence]:
     """Run the network over each sequence as `run --mode network` does and keep its outputs."""
-    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config
     out = []
     for name in names:
         seq = _load_with_truth(net, Path(data), name)
-        result = run_sequence(seq, "network", model=net, progress=progress)
-        config = load_graph_config(default_graph_config(seq, Path(data)))
-        out.append(CachedSequence(dataclasses.replace(seq, images=None), config, result.net_pose6, result.net_var))
+        out.append(_network_outputs(net, seq, load_graph_config(default_graph_config(seq, Path(data))), progress))
     return out
 
 
 def cache_held_out_blocks(net, blocks: HeldOutBlocks, progress: bool = False) -> list[CachedSequence]:
     """The network's outputs over each held-out block and the BLOCK_WARMUP_S before it, streamed as a sequence of
     its own (so its window starts empty at the warm-up's first frame), as `cache_network_outputs` does."""
-    from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
-    from hybrid_vio.train_data import BlockHoldout
-    holdout = BlockHoldout(blocks.share, blocks.block_frames)
+    from hybrid_vio.pipeline import default_graph_config, load_graph_config
     out = []
     for name in blocks.seqs:
         seq = _load_with_truth(net, blocks.data, name)
         config = load_graph_config(default_graph_config(seq, blocks.data))
         warmup = int(round(BLOCK_WARMUP_S / np.median(np.diff(seq.cam_t_s))))
-        for first, end in holdout.block_spans(len(seq) - 1):
+        for first, end in blocks.holdout.block_spans(len(seq) - 1):
             start = max(0, first - warmup)
-            part = seq.frames(start, end + 1)
-            result = run_sequence(part, "network", model=net, progress=progress)
-            out.append(CachedSequence(dataclasses.replace(part, images=None), config, result.net_pose6,
-                                      result.net_var, scored_from=first - start))
+            out.append(_network_outputs(net, seq.frames(start, end + 1), config, progress, first - start))
     return out
+
+
+def _network_outputs(net, seq, graph_config, progress: bool, scored_from: int = 0) -> CachedSequence:
+    """The network run over seq as `run --mode network` runs it, kept with seq (without images) for replays."""
+    from hybrid_vio.pipeline import run_sequence
+    result = run_sequence(seq, "network", model=net, progress=progress)
+    return CachedSequence(dataclasses.replace(seq, images=None), graph_config, result.net_pose6, result.net_var,
+                          scored_from)
 
 
 def _load_with_truth(net, data: Path, name: str):

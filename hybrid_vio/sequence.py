@@ -143,25 +143,24 @@ class ImageSource:
                                  f"{self.width}x{self.height}", path=path, frame=k)
         return image
 
-    def frames(self, start: int, stop: int) -> "ImageSource":
-        """Images start..stop-1 as a source of their own (its image k is image start + k here, and its errors name
-        frame start + k)."""
-        return _ImageRange(self, start, stop)
+    def subset(self, index) -> "ImageSource":
+        """Images index (M,) as a source of their own, renumbered 0..M-1 (its errors name the frames of this one)."""
+        return _SubsetImages(self, index)
 
 
-class _ImageRange(ImageSource):
-    """A view of frames start..stop-1 of another image source, whatever kind it is (file-backed, faulty)."""
+class _SubsetImages(ImageSource):
+    """Frames `index` (M,) of another image source, whatever kind it is (file-backed, faulty), renumbered 0..M-1."""
 
-    def __init__(self, base: ImageSource, start: int, stop: int):
-        self.base, self.start = base, start
-        self.paths = base.paths[start:stop]
+    def __init__(self, base: ImageSource, index):
+        self.base, self.index = base, np.asarray(index, int)
+        self.paths = [base.paths[k] for k in self.index]
         self.width, self.height, self.channels = base.width, base.height, base.channels
 
     def has(self, k: int) -> bool:
-        return self.base.has(self.start + k)
+        return self.base.has(int(self.index[k]))
 
     def read(self, k: int) -> np.ndarray:
-        return self.base.read(self.start + k)
+        return self.base.read(int(self.index[k]))
 
 
 @dataclass(frozen=True)
@@ -226,7 +225,7 @@ class Sequence:
         t = self.cam_t_s[start:stop]
         imu = None if self.imu is None else self.imu.between(t[0] - imu_margin_s, t[-1] + imu_margin_s)
         return replace(self, name=f"{self.name}[{start}:{stop}]", cam_t_s=t,
-                       images=None if self.images is None else self.images.frames(start, stop), imu=imu,
+                       images=None if self.images is None else self.images.subset(np.arange(start, stop)), imu=imu,
                        gt=None if self.gt is None else self.gt.subset(slice(start, stop)),
                        imu_interval_valid=self.imu_interval_valid[start:stop - 1],
                        imu_interval_upsampled=self.imu_interval_upsampled[start:stop - 1],

@@ -120,20 +120,27 @@ def test_a_trajectory_left_out_takes_all_its_worlds_with_it():
         leave_one_set_out({"07": z2["07"], "07_w1": z2["07_w1"]}, "pooled", trajectory_of_set)
 
 
-def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path, caplog):
-    """best.pt's scale: the calibration sequence 01, plus the blocks of trajectory 00 in its two worlds as one set,
-    recomputed here from a mask written out by hand; config_calibration_sets reads the same sets again, and the log
-    gives each set's share with the scale fitted on the other one."""
+def _train_with_blocks(tmp_path, more_config: str):
+    """A tiny network trained on 00 and its world 00_w1 (24 frames each), validated on 01, with every second block of
+    5 frames held out for calibration, and more_config's lines: (train config path, data folder)."""
     from test_training import TINY_MODEL, write_dataset
     data = tmp_path / "data"
     write_dataset(data, names=("00", "00_w1", "01"), n=24)
     (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
     cfg = tmp_path / "train.yaml"
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
-                   "batch_size: 2\nlr: 0.003\nwarmup_steps: 2\nseed: 3\ncalibration_holdout_share: 0.5\n"
-                   "holdout_block_frames: 5\nvariance_scale_level: every_sequence\n")
+                   "batch_size: 2\ncalibration_holdout_share: 0.5\nholdout_block_frames: 5\n" + more_config)
+    train(cfg, data, tmp_path / "run", show_progress=False)
+    return cfg, data
+
+
+def test_the_variance_scale_is_fitted_on_the_held_out_blocks_of_each_trajectory_too(tmp_path, caplog):
+    """best.pt's scale: the calibration sequence 01, plus the blocks of trajectory 00 in its two worlds as one set,
+    recomputed here from a mask written out by hand; config_calibration_sets reads the same sets again, and the log
+    gives each set's share with the scale fitted on the other one."""
     with caplog.at_level("INFO", logger="hybrid_vio.training"):
-        train(cfg, data, tmp_path / "run", show_progress=False)
+        cfg, data = _train_with_blocks(tmp_path, "lr: 0.003\nwarmup_steps: 2\nseed: 3\n"
+                                                 "variance_scale_level: every_sequence\n")
     metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     nll = float(metrics[1].split(",")[metrics[0].split(",").index("loss_nll")])
     assert nll != 0.0  # no variance hold-out: every training window trains the covariance head too
@@ -203,21 +210,13 @@ def test_training_records_its_hold_out_and_the_fusion_fit_replays_each_block_aft
     blocks are that world's held-out pairs, each after BLOCK_WARMUP_S of the frames
     before it, with the ground truth of those frames; the network, causal, gives on a cut that starts at frame 0
     what it gives on the whole sequence. A folder whose sequence differs is refused."""
-    from test_training import TINY_MODEL, write_dataset
     from hybrid_vio import fusion_fit
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import run_sequence
-    data = tmp_path / "data"
-    write_dataset(data, names=("00", "00_w1", "01"), n=24)
-    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
-    cfg = tmp_path / "train.yaml"
-    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1']\nval_seqs: ['01']\nepochs: 1\n"
-                   "batch_size: 2\nmax_steps_per_epoch: 2\ncalibration_holdout_share: 0.5\nholdout_block_frames: 5\n"
-                   "fit_fusion: true\nfit_fusion_on_blocks: true\n")
     calls = []  # train's own fit, seen here; the real one is run below on a small grid
     monkeypatch.setattr(fusion_fit, "fit_checkpoint", lambda *a, **k: calls.append(k) or (None, []))
-    train(cfg, data, tmp_path / "run", show_progress=False)
+    _, data = _train_with_blocks(tmp_path, "max_steps_per_epoch: 2\nfit_fusion: true\nfit_fusion_on_blocks: true\n")
     monkeypatch.undo()
     assert len(calls) == 1 and calls[0]["blocks"] is True and calls[0]["train_data"] == data
     best = tmp_path / "run" / "checkpoints" / "best.pt"
