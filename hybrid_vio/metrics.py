@@ -179,6 +179,19 @@ def step_error_pct(errors_m: np.ndarray, distances_m: np.ndarray) -> float:
     return float(100.0 * np.sqrt(np.mean(errors_m[ok] ** 2)) / distances_m[ok].mean())
 
 
+def rotation_around_pairs(gt: Trajectory, frames: int) -> np.ndarray:
+    """Per consecutive frame pair k (N-1,): the angle (rad) of the ground truth's rotation between frames
+    k - frames // 2 and k + 1 + frames // 2 (cut at the ends): how much the vehicle turns in the `frames` around the
+    pair, to split per-frame errors into straight stretches, gentle curves and turns."""
+    if frames < 0:
+        raise HybridVioError(f"a window of frames must be >= 0, got {frames}")
+    n, half = len(gt), frames // 2
+    k = np.arange(n - 1)
+    first, last = np.maximum(0, k - half), np.minimum(n - 1, k + 1 + half)
+    R = gt.poses[:, :3, :3]
+    return rotation_angle(np.swapaxes(R[first], -1, -2) @ R[last])
+
+
 def _rpe_pairs(gt: Trajectory, delta: float, unit: str, all_pairs: bool) -> list[tuple[int, int]]:
     n = len(gt)
     if unit == "frames":

@@ -1,12 +1,21 @@
-"""benchmarks/fusion_models.py: which rows of a fit's table it evaluates."""
+"""benchmarks/fusion_models.py: which rows of a fit's table it evaluates, and its step error by turn."""
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hybrid_vio.conventions import make_transform
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.trajectory import Trajectory
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from fusion_models import summary_rows  # noqa: E402
+from fusion_models import TURN_BINS_RAD, named_rows, step_error_by_turn, summary_rows  # noqa: E402
 
 
 def _row(name, score, robust=True):
@@ -27,3 +36,36 @@ def test_summary_of_a_table_without_correlated_models():
     table = [_row("grid txy1 tz100 r10", 0.8), _row("grid t10 r10", 1.0), _row("per_frame", 3.0),
              _row("autocorrelation", 2.0)]
     assert [r["name"] for r in summary_rows(table)] == ["grid txy1 tz100 r10", "per_frame", "autocorrelation"]
+
+
+def _straight_then_turning(n=50, turn_from=25, yaw_per_frame=0.04):
+    """1 m per frame along the camera's z; from frame turn_from on it turns about its y axis by yaw_per_frame."""
+    rates = np.where(np.arange(n - 1) >= turn_from, yaw_per_frame, 0.0)
+    yaw = np.r_[0.0, np.cumsum(rates)]
+    R = Rotation.from_rotvec(np.outer(yaw, [0.0, 1.0, 0.0])).as_matrix()
+    p = np.r_[np.zeros((1, 3)), np.cumsum(R[:-1, :, 2], axis=0)]
+    return Trajectory(np.arange(n, dtype=float), make_transform(R, p))
+
+
+def test_step_error_by_turn_bins_closed_form():
+    # frames 1 s apart, a 3 s window: pair k spans frames k - 1 ... k + 2. Turning 0.04 rad per frame from frame 25:
+    # pairs 0-23 see no turn, 24 and 25 0.04 and 0.08 rad, 26-47 0.12 rad, the last (cut at the end) 0.08 rad
+    gt = _straight_then_turning()
+    P = gt.poses.copy()
+    P[1::2, 0, 3] += 0.1  # every frame-to-frame motion 0.1 m off: 10% of the 1 m steps, in every bin
+    seq = SimpleNamespace(gt=gt, cam_t_s=gt.t_s)
+    bins = step_error_by_turn(seq, Trajectory(gt.t_s, P), window_s=3.0)
+    assert [(b["lo_rad"], b["hi_rad"]) for b in bins] == list(zip(TURN_BINS_RAD[:-1], TURN_BINS_RAD[1:]))
+    assert [b["pairs"] for b in bins] == [24, 0, 3, 22]
+    for b in (bins[0], bins[2], bins[3]):
+        assert b["step_error_pct"] == pytest.approx(10.0)
+        assert b["rms_step_error_m"] == pytest.approx(0.1) and b["mean_step_m"] == pytest.approx(1.0)
+    assert np.isnan(bins[1]["step_error_pct"]) and np.isnan(bins[1]["rms_step_error_m"])
+
+
+def test_named_rows_in_the_order_given_and_an_unknown_name_is_an_error():
+    table = [_row("grid t10 r100", 1.0), _row("per_frame", 3.0), _row("grid txy1 tz1000 r1000", 2.0)]
+    assert [r["name"] for r in named_rows(table, ["grid txy1 tz1000 r1000", "per_frame"])] == [
+        "grid txy1 tz1000 r1000", "per_frame"]
+    with pytest.raises(HybridVioError, match="no model 'grid t3 r3' in the checkpoint's fusion_fit table"):
+        named_rows(table, ["per_frame", "grid t3 r3"])

@@ -8,9 +8,10 @@ from evo.core.trajectory import PosePath3D
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.conventions import make_transform, so3_exp
+from hybrid_vio.errors import HybridVioError
 from hybrid_vio.metrics import (DEVKIT_LENGTHS_M, KittiSegmentErrors, ate_rmse, evaluate, frame_step_errors,
-                                horizontal_position_error, kitti_relative_errors, rpe, step_error_pct,
-                                umeyama_alignment)
+                                horizontal_position_error, kitti_relative_errors, rotation_around_pairs, rpe,
+                                step_error_pct, umeyama_alignment)
 from hybrid_vio.trajectory import Trajectory
 
 
@@ -135,6 +136,28 @@ def test_step_errors_are_evos_one_frame_rpe():
                              all_pairs=True)
     metric.process_data((to_evo(gt), to_evo(est)))
     np.testing.assert_allclose(errors, metric.error, rtol=1e-9, atol=1e-12)
+
+
+def yaw_arc(n, yaw_per_frame_rad, step_m=1.0):
+    """A camera driving forward (z) and turning about its y axis by a constant angle per frame."""
+    yaw = yaw_per_frame_rad * np.arange(n)
+    R = Rotation.from_rotvec(np.outer(yaw, [0.0, 1.0, 0.0])).as_matrix()
+    p = np.cumsum(step_m * R[:, :, 2], axis=0)
+    return Trajectory(np.arange(n, dtype=float), make_transform(R, p))
+
+
+def test_rotation_around_pairs_closed_form_on_an_arc():
+    # 0.01 rad per frame: pair k spans frames k - 3 ... k + 4 (7 frame steps) away from the ends
+    n, w = 50, 0.01
+    turn = rotation_around_pairs(yaw_arc(n, w), frames=6)
+    assert turn.shape == (n - 1,)
+    np.testing.assert_allclose(turn[3:n - 5], 7 * w, rtol=1e-9)
+    # cut at the ends: pair 0 spans frames 0 ... 4, the last pair frames n - 5 ... n - 1
+    assert turn[0] == pytest.approx(4 * w, rel=1e-9) and turn[-1] == pytest.approx(4 * w, rel=1e-9)
+    np.testing.assert_allclose(rotation_around_pairs(yaw_arc(n, w), frames=0), w, rtol=1e-9)
+    np.testing.assert_allclose(rotation_around_pairs(straight_line(n), frames=6), 0.0, atol=1e-12)
+    with pytest.raises(HybridVioError, match="window of frames"):
+        rotation_around_pairs(straight_line(n), frames=-1)
 
 
 def test_umeyama_recovers_a_known_similarity():
