@@ -138,11 +138,13 @@ def main(argv=None) -> int:
                 "t_rel_pct", "r_rel_deg_per_100m", "step_error_pct", "score", "network_errors_in_95_ellipse",
                 "graph_relative_in_95_ellipse")}, "evaluated": result})
         turns = _turn_tables(cached, rows) if args.by_turn else None
+        for entry in out if turns is not None else []:
+            entry["by_turn"] = turns[entry["name"]]
     except HybridVioError as err:
         print(f"fusion_models: {err}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({"models": out, "by_turn": turns} if turns is not None else out))
+        print(json.dumps(out))
         return 0
     seqs = list(out[0]["evaluated"]["per_seq"])
     header = f"{'model':<26}{'val t_rel':>10}{'val r_rel':>10}{'val step':>10}" + "".join(
