@@ -138,8 +138,9 @@ def main(argv=None) -> int:
                 "t_rel_pct", "r_rel_deg_per_100m", "step_error_pct", "score", "network_errors_in_95_ellipse",
                 "graph_relative_in_95_ellipse")}, "evaluated": result})
         turns = _turn_tables(cached, rows) if args.by_turn else None
-        for entry in out if turns is not None else []:
-            entry["by_turn"] = turns[entry["name"]]
+        if turns is not None:
+            for entry in out:
+                entry["by_turn"] = turns[entry["name"]]
     except HybridVioError as err:
         print(f"fusion_models: {err}", file=sys.stderr)
         return 2

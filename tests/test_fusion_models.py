@@ -7,11 +7,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from hybrid_vio.conventions import make_transform
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.trajectory import Trajectory
+from test_metrics import turning_drive
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -38,19 +37,10 @@ def test_summary_of_a_table_without_correlated_models():
     assert [r["name"] for r in summary_rows(table)] == ["grid txy1 tz100 r10", "per_frame", "autocorrelation"]
 
 
-def _straight_then_turning(n=50, turn_from=25, yaw_per_frame=0.04):
-    """1 m per frame along the camera's z; from frame turn_from on it turns about its y axis by yaw_per_frame."""
-    rates = np.where(np.arange(n - 1) >= turn_from, yaw_per_frame, 0.0)
-    yaw = np.r_[0.0, np.cumsum(rates)]
-    R = Rotation.from_rotvec(np.outer(yaw, [0.0, 1.0, 0.0])).as_matrix()
-    p = np.r_[np.zeros((1, 3)), np.cumsum(R[:-1, :, 2], axis=0)]
-    return Trajectory(np.arange(n, dtype=float), make_transform(R, p))
-
-
 def test_step_error_by_turn_bins_closed_form():
     # frames 1 s apart, a 3 s window: pair k spans frames k - 1 ... k + 2. Turning 0.04 rad per frame from frame 25:
     # pairs 0-23 see no turn, 24 and 25 0.04 and 0.08 rad, 26-47 0.12 rad, the last (cut at the end) 0.08 rad
-    gt = _straight_then_turning()
+    gt = turning_drive(np.where(np.arange(49) >= 25, 0.04, 0.0))
     P = gt.poses.copy()
     P[1::2, 0, 3] += 0.1  # every frame-to-frame motion 0.1 m off: 10% of the 1 m steps, in every bin
     seq = SimpleNamespace(gt=gt, cam_t_s=gt.t_s)

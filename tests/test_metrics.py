@@ -138,23 +138,24 @@ def test_step_errors_are_evos_one_frame_rpe():
     np.testing.assert_allclose(errors, metric.error, rtol=1e-9, atol=1e-12)
 
 
-def yaw_arc(n, yaw_per_frame_rad, step_m=1.0):
-    """A camera driving forward (z) and turning about its y axis by a constant angle per frame."""
-    yaw = yaw_per_frame_rad * np.arange(n)
+def turning_drive(yaw_per_pair_rad, step_m=1.0):
+    """len(yaw_per_pair_rad) + 1 frames 1 s apart: from frame k to k+1 the camera moves step_m along its z and turns
+    by yaw_per_pair_rad[k] about its y axis."""
+    yaw = np.r_[0.0, np.cumsum(yaw_per_pair_rad)]
     R = Rotation.from_rotvec(np.outer(yaw, [0.0, 1.0, 0.0])).as_matrix()
-    p = np.cumsum(step_m * R[:, :, 2], axis=0)
-    return Trajectory(np.arange(n, dtype=float), make_transform(R, p))
+    p = np.r_[np.zeros((1, 3)), np.cumsum(step_m * R[:-1, :, 2], axis=0)]
+    return Trajectory(np.arange(len(yaw), dtype=float), make_transform(R, p))
 
 
 def test_rotation_around_pairs_closed_form_on_an_arc():
     # 0.01 rad per frame: pair k spans frames k - 3 ... k + 4 (7 frame steps) away from the ends
     n, w = 50, 0.01
-    turn = rotation_around_pairs(yaw_arc(n, w), frames=6)
+    turn = rotation_around_pairs(turning_drive(np.full(n - 1, w)), frames=6)
     assert turn.shape == (n - 1,)
     np.testing.assert_allclose(turn[3:n - 5], 7 * w, rtol=1e-9)
     # cut at the ends: pair 0 spans frames 0 ... 4, the last pair frames n - 5 ... n - 1
     assert turn[0] == pytest.approx(4 * w, rel=1e-9) and turn[-1] == pytest.approx(4 * w, rel=1e-9)
-    np.testing.assert_allclose(rotation_around_pairs(yaw_arc(n, w), frames=0), w, rtol=1e-9)
+    np.testing.assert_allclose(rotation_around_pairs(turning_drive(np.full(n - 1, w)), frames=0), w, rtol=1e-9)
     np.testing.assert_allclose(rotation_around_pairs(straight_line(n), frames=6), 0.0, atol=1e-12)
     with pytest.raises(HybridVioError, match="window of frames"):
         rotation_around_pairs(straight_line(n), frames=-1)
