@@ -88,6 +88,36 @@ class FrameEstimate:
     measurement_offset: np.ndarray | None = None
 
 
+GRAVITY_MAGNITUDE_RANGE_M_S2 = (9.0, 10.5)
+"""What the estimator takes as gravity's magnitude: Earth's, anywhere on it, with room for rounding; a vector in g
+units (about 1) or a stray factor is refused."""
+
+
+def check_gravity(g, what: str = "gravity") -> np.ndarray:
+    """g as a float (3,) vector of Earth's magnitude (GRAVITY_MAGNITUDE_RANGE_M_S2); ValueError naming `what`."""
+    g = np.asarray(g, dtype=float)
+    if g.shape != (3,) or not np.all(np.isfinite(g)):
+        raise ValueError(f"{what} must be 3 finite numbers (m/s^2), got shape {g.shape}")
+    low, high = GRAVITY_MAGNITUDE_RANGE_M_S2
+    if not low < np.linalg.norm(g) < high:
+        raise ValueError(f"{what} must have Earth's magnitude ({low:g}-{high:g} m/s^2), got |g| = "
+                         f"{np.linalg.norm(g):.3f}")
+    return g
+
+
+def _check_covariance(cov, what: str) -> np.ndarray:
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}")
+    if np.abs(cov - cov.T).max() > 1e-9 * max(np.abs(cov).max(), 1e-300):
+        raise ValueError(f"{what} must be symmetric")
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{what} must be positive definite (diagonal {np.diag(cov).tolist()})") from None
+    return cov
+
+
 @dataclass(frozen=True)
 class RelativePose:
     """A relative-pose measurement from the frame at t_i_s to the frame being added (or t_j_s).
@@ -109,6 +139,21 @@ class RelativePose:
     cov: np.ndarray
     bias_cov: np.ndarray | None = None
     bias_rho: np.ndarray | None = None
+
+    def __post_init__(self):
+        # checked here, before add_frame changes any state: a bad measurement must not cost the frame's IMU state
+        T = np.asarray(self.T_ci_cj, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.isfinite(self.t_i_s):
+            raise ValueError(f"a relative pose needs a finite t_i_s and a finite 4x4 T_ci_cj, got {self.t_i_s!r} "
+                             f"and shape {T.shape}")
+        _check_covariance(self.cov, "a relative pose's cov")
+        if (self.bias_cov is None) != (self.bias_rho is None):
+            raise ValueError("a correlated relative pose needs both bias_cov and bias_rho")
+        if self.bias_cov is not None:
+            _check_covariance(self.bias_cov, "a relative pose's bias_cov")
+            rho = np.asarray(self.bias_rho, dtype=float)
+            if rho.shape != (6,) or not np.all((rho >= 0.0) & (rho < 1.0)):
+                raise ValueError(f"bias_rho must be 6 numbers in [0, 1), got {rho!r}")
 
 
 SPLIT = ("gtsam_update", "online_marginals", "smoothed_marginals")
@@ -164,10 +209,7 @@ class SlidingWindowEstimator:
         self._T_cb = self._T_bc.inverse()
         self._Ad_body_cam = self._T_bc.AdjointMap()
         self._Ad_cam_body = self._T_cb.AdjointMap()
-        g = np.asarray(gravity_nav_m_s2, dtype=float).reshape(3)
-        if not 9.0 < np.linalg.norm(g) < 10.5:
-            raise ValueError(f"gravity_nav_m_s2 must have Earth's magnitude, got |g| = {np.linalg.norm(g):.3f}")
-        self.gravity_nav_m_s2 = g
+        self.gravity_nav_m_s2 = g = check_gravity(np.ravel(gravity_nav_m_s2), "gravity_nav_m_s2")
         self._params = make_params(config.imu, g)
         self._params_gap = make_params(config.imu, g, inflation=config.gap_noise_inflation)
         self._gate_threshold = chi2_ppf_even(config.gate_probability, 6)
@@ -390,6 +432,11 @@ class SlidingWindowEstimator:
         cov = A @ joint.at(X(i), X(i)) @ A.T + A @ S_ij + S_ij.T @ A.T + joint.at(X(j), X(j))
         return T_ij.matrix(), _sym(cov)
 
+    def set_imu_gap_s(self, imu_gap_s: float) -> None:
+        """The IMU-gap threshold (config.imu_gap_s) for the intervals still to come: for a caller that learns the
+        IMU's rate only after the start."""
+        self.config = dataclasses.replace(self.config, imu_gap_s=float(imu_gap_s))
+
     def finalize(self) -> list[FrameEstimate] | None:
         """Hand over the smoothed estimate of every frame still in the window (to `on_smoothed`, and to the
         history); returns `smoothed()` with history, else None."""
@@ -562,12 +609,7 @@ class SlidingWindowEstimator:
         without one, the offset's stationary prior."""
         cov_w = _sym(m.cov)
         cov_c = _sym(m.bias_cov)
-        rho = np.asarray(m.bias_rho, dtype=float).reshape(6)
-        for name, c in (("cov", cov_w), ("bias_cov", cov_c)):
-            if c.shape != (6, 6) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(c)) <= 0:
-                raise ValueError(f"{name} of a correlated relative pose must be a positive definite 6x6 matrix")
-        if not np.all((rho >= 0) & (rho < 1)):
-            raise ValueError(f"bias_rho must lie in [0, 1), got {rho}")
+        rho = np.asarray(m.bias_rho, dtype=float)  # all three checked when m was made (RelativePose)
         factors = [_offset_measurement_factor(X(prev), X(j), C(j), meas, self._Ad_cam_body, cov_w)]
         last = self._chain_end
         if last is not None and last in self._live:

@@ -99,9 +99,9 @@ def write_kitti_poses(path: str | Path, poses: np.ndarray) -> None:
 def read_tum(path: str | Path) -> Trajectory:
     """TUM file -> Trajectory (t_s, T_world_frame)."""
     values, lines = read_table(path, 8)
+    _check_quaternion_norms(path, lines, values[:, 4:8])  # before the conversion, which refuses zero norms bare
     R = quat_xyzw_to_matrix(values[:, 4:8])
     check_rows(path, lines, t_s=values[:, 0])
-    _check_quaternion_norms(path, lines, values[:, 4:8])
     return Trajectory(values[:, 0], make_transform(R, values[:, 1:4]))
 
 

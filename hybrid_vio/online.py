@@ -67,6 +67,21 @@ class KnownStart:
     t_s: float | None = None
     how: str = "known start"
 
+    def __post_init__(self):
+        from graph.estimator import check_gravity
+        from hybrid_vio.trajectory import check_transform
+        object.__setattr__(self, "T_world_body", check_transform(self.T_world_body, "KnownStart.T_world_body"))
+        object.__setattr__(self, "v_world_m_s", _finite_vector(self.v_world_m_s, 3, "KnownStart.v_world_m_s"))
+        try:
+            object.__setattr__(self, "gravity_world_m_s2", check_gravity(self.gravity_world_m_s2,
+                                                                         "KnownStart.gravity_world_m_s2"))
+        except ValueError as err:
+            raise HybridVioError(str(err)) from None
+        if self.bias_acc_gyro is not None:
+            object.__setattr__(self, "bias_acc_gyro", _finite_vector(self.bias_acc_gyro, 6, "KnownStart.bias_acc_gyro"))
+        if self.t_s is not None and not np.isfinite(self.t_s):
+            raise HybridVioError(f"KnownStart.t_s must be a finite time or None, got {self.t_s!r}")
+
 
 @dataclass(frozen=True)
 class VioEstimate:
@@ -102,12 +117,14 @@ def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
     (H, W, 1), colour (H, W, 3) in `color_order` ('rgb', the project's order, or 'bgr' as OpenCV reads) or (H, W, 4)
     with alpha; uint8, uint16 (full range) or float in [0, 1]."""
     image = np.asarray(image)
+    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1:
+        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)
     elif np.issubdtype(image.dtype, np.floating):
-        image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        image = (np.clip(_unit_range(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     elif image.dtype != np.uint8:
         raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
     if image.ndim == 3 and image.shape[2] in (3, 4):
@@ -115,8 +132,23 @@ def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
         if color_order == "bgr":
             image = image[:, :, ::-1]
         return np.ascontiguousarray(image)
-    if image.ndim != 2 or min(image.shape) < 1:
+    if image.ndim != 2:
         raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    return image
+
+
+FLOAT_IMAGE_SLACK = 0.01
+"""How far outside [0, 1] a float image may reach (rounding of a filter) before it is refused: 0-255 values as float
+would otherwise be clipped to a white, 'blinded' frame without a word."""
+
+
+def _unit_range(image: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(image)):
+        raise HybridVioError("a float image has values that are not finite")
+    low, high = float(image.min()), float(image.max())
+    if low < -FLOAT_IMAGE_SLACK or high > 1.0 + FLOAT_IMAGE_SLACK:
+        raise HybridVioError(f"a float image must be in [0, 1], got values from {low:.4g} to {high:.4g} (0-255 "
+                             "values: pass uint8)")
     return image
 
 
@@ -189,6 +221,7 @@ class _Frame:
     measurement: object | None       # given from outside: (pose6, var) or graph.estimator.RelativePose
     external: bool
     imu_valid: bool
+    prev_t_s: float = -np.inf        # the frame pushed before this one: a (pose6, var) measurement's pair starts there
 
 
 class OnlineVio:
@@ -229,19 +262,15 @@ class OnlineVio:
             raise HybridVioError(f"init must be one of {', '.join(INIT_MODES)} or a KnownStart, got {init!r}")
         if color_order not in ("bgr", "rgb"):
             raise HybridVioError(f"color_order must be 'bgr' or 'rgb', got {color_order!r}")
-        T = np.asarray(T_cam_imu, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise HybridVioError(f"T_cam_imu must be a finite 4x4 matrix, got shape {T.shape}")
+        from hybrid_vio.trajectory import check_transform
+        T = check_transform(T_cam_imu, "T_cam_imu")
         self.T_cam_imu = T
         self.T_body_cam = se3_inverse(T)
         self._Ad_cam_body = adjoint(T)
         from hybrid_vio.sequence import GRAVITY_M_S2
         self.gravity_m_s2 = float(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2)
+        _check_gravity_magnitude(self.gravity_m_s2)
         self.config = _graph_config(graph_config)
-        # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
-        self._gap_from_rate = not _is_config_object(graph_config)
-        if self._gap_from_rate and imu_period_s is not None:
-            self._apply_gap_rule(imu_period_s)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
         self._init_mode = init if isinstance(init, str) else None
@@ -258,13 +287,20 @@ class OnlineVio:
         self._smoothed: list[VioEstimate] | None = [] if smoothed else None
         self._on_estimate, self._on_smoothed = on_estimate, on_smoothed
         self.max_pending_frames = int(max_pending_frames)
+        # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
+        self._gap_from_rate = not _is_config_object(graph_config)
+        self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
+        self.estimator = None
+        if self._gap_from_rate and imu_period_s is not None:
+            if not (np.isfinite(imu_period_s) and imu_period_s > 0):
+                raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
+            self._apply_gap_rule(float(imu_period_s))
 
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
         self._init_frames: list[tuple[_Frame, object]] = []   # (frame, measurement) seen before the start
         self._last_frame_t = -np.inf
-        self.estimator = None
         self.init_used: str | None = None
         self.init_message = ""
         self._init_failure = ""  # why the last moving alignment was refused
@@ -280,12 +316,7 @@ class OnlineVio:
     def push_imu(self, t_s, accel_m_s2, gyro_rad_s) -> list[VioEstimate]:
         """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
-        acc = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3) if np.size(accel_m_s2) else np.zeros((0, 3))
-        gyr = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3) if np.size(gyro_rad_s) else np.zeros((0, 3))
-        if t.ndim != 1 or acc.shape != (len(t), 3) or gyr.shape != (len(t), 3):
-            raise HybridVioError(f"IMU samples must be t (M,), accel (M, 3), gyro (M, 3); got {t.shape}, "
-                                 f"{np.shape(accel_m_s2)}, {np.shape(gyro_rad_s)}")
+        t, acc, gyr = _imu_arrays(t_s, accel_m_s2, gyro_rad_s)
         finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
         t_f = np.where(finite, t, -np.inf)
         before = np.maximum.accumulate(np.concatenate([[self._imu.last_t_s], t_f]))[:-1]
@@ -299,8 +330,8 @@ class OnlineVio:
         if ordered.any():
             t, acc, gyr = t[ordered], acc[ordered], gyr[ordered]
             self._imu.add(t, acc, gyr)
-            if self._gap_from_rate and len(self._imu) >= 20 and self.estimator is None and self._net_pose is None:
-                self._apply_gap_rule(float(np.median(np.diff(self._imu.arrays()[0][-20:]))))
+            if self._gap_from_rate:
+                self._learn_imu_rate(t)
             self.counts["imu_samples"] += len(t)
             if self.estimator is not None:
                 self.estimator.add_imu(t, acc, gyr)
@@ -310,12 +341,13 @@ class OnlineVio:
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
         """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
-        this frame's estimate, or None while initialising or while its IMU has not arrived."""
+        this frame's estimate, or None while initialising or while its IMU has not arrived. An image it cannot take
+        raises HybridVioError, and t_s stays free for the frame to be pushed again."""
         t = float(t_s)
-        if not self._accept_frame_time(t):
+        if not self._frame_time_ok(t):
             return None
-        prepared = self._front.prepare(image) if self._front is not None else None
-        return self._push(_Frame(t, prepared, None, False, bool(imu_valid)))
+        prepared = self._front.prepare(image) if self._front is not None else None  # refuses a bad image
+        return self._push(_Frame(t, prepared, None, False, bool(imu_valid), self._take_frame_time(t)))
 
     def push_frame(self, t_s: float, measurement=None, imu_valid: bool = True) -> VioEstimate | None:
         """A frame at t_s with a relative pose from outside instead of an image: measurement is the pair (previous
@@ -323,9 +355,10 @@ class OnlineVio:
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
         t = float(t_s)
-        if not self._accept_frame_time(t):
+        if not self._frame_time_ok(t):
             return None
-        return self._push(_Frame(t, None, measurement, True, bool(imu_valid)))
+        measurement = _checked_measurement(measurement, t)
+        return self._push(_Frame(t, None, measurement, True, bool(imu_valid), self._take_frame_time(t)))
 
     def finalize(self) -> list[VioEstimate] | None:
         """Process the frames still waiting for IMU, start a moving start that the stream ended short of, hand over
@@ -355,10 +388,19 @@ class OnlineVio:
         self.config = dataclasses.replace(self.config, imu_gap_s=imu_gap_threshold_s(period_s))
         if self._front is not None:
             self._front.imu_gap_s = self.config.imu_gap_s
+        if self.estimator is not None:  # a known start can come before 20 samples have
+            self.estimator.set_imu_gap_s(self.config.imu_gap_s)
         self._gap_from_rate = False
 
+    def _learn_imu_rate(self, t: np.ndarray) -> None:
+        """The IMU's period from the median spacing of its first 20 samples."""
+        self._first_imu_t.extend(t[: 20 - len(self._first_imu_t)].tolist())
+        if len(self._first_imu_t) >= 20:
+            self._apply_gap_rule(float(np.median(np.diff(self._first_imu_t))))
+
     # ------------------------------------------------------------------ frames
-    def _accept_frame_time(self, t: float) -> bool:
+    def _frame_time_ok(self, t: float) -> bool:
+        """Whether a frame at t can come next; if not, says why and counts it as dropped."""
         if not np.isfinite(t):
             log.warning("dropped a frame with time %r (not finite)", t)
             self.counts["frames_dropped_out_of_order"] += 1
@@ -369,9 +411,13 @@ class OnlineVio:
                         self._last_frame_t)
             self.counts["frames_dropped_out_of_order"] += 1
             return False
-        self._last_frame_t = t
-        self.counts["frames"] += 1
         return True
+
+    def _take_frame_time(self, t: float) -> float:
+        """Make t the newest frame time; returns the one before (-inf for the first frame)."""
+        previous, self._last_frame_t = self._last_frame_t, t
+        self.counts["frames"] += 1
+        return previous
 
     def _push(self, frame: _Frame) -> VioEstimate | None:
         self._pending.append(frame)
@@ -404,26 +450,37 @@ class OnlineVio:
                                               frame.imu_valid)
         else:
             measurement = None
+        if self._known is not None and not self.initialized and self._before_known_start(frame.t_s):
+            return None
         if self.mode == "network":
             return self._network_step(frame.t_s, measurement)
         if self.estimator is None:
             return self._init_step(frame, measurement)
-        return self._graph_step(frame.t_s, measurement, frame.imu_valid)
+        return self._graph_step(frame, measurement)
 
-    def _graph_step(self, t_s: float, measurement, imu_valid: bool) -> VioEstimate:
-        rel = []
-        if measurement is not None and self.mode == "fused":
-            rel.append(self._relative_pose(self.estimator.newest_t_s, measurement))
-        est = self.estimator.add_frame(t_s, rel, imu_valid=imu_valid)
+    def _graph_step(self, frame: _Frame, measurement) -> VioEstimate:
+        rel = self._factors(frame, measurement) if measurement is not None and self.mode == "fused" else []
+        est = self.estimator.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
         self._trim_imu()
         return self._deliver(est)
 
-    def _relative_pose(self, t_prev: float, measurement):
+    def _factors(self, frame: _Frame, measurement) -> list:
+        """The graph measurement of a frame's relative pose ([] when it cannot be one: the frame is then IMU-only,
+        as a gated one would be)."""
         from graph.estimator import RelativePose
         if isinstance(measurement, RelativePose):
-            return measurement
+            return [measurement]
+        t_prev = self.estimator.newest_t_s
+        if frame.prev_t_s != t_prev:  # the frame before failed and is not in the graph: the pair would span two
+            log.warning("dropped the relative pose of the pair ending at t=%.6f s: its first frame (t=%.6f s) is not "
+                        "in the graph", frame.t_s, frame.prev_t_s)
+            return []
         pose6, var = measurement
-        return self.fusion_noise.relative_pose(t_prev, pose6, var)
+        try:
+            return [self.fusion_noise.relative_pose(t_prev, pose6, var)]
+        except ValueError as err:  # e.g. variances so small that the tangent covariance underflows
+            log.warning("dropped the relative pose of the pair ending at t=%.6f s: %s", frame.t_s, err)
+            return []
 
     def _network_step(self, t_s: float, measurement) -> VioEstimate:
         """Dead reckoning of the network: a pair without a measurement repeats the last one (constant velocity),
@@ -434,11 +491,10 @@ class OnlineVio:
             self.init_used, self.init_message = ("known", self._known.how) if self._known is not None else \
                 ("identity", "network mode: the first camera at the world origin")
         else:
-            if measurement is not None:
-                self._net_last = _pose6(measurement)
-            pose = self._net_pose @ pose6_to_matrix(self._net_last)
+            step = self._net_last if measurement is None else _pose6(measurement)
+            pose = self._net_pose @ pose6_to_matrix(step)
             pose[:3, :3] = nearest_rotation(pose[:3, :3])
-            self._net_pose = pose
+            self._net_pose, self._net_last = pose, step
         est = VioEstimate(t_s, self._net_pose.copy(), None, self._net_pose @ self.T_cam_imu, None, None, None, True,
                           "network", "network")
         return self._emit(est)
@@ -458,15 +514,21 @@ class OnlineVio:
             return self._try_static()
         return self._try_moving()
 
-    def _known_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+    def _before_known_start(self, t_s: float) -> bool:
+        """Whether a frame at t_s comes before the known start's time (it is dropped); refuses a first frame after
+        it."""
         k = self._known
         tol = self.config.frame_time_tolerance_s
-        if k.t_s is not None and frame.t_s < k.t_s - tol:
+        if k.t_s is not None and t_s < k.t_s - tol:
             self.counts["frames_before_start"] += 1
-            return None
-        if k.t_s is not None and frame.t_s > k.t_s + tol:
+            return True
+        if k.t_s is not None and t_s > k.t_s + tol:
             raise HybridVioError(f"the known start is at t={k.t_s:.6f} s but the first frame after it is at "
-                                 f"t={frame.t_s:.6f} s")
+                                 f"t={t_s:.6f} s")
+        return False
+
+    def _known_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        k = self._known
         self.init_used, self.init_message = "known", k.how
         return self._start_graph(frame.t_s, k.T_world_body, k.v_world_m_s, k.bias_acc_gyro, None,
                                  k.gravity_world_m_s2, [])
@@ -614,7 +676,7 @@ class OnlineVio:
         kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
         est = self._deliver(self.estimator.initialize(t0, T_world_body, v_world, bias, **kwargs))
         for frame, measurement in replay:
-            est = self._graph_step(frame.t_s, measurement, frame.imu_valid)
+            est = self._graph_step(frame, measurement)
         return est
 
     # ------------------------------------------------------------------ output
@@ -661,6 +723,66 @@ class OnlineVio:
             self._smoothed.append(vio)
         if self._on_smoothed is not None:
             self._on_smoothed(vio)
+
+
+def _finite_vector(values, n: int, what: str) -> np.ndarray:
+    try:
+        v = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise HybridVioError(f"{what} must be {n} numbers") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise HybridVioError(f"{what} must be {n} finite numbers, got shape {v.shape}")
+    return v
+
+
+def _check_gravity_magnitude(g_m_s2: float) -> None:
+    from graph.estimator import check_gravity
+    try:
+        check_gravity([0.0, 0.0, g_m_s2], "gravity_m_s2")
+    except ValueError as err:
+        raise HybridVioError(str(err)) from None
+
+
+def _imu_rows(values, n: int, what: str) -> np.ndarray:
+    """(n, 3) from (n, 3), or from (3,) for one sample; anything else is refused (a (3, n) array is not taken
+    apart silently)."""
+    v = np.asarray(values, dtype=float)
+    if n == 0 and v.size == 0:
+        return np.zeros((0, 3))
+    if n == 1 and v.shape == (3,):
+        v = v[None]
+    if v.shape != (n, 3):
+        raise HybridVioError(f"IMU {what} must be (M, 3) for M = {n} sample times (or (3,) for one), got "
+                             f"{v.shape}")
+    return v
+
+
+def _imu_arrays(t_s, accel_m_s2, gyro_rad_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (M,), accel (M, 3), gyro (M, 3)) of push_imu's arguments."""
+    try:
+        t = np.asarray(t_s, dtype=float)
+        if t.ndim > 1:
+            raise HybridVioError(f"IMU sample times must be a number or (M,), got shape {t.shape}")
+        t = np.atleast_1d(t)
+        return t, _imu_rows(accel_m_s2, len(t), "accel_m_s2"), _imu_rows(gyro_rad_s, len(t), "gyro_rad_s")
+    except (TypeError, ValueError) as err:
+        raise HybridVioError(f"IMU samples must be numbers: {err}") from None
+
+
+def _checked_measurement(measurement, t_s: float):
+    """push_frame's measurement, refused (HybridVioError) unless it is None, a `graph.estimator.RelativePose`
+    (checked when it was made) or (pose6 (6,), variance (6,)) with finite values and positive variances."""
+    from graph.estimator import RelativePose
+    if measurement is None or isinstance(measurement, RelativePose):
+        return measurement
+    what = f"the measurement of the frame at t={t_s:.6f} s"
+    if not isinstance(measurement, (tuple, list)) or len(measurement) != 2:
+        raise HybridVioError(f"{what} must be (pose6, variance), a RelativePose or None, got {type(measurement).__name__}")
+    pose6 = _finite_vector(measurement[0], 6, f"{what}: pose6")
+    var = _finite_vector(measurement[1], 6, f"{what}: variance")
+    if np.any(var <= 0.0):
+        raise HybridVioError(f"{what}: variances must be positive, got {var.tolist()}")
+    return pose6, var
 
 
 def _pose6(measurement) -> np.ndarray:

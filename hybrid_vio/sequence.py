@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.trajectory import Trajectory, check_rotations, check_timestamps
+from hybrid_vio.trajectory import Trajectory, check_timestamps, check_transform
 
 GRAVITY_M_S2 = 9.81
 """Magnitude of gravity (m/s^2) for real data that do not state it: every loader, the graph and the benchmarks use
@@ -90,11 +90,7 @@ class Calibration:
     source: str = ""
 
     def __post_init__(self):
-        T = np.asarray(self.T_cam_imu, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise HybridVioError(f"T_cam_imu must be a finite 4x4 matrix, got shape {T.shape}")
-        check_rotations(T[None, :3, :3], "T_cam_imu rotation")
-        object.__setattr__(self, "T_cam_imu", T)
+        object.__setattr__(self, "T_cam_imu", check_transform(self.T_cam_imu, "T_cam_imu"))
 
 
 def read_grey(path: Path) -> np.ndarray | None:

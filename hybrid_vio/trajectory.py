@@ -30,6 +30,21 @@ def check_rotations(R: np.ndarray, what: str = "pose", path=None, first_line: in
             path=path, line=line, frame=None if line is not None else k)
 
 
+def check_transform(T, what: str = "transform", path=None) -> np.ndarray:
+    """T as a float (4, 4) rigid transform; HybridVioError naming `what` when it is not one (shape, finite values,
+    bottom row [0, 0, 0, 1], rotation block)."""
+    try:
+        T = np.asarray(T, dtype=float)
+    except (TypeError, ValueError):
+        raise HybridVioError(f"{what} must be a 4x4 matrix of numbers", path=path) from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise HybridVioError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}", path=path)
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOLERANCE:
+        raise HybridVioError(f"{what} must have the bottom row [0, 0, 0, 1], got {T[3].tolist()}", path=path)
+    check_rotations(T[None, :3, :3], f"{what} rotation", path=path)
+    return T
+
+
 def check_timestamps(t_s: np.ndarray, what: str = "timestamps", path=None, first_line: int | None = None,
                      strict: bool = True) -> None:
     """Raise HybridVioError at the first non-finite or non-increasing timestamp of t_s (N,)."""

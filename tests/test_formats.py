@@ -74,6 +74,7 @@ GOOD_KITTI = "1 0 0 0 0 1 0 0 0 0 1 0\n"
     (read_kitti_poses, GOOD_KITTI + "2 0 0 0 0 1 0 0 0 0 1 0\n", 2, "not a rotation"),
     (read_tum, "0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n", 3, "does not increase"),
     (read_tum, "0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 2\n", 2, "quaternion norm"),
+    (read_tum, "0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 0\n", 2, "quaternion norm is 0"),
     (read_tum, "# comment\n0 0 0 0 0 0 0 1\n1 0 0 0 0 0 1\n", 3, "expected 8 columns"),
 ])
 def test_bad_lines_name_file_and_line(tmp_path, reader, text, line, message):

@@ -144,6 +144,9 @@ class SequenceCalibFile:
             raise ValueError(f"T_cam_imu must have 16 numbers, got {len(self.T_cam_imu)}")
         if self.imu_source not in ("real", "simulated", "none"):
             raise ValueError(f"imu_source must be one of 'real', 'simulated', 'none'; got {self.imu_source!r}")
+        if self.gravity_world_m_s2 is not None:
+            from graph.estimator import check_gravity
+            check_gravity(self.gravity_world_m_s2, "gravity_world_m_s2")
 
 
 def default_imu_timing_file() -> Path:

@@ -1,0 +1,200 @@
+"""OnlineVio at its boundary: bad input is refused with a HybridVioError (never a bare numpy, OpenCV or gtsam error)
+and costs nothing (the same frame can be pushed again, later frames are estimated as without it); the IMU-gap rule
+follows the IMU's rate however the start is made."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graph.config import EstimatorConfig
+from graph.estimator import RelativePose
+from hybrid_vio import OnlineVio
+from hybrid_vio.conventions import matrix_to_pose6
+from hybrid_vio.errors import HybridVioError
+from hybrid_vio.online import KnownStart, camera_image
+from hybrid_vio.sanitize import imu_gap_threshold_s
+from test_online import _Drive
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+def _start(drive: _Drive) -> KnownStart:
+    t0 = drive.t_frames[0]
+    return KnownStart(drive.scenario.pose(t0).matrix(), drive.scenario.velocity_n(t0), GRAVITY, t_s=t0)
+
+
+def _imu_upto(drive: _Drive, vio: OnlineVio, t: float, fed: int) -> int:
+    upto = int(np.searchsorted(drive.t_imu, t)) + 1
+    vio.push_imu(drive.t_imu[fed:upto], drive.acc[fed:upto], drive.gyr[fed:upto])
+    return upto
+
+
+def _pair(drive: _Drive, k: int, var=(1e-4,) * 3 + (1e-6,) * 3):
+    """The exact (pose6, variance) of the pair ending at frame k."""
+    return matrix_to_pose6(drive.rel(drive.t_frames[k - 1], drive.t_frames[k])), np.array(var)
+
+
+def _stream(drive: _Drive, mode: str, bad_at: int | None = None, bad=None, n: int = 20):
+    """Frames 0..n-1 with exact (pose6, var) pairs; at frame bad_at a bad measurement is pushed first (refused),
+    then the right one. Returns the online poses T_world_cam (n, 4, 4)."""
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                    init=_start(drive), mode=mode, history=True)
+    fed = 0
+    for k in range(n):
+        t = drive.t_frames[k]
+        fed = _imu_upto(drive, vio, t, fed)
+        if k == bad_at:
+            with pytest.raises(HybridVioError):
+                vio.push_frame(t, bad)
+        vio.push_frame(t, _pair(drive, k) if k else None)
+    return np.stack([e.T_world_cam for e in vio.history])
+
+
+@pytest.mark.parametrize("mode", ["network", "fused"])
+@pytest.mark.parametrize("bad", [(np.full(6, np.nan), np.ones(6)), (np.zeros(5), np.ones(6)),
+                                 (np.zeros(6), -np.ones(6)), (np.zeros(6), np.full(6, np.nan)), 3.0])
+def test_a_refused_measurement_changes_nothing(mode, bad):
+    drive = _Drive(3.0)
+    clean = _stream(drive, mode)
+    faulty = _stream(drive, mode, bad_at=6, bad=bad)
+    assert clean.shape == faulty.shape == (20, 4, 4)
+    np.testing.assert_array_equal(clean, faulty)
+    if mode == "network":  # and network mode composes the exact pairs: the truth
+        truth = drive.scenario.pose(drive.t_frames[19]).matrix() @ drive.T_BODY_CAM
+        np.testing.assert_allclose(clean[-1], truth, atol=1e-9)
+
+
+def _refusing(*args, **kwargs):
+    raise ValueError("must be refused")
+
+
+def test_a_pair_whose_first_frame_failed_in_the_graph_is_not_attached_to_the_frame_before(caplog):
+    """Frame 5 fails inside the graph (made to here) and is not in it; frame 6's (pose6, var) pair starts at frame 5,
+    so it must not become a factor over frames 4 -> 6. A pair that the fusion noise model cannot turn into a factor
+    (frame 7, made to fail) is dropped too, and the frame stays, IMU-only."""
+    drive = _Drive(3.0)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                    init=_start(drive), mode="fused", history=True)
+    fed = 0
+    for k in range(9):
+        fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
+        m = _pair(drive, k) if k else None
+        if k == 5:
+            add_frame, vio.estimator.add_frame = vio.estimator.add_frame, _refusing
+            with pytest.raises(ValueError):
+                vio.push_frame(drive.t_frames[k], m)
+            vio.estimator.add_frame = add_frame
+        elif k == 7:
+            model = vio.fusion_noise
+            vio.fusion_noise = type("Refusing", (), {"relative_pose": staticmethod(_refusing)})()
+            vio.push_frame(drive.t_frames[k], m)
+            vio.fusion_noise = model
+        else:
+            vio.push_frame(drive.t_frames[k], m)
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("is not in the graph" in m for m in messages) == 1
+    assert sum("must be refused" in m for m in messages) == 1
+    assert vio.estimator.stats.accepted == 5  # the pairs ending at frames 1-4 and 8
+    assert [e.t_s for e in vio.history] == [drive.t_frames[k] for k in (0, 1, 2, 3, 4, 6, 7, 8)]
+    truth = drive.scenario.pose(drive.t_frames[8]).translation()
+    assert np.linalg.norm(vio.latest.T_world_body[:3, 3] - truth) < 0.01
+
+
+def test_relative_pose_is_checked_when_made():
+    T, cov = np.eye(4), np.eye(6) * 1e-4
+    RelativePose(0.0, T, cov)
+    for args in [(np.nan, T, cov), (0.0, np.full((4, 4), np.nan), cov), (0.0, T, -cov), (0.0, T, np.eye(5)),
+                 (0.0, T, cov + np.triu(np.ones((6, 6)), 1) * 1e-5)]:
+        with pytest.raises(ValueError):
+            RelativePose(*args)
+    with pytest.raises(ValueError):
+        RelativePose(0.0, T, cov, bias_cov=cov)               # an offset without its rho
+    with pytest.raises(ValueError):
+        RelativePose(0.0, T, cov, bias_cov=cov, bias_rho=np.ones(6))
+
+
+def test_a_refused_image_leaves_its_time_free():
+    from hybrid_vio.checkpoint import load_network
+    from pathlib import Path
+    net = load_network(Path(__file__).resolve().parents[1] / "hybrid_vio/data/checkpoints/ema_vio_synthetic.pt")
+    vio = OnlineVio(net, T_cam_imu=np.eye(4), init="static")
+    image = (np.random.default_rng(0).random((64, 192)) * 255).astype(np.uint8)
+    for bad in (image.astype(np.int32), np.zeros((0, 160, 3), np.uint8), image * 1.0, np.full((64, 192), np.nan)):
+        with pytest.raises(HybridVioError):
+            vio.push_image(0.1, bad)
+    vio.push_image(0.1, image)
+    assert vio.counts["frames"] == 1 and vio.counts["frames_dropped_out_of_order"] == 0
+
+
+def test_float_images_must_be_in_the_unit_range():
+    ramp = np.linspace(0.0, 1.0, 12).reshape(3, 4)
+    np.testing.assert_array_equal(camera_image(ramp), np.round(ramp * 255).astype(np.uint8))
+    np.testing.assert_array_equal(camera_image(ramp * 1.005 - 0.002), camera_image(np.clip(ramp * 1.005 - 0.002, 0, 1)))
+    with pytest.raises(HybridVioError, match="0-255"):
+        camera_image(ramp * 255.0)
+
+
+def test_imu_arrays_of_the_wrong_shape_are_refused_not_reshaped():
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")
+    t = np.arange(20) * 0.01
+    acc, gyr = np.tile([0.0, 0.0, 9.81], (20, 1)), np.zeros((20, 3))
+    for args in [(t, acc.T, gyr), (t, acc, gyr.T), (t[:, None], acc, gyr), (t, acc[:, :2], gyr),
+                 (t.astype(str).astype(object) + "s", acc, gyr), (t, [["a", "b", "c"]] * 20, gyr)]:
+        with pytest.raises(HybridVioError):
+            vio.push_imu(*args)
+    assert vio.counts["imu_samples"] == 0
+    vio.push_imu(0.5, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0])     # one sample as (3,) vectors
+    vio.push_imu(t + 1.0, acc, gyr)
+    assert vio.counts["imu_samples"] == 21
+
+
+def test_bad_extrinsics_starts_and_gravity_are_refused():
+    for T in (np.diag([2.0, 2.0, 2.0, 1.0]), np.vstack([np.eye(4)[:3], [0.0, 0.0, 1.0, 1.0]])):
+        with pytest.raises(HybridVioError):
+            OnlineVio(None, T_cam_imu=T)
+    good = dict(T_world_body=np.eye(4), v_world_m_s=np.zeros(3), gravity_world_m_s2=GRAVITY)
+    KnownStart(**good)
+    for change in [dict(T_world_body=np.eye(3)), dict(T_world_body=np.diag([2.0, 1.0, 1.0, 1.0])),
+                   dict(v_world_m_s=np.zeros(2)), dict(gravity_world_m_s2=GRAVITY / 9.81),
+                   dict(gravity_world_m_s2=np.zeros(3)), dict(bias_acc_gyro=np.zeros(3)), dict(t_s=np.nan)]:
+        with pytest.raises(HybridVioError):
+            KnownStart(**{**good, **change})
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(4), gravity_m_s2=1.0)
+    with pytest.raises(HybridVioError):
+        OnlineVio(None, T_cam_imu=np.eye(4), imu_period_s=0.0)
+
+
+@pytest.mark.parametrize("rate_hz", [15.0, 400.0])
+@pytest.mark.parametrize("given_period", [False, True])
+def test_the_imu_gap_rule_follows_the_rate_with_a_known_start(rate_hz, given_period):
+    """imu_period_s given, or learnt from the first 20 samples after a known start has begun the graph: either way
+    the graph's gap threshold is the loaders' rule for that rate, and a steady IMU has no gaps."""
+    drive = _Drive(4.0, rate_hz=rate_hz)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), init=_start(drive), mode="fused",
+                    imu_period_s=1.0 / rate_hz if given_period else None)
+    fed = 0
+    for k in range(len(drive.t_frames)):
+        fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
+        vio.push_frame(drive.t_frames[k], _pair(drive, k) if k else None)
+    expected = imu_gap_threshold_s(1.0 / rate_hz)
+    assert vio.config.imu_gap_s == pytest.approx(expected) and vio.estimator.config.imu_gap_s == pytest.approx(expected)
+    # the intervals before 20 samples had come (a 15 Hz IMU: the first 2 s) may count as gaps; none after
+    early = 0 if given_period else int(np.ceil(20 / rate_hz / 0.1)) + 1
+    assert vio.estimator.stats.imu_gap_intervals <= early
+    truth = drive.scenario.pose(drive.t_frames[-1]).translation()
+    assert np.linalg.norm(vio.latest.T_world_body[:3, 3] - truth) < 0.05
+
+
+def test_network_mode_honours_the_known_start_time():
+    drive = _Drive(3.0)
+    start = _start(drive)
+    later = KnownStart(drive.scenario.pose(drive.t_frames[4]).matrix(), start.v_world_m_s, GRAVITY,
+                       t_s=drive.t_frames[4])
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), init=later, mode="network", history=True)
+    for k in range(10):
+        vio.push_frame(drive.t_frames[k], _pair(drive, k) if k else None)
+    assert [e.t_s for e in vio.history] == list(drive.t_frames[4:10])
+    assert vio.counts["frames_before_start"] == 4
+    truth = drive.scenario.pose(drive.t_frames[9]).matrix() @ drive.T_BODY_CAM
+    np.testing.assert_allclose(vio.history[-1].T_world_cam, truth, atol=1e-9)
