@@ -37,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-DEFAULT_DATA = REPO / "data" / "kitti_motion"
+DEFAULT_DATA = REPO / "data" / "kitti_motion_6w"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
 BY_START_WINDOW = 50
 BY_START_BINS = (0, 50, 100, 200, 400, 800, 1600, 6400)
@@ -174,7 +174,7 @@ def euroc_bias(clip: Path) -> dict:
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", default=str(DEFAULT_DATA), help="KITTI-layout folder (default: data/kitti_motion)")
+    parser.add_argument("--data", default=str(DEFAULT_DATA), help="KITTI-layout folder (default: data/kitti_motion_6w)")
     parser.add_argument("--seqs", nargs="+", default=["07", "09", "10"])
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--euroc", default=None, help="a EuRoC clip (e.g. ../shared/data/euroc/V1_01_clip)")

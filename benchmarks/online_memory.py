@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-DEFAULT_DATA = REPO / "data" / "kitti_motion"
+DEFAULT_DATA = REPO / "data" / "kitti_motion_6w"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
 
 

@@ -166,17 +166,18 @@ def _fmt_share(covariance: dict) -> str:
 
 
 def format_compare_table(report: dict) -> str:
-    header = f"{'seq':<6}" + "".join(f"{m + ' t_rel%':>15}{m + ' r_rel':>14}" for m in MODES) + \
+    w = max([6] + [len(name) + 1 for name in report["per_seq"]])  # the names' column: 6 unless a name is longer
+    header = f"{'seq':<{w}}" + "".join(f"{m + ' t_rel%':>15}{m + ' r_rel':>14}" for m in MODES) + \
              f"{'fused ATE m':>13}{'fused HPE m':>13}{'network step%':>15}{'fused step%':>13}{'cov in 95%':>12}" \
              f"{'(95% interval)':>16}"
     lines = [header, "-" * len(header)]
     for name, row in report["per_seq"].items():
-        lines.append(f"{name:<6}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
+        lines.append(f"{name:<{w}}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
                                              for m in MODES)
                      + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
                      + _fmt(row["network"].get("step_error_pct"), 15) + _fmt(row["fused"].get("step_error_pct"), 13)
                      + _fmt_share(row.get("network_covariance") or {}))
-    lines.append(f"{'avg':<6}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
+    lines.append(f"{'avg':<{w}}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
                                          for m in MODES)
                  + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13)
                  + _fmt(report["network"].get("step_error_pct"), 15) + _fmt(report["fused"].get("step_error_pct"), 13))

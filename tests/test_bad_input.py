@@ -318,6 +318,35 @@ def test_generated_sequence_without_calibration_is_refused(kitti, capsys, no_wor
     assert not out.exists()
 
 
+def test_gravity_in_g_units_in_calib_yaml_is_refused_naming_the_file(kitti, capsys, no_work):
+    data, _, out = kitti
+    calib = data / "sequences" / "00" / "calib.yaml"
+    fields = yaml.safe_load(calib.read_text())
+    fields["gravity_world_m_s2"] = [0.0, 1.0, 0.0]
+    calib.write_text(yaml.safe_dump(fields))
+    rc, _, err = run(["--data", data, "--seq", "00", "--mode", "imu", "--init", "gt", "--out", out], capsys)
+    assert_one_line_error(rc, err, str(calib), "gravity_world_m_s2 must have Earth's magnitude", "|g| = 1.000")
+
+
+def test_a_euroc_folder_refuses_another_sequence_name(euroc, capsys, no_work):
+    data, out = euroc
+    rc, _, err = run(["--data", data, "--seq", "77", "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"a EuRoC folder holds one sequence, {data.name!r}: --seq '77' names another")
+    assert not out.exists()
+
+
+def test_demo_refuses_a_missing_checkpoint_and_a_bad_config_before_any_work(tmp_path, capsys, caplog):
+    rc = main(["demo", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "d")])
+    assert_one_line_error(rc, capsys.readouterr().err, f"{tmp_path / 'nope.pt'}: checkpoint not found", command="demo")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("sequences:\n  - name: a\n    seeed: 1\n")
+    with caplog.at_level(logging.INFO):
+        rc = main(["demo", "--dataset-config", str(bad), "--out", str(tmp_path / "d")])
+    assert_one_line_error(rc, capsys.readouterr().err, "key 'sequences[0].seeed': unknown key", command="demo")
+    assert not any("building" in r.getMessage() for r in caplog.records)
+    assert not (tmp_path / "d" / "data").exists()
+
+
 def test_out_naming_an_existing_file_is_refused(kitti, capsys, no_work, tmp_path):
     data, ckpt, _ = kitti
     out = tmp_path / "taken.txt"

@@ -93,3 +93,22 @@ def test_euroc_ground_truth_against_a_camera_trajectory_in_tum(euroc_clip_dir, t
     assert main(args) == 0
     body = json.loads(capsys.readouterr().out)
     assert body["ate_m"] == pytest.approx(np.linalg.norm(read_T_body_sensor(sensor)[:3, 3]), rel=1e-3)
+
+
+def test_a_path_shorter_than_the_devkits_segments_prints_no_nan(euroc_clip_dir, tmp_path, capsys):
+    from hybrid_vio.datasets.euroc import load_euroc
+    seq = load_euroc(euroc_clip_dir, with_images=False)
+    write_tum(tmp_path / "cam0.tum", seq.gt)
+    gt = euroc_clip_dir / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    assert main(["evaluate", "--gt", str(gt), "--gt-format", "euroc", "--est", str(tmp_path / "cam0.tum"),
+                 "--est-format", "tum", "--gt-sensor", str(euroc_clip_dir / "mav0" / "cam0" / "sensor.yaml")]) == 0
+    out = capsys.readouterr().out
+    length = seq.gt.path_length()[-1]
+    assert f"none: the path ({length:.1f} m) holds no 100-m segment" in out and "nan" not in out.lower()
+
+
+def test_a_one_pose_trajectory_is_refused_naming_its_file(kitti_dir, tmp_path, capsys):
+    est = tmp_path / "one.txt"
+    est.write_text((kitti_dir / "poses" / "09.txt").read_text().splitlines()[0] + "\n")
+    assert main(["evaluate", "--gt", str(kitti_dir / "poses" / "09.txt"), "--est", str(est)]) == 2
+    assert f"{est}: a trajectory needs at least 2 poses to evaluate, this one has 1" in capsys.readouterr().err

@@ -105,6 +105,28 @@ def test_streaming_by_hand_gives_the_trajectory_of_run(synthetic, seq, graph_cfg
     np.testing.assert_allclose(e.cov_pose_body, run.cov_pose_body[-1], rtol=1e-6, atol=1e-12)
 
 
+def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(synthetic, seq, graph_cfg, capsys):
+    """examples/stream_sequence.py (README's live loop, runnable): images pushed 20 ms late among the IMU samples,
+    `init="auto"`; its score is that of `run --init auto` over the same frames."""
+    import re
+    import runpy
+
+    from hybrid_vio.metrics import ate_rmse
+    from hybrid_vio.trajectory import Trajectory
+    example = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "stream_sequence.py"))
+    assert example["main"](["--data", str(synthetic), "--seq", "00", "--checkpoint", CHECKPOINT, "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    n = int(re.search(r"(\d+) estimates for (\d+) frames", out).group(1))
+    ate = float(re.search(r"ATE ([\d.]+) m SE\(3\)-aligned", out).group(1))
+    run = run_sequence(seq, "fused", model=load_network(Path(__file__).resolve().parents[1] / CHECKPOINT),
+                       graph_config=graph_cfg, init="auto")
+    assert run.stats["init"]["used"] in out and run.stats["init"]["frames_before_start"] == len(seq) - n
+    frames = slice(len(seq) - n, None)
+    expected = ate_rmse(Trajectory(seq.cam_t_s[frames], seq.gt.poses[frames]),
+                        Trajectory(seq.cam_t_s[frames], run.trajectory.poses[frames]), "se3")
+    assert ate == pytest.approx(expected, abs=1.5e-3) and ate > 0.01
+
+
 def _imu_only_stream(seq, cfg, faulty: bool):
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=cfg, init=known_start(seq, cfg), history=True)
     imu = seq.imu

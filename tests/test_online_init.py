@@ -270,11 +270,23 @@ def test_euroc_clip_without_ground_truth_runs_through_a_still_start(euroc_clip_d
     assert "needs ground truth" in capsys.readouterr().err
 
 
-def test_gt_start_takes_the_loaders_ground_truth_bias(euroc_clip_dir, tmp_path):
+def test_gt_start_takes_the_loaders_ground_truth_bias(euroc_clip_dir, tmp_path, capsys):
     out = tmp_path / "gt"
     assert main(["run", "--data", str(euroc_clip_dir), "--mode", "imu", "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stats"]["init"]["used"] == "known" and "ground-truth bias" in summary["stats"]["init"]["how"]
+    line = capsys.readouterr().out.splitlines()[0]
+    assert f"ATE {summary['metrics']['ate_m']:.3f} m," in line and "aligned" not in line
+
+
+def test_a_start_in_its_own_world_reports_the_aligned_ate_only(euroc_clip_dir, tmp_path, capsys):
+    """--init static puts the clip in a world of its own: an ATE without alignment would compare two worlds."""
+    out = tmp_path / "s"
+    assert main(["run", "--data", str(euroc_clip_dir), "--mode", "imu", "--init", "static", "--out", str(out),
+                 "--no-progress"]) == 0
+    metrics = json.loads((out / "summary.json").read_text())["metrics"]
+    line = capsys.readouterr().out.splitlines()[0]
+    assert f"ATE {metrics['ate_se3_m']:.3f} m SE(3)-aligned" in line and f"{metrics['ate_m']:.3f}" not in line
 
 
 def test_real_kitti_moving_start_is_refused_as_still(kitti_dir, tmp_path, capsys):

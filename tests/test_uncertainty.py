@@ -65,3 +65,20 @@ def test_the_compare_table_prints_the_step_errors_and_the_share_with_its_interva
     rows = {line.split()[0]: line for line in format_compare_table(report).splitlines()[2:4]}
     assert rows["07"].split()[-4:] == ["9.50", "4.10", "97.9%", "(95.8-99.4)"]
     assert rows["09"].split()[-4:] == ["-", "-", "95.0%", "-"]  # no step error (a report made before it existed)
+
+
+def test_the_compare_table_keeps_its_columns_for_long_sequence_names():
+    """A name longer than the column (EuRoC's V1_01_clip) widens the column; every value keeps its place after it."""
+    from hybrid_vio.reporting import MODES, format_compare_table
+    metrics = {"t_rel_pct": 1.0, "r_rel_deg_per_100m": 0.1, "ate_m": 2.0, "hpe_m": 1.5}
+    share = {"share_in_95_ellipse": 0.95, "share_in_95_ellipse_interval": [0.93, 0.97]}
+
+    def table(names):
+        per_seq = {name: {m: dict(metrics) for m in MODES} | {"network_covariance": share} for name in names}
+        return format_compare_table({m: dict(metrics) for m in MODES} | {"per_seq": per_seq}).splitlines()
+
+    short, long = table(["07"]), table(["07", "V1_01_clip"])
+    assert long[2].startswith("07 ") and long[3].startswith("V1_01_clip ")
+    # header, both rows and avg: the same text after the name, moved by the 5 characters the column grew
+    for wide, narrow in [(long[0], short[0]), (long[2], short[2]), (long[3], short[2]), (long[4], short[3])]:
+        assert wide[11:] == narrow[6:]

@@ -56,9 +56,9 @@ def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
     if stamp_file.is_file() and stamp_file.read_text().strip() == stamp:
         logger.info(f"reusing the synthetic test set in {root}")
         return
+    config = load_config(config_path, SyntheticDatasetConfig)  # a bad config is refused before any work
     logger.info(f"building the synthetic test set in {root} (from {config_path})")
-    generate_dataset(root, load_config(config_path, SyntheticDatasetConfig), progress=progress,
-                     source=f"hybrid-vio demo --dataset-config {config_path}")
+    generate_dataset(root, config, progress=progress, source=f"hybrid-vio demo --dataset-config {config_path}")
     with atomic_write(stamp_file) as handle:  # written last: an interrupted build is rebuilt next time
         handle.write(stamp + "\n")
 
@@ -72,8 +72,9 @@ def run(args) -> int:
     config_path = Path(args.dataset_config)
     resolve_device(args.device)  # a device that is not there: say so before building the test set
     if not Path(args.checkpoint).is_file():
-        raise HybridVioError("checkpoint not found (the package should ship it; reinstall, or pass --checkpoint)",
-                             path=args.checkpoint)
+        shipped = str(args.checkpoint) == str(user_checkpoint(DEMO_CHECKPOINT))
+        raise HybridVioError("checkpoint not found" + (" (the package should ship it; reinstall, or pass "
+                                                       "--checkpoint)" if shipped else ""), path=args.checkpoint)
     from hybrid_vio.io_utils import check_output_dir
     out = check_output_dir(args.out)
     quiet = args.json

@@ -45,6 +45,10 @@ def run(args) -> int:
     est_format = args.est_format or args.format
     gt = read_trajectory(args.gt, gt_format)
     est = read_trajectory(args.est, est_format)
+    for path, traj in ((args.gt, gt), (args.est, est)):
+        if len(traj) < 2:
+            raise HybridVioError(f"a trajectory needs at least 2 poses to evaluate, this one has {len(traj)}",
+                                 path=path)
     if args.gt_sensor:
         from hybrid_vio.datasets.euroc import read_T_body_sensor
         gt = gt.with_frame(read_T_body_sensor(args.gt_sensor))
@@ -70,9 +74,14 @@ def run(args) -> int:
 
 
 def format_table(summary) -> str:
+    if summary.segments:
+        devkit = [("t_rel (KITTI devkit)", f"{summary.t_rel_pct:.3f} %"),
+                  ("r_rel (KITTI devkit)", f"{summary.r_rel_deg_per_100m:.3f} deg/100 m")]
+    else:  # shorter than the devkit's 100 m: no t_rel, rather than a NaN
+        devkit = [("t_rel, r_rel (KITTI devkit)", f"none: the path ({summary.path_length_m:.1f} m) holds no 100-m "
+                                                  "segment")]
     rows = [
-        ("t_rel (KITTI devkit)", f"{summary.t_rel_pct:.3f} %"),
-        ("r_rel (KITTI devkit)", f"{summary.r_rel_deg_per_100m:.3f} deg/100 m"),
+        *devkit,
         ("devkit segments", f"{summary.segments}"),
         ("ATE RMSE, no alignment", f"{summary.ate_m:.3f} m"),
         ("ATE RMSE, SE(3) aligned", f"{summary.ate_se3_m:.3f} m"),

@@ -57,7 +57,7 @@ def run(args) -> int:
 def result_line(summary: dict) -> str:
     """Speed, then the metrics that mean something for the sequence: the devkit's t_rel / r_rel where it has
     segments of 100 m or more (KITTI-like drives), ATE and per-frame RPE always (EuRoC and short sequences have no
-    devkit segments)."""
+    devkit segments); the ATE without alignment after a known start, SE(3)-aligned after one in its own world."""
     stats = summary["stats"]
     line = f"{summary['sequence']} {summary['mode']}: {stats['frames_per_s']:.1f} frames/s " \
            f"(real-time factor {stats['real_time_factor']:.1f})"
@@ -66,8 +66,11 @@ def result_line(summary: dict) -> str:
         return line + ", no ground truth"
     if m.get("t_rel_pct") is not None and m.get("segments"):
         line += f", t_rel {m['t_rel_pct']:.2f} %, r_rel {m['r_rel_deg_per_100m']:.2f} deg/100 m"
-    if m.get("ate_m") is not None:
+    known_start = (stats.get("init") or {}).get("used") in (None, "known")
+    if known_start and m.get("ate_m") is not None:
         line += f", ATE {m['ate_m']:.3f} m"
+    elif not known_start and m.get("ate_se3_m") is not None:  # its own world: only an aligned ATE means anything
+        line += f", ATE {m['ate_se3_m']:.3f} m SE(3)-aligned"
     if m.get("rpe_trans_m") is not None:
         line += f", RPE {m['rpe_trans_m']:.4f} m / {m['rpe_rot_deg']:.4f} deg per frame"
     return line

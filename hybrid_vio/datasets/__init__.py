@@ -7,16 +7,20 @@ from hybrid_vio.errors import HybridVioError
 
 
 def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_channels: int = 1):
-    """A EuRoC folder (holding mav0/) or sequence `seq` of a KITTI-layout folder.
+    """A EuRoC folder (holding mav0/; seq None or the folder's name) or sequence `seq` of a KITTI-layout folder.
 
     image_channels: 3 reads a KITTI-layout folder's colour images (image_2) as RGB, 1 grey (EuRoC is grey).
 
     imu_timing: a KITTI IMU timing file; without one, a KITTI sequence without its own calib.yaml (real KITTI)
     gets the shipped calibration (`kitti.default_imu_timing_file()`).
     """
-    from hybrid_vio.datasets.euroc import load_euroc
+    from hybrid_vio.datasets.euroc import load_euroc, sequence_name
     from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
     if (data / "mav0").is_dir() or data.name == "mav0":
+        name = sequence_name(data)
+        if seq is not None and seq != name:  # one folder, one sequence: another name would run it again
+            raise HybridVioError(f"a EuRoC folder holds one sequence, {name!r}: --seq {seq!r} names another (leave "
+                                 "--seq out, or name that one)", path=data)
         return load_euroc(data)
     if seq is None:
         raise HybridVioError("--seq is required for a KITTI-layout folder", path=data)

@@ -86,6 +86,11 @@ def read_imu_noise(path: Path) -> dict:
     return {k: float(data[k]) for k in keys if k in data}
 
 
+def sequence_name(path: str | Path) -> str:
+    """The name of the EuRoC sequence at path (the folder holding mav0/, or mav0/ itself): that folder's name."""
+    return _mav0(Path(path)).resolve().parent.name
+
+
 def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
     """Load a EuRoC sequence folder (the one holding mav0/, or mav0/ itself)."""
     mav0 = _mav0(Path(path))
@@ -118,7 +123,7 @@ def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
         gt = body.interpolate(cam_t_s).with_frame(T_body_cam)
         gt_states = {name: np.stack([np.interp(cam_t_s, body.t_s, v[:, i]) for i in range(3)], axis=1)
                      for name, v in extras.items()}
-    return Sequence(name=Path(path).resolve().name, cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
+    return Sequence(name=sequence_name(path), cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
                     gravity_world_m_s2=GRAVITY_WORLD_M_S2.copy(), imu_noise=read_imu_noise(imu_yaml),
                     gt_states=gt_states, imu_interval_valid=imu_interval_coverage(imu.t_s, cam_t_s, period),
                     imu_period_s=period)

@@ -1,0 +1,109 @@
+"""README's "Live use" loop, runnable: a recorded sequence streamed through `hybrid_vio.OnlineVio` as a robot's
+driver would deliver it.
+
+IMU samples and camera images are merged by arrival time (each image arrives `--latency-s` after it was taken, as
+a camera driver delivers it) and pushed one by one with `push_imu` / `push_image`; nothing of the ground truth goes
+in (`init="auto"` by default: a still or a moving start). Every `--print-every`-th estimate is printed as it comes
+(time since the first frame);
+at the end, where the sequence has ground truth, the online trajectory is scored as `hybrid-vio evaluate` scores
+one (devkit t_rel where the path is long enough; ATE after SE(3) alignment, the start being in its own world).
+
+Usage:
+    python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip
+    python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hybrid_vio import OnlineVio
+from hybrid_vio.errors import HybridVioError
+
+
+def sensor_stream(seq, latency_s: float):
+    """(arrival time s, 'imu', sample index) and (arrival time s, 'image', frame index) of a loaded sequence, in
+    arrival order; an IMU sample arrives at its own time, an image latency_s after its time."""
+    events = [(float(t), 0, "imu", i) for i, t in enumerate(seq.imu.t_s)]
+    events += [(float(t) + latency_s, 1, "image", k) for k, t in enumerate(seq.cam_t_s)]
+    return [(t, kind, index) for t, _, kind, index in sorted(events)]
+
+
+def stream(seq, vio: OnlineVio, latency_s: float = 0.02) -> None:
+    """Push every event of `sensor_stream` into vio, then finalize it."""
+    imu = seq.imu
+    for _, kind, i in sensor_stream(seq, latency_s):
+        if kind == "imu":
+            vio.push_imu(imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
+        else:
+            vio.push_image(seq.cam_t_s[i], seq.images.read(i) if seq.images.has(i) else None)
+    vio.finalize()
+
+
+def online_trajectory(seq, history):
+    """The online estimates of `history` as a Trajectory of T_world_cam at their frames' times, and those frames'
+    indices (frames before the start have none)."""
+    from hybrid_vio.trajectory import Trajectory
+    frames = np.searchsorted(seq.cam_t_s, [e.t_s for e in history])
+    return Trajectory(seq.cam_t_s[frames], np.stack([e.T_world_cam for e in history])), frames
+
+
+def main(argv=None) -> int:
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.pipeline import default_graph_config
+    from hybrid_vio.resources import user_checkpoint, user_config
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a KITTI-layout folder or a EuRoC sequence folder")
+    p.add_argument("--seq", default=None, help="sequence name (KITTI layout)")
+    p.add_argument("--checkpoint", default=None, type=user_checkpoint, help="network checkpoint (none: IMU only)")
+    p.add_argument("--graph-config", default=None, type=user_config,
+                   help="estimator YAML (default: the one that fits the sequence's IMU, as `run` picks it)")
+    p.add_argument("--init", default="auto", choices=("auto", "static", "moving"))
+    p.add_argument("--latency-s", type=float, default=0.02, help="how long after its time an image arrives")
+    p.add_argument("--print-every", type=int, default=50, help="print every N-th estimate")
+    add_threads_argument(p)
+    args = parse_args_setting_threads(p, argv)
+    try:
+        net = load_network(args.checkpoint) if args.checkpoint else None
+        data = Path(args.data)
+        seq = load_sequence(data, args.seq, None, net.cfg.visual.image_channels if net else 1)
+        if seq.imu is None or seq.images is None:
+            raise HybridVioError(f"sequence {seq.name} needs IMU and images to be streamed", path=data)
+        seen = []
+
+        def publish(est):
+            seen.append(est)
+            if len(seen) % args.print_every == 1:
+                sigma_m = np.sqrt(np.diag(est.cov_pose)[3:]) if est.cov_pose is not None else np.full(3, np.nan)
+                xyz = " ".join(f"{v:8.2f}" for v in est.T_world_cam[:3, 3])
+                print(f"{est.t_s - seq.cam_t_s[0]:7.2f} s  camera at [{xyz}] m  +- {sigma_m.round(2)} m")
+
+        vio = OnlineVio(net, T_cam_imu=seq.calib.T_cam_imu,
+                        graph_config=args.graph_config or str(default_graph_config(seq, data)), init=args.init,
+                        gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
+                        on_estimate=publish)
+        stream(seq, vio, args.latency_s)
+    except HybridVioError as err:
+        print(f"stream_sequence: error: {err}", file=sys.stderr)
+        return 2
+    print(f"start: {vio.init_used} - {vio.init_message}")
+    print(f"{len(seen)} estimates for {len(seq)} frames; input counts: {vio.counts}")
+    if seq.gt is not None and len(seen) > 1:
+        from hybrid_vio.metrics import evaluate
+        from hybrid_vio.trajectory import Trajectory
+        est, frames = online_trajectory(seq, seen)
+        gt = Trajectory(seq.gt.t_s[frames], seq.gt.poses[frames])
+        m = evaluate(gt, est)
+        devkit = f"t_rel {m.t_rel_pct:.2f} %, r_rel {m.r_rel_deg_per_100m:.2f} deg/100 m, " if m.segments else ""
+        print(f"against the ground truth: {devkit}ATE {m.ate_se3_m:.3f} m SE(3)-aligned")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
