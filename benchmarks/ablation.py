@@ -74,21 +74,22 @@ def summarize(per_seed: list[dict], seq_names: list[str]) -> dict:
     return out
 
 
-def main() -> int:
+def main(argv=None) -> int:
     from hybrid_vio.resources import config_path
     from hybrid_vio.threads import set_threads
 
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
-    parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--epochs", type=positive_int, default=2)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--train-seqs", nargs="+", default=PAPER_TRAIN_SEQS)
-    parser.add_argument("--rows", nargs="+", default=[name for _, name in ROWS],
+    parser.add_argument("--rows", nargs="+", default=[name for _, name in ROWS], choices=[name for _, name in ROWS],
                         help="model configs to run (default: all six)")
     parser.add_argument("--out", default=str(REPO / "runs" / "ablation"))
     parser.add_argument("--test-seqs", nargs="+", default=["09", "10"])
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     set_threads(None)
     base = yaml.safe_load(config_path("train/kitti_motion_cpu.yaml").read_text())
     seq_names = ["07", *args.test_seqs]
@@ -118,4 +119,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("ablation.py", main))

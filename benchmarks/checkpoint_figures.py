@@ -175,4 +175,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("checkpoint_figures.py", main))

@@ -347,4 +347,5 @@ class _BoundaryWarnings(logging.Handler):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("faults.py", main))

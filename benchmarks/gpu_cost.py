@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -84,23 +85,28 @@ def decode_ms(cfg, repeats: int = 20) -> tuple[float, float, int]:
         return 1e3 * statistics.median(times), 1e3 * statistics.median(cached), path.stat().st_size
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, default=REPO / "configs" / "train" / "kitti_paper.yaml")
     parser.add_argument("--kitti", type=Path, default=REPO.parent / "shared" / "data" / "kitti",
                         help="folder with poses/NN.txt of the training sequences (frame counts)")
     parser.add_argument("--tflops", nargs="+", type=float, default=[25, 50, 100, 200],
                         help="sustained TFLOP/s of a GPU on this network (assumed)")
-    parser.add_argument("--iters", type=int, default=2, help="timed CPU training steps")
-    parser.add_argument("--batch", type=int, default=2, help="windows per CPU training step")
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
+    parser.add_argument("--iters", type=positive_int, default=2, help="timed CPU training steps")
+    parser.add_argument("--batch", type=positive_int, default=2, help="windows per CPU training step")
+    parser.add_argument("--threads", type=positive_int, default=2)
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(0)
     train = load_config(args.config, TrainConfig)
     cfg, _ = resolve_model_config(args.config, train)
     stats = model_stats(cfg, device="meta")
     flops_window = 2 * 3 * stats["macs_total"]
+    from hybrid_vio.errors import HybridVioError
+    missing = [s for s in train.train_seqs if not (args.kitti / "poses" / f"{s}.txt").is_file()]
+    if missing:
+        raise HybridVioError(f"no poses/{missing[0]}.txt here (the training sequences' frame counts)", path=args.kitti)
     frames = {s: sum(1 for _ in open(args.kitti / "poses" / f"{s}.txt")) for s in train.train_seqs}
     windows = sum((n - cfg.seq_len) // train.window_stride for n in frames.values())
     total_flops = flops_window * windows * train.epochs
@@ -129,4 +135,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("gpu_cost.py", main))

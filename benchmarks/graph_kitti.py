@@ -306,4 +306,5 @@ def _print_seeds(out: dict, as_json: bool) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("graph_kitti.py", main))

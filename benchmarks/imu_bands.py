@@ -223,4 +223,5 @@ def _run(data: Path, seq: str, additions, args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("imu_bands.py", main))

@@ -128,4 +128,5 @@ def _over_seeds(runs: list[dict]) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("inertial_probe.py", main))

@@ -88,15 +88,16 @@ def bench(cfg: ModelConfig, iters: int, batch: int) -> dict:
             "infer_excl_visual_ms_per_pair": 1e3 * t_rest / S}
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", choices=["cpu", "paper", "both"], default="both")
-    parser.add_argument("--iters", type=int, default=10, help="timed iterations at CPU scale")
-    parser.add_argument("--paper-iters", type=int, default=2, help="timed iterations at paper scale")
-    parser.add_argument("--batch", type=int, default=8, help="training batch (windows) at CPU scale")
-    parser.add_argument("--paper-batch", type=int, default=2, help="training batch (windows) at paper scale")
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
-    args = parser.parse_args()
+    parser.add_argument("--iters", type=positive_int, default=10, help="timed iterations at CPU scale")
+    parser.add_argument("--paper-iters", type=positive_int, default=2, help="timed iterations at paper scale")
+    parser.add_argument("--batch", type=positive_int, default=8, help="training batch (windows) at CPU scale")
+    parser.add_argument("--paper-batch", type=positive_int, default=2, help="training batch (windows) at paper scale")
+    parser.add_argument("--threads", type=positive_int, default=2, help="torch intra-op threads")
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     scales = ["cpu", "paper"] if args.scale == "both" else [args.scale]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, training batch {args.batch} (CPU scale), "
@@ -120,4 +121,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("network_speed.py", main))

@@ -114,16 +114,19 @@ def run(data: Path, seq_name: str, first: int, last: int, frames: int, checkpoin
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA))
     parser.add_argument("--seq", default="07")
     parser.add_argument("--first", type=int, default=704)
-    parser.add_argument("--last", type=int, default=1100)
-    parser.add_argument("--frames", type=int, default=30000)
+    parser.add_argument("--last", type=positive_int, default=1100)
+    parser.add_argument("--frames", type=positive_int, default=30000)
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     from hybrid_vio.errors import HybridVioError
+    if not 0 <= args.first < args.last:
+        parser.error(f"--first and --last must be frames 0 <= first < last, got {args.first} and {args.last}")
     try:
         out = run(Path(args.data), args.seq, args.first, args.last, args.frames, Path(args.checkpoint),
                   progress=not args.json)
@@ -147,4 +150,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("online_memory.py", main))

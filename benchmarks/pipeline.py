@@ -87,7 +87,7 @@ def threads_study(data: Path, seq: str, checkpoint: str, busy: int) -> list[dict
     return rows
 
 
-def main() -> int:
+def main(argv=None) -> int:
     from hybrid_vio.threads import early_threads_from_argv
     early_threads_from_argv([])  # as the CLI: thread environment before numpy and torch load
 
@@ -107,7 +107,7 @@ def main() -> int:
     parser.add_argument("--busy", type=int, default=2, help="busy neighbour processes of --threads-study")
     parser.add_argument("--study-frames", type=int, default=151, help="frames of --threads-study's sequence")
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     set_threads(None)  # what the CLI does by default
     data = Path(args.data) if args.data else REPO / "runs" / "demo" / "data"
     if args.data is None and args.threads_study:
@@ -148,4 +148,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("pipeline.py", main))

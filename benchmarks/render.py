@@ -11,6 +11,7 @@ and KITTI-layout writes), frames / elapsed seconds.
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -192,13 +193,13 @@ def _fault_plots(out_dir: Path) -> list[Path]:
     return paths
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=300, help="frames rendered per timing")
     parser.add_argument("--generator-seconds", type=float, default=20.0, help="length of the generated sequence")
     parser.add_argument("--gallery", type=Path, help="also write one picture per hard condition here")
     parser.add_argument("--gallery-only", action="store_true", help="skip the timings")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.gallery_only:
         for path in gallery(args.gallery or Path("docs/images")):
             print(f"wrote {path}")
@@ -223,4 +224,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("render.py", main))

@@ -70,13 +70,14 @@ def run(work: Path, data: Path, names: list[str], cache: bool, steps: int) -> in
     return json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_kb"]
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--source", type=Path, default=REPO / "data" / "synthetic" / "val")
     parser.add_argument("--sizes", nargs="+", type=float, default=[1, 2, 4], help="streamed runs, x CPU scale")
     parser.add_argument("--cached-sizes", nargs="*", type=float, default=[1, 2], help="cached runs, x CPU scale")
-    parser.add_argument("--steps", type=int, default=20)
-    args = parser.parse_args()
+    parser.add_argument("--steps", type=positive_int, default=20)
+    args = parser.parse_args(argv)
     print(f"source {args.source}; CPU scale = {CPU_SCALE_FRAMES} frames; {args.steps} steps of 16 windows")
     print(f"{'size':>6}{'sequences':>11}{'frames':>9}{'images in memory':>18}{'loader':>9}{'peak RSS':>11}")
     with tempfile.TemporaryDirectory(prefix="train_memory_") as tmp:
@@ -95,4 +96,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("train_memory.py", main))

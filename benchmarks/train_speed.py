@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,15 +49,21 @@ def _timed_run(config: Path, data: Path, out: Path, steps: int) -> tuple[float, 
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    from hybrid_vio.cli import positive_int
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, type=Path, help="KITTI-layout folder (e.g. data/synthetic/val)")
     parser.add_argument("--seqs", nargs="+", default=None, help="sequences (default: all under sequences/)")
-    parser.add_argument("--steps", nargs=2, type=int, default=(10, 60), metavar=("A", "B"))
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of the training process")
+    parser.add_argument("--steps", nargs=2, type=positive_int, default=(10, 60), metavar=("A", "B"))
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads of the training process")
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    from hybrid_vio.errors import HybridVioError
+    if args.steps[0] >= args.steps[1]:
+        raise HybridVioError(f"--steps A B needs A < B, got {args.steps[0]} {args.steps[1]}")
+    if not (args.data / "sequences").is_dir():
+        raise HybridVioError("not a KITTI-layout folder (no sequences/)", path=args.data)
     seqs = args.seqs or sorted(p.name for p in (args.data / "sequences").iterdir() if p.is_dir())
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     settings = {name: SETTINGS[name] for name in args.settings} if {"image_cache", "num_workers"} <= known \
@@ -74,4 +81,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hybrid_vio.cli import exit_code
+    sys.exit(exit_code("train_speed.py", main))

@@ -107,7 +107,9 @@ def load_network(path: str | Path, device: str | torch.device = "cpu") -> Loaded
     if mismatch:
         raise HybridVioError(f"the weights do not fit the model config stored with them: {mismatch}", path=path)
     model.load_state_dict(ckpt["model"])
-    scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float).reshape(6)
+    scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float)
+    if scale.shape != (6,) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise HybridVioError(f"the variance scale must be 6 finite numbers > 0, got {scale.tolist()}", path=path)
     return LoadedNetwork(model.to(device).eval(), cfg, scale, _fusion_noise(ckpt, path))
 
 

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import pkgutil
 import sys
+from typing import Callable
 
 import hybrid_vio.commands
 from hybrid_vio import __version__
@@ -40,15 +41,35 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     setup_cli_logging()
-    try:
+
+    def command() -> int:
         if hasattr(args, "threads"):
             set_threads(args.threads, torch=args.threads_torch)
         return int(args.func(args) or 0)
+    return exit_code(f"hybrid-vio {args.command}", command)
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1 (steps, iterations, frames, threads)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def exit_code(name: str, command: Callable[[], int | None]) -> int:
+    """command()'s exit status, as a command called `name` reports it: a HybridVioError as one line on stderr and
+    status 2, Ctrl-C as status 130, a closed output pipe as success. The CLI and the benchmark scripts use it."""
+    try:
+        return int(command() or 0)
     except HybridVioError as err:
-        print(f"hybrid-vio {args.command}: error: {err}", file=sys.stderr)
+        print(f"{name}: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"hybrid-vio {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into `head` and the like: not an error of ours
         import os

@@ -9,6 +9,7 @@ YAML values only override the dataclass defaults.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -100,6 +101,8 @@ def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise HybridVioError(f"expected a number, got {value!r}", path=source, key=key)
+        if not math.isfinite(value):  # YAML's .nan / .inf: no setting of the project means either
+            raise HybridVioError(f"expected a finite number, got {value!r}", path=source, key=key)
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -777,7 +777,8 @@ def _checked_measurement(measurement, t_s: float):
         return measurement
     what = f"the measurement of the frame at t={t_s:.6f} s"
     if not isinstance(measurement, (tuple, list)) or len(measurement) != 2:
-        raise HybridVioError(f"{what} must be (pose6, variance), a RelativePose or None, got {type(measurement).__name__}")
+        raise HybridVioError(f"{what} must be (pose6, variance), a RelativePose or None, got "
+                             f"{type(measurement).__name__}")
     pose6 = _finite_vector(measurement[0], 6, f"{what}: pose6")
     var = _finite_vector(measurement[1], 6, f"{what}: variance")
     if np.any(var <= 0.0):

@@ -63,6 +63,14 @@ class ImuSamples:
         return float(1.0 / np.median(np.diff(self.t_s))) if len(self) > 1 else float("nan")
 
 
+def check_intrinsics(fx, fy, cx, cy, distortion=(), what: str = "camera intrinsics") -> None:
+    """HybridVioError unless the focal lengths are finite and > 0 and the centre and distortion finite (px)."""
+    values = [fx, fy, cx, cy, *distortion]
+    if not all(np.isfinite(values)) or not (fx > 0 and fy > 0):
+        raise HybridVioError(f"{what} must be finite with focal lengths > 0, got fx {fx:g}, fy {fy:g}, cx {cx:g}, "
+                             f"cy {cy:g}, distortion {list(distortion)}")
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole intrinsics in pixels, image size, and distortion coefficients (OpenCV order k1 k2 p1 p2 [k3])."""
@@ -75,6 +83,11 @@ class CameraIntrinsics:
     height: int
     distortion: tuple[float, ...] = ()
     """OpenCV order k1 k2 p1 p2 [k3]; empty for rectified or synthetic images."""
+
+    def __post_init__(self):
+        check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion)
+        if self.width < 1 or self.height < 1:
+            raise HybridVioError(f"image size must be positive, got {self.width}x{self.height}")
 
     @property
     def K(self) -> np.ndarray:

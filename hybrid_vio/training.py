@@ -47,6 +47,9 @@ from hybrid_vio.windows import SequenceArrays
 PRECISIONS = ("fp32", "bf16", "fp16")
 VARIANCE_SCALE_LEVELS = ("pooled", "every_sequence")
 HOLDOUT_SET_PREFIX = "blocks of "  # a calibration set of held-out blocks: "blocks of 00" holds those of 00, 00_w1, ...
+MAX_NONFINITE_STEPS = 25
+"""Steps in a row whose gradient is not finite before training stops as diverged. fp16's gradient scaler skips a few
+such steps by design while it finds its scale; in fp32 / bf16 a run that has gone to NaN stays there."""
 FUSION_GRIDS = ("full", "decades")  # the keys of hybrid_vio.fusion_fit.GRIDS, as `fit-fusion --grid` names them
 
 
@@ -181,6 +184,10 @@ class TrainConfig:
         if self.variance_holdout_share > 0 and self.calibration_holdout_share > 0:
             raise ValueError("calibration_holdout_share and variance_holdout_share cannot both be > 0: they would "
                              "hold out the same blocks")
+        if not self.val_seqs and (self.fit_fusion or self.calibration_holdout_share > 0):
+            # both work on best.pt after the epochs, which a run without validation does not calibrate
+            raise ValueError("fit_fusion and calibration_holdout_share need val_seqs (the fusion fit and the "
+                             "variance scale run on the validation data)")
         if self.fit_fusion_on_blocks and not (self.fit_fusion and self.calibration_holdout_share > 0):
             raise ValueError("fit_fusion_on_blocks needs fit_fusion: true and calibration_holdout_share > 0")
         if self.holdout_block_frames < 1:
@@ -448,6 +455,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
              "model_config": to_dict(model_cfg)}
     if resume:
         state = _restore(resumed, model, optimizer, scheduler, scaler)
+        if max_steps is not None and state["global_step"] >= max_steps:  # nothing left to do: not one step more
+            _finish_distributed(dist)
+            return {"stopped_at_step": state["global_step"]}
     elif dist.main:
         _write_run_config(out, cfg, model_cfg, model_cfg_path)
 
@@ -462,6 +472,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     progress = _progress(total_steps, state["global_step"], show_progress and dist.main)
     start_time = time.time()
     row = {}
+    nonfinite = 0  # steps in a row with a non-finite gradient, across epochs
     for epoch in range(state["epoch"], cfg.epochs):
         model.train()
         batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
@@ -478,14 +489,18 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                 terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler,
                                               variance_holdout=cfg.variance_holdout_share > 0)
                 scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
-                if cfg.grad_clip_norm:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-                scaler.step(optimizer)
+                # the norm of the all-reduced gradient: every rank takes the same decision on it
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm or math.inf)
+                finite = bool(torch.isfinite(grad_norm))
+                if finite or scaler.is_enabled():
+                    scaler.step(optimizer)  # (an active scaler skips a non-finite step itself and lowers its scale)
                 scaler.update()
                 scheduler.step()
-                for k in sums:
-                    sums[k] += float(terms[k])
-                done_in_epoch += 1
+                nonfinite = _count_nonfinite(nonfinite, finite, epoch, step, state, last_path)
+                if finite:
+                    for k in sums:
+                        sums[k] += float(terms[k])
+                    done_in_epoch += 1
                 state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
                              epoch_sums=dict(sums), epoch_done=done_in_epoch)
                 if progress is not None:
@@ -679,11 +694,14 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
                                                        "val_r_rel_deg_per_100m": float("nan"),
                                                        "val_rpe_trans_m": float("nan")}
     row = {"epoch": epoch, "global_step": state["global_step"],
-           **{f"loss{'' if k == 'total' else '_' + k}": v / max(n, 1) for k, v in sums.items()},
+           **{f"loss{'' if k == 'total' else '_' + k}": v / n if n else float("nan") for k, v in sums.items()},
            **val, "lr": optimizer.param_groups[0]["lr"], "elapsed_s": round(time.time() - start_time, 1)}
     state["history"].append(row)
     # best by validation t_rel; sequences shorter than 100 m have none: per-frame RPE; no validation: training loss
-    score = next((v for v in (val["val_t_rel_pct"], val["val_rpe_trans_m"], row["loss"]) if np.isfinite(v)))
+    score = next((v for v in (val["val_t_rel_pct"], val["val_rpe_trans_m"], row["loss"]) if np.isfinite(v)), None)
+    if score is None:
+        raise HybridVioError(f"epoch {epoch}: neither the validation nor the training loss is finite (the training "
+                             "diverged); lower lr or grad_clip_norm and start again", path=out)
     if score < state["best_val"]:
         state["best_val"] = score
         save_checkpoint(out / "checkpoints" / "best.pt", {"model": model.state_dict(),
@@ -693,6 +711,18 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
     if logger is not None:
         logger.log(row)
     return row
+
+
+def _count_nonfinite(count: int, finite: bool, epoch: int, step: int, state: dict, last_path: Path) -> int:
+    """Steps in a row with a non-finite gradient (the step was skipped); HybridVioError after MAX_NONFINITE_STEPS."""
+    count = 0 if finite else count + 1
+    if count >= MAX_NONFINITE_STEPS:
+        kept = f"; {last_path} holds step {load_checkpoint(last_path)['global_step']}" \
+            if last_path.is_file() else ""
+        raise HybridVioError(f"the training diverged: the gradient was not finite for {count} steps in a row (epoch "
+                             f"{epoch}, step {step}){kept}; lower lr or grad_clip_norm (then --resume from there, or "
+                             "start again)")
+    return count
 
 
 def _save_last(path, model, optimizer, scheduler, scaler, cfg, state) -> None:

@@ -151,6 +151,8 @@ class SequenceArrays:
         if seq.imu is None:
             raise HybridVioError(f"sequence {seq.name} has no IMU (imu/{seq.name}.mat)")
         n = len(seq)
+        if n < 2:
+            raise HybridVioError(f"sequence {seq.name} has {n} frame(s): a frame pair needs 2")
         image_ok = np.zeros(n, bool)
         in_memory = cache == "memory"
         if in_memory:

@@ -82,6 +82,8 @@ def run_benchmark(monkeypatch, capsys, caplog):
     import warnings
 
     import torch
+
+    from hybrid_vio.cli import exit_code
     threads, environ = torch.get_num_threads(), dict(os.environ)
 
     def run(name: str, args: list[str], cwd: Path) -> ScriptRun:
@@ -93,8 +95,8 @@ def run_benchmark(monkeypatch, capsys, caplog):
         message = ""
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            try:
-                code = module.main([str(a) for a in args])
+            try:  # as the script's `__main__` runs it: a HybridVioError is one line and status 2
+                code = exit_code(f"{name}.py", lambda: module.main([str(a) for a in args]))
             except SystemExit as done:  # sys.exit(message) prints the message and exits with 1
                 plain = done.code is None or isinstance(done.code, int)
                 code, message = (done.code, "") if plain else (1, f"{done.code}\n")

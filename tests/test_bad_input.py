@@ -294,6 +294,14 @@ def test_euroc_missing_sensor_calibration(euroc, capsys, sensor):
     assert_one_line_error(rc, err, f"{path}: file not found")
 
 
+def test_euroc_intrinsics_that_cannot_be_a_camera_name_their_file(euroc, capsys):
+    data, out = euroc
+    path = data / "mav0" / "cam0" / "sensor.yaml"
+    path.write_text(path.read_text().replace("intrinsics: [", "intrinsics: [-"))
+    rc, _, err = run(["--data", data, "--mode", "imu", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{path}: camera intrinsics must be finite with focal lengths > 0")
+
+
 def test_euroc_missing_image_list(euroc, capsys):
     data, out = euroc
     path = data / "mav0" / "cam0" / "data.csv"
@@ -408,6 +416,60 @@ def train_cli(cfg, data, out, capsys, *extra):
     rc = main(["train", "--config", str(cfg), "--data", str(data), "--out", str(out), "--no-progress", *extra])
     captured = capsys.readouterr()
     return rc, captured.out, captured.err
+
+
+@pytest.mark.slow  # about 4.5 s: 29 training steps
+def test_a_diverging_training_stops_with_one_line_and_keeps_its_last_checkpoint(training_run, capsys, monkeypatch):
+    """From step 5 on the loss is NaN: those steps change nothing, and 25 of them in a row end the run."""
+    import network.loss
+    loss, calls = network.loss.vio_loss, []
+
+    def diverging(*args, **kwargs):
+        calls.append(1)
+        terms = loss(*args, **kwargs)
+        return {k: v * float("nan") for k, v in terms.items()} if len(calls) > 4 else terms
+
+    monkeypatch.setattr(network.loss, "vio_loss", diverging)
+    cfg, data, out = training_run
+    text = cfg.read_text()
+    for old, new in (("epochs: 1", "epochs: 40"), ("batch_size: 4", "batch_size: 1"),
+                     ("checkpoint_every_steps: 50", "checkpoint_every_steps: 2")):
+        text = text.replace(old, new)
+    cfg.write_text(text)
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, "the training diverged: the gradient was not finite for 25 steps in a row",
+                          f"{out / 'checkpoints' / 'last.pt'} holds step", command="train")
+    assert len(calls) == 29
+    import torch
+
+    from hybrid_vio.checkpoint import load_checkpoint
+    saved = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert all(torch.isfinite(v).all() for v in saved["model"].values() if v.is_floating_point())
+
+
+def test_a_one_frame_training_sequence_is_refused_in_one_line(training_run, capsys):
+    cfg, data, out = training_run
+    write_dataset(data, names=("02",), n=1)
+    cfg.write_text(cfg.read_text().replace("train_seqs: ['00']", "train_seqs: ['00', '02']"))
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, "sequence 02 has 1 frame(s): a frame pair needs 2", command="train")
+
+
+@pytest.mark.parametrize("key", ["fit_fusion: true", "calibration_holdout_share: 0.2"])
+def test_steps_after_training_that_need_validation_are_refused_without_it(training_run, capsys, no_work, key):
+    cfg, data, out = training_run
+    cfg.write_text(cfg.read_text().replace("val_seqs: ['01']\n", "") + key + "\n")
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, str(cfg), "fit_fusion and calibration_holdout_share need val_seqs", command="train")
+
+
+def test_resuming_a_run_at_its_max_steps_takes_no_step_more(training_run, capsys):
+    from hybrid_vio.checkpoint import load_checkpoint
+    cfg, data, out = training_run
+    assert train_cli(cfg, data, out, capsys, "--max-steps", "2")[0] == 0
+    rc, stdout, _ = train_cli(cfg, data, out, capsys, "--resume", "--max-steps", "2")
+    assert rc == 0 and "stopped after step 2 (--max-steps)" in stdout
+    assert load_checkpoint(out / "checkpoints" / "last.pt")["global_step"] == 2
 
 
 def test_val_seqs_naming_a_missing_sequence_says_so(training_run, capsys, no_work):

@@ -72,3 +72,23 @@ def test_imu_twin_refuses_bad_widths_held_back_sequences_and_a_missing_folder_in
                                       *extra], cwd=tmp_path)
     assert done.returncode == 2 and said in done.stderr and "Traceback" not in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("script, args, says", [
+    ("ablation", ["--data", "x", "--epochs", "0", "--out", "abl"], "--epochs: must be at least 1, got 0"),
+    ("ablation", ["--data", "x", "--rows", "bogus", "--out", "abl"], "invalid choice: 'bogus'"),
+    ("gpu_cost", ["--iters", "0"], "--iters: must be at least 1, got 0"),
+    ("gpu_cost", ["--kitti", "/nonexistent"], "/nonexistent: no poses/00.txt here"),
+    ("network_speed", ["--iters", "0"], "--iters: must be at least 1, got 0"),
+    ("train_speed", ["--data", "/nonexistent"], "/nonexistent: not a KITTI-layout folder"),
+    ("train_speed", ["--data", "/nonexistent", "--steps", "5", "5"], "--steps A B needs A < B"),
+    ("inertial_probe", ["--data", "/nonexistent"], "/nonexistent: no sequence 00 here"),
+    ("pipeline", ["--data", "/nonexistent"], "/nonexistent: no sequence 00 here"),
+    ("online_memory", ["--first", "10", "--last", "5"], "0 <= first < last, got 10 and 5"),
+    ("train_memory", ["--steps", "0"], "--steps: must be at least 1, got 0"),
+])
+def test_bad_benchmark_arguments_are_one_line_and_status_2_before_any_work(script, args, says, tmp_path,
+                                                                          run_benchmark):
+    done = run_benchmark(script, args, cwd=tmp_path)
+    assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert not any(tmp_path.iterdir())  # nothing written (ablation wrote its train configs into --out before)

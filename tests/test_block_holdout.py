@@ -203,6 +203,7 @@ def test_block_spans_are_the_runs_of_the_held_out_pairs():
         np.testing.assert_array_equal(mask, BlockHoldout(0.5, 5).pair_blocks(n))
 
 
+@pytest.mark.slow  # about 4.5 s: a training and a fit
 def test_training_records_its_hold_out_and_the_fusion_fit_replays_each_block_after_its_warm_up(tmp_path,
                                                                                                monkeypatch):
     """A checkpoint trained with a calibration hold-out records one world of each training trajectory by
@@ -258,7 +259,8 @@ def test_an_old_checkpoints_hold_out_comes_from_its_train_config_only_where_its_
     data = tmp_path / "data"
     write_dataset(data, names=("00", "00_w1", "09"), n=12)
     cfg = tmp_path / "train.yaml"
-    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1', '09']\ncalibration_holdout_share: 0.1\n")
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00', '00_w1', '09']\nval_seqs: ['07']\n"
+                   "calibration_holdout_share: 0.1\n")
     ckpt = {"variance_scale_seqs": ["07", "blocks of 00"]}
     # 09's blocks were not in the calibration, so they are not taken as held out
     assert holdout_from_train_config(ckpt, cfg, data) == holdout_record(data, ["00"], 0.1, 200)
@@ -271,8 +273,9 @@ def test_an_old_checkpoints_hold_out_comes_from_its_train_config_only_where_its_
 
 
 def test_fitting_on_the_blocks_needs_the_fusion_fit_and_a_calibration_hold_out():
-    TrainConfig(model_config="m.yaml", train_seqs=("00",), fit_fusion=True, fit_fusion_on_blocks=True,
-                calibration_holdout_share=0.1)
+    TrainConfig(model_config="m.yaml", train_seqs=("00",), val_seqs=("07",), fit_fusion=True,
+                fit_fusion_on_blocks=True, calibration_holdout_share=0.1)
     for other in ({"fit_fusion": False, "calibration_holdout_share": 0.1}, {"fit_fusion": True}):
         with pytest.raises(ValueError, match="fit_fusion_on_blocks needs"):
-            TrainConfig(model_config="m.yaml", train_seqs=("00",), fit_fusion_on_blocks=True, **other)
+            TrainConfig(model_config="m.yaml", train_seqs=("00",), val_seqs=("07",), fit_fusion_on_blocks=True,
+                        **other)

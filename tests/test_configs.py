@@ -130,6 +130,19 @@ def test_wrong_type_is_refused_naming_key_and_type(path, tmp_path):
             assert EXPECTED_TYPE[hint] in e.what, (key, e.what)
 
 
+@pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_nan_and_infinity_are_refused_in_every_float_field(path, tmp_path):
+    cls = config_class(path)
+    data = load_yaml_mapping(path)
+    floats = [key for key, hint in scalar_fields(cls) if hint is float]
+    for i, key in enumerate(floats):
+        # every field NaN; infinity takes the same branch of the loader, so one field shows it
+        for value in (float("nan"), float("inf"), -float("inf")) if i == 0 else (float("nan"),):
+            with pytest.raises(HybridVioError, match="expected a finite number") as err:
+                load_edited(tmp_path, with_value(data, key, value), cls)
+            assert err.value.key == ".".join(key)
+
+
 def out_of_range_refusals(path, tmp_path):
     """For each numeric field: the first of -1e9, 1e9, -1, 0 that is refused, and the error (or None)."""
     cls = config_class(path)

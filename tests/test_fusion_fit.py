@@ -311,6 +311,11 @@ def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_fo
                  "--held-out-blocks", "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "records no calibration hold-out" in err
+    folder = folders["val"]  # an --out that is a folder: refused before the fit, not after it
+    code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folder), "--out", str(folder),
+                 "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and f"{folder}: --out must name a file" in err
 
 
 @pytest.mark.slow  # about 15 s of CPU
@@ -332,6 +337,7 @@ def test_fit_checkpoint_stores_the_model_that_run_then_uses(folders, checkpoint,
         fit_checkpoint(out, folders["val"], grid=SMALL_GRID)
 
 
+@pytest.mark.slow  # about 4 s
 def test_checkpoint_without_fusion_model_loads_with_a_warning_and_runs_per_frame(folders, checkpoint, caplog):
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     from hybrid_vio.pipeline import run_sequence

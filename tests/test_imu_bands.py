@@ -77,6 +77,7 @@ def test_a_band_above_the_nyquist_frequency_is_one_line_before_the_network_loads
     assert len(done.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # a new interpreter: about 3.5 s
 def test_the_script_runs_as_a_command(tmp_path):
     """One run as README's command line runs it (a new interpreter, the script's own import path set-up)."""
     import subprocess

@@ -108,6 +108,7 @@ def _read(path, seq):
     return read_trajectory(path, "kitti", seq.cam_t_s)
 
 
+@pytest.mark.slow  # about 7 s (CI's demo runs compare with its plots too)
 def test_compare_json_and_plots(synthetic, tiny_checkpoint, tmp_path, capsys):
     assert main(["compare", "--data", str(synthetic), "--seqs", "00", "01", "--checkpoint", str(tiny_checkpoint),
                  "--out", str(tmp_path), "--json"]) == 0

@@ -435,6 +435,16 @@ def test_missing_camera_info_needs_intrinsics(tmp_path, capsys):
     assert cam["distortion_model"] == "radial-tangential" and cam["distortion_coefficients"] == [0.1, 0.01, 0.0, 0.0]
 
 
+
+def test_intrinsics_that_cannot_be_a_camera_are_refused(tmp_path, capsys):
+    bag = tiny_bag(tmp_path / "bag", camera_info=False)
+    for bad in (("0", "-5", "4", "3"), ("5", "6", "nan", "3")):
+        rc, out = _cli(tmp_path, bag, "--intrinsics", *bad)
+        assert rc == 2
+        _one_line_error(capsys, "intrinsics from --intrinsics must be finite with focal lengths > 0")
+        assert not out.exists()
+
+
 def test_output_folder_is_refused_unless_overwrite(tmp_path, capsys):
     bag = tiny_bag(tmp_path / "bag")
     out = tmp_path / "out"

@@ -136,6 +136,7 @@ def test_default_configs_load():
     assert 2000 <= total <= 50000  # 43,207 frames: the training set took 4.2 min to build here (2 processes)
 
 
+@pytest.mark.slow  # about 3 s of rendering
 def test_kitti_motion_pairs_real_imu_where_it_exists_and_simulates_elsewhere(kitti_dir, tmp_path, capsys):
     out = tmp_path / "km"
     assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "03", "--max-frames", "30",
@@ -209,6 +210,62 @@ def test_existing_sequences_need_overwrite_which_leaves_no_stale_images(tmp_path
     assert dropped.any() and present == (~dropped).tolist()
 
 
+def _interrupt_at_image(monkeypatch, k_stop: int):
+    """Make writing image k_stop raise KeyboardInterrupt (Ctrl-C in the middle of a sequence); returns the undo."""
+    import hybrid_vio.datasets.kitti as kitti
+    write_image = kitti.write_kitti_image
+
+    def interrupted(root, seq, k, image):
+        if k == k_stop:
+            raise KeyboardInterrupt
+        write_image(root, seq, k, image)
+
+    monkeypatch.setattr(kitti, "write_kitti_image", interrupted)
+    return lambda: monkeypatch.setattr(kitti, "write_kitti_image", write_image)
+
+
+def test_an_interrupted_generate_leaves_a_sequence_nobody_trusts_and_a_rerun_finishes_it(tmp_path, capsys,
+                                                                                       monkeypatch):
+    """Interrupted after 5 of 21 images: the sequence has no calib.yaml (written last), so loading it is refused with
+    a hint; the same command again renders it whole without --overwrite."""
+    out = tmp_path / "o"
+    cfg = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 3, duration_s: 2.0}
+        """)
+    finish = _interrupt_at_image(monkeypatch, 5)
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 130  # as for Ctrl-C
+    assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 5
+    assert not (out / "sequences" / "00" / "calib.yaml").exists()
+    capsys.readouterr()
+    assert main(["run", "--data", str(out), "--seq", "00", "--mode", "imu", "--out", str(tmp_path / "r")]) == 2
+    assert "was interrupted has none yet: run the command again" in capsys.readouterr().err
+    finish()
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    assert len(load_kitti_odometry(out, "00").images) == 21
+    assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 21
+
+
+def test_the_demo_rebuilds_a_test_set_left_unfinished_or_made_from_another_config(tmp_path, monkeypatch):
+    from hybrid_vio.commands.demo import ensure_dataset
+    root = tmp_path / "demo" / "data"
+    first = _write(tmp_path, """\
+        sequences:
+          - {name: "00", seed: 3, duration_s: 1.0}
+        """)
+    finish = _interrupt_at_image(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_dataset(first, root, progress=False)
+    finish()
+    ensure_dataset(first, root, progress=False)
+    assert len(load_kitti_odometry(root, "00").images) == 11 and (root / ".demo_stamp").is_file()
+    poses = read_kitti_poses(root / "poses" / "00.txt")
+    other = tmp_path / "other.yaml"
+    other.write_text(first.read_text().replace("seed: 3", "seed: 4"))
+    ensure_dataset(other, root, progress=False)
+    assert not np.allclose(read_kitti_poses(root / "poses" / "00.txt"), poses)
+
+
 @pytest.mark.slow  # renders in two processes: about 9 s
 def test_parallel_generation_writes_the_same_sequences_as_one_process(tmp_path):
     cfg = _write(tmp_path, """\
@@ -241,6 +298,7 @@ def test_jobs_must_be_positive(tmp_path, capsys):
     assert "--jobs" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # about 4 s of rendering
 def test_kitti_motion_in_several_worlds_keeps_motion_and_imu_and_varies_the_scene(kitti_dir, tmp_path):
     """--worlds 3: 04, 04_w1, 04_w2 share poses and IMU; world 0 is the single-world rendering; the others differ
     in their images and say which conditions they drew; two processes write the same files as one."""

@@ -27,8 +27,8 @@ def _pose_error(R, p, T1):
     return np.linalg.norm(p - T1[:3, 3]), np.rad2deg(np.linalg.norm(Rotation.from_matrix(R.T @ T1[:3, :3]).as_rotvec()))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_exact_integration_of_noise_free_100hz_imu_reproduces_10_s_of_car_motion(seed):
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
+def test_exact_integration_of_noise_free_100hz_imu_reproduces_10_s_of_car_motion(seed):  # seeds 1, 2: 3 s each
     """The project's own integrator: the navigation ODE (dq = q (0, w) / 2, dv = R f + g, dp = v) solved to 1e-10
     by scipy's DOP853 on a cubic interpolation of the 100 Hz samples, from the true initial state."""
     from scipy.integrate import solve_ivp

@@ -189,6 +189,18 @@ def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path, run_setup, capsys
     assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "run"), "--resume",
                  "--no-progress"]) == 2
     assert "last.pt: not a readable checkpoint" in capsys.readouterr().err
+    import yaml
+
+    from hybrid_vio.checkpoint import load_network, save_checkpoint
+    from hybrid_vio.config import from_dict, to_dict
+    from network.config import ModelConfig
+    from network.model import build_model
+    network, model_cfg = tmp_path / "network.pt", from_dict(yaml.safe_load(TINY_MODEL), ModelConfig)
+    weights = build_model(model_cfg).state_dict()
+    for scale in ([1.0, 2.0], [1.0, -1.0, 1.0, 1.0, 1.0, 1.0], [float("nan")] * 6):
+        save_checkpoint(network, {"model": weights, "model_config": to_dict(model_cfg), "variance_scale": scale})
+        with pytest.raises(HybridVioError, match="the variance scale must be 6 finite numbers > 0"):
+            load_network(network)
 
 
 def test_config_errors_name_the_key(run_setup, capsys):
@@ -263,7 +275,7 @@ def test_resume_accepts_other_data_loading_and_checkpoints_older_than_a_field():
 
     from hybrid_vio.config import to_dict
     from hybrid_vio.training import TrainConfig, same_training
-    cfg = TrainConfig(model_config="m.yaml", train_seqs=("00",), precision="bf16")
+    cfg = TrainConfig(model_config="m.yaml", train_seqs=("00",), val_seqs=("01",), precision="bf16")
     saved = to_dict(cfg)
     assert same_training(saved, cfg)
     for field, value in (("num_workers", 4), ("image_cache", "disk"), ("image_cache_dir", "/tmp/x")):

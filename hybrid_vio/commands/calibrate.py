@@ -7,6 +7,7 @@ The file (`configs/calibration/kitti_imu.yaml` for the real KITTI IMU) holds the
 from __future__ import annotations
 
 import datetime
+import math
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError
@@ -56,8 +57,9 @@ def run(args) -> int:
     if test and not args.allow_test_seqs:
         raise HybridVioError(f"sequence(s) {', '.join(test)} are the test split: fit on training sequences only "
                              "(--allow-test-seqs overrides)")
-    if args.rows_per_frame < 1 or args.window_frames < 1 or not args.max_offset_rows > 0:
-        raise HybridVioError("--rows-per-frame and --window-frames must be >= 1 and --max-offset-rows > 0")
+    if args.rows_per_frame < 1 or args.window_frames < 1 or not 0 < args.max_offset_rows < math.inf:
+        raise HybridVioError("--rows-per-frame and --window-frames must be >= 1 and --max-offset-rows a finite "
+                             "number > 0")
 
     data = [sequence_window_data(args.data, s, imu_dir=args.imu_dir, rows_per_frame=args.rows_per_frame,
                                  window_frames=args.window_frames, max_offset_rows=args.max_offset_rows)

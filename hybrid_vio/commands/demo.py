@@ -58,7 +58,10 @@ def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
         return
     config = load_config(config_path, SyntheticDatasetConfig)  # a bad config is refused before any work
     logger.info(f"building the synthetic test set in {root} (from {config_path})")
-    generate_dataset(root, config, progress=progress, source=f"hybrid-vio demo --dataset-config {config_path}")
+    # the folder is the demo's own: what is there without a matching stamp (an interrupted build, another config)
+    # is replaced
+    generate_dataset(root, config, progress=progress, source=f"hybrid-vio demo --dataset-config {config_path}",
+                     overwrite=True)
     with atomic_write(stamp_file) as handle:  # written last: an interrupted build is rebuilt next time
         handle.write(stamp + "\n")
 

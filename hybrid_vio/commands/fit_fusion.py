@@ -50,6 +50,8 @@ def run(args) -> int:
         raise HybridVioError(f"--jobs must be >= 1, got {jobs}")
     if (args.train_data or args.train_config) and not args.held_out_blocks:
         raise HybridVioError("--train-data and --train-config go with --held-out-blocks")
+    from hybrid_vio.io_utils import check_output_file
+    check_output_file(args.out or args.checkpoint)  # before the fit, which can take an hour
     best, table = fit_checkpoint(Path(args.checkpoint), Path(args.val_data), args.seqs,
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
                                  grid=GRIDS[args.grid], jobs=jobs, blocks=args.held_out_blocks,

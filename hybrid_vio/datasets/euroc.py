@@ -57,7 +57,11 @@ def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
         distortion = tuple(float(v) for v in data.get("distortion_coefficients", ()))
     except (KeyError, TypeError, ValueError) as err:
         raise HybridVioError(f"camera calibration incomplete or malformed ({err})", path=path) from None
-    return CameraIntrinsics(fx, fy, cx, cy, width, height, distortion), _sensor_transform(path)
+    try:
+        camera = CameraIntrinsics(fx, fy, cx, cy, width, height, distortion)
+    except HybridVioError as err:
+        raise HybridVioError(err.what, path=path) from None
+    return camera, _sensor_transform(path)
 
 
 def read_imu_csv(path: Path) -> ImuSamples:

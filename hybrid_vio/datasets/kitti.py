@@ -163,6 +163,9 @@ def load_imu_timing(path: str | Path) -> KittiImuTiming:
     return load_config(path, KittiImuTiming)
 
 
+UNFINISHED_HINT = " (a sequence whose `hybrid-vio generate` was interrupted has none yet: run the command again)"
+
+
 def _calib_path(root: Path, seq: str) -> Path:
     return root / "sequences" / seq / "calib.yaml"
 
@@ -278,7 +281,7 @@ def _check_builtin_calibration_applies(root: Path, seq: str) -> None:
     calib_path = _calib_path(root, seq)
     if seq not in DRIVES:
         raise HybridVioError(f"no calibration file, and no built-in KITTI calibration for sequence {seq!r} "
-                             "(known: 00-10); give the sequence a calib.yaml", path=calib_path)
+                             f"(known: 00-10); give the sequence a calib.yaml{UNFINISHED_HINT}", path=calib_path)
     if (root / "generation.json").is_file():
         raise HybridVioError("no calibration file in a generated folder (generation.json is there; generated "
                              "sequences always get one: generate the sequence again)", path=calib_path)
@@ -288,7 +291,7 @@ def _check_builtin_calibration_applies(root: Path, seq: str) -> None:
         raise HybridVioError(f"no calibration file, and the images are {size[0]}x{size[1]}, not the "
                              f"{camera.width}x{camera.height} of KITTI sequence {seq}'s camera: not real KITTI "
                              "images, so the built-in KITTI calibration does not apply; give the sequence a "
-                             "calib.yaml", path=calib_path)
+                             f"calib.yaml{UNFINISHED_HINT}", path=calib_path)
 
 
 def _first_image_size(seq_dir: Path, tries: int = 10) -> tuple[int, int] | None:
@@ -412,7 +415,8 @@ def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, pos
                          imu_rows: np.ndarray | None = None, frame_valid: np.ndarray | None = None,
                          imu_source: str = "none", gravity_world_m_s2=None, images=None,
                          graph_config: str = "") -> None:
-    """Write everything but (optionally) the images of one sequence in the KITTI layout; all files atomic.
+    """Write one sequence in the KITTI layout (the images optionally); all files atomic, calib.yaml last: a sequence
+    without it was not finished (an interrupted `generate`), and the loader refuses it.
 
     cam_t_s (N,); poses_T_world_cam (N, 4, 4) or None; imu_rows ((N-1)*rows_per_frame+1, 6) [accel, gyro] in the IMU
     frame of calib.T_cam_imu (nominal: the timing's rotation correction is applied on load) or None;
@@ -432,8 +436,8 @@ def write_kitti_sequence(root: str | Path, seq: str, *, cam_t_s: np.ndarray, pos
             variables["frame_valid"] = np.asarray(frame_valid, dtype=np.uint8).reshape(1, -1)
         with atomic_write(root / "imu" / f"{seq}.mat", "wb") as handle:
             scipy.io.savemat(handle, variables)
-    write_sequence_calib(root, seq, calib, imu_timing, imu_source if imu_rows is not None else "none",
-                         gravity_world_m_s2, graph_config)
     for k, image in images or ():
         if image is not None:
             write_kitti_image(root, seq, k, image)
+    write_sequence_calib(root, seq, calib, imu_timing, imu_source if imu_rows is not None else "none",
+                         gravity_world_m_s2, graph_config)

@@ -293,6 +293,10 @@ class CameraModel:
     distortion: tuple[float, ...]
     source: str
 
+    def __post_init__(self):
+        from hybrid_vio.sequence import check_intrinsics
+        check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion, f"intrinsics from {self.source}")
+
 
 def camera_from_info(msg, rectified: bool, topic: str) -> CameraModel:
     """sensor_msgs/msg/CameraInfo -> CameraModel (K and D, or P and no distortion for rectified images)."""
