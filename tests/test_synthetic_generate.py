@@ -244,6 +244,12 @@ def test_an_interrupted_generate_leaves_a_sequence_nobody_trusts_and_a_rerun_fin
     assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
     assert len(load_kitti_odometry(out, "00").images) == 21
     assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 21
+    # a sequence without calib.yaml that generation did not start (real KITTI's layout) is not touched
+    (out / "sequences" / "00" / "calib.yaml").unlink()
+    (out / "sequences" / "00" / "truth.npz").unlink()
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 2
+    assert "already exist; pass --overwrite" in capsys.readouterr().err
+    assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 21
 
 
 def test_the_demo_rebuilds_a_test_set_left_unfinished_or_made_from_another_config(tmp_path, monkeypatch):

@@ -63,13 +63,15 @@ def kitti_extrinsic(name: str) -> np.ndarray:
 
 def prepare_output(root: str | Path, names: list[str], overwrite: bool) -> None:
     """Refuse to write into sequences that already exist under root, unless overwrite: then their old images go
-    (a stale image would stand in for a frame that is dropped this time). A sequence left unfinished (no calib.yaml,
-    the file written last: an interrupted run) is cleaned and written again without overwrite."""
+    (a stale image would stand in for a frame that is dropped this time). A sequence that generation left unfinished
+    (its truth.npz, written first, without calib.yaml, written last: an interrupted run) is cleaned and written again
+    without overwrite; any other sequence, real KITTI's included, is only touched with overwrite."""
     import shutil
 
     root = Path(root)
     existing = [n for n in names if (root / "sequences" / n).exists() or (root / "poses" / f"{n}.txt").exists()]
-    unfinished = [n for n in existing if not (root / "sequences" / n / "calib.yaml").is_file()]
+    unfinished = [n for n in existing if (root / "sequences" / n / "truth.npz").is_file()
+                  and not (root / "sequences" / n / "calib.yaml").is_file()]
     finished = [n for n in existing if n not in unfinished]
     if finished and not overwrite:
         raise HybridVioError(f"sequence(s) {' '.join(finished)} already exist; pass --overwrite to replace them",
@@ -158,7 +160,7 @@ def generate_sequence(root: str | Path, seq: SequenceConfig, ds: SyntheticDatase
     images = _frames(renderer, T_world_cam, t_s, cond, dropped, gains, r_image,
                      f"seq {seq.name}" if progress else None, color=cam_cfg.color)
     velocity_c0 = motion.velocity(t_s) @ T_c0_w[:3, :3].T  # of the IMU body origin, in the poses' world frame
-    _write_truth(root, seq.name, t_s, velocity_c0, imu, dropped, frame_valid)  # before calib.yaml, the last file
+    _write_truth(root, seq.name, t_s, velocity_c0, imu, dropped, frame_valid)  # first: see prepare_output
     write_kitti_sequence(root, seq.name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                          imu_rows=rows, frame_valid=frame_valid if cond.imu_gaps_per_minute > 0 else None,
                          imu_source="simulated", gravity_world_m_s2=gravity_c0, images=images,
@@ -387,7 +389,7 @@ def kitti_motion_sequence(seq: str, world: int, *, kitti_root: Path, out: Path, 
     images = _frames(renderer, lambda t: cam_motion.pose(np.clip(t, t_s[0], t_s[-1])), t_s, cond, dropped,
                      gains, r_image, f"seq {name}" if progress else None, color=cfg.camera.color)
     velocity = nominal_body.velocity(t_s) @ R_RENDER_KITTI  # of the IMU origin, in the KITTI world frame
-    _write_truth(out, name, t_s, velocity, imu_truth, dropped,   # before calib.yaml, the last file
+    _write_truth(out, name, t_s, velocity, imu_truth, dropped,   # first: see prepare_output
                  frame_valid if frame_valid is not None else np.ones(n - 1, np.uint8))
     write_kitti_sequence(out, name, cam_t_s=times, poses_T_world_cam=poses, calib=calib, imu_timing=timing,
                          imu_rows=rows, frame_valid=frame_valid if frame_valid is not None and
