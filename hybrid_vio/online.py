@@ -137,9 +137,10 @@ def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
     return image
 
 
-FLOAT_IMAGE_SLACK = 0.01
-"""How far outside [0, 1] a float image may reach (rounding of a filter) before it is refused: 0-255 values as float
-would otherwise be clipped to a white, 'blinded' frame without a word."""
+FLOAT_IMAGE_SLACK = 0.25
+"""How far outside [0, 1] a float image may reach before it is refused (what is within is clipped): resampling
+overshoots (bicubic by 2% and more), while 0-255 values given as float, which would otherwise be clipped to a white,
+'blinded' frame without a word, reach far beyond it unless the image is black anyway."""
 
 
 def _unit_range(image: np.ndarray) -> np.ndarray:
@@ -347,7 +348,8 @@ class OnlineVio:
         if not self._frame_time_ok(t):
             return None
         prepared = self._front.prepare(image) if self._front is not None else None  # refuses a bad image
-        return self._push(_Frame(t, prepared, None, False, bool(imu_valid), self._take_frame_time(t)))
+        previous_t = self._take_frame_time(t)
+        return self._push(_Frame(t, prepared, None, False, bool(imu_valid), previous_t))
 
     def push_frame(self, t_s: float, measurement=None, imu_valid: bool = True) -> VioEstimate | None:
         """A frame at t_s with a relative pose from outside instead of an image: measurement is the pair (previous
@@ -358,7 +360,8 @@ class OnlineVio:
         if not self._frame_time_ok(t):
             return None
         measurement = _checked_measurement(measurement, t)
-        return self._push(_Frame(t, None, measurement, True, bool(imu_valid), self._take_frame_time(t)))
+        previous_t = self._take_frame_time(t)
+        return self._push(_Frame(t, None, measurement, True, bool(imu_valid), previous_t))
 
     def finalize(self) -> list[VioEstimate] | None:
         """Process the frames still waiting for IMU, start a moving start that the stream ended short of, hand over
@@ -450,7 +453,7 @@ class OnlineVio:
                                               frame.imu_valid)
         else:
             measurement = None
-        if self._known is not None and not self.initialized and self._before_known_start(frame.t_s):
+        if self._known is not None and not self.initialized and self._skip_before_known_start(frame.t_s):
             return None
         if self.mode == "network":
             return self._network_step(frame.t_s, measurement)
@@ -459,14 +462,15 @@ class OnlineVio:
         return self._graph_step(frame, measurement)
 
     def _graph_step(self, frame: _Frame, measurement) -> VioEstimate:
-        rel = self._factors(frame, measurement) if measurement is not None and self.mode == "fused" else []
+        rel = self._graph_measurements(frame, measurement) if measurement is not None and self.mode == "fused" else []
         est = self.estimator.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
         self._trim_imu()
         return self._deliver(est)
 
-    def _factors(self, frame: _Frame, measurement) -> list:
-        """The graph measurement of a frame's relative pose ([] when it cannot be one: the frame is then IMU-only,
-        as a gated one would be)."""
+    def _graph_measurements(self, frame: _Frame, measurement) -> list:
+        """[the RelativePose] of a frame's measurement, or [] when it cannot be one (the frame is then IMU-only, as
+        a gated one would be). A (pose6, var) pair starts at the frame pushed before this one, which must be the
+        graph's newest; a RelativePose names its own first frame (t_i_s), and the graph checks that one."""
         from graph.estimator import RelativePose
         if isinstance(measurement, RelativePose):
             return [measurement]
@@ -514,9 +518,9 @@ class OnlineVio:
             return self._try_static()
         return self._try_moving()
 
-    def _before_known_start(self, t_s: float) -> bool:
-        """Whether a frame at t_s comes before the known start's time (it is dropped); refuses a first frame after
-        it."""
+    def _skip_before_known_start(self, t_s: float) -> bool:
+        """Whether a frame at t_s comes before the known start's time: it is then dropped (and counted). A first
+        frame after that time is refused (HybridVioError)."""
         k = self._known
         tol = self.config.frame_time_tolerance_s
         if k.t_s is not None and t_s < k.t_s - tol:

@@ -496,7 +496,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                     scaler.step(optimizer)  # (an active scaler skips a non-finite step itself and lowers its scale)
                 scaler.update()
                 scheduler.step()
-                nonfinite = _count_nonfinite(nonfinite, finite, epoch, step, state, last_path)
+                nonfinite = _check_divergence(nonfinite, finite, epoch, step, state, last_path)
                 if finite:
                     for k in sums:
                         sums[k] += float(terms[k])
@@ -699,10 +699,10 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
     state["history"].append(row)
     # best by validation t_rel; sequences shorter than 100 m have none: per-frame RPE; no validation: training loss
     score = next((v for v in (val["val_t_rel_pct"], val["val_rpe_trans_m"], row["loss"]) if np.isfinite(v)), None)
-    if score is None:
-        raise HybridVioError(f"epoch {epoch}: neither the validation nor the training loss is finite (the training "
-                             "diverged); lower lr or grad_clip_norm and start again", path=out)
-    if score < state["best_val"]:
+    if score is None:  # every step skipped (an fp16 scaler still finding its scale) and no validation: no best yet
+        logging.getLogger(__name__).warning(f"epoch {epoch}: no finite score (every step was skipped as not finite "
+                                            "and there is no validation); best.pt not updated")
+    elif score < state["best_val"]:
         state["best_val"] = score
         save_checkpoint(out / "checkpoints" / "best.pt", {"model": model.state_dict(),
                                                          "model_config": state["model_config"],
@@ -713,8 +713,9 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
     return row
 
 
-def _count_nonfinite(count: int, finite: bool, epoch: int, step: int, state: dict, last_path: Path) -> int:
-    """Steps in a row with a non-finite gradient (the step was skipped); HybridVioError after MAX_NONFINITE_STEPS."""
+def _check_divergence(count: int, finite: bool, epoch: int, step: int, state: dict, last_path: Path) -> int:
+    """The count of steps in a row with a non-finite gradient (each one skipped) after this step; stops the run
+    with a HybridVioError, naming the last checkpoint's step, when it reaches MAX_NONFINITE_STEPS."""
     count = 0 if finite else count + 1
     if count >= MAX_NONFINITE_STEPS:
         kept = f"; {last_path} holds step {load_checkpoint(last_path)['global_step']}" \

@@ -129,7 +129,8 @@ def test_a_refused_image_leaves_its_time_free():
 def test_float_images_must_be_in_the_unit_range():
     ramp = np.linspace(0.0, 1.0, 12).reshape(3, 4)
     np.testing.assert_array_equal(camera_image(ramp), np.round(ramp * 255).astype(np.uint8))
-    np.testing.assert_array_equal(camera_image(ramp * 1.005 - 0.002), camera_image(np.clip(ramp * 1.005 - 0.002, 0, 1)))
+    overshoot = ramp * 1.043 - 0.022    # -0.022 to 1.021, as bicubic resampling of a [0, 1] image gives: clipped
+    np.testing.assert_array_equal(camera_image(overshoot), camera_image(np.clip(overshoot, 0, 1)))
     with pytest.raises(HybridVioError, match="0-255"):
         camera_image(ramp * 255.0)
 

@@ -8,6 +8,7 @@ import scipy.io
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.cli import main
+from hybrid_vio.errors import HybridVioError
 from hybrid_vio.datasets.kitti import load_kitti_odometry, read_sequence_calib
 from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.datasets.kitti import default_imu_timing_file
@@ -244,6 +245,12 @@ def test_an_interrupted_generate_leaves_a_sequence_nobody_trusts_and_a_rerun_fin
     assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
     assert len(load_kitti_odometry(out, "00").images) == 21
     assert len(list((out / "sequences" / "00" / "image_0").glob("*.png"))) == 21
+    # an interrupted --overwrite leaves the sequence unfinished too (its old calib.yaml goes first)
+    finish = _interrupt_at_image(monkeypatch, 5)
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress", "--overwrite"]) == 130
+    assert not (out / "sequences" / "00" / "calib.yaml").exists()
+    finish()
+    assert main(["generate", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
     # a sequence without calib.yaml that generation did not start (real KITTI's layout) is not touched
     (out / "sequences" / "00" / "calib.yaml").unlink()
     (out / "sequences" / "00" / "truth.npz").unlink()
@@ -270,6 +277,10 @@ def test_the_demo_rebuilds_a_test_set_left_unfinished_or_made_from_another_confi
     other.write_text(first.read_text().replace("seed: 3", "seed: 4"))
     ensure_dataset(other, root, progress=False)
     assert not np.allclose(read_kitti_poses(root / "poses" / "00.txt"), poses)
+    (root / ".demo_stamp").unlink()  # a folder that demo did not make is not touched
+    with pytest.raises(HybridVioError, match="holds files that demo did not make"):
+        ensure_dataset(first, root, progress=False)
+    assert len(list((root / "sequences" / "00" / "image_0").glob("*.png"))) == 11
 
 
 @pytest.mark.slow  # renders in two processes: about 9 s

@@ -45,8 +45,10 @@ def _stamp(config_path: Path) -> str:
 
 
 def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
-    """Generate the dataset into root unless a complete one made from the same config is already there."""
+    """Generate the dataset into root unless a complete one made from the same config is already there. root is the
+    demo's own folder (its .demo_stamp, written first, says so): a folder with other files is refused."""
     from hybrid_vio.config import load_config
+    from hybrid_vio.errors import HybridVioError
     from hybrid_vio.io_utils import atomic_write
     from hybrid_vio.synthetic.config import SyntheticDatasetConfig
     from hybrid_vio.synthetic.generate import generate_dataset
@@ -57,12 +59,14 @@ def ensure_dataset(config_path: str | Path, root: Path, progress: bool) -> None:
         logger.info(f"reusing the synthetic test set in {root}")
         return
     config = load_config(config_path, SyntheticDatasetConfig)  # a bad config is refused before any work
+    if not stamp_file.is_file() and root.is_dir() and any(root.iterdir()):
+        raise HybridVioError("holds files that demo did not make (no .demo_stamp); name another --out", path=root)
     logger.info(f"building the synthetic test set in {root} (from {config_path})")
-    # the folder is the demo's own: what is there without a matching stamp (an interrupted build, another config)
-    # is replaced
+    with atomic_write(stamp_file) as handle:  # first: the folder is demo's, and what it holds may be replaced
+        handle.write("building\n")
     generate_dataset(root, config, progress=progress, source=f"hybrid-vio demo --dataset-config {config_path}",
                      overwrite=True)
-    with atomic_write(stamp_file) as handle:  # written last: an interrupted build is rebuilt next time
+    with atomic_write(stamp_file) as handle:  # last: an interrupted build (or another config) is rebuilt next time
         handle.write(stamp + "\n")
 
 

@@ -82,6 +82,8 @@ def prepare_output(root: str | Path, names: list[str], overwrite: bool) -> None:
         for folder in ("image_0", "image_2"):
             shutil.rmtree(root / "sequences" / n / folder, ignore_errors=True)
         (root / "imu" / f"{n}.mat").unlink(missing_ok=True)
+        for name in ("calib.yaml", "truth.npz"):  # so that a run interrupted now leaves it unfinished, as above
+            (root / "sequences" / n / name).unlink(missing_ok=True)
 
 
 def _seeds(seed: int, n: int) -> list[np.random.Generator]:
