@@ -94,8 +94,11 @@ class LoadedNetwork:
         return next(self.model.parameters()).device
 
 
-def load_network(path: str | Path, device: str | torch.device = "cpu") -> LoadedNetwork:
-    """The network of a checkpoint file (best.pt or last.pt), on `device` (a torch.device or its name)."""
+def load_network(path: str | Path, device: str | torch.device = "cpu", *,
+                 expect_fusion_noise: bool = True) -> LoadedNetwork:
+    """The network of a checkpoint file (best.pt or last.pt), on `device` (a torch.device or its name).
+    expect_fusion_noise: warn when the checkpoint has no fusion noise model (False where none can be there yet:
+    the training that is making it, the fit that is choosing it)."""
     from network.config import ModelConfig
     from network.model import build_model
     ckpt = load_checkpoint(path)
@@ -110,7 +113,7 @@ def load_network(path: str | Path, device: str | torch.device = "cpu") -> Loaded
     scale = np.asarray(ckpt.get("variance_scale", np.ones(6)), dtype=float)
     if scale.shape != (6,) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise HybridVioError(f"the variance scale must be 6 finite numbers > 0, got {scale.tolist()}", path=path)
-    return LoadedNetwork(model.to(device).eval(), cfg, scale, _fusion_noise(ckpt, path))
+    return LoadedNetwork(model.to(device).eval(), cfg, scale, _fusion_noise(ckpt, path, expect_fusion_noise))
 
 
 def state_dict_mismatch(expected: dict, found: dict) -> str:
@@ -135,12 +138,13 @@ def state_dict_mismatch(expected: dict, found: dict) -> str:
     return first + (f" ({problems - 1} more tensors differ)" if problems > 1 else "")
 
 
-def _fusion_noise(ckpt: dict, path):
+def _fusion_noise(ckpt: dict, path, warn: bool = True):
     from hybrid_vio.fusion_noise import PER_FRAME, FusionNoiseModel
     if "fusion_noise" not in ckpt:
-        logging.getLogger(__name__).warning(
-            f"{path}: no fusion noise model (made before `hybrid-vio fit-fusion`); its factors enter the graph "
-            "with the per-frame variances")
+        if warn:
+            logging.getLogger(__name__).warning(
+                f"{path}: no fusion noise model (made before `hybrid-vio fit-fusion`); its factors enter the graph "
+                "with the per-frame variances")
         return PER_FRAME
     return FusionNoiseModel.from_dict(ckpt["fusion_noise"], source=str(path))
 

@@ -495,7 +495,7 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
         log.warning(f"{checkpoint} records no calibration hold-out: recording that of {train_config} "
                     f"({' '.join(holdout['sequences'])} of {holdout['data']})")
     held = held_out_blocks(holdout, train_data) if blocks else None
-    net = load_network(checkpoint)
+    net = load_network(checkpoint, expect_fusion_noise=False)
     cached = cache_network_outputs(net, val_data, seqs, progress)
     if held is not None:
         cached += cache_held_out_blocks(net, held, progress)

@@ -645,7 +645,7 @@ def _calibrate_best(path: Path, calibration: list, device: str | torch.device = 
     and the level rule, and log each set's share inside the 95% ellipse with it."""
     from hybrid_vio.uncertainty import share_in_95_ellipse
     best = load_checkpoint(path)
-    net = load_network(path, device)
+    net = load_network(path, device, expect_fusion_noise=False)
     z2 = [normalised_errors(net.model, members) for _, members in calibration]
     scale = scale_from_normalised_errors(z2, level)
     best["variance_scale"] = [float(v) for v in scale]

@@ -83,9 +83,10 @@ def test_resume_after_interruption_gives_identical_weights(run_setup):
     assert mcfg.seq_len == 3
 
 
-def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
+def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path, caplog):
     """best.pt's variance scale is the one `fit_variance_scale` gives on calibration_seqs (not on val_seqs) at the
-    config's level rule, and the checkpoint names both."""
+    config's level rule, and the checkpoint names both; the training does not warn that its own best.pt has no
+    fusion noise model yet."""
     from hybrid_vio.checkpoint import load_network
     from hybrid_vio.training import fit_variance_scale, load_sequences
     data = tmp_path / "data"
@@ -94,7 +95,9 @@ def test_variance_scale_is_fitted_on_the_calibration_seqs(tmp_path):
     cfg = tmp_path / "train.yaml"
     cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\ncalibration_seqs: ['01', '02']\n"
                    "variance_scale_level: every_sequence\nepochs: 1\nbatch_size: 4\nlr: 0.003\nwarmup_steps: 2\nseed: 5\n")
-    train(cfg, data, tmp_path / "run", show_progress=False)
+    with caplog.at_level("WARNING"):
+        train(cfg, data, tmp_path / "run", show_progress=False)
+    assert not any("no fusion noise model" in r.getMessage() for r in caplog.records)
     best = tmp_path / "run" / "checkpoints" / "best.pt"
     stored = load_checkpoint(best)
     assert stored["variance_scale_seqs"] == ["01", "02"] and stored["variance_scale_level"] == "every_sequence"
