@@ -447,6 +447,7 @@ def test_a_diverging_training_stops_with_one_line_and_keeps_its_last_checkpoint(
     assert all(torch.isfinite(v).all() for v in saved["model"].values() if v.is_floating_point())
 
 
+@pytest.mark.slow  # about 4 s: the training's data are read first
 def test_a_one_frame_training_sequence_is_refused_in_one_line(training_run, capsys):
     cfg, data, out = training_run
     write_dataset(data, names=("02",), n=1)

@@ -118,6 +118,7 @@ def test_fit_recovers_known_period_offset_and_rotation():
     assert np.all(fit.rms_before_mrad > 1.0)
 
 
+@pytest.mark.slow  # about 2.5 s; the positive case stays in the default suite
 def test_fit_recovers_a_negative_offset_and_other_period():
     poses, rows = synthetic_kitti(n_frames=400, period=0.0987, offset=-13.3, rotation=np.array([0.02, -0.01, 0.0]))
     R_world_imu = poses[:, :3, :3] @ kitti_calibration("05").T_cam_imu[:3, :3]
@@ -143,6 +144,7 @@ def test_gyro_scale_errors_recover_a_known_scale_under_a_bias():
                                atol=1e-5)
 
 
+@pytest.mark.slow  # about 4 s
 def test_calibrate_command_on_synthetic_layout_with_a_masked_gap(tmp_path, capsys):
     """The whole command: files in the KITTI layout, a corrupted stretch marked invalid by frame_valid."""
     poses, rows = synthetic_kitti()

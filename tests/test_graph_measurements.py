@@ -87,6 +87,7 @@ def test_mahalanobis_matches_direct_inverse():
     assert mahalanobis2(r, -np.eye(6)) == np.inf
 
 
+@pytest.mark.slow  # about 4 s of Monte Carlo
 def test_predicted_relative_cov_matches_monte_carlo():
     """Sample IMU noise, state-i velocity/tilt errors and bias errors, predict T_bi_bj with gtsam, and compare the
     spread of the prediction with the first-order covariance the gate uses."""

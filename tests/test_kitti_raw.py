@@ -330,10 +330,11 @@ def _mutate_packet_count(raw, odom):
     return "timestamps.txt", "packet files"
 
 
-@pytest.mark.parametrize("mutate", [
-    _mutate_short_packet, _mutate_not_a_number, _mutate_bad_stamp, _mutate_frames_backwards,
-    _mutate_missing_extract, _mutate_pose_count, _mutate_calib_number, _mutate_calib_not_rotation,
-    _mutate_packet_count])
+@pytest.mark.parametrize("mutate", [  # three kinds in the default suite, the other six (1-2 s each) slow
+    _mutate_short_packet, _mutate_missing_extract, _mutate_calib_not_rotation,
+    *(pytest.param(m, marks=pytest.mark.slow) for m in (_mutate_not_a_number, _mutate_bad_stamp,
+                                                         _mutate_frames_backwards, _mutate_pose_count,
+                                                         _mutate_calib_number, _mutate_packet_count))])
 def test_bad_input_exit_2_names_the_file(tmp_path, capsys, mutate):
     raw, odom, out = tmp_path / "raw", tmp_path / "odom", tmp_path / "out"
     make_raw(raw)

@@ -105,6 +105,7 @@ def test_streaming_by_hand_gives_the_trajectory_of_run(synthetic, seq, graph_cfg
     np.testing.assert_allclose(e.cov_pose_body, run.cov_pose_body[-1], rtol=1e-6, atol=1e-12)
 
 
+@pytest.mark.slow  # about 3 s
 def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(synthetic, seq, graph_cfg, capsys):
     """examples/stream_sequence.py (README's live loop, runnable): images pushed 20 ms late among the IMU samples,
     `init="auto"`; its score is that of `run --init auto` over the same frames."""

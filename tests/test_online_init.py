@@ -256,6 +256,7 @@ def _clip_without_ground_truth(euroc_clip_dir, tmp_path):
     return mav0.parent
 
 
+@pytest.mark.slow  # about 4 s
 def test_euroc_clip_without_ground_truth_runs_through_a_still_start(euroc_clip_dir, tmp_path, capsys):
     data = _clip_without_ground_truth(euroc_clip_dir, tmp_path)
     out = tmp_path / "imu"

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
+
 from hybrid_vio.uncertainty import share_interval
 
 
@@ -18,6 +20,7 @@ def test_independent_pairs_give_the_binomial_interval():
     assert lo < inside.mean() < hi
 
 
+@pytest.mark.slow  # about 3.5 s of bootstrap
 def test_errors_in_stretches_widen_the_interval_by_the_root_of_the_stretch_length():
     rng = np.random.default_rng(2)
     stretch, n_stretches = 100, 400
