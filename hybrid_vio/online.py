@@ -68,15 +68,11 @@ class KnownStart:
     how: str = "known start"
 
     def __post_init__(self):
-        from graph.estimator import check_gravity
         from hybrid_vio.trajectory import check_transform
         object.__setattr__(self, "T_world_body", check_transform(self.T_world_body, "KnownStart.T_world_body"))
         object.__setattr__(self, "v_world_m_s", _finite_vector(self.v_world_m_s, 3, "KnownStart.v_world_m_s"))
-        try:
-            object.__setattr__(self, "gravity_world_m_s2", check_gravity(self.gravity_world_m_s2,
-                                                                         "KnownStart.gravity_world_m_s2"))
-        except ValueError as err:
-            raise HybridVioError(str(err)) from None
+        object.__setattr__(self, "gravity_world_m_s2", _earth_gravity(self.gravity_world_m_s2,
+                                                                      "KnownStart.gravity_world_m_s2"))
         if self.bias_acc_gyro is not None:
             object.__setattr__(self, "bias_acc_gyro", _finite_vector(self.bias_acc_gyro, 6, "KnownStart.bias_acc_gyro"))
         if self.t_s is not None and not np.isfinite(self.t_s):
@@ -270,7 +266,7 @@ class OnlineVio:
         self._Ad_cam_body = adjoint(T)
         from hybrid_vio.sequence import GRAVITY_M_S2
         self.gravity_m_s2 = float(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2)
-        _check_gravity_magnitude(self.gravity_m_s2)
+        _earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
@@ -739,10 +735,11 @@ def _finite_vector(values, n: int, what: str) -> np.ndarray:
     return v
 
 
-def _check_gravity_magnitude(g_m_s2: float) -> None:
+def _earth_gravity(g, what: str) -> np.ndarray:
+    """`graph.estimator.check_gravity` at the API's boundary: its refusal as a HybridVioError."""
     from graph.estimator import check_gravity
     try:
-        check_gravity([0.0, 0.0, g_m_s2], "gravity_m_s2")
+        return check_gravity(g, what)
     except ValueError as err:
         raise HybridVioError(str(err)) from None
 
