@@ -281,7 +281,7 @@ def main(argv=None) -> int:
                    help=f"network checkpoint (default: {DEFAULT_CHECKPOINT})")
     p.add_argument("--data", default=None, help="KITTI-layout folder (default: generate default_test.yaml's "
                                                 "sequence into ~/.cache/hybrid-vio/faults)")
-    p.add_argument("--seq", default="00")
+    p.add_argument("--seq", default=None, help="sequence of --data (default: 00; a EuRoC folder's own)")
     p.add_argument("--graph-config", default=None)
     p.add_argument("--scenarios", nargs="+", default=None, help="run only these scenarios (clean always runs)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps runs comparable on a busy machine)")
@@ -289,7 +289,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.datasets import load_sequence, sequence_or_default
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     from hybrid_vio.checkpoint import load_network
@@ -298,8 +298,8 @@ def main(argv=None) -> int:
         checkpoint = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint.is_file():
             raise HybridVioError("checkpoint not found (train one, or give --checkpoint)", path=checkpoint)
-        data = Path(args.data) if args.data else ensure_data(args.seq)
-        seq = load_sequence(data, args.seq, None)
+        data = Path(args.data) if args.data else ensure_data(args.seq or "00")
+        seq = load_sequence(data, sequence_or_default(data, args.seq), None)
         model = load_network(checkpoint)
         graph_config = load_graph_config(Path(args.graph_config) if args.graph_config
                                          else default_graph_config(seq, data))
@@ -330,7 +330,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(rows))
     else:
-        print(f"fault suite: sequence {args.seq} of {data}, checkpoint {checkpoint}, fused mode")
+        print(f"fault suite: sequence {seq.name} of {data}, checkpoint {checkpoint}, fused mode")
         print(format_table(rows))
     return 0 if all(r["graceful"] for r in rows.values()) else 1
 

@@ -92,14 +92,14 @@ def main(argv=None) -> int:
     early_threads_from_argv([])  # as the CLI: thread environment before numpy and torch load
 
     from hybrid_vio.commands.demo import DEMO_CHECKPOINT, DEMO_DATASET_CONFIG, ensure_dataset
-    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.datasets import load_sequence, sequence_or_default
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     from hybrid_vio.resources import user_checkpoint, user_config
     from hybrid_vio.threads import default_threads, physical_cores, set_threads
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=None)
-    parser.add_argument("--seq", default="00")
+    parser.add_argument("--seq", default=None, help="sequence of --data (default: 00; a EuRoC folder's own)")
     parser.add_argument("--checkpoint", default=DEMO_CHECKPOINT, type=user_checkpoint)
     parser.add_argument("--threads-study", action="store_true",
                         help="network mode: default threads, the same with spinning OpenMP waits, 1 thread; on the "
@@ -112,18 +112,18 @@ def main(argv=None) -> int:
     data = Path(args.data) if args.data else REPO / "runs" / "demo" / "data"
     if args.data is None and args.threads_study:
         data = REPO / "runs" / "threads_study" / "data"
-        if not (data / "poses" / f"{args.seq}.txt").is_file():
+        if not (data / "poses" / f"{sequence_or_default(data, args.seq)}.txt").is_file():
             subprocess.run([sys.executable, "-m", "hybrid_vio", "generate", "--config", DEMO_DATASET_CONFIG,
                             "--max-frames", str(args.study_frames), "--out", str(data), "--no-progress"], check=True,
                            env={**os.environ, "PYTHONPATH": str(REPO)})
     elif args.data is None:
         ensure_dataset(user_config(DEMO_DATASET_CONFIG), data, progress=False)
-    seq = load_sequence(data, args.seq, None)
+    seq = load_sequence(data, sequence_or_default(data, args.seq), None)
     head = (f"sequence {seq.name} of {data}: {len(seq)} frames, camera "
             f"{1 / (seq.cam_t_s[1] - seq.cam_t_s[0]):.1f} Hz; {os.cpu_count()} logical CPUs, {physical_cores()} "
             f"physical cores, default threads {default_threads()}")
     if args.threads_study:
-        rows = threads_study(data, args.seq, str(args.checkpoint), args.busy)
+        rows = threads_study(data, seq.name, str(args.checkpoint), args.busy)
         if args.json:
             print(json.dumps(rows))
             return 0

@@ -95,7 +95,8 @@ class TrainConfig:
     max_steps_per_epoch: int = 0
     """Cap on steps per epoch (0: all windows)."""
     imu_timing: str = ""
-    """Optional KITTI IMU timing file for data without calib.yaml (real KITTI)."""
+    """Optional KITTI IMU timing file for data without calib.yaml (real KITTI), relative to this file's folder or
+    to the working directory."""
     blind_probability: float = 0.0
     """Share of training windows in which a run of consecutive frames is blinded (all black, or overexposed by a
     gain of 4-10 and clipped), targets unchanged: the network learns that such frames carry no motion and its
@@ -207,12 +208,19 @@ def augmentations(cfg: TrainConfig) -> tuple:
 
 def resolve_model_config(train_config_path: Path, cfg: TrainConfig):
     from network.config import ModelConfig
-    for base in (train_config_path.parent, Path.cwd()):
-        path = (base / cfg.model_config)
+    path = config_relative_file(train_config_path, cfg.model_config, "model_config", "model config")
+    return load_config(path, ModelConfig), path
+
+
+def config_relative_file(train_config_path: Path, name: str, key: str, what: str) -> Path:
+    """The file that key `key` of a train config names: relative to the config's folder, else to the working
+    directory (an absolute name stays as it is)."""
+    for base in (Path(train_config_path).parent, Path.cwd()):
+        path = base / name
         if path.is_file():
-            return load_config(path, ModelConfig), path
-    raise HybridVioError(f"model config {cfg.model_config!r} not found next to the file or in {Path.cwd()}",
-                         path=train_config_path, key="model_config")
+            return path
+    raise HybridVioError(f"{what} {name!r} not found next to the file or in {Path.cwd()}",
+                         path=train_config_path, key=key)
 
 
 # ---------------------------------------------------------------- devices, processes, precision
@@ -337,7 +345,7 @@ def config_calibration_sets(config_path: str | Path, data: str | Path, model_cfg
     config_path, data = Path(config_path), Path(data)
     val_data = Path(val_data) if val_data else data
     cfg = load_config(config_path, TrainConfig)
-    timing = _imu_timing(cfg)
+    timing = _imu_timing(config_path, cfg)
     names = _calibration_seqs(cfg, config_path, data, val_data)
     sets = _calibration_set([], names, val_data, model_cfg, timing)
     holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
@@ -368,6 +376,38 @@ def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=Tr
         out.append((seq, SequenceArrays.build(seq, v.image_height, v.image_width, model_cfg.inertial.n_imu,
                                               channels=v.image_channels, cache=cache, cache_dir=cache_dir)))
     return out
+
+
+def data_fingerprint(loaded) -> dict:
+    """{name: digest} of sequences [(Sequence, SequenceArrays)]: a hash of the frame times, the ground truth, the IMU
+    and the first image file's bytes (another world of the same motion has other images), so that --resume can tell
+    that --data is the run's data even after the folder moved."""
+    import hashlib
+    out = {}
+    for seq, _ in loaded:
+        digest = hashlib.sha256(seq.cam_t_s.tobytes())
+        if seq.gt is not None:
+            digest.update(np.ascontiguousarray(seq.gt.poses).tobytes())
+        if seq.imu is not None:
+            for array in (seq.imu.t_s, seq.imu.gyro_rad_s, seq.imu.accel_m_s2):
+                digest.update(np.ascontiguousarray(array).tobytes())
+        first_image = next((path for path in getattr(seq.images, "paths", ()) if path.is_file()), None)
+        if first_image is not None:
+            digest.update(first_image.read_bytes())
+        out[seq.name] = digest.hexdigest()[:16]
+    return out
+
+
+def _check_resumed_data(saved: dict | None, now: dict, data: Path, out: Path) -> None:
+    """Refuse to resume the run in `out` on sequences that differ from those it was trained on (`data_fingerprint`;
+    a checkpoint older than the fingerprint is not checked)."""
+    if not saved:
+        return
+    for name, digest in now.items():
+        if saved.get(name) not in (None, digest):
+            raise HybridVioError(f"--resume: sequence {name} of {data} is not the one the run in {out} was trained "
+                                 "on (other frame times, poses, IMU or images); resume with that run's --data "
+                                 "and --val-data")
 
 
 # ---------------------------------------------------------------- validation
@@ -429,7 +469,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     calibration_seqs = _calibration_seqs(cfg, config_path, data, val_data)
 
     model, optimizer, dtype, scaler = _model_and_optimizer(cfg, model_cfg, device)
-    timing = _imu_timing(cfg)
+    timing = _imu_timing(config_path, cfg)
     cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
     train_set = load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache, cache_dir=cache_dir)
     calibration_holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
@@ -451,10 +491,12 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
 
+    fingerprint = data_fingerprint(train_set + val_set)
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
-             "model_config": to_dict(model_cfg)}
+             "model_config": to_dict(model_cfg), "data_fingerprint": fingerprint}
     if resume:
-        state = _restore(resumed, model, optimizer, scheduler, scaler)
+        _check_resumed_data(resumed.get("data_fingerprint"), fingerprint, data, out)
+        state = dict(_restore(resumed, model, optimizer, scheduler, scaler), data_fingerprint=fingerprint)
         if max_steps is not None and state["global_step"] >= max_steps:  # nothing left to do: not one step more
             _finish_distributed(dist)
             return {"stopped_at_step": state["global_step"]}
@@ -569,12 +611,12 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
     return cfg.calibration_seqs
 
 
-def _imu_timing(cfg: TrainConfig):
-    """The KITTI IMU timing of cfg.imu_timing, or None."""
+def _imu_timing(config_path: Path, cfg: TrainConfig):
+    """The KITTI IMU timing of cfg.imu_timing (found as `config_relative_file` finds it), or None."""
     if not cfg.imu_timing:
         return None
     from hybrid_vio.datasets.kitti import load_imu_timing
-    return load_imu_timing(cfg.imu_timing)
+    return load_imu_timing(config_relative_file(config_path, cfg.imu_timing, "imu_timing", "IMU timing file"))
 
 
 def _calibration_set(val_set, names, val_data: Path, model_cfg, timing) -> list:

@@ -473,6 +473,39 @@ def test_resuming_a_run_at_its_max_steps_takes_no_step_more(training_run, capsys
     assert load_checkpoint(out / "checkpoints" / "last.pt")["global_step"] == 2
 
 
+@pytest.mark.slow  # about 3 s: three short trainings
+def test_resume_on_other_data_is_refused_and_on_a_moved_copy_goes_on(training_run, capsys):
+    import shutil
+    cfg, data, out = training_run
+    assert train_cli(cfg, data, out, capsys, "--max-steps", "1")[0] == 0
+    other = data.parent / "other_data"
+    write_dataset(other, names=("00", "01"), n=N, seed=9)  # the same names, other images and IMU
+    rc, _, err = train_cli(cfg, other, out, capsys, "--resume", "--max-steps", "2")
+    assert_one_line_error(rc, err, f"--resume: sequence 00 of {other} is not the one the run in {out} was trained on",
+                          command="train")
+    moved = data.parent / "moved_data"
+    shutil.copytree(data, moved)
+    rc, stdout, err = train_cli(cfg, moved, out, capsys, "--resume", "--max-steps", "2")
+    assert rc == 0 and "stopped after step 2 (--max-steps)" in stdout, err
+
+
+def test_imu_timing_is_found_next_to_the_train_config(training_run, capsys, monkeypatch, tmp_path):
+    from hybrid_vio.config import load_config
+    from hybrid_vio.training import TrainConfig, _imu_timing
+    cfg, data, out = training_run
+    (cfg.parent / "timing.yaml").write_text("frame_period_s: 0.25\n")
+    cfg.write_text(cfg.read_text() + "imu_timing: timing.yaml\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert _imu_timing(cfg, load_config(cfg, TrainConfig)).frame_period_s == 0.25
+    cfg.write_text(cfg.read_text().replace("timing.yaml", "missing.yaml"))
+    monkeypatch.setattr("hybrid_vio.training.load_sequences", lambda *a, **k: pytest.fail("work started"))
+    rc, _, err = train_cli(cfg, data, out, capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'imu_timing': IMU timing file 'missing.yaml' not found next to the "
+                                   f"file or in {elsewhere}", command="train")
+
+
 def test_val_seqs_naming_a_missing_sequence_says_so(training_run, capsys, no_work):
     cfg, data, out = training_run
     cfg.write_text(cfg.read_text().replace("val_seqs: ['01']", "val_seqs: ['01', '07']"))

@@ -116,3 +116,12 @@ def test_nan_imu_rows_are_dropped_and_only_runs_make_a_gap(euroc_clip_copy, clip
     assert seq.imu_period_s == pytest.approx(0.005)  # sensor.yaml's rate_hz: 200
     assert (~seq.imu_interval_valid).sum() == gap_intervals
     assert clip.imu_interval_valid.all()
+
+
+def test_a_command_s_default_sequence_is_the_euroc_folder_s_own_and_00_elsewhere(euroc_clip_dir, tmp_path):
+    from hybrid_vio.datasets import load_sequence, sequence_or_default
+    assert sequence_or_default(euroc_clip_dir, None) is None
+    assert sequence_or_default(euroc_clip_dir / "mav0", None) is None
+    assert load_sequence(euroc_clip_dir, sequence_or_default(euroc_clip_dir, None), None).name == "V1_01_clip"
+    assert sequence_or_default(tmp_path, None) == "00"  # a KITTI-layout folder: the default
+    assert sequence_or_default(tmp_path, "07") == "07" and sequence_or_default(euroc_clip_dir, "x") == "x"

@@ -354,6 +354,23 @@ def test_unknown_sequence(tmp_path, capsys):
     assert code == 2 and "not in the devkit drive table" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("seqs, out_is_file, message", [
+    (["04", "42"], False, "sequence '42' is not in the devkit drive table"),
+    (["04"], True, "--out must name a folder, but it is an existing file"),
+])
+def test_out_and_every_sequence_are_checked_before_any_drive_is_read(tmp_path, capsys, monkeypatch, seqs,
+                                                                      out_is_file, message):
+    import hybrid_vio.datasets.kitti_raw as kitti_raw
+    monkeypatch.setattr(kitti_raw, "prepare_sequence", lambda *a, **k: pytest.fail("a drive was read"))
+    out = tmp_path / "out"
+    if out_is_file:
+        out.write_text("not a folder")
+    code = main(["prepare-kitti", "--raw", str(tmp_path), "--odometry", str(tmp_path), "--seqs", *seqs,
+                 "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and message in err, err
+
+
 def test_reader_units(tmp_path):
     frame_t_ns, raw_t_ns = make_raw(tmp_path, n_sync=5)
     drive = find_drive(tmp_path, "2011_09_30", "0016", "extract")

@@ -6,6 +6,19 @@ from pathlib import Path
 from hybrid_vio.errors import HybridVioError
 
 
+def is_euroc_folder(data: Path) -> bool:
+    """Whether data is a EuRoC sequence folder (the one holding mav0/, or mav0/ itself)."""
+    return (data / "mav0").is_dir() or data.name == "mav0"
+
+
+def sequence_or_default(data: Path, seq: str | None, default: str = "00") -> str | None:
+    """The --seq of a command that has a default sequence: seq when given, else None for a EuRoC folder (its one
+    sequence) and `default` for a KITTI-layout folder."""
+    if seq is not None or is_euroc_folder(data):
+        return seq
+    return default
+
+
 def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_channels: int = 1):
     """A EuRoC folder (holding mav0/; seq None or the folder's name) or sequence `seq` of a KITTI-layout folder.
 
@@ -16,7 +29,7 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_cha
     """
     from hybrid_vio.datasets.euroc import load_euroc, sequence_name
     from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
-    if (data / "mav0").is_dir() or data.name == "mav0":
+    if is_euroc_folder(data):
         name = sequence_name(data)
         if seq is not None and seq != name:  # one folder, one sequence: another name would run it again
             raise HybridVioError(f"a EuRoC folder holds one sequence, {name!r}: --seq {seq!r} names another (leave "
