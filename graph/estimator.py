@@ -105,17 +105,53 @@ def check_gravity(g, what: str = "gravity") -> np.ndarray:
     return g
 
 
+MIN_VARIANCE = 1e-18
+"""Smallest eigenvalue a measurement covariance may have (rad^2 / m^2: a standard deviation of 1 nrad or 1 nm).
+Below about 1e-34 the information of such a factor outweighs the IMU's by more than double precision holds and
+the smoother's solution goes wrong without an error; nothing measures a pose that well."""
+RIGID_TOLERANCE = 1e-4  # |R^T R - I|, |det R - 1| and the bottom row of a transform (the loaders' tolerance)
+
+
 def _check_covariance(cov, what: str) -> np.ndarray:
     cov = np.asarray(cov, dtype=float)
     if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
         raise ValueError(f"{what} must be a finite 6x6 matrix, got shape {cov.shape}")
     if np.abs(cov - cov.T).max() > 1e-9 * max(np.abs(cov).max(), 1e-300):
         raise ValueError(f"{what} must be symmetric")
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        raise ValueError(f"{what} must be positive definite (diagonal {np.diag(cov).tolist()})") from None
+    smallest = float(np.linalg.eigvalsh(cov).min())
+    if smallest <= 0:
+        raise ValueError(f"{what} must be positive definite (diagonal {np.diag(cov).tolist()})")
+    if smallest < MIN_VARIANCE:
+        raise ValueError(f"{what} has a variance of {smallest:.3g}, below {MIN_VARIANCE:g} (a standard deviation "
+                         "under 1 nrad or 1 nm): beyond what the smoother can weigh in double precision")
     return cov
+
+
+def _check_transform(T, what: str) -> np.ndarray:
+    """T as a float (4, 4) rigid transform; ValueError naming `what` when it is not one."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    off = max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0), np.abs(T[3] - [0, 0, 0, 1]).max())
+    if off > RIGID_TOLERANCE:
+        raise ValueError(f"{what} must be a rigid transform (rotation block and bottom row [0, 0, 0, 1]; off by "
+                         f"{off:.2g})")
+    return T
+
+
+def _finite_vector(values, n: int, what: str) -> np.ndarray:
+    v = np.asarray(values, dtype=float)
+    if v.size != n or not np.all(np.isfinite(v)):
+        raise ValueError(f"{what} must be {n} finite numbers, got shape {v.shape}")
+    return v.reshape(n)
+
+
+def _check_time(t_s, what: str) -> float:
+    t = float(t_s)
+    if not math.isfinite(t):
+        raise ValueError(f"{what} must be a finite time in s, got {t_s!r}")
+    return t
 
 
 @dataclass(frozen=True)
@@ -142,10 +178,8 @@ class RelativePose:
 
     def __post_init__(self):
         # checked here, before add_frame changes any state: a bad measurement must not cost the frame's IMU state
-        T = np.asarray(self.T_ci_cj, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.isfinite(self.t_i_s):
-            raise ValueError(f"a relative pose needs a finite t_i_s and a finite 4x4 T_ci_cj, got {self.t_i_s!r} "
-                             f"and shape {T.shape}")
+        _check_time(self.t_i_s, "a relative pose's t_i_s")
+        _check_transform(self.T_ci_cj, "a relative pose's T_ci_cj")
         _check_covariance(self.cov, "a relative pose's cov")
         if (self.bias_cov is None) != (self.bias_rho is None):
             raise ValueError("a correlated relative pose needs both bias_cov and bias_rho")
@@ -202,9 +236,7 @@ class SlidingWindowEstimator:
     def __init__(self, config: EstimatorConfig, T_body_cam: np.ndarray, gravity_nav_m_s2: np.ndarray, *,
                  history: bool = False, on_smoothed: Callable[[FrameEstimate], None] | None = None):
         self.config = config
-        self.T_body_cam = np.asarray(T_body_cam, dtype=float)
-        if self.T_body_cam.shape != (4, 4) or not np.all(np.isfinite(self.T_body_cam)):
-            raise ValueError(f"T_body_cam must be a finite 4x4 matrix, got shape {self.T_body_cam.shape}")
+        self.T_body_cam = _check_transform(T_body_cam, "T_body_cam")
         self._T_bc = gtsam.Pose3(self.T_body_cam)  # made once: every measurement is moved through it
         self._T_cb = self._T_bc.inverse()
         self._Ad_body_cam = self._T_bc.AdjointMap()
@@ -225,6 +257,7 @@ class SlidingWindowEstimator:
         self._newest = -1                   # index of the newest frame
         self._live: list[int] = []          # frame indices in the window, oldest first
         self._pims: dict[int, gtsam.PreintegratedCombinedMeasurements] = {}  # interval (k-1, k) -> pim
+        self._unreliable_imu: set[int] = set()  # live frames k whose interval (k-1, k) came with imu_valid=False
         self._t0 = None
         self._smoother = None
         self._consecutive_gated = 0
@@ -272,7 +305,11 @@ class SlidingWindowEstimator:
         if self.initialized:
             raise ValueError("the estimator is already initialized")
         cfg = self.config
-        bias = np.zeros(6) if bias_acc_gyro is None else np.asarray(bias_acc_gyro, dtype=float).reshape(6)
+        # every input checked before any state changes: a refused start leaves the estimator as it was
+        t_s = _check_time(t_s, "the start's t_s")
+        T_world_body = _check_transform(T_world_body, "T_world_body")
+        v_world_m_s = _finite_vector(v_world_m_s, 3, "v_world_m_s")
+        bias = np.zeros(6) if bias_acc_gyro is None else _finite_vector(bias_acc_gyro, 6, "bias_acc_gyro")
         if cov_pose is None:
             cov_pose = np.diag([cfg.init_rot_sigma_rad ** 2] * 3 + [cfg.init_pos_sigma_m ** 2] * 3)
         if cov_vel is None:
@@ -333,7 +370,7 @@ class SlidingWindowEstimator:
         values interpolated by the data set, not measured): the interval is then treated as an IMU gap."""
         if not self.initialized:
             raise ValueError("initialize the estimator before adding frames")
-        t_s = float(t_s)
+        t_s = _check_time(t_s, "a frame's t_s")
         prev = self._newest
         if not t_s > self._frame_t[prev]:
             raise ValueError(f"frame time {t_s!r} must be after the previous frame's {self._frame_t[prev]!r}")
@@ -343,6 +380,8 @@ class SlidingWindowEstimator:
         seg = self.imu.segments(self._frame_t[prev], t_s, self.config.imu_gap_s)
         gap = seg.max_gap_s > 0 or not imu_valid
         self.stats.imu_gap_intervals += int(gap)
+        if not imu_valid:
+            self._unreliable_imu.add(j)
         bias_prev = _bias(est_prev.bias_acc_gyro)
         pim = preintegrate(self._params_gap if gap else self._params, bias_prev, seg)
         nav_prev = gtsam.NavState(gtsam.Pose3(est_prev.T_world_body), est_prev.v_world_m_s)
@@ -379,7 +418,10 @@ class SlidingWindowEstimator:
     def add_relative_pose(self, t_i_s: float, t_j_s: float, T_ci_cj: np.ndarray, cov: np.ndarray) -> bool:
         """A measurement between two frames already added (both must still be in the window, else it is counted
         as late and dropped). Gated like the others; runs one smoother update. Returns whether the graph holds it:
-        False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it)."""
+        False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it).
+        T_ci_cj and cov are checked as a `RelativePose`'s are (ValueError, before any state changes)."""
+        T_ci_cj = _check_transform(T_ci_cj, "T_ci_cj")  # as a RelativePose is checked
+        cov = _check_covariance(cov, "cov")
         start = self._start_call()
         j = self._frame_index(t_j_s)
         if j is None or j not in self._live:
@@ -475,6 +517,7 @@ class SlidingWindowEstimator:
             for k in [k for k in store if k not in keep]:
                 del store[k]
         self._emitted &= keep
+        self._unreliable_imu &= keep
 
     def _start_call(self) -> float:
         self._split = dict.fromkeys(SPLIT, 0.0)
@@ -494,7 +537,8 @@ class SlidingWindowEstimator:
         self._split[name] += time.perf_counter() - start
 
     def _frame_index(self, t_s: float) -> int | None:
-        """The live frame at time t_s (within the tolerance), else None."""
+        """The live frame at time t_s (within the tolerance), else None; ValueError for a time that is not finite."""
+        t_s = _check_time(t_s, "a frame time")
         best = min(self._live, key=lambda k: abs(self._frame_t[k] - t_s), default=None)
         if best is None or abs(self._frame_t[best] - t_s) > self.config.frame_time_tolerance_s:
             return None
@@ -638,7 +682,8 @@ class SlidingWindowEstimator:
             except GTSAM_ERRORS:
                 pose_i, vel_i, bias_i = gtsam.Pose3(est_i.T_world_body), est_i.v_world_m_s, _bias(est_i.bias_acc_gyro)
             seg = self.imu.segments(self._frame_t[i], self._frame_t[j], self.config.imu_gap_s)
-            pim = preintegrate(self._params_gap if seg.max_gap_s > 0 else self._params, bias_i, seg)
+            gap = seg.max_gap_s > 0 or any(k in self._unreliable_imu for k in range(i + 1, j + 1))
+            pim = preintegrate(self._params_gap if gap else self._params, bias_i, seg)
             nav_i = gtsam.NavState(pose_i, vel_i)
             nav_j = pim.predict(nav_i, bias_i)
         T_pred = nav_i.pose().between(nav_j.pose())

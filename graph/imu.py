@@ -146,12 +146,14 @@ def preintegrate(params: gtsam.PreintegrationCombinedParams, bias: gtsam.imuBias
     """Preintegrate the segments with gtsam around the bias estimate `bias`.
 
     gtsam applies each step's specific force in the orientation at the start of the step; the signal here is the
-    value at the step's middle, so it is first rotated by half the step's rotation, Exp(w dt / 2) a, which makes
-    the scheme a midpoint rule (second order: on a constant-twist motion at 200 Hz it cuts the position drift of
-    dead reckoning by over an order of magnitude).
+    value at the step's middle, so it is first rotated by half the step's rotation, Exp(w dt / 2) (a - b_a), which
+    makes the scheme a midpoint rule (second order: on a constant-twist motion at 200 Hz it cuts the position drift
+    of dead reckoning by over an order of magnitude). The bias is taken out before the rotation and put back after
+    it, since gtsam subtracts it from what it is given: the bias sits on the sensor's axes, not the rotated ones.
     """
     pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
-    acc = _rotate_half_step(seg.accel_m_s2, seg.gyro_rad_s - bias.gyroscope(), seg.dt_s)
+    b_a = np.asarray(bias.accelerometer(), dtype=float)
+    acc = _rotate_half_step(seg.accel_m_s2 - b_a, seg.gyro_rad_s - bias.gyroscope(), seg.dt_s) + b_a
     for a, w, dt in zip(acc, seg.gyro_rad_s, seg.dt_s):
         if dt > 0:
             pim.integrateMeasurement(a, w, float(dt))

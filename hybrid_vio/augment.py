@@ -13,7 +13,10 @@ p'(tau) = p(t) and R'(tau) = R(t), so
 - pair k' of the reversed window is pair S-1-k' backwards: its relative pose is the inverse, T_c(k+1)_ck, and its
   IMU samples are that pair's in reverse order.
 A real gyro bias b becomes -b under reversal and the Earth's rate is ignored: both are far below what a pair's
-samples carry at the rates of a car. Reversing twice gives the window back exactly.
+samples carry at the rates of a car. So does any delay of the IMU against the camera (a causal filter's lag, a
+residual time offset): a reversed window reads like an IMU that leads by as much, off by about 2 x delay x the
+rate of change of the signal. The KITTI IMU timing is calibrated (`hybrid-vio calibrate`), so what remains is
+the calibration's error. Reversing twice gives the window back exactly.
 
 Photometric (`photometric`): a camera response (gamma, the same for every frame of the window), read noise and a
 slight defocus blur. The network standardises each image (zero mean, unit variance), so gain and offset changes

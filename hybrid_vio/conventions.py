@@ -187,9 +187,15 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Angle (...,) in rad of rotations R (..., 3, 3), clamped as the KITTI devkit does."""
-    tr = np.trace(np.asarray(R, dtype=float), axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    """Angle (...,) in rad of rotations R (..., 3, 3): atan2(|vee(R - R^T)| / 2, (trace R - 1) / 2).
+
+    Not arccos of the trace alone: near the identity arccos turns a deviation of R from orthonormality of 1e-7
+    (files printed to 7 digits) into an angle of 3e-4 rad, while the skew part it leaves out carries the angle
+    with full precision."""
+    R = np.asarray(R, dtype=float)
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (tr - 1.0))
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:

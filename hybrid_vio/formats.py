@@ -29,13 +29,18 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
     finite: a NaN or infinite value is an error (False: kept, for samples the caller drops at its boundary).
     """
     path = Path(path)
+    if path.is_dir():
+        raise HybridVioError("is a folder, not a file", path=path)
     if not path.is_file():
         raise HybridVioError("file not found", path=path)
     lo, hi = (columns, columns) if isinstance(columns, int) else columns
     rows, lines = [], []
-    with open(path) as handle:
-        for number, text in enumerate(handle, start=1):
-            text = text.strip()
+    with open(path, "rb") as handle:
+        for number, raw in enumerate(handle, start=1):
+            try:
+                text = raw.decode("utf-8").strip()
+            except UnicodeDecodeError:
+                raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=number) from None
             if not text or text.startswith(comment):
                 continue
             fields = [f for f in (text.split(delimiter) if delimiter else text.split())]
@@ -44,7 +49,7 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
                 want = f"{lo}" if lo == hi else f"{lo} to {hi}" if not rows else f"{len(rows[0])}"
                 raise HybridVioError(f"expected {want} columns, found {len(fields)}", path=path, line=number)
             try:
-                values = [float(f) for f in fields]
+                values = [_number(f) for f in fields]
             except ValueError:
                 bad = next(f for f in fields if not _is_number(f))
                 raise HybridVioError(f"not a number: {bad!r}", path=path, line=number) from None
@@ -57,19 +62,26 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
     return np.array(rows), np.array(lines)
 
 
+def _number(text: str) -> float:
+    """float(text), without the digit separators Python's float takes and no file format has ('1_0' is not 10)."""
+    if "_" in text:
+        raise ValueError(text)
+    return float(text)
+
+
 def _is_number(text: str) -> bool:
     try:
-        float(text)
+        _number(text)
         return True
     except ValueError:
         return False
 
 
-def check_rows(path, lines, t_s=None, R=None):
-    """Re-raise construction checks with the file line of the first offending row."""
+def check_rows(path, lines, t_s=None, R=None, time_unit: str = "s"):
+    """Re-raise construction checks with the file line of the first offending row; time_unit names t_s's unit."""
     try:
         if t_s is not None:
-            check_timestamps(t_s, "timestamps", path=path, first_line=0)
+            check_timestamps(t_s, "timestamps", path=path, first_line=0, unit=time_unit)
         if R is not None:
             check_rotations(R, "pose", path=path, first_line=0)
     except HybridVioError as err:
@@ -131,8 +143,11 @@ def read_euroc_gt(path: str | Path) -> tuple[Trajectory, dict[str, np.ndarray]]:
     "accel_bias_m_s2" (N, 3).
     """
     values, lines = read_table(path, (8, 17), delimiter=",")
+    if values.shape[1] not in (8, 17):
+        raise HybridVioError(f"expected 8 or 17 columns (EuRoC ground truth), found {values.shape[1]}", path=path,
+                             line=int(lines[0]))
     t_ns = values[:, 0]
-    check_rows(path, lines, t_s=t_ns)
+    check_rows(path, lines, t_s=t_ns, time_unit="ns")
     q = values[:, 4:8]
     _check_quaternion_norms(path, lines, q)
     R = quat_xyzw_to_matrix(quat_wxyz_to_xyzw(q))

@@ -89,9 +89,11 @@ def kitti_relative_errors(gt: Trajectory, est: Trajectory, lengths_m=DEVKIT_LENG
             j = int(np.searchsorted(dist, np.float32(dist[i] + length32), side="right"))
             if j >= len(dist):
                 continue
-            delta_gt = se3_inverse(gt.poses[i]) @ gt.poses[j]
-            delta_est = se3_inverse(est.poses[i]) @ est.poses[j]
-            E = se3_inverse(delta_est) @ delta_gt
+            # the devkit's general inverse (Matrix::inv), not the rigid one: poses read from files are orthonormal
+            # to 1e-7 only, and the devkit's arccos turns the difference into a rotation error of its own
+            delta_gt = np.linalg.inv(gt.poses[i]) @ gt.poses[j]
+            delta_est = np.linalg.inv(est.poses[i]) @ est.poses[j]
+            E = np.linalg.inv(delta_est) @ delta_gt
             firsts.append(i)
             lens.append(length32)
             t_errs.append(np.float32(np.linalg.norm(E[:3, 3].astype(np.float32))) / length32)
@@ -108,7 +110,8 @@ def _devkit_rotation_error(E: np.ndarray) -> np.float32:
 
 # ---------------------------------------------------------------- alignment and ATE
 def umeyama_alignment(source: np.ndarray, target: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least-squares (R, t, s) with target ~ s R source + t (Umeyama 1991). source, target (N, 3)."""
+    """Least-squares (R, t, s) with target ~ s R source + t (Umeyama 1991). source, target (N, 3). With scale and
+    source positions that do not spread (all the same), s is NaN."""
     if len(source) < 3:
         raise HybridVioError("alignment needs at least 3 positions")
     mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
@@ -119,7 +122,10 @@ def umeyama_alignment(source: np.ndarray, target: np.ndarray, with_scale: bool) 
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1.0
     R = U @ S @ Vt
-    scale = float(np.trace(np.diag(d) @ S) / (xs * xs).sum(axis=1).mean()) if with_scale else 1.0
+    spread = (xs * xs).sum(axis=1).mean()
+    if with_scale and not spread > 0:  # every source position the same: no scale to fit
+        return R, mu_t - mu_s, float("nan")
+    scale = float(np.trace(np.diag(d) @ S) / spread) if with_scale else 1.0
     t = mu_t - scale * R @ mu_s
     return R, t, scale
 
@@ -201,6 +207,8 @@ def _rpe_pairs(gt: Trajectory, delta: float, unit: str, all_pairs: bool) -> list
         starts = range(0, n - step) if all_pairs else range(0, n - step, step)
         return [(i, i + step) for i in starts]
     if unit == "m":
+        if not (np.isfinite(delta) and delta > 0):
+            raise HybridVioError(f"a distance delta must be a length > 0 m, got {delta}")
         dist = gt.path_length()
         pairs, i = [], 0
         while i < n:

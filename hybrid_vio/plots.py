@@ -15,6 +15,22 @@ def _pyplot():
     return plt
 
 
+def check_plot_path(path: str | Path, what: str = "--plot") -> Path:
+    """Refuse, before any work, a figure path whose extension matplotlib cannot write or whose folder cannot be
+    written (an empty extension is written as PNG)."""
+    from matplotlib.figure import Figure
+
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.io_utils import check_output_file
+    path = check_output_file(path, what)
+    kinds = Figure().canvas.get_supported_filetypes()
+    suffix = path.suffix.lstrip(".").lower()
+    if suffix and suffix not in kinds:
+        raise HybridVioError(f"{what}: cannot write a figure as .{suffix}; use one of "
+                             f"{', '.join('.' + k for k in sorted(kinds))}", path=path)
+    return path
+
+
 def save_figure(fig, path: str | Path) -> None:
     buffer = io.BytesIO()
     fig.savefig(buffer, format=Path(path).suffix.lstrip(".") or "png", dpi=120, bbox_inches="tight")

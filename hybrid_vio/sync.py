@@ -35,10 +35,13 @@ def matching_indices(t_ref_s: np.ndarray, t_s: np.ndarray, max_diff_s: float) ->
     return i_ref, nearest[i_ref]
 
 
-def associate(gt: Trajectory, est: Trajectory, max_diff_s: float) -> tuple[Trajectory, Trajectory]:
+def associate(gt: Trajectory, est: Trajectory, max_diff_s: float, min_pairs: int = 2,
+              what: str | None = None) -> tuple[Trajectory, Trajectory]:
     """The pairs of poses whose timestamps differ by at most max_diff_s (nearest estimate for each truth pose, each
-    estimate used once), as two trajectories of equal length; at least 2 pairs, else a HybridVioError."""
+    estimate used once), as two trajectories of equal length; at least min_pairs pairs, else a HybridVioError
+    (its message starts with `what`, e.g. the files, when given)."""
     i_gt, i_est = matching_indices(gt.t_s, est.t_s, max_diff_s)
-    if len(i_gt) < 2:
-        raise HybridVioError(f"fewer than 2 poses of the estimate lie within {max_diff_s} s of a ground-truth pose")
+    if len(i_gt) < min_pairs:
+        raise HybridVioError(f"{what + ': ' if what else ''}only {len(i_gt)} poses of the estimate lie within "
+                             f"{max_diff_s} s of a ground-truth pose ({min_pairs} needed)")
     return gt.subset(i_gt), est.subset(i_est)

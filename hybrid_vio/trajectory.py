@@ -46,8 +46,9 @@ def check_transform(T, what: str = "transform", path=None) -> np.ndarray:
 
 
 def check_timestamps(t_s: np.ndarray, what: str = "timestamps", path=None, first_line: int | None = None,
-                     strict: bool = True) -> None:
-    """Raise HybridVioError at the first non-finite or non-increasing timestamp of t_s (N,)."""
+                     strict: bool = True, unit: str = "s") -> None:
+    """Raise HybridVioError at the first non-finite or non-increasing timestamp of t_s (N,), given in `unit`
+    ('s', or 'ns' for the integers of EuRoC files, shown in s)."""
     bad = np.flatnonzero(~np.isfinite(t_s))
     if bad.size:
         k = int(bad[0])
@@ -57,7 +58,9 @@ def check_timestamps(t_s: np.ndarray, what: str = "timestamps", path=None, first
     bad = np.flatnonzero(step <= 0 if strict else step < 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise HybridVioError(f"{what}: time {float(t_s[k])!r} does not increase after {float(t_s[k - 1])!r}", path=path,
+        def show(t):  # a time in ns as seconds: a float64 holds 1.4e18 ns to only 256 ns, and seconds read better
+            return f"{float(t) * 1e-9:.6f} s" if unit == "ns" else f"{float(t)!r} {unit}"
+        raise HybridVioError(f"{what}: time {show(t_s[k])} does not increase after {show(t_s[k - 1])}", path=path,
                              line=None if first_line is None else first_line + k, frame=k if first_line is None else None)
 
 

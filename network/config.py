@@ -8,6 +8,7 @@ YAML files under `configs/model/` override the defaults below.
 """
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -15,6 +16,15 @@ from typing import Literal
 def _positive(name: str, value) -> None:
     if value <= 0:
         raise ValueError(f"{name} must be > 0, got {value}")
+
+
+def _check_choices(config) -> None:
+    """Every Literal field of a config dataclass holds one of its values: a config made in Python, not read from
+    YAML (which checks them), must not fall through to a builder's default branch."""
+    for name, hint in typing.get_type_hints(type(config)).items():
+        if typing.get_origin(hint) is Literal and getattr(config, name) not in typing.get_args(hint):
+            raise ValueError(f"{name} must be one of {', '.join(map(repr, typing.get_args(hint)))}, got "
+                             f"{getattr(config, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +109,16 @@ class InertialEncoderConfig:
             raise ValueError(f"dilations must be a non-empty list of values > 0, got {self.dilations}")
         _positive("accel_scale_m_s2", self.accel_scale_m_s2)
         _positive("gyro_scale_rad_s", self.gyro_scale_rad_s)
+        _check_choices(self)
+        if self.kind == "wavenet" and self.time_reduction == "last" and self.n_imu > self.receptive_field:
+            raise ValueError(f"the last step of the WaveNet sees {self.receptive_field} samples (1 + (kernel_size - "
+                             f"1) x sum of dilations), fewer than n_imu = {self.n_imu}: the first ones would never "
+                             "reach F_I; add a dilation or use time_reduction 'mean' or 'last+mean'")
+
+    @property
+    def receptive_field(self) -> int:
+        """WaveNet: samples that one output step depends on."""
+        return 1 + (self.kernel_size - 1) * sum(self.dilations)
 
     @property
     def feature_dim(self) -> int:
@@ -122,6 +142,7 @@ class FusionConfig:
     def __post_init__(self):
         for name in ("memory_size", "lstm_hidden", "lstm_layers"):
             _positive(name, getattr(self, name))
+        _check_choices(self)
 
 
 @dataclass(frozen=True)
@@ -161,6 +182,7 @@ class LossConfig:
         for name in ("lambda_1", "lambda_2", "seq_weight", "nll_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        _check_choices(self)
 
 
 @dataclass(frozen=True)

@@ -111,4 +111,71 @@ def test_a_one_pose_trajectory_is_refused_naming_its_file(kitti_dir, tmp_path, c
     est = tmp_path / "one.txt"
     est.write_text((kitti_dir / "poses" / "09.txt").read_text().splitlines()[0] + "\n")
     assert main(["evaluate", "--gt", str(kitti_dir / "poses" / "09.txt"), "--est", str(est)]) == 2
-    assert f"{est}: a trajectory needs at least 2 poses to evaluate, this one has 1" in capsys.readouterr().err
+    assert f"{est}: a trajectory needs at least 3 poses to evaluate (the aligned ATE), this one has 1" in \
+        capsys.readouterr().err
+
+
+def _tum(path, rows):
+    path.write_text("".join(f"{t} {x} 0 0 0 0 0 1\n" for t, x in rows))
+    return path
+
+
+def one_line_error(capsys, *args):
+    code = main(["evaluate", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_bad_evaluate_input_is_one_line_naming_the_file(tmp_path, capsys):
+    gt = _tum(tmp_path / "gt.tum", [(t, t) for t in range(10)])
+    latin = tmp_path / "latin.tum"
+    latin.write_bytes(b"# caf\xe9\n0 0 0 0 0 0 0 1\n")
+    assert f"{latin}:1: not a text file" in one_line_error(capsys, "--gt", str(gt), "--est", str(latin), "--format",
+                                                               "tum")
+    two = _tum(tmp_path / "two.tum", [(0, 0), (1, 1)])
+    assert f"{two}: a trajectory needs at least 3 poses" in one_line_error(
+        capsys, "--gt", str(gt), "--est", str(two), "--format", "tum")
+    far = _tum(tmp_path / "far.tum", [(0, 0), (1, 1), (20, 2), (21, 3)])
+    assert f"{far} against {gt}: only 2 poses of the estimate lie within 0.01 s of a ground-truth pose (3 needed)" in \
+        one_line_error(capsys, "--gt", str(gt), "--est", str(far), "--format", "tum")
+    assert "is a folder, not a file" in one_line_error(capsys, "--gt", str(gt), "--est", str(tmp_path),
+                                                       "--format", "tum")
+    underscored = tmp_path / "underscored.tum"
+    underscored.write_text("0 0 0 0 0 0 0 1\n1_0 1 0 0 0 0 0 1\n")
+    assert f"{underscored}:2: not a number: '1_0'" in one_line_error(
+        capsys, "--gt", str(gt), "--est", str(underscored), "--format", "tum")
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--plot", "out.xyz"], "--plot: cannot write a figure as .xyz"),
+    (["--max-time-diff", "-1"], "argument --max-time-diff: must be a finite number >= 0, got -1"),
+    (["--max-time-diff", "nan"], "argument --max-time-diff: must be a finite number >= 0, got nan"),
+])
+def test_bad_evaluate_options_are_refused_before_any_file_is_read(tmp_path, capsys, monkeypatch, args, says):
+    import hybrid_vio.commands.evaluate as command
+    monkeypatch.setattr(command, "read_trajectory", lambda *a, **k: pytest.fail("a file was read"))
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(["evaluate", "--gt", "gt.tum", "--est", "est.tum", "--format", "tum", *args])
+    except SystemExit as usage_error:  # argparse's own: usage, then the one error line
+        code = usage_error.code
+    err = capsys.readouterr().err
+    assert code == 2 and says in err.splitlines()[-1] and "Traceback" not in err, err
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_estimate_that_does_not_move_has_no_sim3_ate_and_no_warning(tmp_path, capsys):
+    import warnings
+    gt = _tum(tmp_path / "gt.tum", [(t, t) for t in range(10)])
+    still = _tum(tmp_path / "still.tum", [(t, 0) for t in range(10)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["evaluate", "--gt", str(gt), "--est", str(still), "--format", "tum"]) == 0
+        out = capsys.readouterr().out
+        assert main(["evaluate", "--gt", str(gt), "--est", str(still), "--format", "tum", "--json"]) == 0
+        result = json.loads(capsys.readouterr().out)
+    assert "ATE RMSE, Sim(3) aligned     none: the estimate's positions do not spread" in out
+    assert result["ate_sim3_m"] is None
+    assert result["ate_m"] == pytest.approx(np.sqrt(np.mean(np.arange(10.0) ** 2)))
+    assert result["ate_se3_m"] == pytest.approx(np.std(np.arange(10.0)))  # the best shift: the mean

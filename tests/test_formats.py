@@ -86,6 +86,21 @@ def test_bad_lines_name_file_and_line(tmp_path, reader, text, line, message):
     assert str(info.value).startswith(f"{path}:{line}: ")
 
 
+def test_euroc_ground_truth_has_8_or_17_columns_and_shows_its_ns_times_in_s(tmp_path):
+    from hybrid_vio.formats import read_euroc_gt
+    path = tmp_path / "data.csv"
+    row = "1403715273262142976,0,0,0,1,0,0,0"
+    path.write_text(f"#header\n{row},5\n{row},5\n")
+    with pytest.raises(HybridVioError, match="expected 8 or 17 columns .EuRoC ground truth., found 9") as info:
+        read_euroc_gt(path)
+    assert info.value.line == 2
+    path.write_text(f"#header\n{row}\n{row.replace('273262', '273257', 1)}\n")  # 5 ms back
+    with pytest.raises(HybridVioError, match="time 1403715273.257143 s does not increase after "
+                                             "1403715273.262143 s") as info:
+        read_euroc_gt(path)
+    assert info.value.line == 3
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(HybridVioError, match="file not found"):
         read_kitti_poses(tmp_path / "nope.txt")
@@ -118,4 +133,4 @@ def test_cli_non_monotonic_tum(tmp_path, capsys):
     est = tmp_path / "est.tum"
     est.write_text("0 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 1\n1 2 0 0 0 0 0 1\n")
     assert main(["evaluate", "--gt", str(gt), "--est", str(est), "--format", "tum"]) == 2
-    assert f"{est}:3: timestamps: time 1.0 does not increase" in capsys.readouterr().err
+    assert f"{est}:3: timestamps: time 1.0 s does not increase" in capsys.readouterr().err

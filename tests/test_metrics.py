@@ -66,7 +66,29 @@ def test_devkit_perfect_estimate_is_zero_on_real_kitti(kitti_dir):
     errors = kitti_relative_errors(gt, gt)
     dist = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))])
     assert errors.segments == sum(dist[-1] > dist[i] + L for i in range(0, len(poses), 10) for L in DEVKIT_LENGTHS_M)
-    assert errors.t_rel_pct < 1e-4 and errors.r_rel_deg_per_100m < 0.01  # float32 rounding only
+    # exactly as the devkit: its general inverse leaves no rotation error where the file's rotations are not quite
+    # orthonormal (a rigid inverse gave 0.003 deg/100 m here, and 0.016 deg of RPE per frame)
+    assert errors.t_rel_pct < 1e-9 and errors.r_rel_deg_per_100m == 0.0
+    assert rpe(gt, gt).rot_deg < 1e-9 and rpe(gt, gt).trans_m < 1e-9
+
+
+@pytest.mark.parametrize("angle", [1e-9, 1e-6, 1e-3, 0.5, 3.0, np.pi - 1e-7])
+def test_rotation_angle_is_scipys_magnitude_at_every_scale(angle):
+    from scipy.spatial.transform import Rotation
+
+    from hybrid_vio.conventions import rotation_angle
+    rng = np.random.default_rng(4)
+    axes = rng.normal(size=(20, 3))
+    rotvecs = angle * axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    R = Rotation.from_rotvec(rotvecs).as_matrix()
+    np.testing.assert_allclose(rotation_angle(R), Rotation.from_matrix(R).magnitude(), rtol=1e-6, atol=1e-15)
+
+
+def test_rpe_by_distance_refuses_a_delta_that_is_no_length():
+    gt = random_walk(20)
+    for delta in (0.0, -1.0, np.nan):
+        with pytest.raises(HybridVioError, match="a distance delta must be a length > 0 m"):
+            rpe(gt, gt, delta, "m")
 
 
 def random_walk(n=300, seed=0):

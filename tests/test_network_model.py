@@ -189,6 +189,29 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(bad, ModelConfig)
 
 
+def test_configs_made_in_python_refuse_choices_the_builders_do_not_know():
+    """YAML loading checks these; a dataclass made in code must not fall through to a builder's default branch."""
+    from network.config import LossConfig
+    for make, key in ((lambda: FusionConfig(kind="attention"), "kind"), (lambda: LossConfig(kind="frame+sequence"),
+                      "kind"), (lambda: InertialEncoderConfig(time_reduction="max"), "time_reduction")):
+        with pytest.raises(ValueError, match=f"{key} must be one of"):
+            make()
+
+
+def test_a_wavenet_reduced_to_its_last_step_must_see_every_sample_of_the_pair():
+    """1 + (kernel - 1) x sum(dilations) = 16 samples: n_imu = 21 (200 Hz IMU, 10 Hz camera) would leave the
+    first 5 out of F_I, so it is refused; 16 is the most, and with mean pooling every sample is reduced anyway."""
+    with pytest.raises(ValueError, match="sees 16 samples .* fewer than n_imu = 21"):
+        InertialEncoderConfig(n_imu=21)
+    net = WaveNetEncoder(InertialEncoderConfig(channels=8, n_imu=16)).double()
+    x = torch.randn(2, 16, 6, dtype=torch.float64)
+    nudged = x.clone()
+    nudged[:, 0] += 1.0
+    assert not torch.allclose(net(x), net(nudged))  # the first sample reaches F_I
+    InertialEncoderConfig(n_imu=21, time_reduction="mean")
+    InertialEncoderConfig(n_imu=21, dilations=(1, 2, 4, 8, 16))
+
+
 @pytest.mark.parametrize("inertial,fusion,loss", [("wavenet", "ema", "frame+seq"), ("lstm", "lstm", "frame")])
 def test_tiny_overfit_reduces_the_loss_and_reaches_every_parameter(inertial, fusion, loss):
     torch.manual_seed(4)

@@ -52,7 +52,7 @@ def test_associate_returns_equal_length_trajectories_and_refuses_fewer_than_two_
     a, b = associate(gt, est, 0.01)
     np.testing.assert_array_equal(a.t_s, [0.0, 2.0])
     np.testing.assert_array_equal(b.t_s, [0.004, 2.0])
-    with pytest.raises(HybridVioError, match="fewer than 2 poses of the estimate lie within 0.001 s"):
+    with pytest.raises(HybridVioError, match="only 1 poses of the estimate lie within 0.001 s of a ground-truth pose .2 needed."):
         associate(gt, est, 0.001)
     single = Trajectory(np.array([1.0]), poses[:1])
     assert matching_indices(gt.t_s, single.t_s, 0.5)[1].tolist() == [0]

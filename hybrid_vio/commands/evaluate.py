@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import json
+import math
 
+from hybrid_vio.cli import non_negative_float
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_trajectory
 from hybrid_vio.sync import associate
 
 VERTICAL_AXIS = {"kitti": 1, "tum": 2, "euroc": 2}
+MIN_POSES = 3  # the SE(3) / Sim(3) alignment of the ATE needs three positions
 
 
 def register(subparsers) -> None:
@@ -31,7 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--vertical-axis", type=int, choices=(0, 1, 2), default=None,
                    help="world axis normal to the ground for the horizontal error (default from the ground truth's "
                         "format: 1 for kitti (camera y down), 2 for tum/euroc)")
-    p.add_argument("--max-time-diff", type=float, default=0.01,
+    p.add_argument("--max-time-diff", type=non_negative_float, default=0.01,
                    help="largest timestamp difference (s) that matches a TUM/EuRoC pose to a ground-truth pose")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--plot", metavar="OUT.png", help="write a top view and the error per segment length")
@@ -43,12 +46,15 @@ def run(args) -> int:
 
     gt_format = args.gt_format or args.format
     est_format = args.est_format or args.format
+    if args.plot:
+        from hybrid_vio.plots import check_plot_path
+        check_plot_path(args.plot)
     gt = read_trajectory(args.gt, gt_format)
     est = read_trajectory(args.est, est_format)
     for path, traj in ((args.gt, gt), (args.est, est)):
-        if len(traj) < 2:
-            raise HybridVioError(f"a trajectory needs at least 2 poses to evaluate, this one has {len(traj)}",
-                                 path=path)
+        if len(traj) < MIN_POSES:
+            raise HybridVioError(f"a trajectory needs at least {MIN_POSES} poses to evaluate (the aligned ATE), "
+                                 f"this one has {len(traj)}", path=path)
     if args.gt_sensor:
         from hybrid_vio.datasets.euroc import read_T_body_sensor
         gt = gt.with_frame(read_T_body_sensor(args.gt_sensor))
@@ -57,7 +63,7 @@ def run(args) -> int:
             raise HybridVioError(f"{len(est)} poses, but the ground truth {args.gt} has {len(gt)} (a KITTI file is "
                                  "matched line by line)", path=args.est)
     else:
-        gt, est = associate(gt, est, args.max_time_diff)
+        gt, est = associate(gt, est, args.max_time_diff, min_pairs=MIN_POSES, what=f"{args.est} against {args.gt}")
     vertical = VERTICAL_AXIS[gt_format] if args.vertical_axis is None else args.vertical_axis
     summary = evaluate(gt, est, vertical_axis=vertical)
     if args.plot:
@@ -85,7 +91,8 @@ def format_table(summary) -> str:
         ("devkit segments", f"{summary.segments}"),
         ("ATE RMSE, no alignment", f"{summary.ate_m:.3f} m"),
         ("ATE RMSE, SE(3) aligned", f"{summary.ate_se3_m:.3f} m"),
-        ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m"),
+        ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m" if math.isfinite(summary.ate_sim3_m) else
+         "none: the estimate's positions do not spread (no scale to fit)"),
         ("RPE per frame, translation", f"{summary.rpe_trans_m:.4f} m"),
         ("RPE per frame, rotation", f"{summary.rpe_rot_deg:.4f} deg"),
         ("step error", f"{summary.step_error_pct:.2f} % (RPE per frame / distance per frame)"),
