@@ -63,6 +63,10 @@ def _in_graph_zero(x: torch.Tensor) -> torch.Tensor:
     return x.sum() * 0.0
 
 
+def _any(rows) -> bool:
+    return isinstance(rows, slice) or bool(rows.any())
+
+
 def vio_loss(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor, cfg: LossConfig,
              variance_only: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The total loss and its terms. pose, logvar, gt (B, S, 6); variance_only (B,) bool or None (every window
@@ -70,18 +74,18 @@ def vio_loss(pose: torch.Tensor, logvar: torch.Tensor, gt: torch.Tensor, cfg: Lo
     if pose.shape != gt.shape or logvar.shape != gt.shape or gt.ndim != 3 or gt.shape[-1] != 6:
         raise ValueError(f"pose, logvar, gt must all be (B, S, 6); got {tuple(pose.shape)}, "
                          f"{tuple(logvar.shape)}, {tuple(gt.shape)}")
-    if variance_only is None:
-        mean_rows = nll_rows = torch.ones(gt.shape[0], dtype=torch.bool, device=gt.device)
+    if variance_only is None:  # every row: a slice, since a boolean mask and its any() wait for a GPU each step
+        mean_rows = nll_rows = slice(None)
     else:
         if variance_only.shape != gt.shape[:1]:
             raise ValueError(f"variance_only must be ({gt.shape[0]},), got {tuple(variance_only.shape)}")
         mean_rows, nll_rows = ~variance_only, variance_only
     terms = {"frame": _in_graph_zero(pose), "seq": _in_graph_zero(pose), "nll": _in_graph_zero(logvar)}
-    if mean_rows.any():
+    if _any(mean_rows):
         terms["frame"] = frame_loss(pose[mean_rows], gt[mean_rows], cfg.lambda_1)
         if cfg.kind == "frame+seq":
             terms["seq"] = seq_loss(pose[mean_rows], gt[mean_rows], cfg.lambda_2)
-    if nll_rows.any():
+    if _any(nll_rows):
         terms["nll"] = gaussian_nll(pose[nll_rows], logvar[nll_rows], gt[nll_rows])
     terms["total"] = terms["frame"] + cfg.seq_weight * terms["seq"] + cfg.nll_weight * terms["nll"]
     return terms

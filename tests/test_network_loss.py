@@ -143,3 +143,16 @@ def test_a_batch_of_variance_only_windows_has_no_mean_loss_but_keeps_the_graph()
     assert p.grad is not None and torch.count_nonzero(p.grad) == 0
     with pytest.raises(ValueError, match="variance_only"):
         vio_loss(p, torch.from_numpy(logvar), torch.from_numpy(gt), LossConfig(), variance_only=torch.ones(3).bool())
+
+
+def test_the_loss_of_a_batch_without_held_out_windows_never_reads_a_value_back_from_the_device():
+    """On the meta device a tensor has no values: any host read (a mask's any(), boolean indexing) fails there,
+    and on a GPU it would be a sync per micro-batch."""
+    import torch
+
+    from network.config import LossConfig
+    from network.loss import vio_loss
+    with torch.device("meta"):
+        x = torch.zeros(4, 3, 6)
+        terms = vio_loss(x, x, x, LossConfig())
+    assert set(terms) == {"frame", "seq", "nll", "total"} and terms["total"].shape == ()
