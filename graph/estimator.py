@@ -420,7 +420,9 @@ class SlidingWindowEstimator:
         as late and dropped). Gated like the others; runs one smoother update. Returns whether the graph holds it:
         False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it).
         T_ci_cj and cov are checked as a `RelativePose`'s are (ValueError, before any state changes)."""
-        T_ci_cj = _check_transform(T_ci_cj, "T_ci_cj")  # as a RelativePose is checked
+        _check_time(t_i_s, "t_i_s")  # all checked as a RelativePose is, before anything changes
+        _check_time(t_j_s, "t_j_s")
+        T_ci_cj = _check_transform(T_ci_cj, "T_ci_cj")
         cov = _check_covariance(cov, "cov")
         start = self._start_call()
         j = self._frame_index(t_j_s)

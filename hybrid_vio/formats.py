@@ -35,31 +35,42 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
         raise HybridVioError("file not found", path=path)
     lo, hi = (columns, columns) if isinstance(columns, int) else columns
     rows, lines = [], []
-    with open(path, "rb") as handle:
-        for number, raw in enumerate(handle, start=1):
-            try:
-                text = raw.decode("utf-8").strip()
-            except UnicodeDecodeError:
-                raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=number) from None
-            if not text or text.startswith(comment):
-                continue
-            fields = [f for f in (text.split(delimiter) if delimiter else text.split())]
-            fields = [f.strip() for f in fields]
-            if not lo <= len(fields) <= hi or (rows and len(fields) != len(rows[0])):
-                want = f"{lo}" if lo == hi else f"{lo} to {hi}" if not rows else f"{len(rows[0])}"
-                raise HybridVioError(f"expected {want} columns, found {len(fields)}", path=path, line=number)
-            try:
-                values = [_number(f) for f in fields]
-            except ValueError:
-                bad = next(f for f in fields if not _is_number(f))
-                raise HybridVioError(f"not a number: {bad!r}", path=path, line=number) from None
-            if finite and not all(np.isfinite(values)):
-                raise HybridVioError("value is NaN or infinite", path=path, line=number)
-            rows.append(values)
-            lines.append(number)
+    for number, text in enumerate(_text_lines(path), start=1):
+        text = text.strip()
+        if not text or text.startswith(comment):
+            continue
+        fields = [f for f in (text.split(delimiter) if delimiter else text.split())]
+        fields = [f.strip() for f in fields]
+        if not lo <= len(fields) <= hi or (rows and len(fields) != len(rows[0])):
+            want = f"{lo}" if lo == hi else f"{lo} to {hi}" if not rows else f"{len(rows[0])}"
+            raise HybridVioError(f"expected {want} columns, found {len(fields)}", path=path, line=number)
+        try:
+            values = [_number(f) for f in fields]
+        except ValueError:
+            bad = next(f for f in fields if not _is_number(f))
+            raise HybridVioError(f"not a number: {bad!r}", path=path, line=number) from None
+        if finite and not all(np.isfinite(values)):
+            raise HybridVioError("value is NaN or infinite", path=path, line=number)
+        rows.append(values)
+        lines.append(number)
     if not rows:
         raise HybridVioError("file holds no data lines", path=path)
     return np.array(rows), np.array(lines)
+
+
+def _text_lines(path: Path) -> list[str]:
+    """The lines of a UTF-8 text file (any line ends: \\n, \\r\\n, \\r); a byte that is not UTF-8 is a HybridVioError
+    naming its line."""
+    import io
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = len(io.StringIO(data[:err.start].decode("utf-8"), newline=None).readlines()) or 1
+        if data[:err.start].endswith((b"\n", b"\r")):
+            line += 1
+        raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=line) from None
+    return io.StringIO(text, newline=None).readlines()
 
 
 def _number(text: str) -> float:

@@ -398,16 +398,24 @@ def data_fingerprint(loaded) -> dict:
     return out
 
 
-def _check_resumed_data(saved: dict | None, now: dict, data: Path, out: Path) -> None:
-    """Refuse to resume the run in `out` on sequences that differ from those it was trained on (`data_fingerprint`;
-    a checkpoint older than the fingerprint is not checked)."""
+def run_fingerprint(train_set, val_set) -> dict:
+    """{"train/NAME" or "val/NAME": digest} (`data_fingerprint`): a training and a validation sequence may share
+    a name (two folders). A process of a data-parallel run other than the main one has no validation set."""
+    return {f"{role}/{name}": digest for role, loaded in (("train", train_set), ("val", val_set))
+            for name, digest in data_fingerprint(loaded).items()}
+
+
+def _check_resumed_data(saved: dict | None, now: dict, folders: dict, out: Path) -> None:
+    """Refuse to resume the run in `out` on sequences that differ from those it was trained on (`run_fingerprint`;
+    folders: {"train": --data, "val": --val-data}; a checkpoint older than the fingerprint is not checked)."""
     if not saved:
         return
-    for name, digest in now.items():
-        if saved.get(name) not in (None, digest):
-            raise HybridVioError(f"--resume: sequence {name} of {data} is not the one the run in {out} was trained "
-                                 "on (other frame times, poses, IMU or images); resume with that run's --data "
-                                 "and --val-data")
+    for key, digest in now.items():
+        if saved.get(key) not in (None, digest):
+            role, name = key.split("/", 1)
+            raise HybridVioError(f"--resume: {'training' if role == 'train' else 'validation'} sequence {name} of "
+                                 f"{folders[role]} is not the one the run in {out} was trained on (other frame "
+                                 "times, poses, IMU or images); resume with that run's --data and --val-data")
 
 
 # ---------------------------------------------------------------- validation
@@ -491,11 +499,11 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
 
-    fingerprint = data_fingerprint(train_set + val_set)
+    fingerprint = run_fingerprint(train_set, val_set)
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
              "model_config": to_dict(model_cfg), "data_fingerprint": fingerprint}
     if resume:
-        _check_resumed_data(resumed.get("data_fingerprint"), fingerprint, data, out)
+        _check_resumed_data(resumed.get("data_fingerprint"), fingerprint, {"train": data, "val": val_data}, out)
         state = dict(_restore(resumed, model, optimizer, scheduler, scaler), data_fingerprint=fingerprint)
         if max_steps is not None and state["global_step"] >= max_steps:  # nothing left to do: not one step more
             _finish_distributed(dist)

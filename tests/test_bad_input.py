@@ -473,16 +473,36 @@ def test_resuming_a_run_at_its_max_steps_takes_no_step_more(training_run, capsys
     assert load_checkpoint(out / "checkpoints" / "last.pt")["global_step"] == 2
 
 
+def test_resume_tells_training_from_validation_sequences_of_the_same_name(tmp_path):
+    """The synthetic config trains on 00-95 of one folder and validates on 00-07 of another: each 00 is checked
+    against its own, and a data-parallel process without the validation set resumes."""
+    from types import SimpleNamespace
+
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.training import _check_resumed_data, run_fingerprint
+
+    def seq(offset):
+        return SimpleNamespace(name="00", cam_t_s=np.arange(5.0) + offset, gt=None, imu=None, images=None), None
+    saved = run_fingerprint([seq(0.0)], [seq(0.5)])
+    assert len(saved) == 2
+    folders = {"train": tmp_path / "train", "val": tmp_path / "val"}
+    _check_resumed_data(saved, run_fingerprint([seq(0.0)], [seq(0.5)]), folders, tmp_path)
+    _check_resumed_data(saved, run_fingerprint([seq(0.0)], []), folders, tmp_path)  # another DDP process
+    for now, says in ((run_fingerprint([seq(0.1)], [seq(0.5)]), f"training sequence 00 of {folders['train']}"),
+                      (run_fingerprint([seq(0.0)], [seq(0.1)]), f"validation sequence 00 of {folders['val']}")):
+        with pytest.raises(HybridVioError, match=says):
+            _check_resumed_data(saved, now, folders, tmp_path)
+
+
 @pytest.mark.slow  # about 3 s: three short trainings
 def test_resume_on_other_data_is_refused_and_on_a_moved_copy_goes_on(training_run, capsys):
-    import shutil
     cfg, data, out = training_run
     assert train_cli(cfg, data, out, capsys, "--max-steps", "1")[0] == 0
     other = data.parent / "other_data"
     write_dataset(other, names=("00", "01"), n=N, seed=9)  # the same names, other images and IMU
     rc, _, err = train_cli(cfg, other, out, capsys, "--resume", "--max-steps", "2")
-    assert_one_line_error(rc, err, f"--resume: sequence 00 of {other} is not the one the run in {out} was trained on",
-                          command="train")
+    assert_one_line_error(rc, err, f"--resume: training sequence 00 of {other} is not the one the run in {out} was "
+                                   "trained on", command="train")
     moved = data.parent / "moved_data"
     shutil.copytree(data, moved)
     rc, stdout, err = train_cli(cfg, moved, out, capsys, "--resume", "--max-steps", "2")

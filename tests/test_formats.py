@@ -101,6 +101,17 @@ def test_euroc_ground_truth_has_8_or_17_columns_and_shows_its_ns_times_in_s(tmp_
     assert info.value.line == 3
 
 
+@pytest.mark.parametrize("end", ["\n", "\r\n", "\r"])
+def test_every_line_end_is_read(tmp_path, end):
+    path = tmp_path / "poses.txt"
+    path.write_bytes((GOOD_KITTI.strip() + end).encode() * 3)
+    assert read_kitti_poses(path).shape == (3, 4, 4)
+    path.write_bytes((GOOD_KITTI.strip() + end).encode() * 2 + b"# caf\xe9" + end.encode())
+    with pytest.raises(HybridVioError, match="not a text file") as info:
+        read_kitti_poses(path)
+    assert info.value.line == 3
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(HybridVioError, match="file not found"):
         read_kitti_poses(tmp_path / "nope.txt")

@@ -84,6 +84,8 @@ def test_transforms_must_be_rigid():
     for bad in (scaled, bottom):
         with pytest.raises(ValueError, match="rigid transform"):
             RelativePose(0.0, bad, COV)
+    printed = np.round(T, 6)  # a pose as a 6-digit file holds it: off by about 1e-6, taken
+    RelativePose(0.0, printed, COV)
     with pytest.raises(ValueError, match="T_body_cam must be a rigid transform"):
         SlidingWindowEstimator(make_estimator().config, np.diag([2.0, 2.0, 2.0, 1.0]), GRAVITY)
 
@@ -143,3 +145,11 @@ def test_a_measurement_over_an_interval_marked_unreliable_is_gated_with_the_infl
     est.add_frame(t[10], [RelativePose(t[8], m.rel_cam(t[8], t[10]), cov)])
     i, j, d2, accepted = est.stats.last_gate
     assert (i, j) == (8, 10) and accepted == flagged, d2
+
+
+def test_the_graph_and_the_loaders_take_the_same_transforms():
+    """graph/ cannot import hybrid_vio/, so the tolerance is written twice: a transform the loaders accept must not
+    be refused by the graph, nor the other way round."""
+    from graph.estimator import RIGID_TOLERANCE
+    from hybrid_vio.trajectory import ROTATION_TOLERANCE
+    assert RIGID_TOLERANCE == ROTATION_TOLERANCE

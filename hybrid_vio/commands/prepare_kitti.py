@@ -28,15 +28,13 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from hybrid_vio.datasets.kitti import DRIVES
-    from hybrid_vio.datasets.kitti_raw import prepare_sequence
+    from hybrid_vio.datasets.kitti_raw import devkit_drive, prepare_sequence
     from hybrid_vio.io_utils import check_output_dir
     if args.rows_per_frame < 1:
         raise HybridVioError(f"--rows-per-frame must be >= 1, got {args.rows_per_frame}")
     check_output_dir(args.out)  # before the OXTS reads, which take a while per drive
-    unknown = [seq for seq in args.seqs if seq not in DRIVES]
-    if unknown:  # before the first sequence, not after the ones before it
-        raise HybridVioError(f"sequence {unknown[0]!r} is not in the devkit drive table (known: {', '.join(DRIVES)})")
+    for seq in args.seqs:  # every one before the first, not after the ones before it
+        devkit_drive(seq)
     progress = True  # a bar on a terminal, a line every few seconds otherwise (hybrid_vio.progress)
     for seq in args.seqs:
         r = prepare_sequence(args.raw, args.odometry, seq, args.out, rows_per_frame=args.rows_per_frame,

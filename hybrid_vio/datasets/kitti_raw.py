@@ -334,6 +334,14 @@ def align_imu_to_frames(raw_t_ns: np.ndarray, raw_values: np.ndarray, frame_t_ns
 NOMINAL_IMU_DT_S = 0.01  # the OXTS stream's nominal sample period
 
 
+def devkit_drive(seq: str) -> tuple[str, str, int, int]:
+    """The devkit drive table's (date, drive number, first frame, last frame) of odometry sequence seq."""
+    from hybrid_vio.datasets.kitti import DRIVES
+    if seq not in DRIVES:
+        raise HybridVioError(f"sequence {seq!r} is not in the devkit drive table (known: {', '.join(DRIVES)})")
+    return DRIVES[seq]
+
+
 def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, out: str | Path, *,
                      drive: tuple[str, str, int, int] | None = None, rows_per_frame: int = 10,
                      progress: bool = False) -> dict:
@@ -359,15 +367,13 @@ def prepare_sequence(raw_root: str | Path, odometry_root: str | Path, seq: str, 
     """
     import shutil
 
-    from hybrid_vio.datasets.kitti import DRIVES, KittiImuTiming, write_kitti_sequence
+    from hybrid_vio.datasets.kitti import KittiImuTiming, write_kitti_sequence
     from hybrid_vio.formats import read_kitti_poses
     from hybrid_vio.io_utils import atomic_write
     from hybrid_vio.sequence import Calibration
 
     if drive is None:
-        if seq not in DRIVES:
-            raise HybridVioError(f"sequence {seq!r} is not in the devkit drive table (known: {', '.join(DRIVES)})")
-        drive = DRIVES[seq]
+        drive = devkit_drive(seq)
     date, number, first, last = drive
     raw_root, out = Path(raw_root), Path(out)
 
