@@ -290,3 +290,25 @@ def test_the_simulated_kitti_imu_has_the_gyro_scale_error_of_the_real_training_i
         real = gyro_scale_errors(sequence_window_data(kitti_dir, name), timing.frame_period_s,
                                  timing.image_row_offset, np.array(timing.rotation_correction_rad))
         assert np.all(np.abs(real - np.array(twin.gyro_scale_error)) < 3 * np.array(twin.gyro_scale_error_sigma)), name
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--rows-per-frame", "5"], "04.mat: 2701 IMU rows do not follow 271 frames at 5 rows per frame"),
+    (["--max-offset-rows", "150"], "--max-offset-rows must be at most 10 frames of rows (100), got 150"),
+])
+def test_calibrate_refuses_a_row_layout_the_file_does_not_have(kitti_dir, tmp_path, capsys, extra, says):
+    """--rows-per-frame 5 on a 10-row file used to fit every parameter onto its bound and exit 0."""
+    out = tmp_path / "timing.yaml"
+    code = main(["calibrate", "--data", str(kitti_dir), "--seqs", "04", "--out", str(out), *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_generate_renders_a_sequence_named_twice_once(kitti_dir, tmp_path, capsys):
+    import json
+    out = tmp_path / "motion"
+    assert main(["generate", "--kitti-motion", str(kitti_dir), "--seqs", "04", "04", "--max-frames", "4", "--out",
+                 str(out), "--no-progress"]) == 0
+    assert "wrote 1 sequence(s)" in capsys.readouterr().out
+    assert [s["name"] for s in json.loads((out / "generation.json").read_text())["sequences"]] == ["04"]

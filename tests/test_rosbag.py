@@ -708,3 +708,70 @@ def test_static_transforms_chain_and_unlinked_frames():
     np.testing.assert_allclose(rosbag.lookup_static(edges, "cam", "imu"), expected, atol=1e-12)
     assert rosbag.lookup_static(edges, "cam", "other") is None
 
+
+
+def _bag_with_one_image(path: Path, image_msg_of, info_size=(8, 6), topic_type="sensor_msgs/msg/Image") -> Path:
+    """tiny_bag's IMU and camera info around one image message made by image_msg_of(writer, t_ns)."""
+    w = BagWriter(path, 2)
+    for k in range(3):
+        t = T0_NS + k * 50_000_000
+        w.add("/cam/image_raw", topic_type, t, image_msg_of(w, t))
+        w.add("/cam/camera_info", "sensor_msgs/msg/CameraInfo", t, w.camera_info(
+            t, *info_size, [[5.0, 0, 4.0], [0, 5.0, 3.0], [0, 0, 1]], [0.0] * 5,
+            [[4.0, 0, 4.5, 0], [0, 4.0, 3.5, 0], [0, 0, 1, 0]]))
+    for k in range(31):
+        w.add("/imu", "sensor_msgs/msg/Imu", T0_NS + k * 5_000_000,
+              w.imu(T0_NS + k * 5_000_000, [0.0, 0.0, 0.0], [0.0, 0.0, 9.81]))
+    return w.write()
+
+
+def test_a_short_mono16_image_and_an_empty_compressed_image_are_one_line_errors(tmp_path, capsys):
+    def short_mono16(w, t):
+        msg = w.image(t, np.full((6, 8), 1000, np.uint16), "mono16")
+        msg.data = msg.data[:-4]
+        return msg
+
+    def empty_png(w, t):
+        msg = w.compressed(t, np.zeros((6, 8), np.uint8))
+        msg.data = np.zeros(0, np.uint8)
+        return msg
+    for name, make, kind, says in (("mono16", short_mono16, "sensor_msgs/msg/Image", "image data holds 92 bytes"),
+                                   ("png", empty_png, "sensor_msgs/msg/CompressedImage", "cannot be decoded")):
+        rc, out = _cli(tmp_path, _bag_with_one_image(tmp_path / name, make, topic_type=kind),
+                       out=tmp_path / f"out_{name}")
+        assert rc == 2
+        _one_line_error(capsys, "message 0", says)
+        assert not out.exists()
+
+
+def test_a_camera_info_without_a_size_takes_the_images_size(tmp_path, capsys):
+    bag = _bag_with_one_image(tmp_path / "bag", lambda w, t: w.image(t, np.full((6, 8), 90, np.uint8), "mono8"),
+                              info_size=(0, 0))
+    rc, out = _cli(tmp_path, bag)
+    assert rc == 0, capsys.readouterr().err
+    assert load_yaml_mapping(out / "mav0" / "cam0" / "sensor.yaml")["resolution"] == [8, 6]
+    assert len(load_euroc(out).cam_t_s) == 3
+
+
+def test_the_stage_of_a_killed_conversion_does_not_block_the_same_command(tmp_path, capsys):
+    import subprocess
+    import sys
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    out = tmp_path / "out"
+    stale = out / f".mav0.partial-{int(dead.stdout)}"  # what SIGKILL leaves: the stage of a process now gone
+    (stale / "cam0" / "data").mkdir(parents=True)
+    rc, _ = _cli(tmp_path, tiny_bag(tmp_path / "bag"), out=out)
+    assert rc == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["mav0"]
+
+
+def test_clip_to_gt_needs_a_ground_truth_topic_and_intrinsics_are_checked_first(tmp_path, capsys, monkeypatch):
+    bag = tiny_bag(tmp_path / "bag", camera_info=False)
+    rc, out = _cli(tmp_path, bag, "--clip-to-gt")
+    assert rc == 2
+    _one_line_error(capsys, "--clip-to-gt needs the ground truth", "--gt-topic")
+    monkeypatch.setattr(rosbag, "_read_small_topics", lambda *a, **k: pytest.fail("the bag was read"))
+    rc, out = _cli(tmp_path, bag, "--intrinsics", "5", "6", "nan", "3")
+    assert rc == 2
+    _one_line_error(capsys, "--intrinsics must be finite")
+    assert not out.exists()

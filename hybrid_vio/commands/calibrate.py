@@ -60,6 +60,9 @@ def run(args) -> int:
     if args.rows_per_frame < 1 or args.window_frames < 1 or not 0 < args.max_offset_rows < math.inf:
         raise HybridVioError("--rows-per-frame and --window-frames must be >= 1 and --max-offset-rows a finite "
                              "number > 0")
+    if args.max_offset_rows > 10 * args.rows_per_frame:  # KittiImuTiming's bound: a fit there could not be stored
+        raise HybridVioError(f"--max-offset-rows must be at most 10 frames of rows ({10 * args.rows_per_frame}), got "
+                             f"{args.max_offset_rows:g}")
 
     data = [sequence_window_data(args.data, s, imu_dir=args.imu_dir, rows_per_frame=args.rows_per_frame,
                                  window_frames=args.window_frames, max_offset_rows=args.max_offset_rows)

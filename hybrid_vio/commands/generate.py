@@ -58,6 +58,7 @@ def run(args) -> int:
     if args.kitti_motion:
         if not args.seqs:
             raise HybridVioError("--kitti-motion needs --seqs (e.g. --seqs 00 01 02)")
+        args.seqs = list(dict.fromkeys(args.seqs))  # a sequence named twice is rendered once (as calibrate does)
         for s in args.seqs:
             if not (len(s) == 2 and s.isdigit()):
                 raise HybridVioError(f"sequence names are two digits like 00, got {s!r}")

@@ -111,11 +111,16 @@ class KittiImuTiming:
             raise ValueError(f"image_row_offset must be within +-10 frames of rows, got {self.image_row_offset}")
 
     def row_times(self, n_rows: int, cam_t_s: np.ndarray | None = None) -> np.ndarray:
-        """(n_rows,) times in seconds of the IMU rows (cam_t_s (N,) needed when rows follow the frame times)."""
+        """(n_rows,) times in seconds of the IMU rows (cam_t_s (N,) needed when rows follow the frame times).
+
+        With cam_t_s, the rows must be those of N frames, (N - 1) * rows_per_frame + 1 (as every KITTI file is):
+        another count means another rows_per_frame, and the rows would be put at wrong times without a word."""
+        if cam_t_s is not None and n_rows != (len(cam_t_s) - 1) * self.rows_per_frame + 1:
+            raise HybridVioError(f"{n_rows} IMU rows do not follow {len(cam_t_s)} frames at {self.rows_per_frame} "
+                                 f"rows per frame (that makes {(len(cam_t_s) - 1) * self.rows_per_frame + 1} rows)")
         if self.rows_follow_frame_times:
-            if cam_t_s is None or n_rows != (len(cam_t_s) - 1) * self.rows_per_frame + 1:
-                raise HybridVioError(f"{n_rows} IMU rows do not follow {0 if cam_t_s is None else len(cam_t_s)} "
-                                     f"frames at {self.rows_per_frame} rows per frame")
+            if cam_t_s is None:
+                raise HybridVioError("IMU rows that follow the frame times need the frame times")
             frame_index = np.arange(len(cam_t_s))
             return np.interp(np.arange(n_rows) / self.rows_per_frame, frame_index, cam_t_s)
         return (np.arange(n_rows) - self.image_row_offset) * self.frame_period_s / self.rows_per_frame

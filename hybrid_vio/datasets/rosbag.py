@@ -28,6 +28,7 @@ interrupted or failed conversion leaves no partial mav0/ (and, with overwrite, t
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import time
@@ -252,7 +253,11 @@ def compressed_to_grey(msg, mono16_bits: int = 16) -> np.ndarray:
     fmt = str(msg.format)
     if "compressedDepth" in fmt:
         raise HybridVioError(f"compressed depth images ({fmt!r}) are not camera images")
-    image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    except cv2.error:
+        image = None
     if image is None:
         raise HybridVioError(f"compressed image (format {fmt!r}) cannot be decoded")
     if image.dtype == np.uint16:
@@ -382,12 +387,26 @@ def _span(summary: TopicSummary, t_ns: np.ndarray, latency_ns: np.ndarray) -> No
         summary.latency_ms = float(np.median(latency_ns) * 1e-6)
 
 
+def _stale_stage(path: Path) -> bool:
+    """Whether path is the stage (`_Stage`) of a conversion that was killed: .mav0.partial-PID of no live process."""
+    prefix = ".mav0.partial-"
+    if not path.name.startswith(prefix) or not path.name[len(prefix):].isdigit():
+        return False
+    try:
+        os.kill(int(path.name[len(prefix):]), 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError):
+        return False  # a live process of another user (or no such number): not ours to remove
+    return False
+
+
 def check_output_folder(out: Path, overwrite: bool, bags: list[Path]) -> None:
     """Refuse a non-empty OUT without overwrite, and an OUT/mav0 that would replace the bag itself."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise HybridVioError("output exists and is not a folder", path=out)
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
+    if out.is_dir() and any(p for p in out.iterdir() if not _stale_stage(p)) and not overwrite:
         raise HybridVioError("output folder is not empty (pass --overwrite to replace its mav0/)", path=out)
     mav0 = (out / "mav0").resolve()
     for bag in bags:
@@ -421,6 +440,11 @@ def convert_bag(bags: list[str | Path], out: str | Path, topics: BagTopics,
     bag = str(paths[0]) if len(paths) == 1 else f"{paths[0]} (+{len(paths) - 1} more)"
     out = Path(out)
     check_output_folder(out, options.overwrite, paths)
+    if options.clip_to_gt and not topics.gt:
+        raise HybridVioError("--clip-to-gt needs the ground truth: name its topic (--gt-topic)")
+    if options.intrinsics is not None:  # before the bag is read, not at its first image
+        from hybrid_vio.sequence import check_intrinsics
+        check_intrinsics(*(float(v) for v in options.intrinsics), options.distortion, "intrinsics from --intrinsics")
     if not 9 <= options.mono16_bits <= 16:
         raise HybridVioError(f"mono16 bit depth must be 9 to 16, got {options.mono16_bits}")
     from rosbags.rosbag1 import ReaderError as ReaderError1
@@ -577,7 +601,9 @@ def _camera_model(small: _SmallTopics, topics: BagTopics, options: ConvertOption
     else:
         raise HybridVioError(f"no camera info for {topics.image!r} (looked for a CameraInfo topic next to it); pass "
                              "--camera-info-topic or --intrinsics FX FY CX CY", path=bag)
-    if camera.width is not None and (camera.width, camera.height) != (width, height):
+    if camera.width is None or camera.height is None:  # a CameraInfo that leaves the size out: the first image's
+        return dataclasses.replace(camera, width=width, height=height)
+    if (camera.width, camera.height) != (width, height):
         raise HybridVioError(f"camera info {camera.source.split()[0]!r} is for {camera.width}x{camera.height} images,"
                              f" the images are {width}x{height}")
     return camera
@@ -657,9 +683,9 @@ def _stream_images(reader, bag, topics, options, image_conns, image_type, small,
         images.summary.read += 1
         t_ns, latency = stamper(msg, receive_ns)
         try:
+            grey = decode(msg, options.mono16_bits)  # first: it checks the message's data against its size
             if image_type == IMAGE_TYPES[0] and str(msg.encoding) in ("mono16", "16UC1"):
                 images.brightest_mono16 = max(images.brightest_mono16, _mono16_max(msg))
-            grey = decode(msg, options.mono16_bits)
         except HybridVioError as err:
             raise HybridVioError(f"image topic {topics.image!r} message {index}: {err.what}", path=bag) from None
         if images.camera is None:
@@ -714,8 +740,8 @@ class _Stage:
 
     def open(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        if self.overwrite:  # stages left by killed conversions
-            for stale in self.out.glob(".mav0.partial-*"):
+        for stale in self.out.glob(".mav0.partial-*"):  # stages left by killed conversions (any, with overwrite)
+            if self.overwrite or _stale_stage(stale):
                 shutil.rmtree(stale, ignore_errors=True)
         self.path = self.out / f".mav0.partial-{os.getpid()}"
         shutil.rmtree(self.path, ignore_errors=True)
