@@ -321,17 +321,16 @@ class SlidingWindowEstimator:
             c = np.asarray(c, dtype=float)
             if c.shape != (n, n) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(_sym(c))) <= 0:
                 raise ValueError(f"{name} must be a positive definite {n}x{n} matrix")
-        self._t0 = float(t_s)
-        self._frame_t[0] = float(t_s)
+        self._t0 = t_s
+        self._frame_t[0] = t_s
         self._newest = 0
-        seed = FrameEstimate(0, float(t_s), np.asarray(T_world_body, dtype=float),
-                             np.asarray(v_world_m_s, float).reshape(3), bias, np.asarray(cov_pose, float),
+        seed = FrameEstimate(0, t_s, T_world_body, v_world_m_s, bias, np.asarray(cov_pose, float),
                              np.asarray(cov_vel, float), np.asarray(cov_bias, float))
         self._new_smoother()
         est = self._seed_window(seed)
         self._record_online(est)
         self._live = [0]
-        self.imu.discard_before(float(t_s))
+        self.imu.discard_before(t_s)
         return est
 
     def initialize_static(self, t_s: np.ndarray, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray,
@@ -618,10 +617,9 @@ class SlidingWindowEstimator:
         if i is None or i not in self._live or i >= j:
             self.stats.late += 1
             return None
+        # T_ci_cj and cov_cam were checked where they came in (RelativePose, add_relative_pose)
         T_ci_cj = np.asarray(T_ci_cj, dtype=float)
         cov_cam = np.asarray(cov_cam, dtype=float)
-        if T_ci_cj.shape != (4, 4) or cov_cam.shape != (6, 6) or not np.all(np.isfinite(cov_cam)):
-            raise ValueError("a relative pose needs T_ci_cj (4, 4) and a finite covariance (6, 6)")
         # camera -> body as `measurements.camera_to_body`, with the extrinsic's Pose3 and adjoint made once
         meas = self._T_bc.compose(gtsam.Pose3(T_ci_cj)).compose(self._T_cb)
         cov_b = self._Ad_body_cam @ cov_cam @ self._Ad_body_cam.T

@@ -7,8 +7,8 @@ command runs (`hybrid_vio.threads`).
 from __future__ import annotations
 
 import argparse
-import math
 import importlib
+import math
 import pkgutil
 import sys
 from typing import Callable

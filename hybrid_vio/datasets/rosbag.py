@@ -396,8 +396,8 @@ def _stale_stage(path: Path) -> bool:
         os.kill(int(path.name[len(prefix):]), 0)
     except ProcessLookupError:
         return True
-    except (PermissionError, OverflowError, OSError):
-        return False  # a live process of another user (or no such number): not ours to remove
+    except (OverflowError, OSError):  # a live process of another user (PermissionError), or no such number
+        pass
     return False
 
 
