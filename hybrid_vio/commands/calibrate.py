@@ -31,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--window-frames", type=int, default=10,
                    help="frames per window of gyro-vs-ground-truth comparison (default 10)")
     p.add_argument("--max-offset-rows", type=float, default=20.0,
-                   help="search the image row offset in +-this many rows (default 20)")
+                   help="search the image row offset in +-this many rows (default 20; at most 10 frames of rows)")
     p.add_argument("--allow-test-seqs", action="store_true",
                    help=f"allow fitting on the test sequences {' and '.join(TEST_SEQUENCES)} (not for results)")
     add_threads_argument(p, torch=False)
