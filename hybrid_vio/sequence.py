@@ -71,9 +71,34 @@ def check_intrinsics(fx, fy, cx, cy, distortion=(), what: str = "camera intrinsi
                              f"cy {cy:g}, distortion {list(distortion)}")
 
 
+# distortion model (EuRoC / Kalibr names) -> the numbers of coefficients it takes
+DISTORTION_COEFFICIENTS = {"none": (0,), "radial-tangential": (4, 5), "equidistant": (4,),
+                           "rational_polynomial": (8,)}
+DISTORTION_ALIASES = {"radtan": "radial-tangential", "plumb_bob": "radial-tangential", "fisheye": "equidistant"}
+
+
+def check_distortion(model: str, coefficients, what: str = "camera intrinsics") -> str:
+    """The model's EuRoC name (aliases such as Kalibr's 'radtan' resolved); HybridVioError for an unknown model or a
+    number of coefficients it does not take (radial-tangential k1 k2 p1 p2 [k3], equidistant k1..k4, rational
+    polynomial k1 k2 p1 p2 k3..k6)."""
+    name = DISTORTION_ALIASES.get(str(model), str(model))
+    if name not in DISTORTION_COEFFICIENTS:
+        raise HybridVioError(f"{what}: unknown distortion model {model!r} (known: "
+                             f"{', '.join(DISTORTION_COEFFICIENTS)}, {', '.join(DISTORTION_ALIASES)})")
+    if len(coefficients) not in DISTORTION_COEFFICIENTS[name]:
+        counts = " or ".join(str(n) for n in DISTORTION_COEFFICIENTS[name])
+        raise HybridVioError(f"{what}: distortion model {name!r} takes {counts} coefficients, got "
+                             f"{len(coefficients)}")
+    return name
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics in pixels, image size, and distortion coefficients (OpenCV order k1 k2 p1 p2 [k3])."""
+    """Pinhole intrinsics in pixels, image size, and the lens distortion the images were recorded with.
+
+    The network reads images as recorded (it never undistorts them), so the distortion is carried for the user
+    and for tools that need it; `distortion_model` says how to read the coefficients.
+    """
 
     fx: float
     fy: float
@@ -82,10 +107,13 @@ class CameraIntrinsics:
     width: int
     height: int
     distortion: tuple[float, ...] = ()
-    """OpenCV order k1 k2 p1 p2 [k3]; empty for rectified or synthetic images."""
+    """Coefficients in the order of `distortion_model`; empty for rectified or synthetic images."""
+    distortion_model: str = "none"
+    """A key of DISTORTION_COEFFICIENTS: 'radial-tangential' is OpenCV's k1 k2 p1 p2 [k3], 'equidistant' k1..k4."""
 
     def __post_init__(self):
         check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion)
+        check_distortion(self.distortion_model, self.distortion)
         if self.width < 1 or self.height < 1:
             raise HybridVioError(f"image size must be positive, got {self.width}x{self.height}")
 

@@ -125,3 +125,49 @@ def test_a_command_s_default_sequence_is_the_euroc_folder_s_own_and_00_elsewhere
     assert load_sequence(euroc_clip_dir, sequence_or_default(euroc_clip_dir, None), None).name == "V1_01_clip"
     assert sequence_or_default(tmp_path, None) == "00"  # a KITTI-layout folder: the default
     assert sequence_or_default(tmp_path, "07") == "07" and sequence_or_default(euroc_clip_dir, "x") == "x"
+
+
+def test_clip_distortion_model_is_read(clip):
+    assert clip.calib.camera.distortion_model == "radial-tangential"
+    assert clip.calib.camera.distortion == (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)
+
+
+def _cam0_yaml(tmp_path, euroc_clip_dir, model_line, coefficients_line):
+    """A copy of the clip's cam0/sensor.yaml with its distortion lines replaced (None: the line left out)."""
+    lines = (euroc_clip_dir / "mav0" / "cam0" / "sensor.yaml").read_text().splitlines()
+    lines = [line for line in lines if not line.startswith(("distortion_model", "distortion_coefficients"))]
+    lines += [line for line in (model_line, coefficients_line) if line is not None]
+    mav0 = tmp_path / "mav0"
+    (mav0 / "cam0").mkdir(parents=True)
+    (mav0 / "cam0" / "sensor.yaml").write_text("\n".join(lines) + "\n")
+    return mav0
+
+
+@pytest.mark.parametrize("model_line, coefficients_line, model, n", [
+    ("distortion_model: equidistant", "distortion_coefficients: [0.1, 0.01, -0.002, 0.0003]", "equidistant", 4),
+    ("distortion_model: radtan", "distortion_coefficients: [0.1, 0.01, 0.0, 0.0]", "radial-tangential", 4),
+    (None, "distortion_coefficients: [0.1, 0.01, 0.0, 0.0, 0.001]", "radial-tangential", 5),  # EuRoC's default
+    (None, None, "none", 0),
+    ("distortion_model: none", "distortion_coefficients: []", "none", 0),
+])
+def test_distortion_model_goes_with_its_coefficients(tmp_path, euroc_clip_dir, model_line, coefficients_line, model,
+                                                     n):
+    from hybrid_vio.datasets.euroc import read_camera_calibration
+    camera, _ = read_camera_calibration(_cam0_yaml(tmp_path, euroc_clip_dir, model_line, coefficients_line))
+    assert camera.distortion_model == model and len(camera.distortion) == n
+
+
+@pytest.mark.parametrize("model_line, coefficients_line, message", [
+    ("distortion_model: fov", "distortion_coefficients: [0.9]", "unknown distortion model 'fov'"),
+    ("distortion_model: equidistant", "distortion_coefficients: [0.1, 0.01, 0.0, 0.0, 0.001]",
+     "distortion model 'equidistant' takes 4 coefficients, got 5"),
+    ("distortion_model: radial-tangential", "distortion_coefficients: []",
+     "distortion model 'radial-tangential' takes 4 or 5 coefficients, got 0"),
+])
+def test_distortion_that_does_not_fit_its_model_is_refused(tmp_path, euroc_clip_dir, model_line, coefficients_line,
+                                                           message):
+    from hybrid_vio.datasets.euroc import read_camera_calibration
+    mav0 = _cam0_yaml(tmp_path, euroc_clip_dir, model_line, coefficients_line)
+    with pytest.raises(HybridVioError, match=message) as err:
+        read_camera_calibration(mav0)
+    assert str(mav0 / "cam0" / "sensor.yaml") in str(err.value)

@@ -344,9 +344,10 @@ T0_NS = 1_700_000_000_000_000_000
 
 
 def tiny_bag(path: Path, ros: int = 2, *, encoding: str = "mono8", n_images: int = 4, camera_info: bool = True,
-             imu_messages: int = 31, imu_times=None, stamp_zero: bool = False, sizes=None, gt_from: int = 0) -> Path:
+             imu_messages: int = 31, imu_times=None, stamp_zero: bool = False, sizes=None, gt_from: int = 0,
+             distortion=((0.1, 0.01, 0, 0, 0), "plumb_bob")) -> Path:
     """A few 8x6 images at 20 Hz, a 200 Hz IMU over them (or at imu_times, ns after T0), ground truth at image times
-    from image gt_from on."""
+    from image gt_from on; camera info with distortion (coefficients, ROS model)."""
     w = BagWriter(path, ros)
     rng = np.random.default_rng(0)
     for k in range(n_images):
@@ -359,8 +360,8 @@ def tiny_bag(path: Path, ros: int = 2, *, encoding: str = "mono8", n_images: int
         w.add("/cam/image_raw", "sensor_msgs/msg/Image", t, w.image(0 if stamp_zero else t, pixels, encoding))
         if camera_info:
             w.add("/cam/camera_info", "sensor_msgs/msg/CameraInfo", t, w.camera_info(
-                t, 8, 6, [[5.0, 0, 4.0], [0, 5.0, 3.0], [0, 0, 1]], [0.1, 0.01, 0, 0, 0],
-                [[4.0, 0, 4.5, 0], [0, 4.0, 3.5, 0], [0, 0, 1, 0]]))
+                t, 8, 6, [[5.0, 0, 4.0], [0, 5.0, 3.0], [0, 0, 1]], distortion[0],
+                [[4.0, 0, 4.5, 0], [0, 4.0, 3.5, 0], [0, 0, 1, 0]], model=distortion[1]))
         if k >= gt_from:
             w.add("/gt", "geometry_msgs/msg/PoseStamped", t, w.gt("geometry_msgs/msg/PoseStamped", t, [k, 0, 0],
                                                                    [1.0, 0, 0, 0]))
@@ -436,6 +437,15 @@ def test_missing_camera_info_needs_intrinsics(tmp_path, capsys):
 
 
 
+@pytest.mark.parametrize("D, ros_model, model", [((0.1, 0.01, 0, 0, 0), "plumb_bob", "radial-tangential"),
+                                                  ((0.1, 0.01, -0.002, 0.0003), "equidistant", "equidistant")])
+def test_the_loader_reads_the_distortion_model_the_conversion_wrote(tmp_path, D, ros_model, model):
+    rc, out = _cli(tmp_path, tiny_bag(tmp_path / "bag", distortion=(D, ros_model)), "--gt-topic", "/gt")
+    assert rc == 0
+    camera = load_euroc(out, with_images=False).calib.camera
+    assert camera.distortion_model == model and camera.distortion == tuple(D[:4])
+
+
 def test_intrinsics_that_cannot_be_a_camera_are_refused(tmp_path, capsys):
     bag = tiny_bag(tmp_path / "bag", camera_info=False)
     for bad in (("0", "-5", "4", "3"), ("5", "6", "nan", "3")):
@@ -462,11 +472,19 @@ def test_output_folder_is_refused_unless_overwrite(tmp_path, capsys):
     assert len(load_euroc(out).cam_t_s) == 4
 
 
+def test_errors_in_the_imu_topic_name_the_bag(tmp_path, capsys):
+    bag = tiny_bag(tmp_path / "bag", imu_messages=1)
+    rc, out = _cli(tmp_path, bag)
+    assert rc == 2
+    _one_line_error(capsys, f"{bag}: IMU topic '/imu': fewer than 2 samples with distinct times")
+    assert not out.exists()
+
+
 def test_unset_header_stamps_need_receive_time(tmp_path, capsys):
     bag = tiny_bag(tmp_path / "bag", stamp_zero=True)
     rc, out = _cli(tmp_path, bag)
     assert rc == 2
-    _one_line_error(capsys, "'/cam/image_raw' message 0: header stamp is 0", "--time-source receive")
+    _one_line_error(capsys, f"{bag}: topic '/cam/image_raw' message 0: header stamp is 0", "--time-source receive")
     rc, out = _cli(tmp_path, bag, "--time-source", "receive")
     assert rc == 0
     assert load_euroc(out).cam_t_s[0] == T0_NS * 1e-9
@@ -672,6 +690,18 @@ def test_camera_info_models():
     rect = rosbag.camera_from_info(_info([0.1, 0.2, 0, 0, 0]), True, "/c")
     assert (rect.fx, rect.fy, rect.cx, rect.cy) == (4.0, 4.5, 4.5, 3.5) and rect.distortion_model == "none"
     assert rosbag.camera_from_info(_info([]), False, "/c").distortion_model == "none"
+    rational = rosbag.camera_from_info(_info([0.1, 0.2, 0, 0, 0.05, 0.01, 0.02, 0.03], "rational_polynomial"),
+                                       False, "/c")
+    assert rational.distortion_model == "rational_polynomial" and len(rational.distortion) == 8
+
+
+@pytest.mark.parametrize("D, model, message", [
+    ([0.1, 0.2, 0.3], "kannala_brandt", "camera info '/c': unknown distortion model 'kannala_brandt'"),
+    ([0.1, 0.2, 0.3, 0.4, 0.5], "equidistant", "'equidistant' takes 4 coefficients, got 5"),
+])
+def test_camera_info_distortion_that_the_loader_cannot_read_is_refused(D, model, message):
+    with pytest.raises(HybridVioError, match=message):
+        rosbag.camera_from_info(_info(D, model), False, "/c")
 
 
 def test_extrinsic_option_forms(tmp_path):
@@ -775,3 +805,24 @@ def test_clip_to_gt_needs_a_ground_truth_topic_and_intrinsics_are_checked_first(
     assert rc == 2
     _one_line_error(capsys, "--intrinsics must be finite")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["mono16", "png16"])
+def test_dark_16_bit_images_get_a_warning_and_convert_with_their_bit_depth(tmp_path, caplog, kind):
+    pixels = np.tile(np.array([0, 1000, 2000, 4000], np.uint16), (6, 2))  # 12-bit content, 8x6
+
+    def image(w, t):
+        if kind == "mono16":
+            return w.image(t, pixels, "mono16")
+        return w.compressed(t, pixels)  # a 16-bit PNG
+    topic_type = "sensor_msgs/msg/Image" if kind == "mono16" else "sensor_msgs/msg/CompressedImage"
+    bag = _bag_with_one_image(tmp_path / "bag", image, topic_type=topic_type)
+    for bits, out in ((16, tmp_path / "out16"), (12, tmp_path / "out12")):
+        caplog.clear()
+        rc, _ = _cli(tmp_path, bag, "--mono16-bits", str(bits), out=out)
+        assert rc == 0
+        dark = [r.getMessage() for r in caplog.records if "16-bit images reach at most 4000" in r.getMessage()]
+        assert len(dark) == (1 if bits == 16 else 0)
+        first = sorted((out / "mav0" / "cam0" / "data").iterdir())[0]
+        grey = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
+        assert grey.max() == (4000 >> (bits - 8))  # 15 at 16 bits: nearly black; 250 at 12

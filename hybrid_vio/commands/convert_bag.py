@@ -38,7 +38,7 @@ def register(subparsers) -> None:
                    help="IMU noise densities / random walks for imu0/sensor.yaml (EuRoC sensor.yaml or Kalibr "
                         "imu.yaml keys)")
     p.add_argument("--mono16-bits", type=int, default=16, metavar="N",
-                   help="bit depth of mono16 images (10, 12, ...): grey = pixel >> (N - 8); default 16")
+                   help="bit depth of mono16 images and 16-bit PNGs (10, 12, ...): grey = pixel >> (N - 8); default 16")
     p.add_argument("--clip-to-gt", action="store_true",
                    help="write only the images inside the ground truth's time span")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

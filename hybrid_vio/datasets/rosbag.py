@@ -21,7 +21,8 @@ keeps the first message (each is reported).
 
 Grey conversion: mono8 / 8UC1 as they are; mono16 / 16UC1 by `pixel >> (bits - 8)` (clipped at 255) for a sensor
 of `bits` bits in the 16-bit container; rgb8, bgr8, rgba8, bgra8 by OpenCV's luma weights; bayer_*8 by OpenCV's
-demosaicing to grey; yuv422 (UYVY) and yuv422_yuy2 by their Y plane; CompressedImage by OpenCV's decoder.
+demosaicing to grey; yuv422 (UYVY) and yuv422_yuy2 by their Y plane; CompressedImage by OpenCV's decoder, a
+16-bit one (PNG) as mono16.
 
 Everything is written into a hidden folder next to OUT/mav0 and renamed to OUT/mav0 when complete, so an
 interrupted or failed conversion leaves no partial mav0/ (and, with overwrite, the old one intact).
@@ -49,9 +50,6 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage",)
 TIME_SOURCES = ("header", "receive")
 ENCODINGS = ("mono8", "8UC1", "mono16", "16UC1", "rgb8", "bgr8", "rgba8", "bgra8", "bayer_rggb8", "bayer_bggr8",
              "bayer_gbrg8", "bayer_grbg8", "yuv422", "yuv422_yuy2")
-# ROS distortion model -> the name EuRoC / Kalibr files use
-DISTORTION_MODELS = {"plumb_bob": "radial-tangential", "radtan": "radial-tangential", "equidistant": "equidistant",
-                     "fisheye": "equidistant", "rational_polynomial": "rational_polynomial"}
 INSTALL_HINT = "pip install 'hybrid-vio[bags]' (or: pip install rosbags)"
 ACCEL_NORM_RANGE_M_S2 = (4.0, 20.0)  # median |accel| outside this: the driver's unit is probably not m/s^2
 
@@ -249,6 +247,11 @@ def image_to_grey(msg, mono16_bits: int = 16) -> np.ndarray:
 
 def compressed_to_grey(msg, mono16_bits: int = 16) -> np.ndarray:
     """sensor_msgs/msg/CompressedImage (jpeg, png, ...) -> (H, W) uint8 grey."""
+    return decoded_to_grey(decode_compressed(msg), mono16_bits)
+
+
+def decode_compressed(msg) -> np.ndarray:
+    """sensor_msgs/msg/CompressedImage -> its pixels as stored: (H, W) or (H, W, 3|4), uint8 or uint16."""
     import cv2
     fmt = str(msg.format)
     if "compressedDepth" in fmt:
@@ -260,6 +263,12 @@ def compressed_to_grey(msg, mono16_bits: int = 16) -> np.ndarray:
         image = None
     if image is None:
         raise HybridVioError(f"compressed image (format {fmt!r}) cannot be decoded")
+    return image
+
+
+def decoded_to_grey(image: np.ndarray, mono16_bits: int = 16) -> np.ndarray:
+    """Pixels of `decode_compressed` -> (H, W) uint8 grey; 16-bit values are read as mono16_bits deep."""
+    import cv2
     if image.dtype == np.uint16:
         image = np.minimum(image.astype(np.uint32) >> (mono16_bits - 8), 255).astype(np.uint8)
     elif image.dtype != np.uint8:
@@ -299,12 +308,15 @@ class CameraModel:
     source: str
 
     def __post_init__(self):
-        from hybrid_vio.sequence import check_intrinsics
-        check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion, f"intrinsics from {self.source}")
+        from hybrid_vio.sequence import check_distortion, check_intrinsics
+        what = f"intrinsics from {self.source}"
+        check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion, what)
+        check_distortion(self.distortion_model, self.distortion, what)
 
 
 def camera_from_info(msg, rectified: bool, topic: str) -> CameraModel:
     """sensor_msgs/msg/CameraInfo -> CameraModel (K and D, or P and no distortion for rectified images)."""
+    from hybrid_vio.sequence import check_distortion
     K = np.asarray(_field(msg, "k", "K"), dtype=float)
     P = np.asarray(_field(msg, "p", "P"), dtype=float)
     D = tuple(float(v) for v in _field(msg, "d", "D"))
@@ -319,8 +331,8 @@ def camera_from_info(msg, rectified: bool, topic: str) -> CameraModel:
     else:
         fx, cx, fy, cy = K[0], K[2], K[4], K[5]
         ros_model = str(msg.distortion_model)
-        model = DISTORTION_MODELS.get(ros_model, ros_model) if any(D) else "none"
         coeffs = D if any(D) else ()
+        model = check_distortion(ros_model, coeffs, f"camera info {topic!r}") if coeffs else "none"
         if model == "radial-tangential" and len(coeffs) == 5 and coeffs[4] == 0.0:
             coeffs = coeffs[:4]  # EuRoC / Kalibr radial-tangential is k1 k2 p1 p2
         what = f"K and D ({ros_model or 'no model'})"
@@ -459,6 +471,10 @@ def convert_bag(bags: list[str | Path], out: str | Path, topics: BagTopics,
         return _convert(reader, bag, out, topics, options, start)
     except (AnyReaderError, ReaderError1, ReaderError2) as err:
         raise HybridVioError(f"cannot read the bag ({err})", path=bag) from None
+    except HybridVioError as err:
+        if err.path is not None:  # a file of the options (--T-cam-imu, --imu-noise) or the bag already
+            raise
+        raise HybridVioError(err.what, path=bag, frame=err.frame, key=err.key) from None
     finally:
         reader.close()
 
@@ -624,6 +640,19 @@ def _extrinsic(small: _SmallTopics, options: ConvertOptions, camera_frame: str, 
     return np.eye(4), "identity (unknown: not given and not in /tf_static)"
 
 
+def _decode(msg, image_type: str, mono16_bits: int, images: _Images) -> np.ndarray:
+    """The message's (H, W) uint8 grey; the brightest 16-bit value so far goes into images.brightest_16bit."""
+    if image_type == IMAGE_TYPES[0]:
+        grey = image_to_grey(msg, mono16_bits)  # first: it checks the message's data against its size
+        if str(msg.encoding) in ("mono16", "16UC1"):
+            images.brightest_16bit = max(images.brightest_16bit, _mono16_max(msg))
+        return grey
+    pixels = decode_compressed(msg)
+    if pixels.dtype == np.uint16:
+        images.brightest_16bit = max(images.brightest_16bit, int(pixels.max(initial=0)))
+    return decoded_to_grey(pixels, mono16_bits)
+
+
 def _mono16_max(msg) -> int:
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     rows = np.asarray(msg.data, dtype=np.uint8)[:step * h].reshape(h, step)[:, :2 * w]
@@ -643,7 +672,8 @@ class _Images:
     encoding: str = ""
     repeats: int = 0
     outside_gt: int = 0
-    brightest_mono16: int = 0
+    brightest_16bit: int = 0
+    """The largest value of any 16-bit image so far (mono16 Image or 16-bit CompressedImage); 0: none was."""
 
 
 def _write(reader, bag, out, topics, options, image_conns, image_type, small: _SmallTopics, bar, warnings):
@@ -671,7 +701,6 @@ def _stream_images(reader, bag, topics, options, image_conns, image_type, small,
     """Decode every image message and write it as OUT/.../cam0/data/<t_ns>.png; the first image is checked with the
     calibration before the stage (the first file) is made."""
     import cv2
-    decode = image_to_grey if image_type == IMAGE_TYPES[0] else compressed_to_grey
     images = _Images(TopicSummary("image", topics.image, image_type))
     stamper = _Stamper(options.time_source, topics.image)
     gt_span = (int(small.gt_t_ns[0]), int(small.gt_t_ns[-1])) if small.gt is not None and options.clip_to_gt \
@@ -683,9 +712,7 @@ def _stream_images(reader, bag, topics, options, image_conns, image_type, small,
         images.summary.read += 1
         t_ns, latency = stamper(msg, receive_ns)
         try:
-            grey = decode(msg, options.mono16_bits)  # first: it checks the message's data against its size
-            if image_type == IMAGE_TYPES[0] and str(msg.encoding) in ("mono16", "16UC1"):
-                images.brightest_mono16 = max(images.brightest_mono16, _mono16_max(msg))
+            grey = _decode(msg, image_type, options.mono16_bits, images)
         except HybridVioError as err:
             raise HybridVioError(f"image topic {topics.image!r} message {index}: {err.what}", path=bag) from None
         if images.camera is None:
@@ -719,8 +746,8 @@ def _check_images(images: _Images, cam_t_ns, small, options, topics, warnings, b
     _check_overlap(cam_t_ns, small, options, warnings, topics)
     if images.repeats:
         warnings.append(f"topic {topics.image!r}: {images.repeats} messages repeat an earlier time stamp (dropped)")
-    if images.brightest_mono16 and options.mono16_bits == 16 and images.brightest_mono16 < 4096:
-        warnings.append(f"mono16 images reach at most {images.brightest_mono16} of 65535, so the grey images are "
+    if images.brightest_16bit and options.mono16_bits == 16 and images.brightest_16bit < 4096:
+        warnings.append(f"16-bit images reach at most {images.brightest_16bit} of 65535, so the grey images are "
                         "nearly black: convert again with --mono16-bits for the sensor's bit depth (e.g. 10 or 12)")
     summary = images.summary
     summary.written = len(cam_t_ns)

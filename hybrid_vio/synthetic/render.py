@@ -105,10 +105,11 @@ def intrinsics_from_fov(width: int, height: int, hfov_deg: float) -> CameraIntri
 
 
 def scale_intrinsics(cam: CameraIntrinsics, width: int, height: int) -> CameraIntrinsics:
-    """The intrinsics of an image resized from cam.width x cam.height to width x height (pixel-centre convention)."""
+    """The intrinsics of an image resized from cam.width x cam.height to width x height (pixel-centre convention).
+    The distortion coefficients act on normalised coordinates, so they stay as they are."""
     sx, sy = width / cam.width, height / cam.height
     return CameraIntrinsics(cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5,
-                            width, height)
+                            width, height, cam.distortion, cam.distortion_model)
 
 
 class Renderer:
