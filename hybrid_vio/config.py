@@ -24,6 +24,22 @@ SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser 
 # documents and line marks, several times faster on the long synthetic configs
 
 
+class _StrictLoader(SAFE_LOADER):
+    """The safe loader, refusing a key given twice in one mapping (YAML would keep the last one silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<' merges may override: that is what they are for
+                continue
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, typing.Hashable) and key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
+                                                        key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
 def load_yaml_mapping(path: str | Path) -> dict:
     """Read a YAML file whose top level is a mapping (OpenCV's `%YAML:1.0` header line is tolerated)."""
     path = Path(path)
@@ -33,7 +49,7 @@ def load_yaml_mapping(path: str | Path) -> dict:
     if text.startswith("%YAML:"):  # OpenCV/EuRoC files: PyYAML only knows '%YAML 1.x'
         text = text.split("\n", 1)[1] if "\n" in text else ""
     try:
-        data = yaml.load(text, Loader=SAFE_LOADER)
+        data = yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         line = None if mark is None else mark.line + 1

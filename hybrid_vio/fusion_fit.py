@@ -180,23 +180,25 @@ class ReplaySource:
         return self.pose6[k - 1], self.var[k - 1]
 
 
-def cache_network_outputs(net, data: Path, names, progress: bool = False) -> list[CachedSequence]:
-    """Run the network over each sequence as `run --mode network` does and keep its outputs."""
+def cache_network_outputs(net, data: Path, names, progress: bool = False, imu_timing=None) -> list[CachedSequence]:
+    """Run the network over each sequence as `run --mode network` does and keep its outputs (imu_timing: as `run
+    --imu-timing`)."""
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     out = []
     for name in names:
-        seq = _load_with_truth(net, Path(data), name)
+        seq = _load_with_truth(net, Path(data), name, imu_timing)
         out.append(_network_outputs(net, seq, load_graph_config(default_graph_config(seq, Path(data))), progress))
     return out
 
 
-def cache_held_out_blocks(net, blocks: HeldOutBlocks, progress: bool = False) -> list[CachedSequence]:
+def cache_held_out_blocks(net, blocks: HeldOutBlocks, progress: bool = False, imu_timing=None
+                          ) -> list[CachedSequence]:
     """The network's outputs over each held-out block and the BLOCK_WARMUP_S before it, streamed as a sequence of
     its own (so its window starts empty at the warm-up's first frame), as `cache_network_outputs` does."""
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     out = []
     for name in blocks.seqs:
-        seq = _load_with_truth(net, blocks.data, name)
+        seq = _load_with_truth(net, blocks.data, name, imu_timing)
         config = load_graph_config(default_graph_config(seq, blocks.data))
         warmup = int(round(BLOCK_WARMUP_S / np.median(np.diff(seq.cam_t_s))))
         for first, end in blocks.holdout.block_spans(len(seq) - 1):
@@ -213,9 +215,9 @@ def _network_outputs(net, seq, graph_config, progress: bool, scored_from: int = 
                           scored_from)
 
 
-def _load_with_truth(net, data: Path, name: str):
+def _load_with_truth(net, data: Path, name: str, imu_timing=None):
     from hybrid_vio.datasets import load_sequence
-    seq = load_sequence(data, name, None, net.cfg.visual.image_channels)
+    seq = load_sequence(data, name, imu_timing, net.cfg.visual.image_channels)
     if seq.gt is None:
         raise HybridVioError(f"sequence {name} has no ground truth to fit on", path=data)
     return seq
@@ -296,9 +298,14 @@ def score_candidate(cached: list[CachedSequence], cached_jittered: list[CachedSe
 def segment_lengths(cached: list[CachedSequence]) -> tuple[float, ...]:
     """The devkit's segment lengths (100 ... 800 m), or a tenth of them (10 ... 80 m) when the validation
     sequences hold no 100 m segment (short sequences, e.g. a drone's): the same for every candidate."""
+    return segment_lengths_of([c.seq.gt for c in cached])
+
+
+def segment_lengths_of(ground_truths) -> tuple[float, ...]:
+    """`segment_lengths` of the validation sequences' ground-truth trajectories (checkable before any work)."""
     from hybrid_vio.metrics import DEVKIT_LENGTHS_M, kitti_relative_errors
     for lengths in (DEVKIT_LENGTHS_M, tuple(x / 10 for x in DEVKIT_LENGTHS_M)):
-        if any(kitti_relative_errors(c.seq.gt, c.seq.gt, lengths).segments for c in cached):
+        if any(kitti_relative_errors(gt, gt, lengths).segments for gt in ground_truths):
             return tuple(lengths)
     raise HybridVioError("the validation sequences are too short for a relative error over 10 m")
 
@@ -469,12 +476,13 @@ def format_table(table: list[dict]) -> str:
 # ---------------------------------------------------------------- the checkpoint entry
 def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None = None,
                    progress: bool = False, grid: Grid = Grid(), jobs: int = 1, blocks: bool = False,
-                   train_data: Path | None = None, train_config: Path | None = None
+                   train_data: Path | None = None, train_config: Path | None = None, imu_timing=None
                    ) -> tuple[FusionNoiseModel, list[dict]]:
     """Fit the fusion noise model of `checkpoint` on its validation sequences in `val_data` and write the checkpoint
     with it to `out` (default: in place). seqs: default the checkpoint's recorded validation sequences. blocks: fit on
     the held-out blocks of its calibration hold-out too, read from train_data (default: the recorded folder);
-    train_config: the hold-out of a checkpoint that records none (`holdout_from_train_config`)."""
+    train_config: the hold-out of a checkpoint that records none (`holdout_from_train_config`). imu_timing: a KITTI
+    IMU timing file, as `run --imu-timing` takes it (the train config's `imu_timing`)."""
     from hybrid_vio.checkpoint import load_checkpoint, load_network, save_checkpoint
     checkpoint, val_data = Path(checkpoint), Path(val_data)
     ckpt = load_checkpoint(checkpoint)
@@ -496,9 +504,9 @@ def fit_checkpoint(checkpoint: Path, val_data: Path, seqs=None, out: Path | None
                     f"({' '.join(holdout['sequences'])} of {holdout['data']})")
     held = held_out_blocks(holdout, train_data) if blocks else None
     net = load_network(checkpoint, expect_fusion_noise=False)
-    cached = cache_network_outputs(net, val_data, seqs, progress)
+    cached = cache_network_outputs(net, val_data, seqs, progress, imu_timing)
     if held is not None:
-        cached += cache_held_out_blocks(net, held, progress)
+        cached += cache_held_out_blocks(net, held, progress, imu_timing)
     best, table = fit(cached, progress, grid, jobs)
     fitted_on = {"sequences": list(seqs), "data": str(val_data)}
     if held is not None:

@@ -50,7 +50,8 @@ class StreamingPredictor:
         self.tokens.append(torch.cat([f_v, f_i], dim=-1)[0])
         fused = self.model.fusion(torch.stack(list(self.tokens))[None], causal=True)
         pose, logvar = self.model.pose_regressor(fused[0, -1])
-        return pose.double().cpu().numpy(), torch.exp(logvar).double().cpu().numpy() * self.variance_scale
+        # to the host first: MPS has no float64
+        return pose.cpu().double().numpy(), torch.exp(logvar).cpu().double().numpy() * self.variance_scale
 
 
 def predict_pairs(model: torch.nn.Module, arrays: SequenceArrays,

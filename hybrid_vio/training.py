@@ -18,7 +18,9 @@ processes, from disk, from memory or from a disk cache of prepared frames (`imag
 
 Data-parallel: under `torchrun --nproc_per_node N -m hybrid_vio train ...` each process takes every N-th sample of
 each global batch (gloo on CPU, nccl on GPU, one GPU per process by LOCAL_RANK); gradients are averaged by
-DistributedDataParallel, so N processes train the same model as one process with the same global batch.
+DistributedDataParallel. The paper's RMSE is not a mean over windows, so a step's objective depends on how many
+chunks its batch is split into (processes x micro_batches): N processes train exactly like one process with
+micro_batches N, and a run resumes only with the same product (micro_batches may change to keep it).
 """
 from __future__ import annotations
 
@@ -95,8 +97,10 @@ class TrainConfig:
     max_steps_per_epoch: int = 0
     """Cap on steps per epoch (0: all windows)."""
     imu_timing: str = ""
-    """Optional KITTI IMU timing file for data without calib.yaml (real KITTI), relative to this file's folder or
-    to the working directory."""
+    """Optional KITTI IMU timing file, relative to this file's folder or to the working directory: it overrides
+    each sequence's calib.yaml and, for real KITTI without one, the shipped calibration that is the default. The
+    fusion fit after training reads the validation data with it too; give `run`, `compare` and `fit-fusion` the
+    same file (`--imu-timing`)."""
     blind_probability: float = 0.0
     """Share of training windows in which a run of consecutive frames is blinded (all black, or overexposed by a
     gain of 4-10 and clipped), targets unchanged: the network learns that such frames carry no motion and its
@@ -128,7 +132,8 @@ class TrainConfig:
     with micro_batches = N."""
     fit_fusion: bool = False
     """After training, fit the fusion noise model of best.pt on the validation sequences, as `hybrid-vio fit-fusion`
-    does (needs val_seqs of at least 100 m together)."""
+    does (its drift is measured over the devkit's 100-800 m segments, or 10-80 m on shorter sequences: one of them
+    must be at least 10 m long, which is checked before training)."""
     fit_fusion_on_blocks: bool = False
     """With fit_fusion and a calibration hold-out: fit on its held-out blocks too, as `hybrid-vio fit-fusion
     --held-out-blocks` does (on KITTI motion about four times the replays of 07 alone)."""
@@ -262,8 +267,10 @@ def autocast_dtype(precision: str, device_type: str) -> torch.dtype | None:
 
 def make_grad_scaler(dtype: torch.dtype | None):
     """A gradient scaler, active only for fp16 (bf16 has fp32's range); inactive it passes everything through."""
-    scaler_class = getattr(torch.amp, "GradScaler", None) or torch.cuda.amp.GradScaler
-    return scaler_class("cuda", enabled=dtype == torch.float16)
+    enabled = dtype == torch.float16
+    if hasattr(torch.amp, "GradScaler"):  # torch >= 2.3
+        return torch.amp.GradScaler("cuda", enabled=enabled)
+    return torch.cuda.amp.GradScaler(enabled=enabled)  # (its first positional argument is init_scale)
 
 
 def fit_variance_scale(model, calibration: list, level: str = "pooled") -> np.ndarray:
@@ -366,13 +373,16 @@ def lr_factor(step: int, total_steps: int, warmup: int, final_ratio: float) -> f
 # ---------------------------------------------------------------- data
 def load_sequences(data: Path, names, model_cfg, imu_timing=None, with_images=True, cache="memory", cache_dir=None):
     """[(Sequence, SequenceArrays)] of sequences `names` of a KITTI-layout folder, images in the network's
-    channels; cache, cache_dir: see `SequenceArrays.build` ("memory": read now, "none" / "disk": when used)."""
+    channels; cache, cache_dir: see `SequenceArrays.build` ("memory": read now, "none" / "disk": when used).
+    imu_timing: a `KittiImuTiming`, or None for the timing that `run` reads each sequence with
+    (`datasets.kitti_imu_timing`), so that the network trains on the IMU timing it runs on."""
+    from hybrid_vio.datasets import kitti_imu_timing
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     v = model_cfg.visual
     out = []
     for name in names:
-        seq = load_kitti_odometry(data, name, imu_timing=imu_timing, with_images=with_images,
-                                  image_channels=v.image_channels)
+        seq = load_kitti_odometry(data, name, imu_timing=kitti_imu_timing(data, name, imu_timing),
+                                  with_images=with_images, image_channels=v.image_channels)
         out.append((seq, SequenceArrays.build(seq, v.image_height, v.image_width, model_cfg.inertial.n_imu,
                                               channels=v.image_channels, cache=cache, cache_dir=cache_dir)))
     return out
@@ -443,7 +453,8 @@ METRIC_FIELDS = ["epoch", "global_step", "loss", "loss_frame", "loss_seq", "loss
 def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bool = False,
           show_progress: bool = True, stop_after_steps: int | None = None, val_data: str | Path | None = None,
           device: str = "auto", max_steps: int | None = None) -> dict:
-    """Train per the config; returns the last epoch's metrics row (or {"stopped_at_step": N}).
+    """Train per the config; returns the last epoch's metrics row (or {"stopped_at_step": N}); {} in the other
+    processes of a data-parallel run.
 
     val_data: the folder of the validation sequences (default: data). device: auto, cpu, cuda, cuda:N or mps
     (`hybrid_vio.devices`). max_steps: stop once the run has made this many optimizer steps, with
@@ -470,7 +481,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     check_output_dir(out)
     if not resume and last_path.exists():
         raise HybridVioError(f"{out} already holds a run; use --resume to continue it or choose another --out")
-    resumed = _resumable(last_path, cfg, model_cfg, out) if resume else None
+    chunks = dist.world * cfg.micro_batches
+    resumed = _resumable(last_path, cfg, model_cfg, out, chunks) if resume else None
     from hybrid_vio.datasets.kitti import check_sequences_exist
     check_sequences_exist(data, cfg.train_seqs, "train_seqs: sequence", path=config_path, key="train_seqs")
     check_sequences_exist(val_data, cfg.val_seqs, "val_seqs: sequence", path=config_path, key="val_seqs")
@@ -492,6 +504,8 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                              path=config_path, key="holdout_block_frames")
     val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
                              cache_dir=cache_dir) if dist.main else []
+    if cfg.fit_fusion and dist.main:  # before the epochs, not after them
+        _check_fusion_fit_possible(val_set, config_path)
     steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
     if steps_per_epoch == 0:
         raise HybridVioError(f"{len(dataset)} training windows are fewer than one batch of {cfg.batch_size}")
@@ -500,14 +514,16 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
 
     fingerprint = run_fingerprint(train_set, val_set)
-    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "history": [],
-             "model_config": to_dict(model_cfg), "data_fingerprint": fingerprint}
+    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "best_kind": None,
+             "history": [], "model_config": to_dict(model_cfg), "data_fingerprint": fingerprint,
+             "chunks_per_batch": chunks, "elapsed_s": 0.0, "nonfinite_steps": 0}
     if resume:
         _check_resumed_data(resumed.get("data_fingerprint"), fingerprint, {"train": data, "val": val_data}, out)
-        state = dict(_restore(resumed, model, optimizer, scheduler, scaler), data_fingerprint=fingerprint)
+        state = dict(_restore(resumed, model, optimizer, scheduler, scaler), data_fingerprint=fingerprint,
+                     chunks_per_batch=chunks)
         if max_steps is not None and state["global_step"] >= max_steps:  # nothing left to do: not one step more
             _finish_distributed(dist)
-            return {"stopped_at_step": state["global_step"]}
+            return {"stopped_at_step": state["global_step"]} if dist.main else {}
     elif dist.main:
         _write_run_config(out, cfg, model_cfg, model_cfg_path)
 
@@ -517,12 +533,14 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     sampler = ChunkSampler(dist.rank, dist.world, cfg.micro_batches)
     loader = make_loader(dataset, sampler, cfg.num_workers, pin_memory=device.type == "cuda")
-    save_last = lambda: _save_last(last_path, model, optimizer, scheduler, scaler, cfg, state)  # noqa: E731
+    start_time = time.time() - state["elapsed_s"]  # a resumed run's clock goes on from its last checkpoint
+
+    def save_last():
+        state["elapsed_s"] = time.time() - start_time
+        _save_last(last_path, model, optimizer, scheduler, scaler, cfg, state)
     logger = _TensorBoard(out / "tensorboard") if dist.main else None
     progress = _progress(total_steps, state["global_step"], show_progress and dist.main)
-    start_time = time.time()
     row = {}
-    nonfinite = 0  # steps in a row with a non-finite gradient, across epochs
     for epoch in range(state["epoch"], cfg.epochs):
         model.train()
         batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
@@ -538,6 +556,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                 optimizer.zero_grad(set_to_none=True)
                 terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler,
                                               variance_holdout=cfg.variance_holdout_share > 0)
+                terms = _mean_over_processes(terms, dist)
                 scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
                 # the norm of the all-reduced gradient: every rank takes the same decision on it
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm or math.inf)
@@ -546,7 +565,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                     scaler.step(optimizer)  # (an active scaler skips a non-finite step itself and lowers its scale)
                 scaler.update()
                 scheduler.step()
-                nonfinite = _check_divergence(nonfinite, finite, epoch, step, state, last_path)
+                # steps in a row with a non-finite gradient, across epochs and resumes
+                state["nonfinite_steps"] = _check_divergence(state["nonfinite_steps"], finite, epoch, step, state,
+                                                             last_path)
                 if finite:
                     for k in sums:
                         sums[k] += float(terms[k])
@@ -567,7 +588,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                     if progress is not None:
                         progress.close()
                     _finish_distributed(dist)
-                    return {"stopped_at_step": state["global_step"]}
+                    return {"stopped_at_step": state["global_step"]} if dist.main else {}
         finally:
             _stop_workers(chunks)
         state.update(epoch=epoch + 1, step_in_epoch=0, epoch_sums={}, epoch_done=0)
@@ -590,11 +611,22 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
             # in as many processes as training had threads: the cores are free now
             _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
                                       grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads(),
-                                      blocks=cfg.fit_fusion_on_blocks, train_data=data)
+                                      blocks=cfg.fit_fusion_on_blocks, train_data=data,
+                                      imu_timing=_imu_timing_file(config_path, cfg))
             logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
                                              + format_table(table))
     _finish_distributed(dist)
-    return row
+    if not dist.main:  # the main process reports the run
+        return {}
+    return row or (state["history"][-1] if state["history"] else {})  # resumed after the last epoch: its row
+
+
+def _check_fusion_fit_possible(val_set, config_path: Path) -> None:
+    from hybrid_vio.fusion_fit import segment_lengths_of
+    try:
+        segment_lengths_of([seq.gt for seq, _ in val_set])
+    except HybridVioError as err:
+        raise HybridVioError(f"fit_fusion: {err.what}", path=config_path, key="fit_fusion") from None
 
 
 def _refuse_training_seqs(cfg: TrainConfig, key: str, config_path: Path, data: Path, val_data: Path) -> None:
@@ -619,12 +651,18 @@ def _calibration_seqs(cfg: TrainConfig, config_path: Path, data: Path, val_data:
     return cfg.calibration_seqs
 
 
-def _imu_timing(config_path: Path, cfg: TrainConfig):
-    """The KITTI IMU timing of cfg.imu_timing (found as `config_relative_file` finds it), or None."""
+def _imu_timing_file(config_path: Path, cfg: TrainConfig) -> Path | None:
+    """The file of cfg.imu_timing (found as `config_relative_file` finds it), or None."""
     if not cfg.imu_timing:
         return None
+    return config_relative_file(config_path, cfg.imu_timing, "imu_timing", "IMU timing file")
+
+
+def _imu_timing(config_path: Path, cfg: TrainConfig):
+    """The KITTI IMU timing of cfg.imu_timing, or None."""
+    path = _imu_timing_file(config_path, cfg)
     from hybrid_vio.datasets.kitti import load_imu_timing
-    return load_imu_timing(config_relative_file(config_path, cfg.imu_timing, "imu_timing", "IMU timing file"))
+    return None if path is None else load_imu_timing(path)
 
 
 def _calibration_set(val_set, names, val_data: Path, model_cfg, timing) -> list:
@@ -727,7 +765,8 @@ def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None,
         images, imu, target, variance_only = batch.to(device)
         accumulate_only = c < n - 1 and hasattr(model, "no_sync")
         with model.no_sync() if accumulate_only else contextlib.nullcontext():
-            with torch.autocast(device_type=device.type, dtype=dtype, enabled=dtype is not None):
+            with torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else \
+                    contextlib.nullcontext():  # (torch.autocast would refuse a device type it has no autocast for)
                 pose, logvar = model(images, imu)
             terms = loss_fn(pose.float(), logvar.float(), target, loss_cfg,
                             variance_only if variance_holdout else None)
@@ -736,6 +775,36 @@ def _accumulate_gradients(model, batches, device, loss_fn, loss_cfg, dtype=None,
         for k, v in terms.items():
             terms_sum[k] = terms_sum.get(k, 0.0) + v.detach() / n
     return terms_sum
+
+
+def _mean_over_processes(terms: dict, dist: Dist) -> dict:
+    """The loss terms of a step averaged over the processes of a data-parallel run (each holds its shard's), so
+    that metrics.csv and the best-epoch score see the whole batch; one process: terms as they are."""
+    if dist.world == 1:
+        return terms
+    keys = sorted(terms)
+    values = torch.stack([terms[k].float() for k in keys])
+    torch.distributed.all_reduce(values)
+    return dict(zip(keys, values / dist.world))
+
+
+SCORE_KINDS = ("val_t_rel_pct", "val_rpe_trans_m", "loss")
+"""What chooses best.pt, in order of preference: validation t_rel; per-frame RPE where the validation sequences are
+shorter than the devkit's 100 m segments; the training loss without validation. Scores of different kinds are never
+compared: an epoch whose preferred figure is not finite does not become best by a lesser one."""
+
+
+def _epoch_score(row: dict) -> tuple[int, float] | None:
+    """(kind, value) of an epoch's row: the first finite figure of SCORE_KINDS; None if none is."""
+    return next(((k, row[key]) for k, key in enumerate(SCORE_KINDS) if np.isfinite(row[key])), None)
+
+
+def _is_better(score: tuple[int, float], state: dict) -> bool:
+    kind, value = score
+    best_kind = state.get("best_kind")
+    if best_kind is None:  # the first score (or a checkpoint from before kinds): by value
+        return value < state["best_val"]
+    return kind < best_kind or (kind == best_kind and value < state["best_val"])
 
 
 def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_time, logger) -> dict:
@@ -747,16 +816,16 @@ def _end_of_epoch(out, model, val_data, sums, n, epoch, state, optimizer, start_
            **{f"loss{'' if k == 'total' else '_' + k}": v / n if n else float("nan") for k, v in sums.items()},
            **val, "lr": optimizer.param_groups[0]["lr"], "elapsed_s": round(time.time() - start_time, 1)}
     state["history"].append(row)
-    # best by validation t_rel; sequences shorter than 100 m have none: per-frame RPE; no validation: training loss
-    score = next((v for v in (val["val_t_rel_pct"], val["val_rpe_trans_m"], row["loss"]) if np.isfinite(v)), None)
+    score = _epoch_score(row)
     if score is None:  # every step skipped (an fp16 scaler still finding its scale) and no validation: no best yet
         logging.getLogger(__name__).warning(f"epoch {epoch}: no finite score (every step was skipped as not finite "
                                             "and there is no validation); best.pt not updated")
-    elif score < state["best_val"]:
-        state["best_val"] = score
+    elif _is_better(score, state):
+        state["best_kind"], state["best_val"] = score
         save_checkpoint(out / "checkpoints" / "best.pt", {"model": model.state_dict(),
                                                          "model_config": state["model_config"],
-                                                         "epoch": epoch, "score": score})
+                                                         "epoch": epoch, "score": score[1],
+                                                         "score_kind": SCORE_KINDS[score[0]]})
     _write_metrics(out / "metrics.csv", state["history"])
     if logger is not None:
         logger.log(row)
@@ -783,23 +852,31 @@ def _save_last(path, model, optimizer, scheduler, scaler, cfg, state) -> None:
                            **{k: v for k, v in state.items()}})
 
 
-def same_training(saved: dict, cfg: TrainConfig) -> bool:
-    """Whether a checkpoint's train_config describes the run of cfg: RUNTIME_FIELDS may differ, and a field the
-    checkpoint predates counts as its default."""
+def same_training(saved: dict, cfg: TrainConfig, ignore: tuple[str, ...] = ()) -> bool:
+    """Whether a checkpoint's train_config describes the run of cfg: RUNTIME_FIELDS and `ignore` may differ, and a
+    field the checkpoint predates counts as its default."""
     defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
                 for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
-    return all(saved.get(k, defaults.get(k)) == v for k, v in to_dict(cfg).items() if k not in RUNTIME_FIELDS)
+    skip = set(RUNTIME_FIELDS) | set(ignore)
+    return all(saved.get(k, defaults.get(k)) == v for k, v in to_dict(cfg).items() if k not in skip)
 
 
-def _resumable(path: Path, cfg, model_cfg, out: Path) -> dict:
+def _resumable(path: Path, cfg, model_cfg, out: Path, chunks: int) -> dict:
     """The checkpoint to resume from, checked before any work: it exists, it was made with these configs (up to
-    RUNTIME_FIELDS), and the run is not finished (a finished run is reported with its last metrics)."""
+    RUNTIME_FIELDS and micro_batches), its batches were split into as many chunks (processes x micro_batches), and
+    the run is not finished (a finished run is reported with its last metrics)."""
     if not path.is_file():
         raise HybridVioError(f"--resume: {out} holds no run to resume (no checkpoints/last.pt)", path=path)
     ckpt = load_checkpoint(path)
-    if ckpt.get("model_config") != to_dict(model_cfg) or not same_training(ckpt.get("train_config") or {}, cfg):
+    saved = ckpt.get("train_config") or {}
+    if ckpt.get("model_config") != to_dict(model_cfg) or not same_training(saved, cfg, ignore=("micro_batches",)):
         raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
                              "config of that run (its config.yaml)", path=path)
+    saved_chunks = ckpt.get("chunks_per_batch", saved.get("micro_batches", 1))  # older checkpoints: one process
+    if saved_chunks != chunks:
+        raise HybridVioError(f"the run split each batch into {saved_chunks} chunks (processes x micro_batches), "
+                             f"this one into {chunks}: the loss of a step would change (the RMSE is not a mean over "
+                             f"windows); resume with processes x micro_batches = {saved_chunks}", path=path)
     if ckpt.get("epoch", 0) >= cfg.epochs and not ckpt.get("step_in_epoch") and _post_training_done(path, cfg):
         last = (ckpt.get("history") or [{}])[-1]
         raise HybridVioError(f"--resume: the run in {out} is already finished ({cfg.epochs} of {cfg.epochs} "
@@ -808,13 +885,15 @@ def _resumable(path: Path, cfg, model_cfg, out: Path) -> dict:
 
 
 def _post_training_done(last_path: Path, cfg) -> bool:
-    """Whether the steps after the last epoch (variance scale, fusion noise model in best.pt) were done: a run killed
-    during them resumes to finish them."""
+    """Whether the steps after the last epoch (variance scale, validation record, calibration hold-out record,
+    fusion noise model in best.pt) were all done: a run killed during or between them resumes to finish them."""
     best = last_path.parent / "best.pt"
     if not cfg.val_seqs or not best.is_file():
         return True
     stored = load_checkpoint(best)
-    return "variance_scale" in stored and (not cfg.fit_fusion or "fusion_noise" in stored)
+    needed = ["variance_scale", "validation"] + (["calibration_holdout"] if cfg.calibration_holdout_share > 0 else []) \
+        + (["fusion_noise"] if cfg.fit_fusion else [])
+    return all(key in stored for key in needed)
 
 
 def _metrics_line(row: dict) -> str:
@@ -834,7 +913,9 @@ def _restore(ckpt: dict, model, optimizer, scheduler, scaler) -> dict:
         scaler.load_state_dict(ckpt["grad_scaler"])
     torch.set_rng_state(ckpt["rng"])
     state = {k: ckpt[k] for k in ("epoch", "step_in_epoch", "global_step", "best_val", "history", "model_config")}
-    state.update(epoch_sums=ckpt.get("epoch_sums", {}), epoch_done=ckpt.get("epoch_done", 0))
+    state.update(epoch_sums=ckpt.get("epoch_sums", {}), epoch_done=ckpt.get("epoch_done", 0),
+                 best_kind=ckpt.get("best_kind"), elapsed_s=float(ckpt.get("elapsed_s", 0.0)),
+                 nonfinite_steps=int(ckpt.get("nonfinite_steps", 0)))
     return state
 
 

@@ -60,8 +60,9 @@ class VioNet(nn.Module):
 
 
 def full_precision(device_type: str):
-    """A context in which autocast is off on this device type (nothing to switch off on others, e.g. meta)."""
-    if device_type in ("cpu", "cuda", "mps"):
+    """A context in which autocast is off on this device type (nothing to switch off on others, e.g. meta or mps,
+    where this project never turns it on and older torch releases have no autocast)."""
+    if device_type in ("cpu", "cuda"):
         return torch.autocast(device_type=device_type, enabled=False)
     return contextlib.nullcontext()
 

@@ -554,6 +554,21 @@ def test_calibration_seqs_without_val_seqs_are_refused(training_run, capsys, no_
                           command="train")
 
 
+def test_fit_fusion_on_validation_too_short_for_a_drift_is_refused_before_training(tmp_path, capsys, monkeypatch):
+    from test_training import TINY_MODEL
+    import hybrid_vio.training
+    data = tmp_path / "train_data"
+    write_dataset(data, names=("00", "01"), n=9)  # 01 moves 1 m per frame: 8 m
+    (tmp_path / "tiny.yaml").write_text(TINY_MODEL)
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("model_config: tiny.yaml\ntrain_seqs: ['00']\nval_seqs: ['01']\nepochs: 1\nbatch_size: 2\n"
+                   "fit_fusion: true\n")
+    monkeypatch.setattr(hybrid_vio.training, "_accumulate_gradients", lambda *a, **k: pytest.fail("training began"))
+    rc, _, err = train_cli(cfg, data, tmp_path / "run", capsys)
+    assert_one_line_error(rc, err, f"{cfg}, key 'fit_fusion': fit_fusion: the validation sequences are too short "
+                                   "for a relative error over 10 m", command="train")
+
+
 def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_run, capsys, monkeypatch):
     cfg, data, out = training_run
     rc, stdout, err = train_cli(cfg, data, out, capsys)
@@ -569,20 +584,24 @@ def test_resume_of_a_finished_run_says_it_is_finished_with_its_metrics(training_
     assert_one_line_error(rc, err, "holds no run to resume", command="train")
 
 
-def test_resume_finishes_a_run_killed_after_its_last_epoch(training_run, capsys):
-    """Killed while the variance scale was fitted (best.pt without it): --resume does what was left, no epoch."""
+@pytest.mark.parametrize("missing", ["variance_scale", "validation"])
+def test_resume_finishes_a_run_killed_after_its_last_epoch(training_run, capsys, missing):
+    """Killed while the variance scale was fitted (best.pt without it), or after that and before the validation
+    record was written: --resume does what was left, no epoch, and says so."""
     from hybrid_vio.checkpoint import load_checkpoint, save_checkpoint
     cfg, data, out = training_run
-    assert train_cli(cfg, data, out, capsys)[0] == 0
+    rc, done, _ = train_cli(cfg, data, out, capsys)
+    assert rc == 0 and done.startswith("done: epoch 0")
     best = out / "checkpoints" / "best.pt"
     stored = load_checkpoint(best)
-    scale = stored.pop("variance_scale")
+    kept = stored.pop(missing)
     save_checkpoint(best, {k: v for k, v in stored.items() if k not in ("format", "version")})
     before = (out / "metrics.csv").read_text()
-    rc, _, err = train_cli(cfg, data, out, capsys, "--resume")
+    rc, resumed, err = train_cli(cfg, data, out, capsys, "--resume")
     assert rc == 0, err
     assert (out / "metrics.csv").read_text() == before
-    assert load_checkpoint(best)["variance_scale"] == scale
+    assert load_checkpoint(best)[missing] == kept
+    assert resumed == done  # the run's last epoch, reported again
 
 
 # ---------------------------------------------------------------- atomic outputs

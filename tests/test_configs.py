@@ -112,6 +112,25 @@ def test_misspelt_top_level_key_is_refused(path, tmp_path):
 
 
 @pytest.mark.parametrize("path", FILES, ids=IDS)
+def test_a_key_given_twice_is_refused_naming_its_line(path, tmp_path):
+    """YAML itself keeps the last of two equal keys: a config edited by appending a line would change silently."""
+    lines = path.read_text().splitlines()
+    first = next(line for line in lines if line and not line[0].isspace() and not line.startswith("#"))
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("\n".join(lines + [first]) + "\n")
+    key = first.split(":")[0]
+    with pytest.raises(HybridVioError, match=rf"twice.yaml:{len(lines) + 1}: not valid YAML \(key '{key}' is given "
+                                             "twice"):
+        load_config(twice, config_class(path))
+
+
+def test_merge_keys_may_still_override():
+    from hybrid_vio.config import _StrictLoader
+    data = yaml.load("base: &b {x: 1, y: 2}\nother:\n  <<: *b\n  x: 3\n", Loader=_StrictLoader)
+    assert data["other"] == {"x": 3, "y": 2}
+
+
+@pytest.mark.parametrize("path", FILES, ids=IDS)
 def test_wrong_type_is_refused_naming_key_and_type(path, tmp_path):
     cls = config_class(path)
     data = load_yaml_mapping(path)

@@ -13,7 +13,7 @@ from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.datasets.kitti import kitti_calibration, write_kitti_sequence
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import Calibration, CameraIntrinsics
-from hybrid_vio.checkpoint import load_checkpoint, model_from_checkpoint
+from hybrid_vio.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from hybrid_vio.training import train
 
 TINY_MODEL = """\
@@ -237,13 +237,17 @@ def test_two_process_ddp_equals_one_process(run_setup):
     cfg.write_text(cfg.read_text() + "num_workers: 1\n")
     train(single, data, tmp / "single", show_progress=False)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-                    "-m", "hybrid_vio", "train", "--config", str(cfg), "--data", str(data), "--out",
-                    str(tmp / "ddp"), "--no-progress"], cwd=REPO_ROOT, env=env, check=True, capture_output=True,
-                   timeout=240)
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          "29517", "-m", "hybrid_vio", "train", "--config", str(cfg), "--data", str(data), "--out",
+                          str(tmp / "ddp"), "--no-progress"], cwd=REPO_ROOT, env=env, check=True,
+                         capture_output=True, text=True, timeout=240)
     a, b = weights(tmp / "single" / "checkpoints" / "last.pt"), weights(tmp / "ddp" / "checkpoints" / "last.pt")
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5)
+    # the loss of metrics.csv is the whole batch's (both processes' shards), and one process reports the run
+    losses = [load_checkpoint(tmp / run / "checkpoints" / "last.pt")["history"] for run in ("single", "ddp")]
+    np.testing.assert_allclose([r["loss"] for r in losses[0]], [r["loss"] for r in losses[1]], rtol=1e-4)
+    assert ddp.stdout.count("done: epoch 1") == 1, ddp.stdout
 
 
 def test_blinding_augmentation_is_seeded_per_window_and_leaves_other_frames_alone():
@@ -286,3 +290,88 @@ def test_resume_accepts_other_data_loading_and_checkpoints_older_than_a_field():
     assert not same_training(saved, dataclasses.replace(cfg, lr=0.002))
     older = {k: v for k, v in saved.items() if k != "fit_fusion"}  # a checkpoint from before that field: its default
     assert same_training(older, cfg) and not same_training(older, dataclasses.replace(cfg, fit_fusion=True))
+
+
+def _real_kitti_folder(root, kitti_dir, seq="07", size=(1226, 370)):
+    """Real KITTI sequence seq as a user's folder holds it: poses, the real IMU, images of the camera's size and no
+    calib.yaml (one black image: with cache "none" no other image is read)."""
+    import cv2
+    for sub in ("poses", "imu", f"sequences/{seq}/image_0"):
+        (root / sub).mkdir(parents=True)
+    os.symlink(kitti_dir / "poses" / f"{seq}.txt", root / "poses" / f"{seq}.txt")
+    os.symlink(kitti_dir / "imu" / f"{seq}.mat", root / "imu" / f"{seq}.mat")
+    cv2.imwrite(str(root / "sequences" / seq / "image_0" / "000000.png"), np.zeros(size[::-1], np.uint8))
+    return root
+
+
+def test_training_reads_real_kitti_with_the_imu_timing_that_run_uses(tmp_path, kitti_dir):
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.datasets.kitti import KittiImuTiming
+    from hybrid_vio.config import load_config
+    from hybrid_vio.training import load_sequences
+    from network.config import ModelConfig
+    data = _real_kitti_folder(tmp_path, kitti_dir)
+    model_cfg = load_config(REPO_ROOT / "configs" / "model" / "ema_vio_cpu.yaml", ModelConfig)
+    (trained, _), = load_sequences(data, ["07"], model_cfg, cache="none")
+    ran = load_sequence(data, "07", None)
+    np.testing.assert_array_equal(trained.cam_t_s, ran.cam_t_s)
+    np.testing.assert_array_equal(trained.imu.t_s, ran.imu.t_s)
+    nominal = load_sequences(data, ["07"], model_cfg, KittiImuTiming(), cache="none")[0][0]
+    assert abs(ran.cam_t_s[1] - 0.1) > 1e-3 and nominal.cam_t_s[1] == 0.1  # the shipped calibration is not nominal
+
+
+def test_the_fusion_fit_after_training_reads_with_the_configs_imu_timing(run_setup, monkeypatch):
+    import hybrid_vio.fusion_fit as fusion_fit
+    cfg, data, tmp = run_setup
+    (tmp / "timing.yaml").write_text("frame_period_s: 0.1\n")
+    cfg.write_text(cfg.read_text().replace("epochs: 2", "epochs: 1") + "imu_timing: timing.yaml\nfit_fusion: true\n")
+    seen = {}
+
+    def fake_fit(checkpoint, val_data, **kwargs):
+        seen.update(kwargs)
+        return None, []
+    monkeypatch.setattr(fusion_fit, "fit_checkpoint", fake_fit)
+    monkeypatch.setattr(fusion_fit, "format_table", lambda table: "")
+    train(cfg, data, tmp / "run", show_progress=False)
+    assert seen["imu_timing"] == tmp / "timing.yaml"
+
+
+def test_resume_keeps_the_chunks_a_batch_is_split_into_and_the_runs_clock(run_setup, capsys):
+    cfg, data, tmp = run_setup
+    assert main(["train", "--config", str(cfg), "--data", str(data), "--out", str(tmp / "run"), "--no-progress",
+                 "--max-steps", "3"]) == 0
+    last = tmp / "run" / "checkpoints" / "last.pt"
+    saved = load_checkpoint(last)
+    assert saved["elapsed_s"] > 0
+    saved["elapsed_s"] = 1000.0  # as if the first 3 steps had taken that long
+    save_checkpoint(last, {k: v for k, v in saved.items() if k not in ("format", "version")})
+    two = tmp / "two.yaml"
+    two.write_text(cfg.read_text() + "micro_batches: 2\n")
+    capsys.readouterr()
+    assert main(["train", "--config", str(two), "--data", str(data), "--out", str(tmp / "run"), "--resume"]) == 2
+    assert "the run split each batch into 1 chunks (processes x micro_batches), this one into 2" in \
+        capsys.readouterr().err
+    train(cfg, data, tmp / "run", resume=True, show_progress=False)
+    history = load_checkpoint(last)["history"]
+    assert 1000.0 < history[0]["elapsed_s"] < 1100.0  # the clock went on from the checkpoint, not from 0
+
+
+def test_best_epoch_scores_of_different_kinds_are_not_compared():
+    from hybrid_vio.training import _epoch_score, _is_better
+    nan = float("nan")
+    state = {"best_val": float("inf"), "best_kind": None}
+    rows = [  # epoch 1's validation went to NaN: its small RPE (metres) must not beat epoch 0's t_rel (%)
+        ({"val_t_rel_pct": 3.0, "val_rpe_trans_m": 0.2, "loss": 0.5}, True),
+        ({"val_t_rel_pct": nan, "val_rpe_trans_m": 0.1, "loss": 0.1}, False),
+        ({"val_t_rel_pct": 2.5, "val_rpe_trans_m": 0.3, "loss": 0.4}, True),
+        ({"val_t_rel_pct": 2.7, "val_rpe_trans_m": 0.1, "loss": 0.1}, False),
+    ]
+    for row, better in rows:
+        score = _epoch_score(row)
+        assert _is_better(score, state) == better, row
+        if better:
+            state["best_kind"], state["best_val"] = score
+    assert state == {"best_val": 2.5, "best_kind": 0}
+    # without validation the training loss chooses, and a later validation figure would be preferred
+    assert _epoch_score({"val_t_rel_pct": nan, "val_rpe_trans_m": nan, "loss": 0.3}) == (2, 0.3)
+    assert _is_better((1, 5.0), {"best_val": 0.3, "best_kind": 2})

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from hybrid_vio.resources import user_config
 from hybrid_vio.threads import add_threads_argument
 
 
@@ -28,6 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--train-config", default=None,
                    help="with --held-out-blocks, for a checkpoint that records no calibration hold-out (trained "
                         "before checkpoints recorded it): the train config it was trained with")
+    p.add_argument("--imu-timing", default=None, type=user_config,
+                   help="KITTI IMU timing file, as run --imu-timing (the train config's imu_timing; default: each "
+                        "sequence's calib.yaml, else the shipped calibration)")
     p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place)")
     p.add_argument("--grid", choices=("full", "decades"), default="full",
                    help="the candidates: full, or decades (scales 1, 10, 100, 1000, no correlated models; the "
@@ -56,7 +60,8 @@ def run(args) -> int:
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
                                  grid=GRIDS[args.grid], jobs=jobs, blocks=args.held_out_blocks,
                                  train_data=Path(args.train_data) if args.train_data else None,
-                                 train_config=Path(args.train_config) if args.train_config else None)
+                                 train_config=Path(args.train_config) if args.train_config else None,
+                                 imu_timing=args.imu_timing)
     if args.json:
         print(json.dumps({"best": best.to_dict(), "table": table}))
         return 0

@@ -24,11 +24,10 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_cha
 
     image_channels: 3 reads a KITTI-layout folder's colour images (image_2) as RGB, 1 grey (EuRoC is grey).
 
-    imu_timing: a KITTI IMU timing file; without one, a KITTI sequence without its own calib.yaml (real KITTI)
-    gets the shipped calibration (`kitti.default_imu_timing_file()`).
+    imu_timing: a KITTI IMU timing file; without one, the timing of `kitti_imu_timing`.
     """
     from hybrid_vio.datasets.euroc import load_euroc, sequence_name
-    from hybrid_vio.datasets.kitti import default_imu_timing_file, load_imu_timing, load_kitti_odometry
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
     if is_euroc_folder(data):
         name = sequence_name(data)
         if seq is not None and seq != name:  # one folder, one sequence: another name would run it again
@@ -37,9 +36,19 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_cha
         return load_euroc(data)
     if seq is None:
         raise HybridVioError("--seq is required for a KITTI-layout folder", path=data)
-    timing = None
+    return load_kitti_odometry(data, seq, imu_timing=kitti_imu_timing(data, seq, imu_timing),
+                               image_channels=image_channels)
+
+
+def kitti_imu_timing(data: Path, seq: str, imu_timing=None):
+    """The IMU timing that every command reads sequence seq of a KITTI-layout folder with: imu_timing (a
+    `KittiImuTiming` or a timing file) when given; else None (the timing of the sequence's own calib.yaml) where
+    there is one; else, for real KITTI, the shipped calibration (`kitti.default_imu_timing_file()`)."""
+    from hybrid_vio.datasets.kitti import KittiImuTiming, default_imu_timing_file, load_imu_timing
+    if isinstance(imu_timing, KittiImuTiming):
+        return imu_timing
     if imu_timing:
-        timing = load_imu_timing(imu_timing)
-    elif not (data / "sequences" / seq / "calib.yaml").is_file():
-        timing = load_imu_timing(default_imu_timing_file())
-    return load_kitti_odometry(data, seq, imu_timing=timing, image_channels=image_channels)
+        return load_imu_timing(imu_timing)
+    if (Path(data) / "sequences" / seq / "calib.yaml").is_file():
+        return None
+    return load_imu_timing(default_imu_timing_file())
