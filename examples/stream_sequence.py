@@ -33,13 +33,19 @@ def sensor_stream(seq, latency_s: float):
 
 
 def stream(seq, vio: OnlineVio, latency_s: float = 0.02) -> None:
-    """Push every event of `sensor_stream` into vio, then finalize it."""
+    """Push every event of `sensor_stream` into vio, then finalize it. An image that cannot be read, or that vio
+    refuses, is a dropped frame (pushed as None), as a driver's lost frame would be, and as `hybrid-vio run` takes
+    it."""
     imu = seq.imu
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
             vio.push_imu(imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
-        else:
+            continue
+        try:
             vio.push_image(seq.cam_t_s[i], seq.images.read(i) if seq.images.has(i) else None)
+        except HybridVioError as err:
+            print(f"stream_sequence: frame {i} dropped: {err}", file=sys.stderr)
+            vio.push_image(seq.cam_t_s[i], None)
     vio.finalize()
 
 
@@ -53,6 +59,7 @@ def online_trajectory(seq, history):
 
 def main(argv=None) -> int:
     from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.cli import positive_int
     from hybrid_vio.datasets import load_sequence
     from hybrid_vio.pipeline import default_graph_config
     from hybrid_vio.resources import user_checkpoint, user_config
@@ -66,7 +73,7 @@ def main(argv=None) -> int:
                    help="estimator YAML (default: the one that fits the sequence's IMU, as `run` picks it)")
     p.add_argument("--init", default="auto", choices=("auto", "static", "moving"))
     p.add_argument("--latency-s", type=float, default=0.02, help="how long after its time an image arrives")
-    p.add_argument("--print-every", type=int, default=50, help="print every N-th estimate")
+    p.add_argument("--print-every", type=positive_int, default=50, help="print every N-th estimate (from the first)")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
     try:
@@ -79,7 +86,7 @@ def main(argv=None) -> int:
 
         def publish(est):
             seen.append(est)
-            if len(seen) % args.print_every == 1:
+            if (len(seen) - 1) % args.print_every == 0:
                 sigma_m = np.sqrt(np.diag(est.cov_pose)[3:]) if est.cov_pose is not None else np.full(3, np.nan)
                 xyz = " ".join(f"{v:8.2f}" for v in est.T_world_cam[:3, 3])
                 print(f"{est.t_s - seq.cam_t_s[0]:7.2f} s  camera at [{xyz}] m  +- {sigma_m.round(2)} m")

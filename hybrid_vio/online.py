@@ -19,15 +19,19 @@ default without one), 'network' (the network's relative poses composed, no graph
 
 Initialisation (`init`): a `KnownStart` (ground truth or an external fix, in its own world), or without one the
 world is gravity-aligned, z up, with the first camera at the origin (`graph.initialization`):
-    'static'  the IMU over `init.static_window_s` up to the deciding frame must be still (spreads of 0.1-s means
-              below the graph config's thresholds, and the network's speed if measured); refused with a
-              HybridVioError otherwise. Gravity direction and gyro bias from the still stretch.
+    'static'  the IMU over `init.static_window_s` up to the deciding frame must be still (spreads of
+              `init.static_block_s` means below the graph config's thresholds, and the network's speed if
+              measured); refused with a HybridVioError otherwise, and the next frames are judged over their own
+              window (frames and IMU older than it are let go). Gravity direction and gyro bias from the still
+              stretch.
     'moving'  the network's first relative poses (metric) over `init.moving_window_s` aligned with IMU
               preintegration (VINS-Mono's linear alignment with the scale known): gravity direction and velocity;
               a stream that ends sooner is aligned at its end over what it has (at least
               `init.moving_min_window_s`).
     'auto'    'static' if the data is still, else 'moving' (fused mode), and says which (`init_used`,
               `init_message`, an INFO log line).
+Network mode composes the network's relative poses from the first camera at the origin (or from a `KnownStart`);
+it has no graph to start, so 'static' and 'moving' are refused there and 'auto' means that.
 Frames seen while initialising are replayed into the graph once it starts, so they get estimates too (through
 `on_estimate` and `history`); the graph's first state is the first frame of the still or aligned stretch.
 
@@ -259,14 +263,24 @@ class OnlineVio:
             raise HybridVioError(f"init must be one of {', '.join(INIT_MODES)} or a KnownStart, got {init!r}")
         if color_order not in ("bgr", "rgb"):
             raise HybridVioError(f"color_order must be 'bgr' or 'rgb', got {color_order!r}")
+        if self.mode == "network" and init in ("static", "moving"):
+            raise HybridVioError(f"init {init!r} starts the graph, and network mode has none: it composes the "
+                                 "relative poses from the first camera at the origin (init 'auto'), or from a "
+                                 "KnownStart")
         from hybrid_vio.trajectory import check_transform
         T = check_transform(T_cam_imu, "T_cam_imu")
         self.T_cam_imu = T
         self.T_body_cam = se3_inverse(T)
         self._Ad_cam_body = adjoint(T)
         from hybrid_vio.sequence import GRAVITY_M_S2
-        self.gravity_m_s2 = float(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2)
+        self.gravity_m_s2 = _number(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2, "gravity_m_s2")
         _earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
+        if imu_period_s is not None and not _number(imu_period_s, "imu_period_s") > 0:
+            raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
+        if isinstance(max_pending_frames, bool) or not isinstance(max_pending_frames, (int, np.integer)) \
+                or max_pending_frames < 1:
+            raise HybridVioError(f"max_pending_frames must be a whole number >= 1 (frames that wait for their IMU),"
+                                 f" got {max_pending_frames!r}")
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
@@ -289,8 +303,6 @@ class OnlineVio:
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
         if self._gap_from_rate and imu_period_s is not None:
-            if not (np.isfinite(imu_period_s) and imu_period_s > 0):
-                raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
             self._apply_gap_rule(float(imu_period_s))
 
         from graph.imu import ImuBuffer
@@ -301,10 +313,12 @@ class OnlineVio:
         self.init_used: str | None = None
         self.init_message = ""
         self._init_failure = ""  # why the last moving alignment was refused
+        self._still_refused = False  # a still start was refused (and the caller may push on)
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
         self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_order": 0,
-                       "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0}
+                       "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0,
+                       "frames_dropped_no_imu": 0}
         self._skipped_before_imu = False
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
@@ -339,11 +353,18 @@ class OnlineVio:
         """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
         this frame's estimate, or None while initialising or while its IMU has not arrived. An image it cannot take
-        raises HybridVioError, and t_s stays free for the frame to be pushed again."""
-        t = float(t_s)
+        raises HybridVioError, and t_s stays free for the frame to be pushed again. Without a network (IMU-only
+        mode) the image is not used, but it must still be an image or None."""
+        t = _number(t_s, "a frame's t_s")
         if not self._frame_time_ok(t):
             return None
-        prepared = self._front.prepare(image) if self._front is not None else None  # refuses a bad image
+        self._check_known_start_ahead(t)
+        if self._front is not None:
+            prepared = self._front.prepare(image)  # refuses a bad image
+        else:
+            prepared = None
+            if image is not None:
+                camera_image(image, "rgb")  # refuses what is not an image, as with a network
         previous_t = self._take_frame_time(t)
         return self._push(_Frame(t, prepared, None, False, bool(imu_valid), previous_t))
 
@@ -352,9 +373,10 @@ class OnlineVio:
         frame, this frame) as (pose6 (6,), variance (6,)) of T_c(prev)_c(this) in the network's convention (turned
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
-        t = float(t_s)
+        t = _number(t_s, "a frame's t_s")
         if not self._frame_time_ok(t):
             return None
+        self._check_known_start_ahead(t)
         measurement = _checked_measurement(measurement, t)
         previous_t = self._take_frame_time(t)
         return self._push(_Frame(t, None, measurement, True, bool(imu_valid), previous_t))
@@ -412,6 +434,18 @@ class OnlineVio:
             return False
         return True
 
+    def _check_known_start_ahead(self, t: float) -> None:
+        """A frame later than a known start's time, while no frame at that time has come: the start can never be
+        made (it holds at a frame), so the frame is refused before anything is taken from it."""
+        k = self._known
+        if k is None or k.t_s is None or self.initialized:
+            return
+        tol = self.config.frame_time_tolerance_s
+        if t > k.t_s + tol and not any(abs(f.t_s - k.t_s) <= tol for f in self._pending):
+            raise HybridVioError(f"the known start is at t={k.t_s:.6f} s, but no frame came at that time and this "
+                                 f"one is at t={t:.6f} s: a known start must hold at a frame's time (within "
+                                 f"{tol:g} s); start again with another KnownStart.t_s, or none (the first frame)")
+
     def _take_frame_time(self, t: float) -> float:
         """Make t the newest frame time; returns the one before (-inf for the first frame)."""
         previous, self._last_frame_t = self._last_frame_t, t
@@ -457,7 +491,13 @@ class OnlineVio:
             return self._init_step(frame, measurement)
         return self._graph_step(frame, measurement)
 
-    def _graph_step(self, frame: _Frame, measurement) -> VioEstimate:
+    def _graph_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        if len(self._imu) == 0:  # a known start before any IMU sample, and this frame could not wait any longer
+            if not self.counts["frames_dropped_no_imu"]:
+                log.warning("dropped the frame at t=%.6f s: no IMU sample has arrived since the known start (frames "
+                            "that cannot wait for it are dropped until one does)", frame.t_s)
+            self.counts["frames_dropped_no_imu"] += 1
+            return None
         rel = self._graph_measurements(frame, measurement) if measurement is not None and self.mode == "fused" else []
         est = self.estimator.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
         self._trim_imu()
@@ -515,16 +555,12 @@ class OnlineVio:
         return self._try_moving()
 
     def _skip_before_known_start(self, t_s: float) -> bool:
-        """Whether a frame at t_s comes before the known start's time: it is then dropped (and counted). A first
-        frame after that time is refused (HybridVioError)."""
+        """Whether a frame at t_s comes before the known start's time: it is then dropped (and counted). (A frame
+        after that time never gets here first: `_check_known_start_ahead` refused it.)"""
         k = self._known
-        tol = self.config.frame_time_tolerance_s
-        if k.t_s is not None and t_s < k.t_s - tol:
+        if k.t_s is not None and t_s < k.t_s - self.config.frame_time_tolerance_s:
             self.counts["frames_before_start"] += 1
             return True
-        if k.t_s is not None and t_s > k.t_s + tol:
-            raise HybridVioError(f"the known start is at t={k.t_s:.6f} s but the first frame after it is at "
-                                 f"t={t_s:.6f} s")
         return False
 
     def _known_step(self, frame: _Frame, measurement) -> VioEstimate | None:
@@ -537,6 +573,8 @@ class OnlineVio:
         """Decide on a still start once the IMU covers the window; the moving start takes over in 'auto'."""
         from graph.initialization import static_start, stillness
         cfg = self.config.init
+        if self._still_refused:  # the next frames are judged over their own window, not the stretch refused
+            self._drop_old_init_frames(cfg.static_window_s)
         frames = [f for f, _ in self._init_frames]
         t0, tk = frames[0].t_s, frames[-1].t_s
         if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9:
@@ -557,8 +595,10 @@ class OnlineVio:
                 log.info("initialisation: auto chose a still start (%s)", why)
             return self._start_from(start, 0)
         if self._init_mode == "static":
+            self._still_refused = True
             raise HybridVioError(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
         if self.mode != "fused":
+            self._still_refused = True
             raise HybridVioError(f"no known start and the IMU is not still at t={tk:.3f} s ({why}): without "
                                  "relative poses only a still start is possible (or a known one, --init gt)")
         log.info("initialisation: auto found the start moving (%s); aligning the first relative poses with the IMU",
@@ -733,6 +773,16 @@ def _finite_vector(values, n: int, what: str) -> np.ndarray:
     if v.shape != (n,) or not np.all(np.isfinite(v)):
         raise HybridVioError(f"{what} must be {n} finite numbers, got shape {v.shape}")
     return v
+
+
+def _number(value, what: str) -> float:
+    """float(value) for a number (or a one-element array); anything else is refused naming `what`."""
+    try:
+        if value is None or isinstance(value, (str, bytes)) or np.size(value) != 1:
+            raise TypeError
+        return float(np.asarray(value, dtype=float).reshape(()))
+    except (TypeError, ValueError):
+        raise HybridVioError(f"{what} must be a number, got {value!r}") from None
 
 
 def _earth_gravity(g, what: str) -> np.ndarray:

@@ -199,3 +199,72 @@ def test_network_mode_honours_the_known_start_time():
     assert vio.counts["frames_before_start"] == 4
     truth = drive.scenario.pose(drive.t_frames[9]).matrix() @ drive.T_BODY_CAM
     np.testing.assert_allclose(vio.history[-1].T_world_cam, truth, atol=1e-9)
+
+
+def test_frames_that_cannot_wait_for_an_imu_that_has_not_come_are_dropped_not_crashed(caplog):
+    """A known start, then an IMU driver 2 s late: the frames that wait longer than max_pending_frames, and those
+    still waiting at finalize, are dropped (counted, one warning) until IMU comes; later ones are estimated."""
+    drive = _Drive(4.0)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                    init=_start(drive), mode="imu", max_pending_frames=4, history=True)
+    late = drive.t_frames[0] + 2.0
+    for t in drive.t_frames[drive.t_frames < late]:
+        vio.push_frame(t)
+    assert vio.counts["frames_dropped_no_imu"] > 0 and "no IMU sample has arrived" in caplog.text
+    n_before = len(vio.history)
+    _imu_upto(drive, vio, drive.t_frames[-1], int(np.searchsorted(drive.t_imu, late)))
+    for t in drive.t_frames[drive.t_frames >= late]:
+        vio.push_frame(t)
+    vio.finalize()
+    assert len(vio.history) > n_before + 10
+    dropped = vio.counts["frames_dropped_no_imu"]
+    assert n_before + dropped + (len(vio.history) - n_before) == len(drive.t_frames)
+
+    idle = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                     init=_start(drive), mode="imu")
+    for t in drive.t_frames[:3]:
+        idle.push_frame(t)
+    idle.finalize()  # the frames waiting for an IMU that never came: dropped, no error
+    assert idle.counts["frames_dropped_no_imu"] == 2
+
+
+def test_a_known_start_no_frame_reaches_is_refused_when_the_later_frame_is_pushed():
+    drive = _Drive(3.0)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                    init=_start(drive), mode="fused")
+    with pytest.raises(HybridVioError, match=r"no frame came at that time and this one is at"):
+        vio.push_frame(drive.t_frames[1])  # the start's frame (t_frames[0]) never came
+    _imu_upto(drive, vio, drive.t_frames[2], 0)
+    assert vio.counts["imu_samples"] > 0 and vio.counts["frames"] == 0  # refused before anything was taken
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(max_pending_frames=None), "max_pending_frames must be a whole number >= 1"),
+    (dict(max_pending_frames=0), "max_pending_frames must be a whole number >= 1"),
+    (dict(gravity_m_s2="abc"), "gravity_m_s2 must be a number, got 'abc'"),
+    (dict(imu_period_s="abc"), "imu_period_s must be a number, got 'abc'"),
+    (dict(imu_period_s=-1.0, graph_config=EstimatorConfig()), "imu_period_s must be a positive time"),
+    (dict(init="static", mode="network"), "init 'static' starts the graph, and network mode has none"),
+    (dict(init="moving", mode="network"), "init 'moving' starts the graph"),
+])
+def test_constructor_arguments_that_cannot_be_used_are_refused(kwargs, message):
+    with pytest.raises(HybridVioError, match=message):
+        OnlineVio(None, **{"T_cam_imu": np.eye(4), **kwargs})
+
+
+@pytest.mark.parametrize("t_s", [None, "x", np.array([1.0, 2.0])])
+def test_a_frame_time_that_is_not_a_number_is_refused(t_s):
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), graph_config=EstimatorConfig())
+    with pytest.raises(HybridVioError, match="a frame's t_s must be a number"):
+        vio.push_frame(t_s)
+    with pytest.raises(HybridVioError, match="a frame's t_s must be a number"):
+        vio.push_image(t_s, None)
+    assert vio.counts["frames"] == 0
+
+
+def test_an_image_in_imu_only_mode_must_still_be_an_image():
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), graph_config=EstimatorConfig())
+    with pytest.raises(HybridVioError, match="an image must be"):
+        vio.push_image(0.1, "not an image")
+    vio.push_image(0.1, np.zeros((4, 6), np.uint8))  # taken (and not used)
+    assert vio.counts["frames"] == 1

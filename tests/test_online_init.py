@@ -296,3 +296,29 @@ def test_real_kitti_moving_start_is_refused_as_still(kitti_dir, tmp_path, capsys
                  str(tmp_path / "s"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not still" in err[0]
+
+
+def test_a_refused_still_start_is_tried_again_over_each_new_window():
+    """2 s of swinging, then still: each frame of the swing is refused, and the start comes once a whole window is
+    still, with the frames and IMU of the refused stretch let go (not judged again and again, not held)."""
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 8.0, 1.0 / RATE_HZ)
+    acc = np.tile(TILTED.rotation().unrotate(np.array([0.0, 0.0, G])), (len(t), 1)) + rng.normal(0, 0.02, (len(t), 3))
+    gyr = np.array([0.01, -0.02, 0.005]) + rng.normal(0, 0.002, (len(t), 3))
+    moving = t < 2.0
+    acc[moving, 0] += 2.0 * np.sin(2 * np.pi * t[moving])
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static")
+    window = vio.config.init.static_window_s
+    fed, refused, started = 0, [], None
+    for tf in np.arange(0.0, 8.0, 0.1) + 0.002:
+        upto = int(np.searchsorted(t, tf)) + 1
+        vio.push_imu(t[fed:upto], acc[fed:upto], gyr[fed:upto])
+        fed = upto
+        try:
+            if vio.push_frame(tf) is not None and started is None:
+                started = tf
+        except HybridVioError:
+            refused.append(tf)
+    assert refused and max(refused) < 2.0 + window + 0.15  # the swing, and the windows that reach into it
+    assert started is not None and started < 2.0 + window + 0.25  # the first frame whose window is all still
+    assert vio.estimator.stats is not None and len(vio._imu) < 0.5 * window * RATE_HZ  # nothing of the swing held
