@@ -20,8 +20,17 @@ from hybrid_vio.errors import HybridVioError
 EXIT_BAD_INPUT = 2
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line and exit status 2, as a HybridVioError is (argparse
+    would print the whole usage block first); `--help` shows the usage. Sub-command parsers are of this class too
+    (`add_subparsers` makes them of the parent's)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="hybrid-vio",
         description="EMA-VIO learned visual-inertial odometry, fused with a GTSAM iSAM2 sliding window.")
     parser.add_argument("--version", action="version", version=f"hybrid-vio {__version__}")

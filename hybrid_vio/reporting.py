@@ -79,6 +79,9 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     check_output_dir(out)
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
+    if mode == "imu":  # no network to run on it, but a device that is not there is still an error
+        from hybrid_vio.devices import resolve_device
+        resolve_device(device)
     model = _model(checkpoint, device) if mode != "imu" else None
     seq = load_sequence(data, seq_name, imu_timing, _channels(model))
     if init == "gt" and seq.gt is None:

@@ -466,6 +466,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     config_path, data, out = Path(config_path), Path(data), Path(out)
     val_data = data if val_data is None else Path(val_data)
     cfg = load_config(config_path, TrainConfig)
+    for folder, flag in ((data, "--data"), (val_data, "--val-data")):
+        if not folder.is_dir():
+            raise HybridVioError(f"{flag}: no such folder", path=folder)
     _refuse_training_seqs(cfg, "val_seqs", config_path, data, val_data)
     if max_steps is not None and max_steps < 1:
         raise HybridVioError(f"--max-steps must be >= 1, got {max_steps}")

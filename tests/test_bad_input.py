@@ -656,3 +656,58 @@ def test_interrupted_first_write_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         formats.write_tum(tmp_path / "trajectory.tum", traj)
     assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------- command-line input that argparse or a folder refuses
+def cli(capsys, *argv):
+    try:
+        rc = main(list(argv))
+    except SystemExit as stop:  # argparse's usage errors exit from inside parse_args
+        rc = stop.code
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+@pytest.mark.parametrize("command, argv, says", [
+    ("run", ["--mode", "bogus"], "argument --mode: invalid choice: 'bogus'"),
+    ("run", ["--threads", "abc"], "argument --threads: invalid int value: 'abc'"),
+    ("evaluate", ["--gt", "a", "--est", "b", "--max-time-diff", "-1"], "must be a finite number >= 0, got -1"),
+    ("evaluate", ["--gt", "a", "--est", "b", "--format", "bogus"], "argument --format: invalid choice"),
+])
+def test_usage_errors_are_one_line_too(capsys, command, argv, says):
+    rc, _, err = cli(capsys, command, *argv)
+    assert_one_line_error(rc, err, says, f"(see hybrid-vio {command} --help)", command=command)
+
+
+def test_a_data_folder_that_is_not_there_is_named_as_such(tmp_path, capsys):
+    missing = tmp_path / "nowhere"
+    rc, _, err = cli(capsys, "run", "--data", str(missing), "--mode", "imu", "--out", str(tmp_path / "r"))
+    assert_one_line_error(rc, err, f"{missing}: no such data folder")
+    rc, _, err = cli(capsys, "train", "--config", "configs/train/synthetic_cpu.yaml", "--data", str(missing), "--out",
+                     str(tmp_path / "t"))
+    assert_one_line_error(rc, err, f"{missing}: --data: no such folder", command="train")
+    assert not (tmp_path / "r").exists() and not (tmp_path / "t").exists()
+
+
+def test_options_an_imu_only_run_on_euroc_cannot_use_are_refused(euroc_clip_dir, tmp_path, capsys):
+    base = ["run", "--data", str(euroc_clip_dir), "--mode", "imu", "--out", str(tmp_path / "r")]
+    rc, _, err = cli(capsys, *base, "--device", "bogus")
+    assert_one_line_error(rc, err, "--device 'bogus' is not a device")
+    rc, _, err = cli(capsys, *base, "--imu-timing", "configs/calibration/kitti_imu.yaml")
+    assert_one_line_error(rc, err, "--imu-timing is the KITTI IMU's timing file; a EuRoC folder's IMU rows carry")
+    assert not (tmp_path / "r").exists()
+
+
+def test_generate_max_frames_shorter_than_a_rendered_sequence_is_one_line(tmp_path, capsys):
+    rc, _, err = cli(capsys, "generate", "--config", "configs/synthetic/default_val.yaml", "--max-frames", "10",
+                     "--out", str(tmp_path / "g"))
+    assert_one_line_error(rc, err, "--max-frames 10 is 0.9 s of 0.1-s frames", "(--max-frames 11 or more)",
+                          command="generate")
+
+
+def test_fit_fusion_names_a_shipped_checkpoint_but_does_not_write_into_it(tmp_path, capsys, monkeypatch):
+    from hybrid_vio.resources import checkpoints_dir
+    monkeypatch.chdir(tmp_path)  # where no file of that name is
+    rc, _, err = cli(capsys, "fit-fusion", "--checkpoint", "ema_vio_synthetic.pt", "--val-data", str(tmp_path))
+    assert_one_line_error(rc, err, f"--checkpoint ema_vio_synthetic.pt is the shipped "
+                                   f"{checkpoints_dir() / 'ema_vio_synthetic.pt'}", "--out", command="fit-fusion")

@@ -83,7 +83,7 @@ def test_imu_twin_refuses_bad_widths_held_back_sequences_and_a_missing_folder_in
     ("train_speed", ["--data", "/nonexistent"], "/nonexistent: not a KITTI-layout folder"),
     ("train_speed", ["--data", "/nonexistent", "--steps", "5", "5"], "--steps A B needs A < B"),
     ("inertial_probe", ["--data", "/nonexistent"], "/nonexistent: no sequence 00 here"),
-    ("pipeline", ["--data", "/nonexistent"], "/nonexistent: no sequence 00 here"),
+    ("pipeline", ["--data", "/nonexistent"], "/nonexistent: no such data folder"),
     ("online_memory", ["--first", "10", "--last", "5"], "0 <= first < last, got 10 and 5"),
     ("train_memory", ["--steps", "0"], "--steps: must be at least 1, got 0"),
 ])

@@ -24,7 +24,7 @@ try:
 except ImportError:  # CI installs the test extra, which has it: there a missing rosbags is an error
     if os.environ.get("CI", "").lower() == "true":
         raise
-    pytest.skip("convert-bag needs the rosbags package (pip install 'hybrid-vio[bags]')", allow_module_level=True)
+    pytest.skip("convert-bag needs the rosbags package (pip install rosbags, or the bags extra)", allow_module_level=True)
 
 from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
@@ -494,7 +494,7 @@ def test_missing_rosbags_says_how_to_install(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "rosbags.highlevel", None)  # import fails as if not installed
     rc, out = _cli(tmp_path, tmp_path / "x.bag")
     assert rc == 2
-    _one_line_error(capsys, "rosbags", "pip install 'hybrid-vio[bags]'")
+    _one_line_error(capsys, "rosbags", "pip install rosbags", "pip install -e '.[bags]'")
 
 
 def test_not_a_bag(tmp_path, capsys):

@@ -16,7 +16,9 @@ def register(subparsers) -> None:
                     "per-group scales, correlated offsets), prints the table and stores the best one in the "
                     "checkpoint, which run, compare, demo and the fault suite then use. Refuses sequences that are "
                     "not the checkpoint's validation sequences, and blocks of sequences it did not hold out.")
-    p.add_argument("--checkpoint", required=True, help="network checkpoint (.pt)")
+    p.add_argument("--checkpoint", required=True,
+                   help="network checkpoint (.pt, or the name of a shipped one: then --out is needed, since the fit "
+                        "is written into the checkpoint)")
     p.add_argument("--val-data", required=True, help="folder holding the validation sequences")
     p.add_argument("--seqs", nargs="+", default=None,
                    help="validation sequences (default: those the checkpoint records)")
@@ -26,7 +28,7 @@ def register(subparsers) -> None:
     p.add_argument("--train-data", default=None,
                    help="with --held-out-blocks: folder holding the training sequences (default: the one recorded at "
                         "training)")
-    p.add_argument("--train-config", default=None,
+    p.add_argument("--train-config", default=None, type=user_config,
                    help="with --held-out-blocks, for a checkpoint that records no calibration hold-out (trained "
                         "before checkpoints recorded it): the train config it was trained with")
     p.add_argument("--imu-timing", default=None, type=user_config,
@@ -55,8 +57,13 @@ def run(args) -> int:
     if (args.train_data or args.train_config) and not args.held_out_blocks:
         raise HybridVioError("--train-data and --train-config go with --held-out-blocks")
     from hybrid_vio.io_utils import check_output_file
-    check_output_file(args.out or args.checkpoint)  # before the fit, which can take an hour
-    best, table = fit_checkpoint(Path(args.checkpoint), Path(args.val_data), args.seqs,
+    from hybrid_vio.resources import user_checkpoint
+    checkpoint = user_checkpoint(args.checkpoint)
+    if checkpoint != args.checkpoint and args.out is None:  # not into the installed package
+        raise HybridVioError(f"--checkpoint {args.checkpoint} is the shipped {checkpoint}: the fit is written into "
+                             "the checkpoint it fits, so name the fitted copy with --out")
+    check_output_file(args.out or checkpoint)  # before the fit, which can take an hour
+    best, table = fit_checkpoint(Path(checkpoint), Path(args.val_data), args.seqs,
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
                                  grid=GRIDS[args.grid], jobs=jobs, blocks=args.held_out_blocks,
                                  train_data=Path(args.train_data) if args.train_data else None,
@@ -66,5 +73,5 @@ def run(args) -> int:
         print(json.dumps({"best": best.to_dict(), "table": table}))
         return 0
     print(format_table(table))
-    print(f"chosen: {best.name}; written to {args.out or args.checkpoint}")
+    print(f"chosen: {best.name}; written to {args.out or checkpoint}")
     return 0

@@ -80,8 +80,16 @@ def run(args) -> int:
     ds = load_config(args.config, SyntheticDatasetConfig)
     if args.max_frames is not None:
         import dataclasses
-        seqs = tuple(dataclasses.replace(s, duration_s=min(s.duration_s, (args.max_frames - 1) *
-                                                           ds.camera.frame_period_s)) for s in ds.sequences)
+        import math
+
+        from hybrid_vio.synthetic.config import DURATION_RANGE_S
+        period_s, shortest_s = ds.camera.frame_period_s, DURATION_RANGE_S[0]
+        duration_s = (args.max_frames - 1) * period_s
+        if duration_s < shortest_s:
+            raise HybridVioError(f"--max-frames {args.max_frames} is {duration_s:g} s of {period_s:g}-s frames; a "
+                                 f"rendered sequence lasts at least {shortest_s:g} s (--max-frames "
+                                 f"{math.ceil(shortest_s / period_s - 1e-9) + 1} or more)")
+        seqs = tuple(dataclasses.replace(s, duration_s=min(s.duration_s, duration_s)) for s in ds.sequences)
         ds = dataclasses.replace(ds, sequences=seqs)
     generate_dataset(out, ds, progress=not args.no_progress, source=str(args.config), overwrite=args.overwrite,
                      jobs=args.jobs)

@@ -28,7 +28,13 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_cha
     """
     from hybrid_vio.datasets.euroc import load_euroc, sequence_name
     from hybrid_vio.datasets.kitti import load_kitti_odometry
+    data = Path(data)
+    if not data.is_dir():
+        raise HybridVioError("no such data folder", path=data)
     if is_euroc_folder(data):
+        if imu_timing:
+            raise HybridVioError("--imu-timing is the KITTI IMU's timing file; a EuRoC folder's IMU rows carry their "
+                                 "own times (leave it out)", path=data)
         name = sequence_name(data)
         if seq is not None and seq != name:  # one folder, one sequence: another name would run it again
             raise HybridVioError(f"a EuRoC folder holds one sequence, {name!r}: --seq {seq!r} names another (leave "

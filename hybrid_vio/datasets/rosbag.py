@@ -1,6 +1,6 @@
 """ROS 1 `.bag` files and ROS 2 bag folders -> the EuRoC ASL layout that `hybrid_vio.datasets.euroc.load_euroc` reads.
 
-Read with the `rosbags` library (pure Python; the optional extra `hybrid-vio[bags]`). What goes where:
+Read with the `rosbags` library (pure Python; the optional `bags` extra). What goes where:
 
     image topic      sensor_msgs/msg/Image or CompressedImage  -> mav0/cam0/data/<t_ns>.png (8-bit grey), data.csv
     IMU topic        sensor_msgs/msg/Imu                       -> mav0/imu0/data.csv: t_ns, gyro x y z [rad/s],
@@ -50,7 +50,7 @@ TF_TYPES = ("tf2_msgs/msg/TFMessage",)
 TIME_SOURCES = ("header", "receive")
 ENCODINGS = ("mono8", "8UC1", "mono16", "16UC1", "rgb8", "bgr8", "rgba8", "bgra8", "bayer_rggb8", "bayer_bggr8",
              "bayer_gbrg8", "bayer_grbg8", "yuv422", "yuv422_yuy2")
-INSTALL_HINT = "pip install 'hybrid-vio[bags]' (or: pip install rosbags)"
+INSTALL_HINT = "pip install rosbags (the project's `bags` extra: pip install -e '.[bags]' in the repository)"
 ACCEL_NORM_RANGE_M_S2 = (4.0, 20.0)  # median |accel| outside this: the driver's unit is probably not m/s^2
 
 

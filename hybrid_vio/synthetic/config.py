@@ -205,6 +205,9 @@ class MotionConfig:
         _check_range("free_tilt_deg", self.free_tilt_deg, 0.0, 60.0)
 
 
+DURATION_RANGE_S = (1.0, 3600.0)  # of a rendered sequence
+
+
 @dataclass(frozen=True)
 class SequenceConfig:
     """One synthetic sequence."""
@@ -224,7 +227,7 @@ class SequenceConfig:
         if not (len(self.name) == 2 and self.name.isdigit()):
             raise ValueError(f"name must be two digits like '00', got {self.name!r}")
         _check_range("seed", self.seed, 0, 2**31 - 1)
-        _check_range("duration_s", self.duration_s, 1.0, 3600.0)
+        _check_range("duration_s", self.duration_s, *DURATION_RANGE_S)
 
 
 @dataclass(frozen=True)
