@@ -233,7 +233,8 @@ def fit_timing(datasets: list[GyroWindowData], max_offset_rows: float = 20.0, gr
             best = (cost, offset, s, Q)
     _, offset0, s0, Q0 = best
     # Q maps nominal-frame vectors into the data frame: Q = Exp(c)^T
-    x0 = np.concatenate([[p0 / s0, offset0], Rotation.from_matrix(Q0.T).as_rotvec()])
+    # s scales the gyro angles of the nominal period onto the truth's: the period is s times the nominal one
+    x0 = np.concatenate([[p0 * s0, offset0], Rotation.from_matrix(Q0.T).as_rotvec()])
 
     def residuals(x):
         return 1e3 * np.concatenate([window_residuals(d, x[0], x[1], x[2:]).ravel() for d in datasets])
@@ -271,7 +272,9 @@ def pair_disagreement_mrad(R_world_imu: np.ndarray, gyro_rad_s: np.ndarray, timi
     (data frame, rows_per_frame per interval); timing: a `KittiImuTiming` (its clock and rotation correction).
     Pairs with a window cut off by the rows' ends are left out; K = usable pairs // stretch_pairs.
     """
-    data = make_window_data("pairs", R_world_imu, gyro_rad_s, rows_per_frame, window_frames=1)
+    margin = max(20.0, np.ceil(abs(timing.image_row_offset)) + 1.0)  # the windows the timing's offset keeps inside
+    data = make_window_data("pairs", R_world_imu, gyro_rad_s, rows_per_frame, window_frames=1,
+                            max_offset_rows=margin)
     r = window_residuals(data, timing.frame_period_s, timing.image_row_offset,
                          np.asarray(timing.rotation_correction_rad, dtype=float))
     k = len(r) // stretch_pairs

@@ -95,16 +95,24 @@ def drop_frame_burst(seq: Sequence, start_s: float, duration_s: float) -> Sequen
 
 def single_drop_frames(n: int, fraction: float, seed: int) -> np.ndarray:
     """Indices (sorted) of round(fraction * n) isolated frames out of 1..n-2, no two adjacent (frame 0 and the last
-    frame are never chosen), drawn with numpy's default_rng(seed)."""
+    frame are never chosen), drawn with numpy's default_rng(seed) one at a time. Near the most that fit, ceil((n -
+    2) / 2), a draw can leave no room for the rest before it has them all: a ValueError then says so, where the
+    drawing would go on for ever."""
     count = int(round(fraction * n))
-    if count > (n - 2) // 2:
+    if count > (n - 1) // 2:  # = ceil((n - 2) / 2): every other frame of 1..n-2
         raise ValueError(f"cannot place {count} non-adjacent dropped frames among {n} frames")
     rng = np.random.default_rng(seed)
-    chosen: set[int] = set()
+    free = np.zeros(n, bool)
+    free[1:n - 1] = True  # frames that neither are chosen nor neighbour a chosen one
+    chosen = []
     while len(chosen) < count:
+        if not free.any():
+            raise ValueError(f"seed {seed} placed {len(chosen)} of {count} non-adjacent dropped frames among {n} "
+                             "frames and left no room for the others: a lower fraction or another seed")
         k = int(rng.integers(1, n - 1))
-        if not ({k - 1, k, k + 1} & chosen):
-            chosen.add(k)
+        if free[k]:
+            chosen.append(k)
+            free[k - 1:k + 2] = False
     return np.array(sorted(chosen), dtype=int)
 
 
@@ -228,12 +236,14 @@ def duplicate_frames(seq: Sequence, frames) -> CameraStream:
 
 
 def repeat_timestamps(seq: Sequence, frames) -> CameraStream:
-    """A stuck clock: frame k of `frames` (indices >= 1) is delivered with the timestamp of frame k-1."""
+    """A stuck clock: frame k of `frames` (indices >= 1) is delivered with the timestamp delivered with frame k-1 (so
+    in a run of stuck frames every one repeats the time before the run)."""
     frames = np.asarray(frames, dtype=int).reshape(-1)
     if frames.size and frames.min() < 1:
         raise ValueError("frame 0 has no previous timestamp to repeat")
     t = seq.cam_t_s.copy()
-    t[frames] = seq.cam_t_s[frames - 1]
+    for k in np.unique(frames):  # in order: a stuck frame after a stuck one repeats what that one was given
+        t[k] = t[k - 1]
     return CameraStream(seq, t, np.arange(len(seq)))
 
 

@@ -125,15 +125,17 @@ def linearly_filled_rows(rows: np.ndarray, rows_per_block: int) -> np.ndarray:
 
 def intervals_touching(row_t_s: np.ndarray, flagged: np.ndarray, cam_t_s: np.ndarray) -> np.ndarray:
     """(N-1,) bool: frame intervals [t_k, t_k+1] of cam_t_s (N,) that use a flagged row: one timed inside it, or
-    one of the two rows bracketing it (preintegration and resampling interpolate from those). row_t_s (R,)
-    increasing, flagged (R,) bool."""
+    one of the two rows bracketing it, the last at or before t_k and the first at or after t_k+1 (preintegration
+    and resampling interpolate from those, as `graph.imu.ImuBuffer.segments` does). row_t_s (R,) increasing,
+    flagged (R,) bool."""
     row_t_s, cam_t_s = np.asarray(row_t_s, float), np.asarray(cam_t_s, float)
     flagged = np.asarray(flagged, bool)
     out = np.zeros(max(len(cam_t_s) - 1, 0), bool)
     if not flagged.any() or not len(out):
         return out
-    lo = np.searchsorted(row_t_s, cam_t_s[:-1], side="left") - 1    # the row before the first one at/after t_k
-    hi = np.searchsorted(row_t_s, cam_t_s[1:], side="right")        # the row after the last one at/before t_k+1
+    # the last row at or before t_k and the first at or after t_k+1 (a row at t_k itself is its own bracket)
+    lo = np.searchsorted(row_t_s, cam_t_s[:-1], side="right") - 1
+    hi = np.searchsorted(row_t_s, cam_t_s[1:], side="left")
     lo, hi = np.clip(lo, 0, len(row_t_s) - 1), np.clip(hi, 0, len(row_t_s) - 1)
     count = np.concatenate([[0], np.cumsum(flagged)])
     return (count[hi + 1] - count[lo]) > 0

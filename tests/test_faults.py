@@ -97,6 +97,14 @@ def test_single_drops_are_isolated_and_seeded():
     assert not np.array_equal(a, F.single_drop_frames(500, 0.05, seed=4))
 
 
+def test_single_drops_near_the_most_that_fit_end_instead_of_drawing_for_ever():
+    np.testing.assert_array_equal(F.single_drop_frames(5, 0.4, seed=0), [1, 3])  # every other frame of 1..3
+    with pytest.raises(ValueError, match="cannot place 3 non-adjacent"):
+        F.single_drop_frames(5, 0.6, seed=0)
+    with pytest.raises(ValueError, match="seed 8 placed 2 of 3 non-adjacent dropped frames among 8 frames and left no"):
+        F.single_drop_frames(8, 0.375, seed=8)  # {2, 5} leaves no free frame for a third
+
+
 def test_blackout_and_overexposure_change_only_the_stretch(seq):
     black = F.blackout(seq, 1.0, 0.5)
     bright = F.overexpose(seq, 1.0, 0.5, gain=4.0)
@@ -207,6 +215,13 @@ def test_a_stuck_clock_drops_the_frame_and_merges_its_intervals(seq, warnings):
     valid = dict(zip(zip(kept[:-1], kept[1:]), out.imu_interval_valid))
     assert valid[(11, 13)] and not valid[(30, 32)]
     assert sum(not v for v in valid.values()) == 1
+
+
+def test_a_clock_stuck_over_adjacent_frames_repeats_the_time_before_them(seq, warnings):
+    out = F.sanitize_camera_stream(F.repeat_timestamps(seq, [20, 21]))
+    kept = [k for k in range(N) if k not in (20, 21)]  # both dropped: none keeps a time that is not its own
+    np.testing.assert_array_equal(out.cam_t_s, seq.cam_t_s[kept])
+    np.testing.assert_array_equal(out.gt.poses, seq.gt.poses[kept])
 
 
 def test_non_finite_camera_stamps_are_dropped(seq, warnings):

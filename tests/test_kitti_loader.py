@@ -32,8 +32,8 @@ def test_real_kitti_sequence_without_images(kitti_dir):
 
 
 def brute_force_upsampled(rows, row_t, cam_t):
-    """Intervals using a row (inside, or bracketing the interval) of a 10-row block whose inner rows equal the
-    straight line between its end rows (to 1e-9)."""
+    """Intervals using a row (inside, or bracketing the interval: the last at or before its start, the first at or
+    after its end) of a 10-row block whose inner rows equal the straight line between its end rows (to 1e-9)."""
     filled = np.zeros(len(rows), bool)
     for b in range((len(rows) - 1) // 10):
         line = rows[10 * b] + (rows[10 * b + 10] - rows[10 * b]) * (np.arange(11) / 10)[:, None]
@@ -41,8 +41,10 @@ def brute_force_upsampled(rows, row_t, cam_t):
             filled[10 * b + 1:10 * b + 10] = True
     out = []
     for a, b in zip(cam_t[:-1], cam_t[1:]):
-        inside = np.flatnonzero((row_t >= a) & (row_t <= b))
-        out.append(bool(filled[max(inside[0] - 1, 0):min(inside[-1] + 2, len(rows))].any()))
+        before, after = np.flatnonzero(row_t <= a), np.flatnonzero(row_t >= b)
+        first = before[-1] if len(before) else 0
+        last = after[0] if len(after) else len(rows) - 1
+        out.append(bool(filled[first:last + 1].any()))
     return np.array(out)
 
 
@@ -174,11 +176,11 @@ def test_timing_file_round_trip_and_validation(tmp_path):
         load_imu_timing(path)
 
 
-@pytest.mark.parametrize("imu_source, flagged", [("real", [1, 2]), ("simulated", [])])
+@pytest.mark.parametrize("imu_source, flagged", [("real", [2]), ("simulated", [])])
 def test_upsampled_rows_of_a_real_imu_file_are_marked(tmp_path, imu_source, flagged):
-    """Block 2 (rows 20..30) filled by linear interpolation: in a real IMU file intervals 1-3 use its inner rows or
-    bracket them (nominal timing: interval k is rows 10 k .. 10 k + 10, and the rows around it), in a simulated one
-    nothing is flagged (the generator never upsamples)."""
+    """Block 2 (rows 20..30) filled by linear interpolation: in a real IMU file interval 2 uses its inner rows
+    (nominal timing: interval k is rows 10 k .. 10 k + 10, its end rows on the frame times bracket it), in a
+    simulated one nothing is flagged (the generator never upsamples)."""
     cam_t, poses, imu_rows, calib, _ = small_sequence()
     imu_rows[21:30] = imu_rows[20] + (imu_rows[30] - imu_rows[20]) * (np.arange(1, 10) / 10.0)[:, None]
     write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
@@ -186,7 +188,7 @@ def test_upsampled_rows_of_a_real_imu_file_are_marked(tmp_path, imu_source, flag
     seq = load_kitti_odometry(tmp_path, "00")
     expected = brute_force_upsampled(imu_rows, seq.imu.t_s, seq.cam_t_s) if imu_source == "real" else np.zeros(5, bool)
     np.testing.assert_array_equal(seq.imu_interval_upsampled, expected)
-    assert np.flatnonzero(expected).tolist() == ([1, 2, 3] if imu_source == "real" else [])
+    assert np.flatnonzero(expected).tolist() == flagged
     np.testing.assert_array_equal(seq.imu_interval_valid, ~expected)
     assert len(seq.imu) == len(imu_rows)  # the samples stay: the network can still read them
 

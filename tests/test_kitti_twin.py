@@ -83,16 +83,21 @@ def test_the_twin_disagrees_with_the_ground_truth_as_much_as_the_real_gyro_does(
     assert np.all(unsmoothed[:2] < 0.4 * real[:2])
 
 
-def test_a_constant_turn_reads_a_constant_gyro_up_to_the_last_row():
+@pytest.mark.parametrize("row_offset", [None, -3.0])  # the shipped timing (rows start before image 0), rows after the last
+def test_a_constant_turn_reads_a_constant_gyro_up_to_the_last_row(row_offset):
     """Noise-free twin along a constant-rate turn: both smoothings run over poses extrapolated past the ends, so the
     gyro reads the same rate in every row, the last ones included (with 'nearest' edges the last frames were pulled
-    back by about a sixth of a frame's rotation)."""
+    back by about a sixth of a frame's rotation); a negative image_row_offset puts the last rows after the last
+    image, where the motion is extrapolated too."""
+    import dataclasses
     from hybrid_vio.conventions import se3_exp
     from hybrid_vio.synthetic.config import ImuConfig
     quiet = ImuConfig().without_errors()
     twist = np.array([0.0, 0.15, 0.0, 0.0, 0.0, 1.0])  # per frame, [rotation, translation] in camera axes: yaw 0.15 rad, forward 1 m
     poses = np.array([se3_exp(k * twist) for k in range(30)])
     timing, _ = resolve_kitti_timing(None)
+    if row_offset is not None:
+        timing = dataclasses.replace(timing, image_row_offset=row_offset)
     imu, _ = simulate_kitti_imu(poses, kitti_calibration("07").T_cam_imu, timing, quiet, np.random.default_rng(0))
     rate = np.linalg.norm(imu.gyro_rad_s, axis=1)
     np.testing.assert_allclose(rate, 0.15 / timing.frame_period_s, rtol=1e-6)
@@ -104,3 +109,24 @@ def test_the_smoothing_width_must_be_finite_and_not_negative():
     for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="sigma_frames"):
             smooth_rotations(R, bad)
+
+
+def test_the_twin_refuses_sources_and_timings_it_would_not_honour(tmp_path, kitti_dir):
+    """A folder whose sequence has its own calib.yaml (prepare-kitti's output: rows at its frame times, gaps in
+    frame_valid) and a timing whose rows follow the frame times or come 5 to a frame: refused before any output."""
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.synthetic.generate import generate_kitti_motion
+    prepared = tmp_path / "prepared"
+    (prepared / "poses").mkdir(parents=True)
+    (prepared / "poses" / "07.txt").symlink_to(kitti_dir / "poses" / "07.txt")
+    (prepared / "sequences" / "07").mkdir(parents=True)
+    (prepared / "sequences" / "07" / "calib.yaml").write_text("{}\n")
+    with pytest.raises(HybridVioError, match="has its own calib.yaml"):
+        generate_kitti_motion(prepared, ["07"], tmp_path / "out1", max_frames=5, progress=False)
+    for text in ("rows_follow_frame_times: true\n", "rows_per_frame: 5\n"):
+        timing = tmp_path / "timing.yaml"
+        timing.write_text("frame_period_s: 0.1\n" + text)
+        with pytest.raises(HybridVioError, match="the twin reads and writes 10 rows per frame"):
+            generate_kitti_motion(kitti_dir, ["07"], tmp_path / "out2", calib_file=timing, max_frames=5,
+                                  progress=False)
+    assert not (tmp_path / "out1").exists() and not (tmp_path / "out2").exists()

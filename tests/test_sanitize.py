@@ -106,3 +106,13 @@ def test_intervals_touching_flagged_rows_include_the_bracketing_rows():
     out = S.intervals_touching(row_t, flagged, cam_t)
     np.testing.assert_array_equal(out, brute)
     assert np.flatnonzero(out).tolist() == [4, 5]
+
+
+def test_a_row_on_a_frame_time_brackets_the_interval_itself():
+    """Nominal KITTI timing puts row 10 k on image k: a hole filled inside interval 1 (rows 11..19 flagged, 10 and
+    20 measured) touches interval 1 only, not its neighbours, whose brackets are rows 10 and 20."""
+    row_t = np.arange(101) * 0.01
+    flagged = np.zeros(101, bool)
+    flagged[11:20] = True
+    out = S.intervals_touching(row_t, flagged, 0.1 * np.arange(11))
+    assert np.flatnonzero(out).tolist() == [1]

@@ -145,3 +145,24 @@ def test_box_faces_point_outwards_and_close_the_box():
     d = np.abs(((face_centres - centre) * r.normal).sum(1))
     assert np.allclose(sorted(d), [1.0, 1.0, 1.5, 2.0, 2.0])
     assert np.allclose(sorted(r.size.prod(1)), [2 * 3, 2 * 3, 4 * 2, 4 * 3, 4 * 3])
+
+
+def test_texture_lookups_at_more_points_than_opencv_takes_in_one_row():
+    """A 640 x 480 frame's sky holds over 32,767 pixels, more than one row of cv2.remap may: the lookup goes in
+    rows, and agrees with scipy's bilinear interpolation (cv2 rounds the weights to 1/32)."""
+    from scipy.ndimage import map_coordinates
+    from hybrid_vio.synthetic.render import _remap_points
+    rng = np.random.default_rng(0)
+    image = rng.random((64, 128)).astype(np.float32)
+    mu = rng.uniform(0.0, 127.0, 70_001).astype(np.float32)
+    mv = rng.uniform(0.0, 63.0, 70_001).astype(np.float32)
+    got = _remap_points(image, mu, mv)
+    want = map_coordinates(image, [mv, mu], order=1, mode="grid-wrap")
+    assert got.shape == (70_001,)
+    assert np.abs(got - want).max() < 0.04 and np.median(np.abs(got - want)) < 0.01
+
+
+def test_a_renderer_refuses_a_camera_with_distortion():
+    cam = CameraIntrinsics(50.0, 50.0, 31.5, 15.5, 64, 32, (0.1, 0.01, 0.0, 0.0), "radial-tangential")
+    with pytest.raises(ValueError, match="pinhole camera; this one has radial-tangential distortion"):
+        Renderer(build_world(np.zeros((2, 3)), WorldConfig(), np.random.default_rng(0)), cam)

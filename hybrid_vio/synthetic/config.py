@@ -42,7 +42,8 @@ class CameraConfig:
         _check_range("width", self.width, 16, 4096)
         _check_range("height", self.height, 16, 4096)
         _check_range("hfov_deg", self.hfov_deg, 10.0, 150.0)
-        _check_range("frame_period_s", self.frame_period_s, 0.005, 2.0)
+        # from 0.01 s: the sequences are written in the KITTI layout, whose IMU timing takes no shorter frame
+        _check_range("frame_period_s", self.frame_period_s, 0.01, 2.0)
         _check_range("camera_height_m", self.camera_height_m, 0.2, 5.0)
 
 
@@ -318,7 +319,9 @@ class KittiMotionConfig:
     """Rendering along real KITTI ground-truth trajectories (`hybrid-vio generate --kitti-motion`)."""
 
     camera: CameraConfig = field(default_factory=CameraConfig)
-    """Image size (the intrinsics are KITTI camera 0's, scaled to it; hfov_deg and extrinsic are not used)."""
+    """Image size and colour (the intrinsics are KITTI camera 0's, scaled to it; hfov_deg, extrinsic,
+    frame_period_s and camera_height_m are not used: the extrinsic and camera height are KITTI's, the frame times
+    the IMU timing file's)."""
     imu: ImuConfig = field(default_factory=kitti_oxts_imu)
     """The simulated IMU, for sequences without a real IMU file (default: like KITTI's OXTS, kitti_oxts_imu)."""
     world: WorldConfig = field(default_factory=WorldConfig)

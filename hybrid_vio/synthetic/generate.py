@@ -190,8 +190,8 @@ def generate_dataset(root: str | Path, ds: SyntheticDatasetConfig, progress: boo
     """Write every sequence of ds under root, then root/generation.json; returns the per-sequence summaries.
 
     Sequences that exist under root already are an error unless overwrite (see `prepare_output`). With jobs > 1 the
-    sequences are rendered in that many processes; every sequence draws only from its own seed, so the files are
-    the same as with one process."""
+    sequences are rendered in that many processes; every sequence draws only from its own seed, so the files hold
+    the same data as with one process (imu/NN.mat's header and generation.json carry the time they were written)."""
     root = Path(root)
     prepare_output(root, [s.name for s in ds.sequences], overwrite)
     if jobs > 1 and len(ds.sequences) > 1:
@@ -246,6 +246,22 @@ def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming,
     return load_imu_timing(path), str(path)
 
 
+def _check_twin_inputs(kitti_root: Path, seqs, timing: KittiImuTiming, timing_from: str) -> None:
+    """What the twin can take, refused before any work otherwise: the public KITTI layout, whose IMU files hold
+    ROWS_PER_FRAME rows per frame on the IMU's own clock (timed by the calibration file), not a folder whose
+    sequences carry their own timing and gaps (prepare-kitti's output, or generate's)."""
+    if timing.rows_per_frame != ROWS_PER_FRAME or timing.rows_follow_frame_times:
+        raise HybridVioError(f"the IMU timing of {timing_from} has rows_per_frame {timing.rows_per_frame} and "
+                             f"rows_follow_frame_times {timing.rows_follow_frame_times}; the twin reads and writes "
+                             f"{ROWS_PER_FRAME} rows per frame on the IMU's own clock")
+    for seq in seqs:
+        calib = kitti_root / "sequences" / seq / "calib.yaml"
+        if calib.is_file():
+            raise HybridVioError("this sequence has its own calib.yaml (prepare-kitti's or generate's output: IMU "
+                                 "rows at its frame times, gaps in frame_valid), which the twin would not honour; "
+                                 "give --kitti-motion the public KITTI layout (poses/NN.txt, imu/NN.mat)", path=calib)
+
+
 def world_name(seq: str, world: int) -> str:
     """The sequence name of world `world` of KITTI sequence `seq` ('07' for world 0, '07_w2' for world 2)."""
     return seq if world == 0 else f"{seq}_w{world}"
@@ -284,14 +300,15 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
     kitti_root holds poses/NN.txt; imu_dir (default kitti_root/imu) holds NN.mat; max_frames cuts each sequence
     (tests). worlds: each trajectory is rendered in that many worlds (`world_name`: NN, NN_w1, ...; world 0 is
     the configured one, the others drawn by `world_conditions`), each with the same motion and IMU. jobs: render
-    in that many processes (the files do not depend on it). Writes out/{poses,imu,sequences}/... and
+    in that many processes (the files' data do not depend on it). Writes out/{poses,imu,sequences}/... and
     out/generation.json (entries of other sequences already there are kept); returns the summaries.
     """
     kitti_root = Path(kitti_root)
     imu_dir = Path(imu_dir) if imu_dir is not None else kitti_root / "imu"
     items = [(seq, w) for seq in seqs for w in range(worlds)]
-    prepare_output(out, [world_name(seq, w) for seq, w in items], overwrite)
     timing, timing_from = resolve_kitti_timing(calib_file)
+    _check_twin_inputs(kitti_root, seqs, timing, timing_from)
+    prepare_output(out, [world_name(seq, w) for seq, w in items], overwrite)
     logger.info(f"KITTI IMU timing from {timing_from}: frame period {timing.frame_period_s:.6f} s, image k at row "
                 f"10 k + {timing.image_row_offset:.3f}, rotation correction "
                 f"{np.round(np.array(timing.rotation_correction_rad) * 1e3, 2).tolist()} mrad")
@@ -419,14 +436,17 @@ def simulate_kitti_imu(poses_T_world_cam: np.ndarray, T_cam_imu: np.ndarray, tim
     T_cam_imu_data = T_cam_imu @ make_transform(so3_exp(np.array(timing.rotation_correction_rad)), np.zeros(3))
     row_t = (np.arange((n - 1) * ROWS_PER_FRAME + 1) - timing.image_row_offset) * (period / ROWS_PER_FRAME)
     body = _imu_body_motion(t_s, T_RENDER_KITTI @ poses_T_world_cam @ T_cam_imu_data, row_t[0],
-                            rotation_smoothing_frames)
+                            rotation_smoothing_frames, t_last_s=row_t[-1])
     g_render = np.array([0.0, 0.0, -imu.gravity_m_s2])
     return simulate_imu(body, row_t, g_render, imu, rng), R_RENDER_KITTI.T @ g_render
 
 
-def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float, rotation_smoothing_frames: float):
+def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float, rotation_smoothing_frames: float,
+                     t_last_s: float | None = None):
     """The motion a simulated IMU follows through ground-truth body poses (K, 4, 4) at t_s, from t_first_s <= t_s[0]
-    (IMU rows before the first image: the first frame interval's motion repeated backwards).
+    (IMU rows before the first image: the first frame interval's motion repeated backwards) to t_last_s (default
+    t_s[-1]; rows after the last image, as a negative image_row_offset puts them, the last interval's motion
+    repeated forwards).
 
     KITTI's 10 Hz ground truth jitters from frame to frame, and a real IMU does not read that jitter, so the poses
     are smoothed first (both widths matched the real IMU of the training sequences: docs/experiments.md):
@@ -440,12 +460,13 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     """
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
+    ahead = 0 if t_last_s is None else max(0, int(np.ceil((t_last_s - t_s[-1]) / period)))
     # both filters' radius of extrapolated poses at each end, so that neither sees an edge inside the rows
     edge = _gaussian_radius(max(GT_POSITION_SMOOTHING_FRAMES, rotation_smoothing_frames))
-    T = _extrapolate(np.array(T_world_body, dtype=float), back + edge, edge)
+    T = _extrapolate(np.array(T_world_body, dtype=float), back + edge, ahead + edge)
     T[:, :3, 3] = gaussian_filter1d(T[:, :3, 3], GT_POSITION_SMOOTHING_FRAMES, axis=0, mode="nearest")
     T[:, :3, :3] = smooth_rotations(T[:, :3, :3], rotation_smoothing_frames)
-    return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s)), T[edge:len(T) - edge])
+    return trajectory_motion(t_s[0] + period * np.arange(-back, len(t_s) + ahead), T[edge:len(T) - edge])
 
 
 def _extrapolate(T: np.ndarray, before: int, after: int) -> np.ndarray:

@@ -112,8 +112,25 @@ def scale_intrinsics(cam: CameraIntrinsics, width: int, height: int) -> CameraIn
                             width, height, cam.distortion, cam.distortion_model)
 
 
+REMAP_MAX_COLUMNS = 32_000  # cv2.remap's maps must be narrower than SHRT_MAX (32,767) columns
+
+
+def _remap_points(image: np.ndarray, mu: np.ndarray, mv: np.ndarray) -> np.ndarray:
+    """cv2.remap of image at the points (mu, mv) (M,) (bilinear, wrapping): (M,), in rows of REMAP_MAX_COLUMNS
+    (a single row of a large image's sky pixels would pass OpenCV's limit)."""
+    n = len(mu)
+    if n == 0:
+        return np.zeros(0, F32)
+    cols = min(n, REMAP_MAX_COLUMNS)
+    rows = -(-n // cols)
+    pad = rows * cols - n
+    mu_map = np.pad(mu, (0, pad)).reshape(rows, cols)
+    mv_map = np.pad(mv, (0, pad)).reshape(rows, cols)
+    return cv2.remap(image, mu_map, mv_map, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1)[:n]
+
+
 class Renderer:
-    """Renders `world` through camera `cam` (CameraIntrinsics, no distortion).
+    """Renders `world` through camera `cam` (CameraIntrinsics, no distortion: a pinhole camera).
 
     light: a key of LIGHTING; wet: mirror reflections on the ground; texture_contrast scales every texture's
     deviation from its mean (low-texture scenes); max_range_m: farthest surface drawn.
@@ -122,6 +139,8 @@ class Renderer:
     def __init__(self, world: World, cam: CameraIntrinsics, light: str = "day", wet: bool = False,
                  wet_reflectivity: float = 0.7, texture_contrast: float = 1.0, max_range_m: float = 150.0,
                  sun_azimuth_rad: float = 0.8):
+        if cam.distortion:  # the images would be undistorted while their calibration says otherwise
+            raise ValueError(f"the renderer draws a pinhole camera; this one has {cam.distortion_model} distortion")
         self.world = world
         self.cam = cam
         self.light = LIGHTING[light]
@@ -280,10 +299,9 @@ class Renderer:
         L = self.light
         base = L.sky_horizon + (L.sky_zenith - L.sky_horizon) * np.sqrt(el)
         h, w = self._sky.shape
-        mu = ((az * (0.5 / np.pi)) % 1.0 * w).astype(F32).reshape(1, -1)
-        mv = (np.arcsin(el) * (2.0 / np.pi) * (h - 1)).astype(F32).reshape(1, -1)
-        clouds = cv2.remap(self._sky, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1)
-        return (base + L.cloud_contrast * clouds).astype(F32)
+        mu = ((az * (0.5 / np.pi)) % 1.0 * w).astype(F32)
+        mv = (np.arcsin(el) * (2.0 / np.pi) * (h - 1)).astype(F32)
+        return (base + L.cloud_contrast * _remap_points(self._sky, mu, mv)).astype(F32)
 
     # ------------------------------------------------------------ frame
     def render(self, T_world_cam: np.ndarray) -> np.ndarray:
