@@ -16,7 +16,8 @@ A real gyro bias b becomes -b under reversal and the Earth's rate is ignored: bo
 samples carry at the rates of a car. So does any delay of the IMU against the camera (a causal filter's lag, a
 residual time offset): a reversed window reads like an IMU that leads by as much, off by about 2 x delay x the
 rate of change of the signal. The KITTI IMU timing is calibrated (`hybrid-vio calibrate`), so what remains is
-the calibration's error. Reversing twice gives the window back exactly.
+the calibration's error. Reversing twice gives the images and IMU back exactly and the targets to float32
+rounding (each is inverted as a matrix and back).
 
 Photometric (`photometric`): a camera response (gamma, the same for every frame of the window), read noise and a
 slight defocus blur. The network standardises each image (zero mean, unit variance), so gain and offset changes
