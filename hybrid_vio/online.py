@@ -51,6 +51,7 @@ import numpy as np
 
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.sanitize import imu_gap_threshold_s
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +162,10 @@ def pair_imu(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, t0: float, t1
                     + [np.interp(t, t_s, gyro[:, i]) for i in range(3)], axis=1)
 
 
+FRAME_SPACING_HISTORY = 50
+MIN_FRAME_SPACINGS = 5
+
+
 class NetworkFrontEnd:
     """The network between frames: per frame, its grey image resized for the network (or None: a dropped,
     unreadable or blinded frame); per pair (previous frame, this frame) with both images, IMU samples covering it
@@ -169,7 +174,10 @@ class NetworkFrontEnd:
 
     content_check: frames failing `pipeline.image_has_content` count as dropped (counted in `blinded`).
     imu_gap_s: with a value, a pair whose IMU has a gap longer than that (`graph.imu.max_gap`, the graph's rule)
-    gets no measurement; None: only the caller's imu_valid flag counts."""
+    gets no measurement; None: only the caller's imu_valid flag counts.
+    A pair that spans more than the IMU-gap rule's 2.5 frame periods (the median spacing of the last
+    FRAME_SPACING_HISTORY frames, once there are MIN_FRAME_SPACINGS) gets none either: the camera missed frames
+    without saying so, and the network was never shown pairs that far apart (`skipped_long_pairs` counts them)."""
 
     def __init__(self, net, content_check: bool = True, imu_gap_s: float | None = None, color_order: str = "rgb"):
         from hybrid_vio.inference import StreamingPredictor
@@ -179,7 +187,9 @@ class NetworkFrontEnd:
         self.channels = v.image_channels
         self.content_check, self.imu_gap_s, self.color_order = content_check, imu_gap_s, color_order
         self.blinded = 0
+        self.skipped_long_pairs = 0
         self.previous: tuple[float, np.ndarray | None] | None = None
+        self._spacings: deque[float] = deque(maxlen=FRAME_SPACING_HISTORY)
 
     def prepare(self, image: np.ndarray | None) -> np.ndarray | None:
         """uint8 (height, width) grey or (height, width, 3) RGB, as the network takes it, or None (no image, or no
@@ -196,8 +206,19 @@ class NetworkFrontEnd:
 
     def skip(self, t_s: float) -> None:
         """A frame without image at t_s: no pair spans it."""
+        if self.previous is not None:
+            self._spacing_ok(float(t_s) - self.previous[0])
         self.previous = (float(t_s), None)
         self.predictor.reset()
+
+    def _spacing_ok(self, spacing_s: float) -> bool:
+        """Whether a pair this long is within the frames' usual spacing (see the class docstring); the spacing
+        joins the history either way, so that a camera whose rate changes for good is followed."""
+        spacings = self._spacings
+        ok = len(spacings) < MIN_FRAME_SPACINGS or \
+            spacing_s <= imu_gap_threshold_s(float(np.median(spacings)))
+        spacings.append(spacing_s)
+        return ok
 
     def measure(self, t_s: float, prepared: np.ndarray | None, imu, imu_valid: bool = True):
         """(pose6 (6,), variance (6,)) of T_c(prev)_c(this), or None. imu: (t_s (M,), accel (M, 3), gyro (M, 3))
@@ -208,6 +229,9 @@ class NetworkFrontEnd:
             and imu is not None and len(imu[0]) > 0
         if usable and self.imu_gap_s is not None:
             usable = max_gap(imu[0], previous[0], t_s, self.imu_gap_s) == 0.0
+        if previous is not None and not self._spacing_ok(float(t_s) - previous[0]):
+            usable = False
+            self.skipped_long_pairs += 1
         if not usable:
             self.predictor.reset()
             return None
@@ -405,7 +429,6 @@ class OnlineVio:
     def _apply_gap_rule(self, period_s: float) -> None:
         import dataclasses
 
-        from hybrid_vio.sanitize import imu_gap_threshold_s
         self.config = dataclasses.replace(self.config, imu_gap_s=imu_gap_threshold_s(period_s))
         if self._front is not None:
             self._front.imu_gap_s = self.config.imu_gap_s

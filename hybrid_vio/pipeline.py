@@ -187,6 +187,11 @@ class NetworkSource:
         """Frames refused as black, saturated or featureless."""
         return self.front.blinded
 
+    @property
+    def skipped_long_pairs(self) -> int:
+        """Pairs not given to the network because they span frames the camera missed (`NetworkFrontEnd`)."""
+        return self.front.skipped_long_pairs
+
     def _image(self, k: int):
         if self.seq.images is None:
             return None
@@ -333,6 +338,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
              "frames_without_content": int(getattr(source, "blinded", 0)),
+             "pairs_across_missed_frames": int(getattr(source, "skipped_long_pairs", 0)),
              "init": {"requested": init if isinstance(init, str) else "known", "used": vio.init_used,
                       "how": vio.init_message,
                       "frames_before_start": first}}

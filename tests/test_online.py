@@ -186,6 +186,24 @@ def test_images_of_any_size_and_kind_reach_the_network_as_the_loaders(seq, net):
         camera_image(np.zeros((4, 4, 2), np.uint8))
 
 
+def test_a_pair_across_frames_the_camera_missed_gets_no_measurement(seq, net):
+    """Frames every 0.1 s, then frames 20-29 missing without a word (the EuRoC clip has such a cut): the pair that
+    spans the hole is not given to the network; the pairs before and after it are, and the window restarts."""
+    front = NetworkFrontEnd(net)
+    imu = (seq.imu.t_s, seq.imu.accel_m_s2, seq.imu.gyro_rad_s)
+    kept = [k for k in range(40) if not 20 <= k < 30]
+    got = {k: front.measure(seq.cam_t_s[k], front.prepare(seq.images.read(k)), imu) for k in kept}
+    missing = [k for k, m in got.items() if m is None]
+    assert missing == [0, 30] and front.skipped_long_pairs == 1  # the first frame has no pair; 19 -> 30 spans 1.1 s
+    # a camera whose rate drops for good (0.1 -> 0.3 s) is followed once its new spacing is half the history
+    again = NetworkFrontEnd(net)
+    times = [0.1 * k for k in range(10)] + [0.9 + 0.3 * j for j in range(1, 21)]
+    skipped = [again.measure(t, again.prepare(seq.images.read(k % len(seq))), imu) is None
+               for k, t in enumerate(times)]
+    assert skipped[0] and not any(skipped[1:10])
+    assert all(skipped[10:19]) and not any(skipped[19:]) and again.skipped_long_pairs == 9
+
+
 class _Drive:
     """A constant-twist drive with exact IMU (gtsam's scenario) and exact relative camera poses."""
 
