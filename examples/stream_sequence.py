@@ -34,17 +34,25 @@ def sensor_stream(seq, latency_s: float):
 
 def stream(seq, vio: OnlineVio, latency_s: float = 0.02) -> None:
     """Push every event of `sensor_stream` into vio, then finalize it. An image that cannot be read, or that vio
-    refuses, is a dropped frame (pushed as None), as a driver's lost frame would be, and as `hybrid-vio run` takes
-    it."""
+    refuses (its time left free), is a lost frame (pushed as None), as a driver's would be and as `hybrid-vio run`
+    takes it; any other refusal (a still start asked for on a moving start) ends the stream."""
     imu = seq.imu
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
             vio.push_imu(imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
             continue
         try:
-            vio.push_image(seq.cam_t_s[i], seq.images.read(i) if seq.images.has(i) else None)
+            image = seq.images.read(i) if seq.images.has(i) else None
         except HybridVioError as err:
-            print(f"stream_sequence: frame {i} dropped: {err}", file=sys.stderr)
+            print(f"stream_sequence: frame {i} unreadable, pushed as lost: {err}", file=sys.stderr)
+            image = None
+        taken = vio.counts["frames"]
+        try:
+            vio.push_image(seq.cam_t_s[i], image)
+        except HybridVioError as err:
+            if vio.counts["frames"] != taken:  # the frame was taken: a refusal of the stream (its start), not of it
+                raise
+            print(f"stream_sequence: frame {i} refused, pushed as lost: {err}", file=sys.stderr)
             vio.push_image(seq.cam_t_s[i], None)
     vio.finalize()
 

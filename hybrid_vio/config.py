@@ -25,19 +25,26 @@ SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser 
 
 
 class _StrictLoader(SAFE_LOADER):
-    """The safe loader, refusing a key given twice in one mapping (YAML would keep the last one silently)."""
+    """The safe loader, refusing a key written twice in one mapping (YAML would keep the last one silently).
 
-    def construct_mapping(self, node, deep=False):
-        seen = set()
-        for key_node, _ in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<' merges may override: that is what they are for
-                continue
-            key = self.construct_object(key_node, deep=True)
-            if isinstance(key, typing.Hashable) and key in seen:
-                raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
-                                                        key_node.start_mark)
-            seen.add(key)
-        return super().construct_mapping(node, deep)
+    The check runs where the safe constructor flattens a mapping's '<<' merges, before they are spliced in (a merge
+    may override: that is what it is for), once per mapping node: flattening rewrites a node in place, and an
+    alias of it is flattened again."""
+
+    def flatten_mapping(self, node):
+        checked = self.__dict__.setdefault("_checked_nodes", set())
+        if id(node) not in checked:
+            checked.add(id(node))
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, typing.Hashable) and key in seen:
+                    raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
+                                                            key_node.start_mark)
+                seen.add(key)
+        super().flatten_mapping(node)
 
 
 def load_yaml_mapping(path: str | Path) -> dict:

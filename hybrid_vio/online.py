@@ -299,12 +299,11 @@ class OnlineVio:
         from hybrid_vio.sequence import GRAVITY_M_S2
         self.gravity_m_s2 = _number(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2, "gravity_m_s2")
         _earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
-        if imu_period_s is not None and not _number(imu_period_s, "imu_period_s") > 0:
-            raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
-        if isinstance(max_pending_frames, bool) or not isinstance(max_pending_frames, (int, np.integer)) \
-                or max_pending_frames < 1:
-            raise HybridVioError(f"max_pending_frames must be a whole number >= 1 (frames that wait for their IMU),"
-                                 f" got {max_pending_frames!r}")
+        if imu_period_s is not None:
+            period = _number(imu_period_s, "imu_period_s")
+            if not (np.isfinite(period) and period > 0):
+                raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
+        max_pending_frames = _whole_number(max_pending_frames, "max_pending_frames (frames that wait for their IMU)")
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
@@ -321,7 +320,7 @@ class OnlineVio:
         self.history: list[VioEstimate] | None = [] if history else None
         self._smoothed: list[VioEstimate] | None = [] if smoothed else None
         self._on_estimate, self._on_smoothed = on_estimate, on_smoothed
-        self.max_pending_frames = int(max_pending_frames)
+        self.max_pending_frames = max_pending_frames
         # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
         self._gap_from_rate = not _is_config_object(graph_config)
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
@@ -388,7 +387,7 @@ class OnlineVio:
         else:
             prepared = None
             if image is not None:
-                camera_image(image, "rgb")  # refuses what is not an image, as with a network
+                _check_image_kind(image)  # not read without a network, but still an image or None
         previous_t = self._take_frame_time(t)
         return self._push(_Frame(t, prepared, None, False, bool(imu_valid), previous_t))
 
@@ -806,6 +805,29 @@ def _number(value, what: str) -> float:
         return float(np.asarray(value, dtype=float).reshape(()))
     except (TypeError, ValueError):
         raise HybridVioError(f"{what} must be a number, got {value!r}") from None
+
+
+def _whole_number(value, what: str, least: int = 1) -> int:
+    """int(value) for a whole number >= least (an int, a numpy integer or 0-d array, or an integral float)."""
+    try:
+        if isinstance(value, (bool, str, bytes)):
+            raise TypeError
+        number = int(value)
+        if number != value or number < least:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise HybridVioError(f"{what} must be a whole number >= {least}, got {value!r}") from None
+    return number
+
+
+def _check_image_kind(image) -> None:
+    """What `camera_image` checks of an image's shape and dtype, without converting it (IMU-only mode)."""
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1 or \
+            (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    if image.dtype not in (np.uint8, np.uint16) and not np.issubdtype(image.dtype, np.floating):
+        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
 
 
 def _earth_gravity(g, what: str) -> np.ndarray:

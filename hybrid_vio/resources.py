@@ -60,6 +60,13 @@ def checkpoints_dir() -> Path:
     return package_dir() / "data" / "checkpoints"
 
 
+def is_installed_file(path: str | Path) -> bool:
+    """Whether path lies inside the imported package as a wheel installed it (not a source checkout, whose shipped
+    files are the repository's own): such a file is not to be written."""
+    in_checkout = (package_dir().parent / "pyproject.toml").is_file()
+    return not in_checkout and Path(path).resolve().is_relative_to(package_dir().resolve())
+
+
 def checkpoint_path(name: str) -> Path:
     """A shipped checkpoint by file name (`ema_vio_synthetic.pt`, the `.pt` may be left out)."""
     file = name if name.endswith(".pt") else f"{name}.pt"

@@ -80,11 +80,13 @@ DISTORTION_ALIASES = {"radtan": "radial-tangential", "plumb_bob": "radial-tangen
 def check_distortion(model: str, coefficients, what: str = "camera intrinsics") -> str:
     """The model's EuRoC name (aliases such as Kalibr's 'radtan' resolved); HybridVioError for an unknown model or a
     number of coefficients it does not take (radial-tangential k1 k2 p1 p2 [k3], equidistant k1..k4, rational
-    polynomial k1 k2 p1 p2 k3..k6)."""
+    polynomial k1 k2 p1 p2 k3..k6). No coefficients, or all zero, fit any known model: no distortion."""
     name = DISTORTION_ALIASES.get(str(model), str(model))
     if name not in DISTORTION_COEFFICIENTS:
         raise HybridVioError(f"{what}: unknown distortion model {model!r} (known: "
                              f"{', '.join(DISTORTION_COEFFICIENTS)}, {', '.join(DISTORTION_ALIASES)})")
+    if not any(coefficients):
+        return name
     if len(coefficients) not in DISTORTION_COEFFICIENTS[name]:
         counts = " or ".join(str(n) for n in DISTORTION_COEFFICIENTS[name])
         raise HybridVioError(f"{what}: distortion model {name!r} takes {counts} coefficients, got "
@@ -108,12 +110,15 @@ class CameraIntrinsics:
     height: int
     distortion: tuple[float, ...] = ()
     """Coefficients in the order of `distortion_model`; empty for rectified or synthetic images."""
-    distortion_model: str = "none"
-    """A key of DISTORTION_COEFFICIENTS: 'radial-tangential' is OpenCV's k1 k2 p1 p2 [k3], 'equidistant' k1..k4."""
+    distortion_model: str = ""
+    """A key of DISTORTION_COEFFICIENTS: 'radial-tangential' is OpenCV's k1 k2 p1 p2 [k3], 'equidistant' k1..k4;
+    left empty, radial-tangential where there are coefficients (as EuRoC and Kalibr read a file without a model)
+    and 'none' where there are none."""
 
     def __post_init__(self):
         check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion)
-        check_distortion(self.distortion_model, self.distortion)
+        model = self.distortion_model or ("radial-tangential" if self.distortion else "none")
+        object.__setattr__(self, "distortion_model", check_distortion(model, self.distortion))
         if self.width < 1 or self.height < 1:
             raise HybridVioError(f"image size must be positive, got {self.width}x{self.height}")
 

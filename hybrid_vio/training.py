@@ -507,7 +507,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                              path=config_path, key="holdout_block_frames")
     val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
                              cache_dir=cache_dir) if dist.main else []
-    if cfg.fit_fusion and dist.main:  # before the epochs, not after them
+    if cfg.fit_fusion and not cfg.fit_fusion_on_blocks and dist.main:  # before the epochs, not after them
         _check_fusion_fit_possible(val_set, config_path)
     steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
     if steps_per_epoch == 0:
@@ -875,8 +875,8 @@ def _resumable(path: Path, cfg, model_cfg, out: Path, chunks: int) -> dict:
     if ckpt.get("model_config") != to_dict(model_cfg) or not same_training(saved, cfg, ignore=("micro_batches",)):
         raise HybridVioError("the checkpoint was made with another training or model config; resume with the "
                              "config of that run (its config.yaml)", path=path)
-    saved_chunks = ckpt.get("chunks_per_batch", saved.get("micro_batches", 1))  # older checkpoints: one process
-    if saved_chunks != chunks:
+    saved_chunks = ckpt.get("chunks_per_batch")  # None: a checkpoint from before it was kept (processes unknown)
+    if saved_chunks is not None and saved_chunks != chunks:
         raise HybridVioError(f"the run split each batch into {saved_chunks} chunks (processes x micro_batches), "
                              f"this one into {chunks}: the loss of a step would change (the RMSE is not a mean over "
                              f"windows); resume with processes x micro_batches = {saved_chunks}", path=path)

@@ -464,6 +464,7 @@ def test_steps_after_training_that_need_validation_are_refused_without_it(traini
     assert_one_line_error(rc, err, str(cfg), "fit_fusion and calibration_holdout_share need val_seqs", command="train")
 
 
+@pytest.mark.slow  # about 2.6 s
 def test_resuming_a_run_at_its_max_steps_takes_no_step_more(training_run, capsys):
     from hybrid_vio.checkpoint import load_checkpoint
     cfg, data, out = training_run
@@ -711,3 +712,18 @@ def test_fit_fusion_names_a_shipped_checkpoint_but_does_not_write_into_it(tmp_pa
     rc, _, err = cli(capsys, "fit-fusion", "--checkpoint", "ema_vio_synthetic.pt", "--val-data", str(tmp_path))
     assert_one_line_error(rc, err, f"--checkpoint ema_vio_synthetic.pt is the shipped "
                                    f"{checkpoints_dir() / 'ema_vio_synthetic.pt'}", "--out", command="fit-fusion")
+
+
+def test_fit_fusion_does_not_write_into_an_installed_package(tmp_path, capsys, monkeypatch):
+    """A wheel's package folder has no pyproject.toml beside it: its shipped checkpoint, named by its full path, is
+    not fitted in place either (a source checkout's is: README's recipes refit the repository's own)."""
+    import shutil
+    import hybrid_vio.resources as resources
+    site = tmp_path / "site-packages" / "hybrid_vio"
+    (site / "data" / "checkpoints").mkdir(parents=True)
+    installed = site / "data" / "checkpoints" / "ema_vio_synthetic.pt"
+    shutil.copy(resources.checkpoints_dir() / "ema_vio_synthetic.pt", installed)
+    monkeypatch.setattr(resources, "package_dir", lambda: site)
+    assert resources.is_installed_file(installed) and not resources.is_installed_file(tmp_path / "mine.pt")
+    rc, _, err = cli(capsys, "fit-fusion", "--checkpoint", str(installed), "--val-data", str(tmp_path))
+    assert_one_line_error(rc, err, "is the shipped", "--out", command="fit-fusion")

@@ -188,6 +188,7 @@ def test_straight_drive_is_refused():
 
 
 # ---------------------------------------------------------------- real KITTI
+@pytest.mark.slow  # about 2.9 s
 def test_fit_on_part_of_a_real_training_sequence(kitti_dir):
     """Seq 07, frames 0-699: the fit lands on the published measurement (data README) and cuts the error."""
     data = sequence_window_data(kitti_dir, "07", frames=(0, 700))

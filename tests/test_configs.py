@@ -124,10 +124,23 @@ def test_a_key_given_twice_is_refused_naming_its_line(path, tmp_path):
         load_config(twice, config_class(path))
 
 
-def test_merge_keys_may_still_override():
+@pytest.mark.parametrize("text", [
+    "base: &b {x: 1, y: 2}\nother:\n  <<: *b\n  x: 3\n",
+    # an anchor inside a merge, used again: flattening rewrote its node before the alias reaches it
+    "base: &base {x: 1, y: 1}\njob1: {<<: &common {<<: *base, x: 2}, z: 3}\njob2: *common\n",
+    "s: !!set {a, b}\n",
+])
+def test_merges_may_still_override_and_the_strict_loader_reads_what_the_safe_one_does(text):
     from hybrid_vio.config import _StrictLoader
-    data = yaml.load("base: &b {x: 1, y: 2}\nother:\n  <<: *b\n  x: 3\n", Loader=_StrictLoader)
-    assert data["other"] == {"x": 3, "y": 2}
+    assert yaml.load(text, Loader=_StrictLoader) == yaml.safe_load(text)
+
+
+@pytest.mark.parametrize("text", ["a: !!map foo\n", "a: !!set foo\n", "a: !!map [1, 2]\n"])
+def test_a_tag_on_the_wrong_node_is_a_one_line_error(tmp_path, text):
+    path = tmp_path / "tagged.yaml"
+    path.write_text(text)
+    with pytest.raises(HybridVioError, match="tagged.yaml:1: not valid YAML \\(expected a mapping node"):
+        load_yaml_mapping(path)
 
 
 @pytest.mark.parametrize("path", FILES, ids=IDS)

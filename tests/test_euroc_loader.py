@@ -149,6 +149,8 @@ def _cam0_yaml(tmp_path, euroc_clip_dir, model_line, coefficients_line):
     (None, "distortion_coefficients: [0.1, 0.01, 0.0, 0.0, 0.001]", "radial-tangential", 5),  # EuRoC's default
     (None, None, "none", 0),
     ("distortion_model: none", "distortion_coefficients: []", "none", 0),
+    ("distortion_model: none", "distortion_coefficients: [0.0, 0.0, 0.0, 0.0]", "none", 4),  # zeros: no distortion
+    ("distortion_model: radial-tangential", "distortion_coefficients: []", "radial-tangential", 0),
 ])
 def test_distortion_model_goes_with_its_coefficients(tmp_path, euroc_clip_dir, model_line, coefficients_line, model,
                                                      n):
@@ -161,8 +163,8 @@ def test_distortion_model_goes_with_its_coefficients(tmp_path, euroc_clip_dir, m
     ("distortion_model: fov", "distortion_coefficients: [0.9]", "unknown distortion model 'fov'"),
     ("distortion_model: equidistant", "distortion_coefficients: [0.1, 0.01, 0.0, 0.0, 0.001]",
      "distortion model 'equidistant' takes 4 coefficients, got 5"),
-    ("distortion_model: radial-tangential", "distortion_coefficients: []",
-     "distortion model 'radial-tangential' takes 4 or 5 coefficients, got 0"),
+    ("distortion_model: radial-tangential", "distortion_coefficients: [0.1, 0.01, 0.0]",
+     "distortion model 'radial-tangential' takes 4 or 5 coefficients, got 3"),
 ])
 def test_distortion_that_does_not_fit_its_model_is_refused(tmp_path, euroc_clip_dir, model_line, coefficients_line,
                                                            message):
@@ -171,3 +173,11 @@ def test_distortion_that_does_not_fit_its_model_is_refused(tmp_path, euroc_clip_
     with pytest.raises(HybridVioError, match=message) as err:
         read_camera_calibration(mav0)
     assert str(mav0 / "cam0" / "sensor.yaml") in str(err.value)
+
+
+def test_intrinsics_with_coefficients_and_no_model_read_them_as_radial_tangential():
+    """As EuRoC and Kalibr do, and as the project's calib.yaml files written before the model was kept mean."""
+    from hybrid_vio.sequence import CameraIntrinsics
+    assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.1, 0.01, 0.0, 0.0)).distortion_model == "radial-tangential"
+    assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6).distortion_model == "none"
+    assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.0,) * 4, "none").distortion == (0.0,) * 4

@@ -129,4 +129,26 @@ def test_the_twin_refuses_sources_and_timings_it_would_not_honour(tmp_path, kitt
         with pytest.raises(HybridVioError, match="the twin reads and writes 10 rows per frame"):
             generate_kitti_motion(kitti_dir, ["07"], tmp_path / "out2", calib_file=timing, max_frames=5,
                                   progress=False)
-    assert not (tmp_path / "out1").exists() and not (tmp_path / "out2").exists()
+    marked = tmp_path / "marked"
+    (marked / "poses").mkdir(parents=True)
+    (marked / "imu").mkdir()
+    (marked / "poses" / "07.txt").symlink_to(kitti_dir / "poses" / "07.txt")
+    scipy.io.savemat(marked / "imu" / "07.mat", {"imu_data_interp": np.zeros((11001, 6)),
+                                                 "frame_valid": np.ones(1100, np.uint8)})
+    with pytest.raises(HybridVioError, match="this IMU file marks gaps"):
+        generate_kitti_motion(marked, ["07"], tmp_path / "out3", max_frames=5, progress=False)
+    assert not any((tmp_path / f"out{k}").exists() for k in (1, 2, 3))
+
+
+def test_rows_that_end_on_the_last_frame_add_no_extrapolated_frame(kitti_dir):
+    """With image_row_offset 0 the last row falls on the last frame's time, up to float round-off (period 0.103 s,
+    100 frames): the motion must be the one without any frame extrapolated past the end."""
+    from hybrid_vio.synthetic.generate import GT_ROTATION_SMOOTHING_FRAMES, _imu_body_motion
+    poses = read_kitti_poses(kitti_dir / "poses" / "07.txt")[:100]
+    period = 0.103
+    t_s = np.arange(100) * period
+    row_t = np.arange(99 * 10 + 1) * (period / 10)
+    assert row_t[-1] > t_s[-1]  # the round-off this is about
+    with_end = _imu_body_motion(t_s, poses, row_t[0], GT_ROTATION_SMOOTHING_FRAMES, t_last_s=row_t[-1])
+    without = _imu_body_motion(t_s, poses, row_t[0], GT_ROTATION_SMOOTHING_FRAMES)
+    np.testing.assert_array_equal(with_end.pose(row_t[:-1]), without.pose(row_t[:-1]))

@@ -238,6 +238,7 @@ def _stream_drive(drive: _Drive, vio: OnlineVio, probe=None):
             probe(k, vio)
 
 
+@pytest.mark.slow  # about 2.4 s
 def test_without_history_the_memory_stays_that_of_the_window():
     """Fused mode, 60 s at 10 Hz: what the core and its graph hold does not grow with the frames."""
     drive = _Drive(60.0)

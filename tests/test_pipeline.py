@@ -122,6 +122,7 @@ def test_compare_json_and_plots(synthetic, tiny_checkpoint, tmp_path, capsys):
         assert open(plot, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # about 3.3 s: the clip in three modes
 def test_run_on_euroc(euroc_clip_dir, tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "euroc"
     assert main(["run", "--data", str(euroc_clip_dir), "--checkpoint", str(tiny_checkpoint), "--mode", "fused",

@@ -155,6 +155,7 @@ def test_training_progress_off_a_terminal_keeps_to_its_interval(run_setup, capsy
     assert "train: " not in capsys.readouterr().err
 
 
+@pytest.mark.slow  # about 4.5 s: two epochs
 def test_training_reduces_the_loss(run_setup):
     cfg, data, tmp = run_setup
     cfg.write_text(cfg.read_text().replace("epochs: 2", "epochs: 12"))

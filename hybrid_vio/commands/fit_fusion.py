@@ -57,9 +57,10 @@ def run(args) -> int:
     if (args.train_data or args.train_config) and not args.held_out_blocks:
         raise HybridVioError("--train-data and --train-config go with --held-out-blocks")
     from hybrid_vio.io_utils import check_output_file
-    from hybrid_vio.resources import user_checkpoint
+    from hybrid_vio.resources import is_installed_file, user_checkpoint
     checkpoint = user_checkpoint(args.checkpoint)
-    if checkpoint != args.checkpoint and args.out is None:  # not into the installed package
+    # in place only into a file named as it is (the repository's own shipped ones from its root), never the package's
+    if args.out is None and (checkpoint != args.checkpoint or is_installed_file(checkpoint)):
         raise HybridVioError(f"--checkpoint {args.checkpoint} is the shipped {checkpoint}: the fit is written into "
                              "the checkpoint it fits, so name the fitted copy with --out")
     check_output_file(args.out or checkpoint)  # before the fit, which can take an hour

@@ -474,7 +474,7 @@ def convert_bag(bags: list[str | Path], out: str | Path, topics: BagTopics,
     except HybridVioError as err:
         if err.path is not None:  # a file of the options (--T-cam-imu, --imu-noise) or the bag already
             raise
-        raise HybridVioError(err.what, path=bag, frame=err.frame, key=err.key) from None
+        raise HybridVioError(err.what, path=bag, line=err.line, frame=err.frame, key=err.key) from None
     finally:
         reader.close()
 

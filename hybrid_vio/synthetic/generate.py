@@ -246,7 +246,15 @@ def resolve_kitti_timing(calib_file: str | Path | None) -> tuple[KittiImuTiming,
     return load_imu_timing(path), str(path)
 
 
-def _check_twin_inputs(kitti_root: Path, seqs, timing: KittiImuTiming, timing_from: str) -> None:
+def _mat_variables(path: Path) -> list:
+    import scipy.io
+    try:
+        return scipy.io.whosmat(str(path))
+    except Exception as err:  # scipy raises several types for corrupt files
+        raise HybridVioError(f"cannot read MATLAB file ({err})", path=path) from None
+
+
+def _check_twin_inputs(kitti_root: Path, imu_dir: Path, seqs, timing: KittiImuTiming, timing_from: str) -> None:
     """What the twin can take, refused before any work otherwise: the public KITTI layout, whose IMU files hold
     ROWS_PER_FRAME rows per frame on the IMU's own clock (timed by the calibration file), not a folder whose
     sequences carry their own timing and gaps (prepare-kitti's output, or generate's)."""
@@ -260,6 +268,12 @@ def _check_twin_inputs(kitti_root: Path, seqs, timing: KittiImuTiming, timing_fr
             raise HybridVioError("this sequence has its own calib.yaml (prepare-kitti's or generate's output: IMU "
                                  "rows at its frame times, gaps in frame_valid), which the twin would not honour; "
                                  "give --kitti-motion the public KITTI layout (poses/NN.txt, imu/NN.mat)", path=calib)
+    for seq in seqs:
+        mat = imu_dir / f"{seq}.mat"
+        if mat.is_file() and "frame_valid" in {name for name, _, _ in _mat_variables(mat)}:
+            raise HybridVioError("this IMU file marks gaps (frame_valid: prepare-kitti's output, its rows at the "
+                                 "frame times), which the twin would not honour; give --kitti-motion the public "
+                                 "KITTI IMU files", path=mat)
 
 
 def world_name(seq: str, world: int) -> str:
@@ -307,7 +321,7 @@ def generate_kitti_motion(kitti_root: str | Path, seqs: list[str], out: str | Pa
     imu_dir = Path(imu_dir) if imu_dir is not None else kitti_root / "imu"
     items = [(seq, w) for seq in seqs for w in range(worlds)]
     timing, timing_from = resolve_kitti_timing(calib_file)
-    _check_twin_inputs(kitti_root, seqs, timing, timing_from)
+    _check_twin_inputs(kitti_root, imu_dir, seqs, timing, timing_from)
     prepare_output(out, [world_name(seq, w) for seq, w in items], overwrite)
     logger.info(f"KITTI IMU timing from {timing_from}: frame period {timing.frame_period_s:.6f} s, image k at row "
                 f"10 k + {timing.image_row_offset:.3f}, rotation correction "
@@ -460,7 +474,8 @@ def _imu_body_motion(t_s: np.ndarray, T_world_body: np.ndarray, t_first_s: float
     """
     period = t_s[1] - t_s[0]
     back = max(0, int(np.ceil((t_s[0] - t_first_s) / period)))
-    ahead = 0 if t_last_s is None else max(0, int(np.ceil((t_last_s - t_s[-1]) / period)))
+    # (with a tolerance: rows ending on the last frame's time must not add a frame by float round-off)
+    ahead = 0 if t_last_s is None else max(0, int(np.ceil((t_last_s - t_s[-1]) / period - 1e-9)))
     # both filters' radius of extrapolated poses at each end, so that neither sees an edge inside the rows
     edge = _gaussian_radius(max(GT_POSITION_SMOOTHING_FRAMES, rotation_smoothing_frames))
     T = _extrapolate(np.array(T_world_body, dtype=float), back + edge, ahead + edge)

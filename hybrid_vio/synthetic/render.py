@@ -139,7 +139,7 @@ class Renderer:
     def __init__(self, world: World, cam: CameraIntrinsics, light: str = "day", wet: bool = False,
                  wet_reflectivity: float = 0.7, texture_contrast: float = 1.0, max_range_m: float = 150.0,
                  sun_azimuth_rad: float = 0.8):
-        if cam.distortion:  # the images would be undistorted while their calibration says otherwise
+        if any(cam.distortion):  # the images would be undistorted while their calibration says otherwise
             raise ValueError(f"the renderer draws a pinhole camera; this one has {cam.distortion_model} distortion")
         self.world = world
         self.cam = cam
