@@ -68,8 +68,8 @@ CACHE_MODES = ("memory", "none", "disk")
 
 class LazyImages:
     """The prepared frames of an ImageSource, read from disk when indexed: `images[k]` (H, W) or (H, W, 3) uint8,
-    `images[a:b]` stacked (b - a, H, W[, 3]). The last two frames read are kept (a streamed pair reads each
-    frame once).
+    `images[a:b]` stacked (b - a, H, W[, 3]). The frame read last is kept, and the one before it in the sequence
+    if that was kept (frames read in order, as a streamed pair reads them, are each read once).
 
     cache_dir: where prepared frames are kept as .npy files, written atomically by whichever process first needs
     them and then read instead of decoding and resizing the source again (a full-size KITTI PNG costs tens of
@@ -177,7 +177,8 @@ class SequenceArrays:
         return cls(seq.name, images, image_ok, imu.astype(np.float32), pair_ok, targets.astype(np.float32))
 
     def window_starts(self, seq_len: int, stride: int = 1) -> np.ndarray:
-        """Start frames k of windows of seq_len pairs (k .. k+seq_len) whose pairs are all usable."""
+        """Start frames k of windows of seq_len pairs (k .. k+seq_len) whose pairs are all usable; with stride,
+        every stride-th of these usable starts (after a gap the grid restarts at the first usable one)."""
         ok = self.pair_ok & np.isfinite(self.targets).all(axis=1)
         if len(ok) < seq_len:
             return np.zeros(0, int)
