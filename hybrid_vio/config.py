@@ -37,10 +37,12 @@ class _StrictLoader(SAFE_LOADER):
             checked.add(id(node))
             seen = set()
             for key_node, _ in node.value:
-                if key_node.tag == "tag:yaml.org,2002:merge":
-                    continue
-                key = self.construct_object(key_node, deep=True)
-                if isinstance(key, typing.Hashable) and key in seen:
+                # a merge key twice drops the first merge: several go in one list, <<: [*a, *b]
+                key = "<<" if key_node.tag == "tag:yaml.org,2002:merge" else \
+                    self.construct_object(key_node, deep=True)
+                if not isinstance(key, typing.Hashable):
+                    continue  # the constructor refuses it ("found unhashable key")
+                if key in seen:
                     raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
                                                             key_node.start_mark)
                 seen.add(key)
@@ -61,6 +63,8 @@ def load_yaml_mapping(path: str | Path) -> dict:
         mark = getattr(err, "problem_mark", None)
         line = None if mark is None else mark.line + 1
         raise HybridVioError(f"not valid YAML ({getattr(err, 'problem', err)})", path=path, line=line) from None
+    except (ValueError, TypeError) as err:  # a value its tag cannot be (a date 2020-13-45, !!int abc)
+        raise HybridVioError(f"not valid YAML ({err})", path=path) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):

@@ -326,7 +326,7 @@ class OnlineVio:
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
         if self._gap_from_rate and imu_period_s is not None:
-            self._apply_gap_rule(float(imu_period_s))
+            self._apply_gap_rule(period)
 
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
@@ -815,7 +815,7 @@ def _whole_number(value, what: str, least: int = 1) -> int:
         number = int(value)
         if number != value or number < least:
             raise ValueError
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise HybridVioError(f"{what} must be a whole number >= {least}, got {value!r}") from None
     return number
 

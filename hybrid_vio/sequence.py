@@ -117,6 +117,7 @@ class CameraIntrinsics:
 
     def __post_init__(self):
         check_intrinsics(self.fx, self.fy, self.cx, self.cy, self.distortion)
+        object.__setattr__(self, "distortion", tuple(float(v) for v in self.distortion))  # (an array is taken too)
         model = self.distortion_model or ("radial-tangential" if self.distortion else "none")
         object.__setattr__(self, "distortion_model", check_distortion(model, self.distortion))
         if self.width < 1 or self.height < 1:

@@ -135,12 +135,20 @@ def test_merges_may_still_override_and_the_strict_loader_reads_what_the_safe_one
     assert yaml.load(text, Loader=_StrictLoader) == yaml.safe_load(text)
 
 
-@pytest.mark.parametrize("text", ["a: !!map foo\n", "a: !!set foo\n", "a: !!map [1, 2]\n"])
-def test_a_tag_on_the_wrong_node_is_a_one_line_error(tmp_path, text):
+@pytest.mark.parametrize("text, says", [
+    ("a: !!map foo\n", "tagged.yaml:1: not valid YAML (expected a mapping node"),
+    ("a: !!set foo\n", "tagged.yaml:1: not valid YAML (expected a mapping node"),
+    ("a: !!map [1, 2]\n", "tagged.yaml:1: not valid YAML (expected a mapping node"),
+    ("? [1, 2]\n: 1\n", "tagged.yaml:1: not valid YAML (found unhashable key"),
+    ("a: &a {k: 1}\nb: &b {j: 1}\nc: {<<: *a, <<: *b}\n", "tagged.yaml:3: not valid YAML (key '<<' is given twice"),
+    ("a: 2020-13-45\n", "tagged.yaml: not valid YAML (month must be in 1..12"),
+])
+def test_yaml_that_is_not_valid_is_a_one_line_error(tmp_path, text, says):
     path = tmp_path / "tagged.yaml"
     path.write_text(text)
-    with pytest.raises(HybridVioError, match="tagged.yaml:1: not valid YAML \\(expected a mapping node"):
+    with pytest.raises(HybridVioError) as err:
         load_yaml_mapping(path)
+    assert says in str(err.value)
 
 
 @pytest.mark.parametrize("path", FILES, ids=IDS)

@@ -181,3 +181,5 @@ def test_intrinsics_with_coefficients_and_no_model_read_them_as_radial_tangentia
     assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.1, 0.01, 0.0, 0.0)).distortion_model == "radial-tangential"
     assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6).distortion_model == "none"
     assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.0,) * 4, "none").distortion == (0.0,) * 4
+    as_array = CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, np.array([0.1, 0.01, 0.0, 0.0]))  # coefficients as numpy
+    assert as_array == CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.1, 0.01, 0.0, 0.0), "radtan")

@@ -242,6 +242,7 @@ def test_a_known_start_no_frame_reaches_is_refused_when_the_later_frame_is_pushe
     (dict(max_pending_frames=None), "max_pending_frames .* must be a whole number >= 1"),
     (dict(max_pending_frames=0), "max_pending_frames .* must be a whole number >= 1"),
     (dict(max_pending_frames=2.5), "max_pending_frames .* must be a whole number >= 1"),
+    (dict(max_pending_frames=float("inf")), "max_pending_frames .* must be a whole number >= 1"),
     (dict(imu_period_s=np.inf), "imu_period_s must be a positive time"),
     (dict(gravity_m_s2="abc"), "gravity_m_s2 must be a number, got 'abc'"),
     (dict(imu_period_s="abc"), "imu_period_s must be a number, got 'abc'"),
@@ -257,6 +258,12 @@ def test_constructor_arguments_that_cannot_be_used_are_refused(kwargs, message):
 @pytest.mark.parametrize("pending", [16, np.int64(16), np.array(16), 16.0])
 def test_whole_numbers_of_any_numeric_type_are_taken(pending):
     assert OnlineVio(None, T_cam_imu=np.eye(4), max_pending_frames=pending).max_pending_frames == 16
+
+
+@pytest.mark.parametrize("period", [0.005, np.float32(0.005), np.array(0.005), np.array([0.005]), [0.005]])
+def test_an_imu_period_of_any_numeric_form_sets_the_gap_rule(period):
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), imu_period_s=period)
+    assert vio.config.imu_gap_s == pytest.approx(imu_gap_threshold_s(0.005))
 
 
 @pytest.mark.parametrize("t_s", [None, "x", np.array([1.0, 2.0])])
