@@ -118,24 +118,30 @@ def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
     (H, W, 1), colour (H, W, 3) in `color_order` ('rgb', the project's order, or 'bgr' as OpenCV reads) or (H, W, 4)
     with alpha; uint8, uint16 (full range) or float in [0, 1]."""
     image = np.asarray(image)
-    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1:
-        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    _check_image_kind(image)
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)
     elif np.issubdtype(image.dtype, np.floating):
         image = (np.clip(_unit_range(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    elif image.dtype != np.uint8:
-        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
-    if image.ndim == 3 and image.shape[2] in (3, 4):
+    if image.ndim == 3:  # (H, W, 3) or (H, W, 4)
         image = image[:, :, :3]
         if color_order == "bgr":
             image = image[:, :, ::-1]
         return np.ascontiguousarray(image)
-    if image.ndim != 2:
-        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
     return image
+
+
+def _check_image_kind(image) -> None:
+    """HybridVioError unless image (an array) has a shape and dtype `camera_image` takes (checked without
+    converting it: IMU-only mode checks images it never reads)."""
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1 or \
+            (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    if image.dtype not in (np.uint8, np.uint16) and not np.issubdtype(image.dtype, np.floating):
+        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
 
 
 FLOAT_IMAGE_SLACK = 0.25
@@ -818,16 +824,6 @@ def _whole_number(value, what: str, least: int = 1) -> int:
     except (TypeError, ValueError, OverflowError):
         raise HybridVioError(f"{what} must be a whole number >= {least}, got {value!r}") from None
     return number
-
-
-def _check_image_kind(image) -> None:
-    """What `camera_image` checks of an image's shape and dtype, without converting it (IMU-only mode)."""
-    image = np.asarray(image)
-    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1 or \
-            (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
-        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
-    if image.dtype not in (np.uint8, np.uint16) and not np.issubdtype(image.dtype, np.floating):
-        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
 
 
 def _earth_gravity(g, what: str) -> np.ndarray:

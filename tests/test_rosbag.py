@@ -446,6 +446,15 @@ def test_the_loader_reads_the_distortion_model_the_conversion_wrote(tmp_path, D,
     assert camera.distortion_model == model and camera.distortion == tuple(D[:4])
 
 
+def test_distortion_of_another_length_than_radial_tangential_is_refused(tmp_path, capsys):
+    rc, out = _cli(tmp_path, tiny_bag(tmp_path / "bag", camera_info=False), "--intrinsics", "5", "6", "4", "3",
+                   "--distortion", "0.1", "0.01", "0")
+    assert rc == 2
+    _one_line_error(capsys, "--distortion (k1 k2 p1 p2 [k3]): distortion model 'radial-tangential' takes 4 or 5 "
+                            "coefficients, got 3")
+    assert not out.exists()
+
+
 def test_intrinsics_that_cannot_be_a_camera_are_refused(tmp_path, capsys):
     bag = tiny_bag(tmp_path / "bag", camera_info=False)
     for bad in (("0", "-5", "4", "3"), ("5", "6", "nan", "3")):

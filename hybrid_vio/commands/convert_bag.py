@@ -52,9 +52,6 @@ def run(args) -> int:
 
     if args.distortion and args.intrinsics is None:
         raise HybridVioError("--distortion needs --intrinsics")
-    if args.distortion:
-        from hybrid_vio.sequence import check_distortion
-        check_distortion("radial-tangential", args.distortion, "--distortion (k1 k2 p1 p2 [k3])")
     T_cam_imu, T_source = parse_T_cam_imu(args.T_cam_imu) if args.T_cam_imu else (None, "")
     options = ConvertOptions(
         time_source=args.time_source, T_cam_imu=T_cam_imu, T_cam_imu_source=T_source,

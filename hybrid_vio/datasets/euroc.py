@@ -20,8 +20,7 @@ from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
 from hybrid_vio.sanitize import clean_imu_samples, imu_interval_coverage, increasing, warn_dropped_frames
-from hybrid_vio.sequence import (GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence,
-                                 check_distortion)
+from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
 
 GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -GRAVITY_M_S2])  # the Vicon world is z up
 
@@ -58,11 +57,8 @@ def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
         distortion = tuple(float(v) for v in data.get("distortion_coefficients") or ())
     except (KeyError, TypeError, ValueError) as err:
         raise HybridVioError(f"camera calibration incomplete or malformed ({err})", path=path) from None
-    # EuRoC and Kalibr write radial-tangential where a file names no model
-    model = data.get("distortion_model", "radial-tangential" if distortion else "none")
-    try:
-        model = check_distortion(model, distortion, "cam0 calibration")
-        camera = CameraIntrinsics(fx, fy, cx, cy, width, height, distortion, model)
+    try:  # no distortion_model: radial-tangential where there are coefficients, as EuRoC and Kalibr read it
+        camera = CameraIntrinsics(fx, fy, cx, cy, width, height, distortion, str(data.get("distortion_model", "")))
     except HybridVioError as err:
         raise HybridVioError(err.what, path=path) from None
     return camera, _sensor_transform(path)

@@ -455,8 +455,9 @@ def convert_bag(bags: list[str | Path], out: str | Path, topics: BagTopics,
     if options.clip_to_gt and not topics.gt:
         raise HybridVioError("--clip-to-gt needs the ground truth: name its topic (--gt-topic)")
     if options.intrinsics is not None:  # before the bag is read, not at its first image
-        from hybrid_vio.sequence import check_intrinsics
+        from hybrid_vio.sequence import check_distortion, check_intrinsics
         check_intrinsics(*(float(v) for v in options.intrinsics), options.distortion, "intrinsics from --intrinsics")
+        check_distortion("radial-tangential", options.distortion, "--distortion (k1 k2 p1 p2 [k3])")
     if not 9 <= options.mono16_bits <= 16:
         raise HybridVioError(f"mono16 bit depth must be 9 to 16, got {options.mono16_bits}")
     from rosbags.rosbag1 import ReaderError as ReaderError1

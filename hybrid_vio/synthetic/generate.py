@@ -268,7 +268,6 @@ def _check_twin_inputs(kitti_root: Path, imu_dir: Path, seqs, timing: KittiImuTi
             raise HybridVioError("this sequence has its own calib.yaml (prepare-kitti's or generate's output: IMU "
                                  "rows at its frame times, gaps in frame_valid), which the twin would not honour; "
                                  "give --kitti-motion the public KITTI layout (poses/NN.txt, imu/NN.mat)", path=calib)
-    for seq in seqs:
         mat = imu_dir / f"{seq}.mat"
         if mat.is_file() and "frame_valid" in {name for name, _, _ in _mat_variables(mat)}:
             raise HybridVioError("this IMU file marks gaps (frame_valid: prepare-kitti's output, its rows at the "
