@@ -109,6 +109,7 @@ def test_gate_rejects_injected_outliers_of_an_accurate_source(short_seq, graph_c
     assert a_faulty <= 1.2 * a_clean + 0.02, (a_clean, a_faulty)
 
 
+@pytest.mark.slow  # about 1.8 s
 def test_fault_suite_fuses_with_the_networks_noise_model(short_seq, tiny_net, graph_config):
     """benchmarks/faults.py runs fused mode as `run` does: with the fusion noise model the checkpoint carries."""
     import dataclasses

@@ -177,6 +177,7 @@ def test_fit_is_reproducible_and_reports_every_candidate(folders):
     assert np.all((np.array(correlated["correlated_share"]) > 0.4) & (np.array(correlated["correlated_share"]) <= 0.99))
 
 
+@pytest.mark.slow  # with its folders fixture, about 9 s
 def test_the_score_adds_the_fused_step_error_to_the_drift(folders):
     """score = t_rel + r_rel + step error, the step error being evo's 1-frame RPE of the fused online trajectory over
     the mean distance per frame: a model that drifts little but jitters from frame to frame does not win."""
@@ -200,6 +201,7 @@ def test_the_score_adds_the_fused_step_error_to_the_drift(folders):
     assert row["score"] == pytest.approx(row["t_rel_pct"] + row["r_rel_deg_per_100m"] + row["step_error_pct"])
 
 
+@pytest.mark.slow  # the folders fixture
 def test_frames_of_a_sequence_are_a_sequence_of_their_own(folders):
     from hybrid_vio.datasets.kitti import load_kitti_odometry
     seq = load_kitti_odometry(folders["val"], "00")
@@ -219,6 +221,7 @@ def test_frames_of_a_sequence_are_a_sequence_of_their_own(folders):
             seq.frames(start, stop)
 
 
+@pytest.mark.slow  # the folders fixture
 def test_only_the_scored_pairs_count_after_a_warm_up(folders):
     """Frames before scored_from are replayed, not scored: warm-up measurements 10 sigma off stay out of the share
     inside the ellipse (chi-square, 6 dof), and the devkit errors and the step error (evo's 1-frame RPE) are those
@@ -294,6 +297,7 @@ def checkpoint(folders, tmp_path_factory):
     return work / "run" / "checkpoints" / "best.pt"
 
 
+@pytest.mark.slow  # the folders fixture
 def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_folder(folders, checkpoint, capsys):
     from hybrid_vio.checkpoint import load_checkpoint
     record = load_checkpoint(checkpoint)["validation"]

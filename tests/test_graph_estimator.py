@@ -152,6 +152,7 @@ def test_online_covariance_is_consistent_with_the_errors():
 
 
 # ---------------------------------------------------------------- gate
+@pytest.mark.slow  # about 1.9 s
 def test_gate_rejects_outliers_and_accepts_inliers():
     rng = np.random.default_rng(12)
     cfg = EstimatorConfig()

@@ -83,6 +83,7 @@ def _bigger_in_colour(k, image):
     return colour if k % 3 == 1 else colour[:, :, ::-1]
 
 
+@pytest.mark.slow  # about 2.7 s
 def test_streaming_by_hand_gives_the_trajectory_of_run(synthetic, seq, graph_cfg, net):
     run = run_sequence(seq, "fused", model=net, graph_config=graph_cfg)
     # the config as a file, as a live user gives it: the IMU-gap threshold then follows from the IMU's rate

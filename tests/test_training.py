@@ -65,6 +65,7 @@ def weights(path):
     return load_checkpoint(path)["model"]
 
 
+@pytest.mark.slow  # about 2.3 s: three trainings
 def test_resume_after_interruption_gives_identical_weights(run_setup):
     cfg, data, tmp = run_setup
     train(cfg, data, tmp / "straight", show_progress=False)

@@ -10,6 +10,7 @@ import pytest
 from hybrid_vio.uncertainty import share_interval
 
 
+@pytest.mark.slow  # about 2.3 s
 def test_independent_pairs_give_the_binomial_interval():
     rng = np.random.default_rng(1)
     n, p = 20000, 0.95
