@@ -355,7 +355,8 @@ def test_resume_keeps_the_chunks_a_batch_is_split_into_and_the_runs_clock(run_se
         capsys.readouterr().err
     train(cfg, data, tmp / "run", resume=True, show_progress=False)
     history = load_checkpoint(last)["history"]
-    assert 1000.0 < history[0]["elapsed_s"] < 1100.0  # the clock went on from the checkpoint, not from 0
+    # the clock went on from the checkpoint, not from 0 (the record rounds to 0.1 s: a fast step stays at 1000.0)
+    assert 1000.0 <= history[0]["elapsed_s"] < 1100.0
 
 
 def test_best_epoch_scores_of_different_kinds_are_not_compared():
