@@ -86,7 +86,7 @@ def dataset_twin(data: Path, seq: str):
     """(KittiMotionConfig, KittiImuTiming) with which `generate --kitti-motion` made data: the config in
     data/generation.json (its defaults where that file is missing) and the IMU clock in the sequence's calib.yaml."""
     from hybrid_vio.config import from_dict
-    from hybrid_vio.datasets.kitti import read_sequence_calib
+    from hybrid_vio.datasets.kitti import calib_path, read_sequence_calib
     from hybrid_vio.synthetic.config import KittiMotionConfig
     generation = data / "generation.json"
     cfg = KittiMotionConfig()
@@ -94,7 +94,7 @@ def dataset_twin(data: Path, seq: str):
         header = json.loads(generation.read_text())
         if header.get("source") == "kitti-motion":
             cfg = from_dict(header["config"], KittiMotionConfig, source=str(generation))
-    return cfg, read_sequence_calib(data / "sequences" / seq / "calib.yaml").imu_timing
+    return cfg, read_sequence_calib(calib_path(data, seq)).imu_timing
 
 
 def twin_rows(data: Path, seq: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,7 +142,7 @@ def _variant_folder(data: Path, seq: str, rows: np.ndarray, gravity: np.ndarray,
     import scipy.io
     import yaml
     from hybrid_vio.config import to_dict
-    from hybrid_vio.datasets.kitti import read_sequence_calib
+    from hybrid_vio.datasets.kitti import calib_path, read_sequence_calib
     source = data / "sequences" / seq
     (folder / "poses").mkdir(parents=True)
     (folder / "imu").mkdir()
@@ -151,9 +151,9 @@ def _variant_folder(data: Path, seq: str, rows: np.ndarray, gravity: np.ndarray,
     for entry in source.iterdir():
         if entry.name != "calib.yaml":
             (folder / "sequences" / seq / entry.name).symlink_to(entry.resolve())
-    calib = dataclasses.replace(read_sequence_calib(source / "calib.yaml"), imu_source="simulated",
+    calib = dataclasses.replace(read_sequence_calib(calib_path(data, seq)), imu_source="simulated",
                                 gravity_world_m_s2=tuple(float(g) for g in gravity))
-    (folder / "sequences" / seq / "calib.yaml").write_text(yaml.safe_dump(to_dict(calib), sort_keys=False))
+    calib_path(folder, seq).write_text(yaml.safe_dump(to_dict(calib), sort_keys=False))
     scipy.io.savemat(str(folder / "imu" / f"{seq}.mat"), {"imu_data_interp": rows})
     return folder
 

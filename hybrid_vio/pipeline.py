@@ -61,9 +61,9 @@ class RunResult:
 def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
     """The estimator config that fits the sequence's IMU: real KITTI, EuRoC, or the synthetic MEMS IMU."""
     if data_dir is not None:
-        calib = data_dir / "sequences" / seq.name / "calib.yaml"
+        from hybrid_vio.datasets.kitti import calib_path, read_sequence_calib
+        calib = calib_path(data_dir, seq.name)
         if calib.is_file():
-            from hybrid_vio.datasets.kitti import read_sequence_calib
             entry = read_sequence_calib(calib)
             if entry.graph_config:
                 return config_path(f"graph/{entry.graph_config}.yaml")

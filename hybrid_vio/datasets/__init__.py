@@ -50,11 +50,11 @@ def kitti_imu_timing(data: Path, seq: str, imu_timing=None):
     """The IMU timing that every command reads sequence seq of a KITTI-layout folder with: imu_timing (a
     `KittiImuTiming` or a timing file) when given; else None (the timing of the sequence's own calib.yaml) where
     there is one; else, for real KITTI, the shipped calibration (`kitti.default_imu_timing_file()`)."""
-    from hybrid_vio.datasets.kitti import KittiImuTiming, default_imu_timing_file, load_imu_timing
+    from hybrid_vio.datasets.kitti import KittiImuTiming, calib_path, default_imu_timing_file, load_imu_timing
     if isinstance(imu_timing, KittiImuTiming):
         return imu_timing
     if imu_timing:
         return load_imu_timing(imu_timing)
-    if (Path(data) / "sequences" / seq / "calib.yaml").is_file():
+    if calib_path(data, seq).is_file():
         return None
     return load_imu_timing(default_imu_timing_file())

@@ -171,8 +171,9 @@ def load_imu_timing(path: str | Path) -> KittiImuTiming:
 UNFINISHED_HINT = " (a sequence whose `hybrid-vio generate` was interrupted has none yet: run the command again)"
 
 
-def _calib_path(root: Path, seq: str) -> Path:
-    return root / "sequences" / seq / "calib.yaml"
+def calib_path(root: Path, seq: str) -> Path:
+    """Where the project's calibration of sequence seq of a KITTI-layout folder lies (it may not be there)."""
+    return Path(root) / "sequences" / seq / "calib.yaml"
 
 
 def write_sequence_calib(root: str | Path, seq: str, calib: Calibration, timing: KittiImuTiming, imu_source: str,
@@ -183,7 +184,7 @@ def write_sequence_calib(root: str | Path, seq: str, calib: Calibration, timing:
         T_cam_imu=tuple(float(v) for v in np.asarray(calib.T_cam_imu).reshape(-1)), imu_timing=timing,
         imu_source=imu_source, source=calib.source, graph_config=graph_config,
         gravity_world_m_s2=None if gravity_world_m_s2 is None else tuple(float(g) for g in gravity_world_m_s2))
-    with atomic_write(_calib_path(Path(root), seq)) as handle:
+    with atomic_write(calib_path(root, seq)) as handle:
         yaml.safe_dump(to_dict(entry), handle, sort_keys=False)
 
 
@@ -214,7 +215,7 @@ def imu_source(root: str | Path, seq: str) -> str:
     root = Path(root)
     if not (root / "imu" / f"{seq}.mat").is_file():
         return "none"
-    calib = _calib_path(root, seq)
+    calib = calib_path(root, seq)
     return read_sequence_calib(calib).imu_source if calib.is_file() else "real"
 
 
@@ -237,7 +238,7 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     if not sequence_exists(root, seq):
         raise HybridVioError(f"no sequence {seq} here (no poses/{seq}.txt, no sequences/{seq}/)", path=root)
     seq_dir = root / "sequences" / seq
-    calib_file = read_sequence_calib(_calib_path(root, seq)) if _calib_path(root, seq).is_file() else None
+    calib_file = read_sequence_calib(calib_path(root, seq)) if calib_path(root, seq).is_file() else None
     timing = imu_timing or (calib_file.imu_timing if calib_file else KittiImuTiming())
     if calib_file is None:
         _check_builtin_calibration_applies(root, seq)
@@ -283,20 +284,20 @@ def _check_builtin_calibration_applies(root: Path, seq: str) -> None:
     """Without calib.yaml only a real KITTI odometry sequence (00-10) may use the built-in calibration: not one of a
     generated folder (generation.json: its sequences always get a calib.yaml) and not one whose images have
     another size than that sequence's camera (rendered or resized images)."""
-    calib_path = _calib_path(root, seq)
+    calib = calib_path(root, seq)
     if seq not in DRIVES:
         raise HybridVioError(f"no calibration file, and no built-in KITTI calibration for sequence {seq!r} "
-                             f"(known: 00-10); give the sequence a calib.yaml{UNFINISHED_HINT}", path=calib_path)
+                             f"(known: 00-10); give the sequence a calib.yaml{UNFINISHED_HINT}", path=calib)
     if (root / "generation.json").is_file():
         raise HybridVioError("no calibration file in a generated folder (generation.json is there; generated "
-                             "sequences always get one: generate the sequence again)", path=calib_path)
+                             "sequences always get one: generate the sequence again)", path=calib)
     camera = _CAM0[DRIVES[seq][0]]
     size = _first_image_size(root / "sequences" / seq)
     if size is not None and size != (camera.width, camera.height):
         raise HybridVioError(f"no calibration file, and the images are {size[0]}x{size[1]}, not the "
                              f"{camera.width}x{camera.height} of KITTI sequence {seq}'s camera: not real KITTI "
                              "images, so the built-in KITTI calibration does not apply; give the sequence a "
-                             f"calib.yaml{UNFINISHED_HINT}", path=calib_path)
+                             f"calib.yaml{UNFINISHED_HINT}", path=calib)
 
 
 def _first_image_size(seq_dir: Path, tries: int = 10) -> tuple[int, int] | None:

@@ -29,8 +29,8 @@ from scipy.spatial.transform import Rotation
 
 from hybrid_vio.config import to_dict
 from hybrid_vio.conventions import make_transform, se3_inverse, so3_exp
-from hybrid_vio.datasets.kitti import (KittiImuTiming, default_imu_timing_file, kitti_calibration, load_imu_timing,
-                                       write_kitti_sequence)
+from hybrid_vio.datasets.kitti import (KittiImuTiming, calib_path, default_imu_timing_file, kitti_calibration,
+                                       load_imu_timing, write_kitti_sequence)
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_kitti_poses
 from hybrid_vio.io_utils import atomic_write, write_json
@@ -71,7 +71,7 @@ def prepare_output(root: str | Path, names: list[str], overwrite: bool) -> None:
     root = Path(root)
     existing = [n for n in names if (root / "sequences" / n).exists() or (root / "poses" / f"{n}.txt").exists()]
     unfinished = [n for n in existing if (root / "sequences" / n / "truth.npz").is_file()
-                  and not (root / "sequences" / n / "calib.yaml").is_file()]
+                  and not calib_path(root, n).is_file()]
     finished = [n for n in existing if n not in unfinished]
     if finished and not overwrite:
         raise HybridVioError(f"sequence(s) {' '.join(finished)} already exist; pass --overwrite to replace them",
@@ -263,7 +263,7 @@ def _check_twin_inputs(kitti_root: Path, imu_dir: Path, seqs, timing: KittiImuTi
                              f"rows_follow_frame_times {timing.rows_follow_frame_times}; the twin reads and writes "
                              f"{ROWS_PER_FRAME} rows per frame on the IMU's own clock")
     for seq in seqs:
-        calib = kitti_root / "sequences" / seq / "calib.yaml"
+        calib = calib_path(kitti_root, seq)
         if calib.is_file():
             raise HybridVioError("this sequence has its own calib.yaml (prepare-kitti's or generate's output: IMU "
                                  "rows at its frame times, gaps in frame_valid), which the twin would not honour; "
