@@ -9,7 +9,11 @@ devkit t_rel % and r_rel deg/100 m, the ratio moving / gt, and how the moving st
 its message); where the two differ (`--by-start`): the mean rotation error (deg) and translation error (% of the
 distance) of the 50-frame relative motions, by the frame they start at; and how long the alignment must be
 (`--align-windows S ...`): the tilt error of the alignment's start (deg, against the ground truth's gravity) and
-the tilt sigma it states, for alignments of S seconds from several start frames.
+the tilt sigma it states, for alignments of S seconds from several start frames. `--provisional`: a moving start
+with provisional estimates (`OnlineVio(provisional=True)`): when the first estimate comes with them and without,
+and, over the frames before the start, the tilt error (deg) of the provisional estimates as they came (live, not
+the replayed burst of the first) against that of the estimates that supersede them, and the position error (m) of
+each at the last provisional frame, relative to the first frame.
 
 EuRoC (`--euroc CLIP`): IMU-only runs from frame 0, the drone standing still for its first 4.7 s:
     zero_bias   the ground-truth pose, velocity from the ground-truth positions, bias 0 (the start before the bias
@@ -20,7 +24,7 @@ Figures: the drift over the still stretch (translation of (GT_0^-1 GT_k)^-1 (EST
 over the clip (m; no alignment for the ground-truth world, SE(3)-aligned for all).
 
 Usage: python benchmarks/init_modes.py [--data DIR --seqs 07 09 10 --checkpoint CKPT] [--euroc CLIP] [--json]
-       [--skip-kitti] [--by-start] [--align-windows 2 10 20]
+       [--skip-kitti] [--by-start] [--align-windows 2 10 20] [--provisional]
 """
 from __future__ import annotations
 
@@ -141,6 +145,74 @@ def alignment_tilts(data: Path, seqs, checkpoint, windows_s, starts=ALIGN_STARTS
     return out
 
 
+class _PushedFrame:
+    """A measurement source that remembers the last frame it was asked for: the frame being pushed."""
+
+    def __init__(self, source):
+        self.source, self.k = source, -1
+
+    def measure(self, k: int):
+        self.k = k
+        return self.source.measure(k)
+
+    def __getattr__(self, name):  # the rest (report, counts) is the source's
+        return getattr(self.source, name)
+
+
+def relative_position_error_m(gt_poses: np.ndarray, est_poses: np.ndarray, first: int, k: int) -> float:
+    """Position error (m) of the motion from frame first to frame k (poses (N, 4, 4), each in its own world)."""
+    rel_gt = np.linalg.inv(gt_poses[first]) @ gt_poses[k]
+    rel_est = np.linalg.inv(est_poses[first]) @ est_poses[k]
+    return float(np.linalg.norm((np.linalg.inv(rel_gt) @ rel_est)[:3, 3]))
+
+
+def provisional_estimates(data: Path, seqs, checkpoint) -> dict:
+    """Per sequence, a fused run with a moving start and provisional estimates (see the module docstring)."""
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.datasets import load_sequence
+    from hybrid_vio.pipeline import NetworkSource, default_graph_config, load_graph_config, run_sequence, \
+        with_imu_gap_rule
+    net = load_network(checkpoint)
+    out = {}
+    for name in seqs:
+        seq = load_sequence(data, name, None)
+        cfg = with_imu_gap_rule(load_graph_config(default_graph_config(seq, data)), seq)
+        source = _PushedFrame(NetworkSource(net, seq, imu_gap_s=cfg.imu_gap_s))
+        every, live, started, first_push = {}, set(), [], []
+
+        def on_provisional(k, est, source=source, every=every, live=live, first_push=first_push):
+            first_push[:] = first_push or [source.k]
+            every[k] = est.T_world_body  # the last provisional estimate of frame k
+            if k == source.k:
+                live.add(k)
+
+        r = run_sequence(seq, "fused", graph_config=cfg, source=source, init="moving", on_provisional=on_provisional,
+                         on_frame=lambda k, _: started.append(k) if not started else None)
+        lasting = r.stats["init"]["frames_before_start"]  # the start's first frame (those before it: back-filled)
+        frames = sorted(k for k in live if k >= lasting)
+        if not frames:
+            out[name] = {"skipped": "no provisional estimate came live in the run the start aligned"}
+            continue
+        t = seq.cam_t_s
+        gt_body = seq.gt.poses @ seq.calib.T_cam_imu
+        final_body = r.trajectory.poses @ seq.calib.T_cam_imu
+        prov_body = np.array(final_body)  # frames without a provisional estimate are not read
+        prov_body[list(every)] = np.stack(list(every.values()))
+        first, last = max(min(every), lasting), frames[-1]
+
+        def tilts(poses):
+            return [tilt_error_deg(poses[k], gt_body[k], seq.gravity_world_m_s2) for k in frames]
+
+        start_s = float(t[started[0]] - t[0]) if started else None  # None: made at the stream's end
+        out[name] = {"first_estimate_s": float(t[first_push[0]] - t[0]), "start_s": start_s,
+                     "live_frames": len(frames), "distance_m": float(np.linalg.norm(
+                         (np.linalg.inv(seq.gt.poses[first]) @ seq.gt.poses[last])[:3, 3])),
+                     "tilt_deg": {"provisional": tilts(prov_body), "final": tilts(final_body)},
+                     "position_error_m": {kind: relative_position_error_m(gt_body, poses, first, last)
+                                          for kind, poses in (("provisional", prov_body), ("final", final_body))}}
+    return out
+
+
 def euroc_bias(clip: Path) -> dict:
     from hybrid_vio.datasets.euroc import load_euroc
     from hybrid_vio.metrics import ate_rmse, evaluate
@@ -182,6 +254,8 @@ def main(argv=None) -> int:
     parser.add_argument("--by-start", action="store_true", help="also the errors by start frame, gt and moving")
     parser.add_argument("--align-windows", nargs="+", type=float, default=None, metavar="S",
                         help="only the alignment's tilt error for windows of S seconds (no runs, no --by-start)")
+    parser.add_argument("--provisional", action="store_true",
+                        help="only the moving start's provisional estimates (one run per sequence)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     import torch
@@ -192,7 +266,11 @@ def main(argv=None) -> int:
     try:
         if args.align_windows:
             report["alignment"] = alignment_tilts(Path(args.data), args.seqs, args.checkpoint, args.align_windows)
-        elif not args.skip_kitti:
+        elif args.skip_kitti:
+            pass
+        elif args.provisional:
+            report["provisional"] = provisional_estimates(Path(args.data), args.seqs, args.checkpoint)
+        else:
             report["kitti"] = kitti_modes(Path(args.data), args.seqs, args.checkpoint)
         if args.euroc:
             report["euroc"] = euroc_bias(Path(args.euroc))
@@ -229,6 +307,21 @@ def main(argv=None) -> int:
                     "skipped" if "skipped" in r else f"{r['tilt_error_deg']:.2f} ({r['tilt_sigma_deg']:.2f})")
                     for r in rows if r["start_frame"] == start)
                 print(f"  {name} frame {start:>4}  {cells}")
+    if "provisional" in report:
+        print("moving start with provisional estimates: first estimate (s into the stream), tilt error deg mean / max"
+              " over the live provisional frames, position error m at the last one (motion from the first "
+              "provisional frame); provisional vs the estimates that supersede them")
+        for name, row in report["provisional"].items():
+            if "skipped" in row:
+                print(f"  {name}: skipped, {row['skipped']}")
+                continue
+            tilt, pos = row["tilt_deg"], row["position_error_m"]
+            start = "at the stream's end" if row["start_s"] is None else f"{row['start_s']:.1f} s"
+            print(f"  {name}  first estimate {row['first_estimate_s']:.1f} s (start {start}), "
+                  f"{row['live_frames']} live frames; tilt provisional {np.mean(tilt['provisional']):.2f} / "
+                  f"{np.max(tilt['provisional']):.2f}, final {np.mean(tilt['final']):.2f} / "
+                  f"{np.max(tilt['final']):.2f}; position error over {row['distance_m']:.0f} m: provisional "
+                  f"{pos['provisional']:.2f}, final {pos['final']:.2f}")
     if "euroc" in report:
         print(f"EuRoC {args.euroc}: drift over the still stretch and ATE")
         for name, row in report["euroc"].items():

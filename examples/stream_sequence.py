@@ -4,13 +4,16 @@ driver would deliver it.
 IMU samples and camera images are merged by arrival time (each image arrives `--latency-s` after it was taken, as
 a camera driver delivers it) and pushed one by one with `push_imu` / `push_image`; nothing of the ground truth goes
 in (`init="auto"` by default: a still or a moving start). Every `--print-every`-th estimate is printed as it comes
-(time since the first frame);
-at the end, where the sequence has ground truth, the online trajectory is scored as `hybrid-vio evaluate` scores
-one (devkit t_rel where the path is long enough; ATE after SE(3) alignment, the start being in its own world).
+(time since the first frame); with `--provisional`, a moving start's provisional estimates too (marked so), which
+are not scored: at the end, where the sequence has ground truth, the online trajectory is scored as `hybrid-vio
+evaluate` scores one (devkit t_rel where the path is long enough; ATE after SE(3) alignment, the start being in its
+own world).
 
 Usage:
     python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip
     python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt
+    python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt \
+        --provisional
 """
 from __future__ import annotations
 
@@ -82,6 +85,8 @@ def main(argv=None) -> int:
     p.add_argument("--init", default="auto", choices=("auto", "static", "moving"))
     p.add_argument("--latency-s", type=float, default=0.02, help="how long after its time an image arrives")
     p.add_argument("--print-every", type=positive_int, default=50, help="print every N-th estimate (from the first)")
+    p.add_argument("--provisional", action="store_true",
+                   help="estimates from a provisional graph while a moving start waits for its window")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
     try:
@@ -90,25 +95,27 @@ def main(argv=None) -> int:
         seq = load_sequence(data, args.seq, None, net.cfg.visual.image_channels if net else 1)
         if seq.imu is None or seq.images is None:
             raise HybridVioError(f"sequence {seq.name} needs IMU and images to be streamed", path=data)
-        seen = []
+        seen, provisional = [], []  # the estimates that count, and the provisional ones they supersede
 
         def publish(est):
-            seen.append(est)
-            if (len(seen) - 1) % args.print_every == 0:
+            (seen if est.initialized else provisional).append(est)
+            if (len(seen) + len(provisional) - 1) % args.print_every == 0:
                 sigma_m = np.sqrt(np.diag(est.cov_pose)[3:]) if est.cov_pose is not None else np.full(3, np.nan)
                 xyz = " ".join(f"{v:8.2f}" for v in est.T_world_cam[:3, 3])
-                print(f"{est.t_s - seq.cam_t_s[0]:7.2f} s  camera at [{xyz}] m  +- {sigma_m.round(2)} m")
+                tag = "" if est.initialized else "  (provisional)"
+                print(f"{est.t_s - seq.cam_t_s[0]:7.2f} s  camera at [{xyz}] m  +- {sigma_m.round(2)} m{tag}")
 
         vio = OnlineVio(net, T_cam_imu=seq.calib.T_cam_imu,
                         graph_config=args.graph_config or str(default_graph_config(seq, data)), init=args.init,
                         gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
-                        on_estimate=publish)
+                        on_estimate=publish, provisional=args.provisional)
         stream(seq, vio, args.latency_s)
     except HybridVioError as err:
         print(f"stream_sequence: error: {err}", file=sys.stderr)
         return 2
     print(f"start: {vio.init_used} - {vio.init_message}")
-    print(f"{len(seen)} estimates for {len(seq)} frames; input counts: {vio.counts}")
+    print(f"{len(seen)} estimates for {len(seq)} frames ({len(provisional)} provisional before the start); input "
+          f"counts: {vio.counts}")
     if seq.gt is not None and len(seen) > 1:
         from hybrid_vio.metrics import evaluate
         from hybrid_vio.trajectory import Trajectory

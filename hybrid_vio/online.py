@@ -34,6 +34,17 @@ Network mode composes the network's relative poses from the first camera at the 
 it has no graph to start, so 'static' and 'moving' are refused there and 'auto' means that.
 Frames seen while initialising are replayed into the graph once it starts, so they get estimates too (through
 `on_estimate` and `history`); the graph's first state is the first frame of the still or aligned stretch.
+Provisional estimates (`provisional=True`, fused mode): a moving start waits for `init.moving_window_s` of
+relative poses (20 s on KITTI), and meanwhile gives nothing. With provisional estimates, a provisional graph starts
+from the alignment of the first `init.moving_min_window_s` of the run instead (if that is refused, of the run once
+it has grown by as much again, and so on) and estimates each frame until the start is made. Those estimates have
+`initialized=False`, go to the caller and `on_estimate` but not to `history`, and the start's replay of the run
+gives the same frames their lasting estimates. A break in the relative poses (a pair without one, an IMU gap)
+restarts the run, and the provisional graph starts again with it, so that both begin at the same frame; frames
+before a break, frames a refused alignment lets go past `init.moving_max_window_s`, and every frame of a stream
+that never starts keep only their provisional estimate. The provisional graph does not touch the graph that
+stays: with or without it, the estimates that count are the same. (Where `init.moving_min_window_s` is the window
+itself, as in the EuRoC and synthetic configs, there is nothing to fill.)
 
 Memory: bounded by the window; history only where asked (`history=True`: every online estimate in `history`;
 `smoothed=True`: every smoothed estimate, returned by `finalize()`; or the `on_estimate` / `on_smoothed`
@@ -92,10 +103,12 @@ class VioEstimate:
     `T_world_cam * Exp(xi)` (right perturbation, camera frame), order [rotation rad, translation m] (GTSAM's);
     T_world_body, cov_pose_body: the same for the IMU body; v_world_m_s (3,) world frame; bias_acc_gyro (6,)
     [accelerometer m/s^2, gyro rad/s]; initialized: the graph (or, in network mode, the composition) is running;
-    mode: 'fused', 'imu' or 'network'; source: 'smoother', 'imu_prediction' (the smoother failed on this frame and
-    the IMU carried it), 'network' (network mode); smoothed: a smoothed estimate (after the frame left the
-    window) rather than an online one; measurement_offset (6,) [rot, trans] camera frame: the graph's estimate of
-    the slowly varying error of the relative pose that ended at this frame (correlated fusion noise models only).
+    False for a provisional estimate (see the module docstring: made before the start, whose replay gives the
+    frames of the run it aligns their lasting estimates); mode: 'fused', 'imu' or 'network'; source: 'smoother',
+    'imu_prediction' (the smoother failed on this frame and the IMU carried it), 'network' (network mode);
+    smoothed: a smoothed estimate (after the frame left the window) rather than an online one; measurement_offset
+    (6,) [rot, trans] camera frame: the graph's estimate of the slowly varying error of the relative pose that
+    ended at this frame (correlated fusion noise models only).
     In network mode the covariances, velocity and biases are None.
     """
 
@@ -274,6 +287,8 @@ class OnlineVio:
     `hybrid_vio.sequence.GRAVITY_M_S2`). imu_period_s: the IMU's nominal sample period; the graph's IMU-gap
     threshold follows from it by the loaders' rule (`hybrid_vio.sanitize.imu_gap_threshold_s`); without it, from the
     median spacing of the first 20 samples. A graph config given as an `EstimatorConfig` keeps its own imu_gap_s.
+    provisional: estimate frames during a moving start from a provisional graph (see the module docstring);
+    fused mode, init 'moving' or 'auto' only.
     """
 
     def __init__(self, checkpoint=None, *, T_cam_imu: np.ndarray, graph_config=None, init="auto",
@@ -281,7 +296,7 @@ class OnlineVio:
                  on_estimate: Callable[[VioEstimate], None] | None = None,
                  on_smoothed: Callable[[VioEstimate], None] | None = None, content_check: bool = True,
                  color_order: str = "rgb", max_pending_frames: int = 16, gravity_m_s2: float | None = None,
-                 imu_period_s: float | None = None, device: str = "cpu"):
+                 imu_period_s: float | None = None, provisional: bool = False, device: str = "cpu"):
         net = _load_network(checkpoint, device)
         self.mode = mode or ("fused" if net is not None else "imu")
         if self.mode not in MODES:
@@ -297,6 +312,10 @@ class OnlineVio:
             raise HybridVioError(f"init {init!r} starts the graph, and network mode has none: it composes the "
                                  "relative poses from the first camera at the origin (init 'auto'), or from a "
                                  "KnownStart")
+        if provisional and (self.mode != "fused" or init not in ("moving", "auto")):
+            raise HybridVioError(f"provisional estimates are made while a moving start waits for its window: fused "
+                                 f"mode with init 'moving' or 'auto' only, not mode {self.mode!r} with init "
+                                 f"{init if isinstance(init, str) else 'KnownStart'!r}")
         from hybrid_vio.trajectory import check_transform
         T = check_transform(T_cam_imu, "T_cam_imu")
         self.T_cam_imu = T
@@ -331,6 +350,9 @@ class OnlineVio:
         self._gap_from_rate = not _is_config_object(graph_config)
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
+        self._want_provisional = bool(provisional)
+        self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
+        self._provisional_due_s = 0.0  # the run's span at which its alignment is tried next
         if self._gap_from_rate and imu_period_s is not None:
             self._apply_gap_rule(period)
 
@@ -347,7 +369,7 @@ class OnlineVio:
         self._net_last = np.zeros(6)
         self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_order": 0,
                        "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0,
-                       "frames_dropped_no_imu": 0}
+                       "frames_dropped_no_imu": 0, "provisional_estimates": 0}
         self._skipped_before_imu = False
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
@@ -373,17 +395,19 @@ class OnlineVio:
             if self._gap_from_rate:
                 self._learn_imu_rate(t)
             self.counts["imu_samples"] += len(t)
-            if self.estimator is not None:
-                self.estimator.add_imu(t, acc, gyr)
+            for graph in (self.estimator, self._provisional):
+                if graph is not None:
+                    graph.add_imu(t, acc, gyr)
             self._trim_imu()
         return self._drain()
 
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
         """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
-        this frame's estimate, or None while initialising or while its IMU has not arrived. An image it cannot take
-        raises HybridVioError, and t_s stays free for the frame to be pushed again. Without a network (IMU-only
-        mode) the image is not used, but it must still be an image or None."""
+        this frame's estimate, or None while initialising (a provisional one, initialized=False, if asked for) or
+        while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for the
+        frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
+        image or None."""
         t = _number(t_s, "a frame's t_s")
         if not self._frame_time_ok(t):
             return None
@@ -420,6 +444,7 @@ class OnlineVio:
             self._start_at_stream_end()
         if self.estimator is not None:
             self.estimator.finalize()
+        self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
 
     @property
@@ -437,8 +462,9 @@ class OnlineVio:
         self.config = dataclasses.replace(self.config, imu_gap_s=imu_gap_threshold_s(period_s))
         if self._front is not None:
             self._front.imu_gap_s = self.config.imu_gap_s
-        if self.estimator is not None:  # a known start can come before 20 samples have
-            self.estimator.set_imu_gap_s(self.config.imu_gap_s)
+        for graph in (self.estimator, self._provisional):  # a known start can come before 20 samples have
+            if graph is not None:
+                graph.set_imu_gap_s(self.config.imu_gap_s)
         self._gap_from_rate = False
 
     def _learn_imu_rate(self, t: np.ndarray) -> None:
@@ -520,25 +546,31 @@ class OnlineVio:
         return self._graph_step(frame, measurement)
 
     def _graph_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        est = self._graph_update(self.estimator, frame, measurement)
+        return None if est is None else self._deliver(est)
+
+    def _graph_update(self, graph, frame: _Frame, measurement):
+        """Add a frame to `graph` (the graph that stays, or the provisional one): its FrameEstimate, or None."""
         if len(self._imu) == 0:  # a known start before any IMU sample, and this frame could not wait any longer
             if not self.counts["frames_dropped_no_imu"]:
                 log.warning("dropped the frame at t=%.6f s: no IMU sample has arrived since the known start (frames "
                             "that cannot wait for it are dropped until one does)", frame.t_s)
             self.counts["frames_dropped_no_imu"] += 1
             return None
-        rel = self._graph_measurements(frame, measurement) if measurement is not None and self.mode == "fused" else []
-        est = self.estimator.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
+        rel = self._graph_measurements(graph, frame, measurement) \
+            if measurement is not None and self.mode == "fused" else []
+        est = graph.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
         self._trim_imu()
-        return self._deliver(est)
+        return est
 
-    def _graph_measurements(self, frame: _Frame, measurement) -> list:
+    def _graph_measurements(self, graph, frame: _Frame, measurement) -> list:
         """[the RelativePose] of a frame's measurement, or [] when it cannot be one (the frame is then IMU-only, as
         a gated one would be). A (pose6, var) pair starts at the frame pushed before this one, which must be the
         graph's newest; a RelativePose names its own first frame (t_i_s), and the graph checks that one."""
         from graph.estimator import RelativePose
         if isinstance(measurement, RelativePose):
             return [measurement]
-        t_prev = self.estimator.newest_t_s
+        t_prev = graph.newest_t_s
         if frame.prev_t_s != t_prev:  # the frame before failed and is not in the graph: the pair would span two
             log.warning("dropped the relative pose of the pair ending at t=%.6f s: its first frame (t=%.6f s) is not "
                         "in the graph", frame.t_s, frame.prev_t_s)
@@ -578,9 +610,10 @@ class OnlineVio:
             self.counts["frames_before_start"] += 1
             return None
         self._init_frames.append((replace(frame, image=None), measurement))  # measured: the image is not needed
-        if self._init_mode in ("static", "auto"):
-            return self._try_static()
-        return self._try_moving()
+        est = self._try_static() if self._init_mode in ("static", "auto") else self._try_moving()
+        if est is None and self._want_provisional and self._init_mode == "moving":
+            return self._provisional_step(frame, measurement)
+        return est
 
     def _skip_before_known_start(self, t_s: float) -> bool:
         """Whether a frame at t_s comes before the known start's time: it is then dropped (and counted). (A frame
@@ -680,7 +713,6 @@ class OnlineVio:
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
         """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
         the config's moving window)."""
-        from graph.initialization import align_moving
         cfg = self.config.init
         self._keep_measured_run()
         frames = [f for f, _ in self._init_frames]
@@ -688,11 +720,7 @@ class OnlineVio:
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
         if span < min_span_s - 1e-9 or len(frames) < 3:
             return None
-        mats = [self._measurement_matrix(m) for _, m in self._init_frames[1:]]
-        rel = np.stack([m[0] for m in mats])
-        cov = np.stack([m[1] for m in mats])
-        alignment = align_moving(np.array([f.t_s for f in frames]), rel, cov, self._imu, self.T_body_cam,
-                                 self.config, self.gravity_m_s2)
+        alignment = self._align_run()
         if alignment.start is None:
             self._init_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
             if span >= cfg.moving_max_window_s - 1e-9:
@@ -706,6 +734,43 @@ class OnlineVio:
             log.info("initialisation: %s", alignment.start.how)
         return self._start_from(alignment.start, 0)
 
+    def _align_run(self):
+        """`graph.initialization.align_moving` of the frames in the start buffer (a run of measured pairs)."""
+        from graph.initialization import align_moving
+        mats = [self._measurement_matrix(m) for _, m in self._init_frames[1:]]
+        return align_moving(np.array([f.t_s for f, _ in self._init_frames]), np.stack([m[0] for m in mats]),
+                            np.stack([m[1] for m in mats]), self._imu, self.T_body_cam, self.config,
+                            self.gravity_m_s2)
+
+    def _provisional_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+        """While a moving start waits for its window: the frame's estimate from the provisional graph, which starts
+        once the run of measured frames spans `init.moving_min_window_s` and aligns (its frames replayed)."""
+        if self._provisional is not None:
+            est = self._graph_update(self._provisional, frame, measurement)
+            return None if est is None else self._deliver(est, provisional=True)
+        cfg = self.config.init
+        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        due = max(cfg.moving_min_window_s, self._provisional_due_s)
+        if span < due - 1e-9 or span >= cfg.moving_window_s - 1e-9 or len(self._init_frames) < 3:
+            return None  # too short yet, or as long as the start's own alignment, which was refused
+        alignment = self._align_run()
+        if alignment.start is None:  # tried again once the run has grown by the minimum again, not at every frame
+            self._provisional_due_s = span + cfg.moving_min_window_s
+            return None
+        (f0, _), *replay = self._init_frames
+        log.info("provisional estimates from t=%.3f s until the start: %s", f0.t_s, alignment.start.how)
+        start = alignment.start
+        self._provisional, first = self._new_graph(f0.t_s, start.T_world_body, start.v_world_m_s,
+                                                   start.bias_acc_gyro, (start.cov_pose, start.cov_vel,
+                                                                         start.cov_bias),
+                                                   start.gravity_world_m_s2, provisional=True)
+        est = self._deliver(first, provisional=True)
+        for f, m in replay:
+            est = self._graph_update(self._provisional, f, m)
+            if est is not None:
+                est = self._deliver(est, provisional=True)
+        return est
+
     def _keep_measured_run(self) -> None:
         """Keep in the start buffer only the last run of frames whose pairs all have measurements (and valid IMU):
         frames before it can never be part of one."""
@@ -715,6 +780,7 @@ class OnlineVio:
         if first > 0:
             self.counts["frames_before_start"] += first
             self._init_frames = self._init_frames[first:]
+            self._provisional, self._provisional_due_s = None, 0.0  # it starts again with the new run
 
     def _drop_old_init_frames(self, keep_s: float) -> None:
         if not self._init_frames:
@@ -734,18 +800,27 @@ class OnlineVio:
                                  frames[1:])
 
     def _start_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, replay) -> VioEstimate:
-        from graph.estimator import SlidingWindowEstimator
-        self.estimator = SlidingWindowEstimator(
-            self.config, self.T_body_cam, np.asarray(gravity, float), history=self.history is not None,
-            on_smoothed=self._smoothed_hook if (self._smoothed is not None or self._on_smoothed) else None)
-        t, acc, gyr = self._imu.arrays()
-        if len(t):
-            self.estimator.add_imu(t.copy(), acc.copy(), gyr.copy())
-        kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
-        est = self._deliver(self.estimator.initialize(t0, T_world_body, v_world, bias, **kwargs))
+        self._provisional = None  # superseded: its frames are replayed here
+        self.estimator, first = self._new_graph(t0, T_world_body, v_world, bias, covs, gravity)
+        est = self._deliver(first)
         for frame, measurement in replay:
             est = self._graph_step(frame, measurement)
         return est
+
+    def _new_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, provisional: bool = False):
+        """A sliding-window graph started at t0 with the IMU held so far: (the graph, its first FrameEstimate). A
+        provisional graph keeps no history and hands over no smoothed estimates."""
+        from graph.estimator import SlidingWindowEstimator
+        smoothed_hook = self._smoothed is not None or self._on_smoothed is not None
+        graph = SlidingWindowEstimator(
+            self.config, self.T_body_cam, np.asarray(gravity, float),
+            history=self.history is not None and not provisional,
+            on_smoothed=self._smoothed_hook if smoothed_hook and not provisional else None)
+        t, acc, gyr = self._imu.arrays()
+        if len(t):
+            graph.add_imu(t.copy(), acc.copy(), gyr.copy())
+        kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
+        return graph, graph.initialize(t0, T_world_body, v_world, bias, **kwargs)
 
     # ------------------------------------------------------------------ output
     def _trim_imu(self) -> None:
@@ -765,21 +840,24 @@ class OnlineVio:
             first = self._imu.last_t_s - max(self.imu_lookback_s, cfg.static_window_s)
         self._imu.discard_before(first - cfg.static_window_s - cfg.static_block_s)
 
-    def _deliver(self, est) -> VioEstimate:
-        return self._emit(self._to_vio(est, smoothed=False))
+    def _deliver(self, est, provisional: bool = False) -> VioEstimate:
+        if provisional:
+            self.counts["provisional_estimates"] += 1
+        return self._emit(self._to_vio(est, smoothed=False, initialized=not provisional), keep=not provisional)
 
-    def _to_vio(self, est, smoothed: bool) -> VioEstimate:
+    def _to_vio(self, est, smoothed: bool, initialized: bool = True) -> VioEstimate:
         cov_cam = None
         if est.cov_pose is not None:
             cov_cam = self._Ad_cam_body @ est.cov_pose @ self._Ad_cam_body.T
             cov_cam = 0.5 * (cov_cam + cov_cam.T)
         return VioEstimate(est.t_s, est.T_world_body @ self.T_body_cam, cov_cam, est.T_world_body, est.cov_pose,
-                           est.v_world_m_s, est.bias_acc_gyro, True, self.mode, est.source, smoothed,
+                           est.v_world_m_s, est.bias_acc_gyro, initialized, self.mode, est.source, smoothed,
                            est.measurement_offset)
 
-    def _emit(self, est: VioEstimate) -> VioEstimate:
+    def _emit(self, est: VioEstimate, keep: bool = True) -> VioEstimate:
+        """Hand an estimate over (latest, on_estimate) and keep it in history if asked and `keep`."""
         self._latest = est
-        if self.history is not None:
+        if self.history is not None and keep:
             self.history.append(est)
         if self._on_estimate is not None:
             self._on_estimate(est)

@@ -239,7 +239,8 @@ class OracleSource:
 
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
-                 source=None, measurement_filter=None, fusion_noise=None, init=None, on_frame=None) -> RunResult:
+                 source=None, measurement_filter=None, fusion_noise=None, init=None, on_frame=None,
+                 on_provisional=None) -> RunResult:
     """Stream one sequence through the chosen mode: a driver of `OnlineVio`, fed in time order (the IMU up to the
     first sample after each frame, then the frame).
 
@@ -253,6 +254,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     first state (a moving start that had to skip frames) get the network's relative poses composed backwards from
     it (or its pose).
     on_frame: optional callable (k, estimator) after frame k's graph update (graph modes; diagnostics).
+    on_provisional: optional callable (k, VioEstimate) given frame k's provisional estimate during a moving start
+    (`OnlineVio(provisional=True)`: init 'moving' or 'auto', fused mode); the trajectory holds the lasting
+    estimates only (frames before the start filled as above).
     """
     from hybrid_vio.online import OnlineVio
     if mode not in MODES:
@@ -290,6 +294,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
 
     def on_estimate(est) -> None:
         k = frame_of(est.t_s)
+        if not est.initialized:
+            on_provisional(k, est)
+            return
         poses[k] = est.T_world_cam
         if covs is not None and est.cov_pose_body is not None:
             covs[k] = est.cov_pose_body
@@ -300,6 +307,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
                     gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
                     fusion_noise=fusion_noise, history=True, on_estimate=on_estimate,
+                    provisional=on_provisional is not None,
                     on_smoothed=on_smoothed if mode != "network" else None)
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)

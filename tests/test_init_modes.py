@@ -5,11 +5,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from init_modes import errors_by_start, tilt_error_deg  # noqa: E402
+from init_modes import errors_by_start, relative_position_error_m, tilt_error_deg  # noqa: E402
 
 
 def _drive(n: int) -> np.ndarray:
@@ -62,3 +63,56 @@ def test_tilt_error_is_the_angle_between_the_up_directions_whatever_the_yaw_and_
         T_est[:3, :3] = Rotation.from_euler("x", tilt_deg, degrees=True).as_matrix()
         for truth in (T_gt, headed):
             assert abs(tilt_error_deg(T_est, truth, g_world_gt) - expected) < 1e-6
+
+
+def test_the_relative_position_error_does_not_see_the_world_and_sees_an_offset_in_the_last_frame():
+    gt = _drive(100)
+    world = np.eye(4)
+    world[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix()
+    world[:3, 3] = [5.0, -2.0, 7.0]
+    est = world @ gt  # the same motion in another world
+    est[:10, :3, 3] += 3.0  # frames before the first do not enter
+    assert relative_position_error_m(gt, est, 10, 90) < 1e-9
+    offset = np.eye(4)
+    offset[:3, 3] = [0.3, 0.0, -0.4]
+    est[90] = est[90] @ offset  # 0.5 m off, in frame 90's own axes
+    assert abs(relative_position_error_m(gt, est, 10, 90) - 0.5) < 1e-9
+    assert relative_position_error_m(gt, est, 10, 89) < 1e-9
+
+
+def test_the_provisional_figures_read_only_frames_that_the_start_estimated(tmp_path, monkeypatch):
+    """provisional_estimates with relative poses of known noise (OracleSource) instead of the network, on an 8-s
+    sequence: no pair for frames 20-21 makes the start's run begin at frame 21 (frames before it are back-filled,
+    and not compared); a 10-s window makes the start come at the stream's end (no frame update to see it by)."""
+    import dataclasses
+
+    import init_modes
+    import hybrid_vio.checkpoint
+    import hybrid_vio.pipeline as pipeline
+    from hybrid_vio.config import from_dict
+    from hybrid_vio.synthetic.config import SyntheticDatasetConfig
+    from hybrid_vio.synthetic.generate import generate_dataset
+    generate_dataset(tmp_path, from_dict({"sequences": [{"name": "00", "seed": 12, "duration_s": 8.0}]},
+                                         SyntheticDatasetConfig), progress=False)
+
+    class WithGap(pipeline.OracleSource):
+        def measure(self, k):
+            m = super().measure(k)
+            return None if k in (20, 21) and self.gap else m
+
+    load = pipeline.load_graph_config
+    monkeypatch.setattr(hybrid_vio.checkpoint, "load_network", lambda checkpoint: None)
+    for window_s, gap in ((4.0, True), (10.0, False)):
+        monkeypatch.setattr(pipeline, "load_graph_config", lambda path, w=window_s: dataclasses.replace(
+            load(path), init=dataclasses.replace(load(path).init, moving_window_s=w, moving_min_window_s=1.0,
+                                                 moving_max_window_s=w + 2.0)))
+        WithGap.gap = gap
+        monkeypatch.setattr(pipeline, "NetworkSource", lambda net, seq, imu_gap_s: WithGap(seq, 0.03, 0.002, seed=1))
+        row = init_modes.provisional_estimates(tmp_path, ["00"], None)["00"]
+        if gap:
+            assert row["start_s"] == pytest.approx(2.1 + 4.0, abs=1e-6)  # frame 21 + 4 s
+            assert row["live_frames"] == 60 - 31 + 1  # frames 31 (21 + 1 s) .. 60; not 10-19 of the first graph
+        else:
+            n = len(np.loadtxt(tmp_path / "poses" / "00.txt"))
+            assert row["start_s"] is None and row["live_frames"] == n - 10  # frames 10 (1 s) .. the last
+        assert 0.0 < row["position_error_m"]["final"] < 2.0 and 0.0 < row["position_error_m"]["provisional"] < 2.0

@@ -57,8 +57,9 @@ def drive():
                     8.0)
 
 
-def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr=None):
-    """IMU up to the first sample after each frame, then the frame with the exact relative pose as (pose6, var)."""
+def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr=None, missing=()):
+    """IMU up to the first sample after each frame, then the frame with the exact relative pose as (pose6, var)
+    (none for the frames in `missing`)."""
     acc = s.acc if acc is None else acc
     gyr = s.gyr if gyr is None else gyr
     var = np.array([1e-4] * 3 + [1e-6] * 3)
@@ -67,7 +68,7 @@ def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr
         upto = int(np.searchsorted(s.t_imu, t)) + 1
         vio.push_imu(s.t_imu[fed:upto], acc[fed:upto], gyr[fed:upto])
         fed = upto
-        m = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k and measurements else None
+        m = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k and measurements and k not in missing else None
         vio.push_frame(t, m)
     vio.finalize()
 
@@ -322,3 +323,97 @@ def test_a_refused_still_start_is_tried_again_over_each_new_window():
     assert refused and max(refused) < 2.0 + window + 0.15  # the swing, and the windows that reach into it
     assert started is not None and started < 2.0 + window + 0.25  # the first frame whose window is all still
     assert vio.estimator.stats is not None and len(vio._imu) < 0.5 * window * RATE_HZ  # nothing of the swing held
+
+
+def _moving_windows(window_s: float, min_window_s: float, max_window_s: float) -> EstimatorConfig:
+    import dataclasses
+    cfg = EstimatorConfig()
+    return dataclasses.replace(cfg, init=dataclasses.replace(cfg.init, moving_window_s=window_s,
+                                                             moving_min_window_s=min_window_s,
+                                                             moving_max_window_s=max_window_s))
+
+
+@pytest.mark.parametrize("window_s, n_provisional", [(6.0, 60), (20.0, 80)])
+def test_provisional_estimates_come_before_the_moving_start_and_leave_it_alone(window_s, n_provisional):
+    """A moving start over window_s (6 s: at frame 60; 20 s: at the 8-s stream's end) with provisional estimates
+    from a 1.5-s alignment: every frame before the start gets one (those of the first 1.5 s when it aligns), on the
+    truth as the start's own are, and the start's estimates are those of a run without them, to the bit."""
+    s = drive()
+    cfg = _moving_windows(window_s, 1.5, window_s + 2.0)
+    plain = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="moving", mode="fused",
+                      history=True)
+    stream(s, plain)
+    seen, held_after_start = [], []
+
+    def on_estimate(e):
+        seen.append(e)
+        if e.initialized:  # the provisional graph is let go when the start is made, not held on to
+            held_after_start.append(vio._provisional is not None)
+
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="moving", mode="fused",
+                    history=True, provisional=True, on_estimate=on_estimate)
+    stream(s, vio)
+    assert held_after_start and not any(held_after_start) and vio._provisional is None
+    provisional = [e for e in seen if not e.initialized]
+    assert [e.t_s for e in provisional] == list(s.t_frames[:n_provisional])
+    assert all(a is b for a, b in zip(seen, provisional))  # all of them before the start's first estimate
+    assert vio.counts["provisional_estimates"] == n_provisional and vio.init_used == "moving"
+    assert len(vio.history) == len(plain.history) == len(s.t_frames) and all(e.initialized for e in vio.history)
+    for a, b in zip(vio.history, plain.history):
+        assert a.t_s == b.t_s
+        np.testing.assert_array_equal(a.T_world_body, b.T_world_body)
+        np.testing.assert_array_equal(a.cov_pose_body, b.cov_pose_body)
+    final = {e.t_s: e for e in vio.history}
+    for e in provisional:  # exact motion: the short alignment is exact too, in the same world
+        assert _angle(e.T_world_body[:3, :3].T @ np.array([0.0, 0.0, -G]), s.gravity_in_body(e.t_s)) < 1e-4
+        np.testing.assert_allclose(e.T_world_cam[:3, 3], final[e.t_s].T_world_cam[:3, 3], atol=0.01)
+        assert e.cov_pose is not None and e.v_world_m_s is not None
+
+
+def test_a_break_in_the_relative_poses_starts_the_provisional_graph_again_with_the_run():
+    """No relative pose for frames 30 and 31: the run the start aligns begins at frame 31, and so does the second
+    provisional graph (one world with the start's); frames 0-29 keep their provisional estimates only, and frame 30
+    (one pair short of any run) gets none. A stream that ends before the 6-s window starts at its end."""
+    s = drive()
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(6.0, 1.5, 8.0),
+                    init="moving", mode="fused", history=True, provisional=True, on_estimate=seen.append)
+    stream(s, vio, missing={30, 31})
+    t = list(s.t_frames)
+    provisional = {e.t_s: e for e in seen if not e.initialized}
+    assert sorted(provisional) == t[:30] + t[31:] and [e.t_s for e in vio.history] == t[31:]
+    for e in vio.history:  # exact motion: the same frame as origin, the same world
+        np.testing.assert_allclose(provisional[e.t_s].T_world_cam[:3, 3], e.T_world_cam[:3, 3], atol=0.01)
+    np.testing.assert_allclose(vio.history[0].T_world_cam[:3, 3], 0.0, atol=1e-9)
+    assert np.linalg.norm(provisional[t[29]].T_world_cam[:3, 3]) > 10.0  # the first graph's world, 3 s of driving
+
+
+def test_a_refused_provisional_alignment_is_tried_again_once_the_run_has_grown_by_the_minimum(monkeypatch):
+    """Alignments of the run are refused below 2.9 s: the provisional graph's is tried at 1.5 s and 3.0 s (each one
+    costs a least-squares problem over the whole run), not at every frame between; then the start's at 6 s."""
+    from graph.initialization import Alignment
+    spans = []
+    align = OnlineVio._align_run
+
+    def refusing_short_runs(self):
+        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        spans.append(round(span, 6))
+        return Alignment(None, 0.0, None, 0.0, "refused by the test") if span < 2.9 else align(self)
+
+    monkeypatch.setattr(OnlineVio, "_align_run", refusing_short_runs)
+    s = drive()
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(6.0, 1.5, 8.0),
+                    init="moving", mode="fused", provisional=True, on_estimate=seen.append)
+    stream(s, vio)
+    assert spans == [1.5, 3.0, 6.0]
+    assert [e.t_s for e in seen if not e.initialized] == list(s.t_frames[:60])
+
+
+def test_provisional_estimates_need_a_moving_start():
+    from hybrid_vio.online import KnownStart
+    known = KnownStart(np.eye(4), np.zeros(3), np.array([0.0, 0.0, -G]))
+    for mode, init in (("imu", "auto"), ("network", "auto"), ("fused", "static"), ("fused", known)):
+        with pytest.raises(HybridVioError, match="provisional estimates .* fused mode with init 'moving' or 'auto'"):
+            OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=init,
+                      mode=mode, provisional=True)

@@ -186,3 +186,20 @@ def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_c
     assert len(warnings) == 1, captured.err
     assert "sequence 01: 4 frame(s) skipped, image file missing" in warnings[0]
     assert "000010.png, frame 10" in warnings[0] and ", ..." in warnings[0]
+
+
+def test_provisional_estimates_reach_the_caller_and_not_the_trajectory(seq, graph_cfg):
+    """run_sequence with on_provisional: a moving start over 4 s with provisional estimates from 1 s; every frame
+    before the start gets one, in frame order, and the trajectory is that of the same run without them."""
+    import dataclasses
+    cfg = dataclasses.replace(graph_cfg, init=dataclasses.replace(
+        graph_cfg.init, moving_window_s=4.0, moving_min_window_s=1.0, moving_max_window_s=6.0))
+    plain = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         init="moving")
+    got = []
+    fused = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         init="moving", on_provisional=lambda k, est: got.append((k, est.t_s)))
+    start = int(np.searchsorted(seq.cam_t_s, seq.cam_t_s[0] + 4.0 - 1e-6))
+    assert got == [(k, seq.cam_t_s[k]) for k in range(start)] and start > 30
+    np.testing.assert_array_equal(fused.trajectory.poses, plain.trajectory.poses)
+    np.testing.assert_array_equal(fused.cov_pose_body, plain.cov_pose_body)
