@@ -147,6 +147,11 @@ class EstimatorConfig:
     of an old state costs about as much as the whole rest of an update (its Bayes-tree shortcut to the root), the
     other two little, so 'pose' saves little over 'full'. The online marginals of the newest state are always read
     (the gate, a rebuild and the IMU fall-back need them): one joint marginal of its keys, near the root."""
+    max_accel_bias_m_s2: float = 2.5
+    max_gyro_bias_rad_s: float = 1.0
+    """An estimated bias beyond these (norms) means the graph has diverged, as does a non-finite estimate: VINS-Mono's
+    failure test (Qin, Li, Shen 2018), far beyond a real IMU's bias (fused on KITTI motion and IMU-only on the
+    EuRoC clip, the estimates stay below 0.08 m/s^2 and 0.09 rad/s)."""
     init: InitConfig = field(default_factory=InitConfig)
     """Starting without ground truth (static or moving start)."""
 
@@ -167,7 +172,7 @@ class EstimatorConfig:
         if not (isinstance(self.gate_max_consecutive, int) and 0 <= self.gate_max_consecutive <= 1000):
             raise ValueError(f"gate_max_consecutive must be an integer in [0, 1000], got {self.gate_max_consecutive!r}")
         for name in ("init_rot_sigma_rad", "init_pos_sigma_m", "init_vel_sigma_m_s", "imu_gap_s",
-                     "frame_time_tolerance_s"):
+                     "frame_time_tolerance_s", "max_accel_bias_m_s2", "max_gyro_bias_rad_s"):
             _positive(name, getattr(self, name))
         if self.smoothed_covariance not in ("full", "pose", "none"):
             raise ValueError(f"smoothed_covariance must be 'full', 'pose' or 'none', got {self.smoothed_covariance!r}")

@@ -36,7 +36,9 @@ when the caller passes `imu_valid=False`), the white noise of that interval is i
 frames without a measurement stay IMU-only states; a gtsam exception (RuntimeError, IndexError) makes the
 estimator rebuild its window from the last good state (priors from its marginals) and retry with fewer factors;
 if all fails the frame gets the IMU prediction and the window restarts from it. The run does not die and no
-estimate already returned is lost.
+estimate already returned is lost, unless the estimate itself runs away: a non-finite estimate, or a bias beyond
+`max_accel_bias_m_s2` / `max_gyro_bias_rad_s` (VINS-Mono's failure test; a start from wrong relative poses, say)
+makes `add_frame` raise `EstimatorDiverged`, and every later call too: nothing after it can be trusted.
 
 Latency (`stats.last_latency_s`, every call in `stats.latency_s` with history): wall time of each add_frame /
 add_relative_pose call, including preintegration, the gate, the iSAM2 update and the marginals; its parts
@@ -62,6 +64,11 @@ from graph.initialization import rotation_between
 from graph.measurements import chi2_ppf_even, mahalanobis2, predicted_relative_cov
 
 GTSAM_ERRORS = (RuntimeError, IndexError)
+
+
+class EstimatorDiverged(Exception):
+    """The estimate ran away (see the module docstring); the message says at which frame and how. Not a
+    RuntimeError, which the estimator takes for a gtsam failure to rebuild from."""
 
 
 @dataclass(frozen=True)
@@ -265,6 +272,7 @@ class SlidingWindowEstimator:
         self._chain_offset = np.zeros(6)   # its estimate when it was added
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
         self._split = dict.fromkeys(SPLIT, 0.0)  # the time split of the call in progress
+        self._diverged = ""                # why the estimate ran away (then every later call refuses)
 
     # ------------------------------------------------------------------ input
     def add_imu(self, t_s, accel_m_s2, gyro_rad_s) -> None:
@@ -369,6 +377,7 @@ class SlidingWindowEstimator:
         values interpolated by the data set, not measured): the interval is then treated as an IMU gap."""
         if not self.initialized:
             raise ValueError("initialize the estimator before adding frames")
+        self._check_not_diverged()
         t_s = _check_time(t_s, "a frame's t_s")
         prev = self._newest
         if not t_s > self._frame_t[prev]:
@@ -406,6 +415,10 @@ class SlidingWindowEstimator:
             else:
                 between.append(gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b)))
         est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim, chain)
+        why = _runaway(est, self.config)
+        if why:
+            self._diverged = f"the estimate ran away at frame {j} of the graph (t={t_s:.6f} s): {why}"
+            self._check_not_diverged()
         self._newest = j
         self._record_online(est)
         self.imu.discard_before(self._frame_t[self._live[0]])
@@ -419,6 +432,7 @@ class SlidingWindowEstimator:
         as late and dropped). Gated like the others; runs one smoother update. Returns whether the graph holds it:
         False when late, gated, or when gtsam failed on the update (the window is then rebuilt without it).
         T_ci_cj and cov are checked as a `RelativePose`'s are (ValueError, before any state changes)."""
+        self._check_not_diverged()
         _check_time(t_i_s, "t_i_s")  # all checked as a RelativePose is, before anything changes
         _check_time(t_j_s, "t_j_s")
         T_ci_cj = _check_transform(T_ci_cj, "T_ci_cj")
@@ -494,6 +508,10 @@ class SlidingWindowEstimator:
         return [self._smoothed[k] for k in sorted(self._smoothed)]
 
     # ------------------------------------------------------------------ internals
+    def _check_not_diverged(self) -> None:
+        if self._diverged:
+            raise EstimatorDiverged(self._diverged)
+
     @property
     def _wants_smoothed(self) -> bool:
         return self.history or self._on_smoothed is not None
@@ -807,6 +825,19 @@ class SlidingWindowEstimator:
         isam = self._smoother.getISAM2()
         gone = {k for k in leaving if not isam.valueExists(X(k))}
         self._live = [k for k in self._live if k not in gone] + [j]
+
+
+def _runaway(est: FrameEstimate, config: EstimatorConfig) -> str:
+    """Why an estimate shows that the graph has diverged, or "" (see the module docstring)."""
+    parts = (est.T_world_body, est.v_world_m_s, est.bias_acc_gyro, est.cov_pose)
+    if not all(p is None or np.isfinite(p).all() for p in parts):
+        return "it is not finite"
+    acc, gyro = np.linalg.norm(est.bias_acc_gyro[:3]), np.linalg.norm(est.bias_acc_gyro[3:])
+    if acc > config.max_accel_bias_m_s2:
+        return f"accelerometer bias {acc:.3g} m/s^2, beyond max_accel_bias_m_s2 = {config.max_accel_bias_m_s2:g}"
+    if gyro > config.max_gyro_bias_rad_s:
+        return f"gyro bias {gyro:.3g} rad/s, beyond max_gyro_bias_rad_s = {config.max_gyro_bias_rad_s:g}"
+    return ""
 
 
 def _first_key(factor) -> int:

@@ -2,6 +2,8 @@
 
 Every error that a user can cause (bad file, bad config, bad argument) is raised as `HybridVioError`,
 with a message that says what was wrong and where. The CLI prints it as one line and exits with status 2.
+`GraphDiverged` is the one kind that callers tell apart: a graph whose estimate ran away mid-stream, which a
+replay of many fusion models takes as that model's failure rather than the run's.
 """
 from __future__ import annotations
 
@@ -31,3 +33,7 @@ class HybridVioError(Exception):
         if self.key is not None:
             where.append(f"key '{self.key}'")
         return f"{', '.join(where)}: {self.what}" if where else self.what
+
+
+class GraphDiverged(HybridVioError):
+    """The graph's estimate ran away (`graph.estimator.EstimatorDiverged`): the stream has ended."""

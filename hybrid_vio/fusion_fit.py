@@ -288,9 +288,17 @@ def jittered(cached: list[CachedSequence]) -> list[CachedSequence]:
 def score_candidate(cached: list[CachedSequence], cached_jittered: list[CachedSequence],
                     model: FusionNoiseModel) -> dict:
     """`evaluate_model` on the validation sequences, with the fused t_rel under 10 ms stamp jitter and whether
-    the candidate is robust (that t_rel within ROBUSTNESS_MAX_RATIO of the clean one)."""
-    row = evaluate_model(cached, model)
-    jitter = evaluate_model(cached_jittered, model)["t_rel_pct"]
+    the candidate is robust (that t_rel within ROBUSTNESS_MAX_RATIO of the clean one). A candidate whose graph
+    diverges scores infinity, is not robust, and says why (`diverged`)."""
+    from hybrid_vio.errors import GraphDiverged
+    try:
+        row = evaluate_model(cached, model)
+        jitter = evaluate_model(cached_jittered, model)["t_rel_pct"]
+    except GraphDiverged as err:
+        log.warning("fusion model %s: %s", model.name, err)
+        return {"model": model.to_dict(), "name": model.name, "t_rel_pct": np.inf, "r_rel_deg_per_100m": np.inf,
+                "step_error_pct": np.inf, "score": np.inf, "network_errors_in_95_ellipse": np.nan, "per_seq": {},
+                "jitter_t_rel_pct": np.inf, "robust": False, "diverged": str(err)}
     row.update(jitter_t_rel_pct=jitter, robust=bool(jitter <= ROBUSTNESS_MAX_RATIO * row["t_rel_pct"]))
     return row
 

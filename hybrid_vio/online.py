@@ -61,7 +61,7 @@ from typing import Callable
 import numpy as np
 
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
-from hybrid_vio.errors import HybridVioError
+from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.sanitize import imu_gap_threshold_s
 
 log = logging.getLogger(__name__)
@@ -353,6 +353,7 @@ class OnlineVio:
         self._want_provisional = bool(provisional)
         self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
         self._provisional_due_s = 0.0  # the run's span at which its alignment is tried next
+        self._diverged = ""  # why the graph diverged: the stream has ended
         if self._gap_from_rate and imu_period_s is not None:
             self._apply_gap_rule(period)
 
@@ -378,6 +379,7 @@ class OnlineVio:
     def push_imu(self, t_s, accel_m_s2, gyro_rad_s) -> list[VioEstimate]:
         """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
+        self._check_not_diverged()
         t, acc, gyr = _imu_arrays(t_s, accel_m_s2, gyro_rad_s)
         finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
         t_f = np.where(finite, t, -np.inf)
@@ -408,6 +410,7 @@ class OnlineVio:
         while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for the
         frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
         image or None."""
+        self._check_not_diverged()
         t = _number(t_s, "a frame's t_s")
         if not self._frame_time_ok(t):
             return None
@@ -426,6 +429,7 @@ class OnlineVio:
         frame, this frame) as (pose6 (6,), variance (6,)) of T_c(prev)_c(this) in the network's convention (turned
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
+        self._check_not_diverged()
         t = _number(t_s, "a frame's t_s")
         if not self._frame_time_ok(t):
             return None
@@ -437,7 +441,9 @@ class OnlineVio:
     def finalize(self) -> list[VioEstimate] | None:
         """Process the frames still waiting for IMU, start a moving start that the stream ended short of, hand over
         the smoothed estimates of the frames still in the window, and return every smoothed estimate if made with
-        smoothed=True (else None)."""
+        smoothed=True (else None). After the graph diverged: only that list, as it stood."""
+        if self._diverged:
+            return list(self._smoothed) if self._smoothed is not None else None
         while self._pending:
             self._process(self._pending.popleft())
         if self.estimator is None and self._init_mode == "moving" and self._init_frames:
@@ -446,6 +452,10 @@ class OnlineVio:
             self.estimator.finalize()
         self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
+
+    def _check_not_diverged(self) -> None:
+        if self._diverged:
+            raise GraphDiverged(self._diverged)
 
     @property
     def initialized(self) -> bool:
@@ -550,7 +560,10 @@ class OnlineVio:
         return None if est is None else self._deliver(est)
 
     def _graph_update(self, graph, frame: _Frame, measurement):
-        """Add a frame to `graph` (the graph that stays, or the provisional one): its FrameEstimate, or None."""
+        """Add a frame to `graph` (the graph that stays, or the provisional one): its FrameEstimate, or None. A
+        graph that diverges ends the stream (HybridVioError, now and at every later push); a provisional one is let
+        go instead, and started again once the run has grown by `init.moving_min_window_s`."""
+        from graph.estimator import EstimatorDiverged
         if len(self._imu) == 0:  # a known start before any IMU sample, and this frame could not wait any longer
             if not self.counts["frames_dropped_no_imu"]:
                 log.warning("dropped the frame at t=%.6f s: no IMU sample has arrived since the known start (frames "
@@ -559,7 +572,17 @@ class OnlineVio:
             return None
         rel = self._graph_measurements(graph, frame, measurement) \
             if measurement is not None and self.mode == "fused" else []
-        est = graph.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
+        try:
+            est = graph.add_frame(frame.t_s, rel, imu_valid=frame.imu_valid)
+        except EstimatorDiverged as err:
+            if graph is self._provisional:
+                log.warning("provisional estimates: %s; the provisional graph starts again later", err)
+                self._provisional = None
+                self._provisional_due_s = self._init_span_s() + self.config.init.moving_min_window_s
+                return None
+            self._diverged = (f"the graph diverged after a {self.init_used} start, {err}; no later estimate can "
+                              "be trusted: make a new OnlineVio to start again")
+            raise GraphDiverged(self._diverged) from None
         self._trim_imu()
         return est
 
@@ -749,7 +772,7 @@ class OnlineVio:
             est = self._graph_update(self._provisional, frame, measurement)
             return None if est is None else self._deliver(est, provisional=True)
         cfg = self.config.init
-        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        span = self._init_span_s()
         due = max(cfg.moving_min_window_s, self._provisional_due_s)
         if span < due - 1e-9 or span >= cfg.moving_window_s - 1e-9 or len(self._init_frames) < 3:
             return None  # too short yet, or as long as the start's own alignment, which was refused
@@ -766,10 +789,16 @@ class OnlineVio:
                                                    start.gravity_world_m_s2, provisional=True)
         est = self._deliver(first, provisional=True)
         for f, m in replay:
+            if self._provisional is None:  # it diverged on the way
+                return None
             est = self._graph_update(self._provisional, f, m)
             if est is not None:
                 est = self._deliver(est, provisional=True)
         return est
+
+    def _init_span_s(self) -> float:
+        """How long the start buffer's frames span, s."""
+        return self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s if self._init_frames else 0.0
 
     def _keep_measured_run(self) -> None:
         """Keep in the start buffer only the last run of frames whose pairs all have measurements (and valid IMU):

@@ -283,6 +283,29 @@ def test_fit_takes_the_best_robust_candidate_and_the_best_score_when_none_is_rob
     assert best.name == "offsets" and "fragile" in caplog.text
 
 
+def test_a_candidate_whose_graph_diverges_scores_infinity_and_the_fit_goes_on(monkeypatch, caplog):
+    """score_candidate turns a GraphDiverged of a candidate's replay into a row that is never chosen (score
+    infinity, not robust, why in `diverged`), which the table prints; other candidates are scored as before."""
+    import hybrid_vio.fusion_fit as fusion_fit
+    from hybrid_vio.errors import GraphDiverged
+    wild = FusionNoiseModel("inflated", scale=(1e-4,) * 6, label="wild")
+
+    def evaluate(cached, model, consistency=False):
+        if model.name == "wild":
+            raise GraphDiverged("the graph diverged after a known start, the estimate ran away at frame 7")
+        return {"name": model.name, "model": model.to_dict(), "t_rel_pct": 2.0, "r_rel_deg_per_100m": 1.0,
+                "step_error_pct": 5.0, "score": 8.0, "network_errors_in_95_ellipse": 0.95}
+    monkeypatch.setattr(fusion_fit, "evaluate_model", evaluate)
+    with caplog.at_level(logging.WARNING):
+        rows = [fusion_fit.score_candidate([], [], m) for m in (wild, PER_FRAME.replace(label="per_frame"))]
+    assert rows[0]["score"] == np.inf and not rows[0]["robust"] and "ran away at frame 7" in rows[0]["diverged"]
+    assert rows[1]["score"] == 8.0 and rows[1]["robust"] and "diverged" not in rows[1]
+    assert "fusion model wild: the graph diverged" in caplog.text
+    table = fusion_fit.format_table(rows).splitlines()
+    assert table[1].split()[:5] == ["wild", "inf", "inf", "inf", "inf"]
+    assert min(rows, key=lambda r: (not r["robust"], r["score"]))["name"] == "per_frame"  # fit()'s order
+
+
 # ---------------------------------------------------------------- validation only, old checkpoints
 @pytest.fixture(scope="module")
 def checkpoint(folders, tmp_path_factory):

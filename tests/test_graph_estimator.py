@@ -488,3 +488,23 @@ def test_relative_covariance_is_the_joint_marginal_of_the_two_poses():
     np.testing.assert_allclose(mc / np.outer(sd, sd), cov / np.outer(sd, sd), atol=0.08)
     with pytest.raises(ValueError):
         est.relative_covariance(t[0], tj)  # frame 0 left the window long ago
+
+
+def test_a_runaway_bias_estimate_ends_the_estimator():
+    """Exact relative poses against an accelerometer 4 m/s^2 off (a wrong IMU, or a wrong config): the graph
+    estimates the bias, and past max_accel_bias_m_s2 add_frame raises EstimatorDiverged, as every later call does;
+    with the limit above 4 m/s^2 the same run goes through (no other state is judged)."""
+    from graph.estimator import EstimatorDiverged
+    m = Motion(duration_s=20.0)
+    offset = np.array([4.0, 0.0, 0.0])
+    with pytest.raises(EstimatorDiverged, match=r"frame \d+ .*: accelerometer bias [23]\.\d+ m/s\^2, beyond "
+                                                r"max_accel_bias_m_s2 = 2\.5"):
+        est = make_estimator()
+        run(m, est, acc=m.acc + offset)
+    for call in (lambda: est.add_frame(m.t_frames[-1] + 1.0),
+                 lambda: est.add_relative_pose(m.t_frames[0], m.t_frames[1], np.eye(4), np.eye(6))):
+        with pytest.raises(EstimatorDiverged, match="ran away at frame"):
+            call()
+    lenient = make_estimator(dataclasses.replace(EstimatorConfig(), max_accel_bias_m_s2=6.0))
+    online = run(m, lenient, acc=m.acc + offset)
+    assert abs(np.linalg.norm(online[-1].bias_acc_gyro[:3]) - 4.0) < 0.5

@@ -417,3 +417,75 @@ def test_provisional_estimates_need_a_moving_start():
         with pytest.raises(HybridVioError, match="provisional estimates .* fused mode with init 'moving' or 'auto'"):
             OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=init,
                       mode=mode, provisional=True)
+
+
+def _corrupted_first_pairs(s: Scenario, n: int = 20, scale: float = 10.0):
+    """The stream's measurements with the translation of the first n pairs scaled (at the stream's 1-cm sigma)."""
+    def measure(k, t):
+        pose6 = matrix_to_pose6(s.rel(s.t_frames[k - 1], t))
+        if k < n:
+            pose6[:3] *= scale
+        return pose6, np.array([1e-4] * 3 + [1e-6] * 3)
+    return measure
+
+
+def test_a_graph_that_diverges_ends_the_stream_in_one_line():
+    """A moving start over 13.4 s whose first 2 s of relative poses are ten times too long (confidently wrong):
+    the alignment passes its gravity test, and the graph's accelerometer bias then runs away; the push that finds it
+    raises GraphDiverged (a HybridVioError), and so does every later push, with the same message."""
+    from hybrid_vio.errors import GraphDiverged
+    s = Scenario(drive().scenario, 19.5)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(13.4, 2.0, 25.0),
+                    init="moving", mode="fused", history=True)
+    measure = _corrupted_first_pairs(s)
+    fed = 0
+    with pytest.raises(GraphDiverged, match="the graph diverged after a moving start, the estimate ran away at "
+                                            "frame .* accelerometer bias") as err:
+        for k, t in enumerate(s.t_frames):
+            upto = int(np.searchsorted(s.t_imu, t)) + 1
+            vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+            fed = upto
+            vio.push_frame(t, measure(k, t) if k else None)
+    assert isinstance(err.value, HybridVioError)
+    assert all(np.isfinite(e.T_world_body).all() for e in vio.history)  # nothing non-finite was handed over
+    for push in (lambda: vio.push_imu(s.t_imu[fed], s.acc[fed], s.gyr[fed]), lambda: vio.push_frame(t + 1.0)):
+        with pytest.raises(GraphDiverged, match=str(err.value.what)[:40]):
+            push()
+    assert vio.finalize() is None
+
+
+def test_a_provisional_graph_that_diverges_is_let_go_and_started_again(monkeypatch, caplog):
+    """The first provisional graph fails on its 5th frame after the replay (as a runaway one does): the stream goes
+    on, the provisional graph starts again once the run has grown by the minimum, and the start is untouched."""
+    from graph.estimator import EstimatorDiverged
+    new_graph = OnlineVio._new_graph
+    made = []
+
+    def failing_first(self, *args, provisional=False, **kwargs):
+        graph, first = new_graph(self, *args, provisional=provisional, **kwargs)
+        if provisional and not made:
+            add_frame, calls = graph.add_frame, []
+
+            def add(*a, **kw):
+                calls.append(1)
+                if len(calls) > 15 + 5:  # the replay of the run's 15 frames, then 5 live ones
+                    raise EstimatorDiverged("the estimate ran away at frame 21 of the graph (by the test)")
+                return add_frame(*a, **kw)
+            graph.add_frame = add
+        made.append(provisional)
+        return graph, first
+
+    monkeypatch.setattr(OnlineVio, "_new_graph", failing_first)
+    s = drive()
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(6.0, 1.5, 8.0),
+                    init="moving", mode="fused", history=True, provisional=True, on_estimate=seen.append)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        stream(s, vio)
+    assert "provisional estimates: the estimate ran away" in caplog.text and made == [True, True, False]
+    times = [e.t_s for e in seen if not e.initialized]
+    t = list(s.t_frames)
+    # frames 0-20 from the first graph, which fails at frame 21 (2.1 s of run); the second is due at 2.1 + 1.5 s,
+    # so frames 22-35 get none, and at frame 36 it replays the run from frame 0; then frames 37-59 live
+    assert times == t[:21] + t[:60]
+    assert [e.t_s for e in vio.history] == t
