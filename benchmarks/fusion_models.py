@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         ckpt = load_checkpoint(args.checkpoint)
         if "fusion_fit" not in ckpt:
             raise HybridVioError("no fusion_fit table: run hybrid-vio fit-fusion first", path=args.checkpoint)
-        table = ckpt["fusion_fit"]["table"]
+        table = [row for row in ckpt["fusion_fit"]["table"] if "diverged" not in row]  # no figures to compare
         if args.model:
             rows = named_rows(table, args.model)
         else:

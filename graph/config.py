@@ -149,9 +149,9 @@ class EstimatorConfig:
     (the gate, a rebuild and the IMU fall-back need them): one joint marginal of its keys, near the root."""
     max_accel_bias_m_s2: float = 2.5
     max_gyro_bias_rad_s: float = 1.0
-    """An estimated bias beyond these (norms) means the graph has diverged, as does a non-finite estimate: VINS-Mono's
-    failure test (Qin, Li, Shen 2018), far beyond a real IMU's bias (fused on KITTI motion and IMU-only on the
-    EuRoC clip, the estimates stay below 0.08 m/s^2 and 0.09 rad/s)."""
+    """An estimated bias beyond these (norms) means the graph has diverged, as does a non-finite estimate: the bias
+    limits of VINS-Mono's failure detection (Qin, Li, Shen 2018), 3 and 12 times the largest estimates of runs that
+    work (0.83 m/s^2 and 0.08 rad/s, fused on the EuRoC clip: docs/experiments.md)."""
     init: InitConfig = field(default_factory=InitConfig)
     """Starting without ground truth (static or moving start)."""
 

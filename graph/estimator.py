@@ -329,6 +329,9 @@ class SlidingWindowEstimator:
             c = np.asarray(c, dtype=float)
             if c.shape != (n, n) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(_sym(c))) <= 0:
                 raise ValueError(f"{name} must be a positive definite {n}x{n} matrix")
+        why = _bias_beyond_limits(bias, cfg)
+        if why:  # the first frame would count as diverged: say that the start is wrong, not the graph
+            raise ValueError(f"the start's bias_acc_gyro is not a bias the graph takes: {why}")
         self._t0 = t_s
         self._frame_t[0] = t_s
         self._newest = 0
@@ -415,10 +418,7 @@ class SlidingWindowEstimator:
             else:
                 between.append(gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b)))
         est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim, chain)
-        why = _runaway(est, self.config)
-        if why:
-            self._diverged = f"the estimate ran away at frame {j} of the graph (t={t_s:.6f} s): {why}"
-            self._check_not_diverged()
+        self._check_runaway(est)
         self._newest = j
         self._record_online(est)
         self.imu.discard_before(self._frame_t[self._live[0]])
@@ -460,11 +460,14 @@ class SlidingWindowEstimator:
             except GTSAM_ERRORS:
                 pass
         self._end_call(start)
+        if added:  # the newest state's mean (no marginals): a confidently wrong measurement can make it run away
+            self._check_runaway(self.window_estimate(self._frame_t[self._live[-1]]))
         return added
 
     def window_estimate(self, t_s: float, with_covariance: bool = False) -> FrameEstimate:
         """The current smoother estimate of a frame still in the window (ValueError if it is not); covariances
         only if with_covariance (each costs a Bayes-tree query)."""
+        self._check_not_diverged()
         k = self._frame_index(t_s)
         if k is None:
             raise ValueError(f"no frame at {t_s!r} in the window")
@@ -479,6 +482,7 @@ class SlidingWindowEstimator:
         """The current estimate of T_bi_bj (4, 4) between two frames still in the window and its covariance (6, 6)
         [rot, trans] of xi in `T_bi_bj * Exp(xi)`, from the joint marginal of X(i), X(j): with T_i Exp(xi_i) and
         T_j Exp(xi_j), xi = -Ad(T_bj_bi) xi_i + xi_j to first order. ValueError if a frame is not in the window."""
+        self._check_not_diverged()
         i, j = self._frame_index(t_i_s), self._frame_index(t_j_s)
         if i is None or j is None or i == j:
             raise ValueError(f"frames at {t_i_s!r} and {t_j_s!r} must be two different frames in the window")
@@ -497,6 +501,7 @@ class SlidingWindowEstimator:
     def finalize(self) -> list[FrameEstimate] | None:
         """Hand over the smoothed estimate of every frame still in the window (to `on_smoothed`, and to the
         history); returns `smoothed()` with history, else None."""
+        self._check_not_diverged()
         self._save_leaving([k for k in self._live if k not in self._emitted])
         return self.smoothed() if self.history else None
 
@@ -512,6 +517,13 @@ class SlidingWindowEstimator:
         if self._diverged:
             raise EstimatorDiverged(self._diverged)
 
+    def _check_runaway(self, est: FrameEstimate) -> None:
+        """Raise EstimatorDiverged (now and at every later call) if est shows that the graph has diverged."""
+        why = _runaway(est, self.config)
+        if why:
+            self._diverged = f"the estimate ran away at frame {est.index} of the graph (t={est.t_s:.6f} s): {why}"
+            self._check_not_diverged()
+
     @property
     def _wants_smoothed(self) -> bool:
         return self.history or self._on_smoothed is not None
@@ -522,6 +534,7 @@ class SlidingWindowEstimator:
             self._online_history.append(est)
 
     def _emit_smoothed(self, est: FrameEstimate) -> None:
+        self._check_runaway(est)
         self._emitted.add(est.index)
         if self.history:
             self._smoothed[est.index] = est
@@ -829,10 +842,16 @@ class SlidingWindowEstimator:
 
 def _runaway(est: FrameEstimate, config: EstimatorConfig) -> str:
     """Why an estimate shows that the graph has diverged, or "" (see the module docstring)."""
-    parts = (est.T_world_body, est.v_world_m_s, est.bias_acc_gyro, est.cov_pose)
+    parts = (est.T_world_body, est.v_world_m_s, est.bias_acc_gyro, est.cov_pose, est.cov_vel, est.cov_bias,
+             est.measurement_offset)
     if not all(p is None or np.isfinite(p).all() for p in parts):
         return "it is not finite"
-    acc, gyro = np.linalg.norm(est.bias_acc_gyro[:3]), np.linalg.norm(est.bias_acc_gyro[3:])
+    return _bias_beyond_limits(est.bias_acc_gyro, config)
+
+
+def _bias_beyond_limits(bias_acc_gyro: np.ndarray, config: EstimatorConfig) -> str:
+    """Which bias (6,) [acc, gyro] norm is beyond the config's limits, or ""."""
+    acc, gyro = np.linalg.norm(bias_acc_gyro[:3]), np.linalg.norm(bias_acc_gyro[3:])
     if acc > config.max_accel_bias_m_s2:
         return f"accelerometer bias {acc:.3g} m/s^2, beyond max_accel_bias_m_s2 = {config.max_accel_bias_m_s2:g}"
     if gyro > config.max_gyro_bias_rad_s:

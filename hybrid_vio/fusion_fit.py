@@ -289,16 +289,22 @@ def score_candidate(cached: list[CachedSequence], cached_jittered: list[CachedSe
                     model: FusionNoiseModel) -> dict:
     """`evaluate_model` on the validation sequences, with the fused t_rel under 10 ms stamp jitter and whether
     the candidate is robust (that t_rel within ROBUSTNESS_MAX_RATIO of the clean one). A candidate whose graph
-    diverges scores infinity, is not robust, and says why (`diverged`)."""
+    diverges gets no figures (None), is not robust, ranks last, and says why (`diverged`); one that diverges only
+    with the stamps jittered keeps its clean figures and is not robust (`jitter_diverged`)."""
     from hybrid_vio.errors import GraphDiverged
     try:
         row = evaluate_model(cached, model)
-        jitter = evaluate_model(cached_jittered, model)["t_rel_pct"]
     except GraphDiverged as err:
         log.warning("fusion model %s: %s", model.name, err)
-        return {"model": model.to_dict(), "name": model.name, "t_rel_pct": np.inf, "r_rel_deg_per_100m": np.inf,
-                "step_error_pct": np.inf, "score": np.inf, "network_errors_in_95_ellipse": np.nan, "per_seq": {},
-                "jitter_t_rel_pct": np.inf, "robust": False, "diverged": str(err)}
+        return {"model": model.to_dict(), "name": model.name, "t_rel_pct": None, "r_rel_deg_per_100m": None,
+                "step_error_pct": None, "score": None, "network_errors_in_95_ellipse": None, "per_seq": {},
+                "jitter_t_rel_pct": None, "robust": False, "diverged": str(err)}
+    try:
+        jitter = evaluate_model(cached_jittered, model)["t_rel_pct"]
+    except GraphDiverged as err:  # clean figures kept; as fragile as a candidate can be
+        log.warning("fusion model %s, with the stamps jittered: %s", model.name, err)
+        row.update(jitter_t_rel_pct=None, robust=False, jitter_diverged=str(err))
+        return row
     row.update(jitter_t_rel_pct=jitter, robust=bool(jitter <= ROBUSTNESS_MAX_RATIO * row["t_rel_pct"]))
     return row
 
@@ -407,14 +413,23 @@ def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(
     consistency. The replays are deterministic, so the table does not depend on jobs."""
     models = candidate_models(cached, grid)
     table = _evaluate_all(cached, models, progress, jobs)
-    table.sort(key=lambda row: (not row["robust"], row["score"]))
+    table.sort(key=lambda row: (not row["robust"], _rank_score(row)))
+    if "diverged" in table[0]:
+        raise HybridVioError(f"the graph diverged with every one of the {len(table)} fusion model candidates on the "
+                             f"validation sequences (first: {table[0]['diverged']})")
     if not table[0]["robust"]:
         log.warning("every fusion model candidate is fragile under 10 ms timestamp jitter: taking the best score")
-        table.sort(key=lambda row: row["score"])
+        table.sort(key=_rank_score)
     best = FusionNoiseModel.from_dict(table[0]["model"])
     for row in (table[0], next(r for r in table if r["name"] == "per_frame")):
-        row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
+        if "diverged" not in row:
+            row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
     return best, table
+
+
+def _rank_score(row: dict) -> float:
+    """A table row's score for ranking: a candidate whose graph diverged has none and ranks last."""
+    return np.inf if row["score"] is None else row["score"]
 
 
 def _evaluate_all(cached, models, progress: bool, jobs: int) -> list[dict]:
@@ -465,6 +480,9 @@ def format_table(table: list[dict]) -> str:
     lines = [f"{'model':<28}{'t_rel %':>9}{'r_rel':>9}{'step %':>9}{'score':>9}{'jitter t_rel':>14}{'net in 95%':>12}"
              f"{'graph 1 s in 95%':>18}"]
     for row in table:
+        if "diverged" in row:
+            lines.append(f"{row['name']:<28}diverged: {row['diverged']}")
+            continue
         graph = row.get("graph_relative_in_95_ellipse")
         jitter = row.get("jitter_t_rel_pct")
         jitter_text = "-" if jitter is None else f"{jitter:.3f}" + ("" if row.get("robust", True) else " !")

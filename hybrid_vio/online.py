@@ -581,7 +581,7 @@ class OnlineVio:
                 self._provisional_due_s = self._init_span_s() + self.config.init.moving_min_window_s
                 return None
             self._diverged = (f"the graph diverged after a {self.init_used} start, {err}; no later estimate can "
-                              "be trusted: make a new OnlineVio to start again")
+                              "be trusted, so the stream has ended")
             raise GraphDiverged(self._diverged) from None
         self._trim_imu()
         return est
@@ -849,7 +849,11 @@ class OnlineVio:
         if len(t):
             graph.add_imu(t.copy(), acc.copy(), gyr.copy())
         kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
-        return graph, graph.initialize(t0, T_world_body, v_world, bias, **kwargs)
+        try:
+            return graph, graph.initialize(t0, T_world_body, v_world, bias, **kwargs)
+        except ValueError as err:  # a known start's bias beyond the graph config's limits
+            raise HybridVioError(f"the start at t={t0:.6f} s ({self.init_message or self.init_used}) cannot be "
+                                 f"used: {err}") from None
 
     # ------------------------------------------------------------------ output
     def _trim_imu(self) -> None:

@@ -283,27 +283,39 @@ def test_fit_takes_the_best_robust_candidate_and_the_best_score_when_none_is_rob
     assert best.name == "offsets" and "fragile" in caplog.text
 
 
-def test_a_candidate_whose_graph_diverges_scores_infinity_and_the_fit_goes_on(monkeypatch, caplog):
-    """score_candidate turns a GraphDiverged of a candidate's replay into a row that is never chosen (score
-    infinity, not robust, why in `diverged`), which the table prints; other candidates are scored as before."""
+def test_a_candidate_whose_graph_diverges_ranks_last_and_the_fit_goes_on(monkeypatch, caplog):
+    """fit() with one candidate whose replays raise GraphDiverged: its row has no figures (None, so the JSON table
+    stays JSON), says why, ranks last and is printed as diverged; the others are scored and chosen as before. When
+    every candidate diverges the fit says so in one line."""
     import hybrid_vio.fusion_fit as fusion_fit
     from hybrid_vio.errors import GraphDiverged
-    wild = FusionNoiseModel("inflated", scale=(1e-4,) * 6, label="wild")
+    models = [FusionNoiseModel("inflated", scale=(1e-4,) * 6, label="wild"), PER_FRAME.replace(label="per_frame"),
+              FusionNoiseModel("inflated", scale=(30.0,) * 6, label="wide")]
+    diverging = {"wild"}
+    jittered = [object()]  # the jittered validation set (a marker here)
+    monkeypatch.setattr(fusion_fit, "jittered", lambda cached: jittered)
 
     def evaluate(cached, model, consistency=False):
-        if model.name == "wild":
+        if model.name in diverging or (model.name == "wide" and cached is jittered):
             raise GraphDiverged("the graph diverged after a known start, the estimate ran away at frame 7")
-        return {"name": model.name, "model": model.to_dict(), "t_rel_pct": 2.0, "r_rel_deg_per_100m": 1.0,
-                "step_error_pct": 5.0, "score": 8.0, "network_errors_in_95_ellipse": 0.95}
+        t_rel = {"per_frame": 3.0, "wide": 2.0}[model.name]
+        return {"name": model.name, "model": model.to_dict(), "t_rel_pct": t_rel, "r_rel_deg_per_100m": 1.0,
+                "step_error_pct": 5.0, "score": t_rel + 6.0, "network_errors_in_95_ellipse": 0.95}
+    monkeypatch.setattr(fusion_fit, "candidate_models", lambda cached, grid: models)
     monkeypatch.setattr(fusion_fit, "evaluate_model", evaluate)
     with caplog.at_level(logging.WARNING):
-        rows = [fusion_fit.score_candidate([], [], m) for m in (wild, PER_FRAME.replace(label="per_frame"))]
-    assert rows[0]["score"] == np.inf and not rows[0]["robust"] and "ran away at frame 7" in rows[0]["diverged"]
-    assert rows[1]["score"] == 8.0 and rows[1]["robust"] and "diverged" not in rows[1]
-    assert "fusion model wild: the graph diverged" in caplog.text
-    table = fusion_fit.format_table(rows).splitlines()
-    assert table[1].split()[:5] == ["wild", "inf", "inf", "inf", "inf"]
-    assert min(rows, key=lambda r: (not r["robust"], r["score"]))["name"] == "per_frame"  # fit()'s order
+        best, table = fusion_fit.fit([])
+    # wide diverges with the stamps jittered only: it keeps its figures, but is not robust
+    assert best.name == "per_frame" and [r["name"] for r in table] == ["per_frame", "wide", "wild"]
+    assert table[1]["score"] == 8.0 and not table[1]["robust"] and "frame 7" in table[1]["jitter_diverged"]
+    wild = table[-1]
+    assert wild["score"] is None and not wild["robust"] and "ran away at frame 7" in wild["diverged"]
+    assert "fusion model wild: the graph diverged" in caplog.text and "fragile" not in caplog.text
+    json.dumps(table, allow_nan=False)
+    assert fusion_fit.format_table(table).splitlines()[3].split()[:2] == ["wild", "diverged:"]
+    diverging.update({"per_frame", "wide"})
+    with pytest.raises(HybridVioError, match="diverged with every one of the 3 fusion model candidates"):
+        fusion_fit.fit([])
 
 
 # ---------------------------------------------------------------- validation only, old checkpoints

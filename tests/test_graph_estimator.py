@@ -501,10 +501,57 @@ def test_a_runaway_bias_estimate_ends_the_estimator():
                                                 r"max_accel_bias_m_s2 = 2\.5"):
         est = make_estimator()
         run(m, est, acc=m.acc + offset)
+    assert all(np.linalg.norm(e.bias_acc_gyro[:3]) <= 2.5 for e in est.online)  # the runaway one was not returned
     for call in (lambda: est.add_frame(m.t_frames[-1] + 1.0),
-                 lambda: est.add_relative_pose(m.t_frames[0], m.t_frames[1], np.eye(4), np.eye(6))):
+                 lambda: est.add_relative_pose(m.t_frames[0], m.t_frames[1], np.eye(4), np.eye(6)),
+                 est.finalize, lambda: est.window_estimate(m.t_frames[1])):
         with pytest.raises(EstimatorDiverged, match="ran away at frame"):
             call()
     lenient = make_estimator(dataclasses.replace(EstimatorConfig(), max_accel_bias_m_s2=6.0))
     online = run(m, lenient, acc=m.acc + offset)
     assert abs(np.linalg.norm(online[-1].bias_acc_gyro[:3]) - 4.0) < 0.5
+
+
+def test_what_counts_as_runaway():
+    """Non-finite means, covariances or measurement offsets, and either bias beyond its limit; a start whose bias is
+    beyond them is refused as input (ValueError), not taken for a divergence one frame later."""
+    from graph.estimator import FrameEstimate, _runaway
+    cfg = EstimatorConfig()
+    ok = FrameEstimate(3, 0.3, np.eye(4), np.zeros(3), np.array([2.4, 0, 0, 0, 0.99, 0]), np.eye(6), np.eye(3),
+                       np.eye(6), measurement_offset=np.zeros(6))
+    assert _runaway(ok, cfg) == ""
+    for field, value in (("T_world_body", np.full((4, 4), np.nan)), ("cov_vel", np.full((3, 3), np.inf)),
+                         ("measurement_offset", np.array([np.nan] * 6)), ("v_world_m_s", np.array([np.inf, 0, 0]))):
+        assert _runaway(dataclasses.replace(ok, **{field: value}), cfg) == "it is not finite", field
+    assert "gyro bias 1.2 rad/s, beyond max_gyro_bias_rad_s = 1" in _runaway(
+        dataclasses.replace(ok, bias_acc_gyro=np.array([0, 0, 0, 0, 1.2, 0])), cfg)
+    assert "accelerometer bias 2.6" in _runaway(dataclasses.replace(ok, bias_acc_gyro=np.array([0, 2.6, 0, 0, 0, 0])),
+                                                cfg)
+    est = make_estimator()
+    with pytest.raises(ValueError, match="the start's bias_acc_gyro is not a bias the graph takes: gyro bias 1.5"):
+        est.initialize(0.0, np.eye(4), np.zeros(3), np.array([0, 0, 0, 1.5, 0, 0]))
+    assert not est.initialized
+
+
+def test_a_late_measurement_that_makes_the_graph_run_away_raises_before_any_smoothed_estimate_goes_out():
+    """A confidently wrong late measurement (0.9 s of motion 100 times too long, 0.1 mm sigma, gate off) makes the
+    newest state's bias run away: add_relative_pose raises, and the smoothed estimates handed over all stay within
+    the limits."""
+    from graph.estimator import EstimatorDiverged
+    m = Motion(duration_s=6.0)
+    smoothed = []
+    est = SlidingWindowEstimator(dataclasses.replace(EstimatorConfig(), lag_s=1.0, gate_enabled=False), T_BODY_CAM,
+                                 GRAVITY, on_smoothed=smoothed.append)
+    t = m.t_frames
+    est.add_imu(m.t_imu, m.acc, m.gyr)
+    est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+    cov = np.diag([SIG_ROT ** 2] * 3 + [SIG_TRANS ** 2] * 3)
+    for k in range(1, 30):
+        est.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), cov)])
+    wrong = m.rel_cam(t[20], t[29])
+    wrong[:3, 3] *= 100.0
+    with pytest.raises(EstimatorDiverged, match="accelerometer bias"):
+        est.add_relative_pose(t[20], t[29], wrong, np.eye(6) * 1e-8)
+    with pytest.raises(EstimatorDiverged):
+        est.add_frame(t[30], [RelativePose(t[29], m.rel_cam(t[29], t[30]), cov)])
+    assert smoothed and all(np.linalg.norm(e.bias_acc_gyro[:3]) <= 2.5 for e in smoothed)

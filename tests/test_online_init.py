@@ -432,11 +432,15 @@ def _corrupted_first_pairs(s: Scenario, n: int = 20, scale: float = 10.0):
 def test_a_graph_that_diverges_ends_the_stream_in_one_line():
     """A moving start over 13.4 s whose first 2 s of relative poses are ten times too long (confidently wrong):
     the alignment passes its gravity test, and the graph's accelerometer bias then runs away; the push that finds it
-    raises GraphDiverged (a HybridVioError), and so does every later push, with the same message."""
+    raises GraphDiverged (a HybridVioError), and so does every later push, with the same message. Nothing beyond the
+    limits was handed over, online or smoothed."""
     from hybrid_vio.errors import GraphDiverged
     s = Scenario(drive().scenario, 19.5)
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(13.4, 2.0, 25.0),
-                    init="moving", mode="fused", history=True)
+    seen, smoothed = [], []
+    import dataclasses
+    cfg = dataclasses.replace(_moving_windows(13.4, 2.0, 25.0), lag_s=1.0)  # frames leave the window: smoothed ones
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="moving", mode="fused",
+                    on_estimate=seen.append, on_smoothed=smoothed.append)
     measure = _corrupted_first_pairs(s)
     fed = 0
     with pytest.raises(GraphDiverged, match="the graph diverged after a moving start, the estimate ran away at "
@@ -446,12 +450,27 @@ def test_a_graph_that_diverges_ends_the_stream_in_one_line():
             vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
             fed = upto
             vio.push_frame(t, measure(k, t) if k else None)
-    assert isinstance(err.value, HybridVioError)
-    assert all(np.isfinite(e.T_world_body).all() for e in vio.history)  # nothing non-finite was handed over
+    assert isinstance(err.value, HybridVioError) and seen and smoothed
+    limit = vio.config.max_accel_bias_m_s2
+    for e in seen + smoothed:
+        assert np.isfinite(e.T_world_body).all() and np.linalg.norm(e.bias_acc_gyro[:3]) <= limit
     for push in (lambda: vio.push_imu(s.t_imu[fed], s.acc[fed], s.gyr[fed]), lambda: vio.push_frame(t + 1.0)):
-        with pytest.raises(GraphDiverged, match=str(err.value.what)[:40]):
+        with pytest.raises(GraphDiverged) as again:
             push()
-    assert vio.finalize() is None
+        assert str(again.value) == str(err.value)
+    n_smoothed = len(smoothed)
+    assert vio.finalize() is None and len(smoothed) == n_smoothed  # nothing more handed over
+
+
+def test_a_known_start_with_a_bias_the_graph_would_call_diverged_is_refused_at_the_start():
+    from hybrid_vio.online import KnownStart
+    s = drive()
+    start = KnownStart(s.scenario.pose(s.t_frames[0]).matrix(), s.scenario.velocity_n(s.t_frames[0]),
+                       np.array([0.0, 0.0, -G]), np.array([3.0, 0.0, 0.0, 0.0, 0.0, 0.0]), how="test start")
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=start, mode="imu")
+    with pytest.raises(HybridVioError, match=r"the start at t=0\.001300 s \(test start\) cannot be used: the start's "
+                                             r"bias_acc_gyro .* accelerometer bias 3 m/s\^2, beyond max_accel_bias"):
+        stream(s, vio, measurements=False)
 
 
 def test_a_provisional_graph_that_diverges_is_let_go_and_started_again(monkeypatch, caplog):

@@ -203,3 +203,15 @@ def test_provisional_estimates_reach_the_caller_and_not_the_trajectory(seq, grap
     assert got == [(k, seq.cam_t_s[k]) for k in range(start)] and start > 30
     np.testing.assert_array_equal(fused.trajectory.poses, plain.trajectory.poses)
     np.testing.assert_array_equal(fused.cov_pose_body, plain.cov_pose_body)
+
+
+def test_a_graph_that_diverges_is_named_by_sequence_mode_and_frame(seq, graph_cfg):
+    """With a bias limit that the graph's ordinary estimate passes (1e-4 m/s^2, for the test), run_sequence says
+    which sequence, mode and frame diverged: a compare or a benchmark runs many."""
+    import dataclasses
+    from hybrid_vio.errors import GraphDiverged
+    cfg = dataclasses.replace(graph_cfg, max_accel_bias_m_s2=1e-4)
+    with pytest.raises(GraphDiverged, match=r"^frame \d+: sequence 00, fused mode: the graph diverged after a known "
+                                            r"start, the estimate ran away at frame \d+ of the graph .* accelerometer "
+                                            r"bias .* beyond max_accel_bias_m_s2 = 0\.0001; no later estimate"):
+        run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
