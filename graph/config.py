@@ -76,8 +76,9 @@ class InitConfig:
     moving_min_window_s: float = 1.0
     """A stream that ends before `moving_window_s` is full is aligned over what it has if that spans at least this, s."""
     moving_max_window_s: float = 3.0
-    """If the alignment of a run is not consistent (gravity magnitude off), the run grows up to this long, then
-    its first frame is dropped, s."""
+    """If the alignment of a run is not consistent (gravity magnitude off), it is tried again once
+    `moving_min_window_s` more of frames have come, over a run that grows up to this long (its oldest frames are
+    then dropped), s."""
     moving_gravity_tolerance: float = 0.1
     """The unconstrained alignment's gravity magnitude must be within this fraction of the configured one."""
     moving_min_tilt_sigma_rad: float = 0.01

@@ -353,6 +353,7 @@ class OnlineVio:
         self._want_provisional = bool(provisional)
         self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
         self._provisional_due_s = 0.0  # the run's span at which its alignment is tried next
+        self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
         if self._gap_from_rate and imu_period_s is not None:
             self._apply_gap_rule(period)
@@ -735,21 +736,31 @@ class OnlineVio:
 
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
         """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
-        the config's moving window)."""
+        the config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
+        `init.moving_min_window_s` more of frames have come, not at every frame: it costs a least-squares problem
+        over the whole run (0.45 s for KITTI's 200 frames here), and the run is kept within
+        `init.moving_max_window_s` by dropping its oldest frames."""
         cfg = self.config.init
         self._keep_measured_run()
         frames = [f for f, _ in self._init_frames]
         span = frames[-1].t_s - frames[0].t_s
+        last_try = min_span_s is not None
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
         if span < min_span_s - 1e-9 or len(frames) < 3:
+            return None
+        if not last_try and frames[-1].t_s < self._moving_retry_t_s - 1e-9:
             return None
         alignment = self._align_run()
         if alignment.start is None:
             self._init_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
-            if span >= cfg.moving_max_window_s - 1e-9:
-                log.info("moving start: %s; trying from the next frame", self._init_failure)
-                self._init_frames = self._init_frames[1:]
-                self.counts["frames_before_start"] += 1
+            self._moving_retry_t_s = frames[-1].t_s + cfg.moving_min_window_s
+            keep_s = cfg.moving_max_window_s - cfg.moving_min_window_s  # the longest run, by the next try
+            drop = min(sum(frames[-1].t_s - f.t_s > keep_s + 1e-9 for f in frames), len(frames) - 3)
+            log.info("moving start: %s; trying again in %g s%s", self._init_failure, cfg.moving_min_window_s,
+                     f", without the oldest {drop} frames" if drop > 0 else "")
+            if drop > 0:
+                self._init_frames = self._init_frames[drop:]
+                self.counts["frames_before_start"] += drop
             return None
         self.init_used = "moving"
         self.init_message = alignment.start.how

@@ -410,6 +410,27 @@ def test_a_refused_provisional_alignment_is_tried_again_once_the_run_has_grown_b
     assert [e.t_s for e in seen if not e.initialized] == list(s.t_frames[:60])
 
 
+def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_over_at_most_the_longest_run(
+        monkeypatch):
+    """Every alignment refused, window 2 s, minimum 1 s, longest 4 s: tries at frames 20, 30, 40, 50, 60 and 70
+    (not at each of the 60 frames from 20 on: each costs a least-squares problem over the whole run), the run kept
+    within 4 s by the next try (10 frames let go at each try from 40 on), and no start."""
+    from graph.initialization import Alignment
+    tries = []
+
+    def refusing(self):
+        tries.append((round(self._init_frames[-1][0].t_s - 0.0013, 6), round(self._init_span_s(), 6)))
+        return Alignment(None, 12.0, None, 0.0, "gravity magnitude 12.00 m/s^2 (by the test)")
+
+    monkeypatch.setattr(OnlineVio, "_align_run", refusing)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(2.0, 1.0, 4.0),
+                    init="moving", mode="fused")
+    stream(drive(), vio)
+    assert tries == [(2.0, 2.0), (3.0, 3.0), (4.0, 4.0), (5.0, 4.0), (6.0, 4.0), (7.0, 4.0)]
+    assert not vio.initialized and vio.counts["frames_before_start"] == 40
+    assert vio.init_message == "the alignment of 4.00 s from t=3.001 s: gravity magnitude 12.00 m/s^2 (by the test)"
+
+
 def test_provisional_estimates_need_a_moving_start():
     from hybrid_vio.online import KnownStart
     known = KnownStart(np.eye(4), np.zeros(3), np.array([0.0, 0.0, -G]))
