@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     add_threads_argument(parser)
     args = parse_args_setting_threads(parser, argv)
-    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.errors import GraphDiverged, HybridVioError
     from hybrid_vio.fusion_fit import cache_network_outputs, evaluate_model
     from hybrid_vio.fusion_noise import FusionNoiseModel
     from hybrid_vio.checkpoint import load_checkpoint, load_network
@@ -133,10 +133,16 @@ def main(argv=None) -> int:
         cached = cache_network_outputs(load_network(args.checkpoint), Path(args.data), args.seqs)
         out = []
         for row in rows:
-            result = evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True)
+            try:
+                result = evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True)
+            except GraphDiverged as err:  # a result about this model, not a reason to lose the others
+                print(f"fusion_models: {row['name']} left out: {err}", file=sys.stderr)
+                continue
             out.append({"name": row["name"], "validation": {k: row.get(k) for k in (
                 "t_rel_pct", "r_rel_deg_per_100m", "step_error_pct", "score", "network_errors_in_95_ellipse",
                 "graph_relative_in_95_ellipse")}, "evaluated": result})
+        if not out:
+            raise HybridVioError(f"the graph diverged with every one of the {len(rows)} models on {' '.join(args.seqs)}")
         turns = _turn_tables(cached, rows) if args.by_turn else None
         if turns is not None:
             for entry in out:

@@ -329,7 +329,7 @@ class SlidingWindowEstimator:
             c = np.asarray(c, dtype=float)
             if c.shape != (n, n) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(_sym(c))) <= 0:
                 raise ValueError(f"{name} must be a positive definite {n}x{n} matrix")
-        why = _bias_beyond_limits(bias, cfg)
+        why = bias_beyond_limits(bias, cfg)
         if why:  # the first frame would count as diverged: say that the start is wrong, not the graph
             raise ValueError(f"the start's bias_acc_gyro is not a bias the graph takes: {why}")
         self._t0 = t_s
@@ -846,10 +846,10 @@ def _runaway(est: FrameEstimate, config: EstimatorConfig) -> str:
              est.measurement_offset)
     if not all(p is None or np.isfinite(p).all() for p in parts):
         return "it is not finite"
-    return _bias_beyond_limits(est.bias_acc_gyro, config)
+    return bias_beyond_limits(est.bias_acc_gyro, config)
 
 
-def _bias_beyond_limits(bias_acc_gyro: np.ndarray, config: EstimatorConfig) -> str:
+def bias_beyond_limits(bias_acc_gyro: np.ndarray, config: EstimatorConfig) -> str:
     """Which bias (6,) [acc, gyro] norm is beyond the config's limits, or ""."""
     acc, gyro = np.linalg.norm(bias_acc_gyro[:3]), np.linalg.norm(bias_acc_gyro[3:])
     if acc > config.max_accel_bias_m_s2:

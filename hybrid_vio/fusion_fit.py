@@ -419,7 +419,7 @@ def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(
                              f"validation sequences (first: {table[0]['diverged']})")
     if not table[0]["robust"]:
         log.warning("every fusion model candidate is fragile under 10 ms timestamp jitter: taking the best score")
-        table.sort(key=_rank_score)
+        table.sort(key=lambda row: ("diverged" in row, "jitter_diverged" in row, _rank_score(row)))
     best = FusionNoiseModel.from_dict(table[0]["model"])
     for row in (table[0], next(r for r in table if r["name"] == "per_frame")):
         if "diverged" not in row:
@@ -485,7 +485,8 @@ def format_table(table: list[dict]) -> str:
             continue
         graph = row.get("graph_relative_in_95_ellipse")
         jitter = row.get("jitter_t_rel_pct")
-        jitter_text = "-" if jitter is None else f"{jitter:.3f}" + ("" if row.get("robust", True) else " !")
+        jitter_text = "diverged !" if "jitter_diverged" in row else \
+            "-" if jitter is None else f"{jitter:.3f}" + ("" if row.get("robust", True) else " !")
         step = row.get("step_error_pct")  # tables stored before the score had it
         lines.append(f"{row['name']:<28}{row['t_rel_pct']:>9.3f}{row['r_rel_deg_per_100m']:>9.3f}"
                      + (f"{step:>9.3f}" if step is not None else f"{'-':>9}")

@@ -333,6 +333,11 @@ class OnlineVio:
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
         self._init_mode = init if isinstance(init, str) else None
+        if self._known is not None and self._known.bias_acc_gyro is not None:
+            from graph.estimator import bias_beyond_limits
+            why = bias_beyond_limits(self._known.bias_acc_gyro, self.config)
+            if why:  # the graph would call its first frame diverged
+                raise HybridVioError(f"KnownStart.bias_acc_gyro is not a bias the graph takes: {why}")
         if self.mode == "imu" and self._init_mode == "moving":
             raise HybridVioError("a moving start needs relative poses (a network or measurements): not in IMU-only "
                                  "mode; use init 'static' or a known start")
@@ -450,7 +455,13 @@ class OnlineVio:
         if self.estimator is None and self._init_mode == "moving" and self._init_frames:
             self._start_at_stream_end()
         if self.estimator is not None:
-            self.estimator.finalize()
+            from graph.estimator import EstimatorDiverged
+            try:
+                self.estimator.finalize()
+            except EstimatorDiverged as err:  # a smoothed estimate of the last window ran away
+                self._diverged = (f"the graph diverged after a {self.init_used} start, {err} (at the stream's "
+                                  "end); no later estimate can be trusted, so the stream has ended")
+                raise GraphDiverged(self._diverged) from None
         self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
 
@@ -713,11 +724,17 @@ class OnlineVio:
         return pose6_to_matrix(pose6), np.diag(np.asarray(var, float)[:3])
 
     def _start_at_stream_end(self) -> None:
-        """A stream that ended before the moving start's window was full: align what it has (if it spans at least
-        `init.moving_min_window_s`) rather than nothing, and say why where it cannot."""
+        """A stream that ended before a moving start: align what it has once more (a run as long as the window
+        that has frames since its last refused try; a shorter one if it spans at least `init.moving_min_window_s`)
+        rather than nothing, and say why where it cannot."""
         cfg = self.config.init
         self._keep_measured_run()  # the run _try_moving would align
         span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        last_tried_t = self._moving_retry_t_s - cfg.moving_min_window_s
+        if span >= cfg.moving_window_s - 1e-9 and self._init_frames[-1][0].t_s > last_tried_t + 1e-9:
+            self._try_moving(min_span_s=cfg.moving_window_s)  # frames came since the last refused try: once more
+        if self.estimator is not None:
+            return
         if span >= cfg.moving_window_s - 1e-9:
             self.init_message = self._init_failure or "the moving start's alignment was never consistent"
         elif span < cfg.moving_min_window_s - 1e-9 or len(self._init_frames) < 3:

@@ -312,7 +312,10 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
     _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
-    vio.finalize()
+    try:
+        vio.finalize()
+    except GraphDiverged as err:
+        raise GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}") from None
     first = _first_estimated(poses)
     if first is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
@@ -374,7 +377,6 @@ def _nearest_rotations(t_s, poses) -> Trajectory:
     for T in poses:
         T[:3, :3] = nearest_rotation(T[:3, :3])
     return Trajectory(t_s, poses)
-
 
 
 def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar, net_pose6: np.ndarray,

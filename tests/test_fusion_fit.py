@@ -293,12 +293,13 @@ def test_a_candidate_whose_graph_diverges_ranks_last_and_the_fit_goes_on(monkeyp
               FusionNoiseModel("inflated", scale=(30.0,) * 6, label="wide")]
     diverging = {"wild"}
     jittered = [object()]  # the jittered validation set (a marker here)
+    fragile = False
     monkeypatch.setattr(fusion_fit, "jittered", lambda cached: jittered)
 
     def evaluate(cached, model, consistency=False):
         if model.name in diverging or (model.name == "wide" and cached is jittered):
             raise GraphDiverged("the graph diverged after a known start, the estimate ran away at frame 7")
-        t_rel = {"per_frame": 3.0, "wide": 2.0}[model.name]
+        t_rel = {"per_frame": 3.0, "wide": 2.0}[model.name] * (10.0 if cached is jittered and fragile else 1.0)
         return {"name": model.name, "model": model.to_dict(), "t_rel_pct": t_rel, "r_rel_deg_per_100m": 1.0,
                 "step_error_pct": 5.0, "score": t_rel + 6.0, "network_errors_in_95_ellipse": 0.95}
     monkeypatch.setattr(fusion_fit, "candidate_models", lambda cached, grid: models)
@@ -312,7 +313,11 @@ def test_a_candidate_whose_graph_diverges_ranks_last_and_the_fit_goes_on(monkeyp
     assert wild["score"] is None and not wild["robust"] and "ran away at frame 7" in wild["diverged"]
     assert "fusion model wild: the graph diverged" in caplog.text and "fragile" not in caplog.text
     json.dumps(table, allow_nan=False)
-    assert fusion_fit.format_table(table).splitlines()[3].split()[:2] == ["wild", "diverged:"]
+    lines = fusion_fit.format_table(table).splitlines()
+    assert lines[3].split()[:2] == ["wild", "diverged:"] and "diverged !" in lines[2]
+    fragile = True  # no candidate is robust now: the best score among them, but one that diverged jittered is last
+    best, table = fusion_fit.fit([])
+    assert best.name == "per_frame" and [r["name"] for r in table] == ["per_frame", "wide", "wild"]
     diverging.update({"per_frame", "wide"})
     with pytest.raises(HybridVioError, match="diverged with every one of the 3 fusion model candidates"):
         fusion_fit.fit([])

@@ -414,7 +414,8 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
         monkeypatch):
     """Every alignment refused, window 2 s, minimum 1 s, longest 4 s: tries at frames 20, 30, 40, 50, 60 and 70
     (not at each of the 60 frames from 20 on: each costs a least-squares problem over the whole run), the run kept
-    within 4 s by the next try (10 frames let go at each try from 40 on), and no start."""
+    within 4 s by the next try (10 frames let go at each try from 40 on), one more at the stream's end (frame 79,
+    9 frames let go), and no start."""
     from graph.initialization import Alignment
     tries = []
 
@@ -426,9 +427,9 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(2.0, 1.0, 4.0),
                     init="moving", mode="fused")
     stream(drive(), vio)
-    assert tries == [(2.0, 2.0), (3.0, 3.0), (4.0, 4.0), (5.0, 4.0), (6.0, 4.0), (7.0, 4.0)]
-    assert not vio.initialized and vio.counts["frames_before_start"] == 40
-    assert vio.init_message == "the alignment of 4.00 s from t=3.001 s: gravity magnitude 12.00 m/s^2 (by the test)"
+    assert tries == [(2.0, 2.0), (3.0, 3.0), (4.0, 4.0), (5.0, 4.0), (6.0, 4.0), (7.0, 4.0), (7.9, 3.9)]
+    assert not vio.initialized and vio.counts["frames_before_start"] == 49
+    assert vio.init_message == "the alignment of 3.90 s from t=4.001 s: gravity magnitude 12.00 m/s^2 (by the test)"
 
 
 def test_provisional_estimates_need_a_moving_start():
@@ -483,15 +484,14 @@ def test_a_graph_that_diverges_ends_the_stream_in_one_line():
     assert vio.finalize() is None and len(smoothed) == n_smoothed  # nothing more handed over
 
 
-def test_a_known_start_with_a_bias_the_graph_would_call_diverged_is_refused_at_the_start():
+def test_a_known_start_with_a_bias_the_graph_would_call_diverged_is_refused_at_once():
     from hybrid_vio.online import KnownStart
     s = drive()
     start = KnownStart(s.scenario.pose(s.t_frames[0]).matrix(), s.scenario.velocity_n(s.t_frames[0]),
                        np.array([0.0, 0.0, -G]), np.array([3.0, 0.0, 0.0, 0.0, 0.0, 0.0]), how="test start")
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=start, mode="imu")
-    with pytest.raises(HybridVioError, match=r"the start at t=0\.001300 s \(test start\) cannot be used: the start's "
-                                             r"bias_acc_gyro .* accelerometer bias 3 m/s\^2, beyond max_accel_bias"):
-        stream(s, vio, measurements=False)
+    with pytest.raises(HybridVioError, match=r"KnownStart.bias_acc_gyro is not a bias the graph takes: accelerometer "
+                                             r"bias 3 m/s\^2, beyond max_accel_bias_m_s2 = 2\.5"):
+        OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=start, mode="imu")
 
 
 def test_a_provisional_graph_that_diverges_is_let_go_and_started_again(monkeypatch, caplog):
@@ -529,3 +529,49 @@ def test_a_provisional_graph_that_diverges_is_let_go_and_started_again(monkeypat
     # so frames 22-35 get none, and at frame 36 it replays the run from frame 0; then frames 37-59 live
     assert times == t[:21] + t[:60]
     assert [e.t_s for e in vio.history] == t
+
+
+def test_the_streams_end_tries_a_refused_alignment_once_more_with_the_frames_since_the_last_try(monkeypatch):
+    """Alignments of runs that end before 7.5 s are refused (tries every 1 s), the stream ends at 7.9 s: its end
+    aligns the run once more, with the 0.9 s of frames since the last try, and starts there."""
+    align = OnlineVio._align_run
+
+    def refusing_early(self):
+        if self._init_frames[-1][0].t_s < 7.5:
+            from graph.initialization import Alignment
+            return Alignment(None, 12.0, None, 0.0, "refused by the test")
+        return align(self)
+
+    monkeypatch.setattr(OnlineVio, "_align_run", refusing_early)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(2.0, 1.0, 4.0),
+                    init="moving", mode="fused", history=True)
+    stream(drive(), vio)
+    assert vio.init_used == "moving" and vio.history[-1].t_s == drive().t_frames[-1]
+
+
+def test_a_smoothed_estimate_that_runs_away_at_the_streams_end_ends_it_as_any_other():
+    """The last window's smoothed estimates are checked as the online ones are: with the limit lowered below the
+    graph's bias estimate just before the end (as if the smoothed one had run away), finalize raises GraphDiverged
+    and hands nothing over; a second finalize returns what it had, and every push refuses."""
+    import dataclasses
+    from hybrid_vio.errors import GraphDiverged
+    s = drive()
+    smoothed = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", smoothed=True, on_smoothed=smoothed.append)
+    stream_without_end = [(k, t) for k, t in enumerate(s.t_frames)]
+    fed = 0
+    var = np.array([1e-4] * 3 + [1e-6] * 3)
+    for k, t in stream_without_end:
+        upto = int(np.searchsorted(s.t_imu, t)) + 1
+        vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+        fed = upto
+        vio.push_frame(t, (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k else None)
+    handed = len(smoothed)
+    vio.estimator.config = dataclasses.replace(vio.estimator.config, max_accel_bias_m_s2=1e-12)
+    with pytest.raises(GraphDiverged, match=r"accelerometer bias .* beyond max_accel_bias_m_s2 = 1e-12 \(at the "
+                                            r"stream's end\)"):
+        vio.finalize()
+    assert len(smoothed) == handed and vio.finalize() == smoothed
+    with pytest.raises(GraphDiverged):
+        vio.push_frame(s.t_frames[-1] + 1.0)
