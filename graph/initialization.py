@@ -234,33 +234,33 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
         R_k = R_k @ pim.deltaRij().matrix()
         rotations.append(R_k)
     A, y = _whiten(rows, rhs, covs)
-    x, P, chi2 = _solve(A, y)
-    g_free = x[-3:]
+    A_v, A_g = A[:, :-3], A[:, -3:]
+    velocities = _FixedPartLeastSquares(A_v)  # the velocity columns never change; only gravity's do
+    _, g_free, _, chi2 = velocities.solve(A_g, y)
     g_norm = float(np.linalg.norm(g_free))
     G = float(gravity_m_s2)
     if not abs(g_norm - G) <= config.init.moving_gravity_tolerance * G:
         return Alignment(None, g_norm, None, chi2, f"gravity magnitude {g_norm:.2f} m/s^2 (expected {G:.2f})")
     # refine on the sphere |g| = G: g = G * normalize(g_dir + basis @ delta), a few Gauss-Newton steps
     g_dir = g_free / g_norm
-    A_v, A_g = A[:, :-3], A[:, -3:]
     for _ in range(4):
         basis = _tangent_basis(g_dir)
-        A_ref = np.hstack([A_v, A_g @ (G * basis)])
-        x_ref, P_ref, chi2 = _solve(A_ref, y - A_g @ (G * g_dir))
-        g_dir = g_dir + basis @ x_ref[-2:]
+        B = A_g @ (G * basis)
+        x_v, delta, P_dd, chi2 = velocities.solve(B, y - A_g @ (G * g_dir))
+        g_dir = g_dir + basis @ delta
         g_dir /= np.linalg.norm(g_dir)
-    dof = max(A.shape[0] - A_ref.shape[1], 1)
+    dof = max(A.shape[0] - A_v.shape[1] - 2, 1)
     inflate = max(1.0, chi2 / dof)
-    velocities_b0 = x_ref[:-2].reshape(n + 1, 3)
+    velocities_b0 = x_v.reshape(n + 1, 3)
     up_b0 = -g_dir
     R_world_b0 = level_world_rotation(up_b0, T_bc)
     basis = _tangent_basis(g_dir)
     # a change d of the gravity direction seen in b0 is a tilt xi (body frame) with d = g_dir x xi
     M = -_skew(g_dir) @ basis
-    P_delta = _floor_eigen(P_ref[-2:, -2:] * inflate, config.init.moving_min_tilt_sigma_rad ** 2)
+    P_delta = _floor_eigen(P_dd * inflate, config.init.moving_min_tilt_sigma_rad ** 2)
     cov_rot = _tilt_yaw_cov(up_b0, M @ P_delta @ M.T, config.init_rot_sigma_rad)
     cov_pose = _camera_anchored_cov(0.5 * (cov_rot + cov_rot.T), T_bc, config.init_pos_sigma_m)
-    cov_v_b0 = _floor_eigen(P_ref[:3, :3] * inflate, config.init.moving_min_vel_sigma_m_s ** 2)
+    cov_v_b0 = _floor_eigen(velocities.head_covariance(B, P_dd, 3) * inflate, config.init.moving_min_vel_sigma_m_s ** 2)
     cov_vel = R_world_b0 @ cov_v_b0 @ R_world_b0.T
     v_world = (R_world_b0 @ velocities_b0.T).T
     start = StartState(_start_pose(R_world_b0, T_bc), v_world[0], np.concatenate([np.zeros(3), gb]), cov_pose,
@@ -279,12 +279,30 @@ def _whiten(rows, rhs, covs) -> tuple[np.ndarray, np.ndarray]:
     return np.vstack(A_blocks), np.concatenate(y_blocks)
 
 
-def _solve(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least squares of whitened A x = y: the solution, its covariance (A^T A)^-1, the squared residual norm."""
-    x, *_ = np.linalg.lstsq(A, y, rcond=None)
-    P = np.linalg.inv(A.T @ A)
-    r = A @ x - y
-    return x, P, float(r @ r)
+class _FixedPartLeastSquares:
+    """min |A_v x + B d - r| (whitened) for a fixed A_v (m, p) of full column rank and a few columns B (m, k) that
+    change from solve to solve: A_v's QR once, then each solve costs O(m p) instead of a new factorization of the
+    whole (m, p + k) problem (the alignment's p = 3 (N + 1) velocity unknowns; N = 200: 0.12 s against 0.55 s,
+    `benchmarks/alignment_speed.py`)."""
+
+    def __init__(self, A_v: np.ndarray):
+        self.Q, R = np.linalg.qr(A_v)
+        self.R_inv = np.linalg.inv(R)
+
+    def solve(self, B: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """x (p,), d (k,), the covariance of d (k, k), the squared residual norm."""
+        QtB, Qtr = self.Q.T @ B, self.Q.T @ r
+        B_perp, r_perp = B - self.Q @ QtB, r - self.Q @ Qtr  # what A_v cannot explain
+        d, *_ = np.linalg.lstsq(B_perp, r_perp, rcond=None)
+        P_dd = np.linalg.inv(B_perp.T @ B_perp)
+        residual = r_perp - B_perp @ d
+        return self.R_inv @ (Qtr - QtB @ d), d, P_dd, float(residual @ residual)
+
+    def head_covariance(self, B: np.ndarray, P_dd: np.ndarray, n: int) -> np.ndarray:
+        """The covariance (n, n) of x's first n unknowns in the solve with columns B (d's covariance P_dd)."""
+        head = self.R_inv[:n]
+        M = head @ (self.Q.T @ B)
+        return head @ head.T + M @ P_dd @ M.T
 
 
 def _tangent_basis(u: np.ndarray) -> np.ndarray:
