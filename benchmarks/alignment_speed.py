@@ -4,9 +4,11 @@ The start aligns the last `init.moving_window_s` of frames with the IMU (KITTI: 
 the push that makes the start; a refused alignment is tried again later over the grown run. The figure to hold it
 against is the frame period: an alignment longer than it stalls a live stream. The motion is exact (a gtsam
 constant-twist drive at 6 m/s, turning, 200 Hz IMU, frames at 10 Hz), so nothing is read from disk; each figure is
-the median over the repeats, after one warm-up.
+the median over the repeats, after one warm-up. The QR that dominates runs in numpy's BLAS, whose threads
+`--threads` sets (as every command's; numpy is imported only after that): with a busy neighbour, two BLAS threads
+on two cores can be many times slower than one.
 
-    python benchmarks/alignment_speed.py [--frames 20 50 100 200] [--repeats 5]
+    python benchmarks/alignment_speed.py [--frames 20 50 100 200] [--repeats 5] [--threads N]
 """
 from __future__ import annotations
 
@@ -15,8 +17,6 @@ import statistics
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -30,6 +30,7 @@ GRAVITY_M_S2 = 9.81
 def drive(duration_s: float):
     """Frame times (K,), IMU buffer, camera-into-body T_body_cam (4, 4) and a T_world_cam(t) of an exact drive."""
     import gtsam
+    import numpy as np
 
     from graph.imu import ImuBuffer
     T_body_cam = gtsam.Pose3(gtsam.Rot3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])),
@@ -47,6 +48,8 @@ def drive(duration_s: float):
 
 def time_alignment(n: int, repeats: int) -> float:
     """Median seconds of one alignment of n relative poses."""
+    import numpy as np
+
     from graph.config import EstimatorConfig
     from graph.initialization import align_moving
     frames, imu, T_body_cam, T_world_cam = drive((n + 2) * FRAME_PERIOD_S)
@@ -65,12 +68,16 @@ def time_alignment(n: int, repeats: int) -> float:
 
 def main(argv=None) -> int:
     from hybrid_vio.cli import positive_int
+    from hybrid_vio.threads import add_threads_argument, default_threads, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=positive_int, nargs="+", default=[20, 50, 100, 200],
                         help="numbers of relative poses to align")
     parser.add_argument("--repeats", type=positive_int, default=5)
-    args = parser.parse_args(argv)
-    print(f"align_moving, exact drive, median of {args.repeats}; frame period {1000 * FRAME_PERIOD_S:.0f} ms")
+    add_threads_argument(parser, torch=False)
+    args = parse_args_setting_threads(parser, argv)
+    threads = args.threads or default_threads()
+    print(f"align_moving, exact drive, median of {args.repeats}, {threads} BLAS thread(s); frame period "
+          f"{1000 * FRAME_PERIOD_S:.0f} ms")
     for n in args.frames:
         s = time_alignment(n, args.repeats)
         print(f"  {n:>4} relative poses ({n * FRAME_PERIOD_S:5.1f} s): {1000 * s:7.1f} ms = "

@@ -240,7 +240,8 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     g_norm = float(np.linalg.norm(g_free))
     G = float(gravity_m_s2)
     if not abs(g_norm - G) <= config.init.moving_gravity_tolerance * G:
-        return Alignment(None, g_norm, None, chi2, f"gravity magnitude {g_norm:.2f} m/s^2 (expected {G:.2f})")
+        return Alignment(None, g_norm, None, chi2 / max(A.shape[0] - A.shape[1], 1),
+                         f"gravity magnitude {g_norm:.2f} m/s^2 (expected {G:.2f})")
     # refine on the sphere |g| = G: g = G * normalize(g_dir + basis @ delta), a few Gauss-Newton steps
     g_dir = g_free / g_norm
     for _ in range(4):
@@ -282,8 +283,8 @@ def _whiten(rows, rhs, covs) -> tuple[np.ndarray, np.ndarray]:
 class _FixedPartLeastSquares:
     """min |A_v x + B d - r| (whitened) for a fixed A_v (m, p) of full column rank and a few columns B (m, k) that
     change from solve to solve: A_v's QR once, then each solve costs O(m p) instead of a new factorization of the
-    whole (m, p + k) problem (the alignment's p = 3 (N + 1) velocity unknowns; N = 200: 0.12 s against 0.55 s,
-    `benchmarks/alignment_speed.py`)."""
+    whole (m, p + k) problem (the alignment's p = 3 (N + 1) velocity unknowns; N = 200: 0.11 s against 0.49 s with
+    one BLAS thread, `benchmarks/alignment_speed.py`)."""
 
     def __init__(self, A_v: np.ndarray):
         self.Q, R = np.linalg.qr(A_v)

@@ -755,7 +755,7 @@ class OnlineVio:
         """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
         the config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
         `init.moving_min_window_s` more of frames have come, not at every frame: it costs a least-squares problem
-        over the whole run (0.12 s for KITTI's 200 frames here), and the run is kept within
+        over the whole run (about 0.1 s for KITTI's 200 frames here), and the run is kept within
         `init.moving_max_window_s` by dropping its oldest frames."""
         cfg = self.config.init
         self._keep_measured_run()
