@@ -1,4 +1,5 @@
-"""DEVELOPERS.md's layering: graph/ never pulls in torch, network/ never gtsam; neither imports the other or hybrid_vio."""
+"""DEVELOPERS.md's layering: graph/ never pulls in torch, network/ never gtsam; neither imports the other or hybrid_vio;
+beyond the standard library each imports only what README's "may import" column names."""
 import ast
 import subprocess
 import sys
@@ -31,6 +32,20 @@ def test_source_files_do_not_import_forbidden_packages(package):
     for path in files:
         bad = _imported_roots(path) & FORBIDDEN[package]
         assert not bad, f"{path.relative_to(REPO_ROOT)} imports {sorted(bad)}"
+
+
+# beyond the standard library, what each layer may import at all (README's "may import" column)
+ALLOWED = {
+    "graph": {"graph", "gtsam", "numpy"},
+    "network": {"network", "torch", "numpy"},
+}
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_source_files_import_only_the_standard_library_and_their_allowed_packages(package):
+    for path in sorted((REPO_ROOT / package).rglob("*.py")):
+        extra = {root for root in _imported_roots(path) if root not in sys.stdlib_module_names} - ALLOWED[package]
+        assert not extra, f"{path.relative_to(REPO_ROOT)} imports {sorted(extra)}, beyond {sorted(ALLOWED[package])}"
 
 
 @pytest.mark.parametrize("package,absent", [("graph", "torch"), ("network", "gtsam")])
