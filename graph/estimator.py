@@ -170,7 +170,9 @@ class RelativePose:
     Correlated errors (optional, for measurements between consecutive frames): the error is then
     xi = c_j + w_j, with w_j ~ N(0, cov) white and c_j a slowly varying offset of the measurement source, carried
     as a state C(j) of the graph: c_j = rho * c_{j-1} + u_j (rho (6,) per tangent component, [rot, trans]),
-    stationary covariance bias_cov (6, 6) camera frame, so u_j ~ N(0, (1 - rho rho^T) * bias_cov). Measurements
+    stationary covariance bias_cov (6, 6) camera frame, with u_j ~ N(0, s s^T * bias_cov), s = sqrt(1 - rho^2) (the
+    stationary covariance exactly where bias_cov is diagonal or the rho equal; always positive semidefinite, which
+    (1 - rho rho^T) * bias_cov is not). rho applies per graph frame, not per second. Measurements
     form a chain: each offset is tied to the newest offset state still in the window, over the frames in between
     (frames whose measurement was missing or gated are bridged); without one (at the start, after a gap longer
     than the window, after a rebuild) its offset gets the prior N(0, bias_cov). The gate and `stats` see
@@ -680,7 +682,8 @@ class SlidingWindowEstimator:
     def _bias_chain(self, prev: int, j: int, meas: gtsam.Pose3, m: RelativePose) -> "_BiasChain":
         """The factors of a correlated measurement prev -> j: the measurement with offset state C(j), and the offset's
         AR(1) step from the last offset state C(k) still in the window, over j - k frames (frames without a
-        correlated measurement in between: c_j = rho^(j-k) c_k + u, u ~ N(0, (1 - rho^(2 (j-k))) bias_cov));
+        correlated measurement in between: c_j = rho^(j-k) c_k + u, u ~ N(0, s s^T * bias_cov), s = sqrt(1 -
+        rho^(2 (j-k))));
         without one, the offset's stationary prior."""
         cov_w = _sym(m.cov)
         cov_c = _sym(m.bias_cov)
@@ -768,6 +771,7 @@ class SlidingWindowEstimator:
         self._save_leaving(leaving)
         first = between + (chain.factors if chain is not None else [])
         attempts = [first, [f for f in between if _first_key(f) == X(prev)], []]
+        measurements = [len(between) + (chain is not None), len(attempts[1]), 0]  # a chain's factors are one
         for n, factors in enumerate(attempts):
             graph = gtsam.NonlinearFactorGraph()
             graph.add(imu_factor)
@@ -782,7 +786,7 @@ class SlidingWindowEstimator:
                 stamps[chain.key] = stamp
             try:
                 if n > 0:
-                    self.stats.dropped_on_rebuild += len(attempts[n - 1]) - len(factors)
+                    self.stats.dropped_on_rebuild += measurements[n - 1] - measurements[n]
                     self._rebuild(prev)
                 self._run_update(graph, new_values, stamps)
                 read_start = time.perf_counter()

@@ -555,3 +555,19 @@ def test_a_late_measurement_that_makes_the_graph_run_away_raises_before_any_smoo
     with pytest.raises(EstimatorDiverged):
         est.add_frame(t[30], [RelativePose(t[29], m.rel_cam(t[29], t[30]), cov)])
     assert smoothed and all(np.linalg.norm(e.bias_acc_gyro[:3]) <= 2.5 for e in smoothed)
+
+
+def test_a_correlated_measurement_dropped_on_a_rebuild_counts_once():
+    """The correlated measurement of a frame whose update fails is one measurement, though it enters as two
+    factors (the measurement with its offset state, and the offset's AR(1) step): the retry without it counts 1."""
+    m = Motion(duration_s=4.0)
+    est = make_estimator()
+    est.add_imu(m.t_imu, m.acc, m.gyr)
+    t = m.t_frames
+    est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
+    est._fault_hook = _BogusFactor({20})
+    white, bias = np.diag([1e-4 ** 2] * 3 + [0.01 ** 2] * 3), np.diag([1e-3 ** 2] * 3 + [0.05 ** 2] * 3)
+    for k in range(1, len(t)):
+        est.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), white, bias_cov=bias,
+                                          bias_rho=np.full(6, 0.999))])
+    assert est._fault_hook.raised == 1 and est.stats.rebuilds == 1 and est.stats.dropped_on_rebuild == 1
