@@ -155,7 +155,8 @@ def rpe(gt: Trajectory, est: Trajectory, delta: float = 1, unit: str = "frames",
     """Relative pose error E = (GT_i^-1 GT_j)^-1 (EST_i^-1 EST_j) over pairs (i, j).
 
     unit 'frames': j = i + delta; unit 'm': j = the first frame whose ground-truth path length from i reaches delta.
-    all_pairs False steps i by delta frames (unit 'frames') or starts the next pair at j (unit 'm'), as evo does.
+    all_pairs False steps i by delta frames (unit 'frames') or starts the next pair at j (unit 'm'), as evo does
+    with pairs taken along the reference (`pairs_from_reference=True`; evo's default walks the estimate's path).
     """
     _check_same_length(gt, est)
     pairs = _rpe_pairs(gt, delta, unit, all_pairs)
@@ -223,6 +224,7 @@ def _rpe_pairs(gt: Trajectory, delta: float, unit: str, all_pairs: bool) -> list
 
 def horizontal_position_error(gt: Trajectory, est: Trajectory, vertical_axis: int = 2) -> float:
     """The paper's horizontal position error: RMS of |p_xy - p_xy_gt| (m), the plane normal to `vertical_axis`.
+    No alignment: it means something only for an estimate in the ground truth's world (started from it).
 
     vertical_axis: 2 for z-up worlds (EuRoC, TUM files), 1 for the KITTI camera-0 world (y down).
     """

@@ -46,11 +46,28 @@ def summarize(seq, result: RunResult) -> dict:
         summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq)).as_dict()
         if result.smoothed is not None:
             summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq)).as_dict()
+        _leave_out_unaligned(summary, (result.stats.get("init") or {}).get("used"))
         if result.net_pose6 is not None:
             c = consistency(result.net_pose6, result.net_var, seq.gt)
             c.pop("nees", None)
             summary["network_covariance"] = c
     return summary
+
+
+UNALIGNED_METRICS = ("ate_m", "hpe_m")  # compare the estimate's world with the ground truth's as they are
+
+
+def _leave_out_unaligned(summary: dict, init_used: str | None) -> None:
+    """After a start in its own world (still, moving: gravity-aligned, the first camera at the origin) the
+    unaligned ATE and horizontal error compare two different worlds: null, and `unaligned_metrics` says why."""
+    if init_used in (None, "known"):
+        return
+    for key in ("metrics", "metrics_smoothed"):
+        for name in UNALIGNED_METRICS:
+            if key in summary:
+                summary[key][name] = None
+    summary["unaligned_metrics"] = (f"left out: the {init_used} start put the estimate in a world of its own; "
+                                    "ate_se3_m and ate_sim3_m are aligned, t_rel / r_rel and the RPE relative")
 
 
 def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:

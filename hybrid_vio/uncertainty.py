@@ -18,7 +18,7 @@ K_SIGMAS = (1.0, 2.0, 3.0)
 
 
 def pose6_difference(pred_pose6: np.ndarray, gt_pose6: np.ndarray) -> np.ndarray:
-    """(N, 6) prediction minus truth of pose 6-vectors, angles wrapped to (-pi, pi]."""
+    """(N, 6) prediction minus truth of pose 6-vectors, angles wrapped to [-pi, pi)."""
     err = pred_pose6 - gt_pose6
     err[:, 3:] = (err[:, 3:] + np.pi) % (2 * np.pi) - np.pi
     return err

@@ -215,3 +215,18 @@ def test_a_graph_that_diverges_is_named_by_sequence_mode_and_frame(seq, graph_cf
                                             r"start, the estimate ran away at frame \d+ of the graph .* accelerometer "
                                             r"bias .* beyond max_accel_bias_m_s2 = 0\.0001; no later estimate"):
         run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
+
+
+def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):
+    """A moving start's world is gravity-aligned with the first camera at the origin, the ground truth's is KITTI's
+    camera-0 world: ATE and horizontal error without alignment compare the two worlds, so summary.json has them
+    null and says why; a ground-truth start keeps them."""
+    from hybrid_vio.reporting import summarize
+    own = summarize(seq, run_sequence(seq, "fused", graph_config=graph_cfg, init="moving",
+                                      source=OracleSource(seq, 0.03, 0.002, seed=1)))
+    assert own["metrics"]["ate_m"] is None and own["metrics"]["hpe_m"] is None
+    assert own["metrics_smoothed"]["ate_m"] is None and own["metrics"]["ate_se3_m"] > 0
+    assert "the moving start put the estimate in a world of its own" in own["unaligned_metrics"]
+    known = summarize(seq, run_sequence(seq, "fused", graph_config=graph_cfg,
+                                        source=OracleSource(seq, 0.03, 0.002, seed=1)))
+    assert known["metrics"]["ate_m"] > 0 and known["metrics"]["hpe_m"] > 0 and "unaligned_metrics" not in known
