@@ -357,7 +357,7 @@ class OnlineVio:
         self.estimator = None
         self._want_provisional = bool(provisional)
         self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
-        self._provisional_due_s = 0.0  # the run's span at which its alignment is tried next
+        self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
         self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
         if self._gap_from_rate and imu_period_s is not None:
@@ -459,15 +459,19 @@ class OnlineVio:
             try:
                 self.estimator.finalize()
             except EstimatorDiverged as err:  # a smoothed estimate of the last window ran away
-                self._diverged = (f"the graph diverged after a {self.init_used} start, {err} (at the stream's "
-                                  "end); no later estimate can be trusted, so the stream has ended")
-                raise GraphDiverged(self._diverged) from None
+                raise self._end_stream(err, " (at the stream's end)") from None
         self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
 
     def _check_not_diverged(self) -> None:
         if self._diverged:
             raise GraphDiverged(self._diverged)
+
+    def _end_stream(self, err, where: str = "") -> GraphDiverged:
+        """The error to raise for the graph's EstimatorDiverged err; every later push raises it again."""
+        self._diverged = (f"the graph diverged after a {self.init_used} start, {err}{where}; no later estimate can be "
+                          "trusted, so the stream has ended")
+        return GraphDiverged(self._diverged)
 
     @property
     def initialized(self) -> bool:
@@ -590,11 +594,9 @@ class OnlineVio:
             if graph is self._provisional:
                 log.warning("provisional estimates: %s; the provisional graph starts again later", err)
                 self._provisional = None
-                self._provisional_due_s = self._init_span_s() + self.config.init.moving_min_window_s
+                self._provisional_retry_t_s = frame.t_s + self.config.init.moving_min_window_s
                 return None
-            self._diverged = (f"the graph diverged after a {self.init_used} start, {err}; no later estimate can "
-                              "be trusted, so the stream has ended")
-            raise GraphDiverged(self._diverged) from None
+            raise self._end_stream(err) from None
         self._trim_imu()
         return est
 
@@ -729,7 +731,7 @@ class OnlineVio:
         rather than nothing, and say why where it cannot."""
         cfg = self.config.init
         self._keep_measured_run()  # the run _try_moving would align
-        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        span = self._init_span_s()
         last_tried_t = self._moving_retry_t_s - cfg.moving_min_window_s
         if span >= cfg.moving_window_s - 1e-9 and self._init_frames[-1][0].t_s > last_tried_t + 1e-9:
             self._try_moving(min_span_s=cfg.moving_window_s)  # frames came since the last refused try: once more
@@ -760,7 +762,7 @@ class OnlineVio:
         cfg = self.config.init
         self._keep_measured_run()
         frames = [f for f, _ in self._init_frames]
-        span = frames[-1].t_s - frames[0].t_s
+        span = self._init_span_s()
         last_try = min_span_s is not None
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
         if span < min_span_s - 1e-9 or len(frames) < 3:
@@ -801,12 +803,12 @@ class OnlineVio:
             return None if est is None else self._deliver(est, provisional=True)
         cfg = self.config.init
         span = self._init_span_s()
-        due = max(cfg.moving_min_window_s, self._provisional_due_s)
-        if span < due - 1e-9 or span >= cfg.moving_window_s - 1e-9 or len(self._init_frames) < 3:
-            return None  # too short yet, or as long as the start's own alignment, which was refused
+        if span < cfg.moving_min_window_s - 1e-9 or span >= cfg.moving_window_s - 1e-9 or len(self._init_frames) < 3 \
+                or frame.t_s < self._provisional_retry_t_s - 1e-9:
+            return None  # too short yet, as long as the start's own alignment (which was refused), or refused lately
         alignment = self._align_run()
         if alignment.start is None:  # tried again once the run has grown by the minimum again, not at every frame
-            self._provisional_due_s = span + cfg.moving_min_window_s
+            self._provisional_retry_t_s = frame.t_s + cfg.moving_min_window_s
             return None
         (f0, _), *replay = self._init_frames
         log.info("provisional estimates from t=%.3f s until the start: %s", f0.t_s, alignment.start.how)
@@ -837,7 +839,7 @@ class OnlineVio:
         if first > 0:
             self.counts["frames_before_start"] += first
             self._init_frames = self._init_frames[first:]
-            self._provisional, self._provisional_due_s = None, 0.0  # it starts again with the new run
+            self._provisional, self._provisional_retry_t_s = None, -np.inf  # it starts again with the new run
 
     def _drop_old_init_frames(self, keep_s: float) -> None:
         if not self._init_frames:
@@ -879,7 +881,7 @@ class OnlineVio:
         kwargs = {} if covs is None else dict(zip(("cov_pose", "cov_vel", "cov_bias"), covs))
         try:
             return graph, graph.initialize(t0, T_world_body, v_world, bias, **kwargs)
-        except ValueError as err:  # a known start's bias beyond the graph config's limits
+        except ValueError as err:  # a start the graph refuses (a still start's gyro bias beyond its limits, say)
             raise HybridVioError(f"the start at t={t0:.6f} s ({self.init_message or self.init_used}) cannot be "
                                  f"used: {err}") from None
 

@@ -385,32 +385,24 @@ def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on
     measurement (kept in net_pose6 / net_var (N-1, 6) by pair). A graph that diverges is named by sequence, mode
     and frame (a `compare` or a benchmark runs many)."""
     t = seq.cam_t_s
-    fed = 0
-    for k in range(len(seq)):
-        try:
-            fed = _push_frame(vio, seq, mode, k, fed, source, measurement_filter, net_pose6, net_var)
-        except GraphDiverged as err:
-            raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {err.what}", frame=k) from None
-        if on_frame is not None and vio.estimator is not None and vio.estimator.newest_t_s == t[k]:
-            on_frame(k, vio.estimator)
-        if bar is not None and k > 0:
-            bar.update(1)
-
-
-def _push_frame(vio, seq: Sequence, mode: str, k: int, fed: int, source, measurement_filter, net_pose6: np.ndarray,
-                net_var: np.ndarray) -> int:
-    """Frame k of `_stream_frames` with the IMU before it; returns how many IMU samples have been fed."""
-    t = seq.cam_t_s
-    if seq.imu is not None:
-        fed = _feed_imu(vio, seq, fed, t[k])
-    measurement = source.measure(k) if source is not None and k > 0 else None
-    if measurement is not None and measurement_filter is not None:
-        measurement = measurement_filter(k, *measurement)
-    if measurement is not None:
-        net_pose6[k - 1], net_var[k - 1] = measurement
-    vio.push_frame(float(t[k]), measurement if mode != "imu" else None,
-                   imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
-    return fed
+    fed = k = 0
+    try:
+        for k in range(len(seq)):
+            if seq.imu is not None:
+                fed = _feed_imu(vio, seq, fed, t[k])
+            measurement = source.measure(k) if source is not None and k > 0 else None
+            if measurement is not None and measurement_filter is not None:
+                measurement = measurement_filter(k, *measurement)
+            if measurement is not None:
+                net_pose6[k - 1], net_var[k - 1] = measurement
+            vio.push_frame(float(t[k]), measurement if mode != "imu" else None,
+                           imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
+            if on_frame is not None and vio.estimator is not None and vio.estimator.newest_t_s == t[k]:
+                on_frame(k, vio.estimator)
+            if bar is not None and k > 0:
+                bar.update(1)
+    except GraphDiverged as err:
+        raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {err.what}", frame=k) from None
 
 
 def _feed_imu(vio, seq: Sequence, cursor: int, until_t_s: float) -> int:

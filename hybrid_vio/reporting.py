@@ -46,7 +46,7 @@ def summarize(seq, result: RunResult) -> dict:
         summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq)).as_dict()
         if result.smoothed is not None:
             summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq)).as_dict()
-        _leave_out_unaligned(summary, (result.stats.get("init") or {}).get("used"))
+        _leave_out_unaligned(summary)
         if result.net_pose6 is not None:
             c = consistency(result.net_pose6, result.net_var, seq.gt)
             c.pop("nees", None)
@@ -57,17 +57,24 @@ def summarize(seq, result: RunResult) -> dict:
 UNALIGNED_METRICS = ("ate_m", "hpe_m")  # compare the estimate's world with the ground truth's as they are
 
 
-def _leave_out_unaligned(summary: dict, init_used: str | None) -> None:
-    """After a start in its own world (still, moving: gravity-aligned, the first camera at the origin) the
-    unaligned ATE and horizontal error compare two different worlds: null, and `unaligned_metrics` says why."""
-    if init_used in (None, "known"):
+def in_ground_truth_world(stats: dict) -> bool:
+    """Whether a run's `stats` say it started in the ground truth's world (a known start), not in one of its own
+    (still, moving, network mode's identity: gravity-aligned or camera-aligned, the first camera at the origin)."""
+    return (stats.get("init") or {}).get("used") in (None, "known")
+
+
+def _leave_out_unaligned(summary: dict) -> None:
+    """After a start in its own world the unaligned ATE and horizontal error compare two different worlds: null,
+    and `unaligned_metrics` says why."""
+    if in_ground_truth_world(summary["stats"]):
         return
     for key in ("metrics", "metrics_smoothed"):
         for name in UNALIGNED_METRICS:
             if key in summary:
                 summary[key][name] = None
-    summary["unaligned_metrics"] = (f"left out: the {init_used} start put the estimate in a world of its own; "
-                                    "ate_se3_m and ate_sim3_m are aligned, t_rel / r_rel and the RPE relative")
+    summary["unaligned_metrics"] = (f"left out: the {summary['stats']['init']['used']} start put the estimate in a "
+                                    "world of its own; ate_se3_m and ate_sim3_m are aligned, t_rel / r_rel and the "
+                                    "RPE relative")
 
 
 def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:

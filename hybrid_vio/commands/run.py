@@ -66,7 +66,8 @@ def result_line(summary: dict) -> str:
         return line + ", no ground truth"
     if m.get("t_rel_pct") is not None and m.get("segments"):
         line += f", t_rel {m['t_rel_pct']:.2f} %, r_rel {m['r_rel_deg_per_100m']:.2f} deg/100 m"
-    known_start = (stats.get("init") or {}).get("used") in (None, "known")
+    from hybrid_vio.reporting import in_ground_truth_world
+    known_start = in_ground_truth_world(stats)
     if known_start and m.get("ate_m") is not None:
         line += f", ATE {m['ate_m']:.3f} m"
     elif not known_start and m.get("ate_se3_m") is not None:  # its own world: only an aligned ATE means anything

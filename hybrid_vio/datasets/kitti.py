@@ -238,7 +238,8 @@ def load_kitti_odometry(root: str | Path, seq: str, *, imu_dir: str | Path | Non
     if not sequence_exists(root, seq):
         raise HybridVioError(f"no sequence {seq} here (no poses/{seq}.txt, no sequences/{seq}/)", path=root)
     seq_dir = root / "sequences" / seq
-    calib_file = read_sequence_calib(calib_path(root, seq)) if calib_path(root, seq).is_file() else None
+    calib_yaml = calib_path(root, seq)
+    calib_file = read_sequence_calib(calib_yaml) if calib_yaml.is_file() else None
     timing = imu_timing or (calib_file.imu_timing if calib_file else KittiImuTiming())
     if calib_file is None:
         _check_builtin_calibration_applies(root, seq)
