@@ -162,41 +162,76 @@ def _check_time(t_s, what: str) -> float:
 
 
 @dataclass(frozen=True)
+class CorrelatedOffset:
+    """The slowly varying offset c_j of a correlated relative-pose measurement (see `RelativePose`), in the units of
+    the measurement it belongs to: c_j = scale @ n_j, n_j (6,) a unitless state with stationary distribution
+    N(0, I) whose component k decays as rho[k]^(dt / rho_dt_s) over dt seconds between measurements.
+
+    scale (6, 6): maps n_j to the tangent [rot, trans] of xi (camera frame), so scale @ scale^T is the offset's
+    stationary covariance for this measurement; rho (6,) in [0, 1), one per component of n; rho_dt_s > 0 the
+    interval rho holds over (a source's frame interval). Carrying n rather than c keeps the process stationary
+    when the measurements' variances change from frame to frame, and keeps rho per second when frames drop."""
+
+    scale: np.ndarray
+    rho: np.ndarray
+    rho_dt_s: float
+
+    def __post_init__(self):
+        scale = np.asarray(self.scale, dtype=float)
+        if scale.shape != (6, 6) or not np.isfinite(scale).all():
+            raise ValueError(f"a correlated offset's scale must be a finite 6x6 matrix, got shape {scale.shape}")
+        rho = np.asarray(self.rho, dtype=float)
+        if rho.shape != (6,) or not np.all((rho >= 0.0) & (rho < 1.0)):
+            raise ValueError(f"a correlated offset's rho must be 6 numbers in [0, 1), got {rho!r}")
+        if not (np.isfinite(self.rho_dt_s) and self.rho_dt_s > 0):
+            raise ValueError(f"a correlated offset's rho_dt_s must be a positive time in s, got {self.rho_dt_s!r}")
+        object.__setattr__(self, "scale", scale)
+        object.__setattr__(self, "rho", rho)
+        object.__setattr__(self, "rho_dt_s", float(self.rho_dt_s))
+
+    def decay(self, dt_s: float) -> np.ndarray:
+        """rho^(dt / rho_dt_s) (6,): the correlation of n over dt_s seconds."""
+        return self.rho ** (dt_s / self.rho_dt_s)
+
+
+@dataclass(frozen=True)
 class RelativePose:
     """A relative-pose measurement from the frame at t_i_s to the frame being added (or t_j_s).
 
     T_ci_cj (4, 4) camera frame; cov (6, 6) gtsam order [rot, trans] of xi in `T_ci_cj * Exp(xi)`.
 
-    Correlated errors (optional, for measurements between consecutive frames): the error is then
-    xi = c_j + w_j, with w_j ~ N(0, cov) white and c_j a slowly varying offset of the measurement source, carried
-    as a state C(j) of the graph: c_j = rho * c_{j-1} + u_j (rho (6,) per tangent component, [rot, trans]),
-    stationary covariance bias_cov (6, 6) camera frame, with u_j ~ N(0, s s^T * bias_cov), s = sqrt(1 - rho^2) (the
-    stationary covariance exactly where bias_cov is diagonal or the rho equal; always positive semidefinite, which
-    (1 - rho rho^T) * bias_cov is not). rho applies per graph frame, not per second. Measurements
-    form a chain: each offset is tied to the newest offset state still in the window, over the frames in between
-    (frames whose measurement was missing or gated are bridged); without one (at the start, after a gap longer
-    than the window, after a rebuild) its offset gets the prior N(0, bias_cov). The gate and `stats` see
-    cov + bias_cov.
+    Correlated errors (optional, `offset`, for measurements between consecutive frames): the error is then
+    xi = c_j + w_j, with w_j ~ N(0, cov) white and c_j = offset.scale @ n_j a slowly varying offset of the
+    measurement source, its unitless state n_j carried as a state C(j) of the graph: n_j = a * n_k + u_j over the
+    dt seconds since the last offset state k, a = offset.decay(dt), u_j ~ N(0, diag(1 - a^2)). Measurements form a
+    chain: each offset is tied to the newest offset state still in the window, over the frames in between (frames
+    whose measurement was missing or gated are bridged). Without one (at the start, after a gap longer than the
+    window, after a rebuild) n_j gets the prior N(a * n_last, I), n_last the last offset's estimate (0 at the
+    start): it keeps what was learnt of the offset, and I, the stationary covariance, is never tighter than n_j's
+    true conditional covariance (a^2 P + 1 - a^2, P <= I); its correlation with the other states is dropped, as
+    for the seed frame's own priors after a rebuild. The gate and `stats` see cov + scale @ scale^T
+    (`marginal_cov`).
     """
 
     t_i_s: float
     T_ci_cj: np.ndarray
     cov: np.ndarray
-    bias_cov: np.ndarray | None = None
-    bias_rho: np.ndarray | None = None
+    offset: CorrelatedOffset | None = None
 
     def __post_init__(self):
         # checked here, before add_frame changes any state: a bad measurement must not cost the frame's IMU state
         _check_time(self.t_i_s, "a relative pose's t_i_s")
         _check_transform(self.T_ci_cj, "a relative pose's T_ci_cj")
         _check_covariance(self.cov, "a relative pose's cov")
-        if (self.bias_cov is None) != (self.bias_rho is None):
-            raise ValueError("a correlated relative pose needs both bias_cov and bias_rho")
-        if self.bias_cov is not None:
-            _check_covariance(self.bias_cov, "a relative pose's bias_cov")
-            rho = np.asarray(self.bias_rho, dtype=float)
-            if rho.shape != (6,) or not np.all((rho >= 0.0) & (rho < 1.0)):
-                raise ValueError(f"bias_rho must be 6 numbers in [0, 1), got {rho!r}")
+        if self.offset is not None and not isinstance(self.offset, CorrelatedOffset):
+            raise ValueError(f"a relative pose's offset must be a CorrelatedOffset, got {type(self.offset).__name__}")
+
+    @property
+    def marginal_cov(self) -> np.ndarray:
+        """(6, 6) [rot, trans]: the covariance of the whole error xi (white part plus offset)."""
+        if self.offset is None:
+            return self.cov
+        return self.cov + self.offset.scale @ self.offset.scale.T
 
 
 SPLIT = ("gtsam_update", "online_marginals", "smoothed_marginals")
@@ -270,8 +305,9 @@ class SlidingWindowEstimator:
         self._t0 = None
         self._smoother = None
         self._consecutive_gated = 0
-        self._chain_end = None             # the newest frame with an offset state C(k): the next one chains to it
-        self._chain_offset = np.zeros(6)   # its estimate when it was added
+        self._chain_end = None             # the newest frame with an offset state C(k) in the smoother: the next
+        self._chain_t_s = None             # one chains to it; the time and the estimate (unitless n) of the last
+        self._chain_state = np.zeros(6)    # offset state ever added (kept across a rebuild: the next one's prior)
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
         self._split = dict.fromkeys(SPLIT, 0.0)  # the time split of the call in progress
         self._diverged = ""                # why the estimate ran away (then every later call refuses)
@@ -409,14 +445,12 @@ class SlidingWindowEstimator:
         values.insert(B(j), bias_prev)
         between, chain = [], None
         for m in relative_poses:
-            correlated = m.bias_cov is not None
-            cov = m.cov + m.bias_cov if correlated else m.cov
-            gated = self._gated_measurement(m.t_i_s, j, m.T_ci_cj, cov, pred_j=(prev, nav_pred))
+            gated = self._gated_measurement(m.t_i_s, j, m.T_ci_cj, m.marginal_cov, pred_j=(prev, nav_pred))
             if gated is None:
                 continue
             i, meas, cov_b = gated
-            if correlated and chain is None and i == prev:
-                chain = self._bias_chain(prev, j, meas, m)
+            if m.offset is not None and chain is None and i == prev:
+                chain = self._offset_chain(prev, j, meas, m)
             else:
                 between.append(gtsam.BetweenFactorPose3(X(i), X(j), meas, gtsam.noiseModel.Gaussian.Covariance(cov_b)))
         est = self._update_new_frame(j, t_s, imu_factor, between, values, nav_pred, pim, chain)
@@ -679,26 +713,20 @@ class SlidingWindowEstimator:
         self.stats.accepted += 1
         return i, meas, cov_b
 
-    def _bias_chain(self, prev: int, j: int, meas: gtsam.Pose3, m: RelativePose) -> "_BiasChain":
+    def _offset_chain(self, prev: int, j: int, meas: gtsam.Pose3, m: RelativePose) -> "_OffsetChain":
         """The factors of a correlated measurement prev -> j: the measurement with offset state C(j), and the offset's
-        AR(1) step from the last offset state C(k) still in the window, over j - k frames (frames without a
-        correlated measurement in between: c_j = rho^(j-k) c_k + u, u ~ N(0, s s^T * bias_cov), s = sqrt(1 -
-        rho^(2 (j-k))));
-        without one, the offset's stationary prior."""
-        cov_w = _sym(m.cov)
-        cov_c = _sym(m.bias_cov)
-        rho = np.asarray(m.bias_rho, dtype=float)  # all three checked when m was made (RelativePose)
-        factors = [_offset_measurement_factor(X(prev), X(j), C(j), meas, self._Ad_cam_body, cov_w)]
+        AR(1) step from the last offset state C(k) still in the window over the time since (n_j = a n_k + u,
+        a = decay(dt), u ~ N(0, diag(1 - a^2))); without one in the window, the prior N(a n_last, I)."""
+        off = m.offset
+        factors = [_offset_measurement_factor(X(prev), X(j), C(j), meas, self._Ad_cam_body, _sym(m.cov), off.scale)]
+        a = np.zeros(6) if self._chain_t_s is None else off.decay(self._frame_t[j] - self._chain_t_s)
+        guess = a * self._chain_state
         last = self._chain_end
         if last is not None and last in self._live:
-            rho_k = rho ** (j - last)
-            scale = np.sqrt(1.0 - rho_k ** 2)
-            factors.append(_ar1_factor(C(last), C(j), rho_k, scale[:, None] * cov_c * scale[None, :]))
-            guess = rho_k * self._chain_offset
+            factors.append(_ar1_factor(C(last), C(j), a, np.sqrt(1.0 - a ** 2)))
         else:
-            factors.append(gtsam.PriorFactorVector(C(j), np.zeros(6), gtsam.noiseModel.Gaussian.Covariance(cov_c)))
-            guess = np.zeros(6)
-        return _BiasChain(factors, C(j), guess)
+            factors.append(gtsam.PriorFactorVector(C(j), guess, gtsam.noiseModel.Unit.Create(6)))
+        return _OffsetChain(factors, C(j), off.scale, guess)
 
     def _innovation(self, i: int, j: int, meas: gtsam.Pose3, cov_meas: np.ndarray, pred_j) -> float:
         """Squared Mahalanobis distance of the measurement from the IMU prediction of T_bi_bj."""
@@ -793,12 +821,12 @@ class SlidingWindowEstimator:
                 est = self._read(j)
                 self._timed("online_marginals", read_start)
                 if with_chain:
-                    self._chain_offset = np.asarray(self._smoother.calculateEstimateVector(chain.key), float).copy()
-                    est = dataclasses.replace(est, measurement_offset=self._chain_offset)
+                    state = np.asarray(self._smoother.calculateEstimateVector(chain.key), float).copy()
+                    est = dataclasses.replace(est, measurement_offset=chain.scale @ state)
             except GTSAM_ERRORS:
                 continue
             if with_chain:
-                self._chain_end = j
+                self._chain_end, self._chain_t_s, self._chain_state = j, t_s, state
             self._sync_live(j, leaving if n == 0 else None)
             return est
         self._chain_end = None
@@ -868,35 +896,38 @@ def _first_key(factor) -> int:
 
 
 @dataclass(frozen=True)
-class _BiasChain:
-    """The factors of one correlated measurement, the offset key they add and its initial value."""
+class _OffsetChain:
+    """The factors of one correlated measurement, the offset key they add, the offset's scale (6, 6) (unitless
+    state -> tangent) and the state's initial value."""
 
     factors: list
     key: int
+    scale: np.ndarray
     guess: np.ndarray
 
 
 def _offset_measurement_factor(key_i: int, key_j: int, key_c: int, meas_body: gtsam.Pose3, Ad_cam_body: np.ndarray,
-                               cov_white_cam: np.ndarray) -> gtsam.CustomFactor:
-    """Error Ad_cb Log(T_meas^-1 X_i^-1 X_j) + c_j (camera-frame tangent) with white covariance cov_white_cam: the
-    measurement T_meas = T_ci_cj Exp(c_j + w_j) moved into the body frame, offset c_j = the state key_c.
-    Jacobians from the BetweenFactorPose3 of the same measurement (linearized with unit noise: A = H, b = -error)."""
+                               cov_white_cam: np.ndarray, scale: np.ndarray) -> gtsam.CustomFactor:
+    """Error Ad_cb Log(T_meas^-1 X_i^-1 X_j) + scale @ n_j (camera-frame tangent) with white covariance
+    cov_white_cam: the measurement T_meas = T_ci_cj Exp(c_j + w_j) moved into the body frame, offset
+    c_j = scale @ n_j, n_j the state key_c. Jacobians from the BetweenFactorPose3 of the same measurement
+    (linearized with unit noise: A = H, b = -error)."""
     between = gtsam.BetweenFactorPose3(key_i, key_j, meas_body, gtsam.noiseModel.Unit.Create(6))
 
     def error(this, values, jacobians):
         A, b = between.linearize(values).jacobian()
-        e = Ad_cam_body @ -b + values.atVector(key_c)
+        e = Ad_cam_body @ -b + scale @ values.atVector(key_c)
         if jacobians is not None:
             jacobians[0] = Ad_cam_body @ A[:, :6]
             jacobians[1] = Ad_cam_body @ A[:, 6:]
-            jacobians[2] = np.eye(6)
+            jacobians[2] = scale
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov_white_cam), [key_i, key_j, key_c], error)
 
 
-def _ar1_factor(key_prev: int, key_next: int, rho: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
-    """c_next - rho * c_prev ~ N(0, cov): the first-order autoregressive step of an offset state."""
+def _ar1_factor(key_prev: int, key_next: int, rho: np.ndarray, sigmas: np.ndarray) -> gtsam.CustomFactor:
+    """n_next - rho * n_prev ~ N(0, diag(sigmas^2)): the first-order autoregressive step of an offset state."""
     d_prev = -np.diag(rho)
 
     def error(this, values, jacobians):
@@ -905,7 +936,7 @@ def _ar1_factor(key_prev: int, key_next: int, rho: np.ndarray, cov: np.ndarray) 
             jacobians[1] = np.eye(6)
         return values.atVector(key_next) - rho * values.atVector(key_prev)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [key_prev, key_next], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Diagonal.Sigmas(sigmas), [key_prev, key_next], error)
 
 
 def _imu_prediction(j, t_s, nav_pred, est_prev: FrameEstimate, pim) -> FrameEstimate:

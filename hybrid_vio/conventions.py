@@ -86,16 +86,24 @@ def euler_right_jacobian(psi: np.ndarray) -> np.ndarray:
     return np.stack([Rz.T[:, 0], Rz.T @ Rx.T[:, 1], np.array([0.0, 0.0, 1.0])], axis=1)
 
 
-def pose6_cov_to_tangent_cov(pose6: np.ndarray, cov6: np.ndarray) -> np.ndarray:
-    """Covariance of a pose 6-vector -> covariance of GTSAM's right tangent xi, `T(p + dp) = T(p) Exp(xi)`.
-
-    pose6 (6,) [t, psi]; cov6 (6, 6) in [t, psi] order. Returns (6, 6) in GTSAM order [rotation, translation].
-    First order: the rotation part is w = J_euler(psi) dpsi, the translation part v = R(psi)^T dt.
-    """
+def pose6_to_tangent_jacobian(pose6: np.ndarray) -> np.ndarray:
+    """J (6, 6) with xi = J dp to first order, where `T(p + dp) = T(p) Exp(xi)`: pose6 (6,) [t, psi], the
+    perturbation dp in [t, psi] order (J's columns), xi in GTSAM order [rotation, translation] (J's rows). The
+    rotation part is w = J_euler(psi) dpsi, the translation part v = R(psi)^T dt."""
     pose6 = np.asarray(pose6, dtype=float)
     J = np.zeros((6, 6))
     J[:3, 3:] = euler_right_jacobian(pose6[3:])
     J[3:, :3] = euler_to_matrix(pose6[3:]).T
+    return J
+
+
+def pose6_cov_to_tangent_cov(pose6: np.ndarray, cov6: np.ndarray) -> np.ndarray:
+    """Covariance of a pose 6-vector -> covariance of GTSAM's right tangent xi, `T(p + dp) = T(p) Exp(xi)`.
+
+    pose6 (6,) [t, psi]; cov6 (6, 6) in [t, psi] order. Returns (6, 6) in GTSAM order [rotation, translation]
+    (first order, `pose6_to_tangent_jacobian`).
+    """
+    J = pose6_to_tangent_jacobian(pose6)
     return J @ np.asarray(cov6, dtype=float) @ J.T
 
 

@@ -375,6 +375,9 @@ GRIDS = {
     # instead of 222, for the fit at the end of `hybrid-vio train` on CPU
     "decades": Grid(trans_scales=DECADES, along_axis_scales=DECADES, rot_scales=DECADES,
                     correlated_trans_scales=(), correlated_rot_scales=()),
+    # the two baselines and the full grid's correlated models alone (26 candidates): to study those without
+    # replaying the 196 inflated ones; what it picks is the best of them, not of every model
+    "correlated": Grid(trans_scales=(), along_axis_scales=None, rot_scales=()),
 }
 """The named candidate grids (`hybrid-vio fit-fusion --grid`, the train config's fusion_grid)."""
 
@@ -396,14 +399,23 @@ def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[
         for tz in (ts,) if grid.along_axis_scales is None else grid.along_axis_scales:
             for rs in grid.rot_scales:
                 models.append(grid_model(ts, tz, rs))
+    frame_dt_s = frame_interval_s(cached)
     for max_lag in grid.acf_fit_lags:
         share, rho = fit_offset_process(acf[:max_lag])
         for ts in grid.correlated_trans_scales:
             for rs in grid.correlated_rot_scales:
                 models.append(FusionNoiseModel("correlated", scale=(ts,) * 3 + (rs,) * 3,
-                                               correlated_share=tuple(share), rho=tuple(rho),
+                                               correlated_share=tuple(share), rho=tuple(rho), rho_dt_s=frame_dt_s,
                                                label=f"correlated L{max_lag} t{ts:g} r{rs:g}"))
     return models
+
+
+def frame_interval_s(cached: list[CachedSequence]) -> float:
+    """The median camera frame interval (s) of the sequences: the lag of the autocorrelation a correlated model's
+    rho is fitted at (FusionNoiseModel's default where there are none)."""
+    steps = [np.diff(c.seq.cam_t_s) for c in cached]
+    steps = np.concatenate(steps) if steps else np.zeros(0)
+    return float(np.median(steps)) if len(steps) else FusionNoiseModel.rho_dt_s
 
 
 def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(), jobs: int = 1
@@ -411,9 +423,7 @@ def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(
     """Score every candidate (in `jobs` processes); returns the best robust model and the table (one dict per
     candidate, robust ones first, each part by score), the baseline and the best with the graph's relative-motion
     consistency. The replays are deterministic, so the table does not depend on jobs."""
-    models = candidate_models(cached, grid)
-    table = _evaluate_all(cached, models, progress, jobs)
-    table.sort(key=lambda row: (not row["robust"], _rank_score(row)))
+    table = ranked_scores(cached, candidate_models(cached, grid), progress, jobs)
     if "diverged" in table[0]:
         raise HybridVioError(f"the graph diverged with every one of the {len(table)} fusion model candidates on the "
                              f"validation sequences (first: {table[0]['diverged']})")
@@ -425,6 +435,14 @@ def fit(cached: list[CachedSequence], progress: bool = False, grid: Grid = Grid(
         if "diverged" not in row:
             row.update(evaluate_model(cached, FusionNoiseModel.from_dict(row["model"]), consistency=True))
     return best, table
+
+
+def ranked_scores(cached: list[CachedSequence], models: list[FusionNoiseModel], progress: bool = False,
+                  jobs: int = 1) -> list[dict]:
+    """Each model's row (`score_candidate`), robust ones first, each part by score (a diverged one last)."""
+    table = _evaluate_all(cached, models, progress, jobs)
+    table.sort(key=lambda row: (not row["robust"], _rank_score(row)))
+    return table
 
 
 def _rank_score(row: dict) -> float:

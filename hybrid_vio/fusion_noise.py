@@ -9,9 +9,11 @@ A `FusionNoiseModel` says how much to trust them, one of:
 - `per_frame`:  cov = diag(var): independent factors with the per-frame calibrated variance (the baseline);
 - `inflated`:   cov = diag(var * scale): independent factors, each variance component multiplied by its scale;
 - `correlated`: the error of pair k is c_k + w_k, a white part w_k with variance (1 - share) * var * scale and a
-  slowly varying offset c_k with stationary variance share * var * scale and per-frame correlation rho, carried as
-  a state of the graph (`graph.estimator.RelativePose.bias_cov`): the graph then estimates the network's current
-  offset against the IMU instead of averaging it away as if it were noise.
+  slowly varying offset c_k with stationary variance share * var * scale and correlation rho over rho_dt_s seconds,
+  carried as a state of the graph (`graph.estimator.CorrelatedOffset`): the graph then estimates the network's
+  current offset against the IMU instead of averaging it away as if it were noise. The state is the offset in
+  units of its own sigma, c_k / sqrt(share * var_k * scale), as the fit measured it (on normalised errors): a pair
+  whose variance is 100 times its neighbour's then carries an offset 10 times larger, with the same correlation.
 
 Every vector here is in pose 6-vector order [tx, ty, tz, rx, ry, rz] (camera frame); the conversion to GTSAM's
 [rotation, translation] tangent order happens in `relative_pose`, through `hybrid_vio.conventions`. A model is
@@ -26,12 +28,13 @@ from typing import Literal
 import numpy as np
 
 from hybrid_vio.config import from_dict, to_dict
-from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix, trans_rot_to_rot_trans
+from hybrid_vio.conventions import pose6_cov_to_tangent_cov, pose6_to_matrix, pose6_to_tangent_jacobian
 
 KINDS = ("per_frame", "inflated", "correlated")
 ONES = (1.0,) * 6
 ZEROS = (0.0,) * 6
-MIN_SHARE = 1e-4  # a component without correlated part still gets a (tiny) offset state: keeps its prior finite
+MIN_SHARE = 1e-4  # a component without correlated part keeps a tiny offset column, as the fitted tables were
+                  # measured with (a zero one would do too: the unitless state has its own unit prior)
 
 
 def _check6(name: str, values, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
@@ -54,7 +57,10 @@ class FusionNoiseModel:
     correlated_share: tuple[float, float, float, float, float, float] = ZEROS
     """Correlated: share of each (scaled) variance component carried by the offset state, in [0, 1)."""
     rho: tuple[float, float, float, float, float, float] = ZEROS
-    """Correlated: per-frame correlation of the offset, in [0, 1)."""
+    """Correlated: correlation of the offset over rho_dt_s, in [0, 1)."""
+    rho_dt_s: float = 0.1
+    """Correlated: the interval (s) rho holds over, the frame interval of the data it was fitted on (models stored
+    before it was recorded: 0.1 s, the 10 Hz of the data every one of them was fitted on)."""
     label: str = ""
     """What this model is (the name of the candidate it was fitted as)."""
 
@@ -66,6 +72,9 @@ class FusionNoiseModel:
         _check6("scale", self.scale, 0.0, 1e8, lo_open=True)
         _check6("correlated_share", self.correlated_share, 0.0, 1.0, hi_open=True)
         _check6("rho", self.rho, 0.0, 1.0, hi_open=True)
+        object.__setattr__(self, "rho_dt_s", float(self.rho_dt_s))
+        if not (np.isfinite(self.rho_dt_s) and self.rho_dt_s > 0):
+            raise ValueError(f"rho_dt_s must be a positive time in s, got {self.rho_dt_s!r}")
 
     @property
     def name(self) -> str:
@@ -74,16 +83,17 @@ class FusionNoiseModel:
     def relative_pose(self, t_i_s: float, pose6: np.ndarray, var: np.ndarray):
         """The graph measurement (`graph.estimator.RelativePose`) of the pair ending at the frame being added, from
         the network's pose6 (6,) and variance (6,) of T_ci_cj."""
-        from graph.estimator import RelativePose
+        from graph.estimator import CorrelatedOffset, RelativePose
         pose6 = np.asarray(pose6, dtype=float)
         var = np.asarray(var, dtype=float) * (np.asarray(self.scale) if self.kind != "per_frame" else 1.0)
         T = pose6_to_matrix(pose6)
         if self.kind != "correlated":
             return RelativePose(float(t_i_s), T, pose6_cov_to_tangent_cov(pose6, np.diag(var)))
         share = np.maximum(np.asarray(self.correlated_share), MIN_SHARE)
-        return RelativePose(float(t_i_s), T, pose6_cov_to_tangent_cov(pose6, np.diag(var * (1.0 - share))),
-                            bias_cov=pose6_cov_to_tangent_cov(pose6, np.diag(var * share)),
-                            bias_rho=trans_rot_to_rot_trans(np.asarray(self.rho)))
+        # the offset state n in pose 6-vector order, as rho is; scale maps it to GTSAM's tangent [rot, trans]
+        scale = pose6_to_tangent_jacobian(pose6) * np.sqrt(var * share)
+        offset = CorrelatedOffset(scale, np.asarray(self.rho), self.rho_dt_s)
+        return RelativePose(float(t_i_s), T, pose6_cov_to_tangent_cov(pose6, np.diag(var * (1.0 - share))), offset)
 
     def marginal_variance(self, var: np.ndarray) -> np.ndarray:
         """The variance (..., 6) of one pair's error that this model implies (white + offset part)."""

@@ -719,7 +719,7 @@ class OnlineVio:
             return None
         if isinstance(m, RelativePose):
             R = m.T_ci_cj[:3, :3]
-            cov = m.cov + (m.bias_cov if m.bias_cov is not None else 0.0)
+            cov = m.marginal_cov
             return m.T_ci_cj, R @ cov[3:, 3:] @ R.T
         pose6, var = m
         var = self.fusion_noise.marginal_variance(var)

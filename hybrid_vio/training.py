@@ -52,7 +52,7 @@ HOLDOUT_SET_PREFIX = "blocks of "  # a calibration set of held-out blocks: "bloc
 MAX_NONFINITE_STEPS = 25
 """Steps in a row whose gradient is not finite before training stops as diverged. fp16's gradient scaler skips a few
 such steps by design while it finds its scale; in fp32 / bf16 a run that has gone to NaN stays there."""
-FUSION_GRIDS = ("full", "decades")  # the keys of hybrid_vio.fusion_fit.GRIDS, as `fit-fusion --grid` names them
+FUSION_GRIDS = ("full", "decades")  # hybrid_vio.fusion_fit.GRIDS that train may fit on (not the study grid "correlated")
 
 
 @dataclass(frozen=True)

@@ -102,6 +102,16 @@ def test_pose6_covariance_to_tangent_by_monte_carlo():
     np.testing.assert_allclose(np.cov(xi.T), predicted, atol=3e-5 * 0.05 + 0.03 * np.abs(predicted).max())
 
 
+def test_pose6_to_tangent_jacobian_against_finite_differences_of_gtsams_logmap():
+    """Column k of J is the GTSAM tangent [rot, trans] of T(p)^-1 T(p + h e_k) / h, e_k in pose 6-vector order."""
+    for pose6 in RNG.uniform([-3, -3, -3, -1.2, -np.pi, -np.pi], [3, 3, 3, 1.2, np.pi, np.pi], size=(5, 6)):
+        T_inv = gtsam.Pose3(cv.pose6_to_matrix(pose6)).inverse()
+        numeric = np.stack([(gtsam.Pose3.Logmap(T_inv.compose(gtsam.Pose3(cv.pose6_to_matrix(pose6 + h)))) -
+                             gtsam.Pose3.Logmap(T_inv.compose(gtsam.Pose3(cv.pose6_to_matrix(pose6 - h))))) / 2e-6
+                            for h in np.eye(6) * 1e-6], axis=1)
+        np.testing.assert_allclose(cv.pose6_to_tangent_jacobian(pose6), numeric, atol=1e-7)
+
+
 @pytest.mark.parametrize("shape", [(), (4,), (2, 3)])
 def test_batched_shapes(shape):
     psi = RNG.uniform(-1, 1, shape + (3,))

@@ -28,7 +28,7 @@ SMALL_GRID = Grid(trans_scales=(1.0, 30.0), along_axis_scales=None, rot_scales=(
 # ---------------------------------------------------------------- the models' factors
 def test_per_frame_and_inflated_factors():
     m = PER_FRAME.relative_pose(1.5, POSE6, VAR)
-    assert m.t_i_s == 1.5 and m.bias_cov is None
+    assert m.t_i_s == 1.5 and m.offset is None
     np.testing.assert_allclose(m.T_ci_cj, pose6_to_matrix(POSE6))
     np.testing.assert_allclose(m.cov, pose6_cov_to_tangent_cov(POSE6, np.diag(VAR)))
     scale = np.array([10.0, 10.0, 10.0, 100.0, 100.0, 100.0])
@@ -73,22 +73,61 @@ def test_the_decades_grid_keeps_the_full_span_without_correlated_models(monkeypa
     assert (1.0, 1.0, 1000.0, 10.0, 10.0, 10.0) in scales and (1000.0,) * 6 in scales
     assert max(max(s) for s in scales) == max(ff.TRANS_SCALES[-1], ff.ROT_SCALES[-1])
     assert len(candidate_models([], ff.GRIDS["full"])) == 222
+    only = candidate_models([], ff.GRIDS["correlated"])
+    full_correlated = [m for m in candidate_models([], ff.GRIDS["full"]) if m.kind == "correlated"]
+    assert [m.name for m in only] == ["per_frame", "autocorrelation"] + [m.name for m in full_correlated]
     import argparse
     sub = argparse.ArgumentParser().add_subparsers()
     register(sub)
     grid_arg = next(a for a in sub.choices["fit-fusion"]._actions if a.dest == "grid")
-    assert tuple(ff.GRIDS) == FUSION_GRIDS == tuple(grid_arg.choices)
+    assert tuple(ff.GRIDS) == tuple(grid_arg.choices) == FUSION_GRIDS + ("correlated",)  # not a grid train ships
 
 
-def test_correlated_factor_splits_the_scaled_variance_and_orders_rho_like_gtsam():
+def test_correlated_factor_splits_the_scaled_variance_and_carries_the_offset_in_units_of_its_sigma():
+    """White part + offset = the scaled variance; the offset state's component k (whose rho is rho[k]) is the pose
+    6-vector's component k in units of its offset sigma: scale[:, k] is the GTSAM tangent of moving that component
+    of the pose by one sigma (gtsam's Logmap, by finite differences), and a pair with 100x the variance carries the
+    same unitless state at 10x the offset."""
+    import gtsam
     share = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4)
     rho = (0.91, 0.92, 0.93, 0.94, 0.95, 0.96)
-    model = FusionNoiseModel("correlated", scale=(2.0,) * 6, correlated_share=share, rho=rho)
+    model = FusionNoiseModel("correlated", scale=(2.0,) * 6, correlated_share=share, rho=rho, rho_dt_s=0.05)
     m = model.relative_pose(0.0, POSE6, VAR)
-    np.testing.assert_allclose(m.cov + m.bias_cov, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR)), rtol=1e-12)
-    np.testing.assert_allclose(m.bias_cov, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR * np.array(share))))
-    np.testing.assert_allclose(m.bias_rho, [0.94, 0.95, 0.96, 0.91, 0.92, 0.93])  # [rot, trans]
+    np.testing.assert_allclose(m.marginal_cov, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR)), rtol=1e-12)
+    B = m.offset.scale
+    np.testing.assert_allclose(B @ B.T, pose6_cov_to_tangent_cov(POSE6, np.diag(2 * VAR * np.array(share))))
+    sigma = np.sqrt(2 * VAR * np.array(share))
+    T_inv = gtsam.Pose3(pose6_to_matrix(POSE6)).inverse()
+    for k in range(6):
+        step = np.eye(6)[k] * sigma[k] * 1e-3
+        moved = gtsam.Pose3.Logmap(T_inv.compose(gtsam.Pose3(pose6_to_matrix(POSE6 + step))))
+        np.testing.assert_allclose(moved * 1e3, B[:, k], rtol=1e-3, atol=1e-12)
+    np.testing.assert_allclose(m.offset.rho, rho)
+    assert m.offset.rho_dt_s == 0.05
+    np.testing.assert_allclose(model.relative_pose(0.0, POSE6, 100 * VAR).offset.scale, 10 * B, rtol=1e-12)
     np.testing.assert_allclose(model.marginal_variance(VAR), 2 * VAR)
+
+
+def test_a_correlated_model_stored_before_rho_dt_s_reads_as_10_hz():
+    stored = FusionNoiseModel("correlated", correlated_share=(0.5,) * 6, rho=(0.9,) * 6).to_dict()
+    del stored["rho_dt_s"]
+    assert FusionNoiseModel.from_dict(stored).rho_dt_s == 0.1
+
+
+def test_correlated_candidates_take_rho_per_the_fit_datas_frame_interval(monkeypatch):
+    """rho is fitted at a lag of one frame, so a candidate's rho_dt_s is the data's median frame interval (a 20 Hz
+    sequence with one dropped frame and a 10 Hz one: more 0.05 s steps than others); without data, the default."""
+    from types import SimpleNamespace
+    from hybrid_vio.fusion_fit import frame_interval_s
+    fast = SimpleNamespace(seq=SimpleNamespace(cam_t_s=np.delete(np.arange(0, 10, 0.05), 7)))
+    slow = SimpleNamespace(seq=SimpleNamespace(cam_t_s=np.arange(0, 5, 0.1)))
+    assert frame_interval_s([fast, slow]) == pytest.approx(0.05)
+    assert frame_interval_s([]) == FusionNoiseModel().rho_dt_s == 0.1
+    import hybrid_vio.fusion_fit as ff
+    z = np.random.default_rng(0).normal(size=(400, 6)).cumsum(axis=0) * 0.05  # errors that stay correlated
+    monkeypatch.setattr(ff, "normalised_errors", lambda cached: [z])
+    correlated = [m for m in candidate_models([fast, slow], ff.GRIDS["correlated"]) if m.kind == "correlated"]
+    assert correlated and all(m.rho_dt_s == pytest.approx(0.05) for m in correlated)
 
 
 def test_model_round_trips_and_refuses_bad_values():
@@ -96,7 +135,7 @@ def test_model_round_trips_and_refuses_bad_values():
                              rho=(0.9,) * 6, label="correlated t3 r10")
     assert FusionNoiseModel.from_dict(model.to_dict()) == model
     for bad in ({"kind": "magic"}, {"scale": [1.0] * 5}, {"rho": [1.0] * 6}, {"scale": [0.0] * 6},
-                {"colour": "red"}):
+                {"rho_dt_s": 0.0}, {"colour": "red"}):
         with pytest.raises(HybridVioError, match="fusion_noise"):
             FusionNoiseModel.from_dict(bad)
 
@@ -360,6 +399,10 @@ def test_training_records_its_validation_sequences_and_fitting_refuses_a_test_fo
                  "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and f"{folder}: --out must name a file" in err
+    code = main(["fit-fusion", "--checkpoint", str(checkpoint), "--val-data", str(folder), "--grid", "correlated",
+                 "--no-progress"])  # the study grid's pick must not replace the checkpoint's model in place
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "name the copy to write with --out" in err
 
 
 @pytest.mark.slow  # about 15 s of CPU

@@ -59,3 +59,24 @@ def test_named_rows_in_the_order_given_and_an_unknown_name_is_an_error():
         "grid txy1 tz1000 r1000", "per_frame"]
     with pytest.raises(HybridVioError, match="no model 'grid t3 r3' in the checkpoint's fusion_fit table"):
         named_rows(table, ["per_frame", "grid t3 r3"])
+
+
+def test_correlated_scales_pairs_each_inflated_model_with_offset_models_of_the_same_scales(monkeypatch):
+    """benchmarks/correlated_scales.py: per scale triple the inflated model of the fit's grid, then one correlated
+    model per lag count with the same per-component scale, the share and rho of the fit's own offset-process fit
+    and rho per the data's frame interval."""
+    import hybrid_vio.fusion_fit as ff
+    from correlated_scales import models_at
+    z = np.random.default_rng(3).normal(size=(600, 6)).cumsum(axis=0) * 0.05
+    monkeypatch.setattr(ff, "normalised_errors", lambda cached: [z])
+    cached = [SimpleNamespace(seq=SimpleNamespace(cam_t_s=np.arange(0, 60, 0.1)))]
+    models = models_at(cached, [(10.0, 100.0, 1000.0)], [20, 50])
+    assert [m.name for m in models] == ["grid txy10 tz100 r1000", "correlated L20 txy10 tz100 r1000",
+                                        "correlated L50 txy10 tz100 r1000"]
+    acf = ff.autocorrelation([z], 50)
+    for model, lag in zip(models[1:], (20, 50)):
+        assert model.kind == "correlated" and model.scale == models[0].scale
+        share, rho = ff.fit_offset_process(acf[:lag])
+        np.testing.assert_allclose(model.correlated_share, share)
+        np.testing.assert_allclose(model.rho, rho)
+        assert model.rho_dt_s == pytest.approx(0.1)

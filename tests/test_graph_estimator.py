@@ -12,7 +12,7 @@ from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
 from graph.config import EstimatorConfig, ImuNoiseConfig
-from graph.estimator import RelativePose, SlidingWindowEstimator
+from graph.estimator import CorrelatedOffset, RelativePose, SlidingWindowEstimator
 from graph.imu import ImuBuffer, dead_reckon
 
 G = 9.81
@@ -397,12 +397,18 @@ def test_bad_input_is_refused():
 
 
 # ---------------------------------------------------------------- correlated measurement errors (offset state)
-def _offset_run(correlated: bool, offset_cam: np.ndarray, duration_s: float = 12.0):
+def _offset(bias_cov: np.ndarray, rho: float = 0.999) -> CorrelatedOffset:
+    """An offset with diagonal stationary covariance bias_cov (6, 6) [rot, trans], rho per frame interval."""
+    return CorrelatedOffset(np.sqrt(bias_cov), np.full(6, rho), FRAME_DT_S)
+
+
+def _offset_run(correlated: bool, offset_cam: np.ndarray, duration_s: float = 12.0, failing_updates=()):
     """Exact IMU; every measurement = truth * Exp(offset_cam) (a constant offset, camera frame, [rot, trans]).
     Correlated: white 1 cm / 0.1 mrad plus an offset state (5 cm / 1 mrad stationary, rho 0.999); else the same
-    total covariance on independent factors."""
+    total covariance on independent factors. failing_updates: smoother updates that gtsam fails (a rebuild)."""
     m = Motion(duration_s=duration_s)
     est = make_estimator()
+    est._fault_hook = _BogusFactor(failing_updates)
     est.add_imu(m.t_imu, m.acc, m.gyr)
     t = m.t_frames
     est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
@@ -410,7 +416,7 @@ def _offset_run(correlated: bool, offset_cam: np.ndarray, duration_s: float = 12
     bias = np.diag([1e-3 ** 2] * 3 + [0.05 ** 2] * 3)
     for k in range(1, len(t)):
         T = m.rel_cam(t[k - 1], t[k]) @ gtsam.Pose3.Expmap(offset_cam).matrix()
-        meas = RelativePose(t[k - 1], T, white, bias_cov=bias, bias_rho=np.full(6, 0.999)) if correlated \
+        meas = RelativePose(t[k - 1], T, white, offset=_offset(bias)) if correlated \
             else RelativePose(t[k - 1], T, white + bias)
         est.add_frame(t[k], [meas])
     return m, est
@@ -433,6 +439,19 @@ def test_correlated_measurements_estimate_their_offset_and_leave_the_trajectory_
     assert ref.online[-1].measurement_offset is None
 
 
+def test_a_rebuild_keeps_what_the_offset_state_learnt():
+    """gtsam fails the update of frame 60 (its correlated measurement is dropped, the window rebuilt): the next
+    offset starts from the last one's estimate, so the offset and the trajectory carry on as without the failure
+    (starting it from zero again, as before, took the largest position error later from 0.23 m to 0.38 m)."""
+    offset = np.array([5e-4, 0.0, 0.0, 0.0, 0.0, 0.04])
+    m, clean = _offset_run(True, offset)
+    _, failed = _offset_run(True, offset, failing_updates={60})
+    assert failed.stats.rebuilds == 1 and failed.online[60].measurement_offset is None
+    before, after = failed.online[59].measurement_offset[5], failed.online[61].measurement_offset[5]
+    assert abs(after - before) < 0.01 * before
+    assert position_errors(m, failed.online)[60:].max() < 1.05 * position_errors(m, clean.online)[60:].max()
+
+
 def test_correlated_chain_bridges_frames_without_measurement():
     """A frame without a measurement (dropped, gated) does not end the offset's chain: the next offset is tied to
     the last one over the frames in between (rho^2 over two frames), so the estimated offset carries on across
@@ -449,7 +468,7 @@ def test_correlated_chain_bridges_frames_without_measurement():
         est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]))
         for k in range(1, len(t)):
             meas = [] if k % 7 == 0 else [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]) @ T_offset, white,
-                                                       bias_cov=bias, bias_rho=np.full(6, 0.999))]
+                                                       offset=_offset(bias))]
             e = est.add_frame(t[k], meas)
             assert (e.measurement_offset is None) == (k % 7 == 0)
             if e.measurement_offset is not None:
@@ -458,6 +477,70 @@ def test_correlated_chain_bridges_frames_without_measurement():
             assert position_errors(m, est.online).max() < 2e-3
     for k in range(14, len(t), 7):  # the frames right after a gap: their offset follows on from the one before
         assert abs(found[("offset", k + 1)] - found[("offset", k - 1)]) < 0.05 * found[("offset", k - 1)]
+
+
+def _kalman_offsets(t_s, b, W, r, rho, rho_dt_s, restart=()):
+    """The Kalman filter of n_k = a n_j + u (a = rho^(dt / rho_dt_s), var u = 1 - a^2, n stationary N(0, 1)) under
+    r_k = b_k n_k + w_k (var W_k), independently per component: the filtered offsets b_k n_k|k, (K, 6). At the
+    measurements `restart` the prediction keeps its mean but takes the stationary variance 1 (a rebuild's prior)."""
+    m, P, out = np.zeros(6), np.ones(6), []
+    for k in range(len(t_s)):
+        if k > 0:
+            a = rho ** ((t_s[k] - t_s[k - 1]) / rho_dt_s)
+            m, P = a * m, (np.ones(6) if k in restart else a * a * P + 1.0 - a * a)
+        gain = P * b[k] / (b[k] ** 2 * P + W[k])
+        m, P = m + gain * (r[k] - b[k] * m), (1.0 - gain * b[k]) * P
+        out.append(b[k] * m)
+    return np.array(out)
+
+
+def test_the_online_offset_is_the_kalman_filter_of_its_process_in_units_of_its_sigma_and_per_second():
+    """With the start, the IMU and its biases known to the graph almost exactly, each online offset estimate is the
+    Kalman filter's (closed form, in numpy) of the measurements' AR(1) offset process: a pair with 100x the
+    variance of the others carries the same unitless state at 10x the offset; rho holds per rho_dt_s (0.05 s here)
+    of elapsed time, over frame intervals that are no multiple of it (camera stamps jittered by up to 10 ms), across
+    camera frames that never came (0.2 s and 0.3 s between frames) and frames without a measurement; and after a
+    rebuild (gtsam fails one update, its measurement is dropped) the next offset starts from the last estimate,
+    decayed, with the stationary variance."""
+    rng = np.random.default_rng(11)
+    m = Motion(duration_s=8.0)
+    tiny = ImuNoiseConfig(accel_noise_density=1e-6, gyro_noise_density=1e-7, accel_bias_random_walk=1e-8,
+                          gyro_bias_random_walk=1e-9, integration_sigma=1e-8, accel_bias_prior_sigma_m_s2=1e-8,
+                          gyro_bias_prior_sigma_rad_s=1e-9)
+    est = make_estimator(dataclasses.replace(EstimatorConfig(), imu=tiny, gate_enabled=False))
+    est.add_imu(m.t_imu, m.acc, m.gyr)
+    frames = [k for k in range(len(m.t_frames)) if k % 10 not in (3, 6, 7)]  # 0.2 s and 0.3 s without a camera
+    t = m.t_frames[frames] + np.concatenate([[0.0], rng.uniform(-0.01, 0.01, len(frames) - 1)])
+    est.initialize(t[0], m.T_world_body(t[0]), m.scenario.velocity_n(t[0]), cov_pose=np.eye(6) * 1e-16,
+                   cov_vel=np.eye(3) * 1e-16, cov_bias=np.eye(6) * 1e-18)
+    failing = 31  # the smoother update of frame 31 (one update per frame, frame 0 has none)
+    est._fault_hook = _BogusFactor({failing})
+    rho_dt_s = 0.05
+    rho = np.sqrt([0.9, 0.95, 0.8, 0.97, 0.9, 0.85])  # per 0.05 s
+    base = np.array([1e-3, 2e-3, 1e-3, 0.02, 0.03, 0.05])
+    with_meas = [k for k in range(1, len(t)) if k % 8 != 0]
+    f = np.where(np.array(with_meas) == with_meas[20], 10.0, 1.0)[:, None]  # one pair with 100x the variance
+    b, W = base * f, (0.5 * base * f) ** 2
+    n, r = np.zeros(6), []
+    for q, k in enumerate(with_meas):
+        a = rho ** ((t[k] - t[with_meas[q - 1]]) / rho_dt_s) if q else np.zeros(6)
+        n = a * n + np.sqrt(1.0 - a * a) * rng.normal(size=6)
+        r.append(b[q] * n + np.sqrt(W[q]) * rng.normal(size=6))
+    found = {}
+    for k in range(1, len(t)):
+        meas = []
+        if k in with_meas:
+            q = with_meas.index(k)
+            T = m.rel_cam(t[k - 1], t[k]) @ gtsam.Pose3.Expmap(r[q]).matrix()
+            meas = [RelativePose(t[k - 1], T, np.diag(W[q]), offset=CorrelatedOffset(np.diag(b[q]), rho, rho_dt_s))]
+        e = est.add_frame(t[k], meas)
+        if e.measurement_offset is not None:
+            found[k] = e.measurement_offset
+    assert est.stats.rebuilds == 1 and failing in with_meas and sorted(found) == [k for k in with_meas if k != failing]
+    kept = [q for q, k in enumerate(with_meas) if k != failing]  # the filter never sees the dropped measurement
+    expected = _kalman_offsets(t[[with_meas[q] for q in kept]], b[kept], W[kept], np.array(r)[kept], rho, rho_dt_s,
+                               restart={kept.index(with_meas.index(failing) + 1)})
+    np.testing.assert_allclose(np.array([found[k] for k in sorted(found)]), expected, atol=0.02 * base.min())
 
 
 def test_relative_covariance_is_the_joint_marginal_of_the_two_poses():
@@ -568,6 +651,5 @@ def test_a_correlated_measurement_dropped_on_a_rebuild_counts_once():
     est._fault_hook = _BogusFactor({20})
     white, bias = np.diag([1e-4 ** 2] * 3 + [0.01 ** 2] * 3), np.diag([1e-3 ** 2] * 3 + [0.05 ** 2] * 3)
     for k in range(1, len(t)):
-        est.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), white, bias_cov=bias,
-                                          bias_rho=np.full(6, 0.999))])
+        est.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), white, offset=_offset(bias))])
     assert est._fault_hook.raised == 1 and est.stats.rebuilds == 1 and est.stats.dropped_on_rebuild == 1

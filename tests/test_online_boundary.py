@@ -107,10 +107,13 @@ def test_relative_pose_is_checked_when_made():
                  (0.0, T, cov + np.triu(np.ones((6, 6)), 1) * 1e-5)]:
         with pytest.raises(ValueError):
             RelativePose(*args)
-    with pytest.raises(ValueError):
-        RelativePose(0.0, T, cov, bias_cov=cov)               # an offset without its rho
-    with pytest.raises(ValueError):
-        RelativePose(0.0, T, cov, bias_cov=cov, bias_rho=np.ones(6))
+    from graph.estimator import CorrelatedOffset
+    with pytest.raises(ValueError, match="must be a CorrelatedOffset"):
+        RelativePose(0.0, T, cov, offset=cov)
+    for scale, rho, dt in ((np.eye(6), np.ones(6), 0.1), (np.eye(5), np.zeros(6), 0.1),
+                           (np.full((6, 6), np.nan), np.zeros(6), 0.1), (np.eye(6), np.zeros(6), 0.0)):
+        with pytest.raises(ValueError, match="a correlated offset's"):
+            CorrelatedOffset(scale, rho, dt)
 
 
 def test_a_refused_image_leaves_its_time_free():

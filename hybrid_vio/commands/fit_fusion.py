@@ -35,9 +35,10 @@ def register(subparsers) -> None:
                    help="KITTI IMU timing file, as run --imu-timing (the train config's imu_timing; default: each "
                         "sequence's calib.yaml, else the shipped calibration)")
     p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place)")
-    p.add_argument("--grid", choices=("full", "decades"), default="full",
-                   help="the candidates: full, or decades (scales 1, 10, 100, 1000, no correlated models; the "
-                        "train config's fusion_grid)")
+    p.add_argument("--grid", choices=("full", "decades", "correlated"), default="full",
+                   help="the candidates: full, decades (scales 1, 10, 100, 1000, no correlated models; the "
+                        "train config's fusion_grid), or correlated (the baselines and full's correlated models "
+                        "alone: to study those; it picks the best of them, not of every model)")
     p.add_argument("--jobs", type=int, default=None,
                    help="replay the candidates in this many processes (default: one per CPU core)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (the table)")
@@ -63,6 +64,9 @@ def run(args) -> int:
     if args.out is None and (checkpoint != args.checkpoint or is_installed_file(checkpoint)):
         raise HybridVioError(f"--checkpoint {args.checkpoint} is the shipped {checkpoint}: the fit is written into "
                              "the checkpoint it fits, so name the fitted copy with --out")
+    if args.grid == "correlated" and args.out is None:
+        raise HybridVioError("--grid correlated studies the correlated models alone and picks the best of them, not of "
+                             "every model: name the copy to write with --out (it would replace the checkpoint's model)")
     check_output_file(args.out or checkpoint)  # before the fit, which can take an hour
     best, table = fit_checkpoint(Path(checkpoint), Path(args.val_data), args.seqs,
                                  Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
