@@ -40,10 +40,24 @@ def models_at(cached, scales, lags):
 
 
 def _scale(text: str) -> tuple[float, float, float]:
-    parts = text.split()
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"a scale is three numbers 'TXY TZ R', got {text!r}")
-    return tuple(float(p) for p in parts)
+    """'TXY TZ R': three variance scales in (0, 1e8], as FusionNoiseModel takes them."""
+    import math
+    try:
+        values = tuple(float(p) for p in text.split())
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) and 0 < v <= 1e8 for v in values):
+        raise argparse.ArgumentTypeError(f"a scale is three numbers in (0, 1e8], 'TXY TZ R', got {text!r}")
+    return values
+
+
+def _lag(text: str) -> int:
+    """An acf lag count: the offset process is fitted over lags 1..N, which needs two of them."""
+    from hybrid_vio.cli import positive_int
+    lag = positive_int(text)
+    if lag < 2:
+        raise argparse.ArgumentTypeError(f"a lag count must be at least 2, got {lag}")
+    return lag
 
 
 def main(argv=None) -> int:
@@ -54,7 +68,7 @@ def main(argv=None) -> int:
     parser.add_argument("--data", required=True, help="the folder of the checkpoint's validation sequences")
     parser.add_argument("--held-out-blocks", action="store_true")
     parser.add_argument("--scale", action="append", type=_scale, metavar="'TXY TZ R'")
-    parser.add_argument("--lags", type=int, nargs="+", default=[50, 100])
+    parser.add_argument("--lags", type=_lag, nargs="+", default=[50, 100])
     parser.add_argument("--jobs", type=int, default=2)
     add_threads_argument(parser)
     args = parse_args_setting_threads(parser, argv)

@@ -21,7 +21,7 @@ EuRoC (`--euroc CLIP`): IMU-only runs from frame 0, the drone standing still for
     gt          `--init gt` now: ground-truth pose and velocity, the loader's ground-truth biases
     static      without ground truth (`--init static`): tilt and gyro bias from the still IMU, accelerometer bias 0
 Figures: the drift over the still stretch (translation of (GT_0^-1 GT_k)^-1 (EST_0^-1 EST_k), k the last frame before the image gap, m) and the ATE
-over the clip (m; no alignment for the ground-truth world, SE(3)-aligned for all).
+over the clip (m; no alignment for the ground-truth world, SE(3)- and 4-DoF-aligned for all).
 
 Usage: python benchmarks/init_modes.py [--data DIR --seqs 07 09 10 --checkpoint CKPT] [--euroc CLIP] [--json]
        [--skip-kitti] [--by-start] [--align-windows 2 10 20] [--provisional]
@@ -239,7 +239,7 @@ def euroc_bias(clip: Path) -> dict:
         out[name] = {"still_drift_m": float(np.linalg.norm(E[:3, 3])),
                      "still_s": float(seq.cam_t_s[still_end] - seq.cam_t_s[0]),
                      "ate_m": float(ate_rmse(seq.gt, r.trajectory)) if s.gt is not None else None,
-                     "ate_se3_m": m["ate_se3_m"], "init": r.stats["init"]}
+                     "ate_se3_m": m["ate_se3_m"], "ate_4dof_m": m["ate_4dof_m"], "init": r.stats["init"]}
     return out
 
 
@@ -327,7 +327,8 @@ def main(argv=None) -> int:
         for name, row in report["euroc"].items():
             ate = "-" if row["ate_m"] is None else f"{row['ate_m']:.2f}"
             print(f"  {name:<13} drift {row['still_drift_m']:7.3f} m in {row['still_s']:.1f} s, ATE {ate:>7} m, "
-                  f"ATE SE(3)-aligned {row['ate_se3_m']:.2f} m  ({row['init']['how']})")
+                  f"ATE SE(3)-aligned {row['ate_se3_m']:.2f} m, 4-DoF {row['ate_4dof_m']:.2f} m  "
+                  f"({row['init']['how']})")
     return 0
 
 

@@ -12,9 +12,9 @@ step of `hybrid-vio train`).
 3. The candidates (`candidate_models`): the per-frame calibration (baseline); independent factors inflated by
    (1 + rho) / (1 - rho) per component, rho the lag-1 autocorrelation of the validation errors; a log-spaced grid of
    per-group scales, translation across the optical axis (t_x, t_y) x translation along it (t_z: the network's
-   speed error, the large one) x rotation; and the correlated model (an offset state per frame, its share of the
-   variance and its per-frame correlation fitted to the validation errors' autocorrelation function, on a grid of
-   per-group scales). The best score wins among the robust candidates.
+   speed error, the large one) x rotation; and the correlated model (an offset state per frame in units of its
+   sigma, its share of the variance and its correlation over one frame interval, `rho_dt_s`, fitted to the
+   validation errors' autocorrelation function, on a grid of per-group scales). The best score wins among the robust candidates.
 4. Robust: each candidate is replayed once more with the validation camera stamps jittered by 10 ms (the fault
    suite's `jitter_timestamps`; the images, and so the cached network outputs, stay: only the IMU intervals move),
    and a candidate whose t_rel there exceeds twice its clean t_rel (the fault suite's `ok` rule) is fragile and

@@ -1,4 +1,4 @@
-"""Trajectory metrics: KITTI devkit t_rel / r_rel, ATE (none / SE(3) / Sim(3) alignment), RPE, horizontal error.
+"""Trajectory metrics: KITTI devkit t_rel / r_rel, ATE (none / SE(3) / Sim(3) / 4-DoF alignment), RPE, horizontal error.
 
 All functions take ground truth and estimate as `Trajectory` objects of the same frame at the same times
 (the caller associates them). Nothing here changes its inputs.
@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hybrid_vio.conventions import rotation_angle, se3_inverse
+from hybrid_vio.conventions import rotation_angle, se3_inverse, so3_exp
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.trajectory import Trajectory
 
@@ -130,15 +130,49 @@ def umeyama_alignment(source: np.ndarray, target: np.ndarray, with_scale: bool) 
     return R, t, scale
 
 
-def ate_rmse(gt: Trajectory, est: Trajectory, align: str = "none") -> float:
-    """RMSE (m) of position errors after alignment 'none', 'se3' or 'sim3' of the estimate onto the truth."""
+def _unit(v, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float).reshape(-1)
+    n = np.linalg.norm(v) if v.shape == (3,) and np.isfinite(v).all() else 0.0
+    if not n > 0:
+        raise HybridVioError(f"{what} must be a nonzero 3-vector, got {v.tolist()}")
+    return v / n
+
+
+def four_dof_alignment(source: np.ndarray, target: np.ndarray, up_source, up_target) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares (R, t) with target ~ R source + t among the rotations that take up_source to up_target (the
+    direction against gravity in each world): VIO's yaw-and-translation alignment, which keeps a tilt error in the
+    score, where SE(3) alignment would rotate it away. source, target (N, 3). Closed form: R = Rot(u, theta) R0,
+    R0 the smallest rotation from up_source to up_target, u = up_target, and
+    theta = atan2(sum (u x a_i) . b_i, sum a_i . b_i - (a_i . u)(b_i . u)) over the centred positions
+    a_i = R0 (x_i - mean x), b_i = y_i - mean y."""
+    from graph.initialization import rotation_between
+    if len(source) < 2:
+        raise HybridVioError("a 4-DoF alignment needs at least 2 positions")
+    u = _unit(up_target, "up_target")
+    R0 = rotation_between(_unit(up_source, "up_source"), u)
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    a, b = (source - mu_s) @ R0.T, target - mu_t
+    sin_part = float(np.sum(np.cross(u, a) * b))
+    cos_part = float(np.sum(a * b) - np.sum((a @ u) * (b @ u)))
+    R = so3_exp(u * np.arctan2(sin_part, cos_part)) @ R0
+    return R, mu_t - R @ mu_s
+
+
+def ate_rmse(gt: Trajectory, est: Trajectory, align: str = "none", up_gt=None, up_est=None) -> float:
+    """RMSE (m) of position errors after alignment 'none', 'se3', 'sim3' or '4dof' of the estimate onto the truth;
+    '4dof' needs the up direction (against gravity) of each world, up_gt and up_est (3,) (`four_dof_alignment`)."""
     _check_same_length(gt, est)
     p_est = est.positions
     if align in ("se3", "sim3"):
         R, t, s = umeyama_alignment(p_est, gt.positions, with_scale=align == "sim3")
         p_est = s * p_est @ R.T + t
+    elif align == "4dof":
+        if up_gt is None or up_est is None:
+            raise HybridVioError("the 4-DoF ATE needs the up direction of both worlds (up_gt, up_est)")
+        R, t = four_dof_alignment(p_est, gt.positions, up_est, up_gt)
+        p_est = p_est @ R.T + t
     elif align != "none":
-        raise HybridVioError(f"unknown alignment {align!r}; allowed: none, se3, sim3")
+        raise HybridVioError(f"unknown alignment {align!r}; allowed: none, se3, sim3, 4dof")
     return float(np.sqrt(np.mean(np.sum((p_est - gt.positions) ** 2, axis=1))))
 
 
@@ -244,6 +278,7 @@ class EvaluationSummary:
     ate_m: float
     ate_se3_m: float
     ate_sim3_m: float
+    ate_4dof_m: float
     rpe_trans_m: float
     rpe_rot_deg: float
     step_error_pct: float
@@ -257,13 +292,20 @@ class EvaluationSummary:
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
 
 
-def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2) -> EvaluationSummary:
-    """All metrics of one trajectory pair; ATE without alignment is `ate_m` (odometry starts at the truth)."""
+def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2, up_gt=None, up_est=None) -> EvaluationSummary:
+    """All metrics of one trajectory pair; ATE without alignment is `ate_m` (odometry starts at the truth). The
+    4-DoF ATE takes the up directions (3,) of the two worlds: up_gt default the world axis `vertical_axis`, up_est
+    default up_gt (the estimate in the ground truth's world); up_est NaN: a world without a known up (no 4-DoF ATE,
+    NaN)."""
     kitti = kitti_relative_errors(gt, est)
     step = rpe(gt, est, 1, "frames")
+    up_gt = np.eye(3)[vertical_axis] if up_gt is None else up_gt
+    up_est = up_gt if up_est is None else np.asarray(up_est, dtype=float)
+    ate_4dof = ate_rmse(gt, est, "4dof", up_gt, up_est) if np.isfinite(up_est).all() else float("nan")
     return EvaluationSummary(
         t_rel_pct=kitti.t_rel_pct, r_rel_deg_per_100m=kitti.r_rel_deg_per_100m, segments=kitti.segments,
         ate_m=ate_rmse(gt, est, "none"), ate_se3_m=ate_rmse(gt, est, "se3"), ate_sim3_m=ate_rmse(gt, est, "sim3"),
+        ate_4dof_m=ate_4dof,
         rpe_trans_m=step.trans_m, rpe_rot_deg=step.rot_deg, step_error_pct=step_error_pct(*frame_step_errors(gt, est)),
         hpe_m=horizontal_position_error(gt, est, vertical_axis),
         path_length_m=float(gt.path_length()[-1]), per_length=kitti.per_length())

@@ -43,9 +43,10 @@ def summarize(seq, result: RunResult) -> dict:
     from hybrid_vio.uncertainty import consistency
     summary = {"sequence": seq.name, "mode": result.mode, "stats": result.stats}
     if seq.gt is not None:
-        summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq)).as_dict()
+        ups = {"up_gt": _up(seq.gravity_world_m_s2), "up_est": estimate_world_up(result.stats)}
+        summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq), **ups).as_dict()
         if result.smoothed is not None:
-            summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq)).as_dict()
+            summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq), **ups).as_dict()
         _leave_out_unaligned(summary)
         if result.net_pose6 is not None:
             c = consistency(result.net_pose6, result.net_var, seq.gt)
@@ -55,6 +56,21 @@ def summarize(seq, result: RunResult) -> dict:
 
 
 UNALIGNED_METRICS = ("ate_m", "hpe_m")  # compare the estimate's world with the ground truth's as they are
+
+
+def _up(gravity_m_s2) -> np.ndarray:
+    g = np.asarray(gravity_m_s2, dtype=float)
+    return -g / np.linalg.norm(g)
+
+
+def estimate_world_up(stats: dict) -> np.ndarray | None:
+    """The up direction (3,) of the world a run's estimate is in, for the 4-DoF ATE: None for the ground truth's
+    world (a known start), z for the gravity-aligned world of a still or moving start, NaN for network mode's
+    camera-aligned one (no up known: no 4-DoF ATE)."""
+    if in_ground_truth_world(stats):
+        return None
+    from graph.initialization import Z_UP
+    return Z_UP if stats["init"]["used"] in ("static", "moving") else np.full(3, np.nan)
 
 
 def in_ground_truth_world(stats: dict) -> bool:
@@ -73,8 +89,8 @@ def _leave_out_unaligned(summary: dict) -> None:
             if key in summary:
                 summary[key][name] = None
     summary["unaligned_metrics"] = (f"left out: the {summary['stats']['init']['used']} start put the estimate in a "
-                                    "world of its own; ate_se3_m and ate_sim3_m are aligned, t_rel / r_rel and the "
-                                    "RPE relative")
+                                    "world of its own; ate_se3_m, ate_sim3_m and ate_4dof_m are aligned, t_rel / "
+                                    "r_rel and the RPE relative")
 
 
 def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:

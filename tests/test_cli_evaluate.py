@@ -151,6 +151,8 @@ def test_bad_evaluate_input_is_one_line_naming_the_file(tmp_path, capsys):
     (["--plot", "out.xyz"], "--plot: cannot write a figure as .xyz"),
     (["--max-time-diff", "-1"], "argument --max-time-diff: must be a finite number >= 0, got -1"),
     (["--max-time-diff", "nan"], "argument --max-time-diff: must be a finite number >= 0, got nan"),
+    (["--est-up", "0", "0", "0"], "--est-up must be a nonzero direction, got 0 0 0"),
+    (["--gt-up", "nan", "0", "1"], "--gt-up must be a nonzero direction, got nan 0 1"),
 ])
 def test_bad_evaluate_options_are_refused_before_any_file_is_read(tmp_path, capsys, monkeypatch, args, says):
     import hybrid_vio.commands.evaluate as command
@@ -179,3 +181,27 @@ def test_an_estimate_that_does_not_move_has_no_sim3_ate_and_no_warning(tmp_path,
     assert result["ate_sim3_m"] is None
     assert result["ate_m"] == pytest.approx(np.sqrt(np.mean(np.arange(10.0) ** 2)))
     assert result["ate_se3_m"] == pytest.approx(np.std(np.arange(10.0)))  # the best shift: the mean
+
+
+def test_the_4dof_ate_aligns_yaw_and_shift_across_worlds_and_keeps_a_tilt(tmp_path, capsys):
+    """A z-up ground truth, and the same drive in a y-down world (KITTI's camera axes), yawed and shifted: with
+    --est-up 0 -1 0 the 4-DoF ATE is 0 where the unaligned one is not; pitched by 3 deg it is not 0, while the
+    SE(3)-aligned ATE still is (it rotates the tilt away)."""
+    from hybrid_vio.conventions import make_transform, so3_exp
+    from hybrid_vio.formats import write_tum
+    from hybrid_vio.trajectory import Trajectory
+    t = np.arange(60.0)
+    p_zup = np.stack([5.0 * t, 20.0 * np.sin(t / 10.0), 0.02 * t], axis=1)
+    gt = Trajectory(t, make_transform(np.tile(np.eye(3), (60, 1, 1)), p_zup))
+    M = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # z-up (x fwd, y left) -> y-down world
+    results = {}
+    for name, tilt in (("level", 0.0), ("tilted", np.radians(3.0))):
+        R = so3_exp(np.array([0.0, 0.7, 0.0])) @ M @ so3_exp(np.array([0.0, tilt, 0.0]))  # pitched, yawed about y
+        est = Trajectory(t, make_transform(np.tile(R, (60, 1, 1)), p_zup @ R.T + [3.0, 1.0, -8.0]))
+        write_tum(tmp_path / "gt.tum", gt)
+        write_tum(tmp_path / f"{name}.tum", est)
+        assert main(["evaluate", "--gt", str(tmp_path / "gt.tum"), "--est", str(tmp_path / f"{name}.tum"),
+                     "--format", "tum", "--est-up", "0", "-1", "0", "--json"]) == 0
+        results[name] = json.loads(capsys.readouterr().out)
+    assert results["level"]["ate_4dof_m"] < 1e-9 < 1.0 < results["level"]["ate_m"]
+    assert results["tilted"]["ate_se3_m"] < 1e-9 < 1.0 < results["tilted"]["ate_4dof_m"]

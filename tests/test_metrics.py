@@ -11,7 +11,7 @@ from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.metrics import (DEVKIT_LENGTHS_M, KittiSegmentErrors, ate_rmse, evaluate, frame_step_errors,
                                 horizontal_position_error, kitti_relative_errors, rotation_around_pairs, rpe,
-                                step_error_pct, umeyama_alignment)
+                                four_dof_alignment, step_error_pct, umeyama_alignment)
 from hybrid_vio.trajectory import Trajectory
 
 
@@ -192,6 +192,49 @@ def test_umeyama_recovers_a_known_similarity():
     np.testing.assert_allclose(R_hat, R, atol=1e-12)
     np.testing.assert_allclose(t_hat, t, atol=1e-10)
     assert s_hat == pytest.approx(s, rel=1e-12)
+
+
+def _rotz(yaw):
+    return so3_exp(np.array([0.0, 0.0, yaw]))
+
+
+def test_four_dof_alignment_recovers_a_yaw_and_shift_and_keeps_a_tilt_in_the_ate():
+    """A drive rotated about the vertical by 1.1 rad and shifted: recovered exactly (ATE 0). Tilted by 2 deg on
+    top: SE(3) rotates the tilt away (ATE ~0), 4-DoF keeps it, and its ATE is the minimum over every yaw (scipy's
+    bounded scalar minimiser on the same residual: an independent solution)."""
+    from scipy.optimize import minimize_scalar
+    gt = random_walk(300)
+    gt = Trajectory(gt.t_s, make_transform(gt.poses[:, :3, :3], gt.positions * [1.0, 1.0, 0.1]))  # a drive: flat-ish
+    shift = np.array([4.0, -7.0, 1.5])
+    moved = Trajectory(gt.t_s, make_transform(_rotz(1.1) @ gt.poses[:, :3, :3], gt.positions @ _rotz(1.1).T + shift))
+    R, t = four_dof_alignment(moved.positions, gt.positions, [0, 0, 1], [0, 0, 1])
+    np.testing.assert_allclose(R, _rotz(-1.1), atol=1e-12)
+    assert ate_rmse(gt, moved, "4dof", [0, 0, 1], [0, 0, 1]) == pytest.approx(0.0, abs=1e-9)
+    tilt = so3_exp(np.array([np.radians(2.0), 0.0, 0.0]))
+    tilted = Trajectory(gt.t_s, make_transform(tilt @ moved.poses[:, :3, :3], moved.positions @ tilt.T))
+    ate_4dof = ate_rmse(gt, tilted, "4dof", [0, 0, 1], [0, 0, 1])
+    assert ate_rmse(gt, tilted, "se3") < 1e-9 < 0.5 < ate_4dof
+
+    def yawed_ate(yaw):
+        p = tilted.positions @ _rotz(yaw).T
+        p += gt.positions.mean(axis=0) - p.mean(axis=0)  # the best shift for a fixed rotation: the means agree
+        return np.sqrt(np.mean(np.sum((p - gt.positions) ** 2, axis=1)))
+    best = minimize_scalar(yawed_ate, bounds=(-1.1 - 0.5, -1.1 + 0.5), method="bounded", options={"xatol": 1e-10})
+    assert ate_4dof == pytest.approx(best.fun, rel=1e-8)
+
+
+def test_four_dof_alignment_across_worlds_with_different_up_axes():
+    """The same drive written in a z-up world and in KITTI's y-down camera world (x right, y down, z forward), then
+    yawed: the alignment with each world's up direction (z, -y) finds it exactly, and refuses a zero up vector."""
+    gt = random_walk(200)
+    R_kitti_zup = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # z-up (x fwd, y left) -> KITTI
+    est_zup = gt.positions @ R_kitti_zup  # the inverse rotation: positions in the z-up world
+    est_zup = est_zup @ _rotz(0.4).T + [10.0, 2.0, -3.0]
+    R, t = four_dof_alignment(est_zup, gt.positions, [0, 0, 1], [0, -1, 0])
+    np.testing.assert_allclose(est_zup @ R.T + t, gt.positions, atol=1e-9)
+    np.testing.assert_allclose(R @ [0, 0, 1], [0, -1, 0], atol=1e-12)
+    with pytest.raises(HybridVioError, match="up_source must be a nonzero 3-vector"):
+        four_dof_alignment(est_zup, gt.positions, [0, 0, 0], [0, -1, 0])
 
 
 def test_ate_and_horizontal_error_closed_form():

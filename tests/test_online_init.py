@@ -288,7 +288,9 @@ def test_a_start_in_its_own_world_reports_the_aligned_ate_only(euroc_clip_dir, t
                  "--no-progress"]) == 0
     metrics = json.loads((out / "summary.json").read_text())["metrics"]
     line = capsys.readouterr().out.splitlines()[0]
-    assert f"ATE {metrics['ate_se3_m']:.3f} m SE(3)-aligned" in line and metrics["ate_m"] is None
+    assert f"ATE {metrics['ate_se3_m']:.3f} m SE(3)-aligned, {metrics['ate_4dof_m']:.3f} m 4-DoF" in line
+    assert metrics["ate_m"] is None
+    assert metrics["ate_se3_m"] <= metrics["ate_4dof_m"]  # SE(3) holds every yaw-and-shift alignment
 
 
 def test_real_kitti_moving_start_is_refused_as_still(kitti_dir, tmp_path, capsys):

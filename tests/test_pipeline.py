@@ -227,6 +227,11 @@ def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_ou
     assert own["metrics"]["ate_m"] is None and own["metrics"]["hpe_m"] is None
     assert own["metrics_smoothed"]["ate_m"] is None and own["metrics"]["ate_se3_m"] > 0
     assert "the moving start put the estimate in a world of its own" in own["unaligned_metrics"]
+    # the 4-DoF ATE aligns the moving start's z-up world with the y-down ground truth's by the two up directions:
+    # never below the SE(3) one (which holds every such alignment), and near it (0.41 against 0.58 m here)
+    assert own["metrics"]["ate_se3_m"] <= own["metrics"]["ate_4dof_m"] < 2 * own["metrics"]["ate_se3_m"]
     known = summarize(seq, run_sequence(seq, "fused", graph_config=graph_cfg,
                                         source=OracleSource(seq, 0.03, 0.002, seed=1)))
     assert known["metrics"]["ate_m"] > 0 and known["metrics"]["hpe_m"] > 0 and "unaligned_metrics" not in known
+    k = known["metrics"]
+    assert k["ate_se3_m"] <= k["ate_4dof_m"] <= k["ate_m"]  # the identity is a 4-DoF alignment

@@ -10,14 +10,15 @@ from hybrid_vio.formats import read_trajectory
 from hybrid_vio.sync import associate
 
 VERTICAL_AXIS = {"kitti": 1, "tum": 2, "euroc": 2}
+UP = {"kitti": (0.0, -1.0, 0.0), "tum": (0.0, 0.0, 1.0), "euroc": (0.0, 0.0, 1.0)}  # against gravity, per format
 MIN_POSES = 3  # the SE(3) / Sim(3) alignment of the ATE needs three positions
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate", help="metrics of an estimated trajectory against ground truth",
-        description="KITTI devkit t_rel / r_rel (with the per-length breakdown), ATE RMSE (no, SE(3), Sim(3) "
-                    "alignment), RPE per frame and the horizontal position error. Two timestamped files (TUM, "
+        description="KITTI devkit t_rel / r_rel (with the per-length breakdown), ATE RMSE (no, SE(3), Sim(3), "
+                    "4-DoF alignment), RPE per frame and the horizontal position error. Two timestamped files (TUM, "
                     "EuRoC) are matched by timestamp; otherwise line by line.")
     p.add_argument("--gt", required=True, help="ground-truth trajectory file")
     p.add_argument("--est", required=True, help="estimated trajectory file")
@@ -34,6 +35,13 @@ def register(subparsers) -> None:
     p.add_argument("--vertical-axis", type=int, choices=(0, 1, 2), default=None,
                    help="world axis normal to the ground for the horizontal error (default from the ground truth's "
                         "format: 1 for kitti (camera y down), 2 for tum/euroc)")
+    p.add_argument("--gt-up", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                   help="the ground truth world's up direction (against gravity) for the 4-DoF ATE (default: along "
+                        "--vertical-axis if given, else from its format: 0 -1 0 for kitti (camera y down), 0 0 1 for "
+                        "tum/euroc)")
+    p.add_argument("--est-up", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                   help="the estimate's world's up direction (default: the ground truth's), e.g. 0 0 1 for a run "
+                        "started without ground truth (its world is gravity-aligned, z up) against a KITTI file")
     p.add_argument("--max-time-diff", type=non_negative_float, default=0.01,
                    help="largest timestamp difference (s) that matches a TUM/EuRoC pose to a ground-truth pose")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
@@ -49,6 +57,7 @@ def run(args) -> int:
     if args.plot:
         from hybrid_vio.plots import check_plot_path
         check_plot_path(args.plot)
+    up_gt, up_est = _up_directions(args, gt_format)
     gt = read_trajectory(args.gt, gt_format)
     est = read_trajectory(args.est, est_format)
     for path, traj in ((args.gt, gt), (args.est, est)):
@@ -65,7 +74,7 @@ def run(args) -> int:
     else:
         gt, est = associate(gt, est, args.max_time_diff, min_pairs=MIN_POSES, what=f"{args.est} against {args.gt}")
     vertical = VERTICAL_AXIS[gt_format] if args.vertical_axis is None else args.vertical_axis
-    summary = evaluate(gt, est, vertical_axis=vertical)
+    summary = evaluate(gt, est, vertical_axis=vertical, up_gt=up_gt, up_est=up_est)
     if args.plot:
         from hybrid_vio.plots import evaluation_figure
         evaluation_figure(args.plot, gt, {"estimate": est}, {"estimate": summary.per_length}, vertical,
@@ -77,6 +86,23 @@ def run(args) -> int:
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0
+
+
+def _up_directions(args, gt_format: str):
+    """The 4-DoF ATE's up directions (3,) of the ground truth's world and the estimate's (None: the same)."""
+    if args.gt_up is not None:
+        up_gt = args.gt_up
+    else:  # the sign matters only against an --est-up: the same up in both worlds rotates about the same axis
+        up_gt = UP[gt_format] if args.vertical_axis is None else tuple(float(a == args.vertical_axis) for a in range(3))
+    return _up(up_gt, "--gt-up"), None if args.est_up is None else _up(args.est_up, "--est-up")
+
+
+def _up(values, option: str):
+    import numpy as np
+    v = np.asarray(values, dtype=float)
+    if not (np.isfinite(v).all() and np.linalg.norm(v) > 0):
+        raise HybridVioError(f"{option} must be a nonzero direction, got {' '.join(f'{x:g}' for x in v)}")
+    return v
 
 
 def format_table(summary) -> str:
@@ -93,6 +119,7 @@ def format_table(summary) -> str:
         ("ATE RMSE, SE(3) aligned", f"{summary.ate_se3_m:.3f} m"),
         ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m" if math.isfinite(summary.ate_sim3_m) else
          "none: the estimate's positions do not spread (no scale to fit)"),
+        ("ATE RMSE, 4-DoF aligned", f"{summary.ate_4dof_m:.3f} m (yaw and translation)"),
         ("RPE per frame, translation", f"{summary.rpe_trans_m:.4f} m"),
         ("RPE per frame, rotation", f"{summary.rpe_rot_deg:.4f} deg"),
         ("step error", f"{summary.step_error_pct:.2f} % (RPE per frame / distance per frame)"),

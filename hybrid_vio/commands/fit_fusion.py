@@ -12,8 +12,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fit-fusion", help="fit the fusion noise model of a checkpoint on its validation sequences",
         description="Runs the network once over the validation sequences, replays the fused graph from its cached "
-                    "outputs under every candidate noise model (per-frame, autocorrelation inflation, a grid of "
-                    "per-group scales, correlated offsets), prints the table and stores the best one in the "
+                    "outputs under each candidate noise model of --grid (per-frame, autocorrelation inflation, a grid "
+                    "of per-group scales, correlated offsets), prints the table and stores the best one in the "
                     "checkpoint, which run, compare, demo and the fault suite then use. Refuses sequences that are "
                     "not the checkpoint's validation sequences, and blocks of sequences it did not hold out.")
     p.add_argument("--checkpoint", required=True,
@@ -34,7 +34,8 @@ def register(subparsers) -> None:
     p.add_argument("--imu-timing", default=None, type=user_config,
                    help="KITTI IMU timing file, as run --imu-timing (the train config's imu_timing; default: each "
                         "sequence's calib.yaml, else the shipped calibration)")
-    p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place)")
+    p.add_argument("--out", default=None, help="checkpoint to write (default: --checkpoint, in place; required, and "
+                                               "not the checkpoint itself, with --grid correlated)")
     p.add_argument("--grid", choices=("full", "decades", "correlated"), default="full",
                    help="the candidates: full, decades (scales 1, 10, 100, 1000, no correlated models; the "
                         "train config's fusion_grid), or correlated (the baselines and full's correlated models "
@@ -64,7 +65,7 @@ def run(args) -> int:
     if args.out is None and (checkpoint != args.checkpoint or is_installed_file(checkpoint)):
         raise HybridVioError(f"--checkpoint {args.checkpoint} is the shipped {checkpoint}: the fit is written into "
                              "the checkpoint it fits, so name the fitted copy with --out")
-    if args.grid == "correlated" and args.out is None:
+    if args.grid == "correlated" and (args.out is None or Path(args.out).resolve() == Path(checkpoint).resolve()):
         raise HybridVioError("--grid correlated studies the correlated models alone and picks the best of them, not of "
                              "every model: name the copy to write with --out (it would replace the checkpoint's model)")
     check_output_file(args.out or checkpoint)  # before the fit, which can take an hour

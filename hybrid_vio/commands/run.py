@@ -57,7 +57,8 @@ def run(args) -> int:
 def result_line(summary: dict) -> str:
     """Speed, then the metrics that mean something for the sequence: the devkit's t_rel / r_rel where it has
     segments of 100 m or more (KITTI-like drives), ATE and per-frame RPE always (EuRoC and short sequences have no
-    devkit segments); the ATE without alignment after a known start, SE(3)-aligned after one in its own world."""
+    devkit segments); the ATE without alignment after a known start, SE(3)- and 4-DoF-aligned after one in its own
+    world."""
     stats = summary["stats"]
     line = f"{summary['sequence']} {summary['mode']}: {stats['frames_per_s']:.1f} frames/s " \
            f"(real-time factor {stats['real_time_factor']:.1f})"
@@ -72,6 +73,8 @@ def result_line(summary: dict) -> str:
         line += f", ATE {m['ate_m']:.3f} m"
     elif not known_start and m.get("ate_se3_m") is not None:  # its own world: only an aligned ATE means anything
         line += f", ATE {m['ate_se3_m']:.3f} m SE(3)-aligned"
+        if m.get("ate_4dof_m") is not None:  # yaw and shift only: keeps the start's tilt error (SE(3) hides it)
+            line += f", {m['ate_4dof_m']:.3f} m 4-DoF"
     if m.get("rpe_trans_m") is not None:
         line += f", RPE {m['rpe_trans_m']:.4f} m / {m['rpe_rot_deg']:.4f} deg per frame"
     return line
