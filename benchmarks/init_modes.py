@@ -65,9 +65,10 @@ def errors_by_start(gt_poses: np.ndarray, est_poses: np.ndarray, window: int = B
 
 def kitti_modes(data: Path, seqs, checkpoint) -> dict:
     from hybrid_vio.datasets import load_sequence
-    from hybrid_vio.metrics import kitti_relative_errors
+    from hybrid_vio.metrics import evaluate
     from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
     from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.reporting import estimate_world_up, up_of_gravity
     net = load_network(checkpoint)
     out = {}
     for name in seqs:
@@ -76,9 +77,11 @@ def kitti_modes(data: Path, seqs, checkpoint) -> dict:
         row = {}
         for init in ("gt", "moving", "auto"):
             r = run_sequence(seq, "fused", model=net, graph_config=cfg, init=init)
-            err = kitti_relative_errors(seq.gt, r.trajectory)
-            row[init] = {"t_rel_pct": err.t_rel_pct, "r_rel_deg_per_100m": err.r_rel_deg_per_100m,
-                         "init": r.stats["init"], "by_start": errors_by_start(seq.gt.poses, r.trajectory.poses)}
+            m = evaluate(seq.gt, r.trajectory, up_gt=up_of_gravity(seq.gravity_world_m_s2),
+                         up_est=estimate_world_up(r.stats))
+            row[init] = {"t_rel_pct": m.t_rel_pct, "r_rel_deg_per_100m": m.r_rel_deg_per_100m,
+                         "ate_4dof_m": m.ate_4dof_m, "init": r.stats["init"],
+                         "by_start": errors_by_start(seq.gt.poses, r.trajectory.poses)}
         row["moving_over_gt"] = row["moving"]["t_rel_pct"] / row["gt"]["t_rel_pct"]
         out[name] = row
     return out
@@ -281,12 +284,13 @@ def main(argv=None) -> int:
         print(json.dumps(report))
         return 0
     if "kitti" in report:
-        print(f"fused, {args.data}: t_rel % / r_rel deg/100 m")
-        print(f"{'seq':<5}{'--init gt':>18}{'--init moving':>18}{'moving/gt':>11}  moving start; auto chose")
+        print(f"fused, {args.data}: t_rel % / r_rel deg/100 m / 4-DoF ATE m")
+        print(f"{'seq':<5}{'--init gt':>24}{'--init moving':>24}{'moving/gt':>11}  moving start; auto chose")
         for name, row in report["kitti"].items():
             g, m = row["gt"], row["moving"]
-            print(f"{name:<5}{g['t_rel_pct']:>10.2f} / {g['r_rel_deg_per_100m']:<5.2f}"
-                  f"{m['t_rel_pct']:>10.2f} / {m['r_rel_deg_per_100m']:<5.2f}{row['moving_over_gt']:>11.2f}  "
+            print(f"{name:<5}{g['t_rel_pct']:>10.2f} / {g['r_rel_deg_per_100m']:.2f} / {g['ate_4dof_m']:<5.2f}"
+                  f"{m['t_rel_pct']:>10.2f} / {m['r_rel_deg_per_100m']:.2f} / {m['ate_4dof_m']:<5.2f}"
+                  f"{row['moving_over_gt']:>11.2f}  "
                   f"{m['init']['frames_before_start']} frames before it, {m['init']['how']}; "
                   f"auto: {row['auto']['init']['used']}")
         ratios = [row["moving_over_gt"] for row in report["kitti"].values()]

@@ -294,9 +294,11 @@ class EvaluationSummary:
 
 def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2, up_gt=None, up_est=None) -> EvaluationSummary:
     """All metrics of one trajectory pair; ATE without alignment is `ate_m` (odometry starts at the truth). The
-    4-DoF ATE takes the up directions (3,) of the two worlds: up_gt default the world axis `vertical_axis`, up_est
-    default up_gt (the estimate in the ground truth's world); up_est NaN: a world without a known up (no 4-DoF ATE,
-    NaN)."""
+    4-DoF ATE takes the up directions (3,) of the two worlds: up_gt default the world axis `vertical_axis` (either
+    way: only without up_est), up_est default up_gt (the estimate in the ground truth's world); up_est NaN: a world
+    without a known up (no 4-DoF ATE, NaN)."""
+    if up_gt is None and up_est is not None:
+        raise HybridVioError("an estimate's up direction needs the ground truth's (up_gt): an axis has no sign")
     kitti = kitti_relative_errors(gt, est)
     step = rpe(gt, est, 1, "frames")
     up_gt = np.eye(3)[vertical_axis] if up_gt is None else up_gt

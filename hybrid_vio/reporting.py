@@ -43,7 +43,12 @@ def summarize(seq, result: RunResult) -> dict:
     from hybrid_vio.uncertainty import consistency
     summary = {"sequence": seq.name, "mode": result.mode, "stats": result.stats}
     if seq.gt is not None:
-        ups = {"up_gt": _up(seq.gravity_world_m_s2), "up_est": estimate_world_up(result.stats)}
+        ups = {"up_gt": up_of_gravity(seq.gravity_world_m_s2),
+               "up_est": estimate_world_up((result.stats.get("init") or {}).get("used"))}
+        up_est = ups["up_gt"] if ups["up_est"] is None else ups["up_est"]
+        # what the 4-DoF ATE took (evaluate's --gt-up / --est-up reproduce it from the trajectory files)
+        summary["up_directions"] = {"ground_truth": ups["up_gt"].tolist(),
+                                    "estimate": up_est.tolist() if np.isfinite(up_est).all() else None}
         summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq), **ups).as_dict()
         if result.smoothed is not None:
             summary["metrics_smoothed"] = evaluate(seq.gt, result.smoothed, vertical_axis(seq), **ups).as_dict()
@@ -58,19 +63,21 @@ def summarize(seq, result: RunResult) -> dict:
 UNALIGNED_METRICS = ("ate_m", "hpe_m")  # compare the estimate's world with the ground truth's as they are
 
 
-def _up(gravity_m_s2) -> np.ndarray:
+def up_of_gravity(gravity_m_s2) -> np.ndarray:
+    """The unit up direction (3,) of a world whose gravity vector (3,) is given: against it."""
     g = np.asarray(gravity_m_s2, dtype=float)
     return -g / np.linalg.norm(g)
 
 
-def estimate_world_up(stats: dict) -> np.ndarray | None:
-    """The up direction (3,) of the world a run's estimate is in, for the 4-DoF ATE: None for the ground truth's
-    world (a known start), z for the gravity-aligned world of a still or moving start, NaN for network mode's
-    camera-aligned one (no up known: no 4-DoF ATE)."""
-    if in_ground_truth_world(stats):
+def estimate_world_up(init_used: str | None) -> np.ndarray | None:
+    """The up direction (3,) of the world an estimate is in after the start `init_used` (a run's
+    stats["init"]["used"], `OnlineVio.init_used`), for the 4-DoF ATE: None for the ground truth's world (a known
+    start), z for the gravity-aligned world of a still or moving start, NaN for network mode's camera-aligned one
+    (no up known: no 4-DoF ATE)."""
+    if init_used in (None, "known"):
         return None
     from graph.initialization import Z_UP
-    return Z_UP if stats["init"]["used"] in ("static", "moving") else np.full(3, np.nan)
+    return Z_UP if init_used in ("static", "moving") else np.full(3, np.nan)
 
 
 def in_ground_truth_world(stats: dict) -> bool:

@@ -187,9 +187,6 @@ def test_the_4dof_ate_aligns_yaw_and_shift_across_worlds_and_keeps_a_tilt(tmp_pa
     """A z-up ground truth, and the same drive in a y-down world (KITTI's camera axes), yawed and shifted: with
     --est-up 0 -1 0 the 4-DoF ATE is 0 where the unaligned one is not; pitched by 3 deg it is not 0, while the
     SE(3)-aligned ATE still is (it rotates the tilt away)."""
-    from hybrid_vio.conventions import make_transform, so3_exp
-    from hybrid_vio.formats import write_tum
-    from hybrid_vio.trajectory import Trajectory
     t = np.arange(60.0)
     p_zup = np.stack([5.0 * t, 20.0 * np.sin(t / 10.0), 0.02 * t], axis=1)
     gt = Trajectory(t, make_transform(np.tile(np.eye(3), (60, 1, 1)), p_zup))
@@ -205,3 +202,39 @@ def test_the_4dof_ate_aligns_yaw_and_shift_across_worlds_and_keeps_a_tilt(tmp_pa
         results[name] = json.loads(capsys.readouterr().out)
     assert results["level"]["ate_4dof_m"] < 1e-9 < 1.0 < results["level"]["ate_m"]
     assert results["tilted"]["ate_se3_m"] < 1e-9 < 1.0 < results["tilted"]["ate_4dof_m"]
+
+
+def test_the_4dof_ate_of_a_kitti_file_takes_its_up_as_minus_y(tmp_path, capsys):
+    """KITTI files: the ground truth's up defaults to 0 -1 0 (camera y down), so a z-up estimate of the same drive,
+    yawed and shifted, scores 0 with --est-up 0 0 1 alone, and --vertical-axis 1 keeps that sign; another axis has no
+    sign to go with --est-up (refused in one line), and without --est-up the same up in both worlds needs none."""
+    t = np.arange(60.0)
+    p_zup = np.stack([5.0 * t, 20.0 * np.sin(t / 10.0), 0.02 * t], axis=1)
+    M = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # z-up (x fwd, y left) -> KITTI's y down
+    gt = make_transform(np.tile(M, (60, 1, 1)), p_zup @ M.T)
+    R = so3_exp(np.array([0.0, 0.0, 0.9]))  # the estimate's world: z up, yawed
+    est = make_transform(np.tile(R, (60, 1, 1)), p_zup @ R.T + [2.0, -4.0, 1.0])
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    write_kitti_poses(tmp_path / "est.txt", est)
+    files = ["evaluate", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"), "--json"]
+    for extra in ([], ["--vertical-axis", "1"]):
+        assert main(files + ["--est-up", "0", "0", "1"] + extra) == 0
+        assert json.loads(capsys.readouterr().out)["ate_4dof_m"] < 1e-6  # the file's digits
+    assert main(files + ["--est-up", "0", "0", "1", "--vertical-axis", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--vertical-axis 2 is not the kitti format's up axis" in err
+    assert main(files + ["--vertical-axis", "2"]) == 0
+    assert json.loads(capsys.readouterr().out)["ate_4dof_m"] > 1.0  # two worlds, one up axis assumed for both
+
+
+def test_the_table_says_none_for_a_4dof_ate_without_an_up_direction():
+    from hybrid_vio.commands.evaluate import format_table
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.metrics import evaluate
+    t = np.arange(10.0)
+    gt = Trajectory(t, make_transform(np.tile(np.eye(3), (10, 1, 1)), np.stack([t, 0 * t, 0 * t], axis=1)))
+    summary = evaluate(gt, gt, up_gt=np.array([0.0, 0.0, 1.0]), up_est=np.full(3, np.nan))
+    assert summary.as_dict()["ate_4dof_m"] is None
+    assert "ATE RMSE, 4-DoF aligned      none: the estimate's world has no known up direction" in format_table(summary)
+    with pytest.raises(HybridVioError, match="an estimate's up direction needs the ground truth's"):
+        evaluate(gt, gt, up_est=np.array([0.0, 0.0, 1.0]))

@@ -235,3 +235,11 @@ def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_ou
     assert known["metrics"]["ate_m"] > 0 and known["metrics"]["hpe_m"] > 0 and "unaligned_metrics" not in known
     k = known["metrics"]
     assert k["ate_se3_m"] <= k["ate_4dof_m"] <= k["ate_m"]  # the identity is a 4-DoF alignment
+    up = -seq.gravity_world_m_s2 / np.linalg.norm(seq.gravity_world_m_s2)
+    assert own["up_directions"] == {"ground_truth": up.tolist(), "estimate": [0.0, 0.0, 1.0]}
+    assert known["up_directions"] == {"ground_truth": up.tolist(), "estimate": up.tolist()}
+    # network mode without a known start: the first camera's world, whose up nobody knows
+    network = summarize(seq, run_sequence(seq, "network", init="auto", source=OracleSource(seq, 0.03, 0.002, seed=1)))
+    assert network["stats"]["init"]["used"] == "identity"
+    assert network["metrics"]["ate_4dof_m"] is None and network["up_directions"]["estimate"] is None
+    assert network["metrics"]["ate_se3_m"] > 0

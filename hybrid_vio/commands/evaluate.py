@@ -36,9 +36,9 @@ def register(subparsers) -> None:
                    help="world axis normal to the ground for the horizontal error (default from the ground truth's "
                         "format: 1 for kitti (camera y down), 2 for tum/euroc)")
     p.add_argument("--gt-up", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
-                   help="the ground truth world's up direction (against gravity) for the 4-DoF ATE (default: along "
-                        "--vertical-axis if given, else from its format: 0 -1 0 for kitti (camera y down), 0 0 1 for "
-                        "tum/euroc)")
+                   help="the ground truth world's up direction (against gravity) for the 4-DoF ATE (default from its "
+                        "format: 0 -1 0 for kitti (camera y down), 0 0 1 for tum/euroc; along --vertical-axis where "
+                        "that is another axis; run's summary.json says the one it took, from the sequence's gravity)")
     p.add_argument("--est-up", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
                    help="the estimate's world's up direction (default: the ground truth's), e.g. 0 0 1 for a run "
                         "started without ground truth (its world is gravity-aligned, z up) against a KITTI file")
@@ -92,8 +92,13 @@ def _up_directions(args, gt_format: str):
     """The 4-DoF ATE's up directions (3,) of the ground truth's world and the estimate's (None: the same)."""
     if args.gt_up is not None:
         up_gt = args.gt_up
-    else:  # the sign matters only against an --est-up: the same up in both worlds rotates about the same axis
-        up_gt = UP[gt_format] if args.vertical_axis is None else tuple(float(a == args.vertical_axis) for a in range(3))
+    elif args.vertical_axis is None or UP[gt_format][args.vertical_axis] != 0:
+        up_gt = UP[gt_format]  # the format's up, signed (its axis is --vertical-axis, if given)
+    elif args.est_up is not None:  # an axis is no direction: against another world's up its sign matters
+        raise HybridVioError(f"--vertical-axis {args.vertical_axis} is not the {gt_format} format's up axis: name the "
+                             "ground truth's up direction with --gt-up for --est-up")
+    else:  # the same up in both worlds: a rotation about the axis, whichever way it points
+        up_gt = tuple(float(a == args.vertical_axis) for a in range(3))
     return _up(up_gt, "--gt-up"), None if args.est_up is None else _up(args.est_up, "--est-up")
 
 
@@ -119,7 +124,8 @@ def format_table(summary) -> str:
         ("ATE RMSE, SE(3) aligned", f"{summary.ate_se3_m:.3f} m"),
         ("ATE RMSE, Sim(3) aligned", f"{summary.ate_sim3_m:.3f} m" if math.isfinite(summary.ate_sim3_m) else
          "none: the estimate's positions do not spread (no scale to fit)"),
-        ("ATE RMSE, 4-DoF aligned", f"{summary.ate_4dof_m:.3f} m (yaw and translation)"),
+        ("ATE RMSE, 4-DoF aligned", f"{summary.ate_4dof_m:.3f} m (yaw and translation)"
+         if math.isfinite(summary.ate_4dof_m) else "none: the estimate's world has no known up direction"),
         ("RPE per frame, translation", f"{summary.rpe_trans_m:.4f} m"),
         ("RPE per frame, rotation", f"{summary.rpe_rot_deg:.4f} deg"),
         ("step error", f"{summary.step_error_pct:.2f} % (RPE per frame / distance per frame)"),
