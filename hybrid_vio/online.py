@@ -108,7 +108,8 @@ class VioEstimate:
     'imu_prediction' (the smoother failed on this frame and the IMU carried it), 'network' (network mode);
     smoothed: a smoothed estimate (after the frame left the window) rather than an online one; measurement_offset
     (6,) [rot, trans] camera frame: the graph's estimate of the slowly varying error of the relative pose that
-    ended at this frame (correlated fusion noise models only).
+    ended at this frame (correlated fusion noise models only); world: which start's world the pose is in (0 for
+    the first; each restart after a divergence, `restart_on_divergence`, begins the next).
     In network mode the covariances, velocity and biases are None.
     """
 
@@ -124,6 +125,7 @@ class VioEstimate:
     source: str
     smoothed: bool = False
     measurement_offset: np.ndarray | None = None
+    world: int = 0
 
 
 def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
@@ -289,6 +291,14 @@ class OnlineVio:
     median spacing of the first 20 samples. A graph config given as an `EstimatorConfig` keeps its own imu_gap_s.
     provisional: estimate frames during a moving start from a provisional graph (see the module docstring);
     fused mode, init 'moving' or 'auto' only.
+    restart_on_divergence: a graph that diverges is let go and the stream starts again, in a new world, as
+    VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
+    or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a still start that the
+    data refuses raises its HybridVioError at that push, and in IMU mode only a still start is possible); its
+    estimates carry the next `world` number, `restarts` counts them, and `estimator` is the new world's graph. The
+    frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)
+    estimate; `latest` is None until the new start. A divergence at `finalize()` only logs a warning. Without it
+    (the default) a divergence ends the stream (GraphDiverged at that push and every later one).
     """
 
     def __init__(self, checkpoint=None, *, T_cam_imu: np.ndarray, graph_config=None, init="auto",
@@ -296,7 +306,8 @@ class OnlineVio:
                  on_estimate: Callable[[VioEstimate], None] | None = None,
                  on_smoothed: Callable[[VioEstimate], None] | None = None, content_check: bool = True,
                  color_order: str = "rgb", max_pending_frames: int = 16, gravity_m_s2: float | None = None,
-                 imu_period_s: float | None = None, provisional: bool = False, device: str = "cpu"):
+                 imu_period_s: float | None = None, provisional: bool = False, device: str = "cpu",
+                 restart_on_divergence: bool = False):
         net = _load_network(checkpoint, device)
         self.mode = mode or ("fused" if net is not None else "imu")
         if self.mode not in MODES:
@@ -360,6 +371,8 @@ class OnlineVio:
         self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
         self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
+        self.restart_on_divergence = bool(restart_on_divergence)
+        self.restarts = 0  # graphs let go after a divergence (restart_on_divergence): the world of the estimates
         if self._gap_from_rate and imu_period_s is not None:
             self._apply_gap_rule(period)
 
@@ -459,13 +472,27 @@ class OnlineVio:
             try:
                 self.estimator.finalize()
             except EstimatorDiverged as err:  # a smoothed estimate of the last window ran away
-                raise self._end_stream(err, " (at the stream's end)") from None
+                if not self.restart_on_divergence:
+                    raise self._end_stream(err, " (at the stream's end)") from None
+                log.warning("the graph diverged at the stream's end, %s; the smoothed estimates of its last window "
+                            "are not handed over", err)
         self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
 
     def _check_not_diverged(self) -> None:
         if self._diverged:
             raise GraphDiverged(self._diverged)
+
+    def _restart(self, err, where: str = "") -> None:
+        """restart_on_divergence: let the diverged graph go and wait for a new start, in the next world."""
+        self.restarts += 1
+        log.warning("the graph diverged after a %s start, %s%s; starting again, in world %d", self.init_used, err,
+                    where, self.restarts)
+        self.estimator, self._provisional, self._known, self._latest = None, None, None, None
+        self._init_mode = self.init_requested if self.init_requested != "known" else "auto"
+        self._still_refused, self._init_failure = False, ""
+        self._moving_retry_t_s = self._provisional_retry_t_s = -np.inf
+        self.init_used, self.init_message = None, ""
 
     def _end_stream(self, err, where: str = "") -> GraphDiverged:
         """The error to raise for the graph's EstimatorDiverged err; every later push raises it again."""
@@ -596,7 +623,10 @@ class OnlineVio:
                 self._provisional = None
                 self._provisional_retry_t_s = frame.t_s + self.config.init.moving_min_window_s
                 return None
-            raise self._end_stream(err) from None
+            if not self.restart_on_divergence:
+                raise self._end_stream(err) from None
+            self._restart(err)
+            return None
         self._trim_imu()
         return est
 
@@ -862,8 +892,9 @@ class OnlineVio:
         self._provisional = None  # superseded: its frames are replayed here
         self.estimator, first = self._new_graph(t0, T_world_body, v_world, bias, covs, gravity)
         est = self._deliver(first)
-        for frame, measurement in replay:
-            est = self._graph_step(frame, measurement)
+        for frame, measurement in replay:  # after a restart on the way, the rest waits for the next start
+            est = self._graph_step(frame, measurement) if self.estimator is not None else \
+                self._init_step(frame, measurement)
         return est
 
     def _new_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, provisional: bool = False):
@@ -915,7 +946,7 @@ class OnlineVio:
             cov_cam = 0.5 * (cov_cam + cov_cam.T)
         return VioEstimate(est.t_s, est.T_world_body @ self.T_body_cam, cov_cam, est.T_world_body, est.cov_pose,
                            est.v_world_m_s, est.bias_acc_gyro, initialized, self.mode, est.source, smoothed,
-                           est.measurement_offset)
+                           est.measurement_offset, self.restarts)
 
     def _emit(self, est: VioEstimate, keep: bool = True) -> VioEstimate:
         """Hand an estimate over (latest, on_estimate) and keep it in history if asked and `keep`."""

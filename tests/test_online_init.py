@@ -486,6 +486,148 @@ def test_a_graph_that_diverges_ends_the_stream_in_one_line():
     assert vio.finalize() is None and len(smoothed) == n_smoothed  # nothing more handed over
 
 
+def test_restart_on_divergence_lets_the_graph_go_and_starts_again_in_a_new_world(caplog):
+    """The diverging start above, on a 40-s drive, with restart_on_divergence: the stream goes on; the frames after
+    the divergence wait for a new moving start (13.4 s of correct relative poses), whose estimates carry world 1
+    and lie on the truth (4-DoF-aligned: a world of its own, gravity-aligned), while the diverged graph's estimates
+    carry world 0; nothing beyond the bias limits is handed over, and the log says what happened."""
+    import dataclasses
+    import logging
+    from hybrid_vio.metrics import four_dof_alignment
+    s = Scenario(drive().scenario, 40.0)
+    seen, smoothed = [], []
+    cfg = dataclasses.replace(_moving_windows(13.4, 2.0, 25.0), lag_s=1.0)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="moving", mode="fused",
+                    on_estimate=seen.append, on_smoothed=smoothed.append, restart_on_divergence=True)
+    measure = _corrupted_first_pairs(s)
+    fed = 0
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        for k, t in enumerate(s.t_frames):
+            upto = int(np.searchsorted(s.t_imu, t)) + 1
+            vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+            fed = upto
+            vio.push_frame(t, measure(k, t) if k else None)
+        vio.finalize()
+    assert vio.restarts == 1 and vio.init_used == "moving" and vio.initialized
+    assert "the graph diverged after a moving start, the estimate ran away at frame" in caplog.text
+    assert "starting again, in world 1" in caplog.text
+    limit = vio.config.max_accel_bias_m_s2
+    assert all(np.isfinite(e.T_world_body).all() and np.linalg.norm(e.bias_acc_gyro[:3]) <= limit for e in seen)
+    worlds = [e.world for e in seen]
+    assert worlds == sorted(worlds) and set(worlds) == {0, 1}
+    second = [e for e in seen if e.world == 1]
+    t_first = second[0].t_s
+    assert t_first > seen[[e.world for e in seen].index(1) - 1].t_s  # the new world starts after the old one ended
+    p_est = np.array([e.T_world_cam[:3, 3] for e in second])
+    p_true = np.array([s.T_world_cam(e.t_s)[:3, 3] for e in second])
+    R, t = four_dof_alignment(p_est, p_true, [0, 0, 1], [0, 0, 1])
+    assert np.sqrt(np.mean(np.sum((p_est @ R.T + t - p_true) ** 2, axis=1))) < 1e-3  # exact data: 5e-7 m
+    assert len(second) == len(s.t_frames) - 25  # every frame from the one after the divergence on (2.5 s)
+    # smoothed: world 0 for the frames that left the 1-s window before the divergence, none for its window, then
+    # every frame of world 1
+    assert [e.t_s for e in smoothed if e.world == 0] == list(s.t_frames[:10])
+    assert [e.t_s for e in smoothed if e.world == 1] == [e.t_s for e in second]
+
+
+def _failing_graph(monkeypatch, on_call: int, which=lambda made: not made):
+    """OnlineVio's graphs, the first of them (or those `which` picks by how many came before) raising
+    EstimatorDiverged on their add_frame call number on_call (as a runaway graph does); returns the list of graphs
+    made."""
+    from graph.estimator import EstimatorDiverged
+    new_graph, made = OnlineVio._new_graph, []
+
+    def failing(self, *args, **kwargs):
+        graph, first = new_graph(self, *args, **kwargs)
+        if which(made):
+            add_frame, calls = graph.add_frame, []
+
+            def add(*a, **kw):
+                calls.append(1)
+                if len(calls) == on_call:
+                    raise EstimatorDiverged(f"the estimate ran away at frame {on_call} of the graph (by the test)")
+                return add_frame(*a, **kw)
+            graph.add_frame = add
+        made.append(graph)
+        return graph, first
+
+    monkeypatch.setattr(OnlineVio, "_new_graph", failing)
+    return made
+
+
+def test_a_fused_restart_after_a_known_start_aligns_a_moving_one(monkeypatch):
+    """Fused, a known start on the 8-s drive, the graph failing on its 10th frame: 'auto' finds the drive moving
+    and aligns the next 2 s (the window here), in world 1, on the truth after a 4-DoF alignment."""
+    from hybrid_vio.metrics import four_dof_alignment
+    from hybrid_vio.online import KnownStart
+    made = _failing_graph(monkeypatch, 10)
+    s = drive()
+    t0 = s.t_frames[0]
+    known = KnownStart(s.scenario.pose(t0).matrix(), s.scenario.velocity_n(t0), np.array([0.0, 0.0, -G]), None, t0)
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(2.0, 1.0, 4.0),
+                    init=known, mode="fused", on_estimate=seen.append, restart_on_divergence=True)
+    stream(s, vio)
+    assert vio.restarts == 1 and vio.init_used == "moving" and len(made) == 2
+    second = [e for e in seen if e.world == 1]
+    p_est = np.array([e.T_world_cam[:3, 3] for e in second])
+    p_true = np.array([s.T_world_cam(e.t_s)[:3, 3] for e in second])
+    R, t = four_dof_alignment(p_est, p_true, [0, 0, 1], [0, 0, 1])
+    assert len(second) == len(s.t_frames) - 11  # frames 0-9 in world 0, frame 10 diverged
+    assert np.abs(p_est @ R.T + t - p_true).max() < 1e-3
+
+
+def test_a_divergence_at_the_streams_end_with_restarts_only_warns(caplog):
+    """As in the test below, the last window's smoothed estimates run away at finalize(); with
+    restart_on_divergence it logs that and returns the smoothed estimates handed over before: no restart (no
+    frame is left to start from), no new world counted."""
+    import dataclasses
+    s = drive()
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", smoothed=True, restart_on_divergence=True)
+    fed, var = 0, np.array([1e-4] * 3 + [1e-6] * 3)
+    for k, t in enumerate(s.t_frames):
+        upto = int(np.searchsorted(s.t_imu, t)) + 1
+        vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+        fed = upto
+        vio.push_frame(t, (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k else None)
+    vio.estimator.config = dataclasses.replace(vio.estimator.config, max_accel_bias_m_s2=1e-12)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        out = vio.finalize()
+    assert "the graph diverged at the stream's end" in caplog.text and "starting again" not in caplog.text
+    assert vio.restarts == 0 and out and all(e.world == 0 for e in out) and len(out) < len(s.t_frames)
+
+
+def test_a_restart_after_a_known_start_makes_its_own_start(monkeypatch, caplog):
+    """IMU only, still IMU, a known start at a pose 5 m away; the graph fails on its 10th frame (as a runaway one
+    does): the known pose is of the past, so the restart waits for a still start ('auto'), whose world has the first
+    camera at the origin and gravity along -z (the IMU's tilt found again), and whose estimates carry world 1."""
+    from hybrid_vio.online import KnownStart
+    made = _failing_graph(monkeypatch, 10)
+    rng = np.random.default_rng(4)
+    t, acc, gyr = _still_imu(5.0, rng)
+    T0 = TILTED.matrix() @ np.array([[1.0, 0, 0, 5.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    known = KnownStart(T0, np.zeros(3), np.array([0.0, 0.0, -G]), np.array([0, 0, 0, 0.01, -0.02, 0.005]), 0.002,
+                       how="test start")
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=known,
+                    mode="imu", on_estimate=seen.append, restart_on_divergence=True)
+    fed = 0
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        for tf in np.arange(0.0, 4.5, 0.1) + 0.002:
+            upto = int(np.searchsorted(t, tf)) + 1
+            vio.push_imu(t[fed:upto], acc[fed:upto], gyr[fed:upto])
+            fed = upto
+            vio.push_frame(tf)
+    assert "the graph diverged after a known start" in caplog.text and "starting again, in world 1" in caplog.text
+    assert vio.restarts == 1 and vio.init_used == "static" and len(made) == 2
+    first_world, second_world = [e for e in seen if e.world == 0], [e for e in seen if e.world == 1]
+    assert len(first_world) == 10 and np.linalg.norm(first_world[0].T_world_body[:3, 3] - T0[:3, 3]) < 1e-6
+    w1 = second_world[0]
+    np.testing.assert_allclose(w1.T_world_cam[:3, 3], 0.0, atol=1e-9)
+    g_body = w1.T_world_body[:3, :3].T @ np.array([0.0, 0.0, -G])
+    assert _angle(g_body, TILTED.rotation().unrotate(np.array([0.0, 0.0, -G]))) < 3e-3
+
+
 def test_a_known_start_with_a_bias_the_graph_would_call_diverged_is_refused_at_once():
     from hybrid_vio.online import KnownStart
     s = drive()
