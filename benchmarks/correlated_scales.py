@@ -25,7 +25,6 @@ if str(REPO) not in sys.path:
 def models_at(cached, scales, lags):
     """Per scale triple (txy, tz, r): the inflated model, then one correlated model per acf lag count."""
     from hybrid_vio import fusion_fit as ff
-    from hybrid_vio.fusion_noise import FusionNoiseModel
     acf = ff.autocorrelation(ff.normalised_errors(cached), max(lags))
     dt = ff.frame_interval_s(cached)
     models = []
@@ -33,9 +32,7 @@ def models_at(cached, scales, lags):
         models.append(ff.grid_model(txy, tz, r))
         for lag in lags:
             share, rho = ff.fit_offset_process(acf[:lag])
-            models.append(FusionNoiseModel("correlated", scale=(txy, txy, tz, r, r, r), correlated_share=tuple(share),
-                                           rho=tuple(rho), rho_dt_s=dt,
-                                           label=f"correlated L{lag} txy{txy:g} tz{tz:g} r{r:g}"))
+            models.append(ff.correlated_model(share, rho, dt, txy, tz, r, lag))
     return models
 
 

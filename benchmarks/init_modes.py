@@ -68,7 +68,7 @@ def kitti_modes(data: Path, seqs, checkpoint) -> dict:
     from hybrid_vio.metrics import evaluate
     from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
     from hybrid_vio.checkpoint import load_network
-    from hybrid_vio.reporting import estimate_world_up, up_of_gravity
+    from hybrid_vio.reporting import up_directions
     net = load_network(checkpoint)
     out = {}
     for name in seqs:
@@ -77,8 +77,7 @@ def kitti_modes(data: Path, seqs, checkpoint) -> dict:
         row = {}
         for init in ("gt", "moving", "auto"):
             r = run_sequence(seq, "fused", model=net, graph_config=cfg, init=init)
-            m = evaluate(seq.gt, r.trajectory, up_gt=up_of_gravity(seq.gravity_world_m_s2),
-                         up_est=estimate_world_up(r.stats))
+            m = evaluate(seq.gt, r.trajectory, **up_directions(seq, r.stats["init"]["used"]))
             row[init] = {"t_rel_pct": m.t_rel_pct, "r_rel_deg_per_100m": m.r_rel_deg_per_100m,
                          "ate_4dof_m": m.ate_4dof_m, "init": r.stats["init"],
                          "by_start": errors_by_start(seq.gt.poses, r.trajectory.poses)}

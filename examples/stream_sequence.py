@@ -118,11 +118,11 @@ def main(argv=None) -> int:
           f"counts: {vio.counts}")
     if seq.gt is not None and len(seen) > 1:
         from hybrid_vio.metrics import evaluate
-        from hybrid_vio.reporting import estimate_world_up, up_of_gravity
+        from hybrid_vio.reporting import up_directions
         from hybrid_vio.trajectory import Trajectory
         est, frames = online_trajectory(seq, seen)
         gt = Trajectory(seq.gt.t_s[frames], seq.gt.poses[frames])
-        m = evaluate(gt, est, up_gt=up_of_gravity(seq.gravity_world_m_s2), up_est=estimate_world_up(vio.init_used))
+        m = evaluate(gt, est, **up_directions(seq, vio.init_used))
         devkit = f"t_rel {m.t_rel_pct:.2f} %, r_rel {m.r_rel_deg_per_100m:.2f} deg/100 m, " if m.segments else ""
         four_dof = f", {m.ate_4dof_m:.3f} m 4-DoF" if np.isfinite(m.ate_4dof_m) else ""
         print(f"against the ground truth: {devkit}ATE {m.ate_se3_m:.3f} m SE(3)-aligned{four_dof}")

@@ -305,9 +305,10 @@ class SlidingWindowEstimator:
         self._t0 = None
         self._smoother = None
         self._consecutive_gated = 0
-        self._chain_end = None             # the newest frame with an offset state C(k) in the smoother: the next
-        self._chain_t_s = None             # one chains to it; the time and the estimate (unitless n) of the last
-        self._chain_state = np.zeros(6)    # offset state ever added (kept across a rebuild: the next one's prior)
+        self._chain_end = None             # the newest frame whose offset state C(k) the smoother holds: the next
+        #                                    one chains to it (None after a rebuild: the new smoother has none)
+        self._chain_t_s = None             # time of the last offset state ever added (kept across a rebuild)
+        self._chain_state = np.zeros(6)    # its estimate, unitless n (kept: a rebuilt chain's prior mean)
         self._fault_hook = None            # tests: a callable(graph) run before each smoother update
         self._split = dict.fromkeys(SPLIT, 0.0)  # the time split of the call in progress
         self._diverged = ""                # why the estimate ran away (then every later call refuses)

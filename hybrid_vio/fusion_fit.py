@@ -341,8 +341,9 @@ def autocorrelation(z: list[np.ndarray], max_lag: int = max(ACF_FIT_LAGS)) -> np
 
 
 def fit_offset_process(acf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Share a (6,) and per-frame correlation rho (6,) of an offset c_k = rho c_k-1 + u_k under white noise, whose
-    autocorrelation is a * rho^lag: a log-linear least-squares fit over the lags where the acf exceeds 0.05."""
+    """Share a (6,) and correlation rho (6,) over one frame interval (the model's rho_dt_s) of an offset
+    n_k = rho n_k-1 + u_k (in units of its sigma) under white noise, whose autocorrelation is a * rho^lag: a
+    log-linear least-squares fit over the lags where the acf exceeds 0.05."""
     lags = np.arange(1, len(acf) + 1)
     share, rho = np.zeros(6), np.zeros(6)
     for i in range(6):
@@ -404,10 +405,17 @@ def candidate_models(cached: list[CachedSequence], grid: Grid = Grid()) -> list[
         share, rho = fit_offset_process(acf[:max_lag])
         for ts in grid.correlated_trans_scales:
             for rs in grid.correlated_rot_scales:
-                models.append(FusionNoiseModel("correlated", scale=(ts,) * 3 + (rs,) * 3,
-                                               correlated_share=tuple(share), rho=tuple(rho), rho_dt_s=frame_dt_s,
-                                               label=f"correlated L{max_lag} t{ts:g} r{rs:g}"))
+                models.append(correlated_model(share, rho, frame_dt_s, ts, ts, rs, max_lag))
     return models
+
+
+def correlated_model(share, rho, rho_dt_s: float, across: float, along: float, rot: float, lag: int
+                     ) -> FusionNoiseModel:
+    """The correlated model with offset share and rho (6,) (`fit_offset_process` over `lag` lags), rho per rho_dt_s,
+    and the scales of `grid_model`; labelled 'correlated L<lag> tA rR' or '... txyA tzB rR' as grid_model labels."""
+    scales = f"t{across:g}" if across == along else f"txy{across:g} tz{along:g}"
+    return FusionNoiseModel("correlated", scale=(across, across, along, rot, rot, rot), correlated_share=tuple(share),
+                            rho=tuple(rho), rho_dt_s=rho_dt_s, label=f"correlated L{lag} {scales} r{rot:g}")
 
 
 def frame_interval_s(cached: list[CachedSequence]) -> float:

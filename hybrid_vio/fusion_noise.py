@@ -12,8 +12,10 @@ A `FusionNoiseModel` says how much to trust them, one of:
   slowly varying offset c_k with stationary variance share * var * scale and correlation rho over rho_dt_s seconds,
   carried as a state of the graph (`graph.estimator.CorrelatedOffset`): the graph then estimates the network's
   current offset against the IMU instead of averaging it away as if it were noise. The state is the offset in
-  units of its own sigma, c_k / sqrt(share * var_k * scale), as the fit measured it (on normalised errors): a pair
-  whose variance is 100 times its neighbour's then carries an offset 10 times larger, with the same correlation.
+  units of its own sigma, c_k / sqrt(share * var_k * scale) per pose 6-vector component, as the fit measured it
+  (on normalised errors): a pair whose variance is 100 times its neighbour's then carries an offset 10 times
+  larger, with the same correlation. (The graph reports the offset itself, `measurement_offset`, in GTSAM's
+  tangent order [rot, trans].)
 
 Every vector here is in pose 6-vector order [tx, ty, tz, rx, ry, rz] (camera frame); the conversion to GTSAM's
 [rotation, translation] tangent order happens in `relative_pose`, through `hybrid_vio.conventions`. A model is
@@ -60,7 +62,8 @@ class FusionNoiseModel:
     """Correlated: correlation of the offset over rho_dt_s, in [0, 1)."""
     rho_dt_s: float = 0.1
     """Correlated: the interval (s) rho holds over, the frame interval of the data it was fitted on (models stored
-    before it was recorded: 0.1 s, the 10 Hz of the data every one of them was fitted on)."""
+    before it was recorded: 0.1 s, about that of every data set they were fitted on: synthetic 0.1 s, KITTI motion
+    0.104 s)."""
     label: str = ""
     """What this model is (the name of the candidate it was fitted as)."""
 

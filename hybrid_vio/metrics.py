@@ -130,7 +130,8 @@ def umeyama_alignment(source: np.ndarray, target: np.ndarray, with_scale: bool) 
     return R, t, scale
 
 
-def _unit(v, what: str) -> np.ndarray:
+def unit_vector(v, what: str) -> np.ndarray:
+    """v (3,) scaled to length 1; a HybridVioError naming `what` for anything else (zero, non-finite, not 3)."""
     v = np.asarray(v, dtype=float).reshape(-1)
     n = np.linalg.norm(v) if v.shape == (3,) and np.isfinite(v).all() else 0.0
     if not n > 0:
@@ -148,8 +149,8 @@ def four_dof_alignment(source: np.ndarray, target: np.ndarray, up_source, up_tar
     from graph.initialization import rotation_between
     if len(source) < 2:
         raise HybridVioError("a 4-DoF alignment needs at least 2 positions")
-    u = _unit(up_target, "up_target")
-    R0 = rotation_between(_unit(up_source, "up_source"), u)
+    u = unit_vector(up_target, "up_target")
+    R0 = rotation_between(unit_vector(up_source, "up_source"), u)
     mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
     a, b = (source - mu_s) @ R0.T, target - mu_t
     sin_part = float(np.sum(np.cross(u, a) * b))
@@ -294,15 +295,10 @@ class EvaluationSummary:
 
 def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2, up_gt=None, up_est=None) -> EvaluationSummary:
     """All metrics of one trajectory pair; ATE without alignment is `ate_m` (odometry starts at the truth). The
-    4-DoF ATE takes the up directions (3,) of the two worlds: up_gt default the world axis `vertical_axis` (either
-    way: only without up_est), up_est default up_gt (the estimate in the ground truth's world); up_est NaN: a world
-    without a known up (no 4-DoF ATE, NaN)."""
-    if up_gt is None and up_est is not None:
-        raise HybridVioError("an estimate's up direction needs the ground truth's (up_gt): an axis has no sign")
+    4-DoF ATE takes the up directions (3,) of the two worlds (`four_dof_ups`; NaN without a known up)."""
     kitti = kitti_relative_errors(gt, est)
     step = rpe(gt, est, 1, "frames")
-    up_gt = np.eye(3)[vertical_axis] if up_gt is None else up_gt
-    up_est = up_gt if up_est is None else np.asarray(up_est, dtype=float)
+    up_gt, up_est = four_dof_ups(vertical_axis, up_gt, up_est)
     ate_4dof = ate_rmse(gt, est, "4dof", up_gt, up_est) if np.isfinite(up_est).all() else float("nan")
     return EvaluationSummary(
         t_rel_pct=kitti.t_rel_pct, r_rel_deg_per_100m=kitti.r_rel_deg_per_100m, segments=kitti.segments,
@@ -311,6 +307,17 @@ def evaluate(gt: Trajectory, est: Trajectory, vertical_axis: int = 2, up_gt=None
         rpe_trans_m=step.trans_m, rpe_rot_deg=step.rot_deg, step_error_pct=step_error_pct(*frame_step_errors(gt, est)),
         hpe_m=horizontal_position_error(gt, est, vertical_axis),
         path_length_m=float(gt.path_length()[-1]), per_length=kitti.per_length())
+
+
+def four_dof_ups(vertical_axis: int, up_gt=None, up_est=None) -> tuple[np.ndarray, np.ndarray]:
+    """The up directions (3,) of the ground truth's world and the estimate's that the 4-DoF ATE takes. up_gt
+    default: +axis `vertical_axis`, whose sign does not matter while both worlds share it, so an up_est needs an
+    explicit up_gt; up_est default: up_gt (the estimate in the ground truth's world). An up_est of NaN stands for a
+    world without a known up (network mode's camera world: no 4-DoF ATE)."""
+    if up_gt is None and up_est is not None:
+        raise HybridVioError("an estimate's up direction needs the ground truth's (up_gt): an axis has no sign")
+    up_gt = np.eye(3)[vertical_axis] if up_gt is None else np.asarray(up_gt, dtype=float)
+    return up_gt, up_gt if up_est is None else np.asarray(up_est, dtype=float)
 
 
 def _check_same_length(gt: Trajectory, est: Trajectory) -> None:

@@ -483,11 +483,10 @@ class OnlineVio:
         if self._diverged:
             raise GraphDiverged(self._diverged)
 
-    def _restart(self, err, where: str = "") -> None:
+    def _restart(self, err) -> None:
         """restart_on_divergence: let the diverged graph go and wait for a new start, in the next world."""
         self.restarts += 1
-        log.warning("the graph diverged after a %s start, %s%s; starting again, in world %d", self.init_used, err,
-                    where, self.restarts)
+        log.warning("%s; starting again, in world %d", self._divergence(err), self.restarts)
         self.estimator, self._provisional, self._known, self._latest = None, None, None, None
         self._init_mode = self.init_requested if self.init_requested != "known" else "auto"
         self._still_refused, self._init_failure = False, ""
@@ -496,9 +495,11 @@ class OnlineVio:
 
     def _end_stream(self, err, where: str = "") -> GraphDiverged:
         """The error to raise for the graph's EstimatorDiverged err; every later push raises it again."""
-        self._diverged = (f"the graph diverged after a {self.init_used} start, {err}{where}; no later estimate can be "
-                          "trusted, so the stream has ended")
+        self._diverged = f"{self._divergence(err, where)}; no later estimate can be trusted, so the stream has ended"
         return GraphDiverged(self._diverged)
+
+    def _divergence(self, err, where: str = "") -> str:
+        return f"the graph diverged after a {self.init_used} start, {err}{where}"
 
     @property
     def initialized(self) -> bool:
@@ -604,8 +605,9 @@ class OnlineVio:
 
     def _graph_update(self, graph, frame: _Frame, measurement):
         """Add a frame to `graph` (the graph that stays, or the provisional one): its FrameEstimate, or None. A
-        graph that diverges ends the stream (HybridVioError, now and at every later push); a provisional one is let
-        go instead, and started again once the run has grown by `init.moving_min_window_s`."""
+        graph that diverges ends the stream (HybridVioError, now and at every later push), or with
+        restart_on_divergence is let go for a new start; a provisional one is let go, and started again once the
+        run has grown by `init.moving_min_window_s`."""
         from graph.estimator import EstimatorDiverged
         if len(self._imu) == 0:  # a known start before any IMU sample, and this frame could not wait any longer
             if not self.counts["frames_dropped_no_imu"]:

@@ -39,15 +39,14 @@ def _graph_config(seq, data: Path, graph_config):
 
 def summarize(seq, result: RunResult) -> dict:
     """Metrics (with ground truth), run statistics, and the network covariance consistency."""
-    from hybrid_vio.metrics import evaluate
+    from hybrid_vio.metrics import evaluate, four_dof_ups
     from hybrid_vio.uncertainty import consistency
     summary = {"sequence": seq.name, "mode": result.mode, "stats": result.stats}
     if seq.gt is not None:
-        ups = {"up_gt": up_of_gravity(seq.gravity_world_m_s2),
-               "up_est": estimate_world_up((result.stats.get("init") or {}).get("used"))}
-        up_est = ups["up_gt"] if ups["up_est"] is None else ups["up_est"]
+        ups = up_directions(seq, _init_used(result.stats))
+        up_gt, up_est = four_dof_ups(vertical_axis(seq), **ups)
         # what the 4-DoF ATE took (evaluate's --gt-up / --est-up reproduce it from the trajectory files)
-        summary["up_directions"] = {"ground_truth": ups["up_gt"].tolist(),
+        summary["up_directions"] = {"ground_truth": up_gt.tolist(),
                                     "estimate": up_est.tolist() if np.isfinite(up_est).all() else None}
         summary["metrics"] = evaluate(seq.gt, result.trajectory, vertical_axis(seq), **ups).as_dict()
         if result.smoothed is not None:
@@ -63,27 +62,33 @@ def summarize(seq, result: RunResult) -> dict:
 UNALIGNED_METRICS = ("ate_m", "hpe_m")  # compare the estimate's world with the ground truth's as they are
 
 
-def up_of_gravity(gravity_m_s2) -> np.ndarray:
-    """The unit up direction (3,) of a world whose gravity vector (3,) is given: against it."""
-    g = np.asarray(gravity_m_s2, dtype=float)
-    return -g / np.linalg.norm(g)
+GROUND_TRUTH_WORLD_STARTS = (None, "known")  # init_used of an estimate in the ground truth's world
 
 
-def estimate_world_up(init_used: str | None) -> np.ndarray | None:
-    """The up direction (3,) of the world an estimate is in after the start `init_used` (a run's
-    stats["init"]["used"], `OnlineVio.init_used`), for the 4-DoF ATE: None for the ground truth's world (a known
-    start), z for the gravity-aligned world of a still or moving start, NaN for network mode's camera-aligned one
-    (no up known: no 4-DoF ATE)."""
-    if init_used in (None, "known"):
-        return None
-    from graph.initialization import Z_UP
-    return Z_UP if init_used in ("static", "moving") else np.full(3, np.nan)
+def up_directions(seq, init_used: str | None) -> dict:
+    """`metrics.evaluate`'s up_gt / up_est (3,) for an estimate of `seq` after the start `init_used` (a run's
+    stats["init"]["used"], `OnlineVio.init_used`): up_gt against the sequence's gravity; up_est None for the ground
+    truth's world (a known start), z for the gravity-aligned world of a still or moving start, NaN for network
+    mode's camera-aligned one (no up known: no 4-DoF ATE)."""
+    g = np.asarray(seq.gravity_world_m_s2, dtype=float)
+    if init_used in GROUND_TRUTH_WORLD_STARTS:
+        up_est = None
+    elif init_used in ("static", "moving"):
+        from graph.initialization import Z_UP
+        up_est = Z_UP
+    else:
+        up_est = np.full(3, np.nan)
+    return {"up_gt": -g / np.linalg.norm(g), "up_est": up_est}
+
+
+def _init_used(stats: dict) -> str | None:
+    return (stats.get("init") or {}).get("used")
 
 
 def in_ground_truth_world(stats: dict) -> bool:
     """Whether a run's `stats` say it started in the ground truth's world (a known start), not in one of its own
     (still, moving, network mode's identity: gravity-aligned or camera-aligned, the first camera at the origin)."""
-    return (stats.get("init") or {}).get("used") in (None, "known")
+    return _init_used(stats) in GROUND_TRUTH_WORLD_STARTS
 
 
 def _leave_out_unaligned(summary: dict) -> None:

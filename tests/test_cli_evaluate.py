@@ -151,8 +151,8 @@ def test_bad_evaluate_input_is_one_line_naming_the_file(tmp_path, capsys):
     (["--plot", "out.xyz"], "--plot: cannot write a figure as .xyz"),
     (["--max-time-diff", "-1"], "argument --max-time-diff: must be a finite number >= 0, got -1"),
     (["--max-time-diff", "nan"], "argument --max-time-diff: must be a finite number >= 0, got nan"),
-    (["--est-up", "0", "0", "0"], "--est-up must be a nonzero direction, got 0 0 0"),
-    (["--gt-up", "nan", "0", "1"], "--gt-up must be a nonzero direction, got nan 0 1"),
+    (["--est-up", "0", "0", "0"], "--est-up must be a nonzero 3-vector, got [0.0, 0.0, 0.0]"),
+    (["--gt-up", "nan", "0", "1"], "--gt-up must be a nonzero 3-vector, got [nan, 0.0, 1.0]"),
 ])
 def test_bad_evaluate_options_are_refused_before_any_file_is_read(tmp_path, capsys, monkeypatch, args, says):
     import hybrid_vio.commands.evaluate as command

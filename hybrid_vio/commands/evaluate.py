@@ -9,8 +9,8 @@ from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_trajectory
 from hybrid_vio.sync import associate
 
-VERTICAL_AXIS = {"kitti": 1, "tum": 2, "euroc": 2}
 UP = {"kitti": (0.0, -1.0, 0.0), "tum": (0.0, 0.0, 1.0), "euroc": (0.0, 0.0, 1.0)}  # against gravity, per format
+VERTICAL_AXIS = {fmt: max(range(3), key=lambda a: abs(up[a])) for fmt, up in UP.items()}
 MIN_POSES = 3  # the SE(3) / Sim(3) alignment of the ATE needs three positions
 
 
@@ -89,7 +89,7 @@ def run(args) -> int:
 
 
 def _up_directions(args, gt_format: str):
-    """The 4-DoF ATE's up directions (3,) of the ground truth's world and the estimate's (None: the same)."""
+    """`metrics.evaluate`'s up_gt and up_est (3,) for the 4-DoF ATE (None: its defaults)."""
     if args.gt_up is not None:
         up_gt = args.gt_up
     elif args.vertical_axis is None or UP[gt_format][args.vertical_axis] != 0:
@@ -97,17 +97,10 @@ def _up_directions(args, gt_format: str):
     elif args.est_up is not None:  # an axis is no direction: against another world's up its sign matters
         raise HybridVioError(f"--vertical-axis {args.vertical_axis} is not the {gt_format} format's up axis: name the "
                              "ground truth's up direction with --gt-up for --est-up")
-    else:  # the same up in both worlds: a rotation about the axis, whichever way it points
-        up_gt = tuple(float(a == args.vertical_axis) for a in range(3))
-    return _up(up_gt, "--gt-up"), None if args.est_up is None else _up(args.est_up, "--est-up")
-
-
-def _up(values, option: str):
-    import numpy as np
-    v = np.asarray(values, dtype=float)
-    if not (np.isfinite(v).all() and np.linalg.norm(v) > 0):
-        raise HybridVioError(f"{option} must be a nonzero direction, got {' '.join(f'{x:g}' for x in v)}")
-    return v
+    else:  # the same up in both worlds: metrics' default, a rotation about the axis whichever way it points
+        return None, None
+    from hybrid_vio.metrics import unit_vector
+    return unit_vector(up_gt, "--gt-up"), None if args.est_up is None else unit_vector(args.est_up, "--est-up")
 
 
 def format_table(summary) -> str:
