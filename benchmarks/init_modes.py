@@ -217,9 +217,10 @@ def provisional_estimates(data: Path, seqs, checkpoint) -> dict:
 
 def euroc_bias(clip: Path) -> dict:
     from hybrid_vio.datasets.euroc import load_euroc
-    from hybrid_vio.metrics import ate_rmse, evaluate
+    from hybrid_vio.metrics import evaluate
     from hybrid_vio.online import KnownStart
     from hybrid_vio.pipeline import default_graph_config, load_graph_config, run_sequence
+    from hybrid_vio.reporting import up_directions
     seq = load_euroc(clip, with_images=False)
     cfg = load_graph_config(default_graph_config(seq))
     without_gt = dataclasses.replace(seq, gt=None, gt_states={})
@@ -235,12 +236,12 @@ def euroc_bias(clip: Path) -> dict:
     out = {}
     for name, (s, init) in runs.items():
         r = run_sequence(s, "imu", graph_config=cfg, init=init)
-        m = evaluate(seq.gt, r.trajectory, 2).as_dict()
+        m = evaluate(seq.gt, r.trajectory, 2, **up_directions(seq, r.stats["init"]["used"])).as_dict()
         E = np.linalg.inv(np.linalg.inv(seq.gt.poses[0]) @ seq.gt.poses[still_end]) @ (
             np.linalg.inv(r.trajectory.poses[0]) @ r.trajectory.poses[still_end])
         out[name] = {"still_drift_m": float(np.linalg.norm(E[:3, 3])),
                      "still_s": float(seq.cam_t_s[still_end] - seq.cam_t_s[0]),
-                     "ate_m": float(ate_rmse(seq.gt, r.trajectory)) if s.gt is not None else None,
+                     "ate_m": m["ate_m"] if s.gt is not None else None,
                      "ate_se3_m": m["ate_se3_m"], "ate_4dof_m": m["ate_4dof_m"], "init": r.stats["init"]}
     return out
 
