@@ -8,8 +8,12 @@ inflated model of the same scales, on the checkpoint's validation sequences (and
 held-out blocks of its training trajectories): fused online t_rel + r_rel + step error, the 10 ms jitter replay
 and the table `fit-fusion` prints. Validation data only; nothing is written.
 
+Two knobs make the white part larger than the fit's: `--share-factor F` multiplies the fitted offset share (the
+total variance stays: what leaves the offset goes to the white part), and `--offset-on t_z ...` keeps an offset on
+the named pose 6-vector components only (the others white, as the inflated model has them).
+
     python benchmarks/correlated_scales.py --checkpoint CKPT --data DIR [--held-out-blocks] \
-        [--scale "10 100 1000" ...] [--lags 50 100] [--jobs 2]
+        [--scale "10 100 1000" ...] [--lags 50 100] [--share-factor 1 0.5 ...] [--offset-on t_z ...] [--jobs 2]
 """
 from __future__ import annotations
 
@@ -22,17 +26,26 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def models_at(cached, scales, lags):
-    """Per scale triple (txy, tz, r): the inflated model, then one correlated model per acf lag count."""
+COMPONENTS = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z")  # pose 6-vector order
+
+
+def models_at(cached, scales, lags, share_factors=(1.0,), offset_on=COMPONENTS):
+    """Per scale triple (txy, tz, r): the inflated model, then one correlated model per acf lag count and share
+    factor, its fitted share times the factor on the components of `offset_on` and 0 on the others."""
+    import numpy as np
     from hybrid_vio import fusion_fit as ff
     acf = ff.autocorrelation(ff.normalised_errors(cached), max(lags))
     dt = ff.frame_interval_s(cached)
+    mask = np.array([c in offset_on for c in COMPONENTS], dtype=float)
+    suffix = "" if len(set(offset_on)) == 6 else " on " + ",".join(c for c in COMPONENTS if c in offset_on)
     models = []
     for txy, tz, r in scales:
         models.append(ff.grid_model(txy, tz, r))
         for lag in lags:
             share, rho = ff.fit_offset_process(acf[:lag])
-            models.append(ff.correlated_model(share, rho, dt, txy, tz, r, lag))
+            for f in share_factors:
+                model = ff.correlated_model(share * mask * f, rho, dt, txy, tz, r, lag)
+                models.append(model.replace(label=model.label + ("" if f == 1 else f" x{f:g}") + suffix))
     return models
 
 
@@ -46,6 +59,17 @@ def _scale(text: str) -> tuple[float, float, float]:
     if len(values) != 3 or not all(math.isfinite(v) and 0 < v <= 1e8 for v in values):
         raise argparse.ArgumentTypeError(f"a scale is three numbers in (0, 1e8], 'TXY TZ R', got {text!r}")
     return values
+
+
+def _share_factor(text: str) -> float:
+    """A factor in (0, 1] on the fitted offset share."""
+    try:
+        f = float(text)
+    except ValueError:
+        f = float("nan")
+    if not 0 < f <= 1:
+        raise argparse.ArgumentTypeError(f"a share factor lies in (0, 1], got {text!r}")
+    return f
 
 
 def _lag(text: str) -> int:
@@ -66,6 +90,8 @@ def main(argv=None) -> int:
     parser.add_argument("--held-out-blocks", action="store_true")
     parser.add_argument("--scale", action="append", type=_scale, metavar="'TXY TZ R'")
     parser.add_argument("--lags", type=_lag, nargs="+", default=[50, 100])
+    parser.add_argument("--share-factor", type=_share_factor, nargs="+", default=[1.0])
+    parser.add_argument("--offset-on", nargs="+", choices=COMPONENTS, default=list(COMPONENTS))
     parser.add_argument("--jobs", type=int, default=2)
     add_threads_argument(parser)
     args = parse_args_setting_threads(parser, argv)
@@ -83,7 +109,8 @@ def main(argv=None) -> int:
         cached = ff.cache_network_outputs(net, Path(args.data), seqs, progress=True)
         if args.held_out_blocks:
             cached += ff.cache_held_out_blocks(net, ff.held_out_blocks(ckpt.get("calibration_holdout")), progress=True)
-        models = models_at(cached, args.scale or [(10.0, 100.0, 1000.0)], args.lags)
+        models = models_at(cached, args.scale or [(10.0, 100.0, 1000.0)], args.lags, args.share_factor,
+                           args.offset_on)
         rows = ff.ranked_scores(cached, models, progress=True, jobs=args.jobs)
     except HybridVioError as err:
         print(f"correlated_scales: {err}", file=sys.stderr)

@@ -80,3 +80,26 @@ def test_correlated_scales_pairs_each_inflated_model_with_offset_models_of_the_s
         np.testing.assert_allclose(model.correlated_share, share)
         np.testing.assert_allclose(model.rho, rho)
         assert model.rho_dt_s == pytest.approx(0.1)
+
+
+def test_correlated_scales_share_factor_and_offset_components_move_variance_to_the_white_part(monkeypatch):
+    """--share-factor F scales the fitted share, --offset-on keeps it on the named components (0 elsewhere, so
+    their whole variance is white): the white variance (1 - share) var scale grows by what the offset loses."""
+    import hybrid_vio.fusion_fit as ff
+    from correlated_scales import models_at
+    z = np.random.default_rng(4).normal(size=(600, 6)).cumsum(axis=0) * 0.05
+    monkeypatch.setattr(ff, "normalised_errors", lambda cached: [z])
+    cached = [SimpleNamespace(seq=SimpleNamespace(cam_t_s=np.arange(0, 60, 0.1)))]
+    models = models_at(cached, [(10.0, 100.0, 1000.0)], [50], [1.0, 0.25], ["t_z", "r_x"])
+    assert [m.name for m in models] == ["grid txy10 tz100 r1000", "correlated L50 txy10 tz100 r1000 on t_z,r_x",
+                                        "correlated L50 txy10 tz100 r1000 x0.25 on t_z,r_x"]
+    share, rho = ff.fit_offset_process(ff.autocorrelation([z], 50))
+    assert share[2] > 0.1 and share[3] > 0.1  # the random walks' offsets are large: the factor is visible
+    expected = np.array([0, 0, share[2], share[3], 0, 0])
+    np.testing.assert_allclose(models[1].correlated_share, expected)
+    np.testing.assert_allclose(models[2].correlated_share, 0.25 * expected)
+    np.testing.assert_allclose(models[2].rho, rho)  # the correlation stays the fit's
+    var = np.full(6, 0.01)
+    white = np.diag(models[2].relative_pose(0.1, np.zeros(6), var).cov)  # tangent [rot, trans]
+    pose6_white = np.concatenate([white[3:], white[:3]])
+    np.testing.assert_allclose(pose6_white, var * np.array(models[2].scale) * (1 - np.maximum(0.25 * expected, 1e-4)))
