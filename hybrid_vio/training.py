@@ -461,17 +461,10 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     checkpoints/last.pt written there (smoke runs; --resume continues). stop_after_steps: stop there without
     writing anything (tests of resume: a crash).
     """
-    from network.loss import vio_loss
-
     config_path, data, out = Path(config_path), Path(data), Path(out)
     val_data = data if val_data is None else Path(val_data)
     cfg = load_config(config_path, TrainConfig)
-    for folder, flag in ((data, "--data"), (val_data, "--val-data")):
-        if not folder.is_dir():
-            raise HybridVioError(f"{flag}: no such folder", path=folder)
-    _refuse_training_seqs(cfg, "val_seqs", config_path, data, val_data)
-    if max_steps is not None and max_steps < 1:
-        raise HybridVioError(f"--max-steps must be >= 1, got {max_steps}")
+    _check_arguments(cfg, config_path, data, val_data, max_steps)
     model_cfg, model_cfg_path = resolve_model_config(config_path, cfg)
     dist, device = init_distributed(device)
     if not dist.main:  # the other processes of a data-parallel run would repeat the main one's messages
@@ -493,28 +486,9 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
 
     model, optimizer, dtype, scaler = _model_and_optimizer(cfg, model_cfg, device)
     timing = _imu_timing(config_path, cfg)
-    cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
-    train_set = load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache, cache_dir=cache_dir)
-    calibration_holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
-    dataset = WindowDataset([a for _, a in train_set], model_cfg.seq_len, cfg.window_stride, cfg.seed,
-                            augmentations(cfg), BlockHoldout(cfg.variance_holdout_share, cfg.holdout_block_frames),
-                            calibration_holdout)
-    holdout_groups = _holdout_groups(train_set, calibration_holdout)
-    if (cfg.variance_holdout_share > 0 and not any(dataset.variance_only)) or \
-            (cfg.calibration_holdout_share > 0 and not holdout_groups):
-        raise HybridVioError(f"no held-out window: blocks of {cfg.holdout_block_frames} frames hold no window of "
-                             f"{model_cfg.seq_len} pairs, or no training sequence is long enough",
-                             path=config_path, key="holdout_block_frames")
-    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
-                             cache_dir=cache_dir) if dist.main else []
-    if cfg.fit_fusion and not cfg.fit_fusion_on_blocks and dist.main:  # before the epochs, not after them
-        _check_fusion_fit_possible(val_set, config_path)
-    steps_per_epoch = len(epoch_batches(len(dataset), cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
-    if steps_per_epoch == 0:
-        raise HybridVioError(f"{len(dataset)} training windows are fewer than one batch of {cfg.batch_size}")
-    total_steps = steps_per_epoch * cfg.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
+    train_set, dataset, holdout_groups, val_set = _training_data(cfg, model_cfg, config_path, data, val_data, out,
+                                                                 timing, dist)
+    scheduler, total_steps = _scheduler(optimizer, cfg, len(dataset))
 
     fingerprint = run_fingerprint(train_set, val_set)
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": float("inf"), "best_kind": None,
@@ -530,10 +504,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     elif dist.main:
         _write_run_config(out, cfg, model_cfg, model_cfg_path)
 
-    ddp_model = model
-    if dist.world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-        ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    ddp_model = _data_parallel(model, dist, device)
     sampler = ChunkSampler(dist.rank, dist.world, cfg.micro_batches)
     loader = make_loader(dataset, sampler, cfg.num_workers, pin_memory=device.type == "cuda")
     start_time = time.time() - state["elapsed_s"]  # a resumed run's clock goes on from its last checkpoint
@@ -547,27 +518,14 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
     for epoch in range(state["epoch"], cfg.epochs):
         model.train()
         batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch, cfg.max_steps_per_epoch)
-        sums = {k: 0.0 for k in ("total", "frame", "seq", "nll")}
-        done_in_epoch = 0
-        if state["step_in_epoch"] and state.get("epoch_sums"):  # resumed mid-epoch: the epoch's loss so far
-            sums, done_in_epoch = dict(state["epoch_sums"]), int(state["epoch_done"])
+        sums, done_in_epoch = _epoch_sums_so_far(state)
         sampler.set_epoch(epoch, batches, state["step_in_epoch"])
         chunks = iter(loader)
         try:
             for step in range(state["step_in_epoch"], len(batches)):
                 micro = [next_batch(chunks) for _ in range(cfg.micro_batches)]
-                optimizer.zero_grad(set_to_none=True)
-                terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler,
-                                              variance_holdout=cfg.variance_holdout_share > 0)
-                terms = _mean_over_processes(terms, dist)
-                scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
-                # the norm of the all-reduced gradient: every rank takes the same decision on it
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm or math.inf)
-                finite = bool(torch.isfinite(grad_norm))
-                if finite or scaler.is_enabled():
-                    scaler.step(optimizer)  # (an active scaler skips a non-finite step itself and lowers its scale)
-                scaler.update()
-                scheduler.step()
+                terms, finite = _optimizer_step(ddp_model, micro, optimizer, scheduler, scaler, dtype, device,
+                                                cfg, model_cfg, dist)
                 # steps in a row with a non-finite gradient, across epochs and resumes
                 state["nonfinite_steps"] = _check_divergence(state["nonfinite_steps"], finite, epoch, step, state,
                                                              last_path)
@@ -577,13 +535,7 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
                     done_in_epoch += 1
                 state.update(epoch=epoch, step_in_epoch=step + 1, global_step=state["global_step"] + 1,
                              epoch_sums=dict(sums), epoch_done=done_in_epoch)
-                if progress is not None:
-                    rate = progress.format_dict.get("rate") or 0.0
-                    # refresh=False: the bar shows it at its next refresh; a refresh per step would write a log
-                    # line per step off a terminal
-                    progress.set_postfix(epoch=epoch, loss=f"{float(terms['total']):.4f}",
-                                         samples_s=f"{rate * cfg.batch_size:.1f}", refresh=False)
-                    progress.update(1)
+                _show_step(progress, epoch, float(terms["total"]), cfg.batch_size)
                 at_max = max_steps is not None and state["global_step"] >= max_steps
                 if dist.main and (at_max or state["global_step"] % cfg.checkpoint_every_steps == 0):
                     save_last()
@@ -610,18 +562,112 @@ def train(config_path: str | Path, data: str | Path, out: str | Path, resume: bo
         _calibrate_best(ckpt_dir / "best.pt", calibration_set + holdout_groups, device, cfg.variance_scale_level)
         _record_validation(ckpt_dir / "best.pt", val_data, cfg, data)
         if cfg.fit_fusion:
-            from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
-            # in as many processes as training had threads: the cores are free now
-            _, table = fit_checkpoint(ckpt_dir / "best.pt", val_data, progress=show_progress,
-                                      grid=GRIDS[cfg.fusion_grid], jobs=torch.get_num_threads(),
-                                      blocks=cfg.fit_fusion_on_blocks, train_data=data,
-                                      imu_timing=_imu_timing_file(config_path, cfg))
-            logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n"
-                                             + format_table(table))
+            _fit_fusion_of_best(ckpt_dir / "best.pt", cfg, config_path, data, val_data, show_progress)
     _finish_distributed(dist)
     if not dist.main:  # the main process reports the run
         return {}
     return row or (state["history"][-1] if state["history"] else {})  # resumed after the last epoch: its row
+
+
+def _data_parallel(model, dist: Dist, device: torch.device):
+    """The model as the training steps call it: wrapped for data-parallel gradients in a run of several
+    processes, itself otherwise."""
+    if dist.world == 1:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def _epoch_sums_so_far(state: dict) -> tuple[dict, int]:
+    """The epoch's summed loss terms and its number of finite steps: zero, or a resumed epoch's so far."""
+    if state["step_in_epoch"] and state.get("epoch_sums"):
+        return dict(state["epoch_sums"]), int(state["epoch_done"])
+    return {k: 0.0 for k in ("total", "frame", "seq", "nll")}, 0
+
+
+def _check_arguments(cfg: TrainConfig, config_path: Path, data: Path, val_data: Path, max_steps: int | None
+                     ) -> None:
+    for folder, flag in ((data, "--data"), (val_data, "--val-data")):
+        if not folder.is_dir():
+            raise HybridVioError(f"{flag}: no such folder", path=folder)
+    _refuse_training_seqs(cfg, "val_seqs", config_path, data, val_data)
+    if max_steps is not None and max_steps < 1:
+        raise HybridVioError(f"--max-steps must be >= 1, got {max_steps}")
+
+
+def _training_data(cfg: TrainConfig, model_cfg, config_path: Path, data: Path, val_data: Path, out: Path, timing,
+                   dist: Dist) -> tuple[list, WindowDataset, list, list]:
+    """The loaded training sequences, their windows, the held-out blocks' calibration groups and the loaded
+    validation sequences (main process only: the others do not validate)."""
+    cache_dir = Path(cfg.image_cache_dir) if cfg.image_cache_dir else out / "image_cache"
+    train_set = load_sequences(data, cfg.train_seqs, model_cfg, timing, cache=cfg.image_cache, cache_dir=cache_dir)
+    calibration_holdout = BlockHoldout(cfg.calibration_holdout_share, cfg.holdout_block_frames)
+    dataset = WindowDataset([a for _, a in train_set], model_cfg.seq_len, cfg.window_stride, cfg.seed,
+                            augmentations(cfg), BlockHoldout(cfg.variance_holdout_share, cfg.holdout_block_frames),
+                            calibration_holdout)
+    holdout_groups = _holdout_groups(train_set, calibration_holdout)
+    if (cfg.variance_holdout_share > 0 and not any(dataset.variance_only)) or \
+            (cfg.calibration_holdout_share > 0 and not holdout_groups):
+        raise HybridVioError(f"no held-out window: blocks of {cfg.holdout_block_frames} frames hold no window of "
+                             f"{model_cfg.seq_len} pairs, or no training sequence is long enough",
+                             path=config_path, key="holdout_block_frames")
+    val_set = load_sequences(val_data, cfg.val_seqs, model_cfg, timing, cache=cfg.image_cache,
+                             cache_dir=cache_dir) if dist.main else []
+    if cfg.fit_fusion and not cfg.fit_fusion_on_blocks and dist.main:  # before the epochs, not after them
+        _check_fusion_fit_possible(val_set, config_path)
+    return train_set, dataset, holdout_groups, val_set
+
+
+def _scheduler(optimizer, cfg: TrainConfig, n_windows: int):
+    """The learning-rate schedule over the whole run, and the run's number of optimizer steps."""
+    steps_per_epoch = len(epoch_batches(n_windows, cfg.batch_size, cfg.seed, 0, cfg.max_steps_per_epoch))
+    if steps_per_epoch == 0:
+        raise HybridVioError(f"{n_windows} training windows are fewer than one batch of {cfg.batch_size}")
+    total_steps = steps_per_epoch * cfg.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, total_steps, cfg.warmup_steps, cfg.lr_final_ratio))
+    return scheduler, total_steps
+
+
+def _optimizer_step(ddp_model, micro: list, optimizer, scheduler, scaler, dtype, device, cfg: TrainConfig,
+                    model_cfg, dist: Dist) -> tuple[dict, bool]:
+    """One optimizer step over the micro-batches of a batch: the loss terms (averaged over processes) and whether
+    the gradient was finite (a non-finite one is not applied)."""
+    from network.loss import vio_loss
+    optimizer.zero_grad(set_to_none=True)
+    terms = _accumulate_gradients(ddp_model, micro, device, vio_loss, model_cfg.loss, dtype, scaler,
+                                  variance_holdout=cfg.variance_holdout_share > 0)
+    terms = _mean_over_processes(terms, dist)
+    scaler.unscale_(optimizer)  # (inactive scaler: nothing to undo)
+    # the norm of the all-reduced gradient: every rank takes the same decision on it
+    # (a DistributedDataParallel's parameters are its module's)
+    grad_norm = torch.nn.utils.clip_grad_norm_(ddp_model.parameters(), cfg.grad_clip_norm or math.inf)
+    finite = bool(torch.isfinite(grad_norm))
+    if finite or scaler.is_enabled():
+        scaler.step(optimizer)  # (an active scaler skips a non-finite step itself and lowers its scale)
+    scaler.update()
+    scheduler.step()
+    return terms, finite
+
+
+def _show_step(progress, epoch: int, loss: float, batch_size: int) -> None:
+    if progress is None:
+        return
+    rate = progress.format_dict.get("rate") or 0.0
+    # refresh=False: the bar shows it at its next refresh; a refresh per step would write a log line per step off
+    # a terminal
+    progress.set_postfix(epoch=epoch, loss=f"{loss:.4f}", samples_s=f"{rate * batch_size:.1f}", refresh=False)
+    progress.update(1)
+
+
+def _fit_fusion_of_best(best: Path, cfg: TrainConfig, config_path: Path, data: Path, val_data: Path,
+                        show_progress: bool) -> None:
+    from hybrid_vio.fusion_fit import GRIDS, fit_checkpoint, format_table
+    # in as many processes as training had threads: the cores are free now
+    _, table = fit_checkpoint(best, val_data, progress=show_progress, grid=GRIDS[cfg.fusion_grid],
+                              jobs=torch.get_num_threads(), blocks=cfg.fit_fusion_on_blocks, train_data=data,
+                              imu_timing=_imu_timing_file(config_path, cfg))
+    logging.getLogger(__name__).info("fusion noise models on the validation sequences:\n" + format_table(table))
 
 
 def _check_fusion_fit_possible(val_set, config_path: Path) -> None:
