@@ -259,19 +259,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     estimates only (frames before the start filled as above).
     """
     from hybrid_vio.online import OnlineVio
-    if mode not in MODES:
-        raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
-    if source is None and model is not None and mode != "imu" and seq.images is None:
-        raise HybridVioError(f"sequence {seq.name} has no images (no image_0/ or image_2/ folder); mode {mode} needs "
-                             "them")
-    if mode != "imu" and source is None and model is None:
-        raise HybridVioError(f"mode {mode} needs a network checkpoint")
-    if mode != "network" and seq.imu is None:
-        raise HybridVioError(f"mode {mode} needs IMU data, and sequence {seq.name} has none")
-    init = init or ("gt" if seq.gt is not None else "auto")
-    if init == "gt" and seq.gt is None:
-        raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
-                             "or auto)")
+    init = _checked_request(seq, mode, model, source, init)
     if mode != "network":
         graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if source is None and model is not None and mode != "imu":
@@ -330,7 +318,36 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         bar.close()
     if hasattr(source, "report"):
         source.report()
-    duration = float(t[-1] - t[0])
+    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, vio, first)
+    has_source = source is not None
+    return RunResult(seq.name, mode, trajectory, smoothed, covs,
+                     net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
+
+
+def _checked_request(seq: Sequence, mode: str, model, source, init):
+    """The start `run_sequence` is to use (its default where init is None), after checking that the sequence has
+    what the mode and the start need."""
+    if mode not in MODES:
+        raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
+    if source is None and model is not None and mode != "imu" and seq.images is None:
+        raise HybridVioError(f"sequence {seq.name} has no images (no image_0/ or image_2/ folder); mode {mode} needs "
+                             "them")
+    if mode != "imu" and source is None and model is None:
+        raise HybridVioError(f"mode {mode} needs a network checkpoint")
+    if mode != "network" and seq.imu is None:
+        raise HybridVioError(f"mode {mode} needs IMU data, and sequence {seq.name} has none")
+    init = init or ("gt" if seq.gt is not None else "auto")
+    if init == "gt" and seq.gt is None:
+        raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
+                             "or auto)")
+    return init
+
+
+def _run_stats(t: np.ndarray, wall: float, net_pose6: np.ndarray, source, init, vio, first: int
+               ) -> tuple[dict, np.ndarray | None]:
+    """A run's stats (summary.json's "stats") and the graph's gate log (rows: frame i, frame j, statistic,
+    accepted; frames of the sequence), None without a graph."""
+    n, duration = len(t), float(t[-1] - t[0])
     stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
              "real_time_factor": duration / wall if wall > 0 else float("inf"),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
@@ -346,9 +363,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                      **_latency_stats(s.latency_s))
         gate_log = np.array(s.gate_log, dtype=float).reshape(-1, 4)
         gate_log[:, :2] += first  # the graph counts frames from its first state
-    has_source = source is not None
-    return RunResult(seq.name, mode, trajectory, smoothed, covs,
-                     net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
+    return stats, gate_log
 
 
 def _latency_stats(latency_s) -> dict:
