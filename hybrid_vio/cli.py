@@ -46,10 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     from hybrid_vio.threads import early_threads_from_argv, set_threads
     early_threads_from_argv(sys.argv[1:] if argv is None else list(argv))  # before the commands import numpy
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "func", None) is None:
-        parser.print_help()
-        return 0
+    args, unknown = parser.parse_known_args(argv)
+    if getattr(args, "func", None) is None:  # no command: a usage error, as argparse's own
+        parser.print_help(sys.stderr)
+        return EXIT_BAD_INPUT
+    if unknown:  # named by the command they were given to, as its other usage errors are
+        _command_parser(parser, args.command).error(f"unrecognized arguments: {' '.join(unknown)}")
     setup_cli_logging()
 
     def command() -> int:
@@ -57,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
             set_threads(args.threads, torch=args.threads_torch)
         return int(args.func(args) or 0)
     return exit_code(f"hybrid-vio {args.command}", command)
+
+
+def _command_parser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return subparsers.choices[command]
 
 
 def positive_int(text: str) -> int:

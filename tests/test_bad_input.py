@@ -674,10 +674,17 @@ def cli(capsys, *argv):
     ("run", ["--threads", "abc"], "argument --threads: invalid int value: 'abc'"),
     ("evaluate", ["--gt", "a", "--est", "b", "--max-time-diff", "-1"], "must be a finite number >= 0, got -1"),
     ("evaluate", ["--gt", "a", "--est", "b", "--format", "bogus"], "argument --format: invalid choice"),
+    ("evaluate", ["--gt", "a", "--est", "b", "--bogus"], "unrecognized arguments: --bogus"),  # the command's own
+    ("run", ["--data", "d", "--out", "o", "extra"], "unrecognized arguments: extra"),
 ])
 def test_usage_errors_are_one_line_too(capsys, command, argv, says):
     rc, _, err = cli(capsys, command, *argv)
     assert_one_line_error(rc, err, says, f"(see hybrid-vio {command} --help)", command=command)
+
+
+def test_no_command_is_a_usage_error(capsys):
+    rc, out, err = cli(capsys)
+    assert rc == 2 and out == "" and "usage: hybrid-vio" in err
 
 
 def test_a_data_folder_that_is_not_there_is_named_as_such(tmp_path, capsys):

@@ -730,6 +730,28 @@ def test_extrinsic_option_forms(tmp_path):
     np.testing.assert_allclose(rosbag.parse_T_cam_imu(str(euroc))[0], T, rtol=0, atol=1e-15)
     with pytest.raises(HybridVioError, match="16 numbers"):
         rosbag.parse_T_cam_imu("1 2 3")
+
+
+def test_the_command_takes_the_extrinsic_as_16_arguments_or_one(tmp_path, monkeypatch):
+    """`convert-bag --T-cam-imu` as --intrinsics takes its numbers: separate, or quoted in one argument."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.3, -0.1, 0.2]))[0]
+    T[:3, 3] = [0.1, 0.2, -0.3]
+    given = []
+
+    def convert_bag(bag, out, topics, options):  # stops there: the options are what is tested
+        given.append(options)
+        raise HybridVioError("converted")
+    monkeypatch.setattr(rosbag, "convert_bag", convert_bag)
+    base = ["convert-bag", str(tmp_path / "x.bag"), "--image-topic", "/a", "--imu-topic", "/b", "--out",
+            str(tmp_path / "out"), "--no-progress", "--T-cam-imu"]
+    numbers = [repr(v) for v in T.ravel().tolist()]
+    assert main(base + numbers) == 2
+    assert main(base + [" ".join(numbers)]) == 2
+    assert main(base + [",".join(numbers[:8]), ",".join(numbers[8:])]) == 2
+    assert len(given) == 3
+    for options in given:
+        np.testing.assert_array_equal(options.T_cam_imu, T)
     with pytest.raises(HybridVioError, match="not a rotation"):
         rosbag.parse_T_cam_imu(" ".join(["2"] * 12 + ["0", "0", "0", "1"]))
 
