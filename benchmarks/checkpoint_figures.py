@@ -134,7 +134,9 @@ def main(argv=None) -> int:
     parser.add_argument("--kitti", default=None, help="KITTI folder (poses/) to render KITTI motion 09/10 from")
     parser.add_argument("--write", action="store_true", help="write this run's figures into NAME.json")
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
+    add_threads_argument(parser)
+    args = parse_args_setting_threads(parser, argv)
     if args.data:
         data = Path(args.data)
     elif args.name == "ema_vio_synthetic":

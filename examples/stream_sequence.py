@@ -70,7 +70,7 @@ def online_trajectory(seq, history):
 
 def main(argv=None) -> int:
     from hybrid_vio.checkpoint import load_network
-    from hybrid_vio.cli import positive_int
+    from hybrid_vio.cli import non_negative_float, positive_int
     from hybrid_vio.datasets import load_sequence
     from hybrid_vio.pipeline import default_graph_config
     from hybrid_vio.resources import user_checkpoint, user_config
@@ -82,9 +82,12 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default=None, type=user_checkpoint, help="network checkpoint (none: IMU only)")
     p.add_argument("--graph-config", default=None, type=user_config,
                    help="estimator YAML (default: the one that fits the sequence's IMU, as `run` picks it)")
-    p.add_argument("--init", default="auto", choices=("auto", "static", "moving"))
-    p.add_argument("--latency-s", type=float, default=0.02, help="how long after its time an image arrives")
-    p.add_argument("--print-every", type=positive_int, default=50, help="print every N-th estimate (from the first)")
+    p.add_argument("--init", default="auto", choices=("auto", "static", "moving"),
+                   help="how the stream starts without ground truth (default auto)")
+    p.add_argument("--latency-s", type=non_negative_float, default=0.02,
+                   help="how long after its time an image arrives (default 0.02 s)")
+    p.add_argument("--print-every", type=positive_int, default=50,
+                   help="print every N-th estimate (from the first; default 50)")
     p.add_argument("--provisional", action="store_true",
                    help="estimates from a provisional graph while a moving start waits for its window")
     add_threads_argument(p)

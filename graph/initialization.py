@@ -64,6 +64,8 @@ class StartState:
 def block_means(t_s: np.ndarray, values: np.ndarray, block_s: float) -> np.ndarray:
     """Means (B, 3) of values (M, 3) over consecutive blocks of block_s seconds from t_s[0]; blocks holding fewer
     than 3/4 of the typical count (the ends, gaps) are left out."""
+    if not len(t_s):
+        return np.zeros((0, values.shape[1]))
     idx = np.floor((np.asarray(t_s, float) - t_s[0]) / block_s + 1e-9).astype(int)
     counts = np.bincount(idx)
     sums = np.stack([np.bincount(idx, weights=values[:, i]) for i in range(values.shape[1])], axis=1)
@@ -81,7 +83,7 @@ def stillness(t_s: np.ndarray, accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray, c
     gyr = block_means(t_s, np.asarray(gyro_rad_s, float).reshape(-1, 3), config.static_block_s)
     a = float(np.linalg.norm(acc.std(axis=0))) if len(acc) >= 3 else np.inf
     g = float(np.linalg.norm(gyr.std(axis=0))) if len(gyr) >= 3 else np.inf
-    f = float(np.linalg.norm(accel_m_s2.mean(axis=0)))
+    f = float(np.linalg.norm(accel_m_s2.mean(axis=0))) if len(accel_m_s2) else np.nan
     still = a < config.static_accel_spread_m_s2 and g < config.static_gyro_spread_rad_s \
         and abs(f - gravity_m_s2) <= config.static_gravity_tolerance * gravity_m_s2
     return Stillness(a, g, f, float(t_s[-1] - t_s[0]) if len(t_s) else 0.0, bool(still))

@@ -54,7 +54,8 @@ def load_yaml_mapping(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise HybridVioError("file not found", path=path)
-    text = path.read_text()
+    from hybrid_vio.io_utils import text_lines
+    text = "".join(text_lines(path))
     if text.startswith("%YAML:"):  # OpenCV/EuRoC files: PyYAML only knows '%YAML 1.x'
         text = text.split("\n", 1)[1] if "\n" in text else ""
     try:
@@ -83,14 +84,23 @@ def from_dict(data: dict, cls: type[T], *, source: str = "<config>", prefix: str
         raise HybridVioError(f"expected a mapping for {cls.__name__}, got {type(data).__name__}",
                              path=source, key=prefix.rstrip(".") or None)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)  # YAML keys need not be strings (1:, ~:)
     if unknown:
         raise HybridVioError(f"unknown key; allowed keys: {', '.join(sorted(fields))}",
                              path=source, key=prefix + str(unknown[0]))
+    missing = [name for name, f in fields.items() if name not in data
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise HybridVioError("missing key (it has no default)", path=source, key=prefix + missing[0])
     hints = typing.get_type_hints(cls)
     kwargs = {name: _convert(value, hints[name], source, prefix + name) for name, value in data.items()}
     try:
         return cls(**kwargs)
+    except HybridVioError as err:  # a check of the class itself: add the file and key it does not know
+        if err.path is not None:
+            raise
+        raise HybridVioError(err.what, path=source, line=err.line, frame=err.frame,
+                             key=err.key or prefix.rstrip(".") or None) from None
     except ValueError as err:
         raise HybridVioError(str(err), path=source, key=prefix.rstrip(".") or None) from None
     except TypeError as err:  # a required field is missing
@@ -128,8 +138,9 @@ def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise HybridVioError(f"expected a number, got {value!r}", path=source, key=key)
-        if not math.isfinite(value):  # YAML's .nan / .inf: no setting of the project means either
-            raise HybridVioError(f"expected a finite number, got {value!r}", path=source, key=key)
+        if not _finite(value):  # YAML's .nan / .inf: no setting of the project means either
+            shown = repr(value) if len(repr(value)) <= 40 else f"a number of {len(str(abs(value)))} digits"
+            raise HybridVioError(f"expected a finite number, got {shown}", path=source, key=key)
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -144,6 +155,13 @@ def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
             raise HybridVioError(f"expected a string, got {value!r}", path=source, key=key)
         return value
     raise HybridVioError(f"config field type {hint!r} is not supported by the loader", path=source, key=key)
+
+
+def _finite(value: int | float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # a whole number past float's range
+        return False
 
 
 def to_dict(config: Any) -> dict:

@@ -15,7 +15,7 @@ import numpy as np
 
 from hybrid_vio.conventions import make_transform, matrix_to_quat_xyzw, quat_wxyz_to_xyzw, quat_xyzw_to_matrix
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.io_utils import atomic_write
+from hybrid_vio.io_utils import atomic_write, text_lines
 from hybrid_vio.trajectory import Trajectory, check_rotations, check_timestamps
 
 FORMATS = ("kitti", "tum", "euroc")
@@ -35,7 +35,7 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
         raise HybridVioError("file not found", path=path)
     lo, hi = (columns, columns) if isinstance(columns, int) else columns
     rows, lines = [], []
-    for number, text in enumerate(_text_lines(path), start=1):
+    for number, text in enumerate(text_lines(path), start=1):
         text = text.strip()
         if not text or text.startswith(comment):
             continue
@@ -56,21 +56,6 @@ def read_table(path: str | Path, columns: int | tuple[int, int], delimiter: str 
     if not rows:
         raise HybridVioError("file holds no data lines", path=path)
     return np.array(rows), np.array(lines)
-
-
-def _text_lines(path: Path) -> list[str]:
-    """The lines of a UTF-8 text file (any line ends: \\n, \\r\\n, \\r); a byte that is not UTF-8 is a HybridVioError
-    naming its line."""
-    import io
-    data = path.read_bytes()
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        line = len(io.StringIO(data[:err.start].decode("utf-8"), newline=None).readlines()) or 1
-        if data[:err.start].endswith((b"\n", b"\r")):
-            line += 1
-        raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=line) from None
-    return io.StringIO(text, newline=None).readlines()
 
 
 def _number(text: str) -> float:

@@ -226,14 +226,15 @@ def format_compare_table(report: dict) -> str:
              f"{'fused ATE m':>13}{'fused HPE m':>13}{'network step%':>15}{'fused step%':>13}{'cov in 95%':>12}" \
              f"{'(95% interval)':>16}"
     lines = [header, "-" * len(header)]
+
+    def drift(row):  # r_rel to 3 decimals: a fused run's is 0.06-0.3 deg/100 m
+        return "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14, 3) for m in MODES)
     for name, row in report["per_seq"].items():
-        lines.append(f"{name:<{w}}" + "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14)
-                                             for m in MODES)
+        lines.append(f"{name:<{w}}" + drift(row)
                      + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
                      + _fmt(row["network"].get("step_error_pct"), 15) + _fmt(row["fused"].get("step_error_pct"), 13)
                      + _fmt_share(row.get("network_covariance") or {}))
-    lines.append(f"{'avg':<{w}}" + "".join(_fmt(report[m]["t_rel_pct"], 15) + _fmt(report[m]["r_rel_deg_per_100m"], 14)
-                                         for m in MODES)
+    lines.append(f"{'avg':<{w}}" + drift(report)
                  + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13)
                  + _fmt(report["network"].get("step_error_pct"), 15) + _fmt(report["fused"].get("step_error_pct"), 13))
     lines.append("t_rel in %, r_rel in deg/100 m (KITTI devkit, no alignment); avg = mean over sequences as in the "

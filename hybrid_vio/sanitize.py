@@ -24,6 +24,7 @@ import logging
 
 import numpy as np
 
+from hybrid_vio.errors import HybridVioError
 from hybrid_vio.sequence import ImuSamples
 
 log = logging.getLogger(__name__)
@@ -101,6 +102,19 @@ def imu_interval_coverage(imu_t_s: np.ndarray, cam_t_s: np.ndarray, sample_perio
     lo_c, hi_c = np.clip(lo, 0, len(too_long)), np.clip(hi, 0, len(too_long))
     valid[inside] = (count[hi_c] - count[lo_c])[inside] == 0
     return valid
+
+
+def check_imu_covers_images(imu_t_s: np.ndarray, cam_t_s: np.ndarray, covered: np.ndarray, path) -> None:
+    """A HybridVioError naming the IMU file `path` where its samples imu_t_s (M,) cover none of the image intervals
+    of cam_t_s (N,) (`covered` (N-1,), imu_interval_coverage's): every mode reads the IMU between the images, and a
+    stream in another clock or unit (seconds for ns) would otherwise run on nothing."""
+    if not len(covered) or covered.any():
+        return
+    if not len(imu_t_s):
+        raise HybridVioError("the IMU holds no usable sample", path=path)
+    raise HybridVioError(f"the IMU covers none of the {len(covered)} image intervals: its samples span "
+                         f"{imu_t_s[0]:.3f} to {imu_t_s[-1]:.3f} s, the images {cam_t_s[0]:.3f} to {cam_t_s[-1]:.3f} s "
+                         "(the same clock and unit?)", path=path)
 
 
 def linearly_filled_rows(rows: np.ndarray, rows_per_block: int) -> np.ndarray:

@@ -58,7 +58,7 @@ def parallel_processes() -> int:
 def default_threads() -> int:
     for value in (os.environ.get(THREADS_ENV), OMP_AT_START):
         value = (value or "").strip()
-        if value.isdigit() and int(value) >= 1:
+        if value.isascii() and value.isdigit() and int(value) >= 1:
             return int(value)
     return max(1, physical_cores() // parallel_processes())
 

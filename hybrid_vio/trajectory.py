@@ -19,15 +19,21 @@ ROTATION_TOLERANCE = 1e-4  # |R^T R - I|_max and |det R - 1|; KITTI files print 
 
 def check_rotations(R: np.ndarray, what: str = "pose", path=None, first_line: int | None = None) -> None:
     """Raise HybridVioError naming the first matrix of R (N, 3, 3) that is not a rotation."""
-    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
-    bad = np.flatnonzero((err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE) | ~np.isfinite(err))
+    err, det, bad = _rotation_errors(R)
+    bad = np.flatnonzero(bad)
     if bad.size:
         k = int(bad[0])
         line = None if first_line is None else first_line + k
         raise HybridVioError(
             f"{what} {k} is not a rotation (|R^T R - I| = {err[k]:.2g}, det = {det[k]:.4g})",
             path=path, line=line, frame=None if line is not None else k)
+
+
+def _rotation_errors(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """|R^T R - I| (max entry), det and whether each matrix of R (N, 3, 3) is not a rotation, (N,) each."""
+    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    return err, det, (err > ROTATION_TOLERANCE) | (np.abs(det - 1.0) > ROTATION_TOLERANCE) | ~np.isfinite(err)
 
 
 def check_transform(T, what: str = "transform", path=None) -> np.ndarray:
@@ -37,11 +43,16 @@ def check_transform(T, what: str = "transform", path=None) -> np.ndarray:
         T = np.asarray(T, dtype=float)
     except (TypeError, ValueError):
         raise HybridVioError(f"{what} must be a 4x4 matrix of numbers", path=path) from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise HybridVioError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}", path=path)
+    if T.shape != (4, 4):
+        raise HybridVioError(f"{what} must be a 4x4 matrix, got shape {T.shape}", path=path)
+    if not np.all(np.isfinite(T)):
+        raise HybridVioError(f"{what} has a value that is NaN or infinite", path=path)
     if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOLERANCE:
         raise HybridVioError(f"{what} must have the bottom row [0, 0, 0, 1], got {T[3].tolist()}", path=path)
-    check_rotations(T[None, :3, :3], f"{what} rotation", path=path)
+    err, det, bad = _rotation_errors(T[None, :3, :3])
+    if bad[0]:
+        raise HybridVioError(f"{what}'s rotation block is not a rotation (|R^T R - I| = {err[0]:.2g}, det = "
+                             f"{det[0]:.4g})", path=path)
     return T
 
 

@@ -141,6 +141,12 @@ def test_bad_evaluate_input_is_one_line_naming_the_file(tmp_path, capsys):
         one_line_error(capsys, "--gt", str(gt), "--est", str(far), "--format", "tum")
     assert "is a folder, not a file" in one_line_error(capsys, "--gt", str(gt), "--est", str(tmp_path),
                                                        "--format", "tum")
+    kitti = tmp_path / "gt_kitti.txt"
+    write_kitti_poses(kitti, np.tile(np.eye(4), (10, 1, 1)))
+    assert f"{gt}:1: expected 12 columns, found 8 (read as kitti; --format names the file's format: kitti, tum or " \
+        "euroc)" in one_line_error(capsys, "--gt", str(gt), "--est", str(kitti))  # the TUM file read as KITTI
+    assert "found 12 (read as tum; --est-format names" in one_line_error(
+        capsys, "--gt", str(gt), "--est", str(kitti), "--format", "tum", "--est-format", "tum")
     underscored = tmp_path / "underscored.tum"
     underscored.write_text("0 0 0 0 0 0 0 1\n1_0 1 0 0 0 0 0 1\n")
     assert f"{underscored}:2: not a number: '1_0'" in one_line_error(
@@ -153,6 +159,8 @@ def test_bad_evaluate_input_is_one_line_naming_the_file(tmp_path, capsys):
     (["--max-time-diff", "nan"], "argument --max-time-diff: must be a finite number >= 0, got nan"),
     (["--est-up", "0", "0", "0"], "--est-up must be a nonzero 3-vector, got [0.0, 0.0, 0.0]"),
     (["--gt-up", "nan", "0", "1"], "--gt-up must be a nonzero 3-vector, got [nan, 0.0, 1.0]"),
+    (["--gt-format", "kitti", "--gt-sensor", "sensor.yaml"], "--gt-sensor moves a ground truth of the body (IMU) "
+                                                             "frame into a sensor's frame; a KITTI pose file is"),
 ])
 def test_bad_evaluate_options_are_refused_before_any_file_is_read(tmp_path, capsys, monkeypatch, args, says):
     import hybrid_vio.commands.evaluate as command

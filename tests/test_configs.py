@@ -227,3 +227,50 @@ def test_negative_training_seed_is_refused(tmp_path):
         return
     epoch_batches(100, config.batch_size, config.seed, 0, 0)  # what training does with it first
     pytest.fail("a negative seed was accepted")
+
+
+# ---------------------------------------------------------------- the loader's own edges (review of 2026-12-24)
+@pytest.mark.parametrize("data, says", [
+    (b"1: 2\nframe_period_s: 0.1\n", "key '1': unknown key"),  # keys of mixed types: sorted as text
+    (b"~: 1\n", "key 'None': unknown key"),
+    (b"frame_period_s: 1" + b"0" * 400 + b"\n",
+     "key 'frame_period_s': expected a finite number, got a number of 401 digits"),
+    (b"source: caf\xe9\n", "timing.yaml:1: not a text file (a byte that is not UTF-8)"),
+    ("frame_period_s: 0.1\n".encode("utf-16"), "timing.yaml:1: not a text file"),
+])
+def test_odd_keys_numbers_and_bytes_are_one_line_errors(tmp_path, data, says):
+    from hybrid_vio.datasets.kitti import KittiImuTiming
+    path = tmp_path / "timing.yaml"
+    path.write_bytes(data)
+    with pytest.raises(HybridVioError) as err:
+        load_config(path, KittiImuTiming)
+    assert says in str(err.value) and str(path) in str(err.value)
+
+
+def test_a_byte_order_mark_is_read_past(tmp_path):
+    from hybrid_vio.datasets.kitti import KittiImuTiming
+    from hybrid_vio.formats import read_kitti_poses
+    path = tmp_path / "timing.yaml"
+    path.write_bytes("\ufeffframe_period_s: 0.1\n".encode())
+    assert load_config(path, KittiImuTiming).frame_period_s == 0.1
+    poses = tmp_path / "poses.txt"  # the table readers too (a Windows editor's UTF-8)
+    poses.write_bytes("\ufeff1 0 0 2 0 1 0 3 0 0 1 4\n".encode())
+    assert read_kitti_poses(poses)[0, :3, 3].tolist() == [2.0, 3.0, 4.0]
+
+
+def test_a_nested_check_and_a_missing_key_are_named_with_file_and_key(tmp_path):
+    """A HybridVioError of a nested class's own check (CameraIntrinsics) gets the file and the key from the loader;
+    a key without default that is not there is named as missing."""
+    from hybrid_vio.config import to_dict
+    from hybrid_vio.datasets.kitti import SequenceCalibFile, kitti_calibration
+    calib = kitti_calibration("05")
+    good = {"camera": to_dict(calib.camera), "T_cam_imu": calib.T_cam_imu.ravel().tolist()}
+    path = tmp_path / "calib.yaml"
+    bad = dict(good, camera=dict(good["camera"], fx=-1.0))
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(HybridVioError, match=r"calib.yaml, key 'camera': camera intrinsics must be finite with focal "
+                                             r"lengths > 0, got fx -1"):
+        load_config(path, SequenceCalibFile)
+    path.write_text(yaml.safe_dump({"T_cam_imu": good["T_cam_imu"]}))
+    with pytest.raises(HybridVioError, match=r"calib.yaml, key 'camera': missing key \(it has no default\)"):
+        load_config(path, SequenceCalibFile)

@@ -183,3 +183,89 @@ def test_intrinsics_with_coefficients_and_no_model_read_them_as_radial_tangentia
     assert CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.0,) * 4, "none").distortion == (0.0,) * 4
     as_array = CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, np.array([0.1, 0.01, 0.0, 0.0]))  # coefficients as numpy
     assert as_array == CameraIntrinsics(5.0, 5.0, 3.0, 2.0, 8, 6, (0.1, 0.01, 0.0, 0.0), "radtan")
+
+
+
+# ---------------------------------------------------------------- the input boundary (review of 2026-12-24)
+def _replace_in(path, old, new):
+    text = path.read_text()
+    assert old in text, (path, old)
+    path.write_text(text.replace(old, new, 1))
+
+
+def test_the_official_ground_truth_that_starts_after_cam0_leaves_the_first_images_out(euroc_clip_copy, euroc_clip_dir,
+                                                                                      clip, caplog):
+    """The clip's original EuRoC ground truth (200 Hz) starts at 1403715274.307 s, a second after cam0, as in an
+    official ASL download: the images before it are left out with a warning, the others load on that truth."""
+    from decimal import Decimal
+    rows = ["#timestamp,px,py,pz,qw,qx,qy,qz"]
+    for line in (euroc_clip_dir / "groundtruth_euroc_original_200hz_tum.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            t, x, y, z, qx, qy, qz, qw = line.split()
+            rows.append(f"{int(Decimal(t) * 10**9)},{x},{y},{z},{qw},{qx},{qy},{qz}")
+    gt_csv = euroc_clip_copy / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    gt_csv.write_text("\n".join(rows) + "\n")
+    with caplog.at_level("WARNING"):
+        seq = load_euroc(euroc_clip_copy)
+    first_gt_s = int(Decimal(rows[1].split(",")[0])) * 1e-9
+    kept = clip.cam_t_s >= first_gt_s
+    assert 0 < (~kept).sum() < len(kept)
+    np.testing.assert_array_equal(seq.cam_t_s, clip.cam_t_s[kept])
+    assert [p.name for p in seq.images.paths] == [p.name for p, k in zip(clip.images.paths, kept) if k]
+    assert f"{(~kept).sum()} of {len(kept)} images lie outside the ground truth's time span" in caplog.text
+    # both truths are of the same flight: camera positions within a few cm of the re-estimate's
+    assert np.abs(seq.gt.poses[:, :3, 3] - clip.gt.poses[kept, :3, 3]).max() < 0.1
+
+
+def test_ground_truth_that_covers_no_image_is_refused(euroc_clip_copy):
+    gt_csv = euroc_clip_copy / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    lines = gt_csv.read_text().splitlines()
+    gt_csv.write_text("\n".join(lines[:1] + [lines[1]]) + "\n")
+    with pytest.raises(HybridVioError, match="state_groundtruth_estimate0/data.csv: the ground truth holds 1 pose"):
+        load_euroc(euroc_clip_copy)
+    shifted = [lines[0]] + [str(int(r.split(",", 1)[0]) - 10**12) + "," + r.split(",", 1)[1] for r in lines[1:]]
+    gt_csv.write_text("\n".join(shifted) + "\n")
+    with pytest.raises(HybridVioError, match=r"data.csv: the ground truth \(1403714273.262 to .* s\) covers none of "
+                                             r"the images \(1403715273.262 to 1403715289.712 s\)"):
+        load_euroc(euroc_clip_copy)
+
+
+def test_an_imu_in_another_unit_or_clock_is_refused_naming_both_spans(euroc_clip_copy):
+    csv = euroc_clip_copy / "mav0" / "imu0" / "data.csv"
+    lines = csv.read_text().splitlines()
+    in_seconds = [lines[0]] + [f"{int(r.split(',', 1)[0]) // 10**9}," + r.split(",", 1)[1] for r in lines[1:]]
+    csv.write_text("\n".join(in_seconds) + "\n")
+    with pytest.raises(HybridVioError, match=r"imu0/data.csv: the IMU covers none of the 184 image intervals: its "
+                                             r"samples span 1.404 to 1.404 s, the images 1403715273.262"):
+        load_euroc(euroc_clip_copy)
+    csv.write_text("\n".join(lines[:2]) + "\n")
+    with pytest.raises(HybridVioError, match="imu0/data.csv: the IMU holds 1 usable sample"):
+        load_euroc(euroc_clip_copy)
+
+
+@pytest.mark.parametrize("sensor, old, new, message", [
+    ("imu0", "data: [1.0, 0.0, 0.0, 0.0,", "data: [.nan, 0.0, 0.0, 0.0,", "imu0/sensor.yaml: T_BS has a value that is NaN"),
+    ("imu0", "data: [1.0, 0.0, 0.0, 0.0,", "data: [2.0, 0.0, 0.0, 0.0,",
+     r"imu0/sensor.yaml: T_BS's rotation block is not a rotation"),
+    ("imu0", "rate_hz: 200", "rate_hz: .inf", "key 'rate_hz': rate_hz must be a finite number > 0, got inf"),
+    ("imu0", "gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: abc",
+     "imu0/sensor.yaml, key 'gyroscope_noise_density': expected a finite number >= 0, got 'abc'"),
+    ("imu0", "gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: -1",
+     "key 'gyroscope_noise_density': expected a finite number >= 0, got -1"),
+])
+def test_sensor_files_that_are_not_what_they_say_are_named(euroc_clip_copy, sensor, old, new, message):
+    _replace_in(euroc_clip_copy / "mav0" / sensor / "sensor.yaml", old, new)
+    with pytest.raises(HybridVioError, match=message):
+        load_euroc(euroc_clip_copy)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda b: b.replace(b"#timestamp", b"#t\xe9mestamp", 1), r"cam0/data.csv:1: not a text file"),
+    (lambda b: b.replace(b"\n1403715273312143104,", "\n\u00b2,".encode(), 1),
+     r"cam0/data.csv:3: timestamp is not a whole number of ns: '\u00b2'"),
+])
+def test_image_lists_with_bytes_or_digits_that_are_not_ascii_are_named(euroc_clip_copy, edit, message):
+    csv = euroc_clip_copy / "mav0" / "cam0" / "data.csv"
+    csv.write_bytes(edit(csv.read_bytes()))
+    with pytest.raises(HybridVioError, match=message):
+        load_euroc(euroc_clip_copy)

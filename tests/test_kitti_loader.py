@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+import yaml
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.conventions import make_transform, so3_exp
@@ -281,3 +282,46 @@ def test_imu_source_says_what_the_loader_takes_the_imu_for(tmp_path):
     for source in ("simulated", "real"):
         write_sequence_calib(tmp_path, "09", kitti_calibration("09"), KittiImuTiming(), source)
         assert imu_source(tmp_path, "09") == source
+
+
+# ---------------------------------------------------------------- the input boundary (review of 2026-12-24)
+def _sequence_with_mat(tmp_path, **variables):
+    cam_t, poses, imu_rows, calib, _ = small_sequence()
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib, imu_rows=imu_rows,
+                         imu_source="simulated")
+    scipy.io.savemat(tmp_path / "imu" / "00.mat", {"imu_data_interp": imu_rows, **variables})
+    return imu_rows
+
+
+@pytest.mark.parametrize("variables, message", [
+    ({"imu_data_interp": "hello"}, "imu_data_interp must be a real numeric array, got an array of dtype <U5"),
+    ({"imu_data_interp": np.ones((51, 6)) + 1j}, "got an array of dtype complex128"),
+    ({"imu_data_interp": {"a": np.ones((51, 6))}}, "imu_data_interp must be a real numeric array"),
+    ({"frame_valid": np.ones((1, 4), np.uint8)}, "frame_valid must have one entry per IMU row interval (5 for 51 rows "
+                                                 "of 10 per frame), has 4"),
+    ({"frame_valid": np.ones((1, 100), np.uint8)}, "has 100"),
+    ({"frame_valid": np.full((1, 5), np.nan)}, "frame_valid must hold 0 (gap) or 1 (measured) only"),
+    ({"frame_valid": "abcde"}, "frame_valid must be a real numeric array"),
+])
+def test_mat_variables_that_are_not_what_the_loader_reads_are_named(tmp_path, variables, message):
+    _sequence_with_mat(tmp_path, **variables)
+    with pytest.raises(HybridVioError) as err:
+        load_kitti_odometry(tmp_path, "00")
+    assert str(err.value).startswith(str(tmp_path / "imu" / "00.mat") + ": ") and message in str(err.value)
+
+
+def test_a_frame_valid_of_the_right_length_marks_its_gaps(tmp_path):
+    _sequence_with_mat(tmp_path, frame_valid=np.array([[1, 0, 1, 1, 1]], np.uint8))
+    np.testing.assert_array_equal(load_kitti_odometry(tmp_path, "00").imu_interval_valid, [1, 0, 1, 1, 1])
+
+
+def test_an_extrinsic_that_is_not_rigid_is_named_with_its_file(tmp_path):
+    cam_t, poses, _, calib, _ = small_sequence()
+    write_kitti_sequence(tmp_path, "00", cam_t_s=cam_t, poses_T_world_cam=poses, calib=calib)
+    path = tmp_path / "sequences" / "00" / "calib.yaml"
+    data = yaml.safe_load(path.read_text())
+    data["T_cam_imu"][0] = 2.0
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(HybridVioError, match=r"00/calib.yaml, key 'T_cam_imu': T_cam_imu's rotation block is not a "
+                                             r"rotation \(\|R\^T R - I\| = "):
+        load_kitti_odometry(tmp_path, "00")

@@ -384,3 +384,20 @@ def test_reader_units(tmp_path):
         (sync.path / "image_00" / "data" / f"{k:010d}.png").write_bytes(b"")
     assert [p.name for p in sync.image_paths(0)] == [f"{k:010d}.png" for k in (0, 1, 2, 10)]
     assert sync.has_camera(1) and not sync.has_camera(2)
+
+
+def test_timestamps_with_digits_or_bytes_that_are_not_ascii_text_are_named(tmp_path):
+    with pytest.raises(HybridVioError, match="not a timestamp of the form"):
+        parse_timestamp_ns("2011-09-30 12:40:42.\u00b2")  # isdigit() alone takes it, int() does not
+    path = tmp_path / "timestamps.txt"
+    path.write_bytes(b"2011-09-30 12:40:42.100000000\n2011-09-30 12:40:42.2\xe9\n")
+    with pytest.raises(HybridVioError, match=r"timestamps.txt:2: not a text file"):
+        read_timestamps(path)
+    path.write_bytes(b"2011-09-30 12:40:42.100000000\r\n2011-09-30 12:40:42.200000000\r\n")  # CRLF as before
+    assert np.diff(read_timestamps(path)).tolist() == [100_000_000]
+    calib = tmp_path / "calib_cam_to_cam.txt"
+    calib.write_bytes(b"calib_time: 09-Jan-2012 13:57:47\nS_00: 1.392e+03 5.12e+02\n")
+    assert read_calib_file(calib)["S_00"].tolist() == [1392.0, 512.0]
+    calib.write_bytes(b"calib_time: 09-Jan-2012 13:57:47\nS_00: 1.392e+03 5\xb5\n")
+    with pytest.raises(HybridVioError, match=r"calib_cam_to_cam.txt:2: not a text file"):
+        read_calib_file(calib)

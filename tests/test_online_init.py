@@ -216,6 +216,21 @@ def test_stillness_blocks_average_out_vibration():
     assert not stillness(t, acc + swing, gyr, cfg, G).still
 
 
+def test_a_still_start_over_a_window_without_imu_samples_says_so():
+    """IMU samples that all lie before the frames' window (an IMU stamped in another clock; the loaders refuse a
+    file like that, a live stream may still send one): no still start, a HybridVioError, not an IndexError."""
+    rng = np.random.default_rng(5)
+    t, acc, gyr = _still_imu(2.0, rng)
+    cfg = EstimatorConfig().init
+    empty = stillness(t[:0], acc[:0], gyr[:0], cfg, G)
+    assert not empty.still and empty.duration_s == 0.0
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static")
+    vio.push_imu(t, acc, gyr)
+    with pytest.raises(HybridVioError, match="not still"):
+        for tf in np.arange(100.0, 102.0, 0.1):
+            vio.push_frame(tf)
+
+
 # ---------------------------------------------------------------- real data
 @pytest.fixture(scope="module")
 def clip(euroc_clip_dir):

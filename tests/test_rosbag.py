@@ -569,13 +569,20 @@ def test_imu_out_of_order_and_repeated_stamps_are_sorted_and_reported(tmp_path, 
     assert float(rows[t.index(20_000_000)][6]) == 9.81 + 0.01 * 4
 
 
-def test_clip_to_gt(tmp_path, capsys):
+def test_clip_to_gt(tmp_path, capsys, caplog):
+    """Images outside the ground truth: written and left out by load_euroc with a warning (as the official EuRoC
+    ground truth, which starts about a second after cam0), or not written with --clip-to-gt."""
     bag = tiny_bag(tmp_path / "bag", gt_from=1)
     rc, out = _cli(tmp_path, bag, "--gt-topic", "/gt")
     assert rc == 0
-    assert "1 of 4 images lie outside the ground truth of '/gt', which load_euroc refuses" in capsys.readouterr().err
-    with pytest.raises(HybridVioError, match="ground truth does not cover image 0"):
-        load_euroc(out)
+    assert "1 of 4 images lie outside the ground truth of '/gt', which load_euroc leaves out" in capsys.readouterr().err
+    assert len(list((out / "mav0" / "cam0" / "data").iterdir())) == 4
+    with caplog.at_level("WARNING"):
+        seq = load_euroc(out)
+    assert len(seq.cam_t_s) == 3 and seq.cam_t_s[0] == (T0_NS + 50_000_000) * 1e-9
+    assert "1 of 4 images lie outside the ground truth's time span" in caplog.text and "(1 before it, 0 after it)" \
+        in caplog.text
+    assert len(seq.images) == 3 and seq.images.paths[0].name == f"{T0_NS + 50_000_000}.png"
     rc, out = _cli(tmp_path, bag, "--gt-topic", "/gt", "--clip-to-gt", "--overwrite")
     assert rc == 0
     seq = load_euroc(out)

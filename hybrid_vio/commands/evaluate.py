@@ -57,9 +57,12 @@ def run(args) -> int:
     if args.plot:
         from hybrid_vio.plots import check_plot_path
         check_plot_path(args.plot)
+    if args.gt_sensor and gt_format == "kitti":
+        raise HybridVioError("--gt-sensor moves a ground truth of the body (IMU) frame into a sensor's frame; a KITTI "
+                             "pose file is camera 0's already (a EuRoC or TUM ground truth needs --gt-format)")
     up_gt, up_est = _up_directions(args, gt_format)
-    gt = read_trajectory(args.gt, gt_format)
-    est = read_trajectory(args.est, est_format)
+    gt = _read(args.gt, gt_format, "--gt-format" if args.gt_format else "--format")
+    est = _read(args.est, est_format, "--est-format" if args.est_format else "--format")
     for path, traj in ((args.gt, gt), (args.est, est)):
         if len(traj) < MIN_POSES:
             raise HybridVioError(f"a trajectory needs at least {MIN_POSES} poses to evaluate (the aligned ATE), "
@@ -86,6 +89,17 @@ def run(args) -> int:
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0
+
+
+def _read(path: str, fmt: str, flag: str):
+    """read_trajectory, with a hint at the format option where the file's columns are not the format's."""
+    try:
+        return read_trajectory(path, fmt)
+    except HybridVioError as err:
+        if "columns" not in err.what:
+            raise
+        raise HybridVioError(f"{err.what} (read as {fmt}; {flag} names the file's format: kitti, tum or euroc)",
+                             path=err.path, line=err.line) from None
 
 
 def _up_directions(args, gt_format: str):

@@ -16,7 +16,8 @@ def register(subparsers) -> None:
                     "Writes the trajectory (KITTI and TUM), per-frame covariances and summary.json.")
     add_data_arguments(p)
     p.add_argument("--seq", default=None, help="sequence name (KITTI layout: NN); not needed for a EuRoC folder")
-    p.add_argument("--mode", choices=("network", "fused", "imu"), default="fused")
+    p.add_argument("--mode", choices=("network", "fused", "imu"), default="fused",
+                   help="the network alone, network and IMU fused in the graph (default), or the IMU alone")
     p.add_argument("--init", choices=("gt", "static", "moving", "auto"), default=None,
                    help="the first state: from the ground truth (gt, the default where there is one), from a still "
                         "IMU (static), from the network's first relative poses aligned with the IMU (moving), or "

@@ -11,6 +11,8 @@ are marked by the project's rule from imu0's nominal rate (`rate_hz`).
 from __future__ import annotations
 
 import json
+import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +21,12 @@ from hybrid_vio.config import load_yaml_mapping
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
-from hybrid_vio.sanitize import clean_imu_samples, imu_interval_coverage, increasing, warn_dropped_frames
+from hybrid_vio.sanitize import (check_imu_covers_images, clean_imu_samples, imu_interval_coverage, increasing,
+                                 warn_dropped_frames)
 from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
+from hybrid_vio.trajectory import check_transform
+
+log = logging.getLogger(__name__)
 
 GRAVITY_WORLD_M_S2 = np.array([0.0, 0.0, -GRAVITY_M_S2])  # the Vicon world is z up
 
@@ -39,7 +45,7 @@ def _sensor_transform(yaml_path: Path) -> np.ndarray:
         T = np.array(data["T_BS"]["data"], dtype=float).reshape(4, 4)
     except (KeyError, TypeError, ValueError):
         raise HybridVioError("T_BS must hold 16 numbers under 'data'", path=yaml_path, key="T_BS") from None
-    return T
+    return check_transform(T, "T_BS", path=yaml_path)
 
 
 def read_T_body_sensor(yaml_path: str | Path) -> np.ndarray:
@@ -78,16 +84,22 @@ def read_imu_rate_hz(path: Path) -> float | None:
         rate = None if value is None else float(value)
     except (TypeError, ValueError):
         raise HybridVioError(f"rate_hz must be a number, got {value!r}", path=path, key="rate_hz") from None
-    if rate is not None and not rate > 0:
-        raise HybridVioError(f"rate_hz must be > 0, got {rate}", path=path, key="rate_hz")
+    if rate is not None and not 0 < rate < math.inf:
+        raise HybridVioError(f"rate_hz must be a finite number > 0, got {rate}", path=path, key="rate_hz")
     return rate
 
 
 def read_imu_noise(path: Path) -> dict:
+    """imu0/sensor.yaml's noise densities and random walks present ({key: value}, IMU_NOISE_KEYS), each a finite
+    number >= 0."""
     data = load_yaml_mapping(path)
-    keys = ("gyroscope_noise_density", "gyroscope_random_walk", "accelerometer_noise_density",
-            "accelerometer_random_walk")
-    return {k: float(data[k]) for k in keys if k in data}
+    noise = {}
+    for key in (k for k in IMU_NOISE_KEYS if k in data):
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+            raise HybridVioError(f"expected a finite number >= 0, got {value!r}", path=path, key=key)
+        noise[key] = float(value)
+    return noise
 
 
 def sequence_name(path: str | Path) -> str:
@@ -109,28 +121,46 @@ def load_euroc(path: str | Path, *, with_images: bool = True) -> Sequence:
     warn_dropped_frames(str(frames_csv), keep, cam_t_ns * 1e-9, lines)
     table = [row for row, k in zip(table, keep) if k]
     cam_t_s = cam_t_ns[keep] * 1e-9
+
+    gt_path = mav0 / "state_groundtruth_estimate0" / "data.csv"
+    gt, gt_states = None, {}
+    if gt_path.is_file():
+        body, extras = read_euroc_gt(gt_path)
+        inside = _inside_ground_truth(cam_t_s, body.t_s, gt_path)
+        table, cam_t_s = [row for row, k in zip(table, inside) if k], cam_t_s[inside]
+        gt = body.interpolate(cam_t_s).with_frame(T_body_cam)
+        gt_states = {name: np.stack([np.interp(cam_t_s, body.t_s, v[:, i]) for i in range(3)], axis=1)
+                     for name, v in extras.items()}
     images = ImageSource([mav0 / "cam0" / "data" / name for _, name in table], camera.width, camera.height) \
         if with_images else None
 
     imu_yaml = mav0 / "imu0" / "sensor.yaml"
     imu = read_imu_csv(mav0 / "imu0" / "data.csv")
+    if len(imu.t_s) < 2:
+        raise HybridVioError(f"the IMU holds {len(imu.t_s)} usable sample(s)", path=mav0 / "imu0" / "data.csv")
     rate_hz = read_imu_rate_hz(imu_yaml)
     period = 1.0 / rate_hz if rate_hz else float(np.median(np.diff(imu.t_s)))
-    gt_path = mav0 / "state_groundtruth_estimate0" / "data.csv"
-    gt, gt_states = None, {}
-    if gt_path.is_file():
-        body, extras = read_euroc_gt(gt_path)
-        covered = (cam_t_s >= body.t_s[0]) & (cam_t_s <= body.t_s[-1])
-        if not covered.all():
-            raise HybridVioError(f"ground truth does not cover image {int(np.flatnonzero(~covered)[0])}",
-                                 path=gt_path)
-        gt = body.interpolate(cam_t_s).with_frame(T_body_cam)
-        gt_states = {name: np.stack([np.interp(cam_t_s, body.t_s, v[:, i]) for i in range(3)], axis=1)
-                     for name, v in extras.items()}
+    covered = imu_interval_coverage(imu.t_s, cam_t_s, period)
+    check_imu_covers_images(imu.t_s, cam_t_s, covered, mav0 / "imu0" / "data.csv")
     return Sequence(name=sequence_name(path), cam_t_s=cam_t_s, calib=calib, images=images, imu=imu, gt=gt,
                     gravity_world_m_s2=GRAVITY_WORLD_M_S2.copy(), imu_noise=read_imu_noise(imu_yaml),
-                    gt_states=gt_states, imu_interval_valid=imu_interval_coverage(imu.t_s, cam_t_s, period),
-                    imu_period_s=period)
+                    gt_states=gt_states, imu_interval_valid=covered, imu_period_s=period)
+
+
+def _inside_ground_truth(cam_t_s: np.ndarray, gt_t_s: np.ndarray, gt_path: Path) -> np.ndarray:
+    """(N,) bool: the images inside the ground truth's time span. The others (the official EuRoC ground truth starts
+    about a second after cam0) are left out with a warning; none inside is a HybridVioError."""
+    if len(gt_t_s) < 2:
+        raise HybridVioError(f"the ground truth holds {len(gt_t_s)} pose(s); interpolating it needs 2", path=gt_path)
+    inside = (cam_t_s >= gt_t_s[0]) & (cam_t_s <= gt_t_s[-1])
+    if not inside.any():
+        raise HybridVioError(f"the ground truth ({gt_t_s[0]:.3f} to {gt_t_s[-1]:.3f} s) covers none of the images "
+                             f"({cam_t_s[0]:.3f} to {cam_t_s[-1]:.3f} s)", path=gt_path)
+    if not inside.all():
+        log.warning("%s: %d of %d images lie outside the ground truth's time span (%.3f to %.3f s) and are left out "
+                    "(%d before it, %d after it)", gt_path, int((~inside).sum()), len(inside), gt_t_s[0], gt_t_s[-1],
+                    int((cam_t_s < gt_t_s[0]).sum()), int((cam_t_s > gt_t_s[-1]).sum()))
+    return inside
 
 
 def _read_image_list(path: Path) -> tuple[list[tuple[int, str]], np.ndarray]:
@@ -138,19 +168,19 @@ def _read_image_list(path: Path) -> tuple[list[tuple[int, str]], np.ndarray]:
     if not path.is_file():
         raise HybridVioError("file not found", path=path)
     rows, lines = [], []
-    with open(path) as handle:
-        for number, text in enumerate(handle, start=1):
-            text = text.strip()
-            if not text or text.startswith("#"):
-                continue
-            fields = [f.strip() for f in text.split(",")]
-            if len(fields) != 2:
-                raise HybridVioError(f"expected 2 columns (timestamp, filename), found {len(fields)}",
-                                     path=path, line=number)
-            if not fields[0].isdigit():
-                raise HybridVioError(f"timestamp is not a whole number of ns: {fields[0]!r}", path=path, line=number)
-            rows.append((int(fields[0]), fields[1]))
-            lines.append(number)
+    from hybrid_vio.io_utils import text_lines
+    for number, text in enumerate(text_lines(path), start=1):
+        text = text.strip()
+        if not text or text.startswith("#"):
+            continue
+        fields = [f.strip() for f in text.split(",")]
+        if len(fields) != 2:
+            raise HybridVioError(f"expected 2 columns (timestamp, filename), found {len(fields)}",
+                                 path=path, line=number)
+        if not (fields[0].isascii() and fields[0].isdigit()):  # isdigit alone takes '²', which int() does not
+            raise HybridVioError(f"timestamp is not a whole number of ns: {fields[0]!r}", path=path, line=number)
+        rows.append((int(fields[0]), fields[1]))
+        lines.append(number)
     if not rows:
         raise HybridVioError("no images listed", path=path)
     return rows, np.array(lines)

@@ -30,10 +30,10 @@ from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
 from hybrid_vio.io_utils import atomic_write
-from hybrid_vio.sanitize import (clean_imu_samples, imu_interval_coverage, increasing, intervals_touching,
-                                 linearly_filled_rows, warn_dropped_frames)
+from hybrid_vio.sanitize import (check_imu_covers_images, clean_imu_samples, imu_interval_coverage, increasing,
+                                 intervals_touching, linearly_filled_rows, warn_dropped_frames)
 from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
-from hybrid_vio.trajectory import Trajectory
+from hybrid_vio.trajectory import Trajectory, check_transform
 
 # ---------------------------------------------------------------- calibration constants
 # Source: ../shared/notes/kitti.md, from the KITTI raw calibration files (calib_imu_to_velo.txt, calib_velo_to_cam.txt).
@@ -147,6 +147,10 @@ class SequenceCalibFile:
     def __post_init__(self):
         if len(self.T_cam_imu) != 16:
             raise ValueError(f"T_cam_imu must have 16 numbers, got {len(self.T_cam_imu)}")
+        try:  # here, where from_dict adds the file
+            check_transform(np.reshape(self.T_cam_imu, (4, 4)), "T_cam_imu")
+        except HybridVioError as err:
+            raise HybridVioError(err.what, key="T_cam_imu") from None
         if self.imu_source not in ("real", "simulated", "none"):
             raise ValueError(f"imu_source must be one of 'real', 'simulated', 'none'; got {self.imu_source!r}")
         if self.gravity_world_m_s2 is not None:
@@ -353,7 +357,7 @@ def _load_imu(path: Path, timing: KittiImuTiming, all_t_s: np.ndarray, cam_t_s: 
         raise HybridVioError(f"cannot read MATLAB file ({err})", path=path) from None
     if "imu_data_interp" not in mat:
         raise HybridVioError("no variable 'imu_data_interp'", path=path)
-    rows = np.asarray(mat["imu_data_interp"], dtype=float)
+    rows = _numeric_variable(mat, "imu_data_interp", path)
     if rows.ndim != 2 or rows.shape[1] != 6:
         raise HybridVioError(f"imu_data_interp must have 6 columns [accel, gyro], has shape {rows.shape}", path=path)
     try:
@@ -362,7 +366,7 @@ def _load_imu(path: Path, timing: KittiImuTiming, all_t_s: np.ndarray, cam_t_s: 
         raise HybridVioError(err.what, path=path) from None
     measured = np.ones(len(rows), bool)
     if "frame_valid" in mat:
-        row_valid = np.asarray(mat["frame_valid"]).reshape(-1).astype(bool)
+        row_valid = _frame_valid(mat, len(rows), timing.rows_per_frame, path)
         # a row strictly inside an invalid row-interval was not measured
         interval = np.arange(len(rows)) // timing.rows_per_frame
         inside = np.arange(len(rows)) % timing.rows_per_frame != 0
@@ -375,7 +379,30 @@ def _load_imu(path: Path, timing: KittiImuTiming, all_t_s: np.ndarray, cam_t_s: 
         filled = linearly_filled_rows(rows, timing.rows_per_frame)
         upsampled = intervals_touching(t_s[measured][kept], filled[measured][kept], cam_t_s)
     covered = imu_interval_coverage(imu.t_s, cam_t_s, period)
+    check_imu_covers_images(imu.t_s, cam_t_s, covered, path)
     return imu, covered & ~upsampled, covered & upsampled  # a gap stays a gap, upsampled or not
+
+
+def _numeric_variable(mat: dict, name: str, path: Path) -> np.ndarray:
+    """A .mat variable as a float array; a HybridVioError where it is not a real numeric array (a string, cell,
+    struct or complex array would otherwise fail in numpy or lose its imaginary part unseen)."""
+    value = mat[name]
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+        kind = type(value).__name__ if not isinstance(value, np.ndarray) else f"an array of dtype {value.dtype}"
+        raise HybridVioError(f"{name} must be a real numeric array, got {kind}", path=path)
+    return value.astype(float)
+
+
+def _frame_valid(mat: dict, n_rows: int, rows_per_frame: int, path: Path) -> np.ndarray:
+    """frame_valid as a bool (n_intervals,): one 0/1 per row interval of the n_rows IMU rows."""
+    values = _numeric_variable(mat, "frame_valid", path).reshape(-1)
+    n_intervals = -(-(n_rows - 1) // rows_per_frame)
+    if len(values) != n_intervals:
+        raise HybridVioError(f"frame_valid must have one entry per IMU row interval ({n_intervals} for {n_rows} rows "
+                             f"of {rows_per_frame} per frame), has {len(values)}", path=path)
+    if not np.all((values == 0) | (values == 1)):
+        raise HybridVioError("frame_valid must hold 0 (gap) or 1 (measured) only", path=path)
+    return values.astype(bool)
 
 
 def estimate_gravity_world(gt: Trajectory, imu: ImuSamples, T_cam_imu: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ import numpy as np
 from hybrid_vio.conventions import make_transform
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_table
+from hybrid_vio.io_utils import text_lines
 from hybrid_vio.sanitize import imu_gap_threshold_s
 from hybrid_vio.sequence import CameraIntrinsics
 from hybrid_vio.trajectory import check_rotations
@@ -45,7 +46,7 @@ def parse_timestamp_ns(text: str, path: str | Path | None = None, line: int | No
     stamp, _, fraction = text.partition(".")
     try:
         whole = _dt.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S")
-        if len(fraction) > 9 or (fraction and not fraction.isdigit()):
+        if len(fraction) > 9 or (fraction and not (fraction.isascii() and fraction.isdigit())):
             raise ValueError
     except ValueError:
         raise HybridVioError(f"not a timestamp of the form 'YYYY-MM-DD HH:MM:SS.fffffffff': {text!r}",
@@ -59,7 +60,7 @@ def read_timestamps(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise HybridVioError("file not found", path=path)
-    lines = path.read_text().splitlines()
+    lines = [text.rstrip("\n") for text in text_lines(path)]
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -139,7 +140,7 @@ def read_calib_file(path: str | Path) -> dict[str, np.ndarray | str]:
     if not path.is_file():
         raise HybridVioError("calibration file not found", path=path)
     out: dict[str, np.ndarray | str] = {}
-    for number, text in enumerate(path.read_text().splitlines(), start=1):
+    for number, text in enumerate(text_lines(path), start=1):
         if not text.strip():
             continue
         key, sep, rest = text.partition(":")

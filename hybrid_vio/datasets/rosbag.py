@@ -85,7 +85,8 @@ class ConvertOptions:
     mono16_bits: int = 16
     """Bit depth of mono16 / 16UC1 images (e.g. 10 or 12 for such sensors in a 16-bit container)."""
     clip_to_gt: bool = False
-    """Write only the images inside the ground truth's time span (load_euroc refuses images outside it)."""
+    """Write only the images inside the ground truth's time span (load_euroc leaves the others out, with a
+    warning)."""
     overwrite: bool = False
     """Replace OUT/mav0 when OUT is not empty."""
     progress: bool = False
@@ -402,7 +403,7 @@ def _span(summary: TopicSummary, t_ns: np.ndarray, latency_ns: np.ndarray) -> No
 def _stale_stage(path: Path) -> bool:
     """Whether path is the stage (`_Stage`) of a conversion that was killed: .mav0.partial-PID of no live process."""
     prefix = ".mav0.partial-"
-    if not path.name.startswith(prefix) or not path.name[len(prefix):].isdigit():
+    if not path.name.startswith(prefix) or not (path.name[len(prefix):].isascii() and path.name[len(prefix):].isdigit()):
         return False
     try:
         os.kill(int(path.name[len(prefix):]), 0)
@@ -814,7 +815,7 @@ def _check_overlap(cam_t_ns, small, options, warnings, topics) -> None:
         outside = int(np.sum((cam_t_ns < small.gt_t_ns[0]) | (cam_t_ns > small.gt_t_ns[-1])))
         if outside:
             warnings.append(f"{outside} of {len(cam_t_ns)} images lie outside the ground truth of {topics.gt!r}, "
-                            "which load_euroc refuses: convert again with --clip-to-gt")
+                            "which load_euroc leaves out (--clip-to-gt does not write them)")
 
 
 def _write_sensor_yamls(stage, bag, topics, camera: CameraModel, T_imu_cam, extrinsic_source, image, small,

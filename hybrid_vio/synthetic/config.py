@@ -225,7 +225,7 @@ class SequenceConfig:
     """Hard conditions and sensor faults."""
 
     def __post_init__(self):
-        if not (len(self.name) == 2 and self.name.isdigit()):
+        if not (len(self.name) == 2 and self.name.isascii() and self.name.isdigit()):
             raise ValueError(f"name must be two digits like '00', got {self.name!r}")
         _check_range("seed", self.seed, 0, 2**31 - 1)
         _check_range("duration_s", self.duration_s, *DURATION_RANGE_S)

@@ -283,7 +283,7 @@ def world_name(seq: str, world: int) -> str:
 def trajectory_name(name: str) -> str:
     """The inverse of `world_name` for the trajectory: '07' for '07' and for '07_w1', '07_w2', ..."""
     stem, _, world = name.rpartition("_w")
-    return stem if stem and world.isdigit() else name
+    return stem if stem and world.isascii() and world.isdigit() else name
 
 
 def world_conditions(cfg: KittiMotionConfig, rng: np.random.Generator) -> tuple[ConditionsConfig, WorldConfig]:
