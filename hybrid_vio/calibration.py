@@ -239,8 +239,9 @@ def fit_timing(datasets: list[GyroWindowData], max_offset_rows: float = 20.0, gr
     def residuals(x):
         return 1e3 * np.concatenate([window_residuals(d, x[0], x[1], x[2:]).ravel() for d in datasets])
 
-    lower = [0.5 * p0, -max_offset_rows, -0.2, -0.2, -0.2]
-    upper = [2.0 * p0, max_offset_rows, 0.2, 0.2, 0.2]
+    from hybrid_vio.datasets.kitti import MAX_ROTATION_CORRECTION_RAD as c_max
+    lower = [0.5 * p0, -max_offset_rows, -c_max, -c_max, -c_max]
+    upper = [2.0 * p0, max_offset_rows, c_max, c_max, c_max]
     x0 = np.clip(x0, np.add(lower, 1e-9), np.subtract(upper, 1e-9))
     sol = least_squares(residuals, x0, loss="soft_l1", f_scale=robust_scale_mrad, bounds=(lower, upper),
                         x_scale=[1e-4, 0.1, 1e-3, 1e-3, 1e-3], diff_step=[1e-6, 1e-4, 1e-4, 1e-4, 1e-4])

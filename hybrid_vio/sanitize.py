@@ -5,7 +5,8 @@ What a loader does with samples a valid `Sequence` cannot hold, instead of refus
   (`clean_imu_samples`), with one warning giving the count and the first one;
 - camera frames whose time is not finite or does not exceed the last kept frame's (a duplicated or decreasing row
   of an image list or times.txt) are dropped (`increasing`, `warn_dropped_frames`); the caller drops the same rows
-  of everything attached to them (images, ground truth), so the frames stay aligned.
+  of everything attached to them (images, ground truth), so the frames stay aligned. (The loaders' readers refuse
+  a camera time that is not a number first: a NaN in times.txt is a one-line error naming its line.)
 
 The IMU-gap rule (`imu_interval_coverage`): a frame interval is IMU-valid when samples bracket it and no spacing
 of samples inside it exceeds MAX_BRIDGED_SPACING_PERIODS nominal sample periods. A lone missing sample (a spacing of

@@ -252,6 +252,8 @@ def test_an_imu_in_another_unit_or_clock_is_refused_naming_both_spans(euroc_clip
      "imu0/sensor.yaml, key 'gyroscope_noise_density': expected a finite number >= 0, got 'abc'"),
     ("imu0", "gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: -1",
      "key 'gyroscope_noise_density': expected a finite number >= 0, got -1"),
+    ("cam0", "resolution: [752, 480]", "resolution: [752.7, 480]", r"resolution must be two whole numbers, got "
+                                                                  r"\[752.7, 480\]"),
 ])
 def test_sensor_files_that_are_not_what_they_say_are_named(euroc_clip_copy, sensor, old, new, message):
     _replace_in(euroc_clip_copy / "mav0" / sensor / "sensor.yaml", old, new)
@@ -269,3 +271,10 @@ def test_image_lists_with_bytes_or_digits_that_are_not_ascii_are_named(euroc_cli
     csv.write_bytes(edit(csv.read_bytes()))
     with pytest.raises(HybridVioError, match=message):
         load_euroc(euroc_clip_copy)
+
+
+def test_an_empty_distortion_model_reads_as_none_given(euroc_clip_copy, clip):
+    """`distortion_model:` with no value: as if the key were absent (radial-tangential with the coefficients)."""
+    _replace_in(euroc_clip_copy / "mav0" / "cam0" / "sensor.yaml", "distortion_model: radial-tangential",
+                "distortion_model:")
+    assert load_euroc(euroc_clip_copy, with_images=False).calib.camera == clip.calib.camera

@@ -175,6 +175,9 @@ def test_timing_file_round_trip_and_validation(tmp_path):
     path.write_text("frame_period_s: fast\n")
     with pytest.raises(HybridVioError, match="key 'frame_period_s': expected a number"):
         load_imu_timing(path)
+    path.write_text("rotation_correction_rad: [3, 0, 0]\n")  # the fit's bound: a residual, not a mounting
+    with pytest.raises(HybridVioError, match=r"rotation_correction_rad must be within \+-0.2 rad per component"):
+        load_imu_timing(path)
 
 
 @pytest.mark.parametrize("imu_source, flagged", [("real", [2]), ("simulated", [])])

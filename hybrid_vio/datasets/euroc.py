@@ -60,11 +60,16 @@ def read_camera_calibration(mav0: Path) -> tuple[CameraIntrinsics, np.ndarray]:
     try:
         fx, fy, cx, cy = (float(v) for v in data["intrinsics"])
         width, height = (int(v) for v in data["resolution"])
+        if [width, height] != list(data["resolution"]):  # 752.7 is not a pixel count
+            raise ValueError(f"resolution must be two whole numbers, got {data['resolution']}")
         distortion = tuple(float(v) for v in data.get("distortion_coefficients") or ())
     except (KeyError, TypeError, ValueError) as err:
         raise HybridVioError(f"camera calibration incomplete or malformed ({err})", path=path) from None
-    try:  # no distortion_model: radial-tangential where there are coefficients, as EuRoC and Kalibr read it
-        camera = CameraIntrinsics(fx, fy, cx, cy, width, height, distortion, str(data.get("distortion_model", "")))
+    # no distortion_model (or an empty one): radial-tangential where there are coefficients, as EuRoC and Kalibr
+    # read it
+    model = data.get("distortion_model") or ""
+    try:
+        camera = CameraIntrinsics(fx, fy, cx, cy, width, height, distortion, str(model))
     except HybridVioError as err:
         raise HybridVioError(err.what, path=path) from None
     return camera, _sensor_transform(path)

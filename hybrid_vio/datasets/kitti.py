@@ -84,6 +84,10 @@ def kitti_calibration(seq: str) -> Calibration:
 
 
 # ---------------------------------------------------------------- per-sequence calibration file
+MAX_ROTATION_CORRECTION_RAD = 0.2
+"""Per component of the residual IMU rotation (`hybrid-vio calibrate` fits within it; the KITTI one is ~0.01 rad)."""
+
+
 @dataclass(frozen=True)
 class KittiImuTiming:
     """Where the IMU rows of imu/NN.mat sit on the camera clock, and the residual rotation of their frame."""
@@ -109,6 +113,9 @@ class KittiImuTiming:
             raise ValueError(f"rows_per_frame must be >= 1, got {self.rows_per_frame}")
         if not abs(self.image_row_offset) <= 10 * self.rows_per_frame:
             raise ValueError(f"image_row_offset must be within +-10 frames of rows, got {self.image_row_offset}")
+        if not max(abs(c) for c in self.rotation_correction_rad) <= MAX_ROTATION_CORRECTION_RAD:
+            raise ValueError(f"rotation_correction_rad must be within +-{MAX_ROTATION_CORRECTION_RAD} rad per "
+                             f"component, got {list(self.rotation_correction_rad)}")
 
     def row_times(self, n_rows: int, cam_t_s: np.ndarray | None = None) -> np.ndarray:
         """(n_rows,) times in seconds of the IMU rows (cam_t_s (N,) needed when rows follow the frame times).
