@@ -46,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     from hybrid_vio.threads import early_threads_from_argv, set_threads
     early_threads_from_argv(sys.argv[1:] if argv is None else list(argv))  # before the commands import numpy
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, unknown = parser.parse_known_args(argv)
+    before_command = argv[:argv.index(args.command)] if getattr(args, "command", None) in argv else argv
+    if unknown and before_command:  # the top level's own (it takes no option with a value)
+        parser.error(f"unrecognized arguments: {' '.join(before_command)}")
     if getattr(args, "func", None) is None:  # no command: a usage error, as argparse's own
         parser.print_help(sys.stderr)
         return EXIT_BAD_INPUT

@@ -138,7 +138,7 @@ def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise HybridVioError(f"expected a number, got {value!r}", path=source, key=key)
-        if not _finite(value):  # YAML's .nan / .inf: no setting of the project means either
+        if not finite_number(value):  # YAML's .nan / .inf: no setting of the project means either
             shown = repr(value) if len(repr(value)) <= 40 else f"a number of {len(str(abs(value)))} digits"
             raise HybridVioError(f"expected a finite number, got {shown}", path=source, key=key)
         return float(value)
@@ -157,7 +157,8 @@ def _convert(value: Any, hint: Any, source: str, key: str) -> Any:
     raise HybridVioError(f"config field type {hint!r} is not supported by the loader", path=source, key=key)
 
 
-def _finite(value: int | float) -> bool:
+def finite_number(value: int | float) -> bool:
+    """math.isfinite, False for a whole number past float's range (YAML reads 1e400 written out as an int)."""
     try:
         return math.isfinite(value)
     except OverflowError:  # a whole number past float's range

@@ -14,13 +14,15 @@ from hybrid_vio.errors import HybridVioError
 def text_lines(path: str | Path) -> list[str]:
     """The lines of a UTF-8 text file (any line ends: \\n, \\r\\n, \\r; a leading byte-order mark dropped); a
     byte that is not UTF-8 is a HybridVioError naming its line."""
+    import codecs
     import io
     data = Path(path).read_bytes()
+    body = data[len(codecs.BOM_UTF8):] if data.startswith(codecs.BOM_UTF8) else data
     try:
-        text = data.decode("utf-8-sig")
+        text = body.decode("utf-8")
     except UnicodeDecodeError as err:
-        line = len(io.StringIO(data[:err.start].decode("utf-8", "replace"), newline=None).readlines()) or 1
-        if data[:err.start].endswith((b"\n", b"\r")):
+        line = len(io.StringIO(body[:err.start].decode("utf-8", "replace"), newline=None).readlines()) or 1
+        if body[:err.start].endswith((b"\n", b"\r")):
             line += 1
         raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=line) from None
     return io.StringIO(text, newline=None).readlines()

@@ -687,6 +687,12 @@ def test_no_command_is_a_usage_error(capsys):
     assert rc == 2 and out == "" and "usage: hybrid-vio" in err
 
 
+@pytest.mark.parametrize("argv", [["--bogus"], ["--bogus", "run", "--data", "d", "--out", "o"]])
+def test_an_unknown_option_before_the_command_is_the_top_levels(capsys, argv):
+    rc, _, err = cli(capsys, *argv)
+    assert rc == 2 and err.strip() == "hybrid-vio: error: unrecognized arguments: --bogus (see hybrid-vio --help)"
+
+
 def test_a_data_folder_that_is_not_there_is_named_as_such(tmp_path, capsys):
     missing = tmp_path / "nowhere"
     rc, _, err = cli(capsys, "run", "--data", str(missing), "--mode", "imu", "--out", str(tmp_path / "r"))

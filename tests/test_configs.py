@@ -253,6 +253,9 @@ def test_a_byte_order_mark_is_read_past(tmp_path):
     path = tmp_path / "timing.yaml"
     path.write_bytes("\ufeffframe_period_s: 0.1\n".encode())
     assert load_config(path, KittiImuTiming).frame_period_s == 0.1
+    path.write_bytes("\ufeffframe_period_s: 0.1\nsource: a\nimage_row_offset: 1\n".encode() + b"\xff\n")
+    with pytest.raises(HybridVioError, match=r"timing.yaml:4: not a text file"):  # counted after the mark
+        load_config(path, KittiImuTiming)
     poses = tmp_path / "poses.txt"  # the table readers too (a Windows editor's UTF-8)
     poses.write_bytes("\ufeff1 0 0 2 0 1 0 3 0 0 1 4\n".encode())
     assert read_kitti_poses(poses)[0, :3, 3].tolist() == [2.0, 3.0, 4.0]

@@ -252,6 +252,9 @@ def test_an_imu_in_another_unit_or_clock_is_refused_naming_both_spans(euroc_clip
      "imu0/sensor.yaml, key 'gyroscope_noise_density': expected a finite number >= 0, got 'abc'"),
     ("imu0", "gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: -1",
      "key 'gyroscope_noise_density': expected a finite number >= 0, got -1"),
+    ("imu0", "gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: 1" + "0" * 400,
+     "key 'gyroscope_noise_density': expected a finite number >= 0"),
+    ("imu0", "rate_hz: 200", "rate_hz: 1" + "0" * 400, "key 'rate_hz': rate_hz must be a number"),
     ("cam0", "resolution: [752, 480]", "resolution: [752.7, 480]", r"resolution must be two whole numbers, got "
                                                                   r"\[752.7, 480\]"),
 ])

@@ -178,6 +178,8 @@ def test_timing_file_round_trip_and_validation(tmp_path):
     path.write_text("rotation_correction_rad: [3, 0, 0]\n")  # the fit's bound: a residual, not a mounting
     with pytest.raises(HybridVioError, match=r"rotation_correction_rad must be within \+-0.2 rad per component"):
         load_imu_timing(path)
+    with pytest.raises(ValueError, match="rotation_correction_rad must be within"):  # the API: a NaN anywhere
+        KittiImuTiming(rotation_correction_rad=(0.0, float("nan"), 0.0))
 
 
 @pytest.mark.parametrize("imu_source, flagged", [("real", [2]), ("simulated", [])])

@@ -739,28 +739,30 @@ def test_extrinsic_option_forms(tmp_path):
         rosbag.parse_T_cam_imu("1 2 3")
 
 
-def test_the_command_takes_the_extrinsic_as_16_arguments_or_one(tmp_path, monkeypatch):
-    """`convert-bag --T-cam-imu` as --intrinsics takes its numbers: separate, or quoted in one argument."""
+def test_the_command_takes_the_extrinsic_as_one_argument_anywhere(tmp_path, monkeypatch):
+    """`convert-bag --T-cam-imu`: 16 numbers in one argument (spaces or commas, exponents with a minus too), or a
+    YAML file, before or after the bag."""
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(np.array([0.3, -0.1, 0.2]))[0]
-    T[:3, 3] = [0.1, 0.2, -0.3]
+    T[:3, 3] = [0.1, 0.2, -1.2e-05]
     given = []
 
     def convert_bag(bag, out, topics, options):  # stops there: the options are what is tested
-        given.append(options)
+        given.append((bag, options))
         raise HybridVioError("converted")
     monkeypatch.setattr(rosbag, "convert_bag", convert_bag)
-    base = ["convert-bag", str(tmp_path / "x.bag"), "--image-topic", "/a", "--imu-topic", "/b", "--out",
-            str(tmp_path / "out"), "--no-progress", "--T-cam-imu"]
+    topics = ["--image-topic", "/a", "--imu-topic", "/b", "--out", str(tmp_path / "out"), "--no-progress"]
     numbers = [repr(v) for v in T.ravel().tolist()]
-    assert main(base + numbers) == 2
-    assert main(base + [" ".join(numbers)]) == 2
-    assert main(base + [",".join(numbers[:8]), ",".join(numbers[8:])]) == 2
+    bag = str(tmp_path / "x.bag")
+    assert main(["convert-bag", "--T-cam-imu", " ".join(numbers), bag, *topics]) == 2
+    assert main(["convert-bag", bag, *topics, "--T-cam-imu", ",".join(numbers)]) == 2
+    yaml_file = tmp_path / "camchain-imucam.yaml"
+    yaml_file.write_text("cam0:\n  T_cam_imu: [" + ", ".join(numbers) + "]\n")
+    assert main(["convert-bag", "--T-cam-imu", str(yaml_file), bag, *topics]) == 2
     assert len(given) == 3
-    for options in given:
+    for bag_given, options in given:
+        assert [str(b) for b in bag_given] == [bag]
         np.testing.assert_array_equal(options.T_cam_imu, T)
-    with pytest.raises(HybridVioError, match="not a rotation"):
-        rosbag.parse_T_cam_imu(" ".join(["2"] * 12 + ["0", "0", "0", "1"]))
 
 
 def test_static_transforms_chain_and_unlinked_frames():

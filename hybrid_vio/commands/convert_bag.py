@@ -24,9 +24,9 @@ def register(subparsers) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace DIR/mav0 when DIR is not empty")
     p.add_argument("--time-source", choices=("header", "receive"), default="header",
                    help="message times: header stamps (default) or the time the bag received each message")
-    p.add_argument("--T-cam-imu", dest="T_cam_imu", nargs="+", default=None, metavar="VALUE",
-                   help="camera-IMU extrinsic (maps IMU-frame points into the camera frame): 16 numbers, row-major "
-                        "(separate, or in one quoted argument, commas or spaces), or a YAML file (Kalibr camchain-imucam.yaml, a file with T_cam_imu, or a EuRoC cam0 "
+    p.add_argument("--T-cam-imu", dest="T_cam_imu", default=None, metavar="'16 NUMBERS'|YAML",
+                   help="camera-IMU extrinsic (maps IMU-frame points into the camera frame): 16 numbers, row-major, "
+                        "in ONE quoted argument (spaces or commas: --T-cam-imu '1 0 0 0 ...'), or a YAML file (Kalibr camchain-imucam.yaml, a file with T_cam_imu, or a EuRoC cam0 "
                         "sensor.yaml's T_BS); default: /tf_static, else the identity with a warning")
     p.add_argument("--intrinsics", type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"),
                    help="pinhole intrinsics [px] for bags without CameraInfo (overrides it)")
@@ -52,7 +52,7 @@ def run(args) -> int:
 
     if args.distortion and args.intrinsics is None:
         raise HybridVioError("--distortion needs --intrinsics")
-    T_cam_imu, T_source = parse_T_cam_imu(" ".join(args.T_cam_imu)) if args.T_cam_imu else (None, "")
+    T_cam_imu, T_source = parse_T_cam_imu(args.T_cam_imu) if args.T_cam_imu else (None, "")
     options = ConvertOptions(
         time_source=args.time_source, T_cam_imu=T_cam_imu, T_cam_imu_source=T_source,
         intrinsics=tuple(args.intrinsics) if args.intrinsics else None, distortion=tuple(args.distortion),

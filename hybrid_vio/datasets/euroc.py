@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_vio.config import load_yaml_mapping
+from hybrid_vio.config import finite_number, load_yaml_mapping
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
@@ -87,7 +87,7 @@ def read_imu_rate_hz(path: Path) -> float | None:
     value = load_yaml_mapping(path).get("rate_hz")
     try:
         rate = None if value is None else float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: a whole number past float's range
         raise HybridVioError(f"rate_hz must be a number, got {value!r}", path=path, key="rate_hz") from None
     if rate is not None and not 0 < rate < math.inf:
         raise HybridVioError(f"rate_hz must be a finite number > 0, got {rate}", path=path, key="rate_hz")
@@ -101,7 +101,7 @@ def read_imu_noise(path: Path) -> dict:
     noise = {}
     for key in (k for k in IMU_NOISE_KEYS if k in data):
         value = data[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (finite_number(value) and value >= 0):
             raise HybridVioError(f"expected a finite number >= 0, got {value!r}", path=path, key=key)
         noise[key] = float(value)
     return noise

@@ -113,7 +113,7 @@ class KittiImuTiming:
             raise ValueError(f"rows_per_frame must be >= 1, got {self.rows_per_frame}")
         if not abs(self.image_row_offset) <= 10 * self.rows_per_frame:
             raise ValueError(f"image_row_offset must be within +-10 frames of rows, got {self.image_row_offset}")
-        if not max(abs(c) for c in self.rotation_correction_rad) <= MAX_ROTATION_CORRECTION_RAD:
+        if not all(abs(c) <= MAX_ROTATION_CORRECTION_RAD for c in self.rotation_correction_rad):  # NaN too
             raise ValueError(f"rotation_correction_rad must be within +-{MAX_ROTATION_CORRECTION_RAD} rad per "
                              f"component, got {list(self.rotation_correction_rad)}")
 
