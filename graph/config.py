@@ -153,6 +153,9 @@ class EstimatorConfig:
     """An estimated bias beyond these (norms) means the graph has diverged, as does a non-finite estimate: the bias
     limits of VINS-Mono's failure detection (Qin, Li, Shen 2018), 3 and 12 times the largest estimates of runs that
     work (0.83 m/s^2 and 0.08 rad/s, fused on the EuRoC clip: docs/experiments.md)."""
+    max_speed_m_s: float = 150.0
+    """An estimated speed beyond this means the graph has diverged too (VINS-Mono's test of a large step between
+    frames, per second): 5.7 times the fastest KITTI drive (26.4 m/s on the highway of 01); raise it for aircraft."""
     init: InitConfig = field(default_factory=InitConfig)
     """Starting without ground truth (static or moving start)."""
 
@@ -173,7 +176,7 @@ class EstimatorConfig:
         if not (isinstance(self.gate_max_consecutive, int) and 0 <= self.gate_max_consecutive <= 1000):
             raise ValueError(f"gate_max_consecutive must be an integer in [0, 1000], got {self.gate_max_consecutive!r}")
         for name in ("init_rot_sigma_rad", "init_pos_sigma_m", "init_vel_sigma_m_s", "imu_gap_s",
-                     "frame_time_tolerance_s", "max_accel_bias_m_s2", "max_gyro_bias_rad_s"):
+                     "frame_time_tolerance_s", "max_accel_bias_m_s2", "max_gyro_bias_rad_s", "max_speed_m_s"):
             _positive(name, getattr(self, name))
         if self.smoothed_covariance not in ("full", "pose", "none"):
             raise ValueError(f"smoothed_covariance must be 'full', 'pose' or 'none', got {self.smoothed_covariance!r}")

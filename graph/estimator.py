@@ -37,7 +37,8 @@ frames without a measurement stay IMU-only states; a gtsam exception (RuntimeErr
 estimator rebuild its window from the last good state (priors from its marginals) and retry with fewer factors;
 if all fails the frame gets the IMU prediction and the window restarts from it. The run does not die and no
 estimate already returned is lost, unless the estimate itself runs away: a non-finite estimate, or a bias beyond
-`max_accel_bias_m_s2` / `max_gyro_bias_rad_s` (VINS-Mono's failure test; a start from wrong relative poses, say)
+`max_accel_bias_m_s2` / `max_gyro_bias_rad_s`, or a speed beyond `max_speed_m_s` (VINS-Mono's failure test; a
+start from wrong relative poses, say)
 makes `add_frame` raise `EstimatorDiverged`, and every later call too: nothing after it can be trusted.
 
 Latency (`stats.last_latency_s`, every call in `stats.latency_s` with history): wall time of each add_frame /
@@ -107,7 +108,7 @@ def check_gravity(g, what: str = "gravity") -> np.ndarray:
         raise ValueError(f"{what} must be 3 finite numbers (m/s^2), got shape {g.shape}")
     low, high = GRAVITY_MAGNITUDE_RANGE_M_S2
     if not low < np.linalg.norm(g) < high:
-        raise ValueError(f"{what} must have Earth's magnitude ({low:g}-{high:g} m/s^2), got |g| = "
+        raise ValueError(f"{what} must have Earth's magnitude (strictly between {low:g} and {high:g} m/s^2), got |g| = "
                          f"{np.linalg.norm(g):.3f}")
     return g
 
@@ -371,6 +372,9 @@ class SlidingWindowEstimator:
         why = bias_beyond_limits(bias, cfg)
         if why:  # the first frame would count as diverged: say that the start is wrong, not the graph
             raise ValueError(f"the start's bias_acc_gyro is not a bias the graph takes: {why}")
+        if np.linalg.norm(v_world_m_s) > cfg.max_speed_m_s:
+            raise ValueError(f"the start's speed {np.linalg.norm(v_world_m_s):.3g} m/s is beyond max_speed_m_s = "
+                             f"{cfg.max_speed_m_s:g}")
         self._t0 = t_s
         self._frame_t[0] = t_s
         self._newest = 0
@@ -879,6 +883,9 @@ def _runaway(est: FrameEstimate, config: EstimatorConfig) -> str:
              est.measurement_offset)
     if not all(p is None or np.isfinite(p).all() for p in parts):
         return "it is not finite"
+    speed = float(np.linalg.norm(est.v_world_m_s))
+    if speed > config.max_speed_m_s:
+        return f"speed {speed:.3g} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"
     return bias_beyond_limits(est.bias_acc_gyro, config)
 
 

@@ -62,7 +62,7 @@ import numpy as np
 
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
 from hybrid_vio.errors import GraphDiverged, HybridVioError
-from hybrid_vio.sanitize import imu_gap_threshold_s
+from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s, usable_imu_samples
 
 log = logging.getLogger(__name__)
 
@@ -384,12 +384,15 @@ class OnlineVio:
         self.init_used: str | None = None
         self.init_message = ""
         self._init_failure = ""  # why the last moving alignment was refused
+        self._longest_broken_run_s = 0.0  # the longest run of measured frames that a break (a lost pair) cut
         self._still_refused = False  # a still start was refused (and the caller may push on)
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
-        self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_order": 0,
+        self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_range": 0,
+                       "imu_dropped_out_of_order": 0,
                        "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0,
-                       "frames_dropped_no_imu": 0, "provisional_estimates": 0}
+                       "frames_dropped_no_imu": 0, "frames_before_their_imu": 0, "frames_without_content": 0,
+                       "provisional_estimates": 0}
         self._skipped_before_imu = False
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
@@ -401,15 +404,19 @@ class OnlineVio:
         self._check_not_diverged()
         t, acc, gyr = _imu_arrays(t_s, accel_m_s2, gyro_rad_s)
         finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
-        t_f = np.where(finite, t, -np.inf)
+        usable = finite & usable_imu_samples(acc, gyr)
+        t_f = np.where(usable, t, -np.inf)
         before = np.maximum.accumulate(np.concatenate([[self._imu.last_t_s], t_f]))[:-1]
-        ordered = finite & (t > before)
-        n_nan, n_order = int((~finite).sum()), int((finite & ~ordered).sum())
-        if n_nan or n_order:
+        ordered = usable & (t > before)
+        n_nan, n_range = int((~finite).sum()), int((finite & ~usable).sum())
+        n_order = int((usable & ~ordered).sum())
+        if n_nan or n_range or n_order:
             self.counts["imu_dropped_not_finite"] += n_nan
+            self.counts["imu_dropped_out_of_range"] += n_range
             self.counts["imu_dropped_out_of_order"] += n_order
-            log.warning("dropped %d of %d IMU samples (%d not finite, %d not after the previous sample)",
-                        n_nan + n_order, len(t), n_nan, n_order)
+            log.warning("dropped %d of %d IMU samples (%d not finite, %d beyond %g m/s^2 / %g rad/s, %d not after the "
+                        "previous sample)", n_nan + n_range + n_order, len(t), n_nan, n_range, MAX_ACCEL_M_S2,
+                        MAX_GYRO_RAD_S, n_order)
         if ordered.any():
             t, acc, gyr = t[ordered], acc[ordered], gyr[ordered]
             self._imu.add(t, acc, gyr)
@@ -430,12 +437,14 @@ class OnlineVio:
         frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
         image or None."""
         self._check_not_diverged()
-        t = _number(t_s, "a frame's t_s")
+        t = _frame_time(t_s)
         if not self._frame_time_ok(t):
             return None
         self._check_known_start_ahead(t)
         if self._front is not None:
             prepared = self._front.prepare(image)  # refuses a bad image
+            if prepared is None and image is not None:
+                self._count_without_content(t)
         else:
             prepared = None
             if image is not None:
@@ -449,7 +458,7 @@ class OnlineVio:
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
         self._check_not_diverged()
-        t = _number(t_s, "a frame's t_s")
+        t = _frame_time(t_s)
         if not self._frame_time_ok(t):
             return None
         self._check_known_start_ahead(t)
@@ -489,7 +498,7 @@ class OnlineVio:
         log.warning("%s; starting again, in world %d", self._divergence(err), self.restarts)
         self.estimator, self._provisional, self._known, self._latest = None, None, None, None
         self._init_mode = self.init_requested if self.init_requested != "known" else "auto"
-        self._still_refused, self._init_failure = False, ""
+        self._still_refused, self._init_failure, self._longest_broken_run_s = False, "", 0.0
         self._moving_retry_t_s = self._provisional_retry_t_s = -np.inf
         self.init_used, self.init_message = None, ""
 
@@ -572,14 +581,33 @@ class OnlineVio:
         out = []
         while self._pending:
             frame = self._pending[0]
-            if self._needs_imu(frame) and self._imu.last_t_s < frame.t_s \
-                    and len(self._pending) <= self.max_pending_frames:
-                break
+            if self._needs_imu(frame) and self._imu.last_t_s < frame.t_s:
+                if len(self._pending) <= self.max_pending_frames:
+                    break
+                self._count_processed_before_imu(frame)
             self._pending.popleft()
             est = self._process(frame)
             if est is not None:
                 out.append(est)
         return out
+
+    def _count_without_content(self, t_s: float) -> None:
+        """An image the content check refused (black, saturated, featureless): no pair spans it; one warning."""
+        if not self.counts["frames_without_content"]:
+            log.warning("the image at t=%.3f s has no content the network can use (black, saturated or featureless): "
+                        "no relative pose spans it (counts['frames_without_content'])", t_s)
+        self.counts["frames_without_content"] += 1
+
+    def _count_processed_before_imu(self, frame: _Frame) -> None:
+        """A frame processed before its IMU came (more than max_pending_frames waited): counted, with one warning
+        for the stream, since the samples that come later for its interval are not used."""
+        if not self.counts["frames_before_their_imu"]:
+            newest = f"the newest sample is {frame.t_s - self._imu.last_t_s:.3f} s older" if len(self._imu) else \
+                "no sample has come yet"
+            log.warning("the frame at t=%.3f s is processed before its IMU (%s; %d frames wait at most, "
+                        "max_pending_frames): an IMU that lags this much loses the samples that come later "
+                        "(counts['frames_before_their_imu'])", frame.t_s, newest, self.max_pending_frames)
+        self.counts["frames_before_their_imu"] += 1
 
     def _process(self, frame: _Frame) -> VioEstimate | None:
         if frame.external:
@@ -712,6 +740,8 @@ class OnlineVio:
             return None  # not enough IMU yet
         t, acc, gyr = self._imu.arrays()
         sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
+        if not self._imu_covers(t[sel], tk - cfg.static_window_s, tk):
+            return None  # the IMU lags (a frame processed before its IMU) or has a hole: unknown, not "moving"
         still = stillness(t[sel], acc[sel], gyr[sel], cfg, self.gravity_m_s2)
         speed = self._median_speed()
         why = still.describe(cfg)
@@ -735,6 +765,13 @@ class OnlineVio:
                  why)
         self._init_mode = "moving"
         return self._try_moving()
+
+    def _imu_covers(self, t_s: np.ndarray, t_from: float, t_to: float) -> bool:
+        """Whether IMU samples t_s (M,) reach from t_from to t_to with no spacing longer than the IMU-gap threshold
+        (a still start judged on less would call still data moving)."""
+        gap = self.config.imu_gap_s
+        return len(t_s) >= 2 and t_s[0] <= t_from + gap and t_s[-1] >= t_to - gap \
+            and float(np.max(np.diff(t_s))) <= gap
 
     def _median_speed(self) -> float | None:
         speeds = []
@@ -772,8 +809,11 @@ class OnlineVio:
         if span >= cfg.moving_window_s - 1e-9:
             self.init_message = self._init_failure or "the moving start's alignment was never consistent"
         elif span < cfg.moving_min_window_s - 1e-9 or len(self._init_frames) < 3:
-            self.init_message = (f"the stream ended with {span:.2f} s of measured frames, under the moving start's "
-                                 f"minimum of {cfg.moving_min_window_s:g} s")
+            self.init_message = (f"the stream ended with {span:.2f} s of measured frames since the last break, under "
+                                 f"the moving start's minimum of {cfg.moving_min_window_s:g} s")
+            if self._longest_broken_run_s > span:  # a moving start needs one unbroken run of relative poses
+                self.init_message += (f"; the longest run of measured frames was {self._longest_broken_run_s:.2f} "
+                                      "s (a lost image, a pair without measurement or an IMU gap breaks a run)")
         else:
             log.warning("the stream ended %.2f s into the moving start's window of %g s: aligning what it has",
                         span, cfg.moving_window_s)
@@ -869,6 +909,8 @@ class OnlineVio:
         while first > 0 and self._init_frames[first][1] is not None and self._init_frames[first][0].imu_valid:
             first -= 1
         if first > 0:
+            run_s = self._init_frames[first - 1][0].t_s - self._init_frames[0][0].t_s
+            self._longest_broken_run_s = max(self._longest_broken_run_s, run_s)
             self.counts["frames_before_start"] += first
             self._init_frames = self._init_frames[first:]
             self._provisional, self._provisional_retry_t_s = None, -np.inf  # it starts again with the new run
@@ -987,6 +1029,20 @@ def _number(value, what: str) -> float:
         raise HybridVioError(f"{what} must be a number, got {value!r}") from None
 
 
+def _frame_time(t_s) -> float:
+    _check_time_precision(t_s, "a frame's t_s")
+    return _number(t_s, "a frame's t_s")
+
+
+def _check_time_precision(value, what: str) -> None:
+    """Refuse times in a float type narrower than float64: float32 rounds epoch seconds (1.4e9 s) to 128 s, and
+    every sample after the first would then repeat a time and be dropped."""
+    dtype = getattr(value, "dtype", None)
+    if dtype is not None and dtype.kind == "f" and dtype.itemsize < 8:
+        raise HybridVioError(f"{what} must be float64 (or Python floats), got {dtype}: it rounds times such as "
+                             "epoch seconds to minutes")
+
+
 def _whole_number(value, what: str, least: int = 1) -> int:
     """int(value) for a whole number >= least (an int, a numpy integer or 0-d array, or an integral float)."""
     try:
@@ -1025,7 +1081,10 @@ def _imu_rows(values, n: int, what: str) -> np.ndarray:
 
 def _imu_arrays(t_s, accel_m_s2, gyro_rad_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (M,), accel (M, 3), gyro (M, 3)) of push_imu's arguments."""
+    _check_time_precision(t_s, "IMU sample times")
     try:
+        if np.asarray(t_s).dtype.kind not in "iuf":  # float("0.03") would take a string
+            raise TypeError(f"times of type {np.asarray(t_s).dtype}")
         t = np.asarray(t_s, dtype=float)
         if t.ndim > 1:
             raise HybridVioError(f"IMU sample times must be a number or (M,), got shape {t.shape}")

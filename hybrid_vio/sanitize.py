@@ -1,8 +1,9 @@
 """Bad samples at the data boundary: the one implementation that the loaders and the fault suite share.
 
 What a loader does with samples a valid `Sequence` cannot hold, instead of refusing the whole file:
-- IMU samples that are not finite, or whose time does not exceed the last kept sample's, are dropped
-  (`clean_imu_samples`), with one warning giving the count and the first one;
+- IMU samples that are not finite or beyond any vehicle IMU's range (`usable_imu_samples`: a glitch, not a
+  motion), or whose time does not exceed the last kept sample's, are dropped (`clean_imu_samples`), with one
+  warning giving the count and the first one;
 - camera frames whose time is not finite or does not exceed the last kept frame's (a duplicated or decreasing row
   of an image list or times.txt) are dropped (`increasing`, `warn_dropped_frames`); the caller drops the same rows
   of everything attached to them (images, ground truth), so the frames stay aligned. (The loaders' readers refuse
@@ -66,24 +67,42 @@ def warn_dropped_frames(where: str, keep: np.ndarray, t_s: np.ndarray, lines: np
                 float(np.asarray(t_s, float)[first]))
 
 
+MAX_ACCEL_M_S2 = 490.0  # 50 g
+MAX_GYRO_RAD_S = 35.0
+"""The largest specific force (50 g) and turn rate (35 rad/s, 2000 deg/s) an IMU sample may read: above the full
+scale of the vehicle and drone IMUs this project reads (the EuRoC ADIS16448: 18 g, 17 rad/s; consumer MEMS up to
+16 g, 2000 deg/s). A sample beyond them is a glitch (a bit flip, a driver fault), and one of 1e3 m/s^2 took a
+EuRoC run's ATE from 4 to 26 m."""
+
+
+def usable_imu_samples(accel_m_s2: np.ndarray, gyro_rad_s: np.ndarray) -> np.ndarray:
+    """(M,) bool: the samples of accel_m_s2 (M, 3) and gyro_rad_s (M, 3) that are finite and within
+    MAX_ACCEL_M_S2 / MAX_GYRO_RAD_S (norms)."""
+    accel, gyro = np.asarray(accel_m_s2, float), np.asarray(gyro_rad_s, float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return (np.isfinite(accel).all(axis=1) & np.isfinite(gyro).all(axis=1)
+                & (np.linalg.norm(accel, axis=1) <= MAX_ACCEL_M_S2) & (np.linalg.norm(gyro, axis=1) <= MAX_GYRO_RAD_S))
+
+
 def clean_imu_samples(t_s: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, where: str,
                       lines: np.ndarray | None = None) -> tuple[ImuSamples, np.ndarray]:
     """(ImuSamples, keep (M,) bool) from raw samples t_s (M,), gyro_rad_s (M, 3), accel_m_s2 (M, 3): the samples
-    with a non-finite value, or whose time does not exceed the last kept one's, are dropped, with one warning
-    (count and first; `lines` (M,) names its file line)."""
+    that are not finite or beyond the range (`usable_imu_samples`), or whose time does not exceed the last kept
+    one's, are dropped, with one warning (count and first; `lines` (M,) names its file line)."""
     t = np.asarray(t_s, float)
     gyro, accel = np.asarray(gyro_rad_s, float), np.asarray(accel_m_s2, float)
-    finite = np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1)
+    usable = usable_imu_samples(accel, gyro)
     keep = np.zeros(len(t), bool)
-    keep[finite] = increasing(t[finite])
+    keep[usable] = increasing(t[usable])
     bad = np.flatnonzero(~keep)
     if bad.size:
         first = int(bad[0])
         at = f"line {int(lines[first])}" if lines is not None else f"sample {first}"
-        n_nonfinite = int((~finite).sum())
-        log.warning("%s: dropped %d of %d IMU samples (%d not finite, %d whose time does not increase; first: %s, "
-                    "t = %.6f s); a lone one is bridged, two or more in a row make an IMU gap", where, bad.size,
-                    len(t), n_nonfinite, bad.size - n_nonfinite, at, t[first])
+        n_unusable = int((~usable).sum())
+        log.warning("%s: dropped %d of %d IMU samples (%d not finite or beyond %g m/s^2 / %g rad/s, %d whose time "
+                    "does not increase; first: %s, t = %.6f s); a lone one is bridged, two or more in a row make an "
+                    "IMU gap", where, bad.size, len(t), n_unusable, MAX_ACCEL_M_S2, MAX_GYRO_RAD_S,
+                    bad.size - n_unusable, at, t[first])
     return ImuSamples(t[keep], gyro[keep], accel[keep]), keep
 
 

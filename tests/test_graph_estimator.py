@@ -610,16 +610,32 @@ def test_what_counts_as_runaway():
         dataclasses.replace(ok, bias_acc_gyro=np.array([0, 0, 0, 0, 1.2, 0])), cfg)
     assert "accelerometer bias 2.6" in _runaway(dataclasses.replace(ok, bias_acc_gyro=np.array([0, 2.6, 0, 0, 0, 0])),
                                                 cfg)
+    assert _runaway(dataclasses.replace(ok, v_world_m_s=np.array([149.0, 0, 0])), cfg) == ""
+    assert "speed 151 m/s, beyond max_speed_m_s = 150" in _runaway(
+        dataclasses.replace(ok, v_world_m_s=np.array([0, 151.0, 0])), cfg)
     est = make_estimator()
     with pytest.raises(ValueError, match="the start's bias_acc_gyro is not a bias the graph takes: gyro bias 1.5"):
         est.initialize(0.0, np.eye(4), np.zeros(3), np.array([0, 0, 0, 1.5, 0, 0]))
+    with pytest.raises(ValueError, match="the start's speed 200 m/s is beyond max_speed_m_s = 150"):
+        est.initialize(0.0, np.eye(4), np.array([0, 200.0, 0]))
     assert not est.initialized
+
+
+def test_a_graph_whose_speed_runs_away_ends_before_it_is_handed_over():
+    """An accelerometer reading 60 m/s^2 along x for 3 s (a wrong scale, say) and no relative poses: the IMU-only
+    graph's speed passes 150 m/s, and add_frame raises there; no estimate handed over is faster."""
+    from graph.estimator import EstimatorDiverged
+    m = Motion(duration_s=6.0)
+    est = make_estimator()
+    with pytest.raises(EstimatorDiverged, match=r"speed 1[5-9]\d m/s, beyond max_speed_m_s = 150"):
+        run(m, est, acc=m.acc + np.array([60.0, 0.0, 0.0]), measure=lambda k: False)
+    assert est.online and all(np.linalg.norm(e.v_world_m_s) <= 150.0 for e in est.online)
 
 
 def test_a_late_measurement_that_makes_the_graph_run_away_raises_before_any_smoothed_estimate_goes_out():
     """A confidently wrong late measurement (0.9 s of motion 100 times too long, 0.1 mm sigma, gate off) makes the
-    newest state's bias run away: add_relative_pose raises, and the smoothed estimates handed over all stay within
-    the limits."""
+    newest state run away (speed and bias): add_relative_pose raises, and the smoothed estimates handed over all
+    stay within the limits."""
     from graph.estimator import EstimatorDiverged
     m = Motion(duration_s=6.0)
     smoothed = []
@@ -633,11 +649,12 @@ def test_a_late_measurement_that_makes_the_graph_run_away_raises_before_any_smoo
         est.add_frame(t[k], [RelativePose(t[k - 1], m.rel_cam(t[k - 1], t[k]), cov)])
     wrong = m.rel_cam(t[20], t[29])
     wrong[:3, 3] *= 100.0
-    with pytest.raises(EstimatorDiverged, match="accelerometer bias"):
+    with pytest.raises(EstimatorDiverged, match=r"speed \d+ m/s, beyond max_speed_m_s = 150"):  # (its bias too)
         est.add_relative_pose(t[20], t[29], wrong, np.eye(6) * 1e-8)
     with pytest.raises(EstimatorDiverged):
         est.add_frame(t[30], [RelativePose(t[29], m.rel_cam(t[29], t[30]), cov)])
     assert smoothed and all(np.linalg.norm(e.bias_acc_gyro[:3]) <= 2.5 for e in smoothed)
+    assert all(np.linalg.norm(e.v_world_m_s) <= 150 for e in smoothed)
 
 
 def test_a_correlated_measurement_dropped_on_a_rebuild_counts_once():

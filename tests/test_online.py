@@ -151,6 +151,33 @@ def _imu_only_stream(seq, cfg, faulty: bool):
     return vio
 
 
+def test_a_glitched_imu_sample_is_dropped_not_integrated(seq, graph_cfg, caplog):
+    """One accelerometer sample at 1e3 m/s^2 (past any vehicle IMU's range) in an IMU-only stream from a known
+    start: dropped and counted, and the trajectory is that of the stream without that sample (a lone missing
+    sample is bridged), not one that jumps by metres."""
+    imu = seq.imu
+    k = len(imu) // 3
+    spiked = imu.accel_m_s2.copy()
+    spiked[k] = [1e3, 0.0, 0.0]
+
+    def stream(t, acc, gyr):
+        vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_cfg, init=known_start(seq, graph_cfg),
+                        history=True)
+        vio.push_imu(t, acc, gyr)
+        for tf in seq.cam_t_s:
+            vio.push_frame(tf)
+        vio.finalize()
+        return vio
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        glitched = stream(imu.t_s, spiked, imu.gyro_rad_s)
+    assert glitched.counts["imu_dropped_out_of_range"] == 1 and "1 beyond 490 m/s^2 / 35 rad/s" in caplog.text
+    keep = np.arange(len(imu)) != k
+    without = stream(imu.t_s[keep], imu.accel_m_s2[keep], imu.gyro_rad_s[keep])
+    a = np.stack([e.T_world_body for e in glitched.history])
+    b = np.stack([e.T_world_body for e in without.history])
+    np.testing.assert_allclose(a, b, atol=1e-9)
+
+
 def test_out_of_order_repeated_and_nan_input_is_dropped_with_a_warning(seq, graph_cfg, caplog):
     clean = _imu_only_stream(seq, graph_cfg, faulty=False)
     with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):

@@ -3,6 +3,8 @@ and costs nothing (the same frame can be pushed again, later frames are estimate
 follows the IMU's rate however the start is made."""
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -285,3 +287,59 @@ def test_an_image_in_imu_only_mode_must_still_be_an_image():
         vio.push_image(0.1, "not an image")
     vio.push_image(0.1, np.zeros((4, 6), np.uint8))  # taken (and not used)
     assert vio.counts["frames"] == 1
+
+
+def test_frames_processed_before_an_imu_that_lags_are_counted_and_warned_once(caplog):
+    """A known start, then an IMU driver whose samples come 1 s after the frames, with 4 frames allowed to wait:
+    the frames that cannot wait are processed before their IMU (as documented), and now counted, with one
+    warning; an IMU on time counts none."""
+    drive = _Drive(4.0)
+
+    def run(lag_s):
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                        init=_start(drive), mode="imu", max_pending_frames=4)
+        fed = _imu_upto(drive, vio, drive.t_frames[0], 0)
+        for t in drive.t_frames:
+            vio.push_frame(t)
+            fed = _imu_upto(drive, vio, t - lag_s, fed)
+        vio.finalize()
+        return vio
+    assert run(0.0).counts["frames_before_their_imu"] == 0
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        late = run(1.0)
+    n = late.counts["frames_before_their_imu"]
+    assert n > 10
+    assert caplog.text.count("is processed before its IMU (the newest sample is") == 1
+
+
+def test_an_image_without_content_is_counted_and_warned_once(caplog):
+    from hybrid_vio.checkpoint import load_network
+    from pathlib import Path
+    net = load_network(Path(__file__).resolve().parents[1] / "hybrid_vio/data/checkpoints/ema_vio_synthetic.pt")
+    vio = OnlineVio(net, T_cam_imu=np.eye(4), init="static")
+    image = (np.random.default_rng(0).random((64, 192)) * 255).astype(np.uint8)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        vio.push_image(0.1, image)
+        vio.push_image(0.2, np.zeros_like(image))  # black: the content check's
+        vio.push_image(0.3, np.full_like(image, 255))  # saturated
+    assert vio.counts["frames_without_content"] == 2 and vio.counts["frames"] == 3
+    assert caplog.text.count("has no content the network can use") == 1
+
+
+@pytest.mark.parametrize("push", [
+    lambda vio: vio.push_imu(np.float32([1.4e9, 1.4e9 + 0.005]), np.zeros((2, 3)), np.zeros((2, 3))),
+    lambda vio: vio.push_frame(np.float32(1.4e9)),
+])
+def test_times_narrower_than_float64_are_refused(push):
+    """float32 rounds epoch seconds to 128 s: every sample after the first would repeat a time and be dropped."""
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")
+    with pytest.raises(HybridVioError, match="must be float64 .* got float32"):
+        push(vio)
+
+
+def test_imu_times_given_as_text_are_refused():
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")
+    for t in ("0.03", ["0.03", "0.04"]):
+        with pytest.raises(HybridVioError, match="IMU samples must be numbers"):
+            vio.push_imu(t, np.zeros((np.size(t), 3)), np.zeros((np.size(t), 3)))
+    assert vio.counts["imu_samples"] == 0

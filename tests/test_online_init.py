@@ -216,19 +216,41 @@ def test_stillness_blocks_average_out_vibration():
     assert not stillness(t, acc + swing, gyr, cfg, G).still
 
 
-def test_a_still_start_over_a_window_without_imu_samples_says_so():
-    """IMU samples that all lie before the frames' window (an IMU stamped in another clock; the loaders refuse a
-    file like that, a live stream may still send one): no still start, a HybridVioError, not an IndexError."""
+def test_a_still_start_waits_for_imu_that_covers_its_window():
+    """Frames whose IMU lags by more than max_pending_frames (processed before their samples came) are not judged
+    on the samples there are: a still start waits for IMU that covers its window, and then starts still (it used
+    to call still data 'not still' on an empty window, or, in auto, switch to a moving start for good)."""
     rng = np.random.default_rng(5)
-    t, acc, gyr = _still_imu(2.0, rng)
+    t, acc, gyr = _still_imu(6.0, rng)
     cfg = EstimatorConfig().init
     empty = stillness(t[:0], acc[:0], gyr[:0], cfg, G)
     assert not empty.still and empty.duration_s == 0.0
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static")
-    vio.push_imu(t, acc, gyr)
-    with pytest.raises(HybridVioError, match="not still"):
-        for tf in np.arange(100.0, 102.0, 0.1):
+    for init in ("static", "auto"):
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=init,
+                        history=True)
+        early = t < 0.1
+        vio.push_imu(t[early], acc[early], gyr[early])
+        for tf in np.arange(1.0, 4.0, 0.1) + 0.002:  # 30 frames, the IMU 0.1 s long: 14 are processed without it
             vio.push_frame(tf)
+        assert vio.estimator is None and not vio.history
+        vio.push_imu(t[~early], acc[~early], gyr[~early])
+        assert vio.init_used == "static", init
+        assert vio.history and vio.history[-1].t_s == pytest.approx(3.902)
+
+
+def test_a_moving_start_that_breaks_too_often_names_the_longest_run():
+    """A relative pose missing every 0.8 s, against a moving start that needs 1 s of unbroken ones: no start,
+    and the message says how long the longest run was, not only the last run's length."""
+    s = drive()
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused")
+    missing = {k for k in range(len(s.t_frames)) if k % 8 == 0} | {len(s.t_frames) - 3}  # the last run short
+    stream(s, vio, missing=missing)
+    vio.finalize()
+    assert vio.estimator is None
+    assert vio.init_message.startswith("the stream ended with 0.20 s of measured frames since the last break, under "
+                                       "the moving start's minimum of 1 s; the longest run of measured frames was "
+                                       "0.70 s (a lost image")
 
 
 # ---------------------------------------------------------------- real data

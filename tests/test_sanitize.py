@@ -47,8 +47,17 @@ def test_bad_imu_samples_are_dropped_with_one_warning(boundary_log):
     assert np.flatnonzero(~keep).tolist() == [3, 9, 15]
     np.testing.assert_array_equal(imu.t_s, t[keep])
     (message,) = boundary_log()
-    assert "test.csv: dropped 3 of 20 IMU samples (2 not finite, 1 whose time does not increase; first: line 5" \
-        in message
+    assert "test.csv: dropped 3 of 20 IMU samples (2 not finite or beyond 490 m/s^2 / 35 rad/s, 1 whose time does " \
+           "not increase; first: line 5" in message
+
+
+def test_imu_samples_beyond_any_vehicle_imus_range_are_glitches():
+    """50 g and 35 rad/s (norms) are kept; a sample past either is dropped, as a non-finite one is."""
+    accel = np.array([[490.0, 0, 0], [300.0, 300.0, 300.0], [1e3, 0, 0], [0, 0, 9.8], [0, 0, 9.8], [0, 0, 9.8]])
+    gyro = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [35.0, 0, 0], [0, 30.0, 30.0], [0, 0, 1e30]])
+    np.testing.assert_array_equal(S.usable_imu_samples(accel, gyro), [True, False, False, True, False, False])
+    imu, keep = S.clean_imu_samples(np.arange(6) * 0.01, gyro, accel, "x")
+    np.testing.assert_array_equal(keep, [True, False, False, True, False, False])
 
 
 def test_no_warning_when_nothing_is_dropped(boundary_log):
