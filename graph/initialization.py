@@ -186,8 +186,10 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
                  gyro_bias_rad_s: np.ndarray | None = None) -> Alignment:
     """Linear visual-inertial alignment of a run of N+1 frames at frame_t_s (N+1,).
 
-    rel_cam (N, 4, 4): relative poses T_ck_ck+1 (metric); cov_trans_cam (N, 3, 3): the covariance of their
-    translation (camera k frame); imu: samples covering the run (body frame); gravity_m_s2: its magnitude.
+    rel_cam (N, 4, 4): relative poses T_ck_ck+1 (metric), NaN where a pair has none (a lost image: that interval
+    keeps its velocity row, the IMU bridges it; at least 2 must be measured); cov_trans_cam (N, 3, 3): the
+    covariance of their translation (camera k frame); imu: samples covering the run (body frame); gravity_m_s2: its
+    magnitude.
     Rotations come from the gyro (over a second or two far better than learned relative rotations), translations
     from the relative poses.
 
@@ -199,8 +201,10 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     """
     n = len(rel_cam)
     frame_t_s = np.asarray(frame_t_s, float)
-    if n < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
-        raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {n} and {len(frame_t_s)}")
+    measured = np.isfinite(np.asarray(rel_cam, float)).all(axis=(1, 2)) if n else np.zeros(0, bool)
+    if measured.sum() < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
+        raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {int(measured.sum())} "
+                         f"measured of {n} and {len(frame_t_s)} frames")
     T_bc = np.asarray(T_body_cam, float)
     T_cb = np.linalg.inv(T_bc)
     R_bc = T_bc[:3, :3]
@@ -216,14 +220,15 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
         pim = preintegrate(params, bias, seg)
         dt = pim.deltaTij()
         C = pim.preintMeasCov()  # [rot, pos, vel, bias acc, bias gyro]
-        t_body = (T_bc @ np.asarray(rel_cam[k], float) @ T_cb)[:3, 3]
-        cov_t = R_bc @ np.asarray(cov_trans_cam[k], float) @ R_bc.T
-        a = np.zeros((3, n_x))
-        a[:, 3 * k:3 * k + 3] = np.eye(3) * dt
-        a[:, -3:] = np.eye(3) * 0.5 * dt ** 2
-        rows.append(a)
-        rhs.append(R_k @ (t_body - np.asarray(pim.deltaPij(), float)))
-        covs.append(R_k @ (cov_t + C[3:6, 3:6]) @ R_k.T)
+        if measured[k]:
+            t_body = (T_bc @ np.asarray(rel_cam[k], float) @ T_cb)[:3, 3]
+            cov_t = R_bc @ np.asarray(cov_trans_cam[k], float) @ R_bc.T
+            a = np.zeros((3, n_x))
+            a[:, 3 * k:3 * k + 3] = np.eye(3) * dt
+            a[:, -3:] = np.eye(3) * 0.5 * dt ** 2
+            rows.append(a)
+            rhs.append(R_k @ (t_body - np.asarray(pim.deltaPij(), float)))
+            covs.append(R_k @ (cov_t + C[3:6, 3:6]) @ R_k.T)
         b = np.zeros((3, n_x))
         b[:, 3 * (k + 1):3 * k + 6] = np.eye(3)
         b[:, 3 * k:3 * k + 3] = -np.eye(3)
@@ -266,10 +271,12 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     cov_v_b0 = _floor_eigen(velocities.head_covariance(B, P_dd, 3) * inflate, config.init.moving_min_vel_sigma_m_s ** 2)
     cov_vel = R_world_b0 @ cov_v_b0 @ R_world_b0.T
     v_world = (R_world_b0 @ velocities_b0.T).T
+    n_bridged = n - int(measured.sum())
+    bridged = f" ({n_bridged} pairs without one bridged by the IMU)" if n_bridged else ""
     start = StartState(_start_pose(R_world_b0, T_bc), v_world[0], np.concatenate([np.zeros(3), gb]), cov_pose,
                        0.5 * (cov_vel + cov_vel.T), _bias_prior(config), _gravity(G),
-                       f"moving start: {n} relative poses over {frame_t_s[-1] - frame_t_s[0]:.2f} s aligned with the "
-                       f"IMU (unconstrained gravity {g_norm:.2f} m/s^2, speed {np.linalg.norm(v_world[0]):.2f} m/s)")
+                       f"moving start: {int(measured.sum())} relative poses over {frame_t_s[-1] - frame_t_s[0]:.2f} s"
+                       f"{bridged} aligned with the IMU (unconstrained gravity {g_norm:.2f} m/s^2, speed {np.linalg.norm(v_world[0]):.2f} m/s)")
     return Alignment(start, g_norm, v_world, chi2 / dof)
 
 

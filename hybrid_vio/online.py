@@ -26,7 +26,8 @@ world is gravity-aligned, z up, with the first camera at the origin (`graph.init
               stretch.
     'moving'  the network's first relative poses (metric) over `init.moving_window_s` aligned with IMU
               preintegration (VINS-Mono's linear alignment with the scale known): gravity direction and velocity;
-              a stream that ends sooner is aligned at its end over what it has (at least
+              a pair without a relative pose (a lost or blinded image) is bridged by the IMU, an IMU gap starts
+              the run again; a stream that ends sooner is aligned at its end over what it has (at least
               `init.moving_min_window_s`).
     'auto'    'static' if the data is still, else 'moving' (fused mode), and says which (`init_used`,
               `init_message`, an INFO log line).
@@ -39,8 +40,7 @@ relative poses (20 s on KITTI), and meanwhile gives nothing. With provisional es
 from the alignment of the first `init.moving_min_window_s` of the run instead (if that is refused, of the run once
 it has grown by as much again, and so on) and estimates each frame until the start is made. Those estimates have
 `initialized=False`, go to the caller and `on_estimate` but not to `history`, and the start's replay of the run
-gives the same frames their lasting estimates. A break in the relative poses (a pair without one, an IMU gap)
-restarts the run, and the provisional graph starts again with it, so that both begin at the same frame; frames
+gives the same frames their lasting estimates. A break in the run (an IMU gap) restarts it, and the provisional graph starts again with it, so that both begin at the same frame; frames
 before a break, frames a refused alignment lets go past `init.moving_max_window_s`, and every frame of a stream
 that never starts keep only their provisional estimate. The provisional graph does not touch the graph that
 stays: with or without it, the estimates that count are the same. (Where `init.moving_min_window_s` is the window
@@ -384,7 +384,7 @@ class OnlineVio:
         self.init_used: str | None = None
         self.init_message = ""
         self._init_failure = ""  # why the last moving alignment was refused
-        self._longest_broken_run_s = 0.0  # the longest run of measured frames that a break (a lost pair) cut
+        self._longest_broken_run_s = 0.0  # the longest run of frames that an IMU gap cut
         self._still_refused = False  # a still start was refused (and the caller may push on)
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
@@ -808,12 +808,12 @@ class OnlineVio:
             return
         if span >= cfg.moving_window_s - 1e-9:
             self.init_message = self._init_failure or "the moving start's alignment was never consistent"
-        elif span < cfg.moving_min_window_s - 1e-9 or len(self._init_frames) < 3:
-            self.init_message = (f"the stream ended with {span:.2f} s of measured frames since the last break, under "
-                                 f"the moving start's minimum of {cfg.moving_min_window_s:g} s")
-            if self._longest_broken_run_s > span:  # a moving start needs one unbroken run of relative poses
-                self.init_message += (f"; the longest run of measured frames was {self._longest_broken_run_s:.2f} "
-                                      "s (a lost image, a pair without measurement or an IMU gap breaks a run)")
+        elif span < cfg.moving_min_window_s - 1e-9 or self._measured_pairs() < 2:
+            self.init_message = (f"the stream ended with {span:.2f} s of frames since the last IMU gap, under the "
+                                 f"moving start's minimum of {cfg.moving_min_window_s:g} s")
+            if self._longest_broken_run_s > span:  # a moving start needs one run of valid IMU
+                self.init_message += (f"; the longest run of frames between IMU gaps was "
+                                      f"{self._longest_broken_run_s:.2f} s")
         else:
             log.warning("the stream ended %.2f s into the moving start's window of %g s: aligning what it has",
                         span, cfg.moving_window_s)
@@ -826,7 +826,7 @@ class OnlineVio:
             log.warning("no moving start: %s", self.init_message)
 
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
-        """Align the last run of frames whose pairs all have relative poses, once it spans min_span_s (default:
+        """Align the last run of frames whose pairs all have valid IMU, once it spans min_span_s (default:
         the config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
         `init.moving_min_window_s` more of frames have come, not at every frame: it costs a least-squares problem
         over the whole run (about 0.1 s for KITTI's 200 frames here), and the run is kept within
@@ -837,7 +837,7 @@ class OnlineVio:
         span = self._init_span_s()
         last_try = min_span_s is not None
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
-        if span < min_span_s - 1e-9 or len(frames) < 3:
+        if span < min_span_s - 1e-9 or self._measured_pairs() < 2:
             return None
         if not last_try and frames[-1].t_s < self._moving_retry_t_s - 1e-9:
             return None
@@ -860,22 +860,24 @@ class OnlineVio:
         return self._start_from(alignment.start, 0)
 
     def _align_run(self):
-        """`graph.initialization.align_moving` of the frames in the start buffer (a run of measured pairs)."""
+        """`graph.initialization.align_moving` of the frames in the start buffer (a run with valid IMU; a pair
+        without a relative pose is bridged by the IMU)."""
         from graph.initialization import align_moving
-        mats = [self._measurement_matrix(m) for _, m in self._init_frames[1:]]
+        missing = (np.full((4, 4), np.nan), np.full((3, 3), np.nan))
+        mats = [self._measurement_matrix(m) or missing for _, m in self._init_frames[1:]]
         return align_moving(np.array([f.t_s for f, _ in self._init_frames]), np.stack([m[0] for m in mats]),
                             np.stack([m[1] for m in mats]), self._imu, self.T_body_cam, self.config,
                             self.gravity_m_s2)
 
     def _provisional_step(self, frame: _Frame, measurement) -> VioEstimate | None:
         """While a moving start waits for its window: the frame's estimate from the provisional graph, which starts
-        once the run of measured frames spans `init.moving_min_window_s` and aligns (its frames replayed)."""
+        once the run of frames (valid IMU) spans `init.moving_min_window_s` and aligns (its frames replayed)."""
         if self._provisional is not None:
             est = self._graph_update(self._provisional, frame, measurement)
             return None if est is None else self._deliver(est, provisional=True)
         cfg = self.config.init
         span = self._init_span_s()
-        if span < cfg.moving_min_window_s - 1e-9 or span >= cfg.moving_window_s - 1e-9 or len(self._init_frames) < 3 \
+        if span < cfg.moving_min_window_s - 1e-9 or span >= cfg.moving_window_s - 1e-9 or self._measured_pairs() < 2 \
                 or frame.t_s < self._provisional_retry_t_s - 1e-9:
             return None  # too short yet, as long as the start's own alignment (which was refused), or refused lately
         alignment = self._align_run()
@@ -898,15 +900,20 @@ class OnlineVio:
                 est = self._deliver(est, provisional=True)
         return est
 
+    def _measured_pairs(self) -> int:
+        """How many pairs of the start buffer's run have a relative pose (the alignment needs 2)."""
+        return sum(m is not None for _, m in self._init_frames[1:])
+
     def _init_span_s(self) -> float:
         """How long the start buffer's frames span, s."""
         return self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s if self._init_frames else 0.0
 
     def _keep_measured_run(self) -> None:
-        """Keep in the start buffer only the last run of frames whose pairs all have measurements (and valid IMU):
-        frames before it can never be part of one."""
+        """Keep in the start buffer only the last run of frames whose pairs all have valid IMU (a pair without a
+        relative pose, a lost image, is bridged by the IMU in the alignment; an IMU gap is not): frames before it
+        can never be part of one."""
         first = len(self._init_frames) - 1
-        while first > 0 and self._init_frames[first][1] is not None and self._init_frames[first][0].imu_valid:
+        while first > 0 and self._init_frames[first][0].imu_valid:
             first -= 1
         if first > 0:
             run_s = self._init_frames[first - 1][0].t_s - self._init_frames[0][0].t_s

@@ -95,10 +95,11 @@ def test_the_provisional_figures_read_only_frames_that_the_start_estimated(tmp_p
     generate_dataset(tmp_path, from_dict({"sequences": [{"name": "00", "seed": 12, "duration_s": 8.0}]},
                                          SyntheticDatasetConfig), progress=False)
 
-    class WithGap(pipeline.OracleSource):
-        def measure(self, k):
-            m = super().measure(k)
-            return None if k in (20, 21) and self.gap else m
+    class WithGap(pipeline.OracleSource):  # an IMU gap before frames 20 and 21 (a lost pair is bridged)
+        def __init__(self, seq, *args, **kwargs):
+            if self.gap:
+                seq.imu_interval_valid[19:21] = False
+            super().__init__(seq, *args, **kwargs)
 
     load = pipeline.load_graph_config
     monkeypatch.setattr(hybrid_vio.checkpoint, "load_network", lambda checkpoint: None)

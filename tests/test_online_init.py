@@ -57,9 +57,9 @@ def drive():
                     8.0)
 
 
-def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr=None, missing=()):
+def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr=None, missing=(), imu_gaps=()):
     """IMU up to the first sample after each frame, then the frame with the exact relative pose as (pose6, var)
-    (none for the frames in `missing`)."""
+    (none for the frames in `missing`; the IMU marked invalid since the previous frame for those in `imu_gaps`)."""
     acc = s.acc if acc is None else acc
     gyr = s.gyr if gyr is None else gyr
     var = np.array([1e-4] * 3 + [1e-6] * 3)
@@ -69,7 +69,7 @@ def stream(s: Scenario, vio: OnlineVio, measurements: bool = True, acc=None, gyr
         vio.push_imu(s.t_imu[fed:upto], acc[fed:upto], gyr[fed:upto])
         fed = upto
         m = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k and measurements and k not in missing else None
-        vio.push_frame(t, m)
+        vio.push_frame(t, m, imu_valid=k not in imu_gaps)
     vio.finalize()
 
 
@@ -97,6 +97,16 @@ def test_alignment_recovers_gravity_and_velocity_exactly_on_exact_motion():
     np.testing.assert_allclose(T_world_cam[:3, 3], 0.0, atol=1e-12)
     axis = T_world_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
     assert abs(axis[1]) < 1e-9 and axis[0] > 0
+    # pairs without a relative pose (NaN) are bridged by the IMU's velocity rows: the same solution on exact
+    # motion; fewer than two measured is refused
+    gaps = rel.copy()
+    gaps[[2, 3, 7]] = np.nan
+    bridged = align_moving(tf, gaps, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
+    np.testing.assert_allclose(bridged.velocities_world_m_s, r.velocities_world_m_s, atol=1e-5)
+    assert "7 relative poses over 1.00 s (3 pairs without one bridged by the IMU)" in bridged.start.how
+    gaps[1:] = np.nan
+    with pytest.raises(ValueError, match="needs N >= 2 relative poses for N\\+1 frames, got 1 measured of 10"):
+        align_moving(tf, gaps, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
 
 
 def test_moving_start_streams_on_the_truth():
@@ -238,19 +248,46 @@ def test_a_still_start_waits_for_imu_that_covers_its_window():
         assert vio.history and vio.history[-1].t_s == pytest.approx(3.902)
 
 
-def test_a_moving_start_that_breaks_too_often_names_the_longest_run():
-    """A relative pose missing every 0.8 s, against a moving start that needs 1 s of unbroken ones: no start,
-    and the message says how long the longest run was, not only the last run's length."""
+def test_a_moving_start_bridges_lost_relative_poses_with_the_imu():
+    """No relative pose for every 8th pair (a lost image every 0.8 s) against a 1-s moving window: the alignment
+    leaves those pairs' position rows out and keeps their IMU velocity rows, so the start comes at 1 s as without
+    the losses, and its estimates lie on the truth (exact motion)."""
+    s = drive()
+    missing = {k for k in range(len(s.t_frames)) if k % 8 == 0}
+    runs = {}
+    for name, lost in (("all", set()), ("lost", missing)):
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                        mode="fused", history=True)
+        stream(s, vio, missing=lost)
+        vio.finalize()
+        runs[name] = vio
+    assert runs["lost"].init_used == "moving" and "pairs without one bridged by the IMU" in runs["lost"].init_message
+    t_all, t_lost = [e.t_s for e in runs["all"].history], [e.t_s for e in runs["lost"].history]
+    assert t_lost == t_all and len(t_lost) == len(s.t_frames)
+    # the start's world is its own (gravity-aligned, its yaw the first camera's): against the run without losses,
+    # which starts in the same way, and against the truth after the 4-DoF alignment
+    from hybrid_vio.metrics import four_dof_alignment
+    p_lost = np.array([e.T_world_cam[:3, 3] for e in runs["lost"].history])
+    p_all = np.array([e.T_world_cam[:3, 3] for e in runs["all"].history])
+    p_true = np.array([s.T_world_cam(t)[:3, 3] for t in t_lost])
+    R, t = four_dof_alignment(p_lost, p_true, [0, 0, 1], [0, 0, 1])
+    rms = np.sqrt(np.mean(np.sum((p_lost @ R.T + t - p_true) ** 2, axis=1)))
+    assert rms < 1e-3 and np.abs(p_lost - p_all).max() < 1e-6  # exact data: 4e-7 m and 2e-9 m over 40 m
+
+
+def test_a_moving_start_whose_imu_breaks_too_often_names_the_longest_run():
+    """An IMU gap every 0.8 s against a moving start that needs 1 s of valid IMU: no start, and the message says
+    how long the longest run was, not only the last run's length."""
     s = drive()
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
                     mode="fused")
-    missing = {k for k in range(len(s.t_frames)) if k % 8 == 0} | {len(s.t_frames) - 3}  # the last run short
-    stream(s, vio, missing=missing)
+    gaps = {k for k in range(len(s.t_frames)) if k % 8 == 0} | {len(s.t_frames) - 3}  # the last run short
+    stream(s, vio, imu_gaps=gaps)
     vio.finalize()
     assert vio.estimator is None
-    assert vio.init_message.startswith("the stream ended with 0.20 s of measured frames since the last break, under "
-                                       "the moving start's minimum of 1 s; the longest run of measured frames was "
-                                       "0.70 s (a lost image")
+    assert vio.init_message.startswith("the stream ended with 0.20 s of frames since the last IMU gap, under the "
+                                       "moving start's minimum of 1 s; the longest run of frames between IMU gaps "
+                                       "was 0.70 s")
 
 
 # ---------------------------------------------------------------- real data
@@ -409,15 +446,15 @@ def test_provisional_estimates_come_before_the_moving_start_and_leave_it_alone(w
         assert e.cov_pose is not None and e.v_world_m_s is not None
 
 
-def test_a_break_in_the_relative_poses_starts_the_provisional_graph_again_with_the_run():
-    """No relative pose for frames 30 and 31: the run the start aligns begins at frame 31, and so does the second
+def test_a_break_in_the_run_starts_the_provisional_graph_again_with_the_run():
+    """An IMU gap before frames 30 and 31: the run the start aligns begins at frame 31, and so does the second
     provisional graph (one world with the start's); frames 0-29 keep their provisional estimates only, and frame 30
-    (one pair short of any run) gets none. A stream that ends before the 6-s window starts at its end."""
+    (one interval short of any run) gets none. A stream that ends before the 6-s window starts at its end."""
     s = drive()
     seen = []
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=_moving_windows(6.0, 1.5, 8.0),
                     init="moving", mode="fused", history=True, provisional=True, on_estimate=seen.append)
-    stream(s, vio, missing={30, 31})
+    stream(s, vio, imu_gaps={30, 31})
     t = list(s.t_frames)
     provisional = {e.t_s: e for e in seen if not e.initialized}
     assert sorted(provisional) == t[:30] + t[31:] and [e.t_s for e in vio.history] == t[31:]
