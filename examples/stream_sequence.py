@@ -14,6 +14,8 @@ Usage:
     python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt
     python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt \
         --provisional
+    python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt \
+        --lose-every 10
 """
 from __future__ import annotations
 
@@ -35,14 +37,18 @@ def sensor_stream(seq, latency_s: float):
     return [(t, kind, index) for t, _, kind, index in sorted(events)]
 
 
-def stream(seq, vio: OnlineVio, latency_s: float = 0.02) -> None:
+def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0) -> None:
     """Push every event of `sensor_stream` into vio, then finalize it. An image that cannot be read, or that vio
     refuses (its time left free), is a lost frame (pushed as None), as a driver's would be and as `hybrid-vio run`
-    takes it; any other refusal (a still start asked for on a moving start) ends the stream."""
+    takes it; any other refusal (a still start asked for on a moving start) ends the stream. lose_every N > 0: every
+    N-th image (frames N-1, 2N-1, ...) is pushed as lost too, as by a driver that drops frames."""
     imu = seq.imu
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
             vio.push_imu(imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
+            continue
+        if lose_every and i % lose_every == lose_every - 1:
+            vio.push_image(seq.cam_t_s[i], None)
             continue
         try:
             image = seq.images.read(i) if seq.images.has(i) else None
@@ -88,10 +94,14 @@ def main(argv=None) -> int:
                    help="how long after its time an image arrives (default 0.02 s)")
     p.add_argument("--print-every", type=positive_int, default=50,
                    help="print every N-th estimate (from the first; default 50)")
+    p.add_argument("--lose-every", type=int, default=0, metavar="N",
+                   help="push every N-th image as lost (None), as a driver that drops frames (default 0: none)")
     p.add_argument("--provisional", action="store_true",
                    help="estimates from a provisional graph while a moving start waits for its window")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
+    if args.lose_every < 0:
+        p.error(f"--lose-every must be >= 0, got {args.lose_every}")
     try:
         net = load_network(args.checkpoint) if args.checkpoint else None
         data = Path(args.data)
@@ -112,7 +122,7 @@ def main(argv=None) -> int:
                         graph_config=args.graph_config or str(default_graph_config(seq, data)), init=args.init,
                         gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
                         on_estimate=publish, provisional=args.provisional)
-        stream(seq, vio, args.latency_s)
+        stream(seq, vio, args.latency_s, args.lose_every)
     except HybridVioError as err:
         print(f"stream_sequence: error: {err}", file=sys.stderr)
         return 2

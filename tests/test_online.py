@@ -106,6 +106,26 @@ def test_streaming_by_hand_gives_the_trajectory_of_run(synthetic, seq, graph_cfg
     np.testing.assert_allclose(e.cov_pose_body, run.cov_pose_body[-1], rtol=1e-6, atol=1e-12)
 
 
+def test_the_streaming_example_loses_every_nth_image_when_asked():
+    """stream_sequence.py --lose-every N: images N-1, 2N-1, ... are pushed as None, the others as read, each after
+    the IMU samples before it."""
+    import runpy
+    from types import SimpleNamespace
+    example = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "stream_sequence.py"))
+    cam_t = np.arange(7) * 0.1
+    imu_t = np.arange(0, 0.7, 0.01)
+    images = SimpleNamespace(has=lambda k: True, read=lambda k: np.full((4, 4), k, np.uint8))
+    seq = SimpleNamespace(cam_t_s=cam_t, images=images, imu=SimpleNamespace(
+        t_s=imu_t, accel_m_s2=np.zeros((len(imu_t), 3)), gyro_rad_s=np.zeros((len(imu_t), 3))))
+    pushed = []
+    vio = SimpleNamespace(counts={"frames": 0}, finalize=lambda: None,
+                          push_imu=lambda t, a, g: pushed.append(("imu", float(t))),
+                          push_image=lambda t, image: pushed.append(("image", None if image is None else int(image[0, 0]))))
+    example["stream"](seq, vio, 0.0, lose_every=3)
+    assert [v for kind, v in pushed if kind == "image"] == [0, 1, None, 3, 4, None, 6]
+    assert pushed.index(("image", None)) > pushed.index(("imu", imu_t[20]))  # frame 2 after the IMU up to it
+
+
 @pytest.mark.slow  # about 3 s
 def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(synthetic, seq, graph_cfg, capsys):
     """examples/stream_sequence.py (README's live loop, runnable): images pushed 20 ms late among the IMU samples,
