@@ -118,9 +118,9 @@ def test_the_streaming_example_loses_every_nth_image_when_asked():
     seq = SimpleNamespace(cam_t_s=cam_t, images=images, imu=SimpleNamespace(
         t_s=imu_t, accel_m_s2=np.zeros((len(imu_t), 3)), gyro_rad_s=np.zeros((len(imu_t), 3))))
     pushed = []
-    vio = SimpleNamespace(counts={"frames": 0}, finalize=lambda: None,
-                          push_imu=lambda t, a, g: pushed.append(("imu", float(t))),
-                          push_image=lambda t, image: pushed.append(("image", None if image is None else int(image[0, 0]))))
+    vio = SimpleNamespace(
+        counts={"frames": 0}, finalize=lambda: None, push_imu=lambda t, a, g: pushed.append(("imu", float(t))),
+        push_image=lambda t, image: pushed.append(("image", None if image is None else int(image[0, 0]))))
     example["stream"](seq, vio, 0.0, lose_every=3)
     assert [v for kind, v in pushed if kind == "image"] == [0, 1, None, 3, 4, None, 6]
     assert pushed.index(("image", None)) > pushed.index(("imu", imu_t[20]))  # frame 2 after the IMU up to it
