@@ -201,7 +201,8 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     """
     n = len(rel_cam)
     frame_t_s = np.asarray(frame_t_s, float)
-    measured = np.isfinite(np.asarray(rel_cam, float)).all(axis=(1, 2)) if n else np.zeros(0, bool)
+    measured = (np.isfinite(np.asarray(rel_cam, float)).all(axis=(1, 2))
+                & np.isfinite(np.asarray(cov_trans_cam, float)).all(axis=(1, 2))) if n else np.zeros(0, bool)
     if measured.sum() < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
         raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {int(measured.sum())} "
                          f"measured of {n} and {len(frame_t_s)} frames")
@@ -271,8 +272,12 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     cov_v_b0 = _floor_eigen(velocities.head_covariance(B, P_dd, 3) * inflate, config.init.moving_min_vel_sigma_m_s ** 2)
     cov_vel = R_world_b0 @ cov_v_b0 @ R_world_b0.T
     v_world = (R_world_b0 @ velocities_b0.T).T
+    speed = float(np.linalg.norm(v_world[0]))
+    if speed > config.max_speed_m_s:  # the graph would call its first state diverged: refuse the alignment
+        return Alignment(None, g_norm, None, chi2 / dof, f"speed {speed:.3g} m/s, beyond max_speed_m_s = "
+                                                         f"{config.max_speed_m_s:g}")
     n_bridged = n - int(measured.sum())
-    bridged = f" ({n_bridged} pairs without one bridged by the IMU)" if n_bridged else ""
+    bridged = f" ({n_bridged} pair{'s' if n_bridged > 1 else ''} without one bridged by the IMU)" if n_bridged else ""
     start = StartState(_start_pose(R_world_b0, T_bc), v_world[0], np.concatenate([np.zeros(3), gb]), cov_pose,
                        0.5 * (cov_vel + cov_vel.T), _bias_prior(config), _gravity(G),
                        f"moving start: {int(measured.sum())} relative poses over {frame_t_s[-1] - frame_t_s[0]:.2f} s"

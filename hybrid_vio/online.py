@@ -185,6 +185,11 @@ def pair_imu(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, t0: float, t1
 
 FRAME_SPACING_HISTORY = 50
 MIN_FRAME_SPACINGS = 5
+MAX_BRIDGED_SHARE = 0.25
+"""A moving start's run bridges a stretch without relative poses up to this share of its window (5 s on KITTI,
+0.25 s on EuRoC): the alignment of a 1-s window of exact motion with 1 cm of noise on its relative poses, over 300
+seeds, had a median tilt error of 0.77 deg with all 10 pairs measured, 1.15 with the first and last only, and 10.3-
+10.8 with two neighbouring pairs only (half of those alignments refused)."""
 
 
 class NetworkFrontEnd:
@@ -268,6 +273,7 @@ class _Frame:
     external: bool
     imu_valid: bool
     prev_t_s: float = -np.inf        # the frame pushed before this one: a (pose6, var) measurement's pair starts there
+    imu_gap: bool = False            # in a start's run: the IMU has a gap since the run's previous frame
 
 
 class OnlineVio:
@@ -706,7 +712,9 @@ class OnlineVio:
                 self._skipped_before_imu = True
             self.counts["frames_before_start"] += 1
             return None
-        self._init_frames.append((replace(frame, image=None), measurement))  # measured: the image is not needed
+        # measured: the image is not needed; an IMU gap since the run's previous frame breaks the run, flagged or not
+        self._init_frames.append((replace(frame, image=None, imu_gap=self._imu_gap_since_last_init_frame(frame.t_s)),
+                                  measurement))
         est = self._try_static() if self._init_mode in ("static", "auto") else self._try_moving()
         if est is None and self._want_provisional and self._init_mode == "moving":
             return self._provisional_step(frame, measurement)
@@ -740,8 +748,9 @@ class OnlineVio:
             return None  # not enough IMU yet
         t, acc, gyr = self._imu.arrays()
         sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
-        if not self._imu_covers(t[sel], tk - cfg.static_window_s, tk):
-            return None  # the IMU lags (a frame processed before its IMU) or has a hole: unknown, not "moving"
+        if not self._imu_reaches(tk):  # the IMU lags (a frame processed before its IMU): unknown, not "moving"
+            self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            return None
         still = stillness(t[sel], acc[sel], gyr[sel], cfg, self.gravity_m_s2)
         speed = self._median_speed()
         why = still.describe(cfg)
@@ -766,12 +775,11 @@ class OnlineVio:
         self._init_mode = "moving"
         return self._try_moving()
 
-    def _imu_covers(self, t_s: np.ndarray, t_from: float, t_to: float) -> bool:
-        """Whether IMU samples t_s (M,) reach from t_from to t_to with no spacing longer than the IMU-gap threshold
-        (a still start judged on less would call still data moving)."""
-        gap = self.config.imu_gap_s
-        return len(t_s) >= 2 and t_s[0] <= t_from + gap and t_s[-1] >= t_to - gap \
-            and float(np.max(np.diff(t_s))) <= gap
+    def _imu_reaches(self, t_s: float) -> bool:
+        """Whether the IMU has reached t_s: a frame processed before its IMU (the IMU lags past max_pending_frames)
+        has not the samples to judge stillness by, and a still start judged on less would call still data moving.
+        (Holes inside the window are judged on the samples there are, as the block means do.)"""
+        return len(self._imu) > 0 and self._imu.last_t_s >= t_s - 1e-9
 
     def _median_speed(self) -> float | None:
         speeds = []
@@ -806,14 +814,16 @@ class OnlineVio:
             self._try_moving(min_span_s=cfg.moving_window_s)  # frames came since the last refused try: once more
         if self.estimator is not None:
             return
-        if span >= cfg.moving_window_s - 1e-9:
+        since = (f"since the last break (an IMU gap, or more than "
+                 f"{MAX_BRIDGED_SHARE * cfg.moving_window_s:g} s without relative poses)")
+        if self._measured_pairs() < 2:
+            self.init_message = (f"the stream ended with {self._measured_pairs()} relative pose(s) {since}; the "
+                                 "moving start needs 2 or more")
+        elif span >= cfg.moving_window_s - 1e-9:
             self.init_message = self._init_failure or "the moving start's alignment was never consistent"
-        elif span < cfg.moving_min_window_s - 1e-9 or self._measured_pairs() < 2:
-            self.init_message = (f"the stream ended with {span:.2f} s of frames since the last IMU gap, under the "
-                                 f"moving start's minimum of {cfg.moving_min_window_s:g} s")
-            if self._longest_broken_run_s > span:  # a moving start needs one run of valid IMU
-                self.init_message += (f"; the longest run of frames between IMU gaps was "
-                                      f"{self._longest_broken_run_s:.2f} s")
+        elif span < cfg.moving_min_window_s - 1e-9:
+            self.init_message = (f"the stream ended with {span:.2f} s of frames {since}, under the moving start's "
+                                 f"minimum of {cfg.moving_min_window_s:g} s")
         else:
             log.warning("the stream ended %.2f s into the moving start's window of %g s: aligning what it has",
                         span, cfg.moving_window_s)
@@ -823,10 +833,12 @@ class OnlineVio:
             else:
                 self.init_message = self._init_failure
         if self.estimator is None:
+            if self._longest_broken_run_s > span:  # a moving start needs one unbroken run
+                self.init_message += f"; the longest run between breaks was {self._longest_broken_run_s:.2f} s"
             log.warning("no moving start: %s", self.init_message)
 
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
-        """Align the last run of frames whose pairs all have valid IMU, once it spans min_span_s (default:
+        """Align the start buffer's last run (`_run_start`), once it spans min_span_s (default:
         the config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
         `init.moving_min_window_s` more of frames have come, not at every frame: it costs a least-squares problem
         over the whole run (about 0.1 s for KITTI's 200 frames here), and the run is kept within
@@ -908,19 +920,42 @@ class OnlineVio:
         """How long the start buffer's frames span, s."""
         return self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s if self._init_frames else 0.0
 
+    def _imu_gap_since_last_init_frame(self, t_s: float) -> bool:
+        from graph.imu import max_gap
+        if not self._init_frames or len(self._imu) == 0:
+            return False
+        return max_gap(self._imu.arrays()[0], self._init_frames[-1][0].t_s, t_s, self.config.imu_gap_s) > 0.0
+
+    def _run_start(self) -> int:
+        """The first frame of the start buffer's last run: after the last IMU gap (flagged by the caller, or in the
+        samples), and after the last stretch without relative poses longer than MAX_BRIDGED_SHARE of the moving
+        window (a lost image or a few are bridged by the IMU; a blind camera is not: two relative poses at one end
+        of a long run would give a confident tilt from nothing)."""
+        max_bridge_s = MAX_BRIDGED_SHARE * self.config.init.moving_window_s
+        start, missing_since = 0, None
+        for i in range(1, len(self._init_frames)):
+            frame, m = self._init_frames[i]
+            if not frame.imu_valid or frame.imu_gap:
+                start, missing_since = i, None
+            elif m is not None:
+                missing_since = None
+            else:
+                missing_since = self._init_frames[i - 1][0].t_s if missing_since is None else missing_since
+                if frame.t_s - missing_since > max_bridge_s + 1e-9:
+                    start = i
+        return start
+
     def _keep_measured_run(self) -> None:
-        """Keep in the start buffer only the last run of frames whose pairs all have valid IMU (a pair without a
-        relative pose, a lost image, is bridged by the IMU in the alignment; an IMU gap is not): frames before it
-        can never be part of one."""
-        first = len(self._init_frames) - 1
-        while first > 0 and self._init_frames[first][0].imu_valid:
-            first -= 1
+        """Keep in the start buffer only the last run (`_run_start`), at most `init.moving_max_window_s` long:
+        frames before it can never be part of one."""
+        first = self._run_start()
         if first > 0:
             run_s = self._init_frames[first - 1][0].t_s - self._init_frames[0][0].t_s
             self._longest_broken_run_s = max(self._longest_broken_run_s, run_s)
             self.counts["frames_before_start"] += first
             self._init_frames = self._init_frames[first:]
             self._provisional, self._provisional_retry_t_s = None, -np.inf  # it starts again with the new run
+        self._drop_old_init_frames(self.config.init.moving_max_window_s)
 
     def _drop_old_init_frames(self, keep_s: float) -> None:
         if not self._init_frames:
@@ -1037,6 +1072,8 @@ def _number(value, what: str) -> float:
 
 
 def _frame_time(t_s) -> float:
+    if isinstance(t_s, (bool, np.bool_)):
+        raise HybridVioError(f"a frame's t_s must be a number, got {t_s!r}")
     _check_time_precision(t_s, "a frame's t_s")
     return _number(t_s, "a frame's t_s")
 
@@ -1044,8 +1081,11 @@ def _frame_time(t_s) -> float:
 def _check_time_precision(value, what: str) -> None:
     """Refuse times in a float type narrower than float64: float32 rounds epoch seconds (1.4e9 s) to 128 s, and
     every sample after the first would then repeat a time and be dropped."""
-    dtype = getattr(value, "dtype", None)
-    if dtype is not None and dtype.kind == "f" and dtype.itemsize < 8:
+    try:
+        dtype = np.asarray(value).dtype  # a list of np.float32 too
+    except (TypeError, ValueError):
+        return  # not an array of numbers: refused where it is read
+    if dtype.kind == "f" and dtype.itemsize < 8:
         raise HybridVioError(f"{what} must be float64 (or Python floats), got {dtype}: it rounds times such as "
                              "epoch seconds to minutes")
 

@@ -328,6 +328,7 @@ def test_an_image_without_content_is_counted_and_warned_once(caplog):
 
 @pytest.mark.parametrize("push", [
     lambda vio: vio.push_imu(np.float32([1.4e9, 1.4e9 + 0.005]), np.zeros((2, 3)), np.zeros((2, 3))),
+    lambda vio: vio.push_imu([np.float32(1.4e9), np.float32(1.4e9 + 0.005)], np.zeros((2, 3)), np.zeros((2, 3))),
     lambda vio: vio.push_frame(np.float32(1.4e9)),
 ])
 def test_times_narrower_than_float64_are_refused(push):
@@ -335,6 +336,18 @@ def test_times_narrower_than_float64_are_refused(push):
     vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")
     with pytest.raises(HybridVioError, match="must be float64 .* got float32"):
         push(vio)
+
+
+def test_times_of_every_float64_or_integer_kind_are_taken_and_a_bool_is_not():
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")  # no IMU yet: the frames wait, taken
+    for t in (1, 2.0, np.float64(3.0), np.int64(4), np.uint32(5)):
+        vio.push_frame(t)
+    assert vio.counts["frames"] == 5
+    vio = OnlineVio(None, T_cam_imu=np.eye(4), init="static")
+    vio.push_imu(np.arange(3), np.zeros((3, 3)), np.zeros((3, 3)))  # integer times
+    assert vio.counts["imu_samples"] == 3
+    with pytest.raises(HybridVioError, match="a frame's t_s must be a number, got True"):
+        vio.push_frame(True)
 
 
 def test_imu_times_given_as_text_are_refused():

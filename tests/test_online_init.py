@@ -104,6 +104,10 @@ def test_alignment_recovers_gravity_and_velocity_exactly_on_exact_motion():
     bridged = align_moving(tf, gaps, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
     np.testing.assert_allclose(bridged.velocities_world_m_s, r.velocities_world_m_s, atol=1e-5)
     assert "7 relative poses over 1.00 s (3 pairs without one bridged by the IMU)" in bridged.start.how
+    covs = np.tile(np.eye(3) * 1e-4, (10, 1, 1))
+    covs[[2, 3, 7]] = np.nan  # a finite pose with a NaN covariance counts as none
+    with_nan_cov = align_moving(tf, np.where(np.isnan(gaps), rel, gaps), covs, buf, T_BODY_CAM, EstimatorConfig(), G)
+    np.testing.assert_allclose(with_nan_cov.velocities_world_m_s, bridged.velocities_world_m_s, atol=1e-12)
     gaps[1:] = np.nan
     with pytest.raises(ValueError, match="needs N >= 2 relative poses for N\\+1 frames, got 1 measured of 10"):
         align_moving(tf, gaps, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
@@ -261,7 +265,7 @@ def test_a_moving_start_bridges_lost_relative_poses_with_the_imu():
         stream(s, vio, missing=lost)
         vio.finalize()
         runs[name] = vio
-    assert runs["lost"].init_used == "moving" and "pairs without one bridged by the IMU" in runs["lost"].init_message
+    assert runs["lost"].init_used == "moving" and "(1 pair without one bridged by the IMU)" in runs["lost"].init_message
     t_all, t_lost = [e.t_s for e in runs["all"].history], [e.t_s for e in runs["lost"].history]
     assert t_lost == t_all and len(t_lost) == len(s.t_frames)
     # the start's world is its own (gravity-aligned, its yaw the first camera's): against the run without losses,
@@ -275,6 +279,85 @@ def test_a_moving_start_bridges_lost_relative_poses_with_the_imu():
     assert rms < 1e-3 and np.abs(p_lost - p_all).max() < 1e-6  # exact data: 4e-7 m and 2e-9 m over 40 m
 
 
+def test_a_blind_camera_is_not_bridged_and_not_held():
+    """No relative pose for the first 6 s (a camera blind, or covered), then exact ones: a stretch that long
+    (beyond a quarter of the 1-s window) breaks the run, so the start is aligned over relative poses after it, not
+    over two of them at the end of 6 s of IMU, and the frames of the blind stretch are not held meanwhile."""
+    s = drive()
+    held = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", history=True, on_estimate=lambda e: held.append(len(vio._init_frames)))
+    blind = set(range(61))
+    fed, var = 0, np.array([1e-4] * 3 + [1e-6] * 3)
+    for k, t in enumerate(s.t_frames):
+        upto = int(np.searchsorted(s.t_imu, t)) + 1
+        vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+        fed = upto
+        if k < 61:
+            assert len(vio._init_frames) <= 4  # the blind frames are let go
+        vio.push_frame(t, None if k in blind else (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var))
+    vio.finalize()
+    assert vio.init_used == "moving" and vio.history[0].t_s == pytest.approx(s.t_frames[60])
+    p_est = np.array([e.T_world_cam[:3, 3] for e in vio.history])
+    p_true = np.array([s.T_world_cam(e.t_s)[:3, 3] for e in vio.history])
+    from hybrid_vio.metrics import four_dof_alignment
+    R, t = four_dof_alignment(p_est, p_true, [0, 0, 1], [0, 0, 1])
+    assert np.sqrt(np.mean(np.sum((p_est @ R.T + t - p_true) ** 2, axis=1))) < 1e-3
+
+
+def test_an_imu_gap_the_caller_did_not_flag_breaks_the_run_too():
+    """No IMU samples from 0.3 to 0.8 s, not marked (imu_valid stays True): the run the 1-s moving start aligns
+    begins after the hole, as with a marked one, not across 0.5 s without IMU."""
+    s = drive()
+    hole = (s.t_imu > 0.3) & (s.t_imu < 0.8)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", history=True)
+    stream(s, vio, acc=np.where(hole[:, None], np.nan, s.acc))  # NaN samples: dropped, not flagged
+    vio.finalize()
+    assert vio.init_used == "moving" and vio.history[0].t_s > 0.8
+
+
+def test_a_run_with_fewer_than_two_relative_poses_says_so_at_the_streams_end():
+    s = drive()
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused")
+    stream(s, vio, measurements=False)
+    vio.finalize()
+    assert vio.estimator is None and vio.init_message.startswith(
+        "the stream ended with 0 relative pose(s) since the last break (an IMU gap, or more than 0.25 s without "
+        "relative poses); the moving start needs 2 or more")
+
+
+@pytest.mark.parametrize("provisional", [False, True])
+def test_a_moving_start_faster_than_the_speed_limit_is_refused_as_an_alignment(provisional):
+    """A drive at 160 m/s (beyond max_speed_m_s = 150): the alignment is refused (the graph would call its first
+    state diverged), tried again as any refused one, and no push raises."""
+    s = Scenario(gtsam.ConstantTwistScenario(np.zeros(3), np.array([160.0, 0.0, 0.0]), TILTED), 3.0)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                    mode="fused", provisional=provisional)
+    stream(s, vio)
+    vio.finalize()
+    assert vio.estimator is None and "speed 160 m/s, beyond max_speed_m_s = 150" in vio.init_message
+
+
+def test_a_still_start_judges_an_imu_with_holes_on_the_samples_there_are():
+    """A still IMU with a 0.1-s hole every 0.8 s (a lossy link): the still start comes, judged over the samples
+    there are, as before the check that it waits for an IMU that lags."""
+    rng = np.random.default_rng(7)
+    t, acc, gyr = _still_imu(4.0, rng)
+    keep = (t % 0.8) > 0.1
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static",
+                    history=True)
+    fed = 0
+    t, acc, gyr = t[keep], acc[keep], gyr[keep]
+    for tf in np.arange(0.0, 3.5, 0.1) + 0.002:
+        upto = int(np.searchsorted(t, tf)) + 1
+        vio.push_imu(t[fed:upto], acc[fed:upto], gyr[fed:upto])
+        fed = upto
+        vio.push_frame(tf)
+    assert vio.init_used == "static" and vio.history
+
+
 def test_a_moving_start_whose_imu_breaks_too_often_names_the_longest_run():
     """An IMU gap every 0.8 s against a moving start that needs 1 s of valid IMU: no start, and the message says
     how long the longest run was, not only the last run's length."""
@@ -285,9 +368,9 @@ def test_a_moving_start_whose_imu_breaks_too_often_names_the_longest_run():
     stream(s, vio, imu_gaps=gaps)
     vio.finalize()
     assert vio.estimator is None
-    assert vio.init_message.startswith("the stream ended with 0.20 s of frames since the last IMU gap, under the "
-                                       "moving start's minimum of 1 s; the longest run of frames between IMU gaps "
-                                       "was 0.70 s")
+    assert vio.init_message == ("the stream ended with 0.20 s of frames since the last break (an IMU gap, or more "
+                                "than 0.25 s without relative poses), under the moving start's minimum of 1 s; the "
+                                "longest run between breaks was 0.70 s")
 
 
 # ---------------------------------------------------------------- real data
