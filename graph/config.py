@@ -182,3 +182,11 @@ class EstimatorConfig:
             raise ValueError(f"smoothed_covariance must be 'full', 'pose' or 'none', got {self.smoothed_covariance!r}")
         if not (isinstance(self.gap_noise_inflation, (int, float)) and 1.0 <= self.gap_noise_inflation <= 1e4):
             raise ValueError(f"gap_noise_inflation must be within [1, 1e4], got {self.gap_noise_inflation!r}")
+
+
+def speed_beyond_limit(v_world_m_s, config: EstimatorConfig) -> str:
+    """Why a velocity (3,) is beyond the config's max_speed_m_s (the graph would call it diverged), or ""."""
+    speed = math.hypot(*(float(v) for v in v_world_m_s))
+    if speed <= config.max_speed_m_s:
+        return ""
+    return f"speed {speed:.3g} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"

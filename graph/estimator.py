@@ -59,7 +59,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, C, V, X
 
-from graph.config import EstimatorConfig
+from graph.config import EstimatorConfig, speed_beyond_limit
 from graph.imu import ImuBuffer, make_params, preintegrate
 from graph.initialization import rotation_between
 from graph.measurements import chi2_ppf_even, mahalanobis2, predicted_relative_cov
@@ -372,9 +372,9 @@ class SlidingWindowEstimator:
         why = bias_beyond_limits(bias, cfg)
         if why:  # the first frame would count as diverged: say that the start is wrong, not the graph
             raise ValueError(f"the start's bias_acc_gyro is not a bias the graph takes: {why}")
-        if np.linalg.norm(v_world_m_s) > cfg.max_speed_m_s:
-            raise ValueError(f"the start's speed {np.linalg.norm(v_world_m_s):.3g} m/s is beyond max_speed_m_s = "
-                             f"{cfg.max_speed_m_s:g}")
+        speed = float(np.linalg.norm(v_world_m_s))
+        if speed > cfg.max_speed_m_s:
+            raise ValueError(f"the start's speed {speed:.3g} m/s is beyond max_speed_m_s = {cfg.max_speed_m_s:g}")
         self._t0 = t_s
         self._frame_t[0] = t_s
         self._newest = 0
@@ -883,10 +883,7 @@ def _runaway(est: FrameEstimate, config: EstimatorConfig) -> str:
              est.measurement_offset)
     if not all(p is None or np.isfinite(p).all() for p in parts):
         return "it is not finite"
-    speed = float(np.linalg.norm(est.v_world_m_s))
-    if speed > config.max_speed_m_s:
-        return f"speed {speed:.3g} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"
-    return bias_beyond_limits(est.bias_acc_gyro, config)
+    return speed_beyond_limit(est.v_world_m_s, config) or bias_beyond_limits(est.bias_acc_gyro, config)
 
 
 def bias_beyond_limits(bias_acc_gyro: np.ndarray, config: EstimatorConfig) -> str:

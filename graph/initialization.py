@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from graph.config import EstimatorConfig, InitConfig
+from graph.config import EstimatorConfig, InitConfig, speed_beyond_limit
 from graph.imu import ImuBuffer, make_params, preintegrate
 
 Z_UP = np.array([0.0, 0.0, 1.0])
@@ -203,9 +203,10 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     frame_t_s = np.asarray(frame_t_s, float)
     measured = (np.isfinite(np.asarray(rel_cam, float)).all(axis=(1, 2))
                 & np.isfinite(np.asarray(cov_trans_cam, float)).all(axis=(1, 2))) if n else np.zeros(0, bool)
-    if measured.sum() < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
-        raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {int(measured.sum())} "
-                         f"measured of {n} and {len(frame_t_s)} frames")
+    n_measured = int(measured.sum())
+    if n_measured < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
+        raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {n_measured} measured of {n} "
+                         f"and {len(frame_t_s)} frames")
     T_bc = np.asarray(T_body_cam, float)
     T_cb = np.linalg.inv(T_bc)
     R_bc = T_bc[:3, :3]
@@ -272,16 +273,16 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     cov_v_b0 = _floor_eigen(velocities.head_covariance(B, P_dd, 3) * inflate, config.init.moving_min_vel_sigma_m_s ** 2)
     cov_vel = R_world_b0 @ cov_v_b0 @ R_world_b0.T
     v_world = (R_world_b0 @ velocities_b0.T).T
-    speed = float(np.linalg.norm(v_world[0]))
-    if speed > config.max_speed_m_s:  # the graph would call its first state diverged: refuse the alignment
-        return Alignment(None, g_norm, None, chi2 / dof, f"speed {speed:.3g} m/s, beyond max_speed_m_s = "
-                                                         f"{config.max_speed_m_s:g}")
-    n_bridged = n - int(measured.sum())
+    too_fast = speed_beyond_limit(v_world[0], config)
+    if too_fast:  # the graph would call its first state diverged: refuse the alignment
+        return Alignment(None, g_norm, None, chi2 / dof, too_fast)
+    n_bridged = n - n_measured
     bridged = f" ({n_bridged} pair{'s' if n_bridged > 1 else ''} without one bridged by the IMU)" if n_bridged else ""
     start = StartState(_start_pose(R_world_b0, T_bc), v_world[0], np.concatenate([np.zeros(3), gb]), cov_pose,
                        0.5 * (cov_vel + cov_vel.T), _bias_prior(config), _gravity(G),
-                       f"moving start: {int(measured.sum())} relative poses over {frame_t_s[-1] - frame_t_s[0]:.2f} s"
-                       f"{bridged} aligned with the IMU (unconstrained gravity {g_norm:.2f} m/s^2, speed {np.linalg.norm(v_world[0]):.2f} m/s)")
+                       f"moving start: {n_measured} relative poses over {frame_t_s[-1] - frame_t_s[0]:.2f} s{bridged} "
+                       f"aligned with the IMU (unconstrained gravity {g_norm:.2f} m/s^2, speed "
+                       f"{np.linalg.norm(v_world[0]):.2f} m/s)")
     return Alignment(start, g_norm, v_world, chi2 / dof)
 
 

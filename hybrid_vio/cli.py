@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from hybrid_vio.logs import setup_cli_logging
     from hybrid_vio.threads import early_threads_from_argv, set_threads
-    early_threads_from_argv(sys.argv[1:] if argv is None else list(argv))  # before the commands import numpy
-    parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
+    early_threads_from_argv(argv)  # before the commands import numpy
+    parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     before_command = argv[:argv.index(args.command)] if getattr(args, "command", None) in argv else argv
     if unknown and before_command:  # the top level's own (it takes no option with a value)

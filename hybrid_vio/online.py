@@ -40,7 +40,9 @@ relative poses (20 s on KITTI), and meanwhile gives nothing. With provisional es
 from the alignment of the first `init.moving_min_window_s` of the run instead (if that is refused, of the run once
 it has grown by as much again, and so on) and estimates each frame until the start is made. Those estimates have
 `initialized=False`, go to the caller and `on_estimate` but not to `history`, and the start's replay of the run
-gives the same frames their lasting estimates. A break in the run (an IMU gap) restarts it, and the provisional graph starts again with it, so that both begin at the same frame; frames
+gives the same frames their lasting estimates. A break in the run (an IMU gap, or a stretch without relative
+poses longer than MAX_BRIDGED_SHARE of the window) restarts it, and the provisional graph starts again with it, so
+that both begin at the same frame; frames
 before a break, frames a refused alignment lets go past `init.moving_max_window_s`, and every frame of a stream
 that never starts keep only their provisional estimate. The provisional graph does not touch the graph that
 stays: with or without it, the estimates that count are the same. (Where `init.moving_min_window_s` is the window
@@ -746,11 +748,11 @@ class OnlineVio:
         if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9:
             self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
             return None  # not enough IMU yet
-        t, acc, gyr = self._imu.arrays()
-        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
         if not self._imu_reaches(tk):  # the IMU lags (a frame processed before its IMU): unknown, not "moving"
             self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
             return None
+        t, acc, gyr = self._imu.arrays()
+        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
         still = stillness(t[sel], acc[sel], gyr[sel], cfg, self.gravity_m_s2)
         speed = self._median_speed()
         why = still.describe(cfg)
@@ -1128,11 +1130,12 @@ def _imu_rows(values, n: int, what: str) -> np.ndarray:
 
 def _imu_arrays(t_s, accel_m_s2, gyro_rad_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (M,), accel (M, 3), gyro (M, 3)) of push_imu's arguments."""
-    _check_time_precision(t_s, "IMU sample times")
     try:
-        if np.asarray(t_s).dtype.kind not in "iuf":  # float("0.03") would take a string
-            raise TypeError(f"times of type {np.asarray(t_s).dtype}")
-        t = np.asarray(t_s, dtype=float)
+        raw = np.asarray(t_s)
+        _check_time_precision(raw, "IMU sample times")
+        if raw.dtype.kind not in "iuf":  # float("0.03") would take a string
+            raise TypeError(f"times of type {raw.dtype}")
+        t = raw.astype(float)
         if t.ndim > 1:
             raise HybridVioError(f"IMU sample times must be a number or (M,), got shape {t.shape}")
         t = np.atleast_1d(t)

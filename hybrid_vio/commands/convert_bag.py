@@ -26,8 +26,9 @@ def register(subparsers) -> None:
                    help="message times: header stamps (default) or the time the bag received each message")
     p.add_argument("--T-cam-imu", dest="T_cam_imu", default=None, metavar="'16 NUMBERS'|YAML",
                    help="camera-IMU extrinsic (maps IMU-frame points into the camera frame): 16 numbers, row-major, "
-                        "in ONE quoted argument (spaces or commas: --T-cam-imu '1 0 0 0 ...'), or a YAML file (Kalibr camchain-imucam.yaml, a file with T_cam_imu, or a EuRoC cam0 "
-                        "sensor.yaml's T_BS); default: /tf_static, else the identity with a warning")
+                        "in ONE quoted argument (spaces or commas: --T-cam-imu '1 0 0 0 ...'), or a YAML file "
+                        "(Kalibr camchain-imucam.yaml, a file with T_cam_imu, or a EuRoC cam0 sensor.yaml's T_BS); "
+                        "default: /tf_static, else the identity with a warning")
     p.add_argument("--intrinsics", type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"),
                    help="pinhole intrinsics [px] for bags without CameraInfo (overrides it)")
     p.add_argument("--distortion", type=float, nargs="+", default=(), metavar="K",

@@ -403,10 +403,11 @@ def _span(summary: TopicSummary, t_ns: np.ndarray, latency_ns: np.ndarray) -> No
 def _stale_stage(path: Path) -> bool:
     """Whether path is the stage (`_Stage`) of a conversion that was killed: .mav0.partial-PID of no live process."""
     prefix = ".mav0.partial-"
-    if not path.name.startswith(prefix) or not (path.name[len(prefix):].isascii() and path.name[len(prefix):].isdigit()):
+    pid = path.name[len(prefix):]
+    if not path.name.startswith(prefix) or not (pid.isascii() and pid.isdigit()):
         return False
     try:
-        os.kill(int(path.name[len(prefix):]), 0)
+        os.kill(int(pid), 0)
     except ProcessLookupError:
         return True
     except (OverflowError, OSError):  # a live process of another user (PermissionError), or no such number
