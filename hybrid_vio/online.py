@@ -12,7 +12,9 @@ the network predicts the relative pose of the pair (previous frame, this frame) 
 noise model turns it into a graph factor, and the sliding-window graph adds the frame's state next to the IMU
 preintegration of the interval. A frame whose IMU has not arrived waits (its estimate then comes from the
 `push_imu` call that completes it, and through `on_estimate`). Input that goes back in time or repeats a time is
-dropped with a warning; so are IMU samples that are not finite.
+dropped with a warning; so are IMU samples that are not finite. One exception: the newest frame, while it waits for
+its IMU, is itself dropped once FRAMES_TO_OUTVOTE frames have come with times between it and the frame before it
+(a stamp far ahead of the stream would otherwise drop every later frame until the IMU reached it).
 
 Modes: 'fused' (network + graph; the default with a checkpoint), 'imu' (the graph with IMU factors only; the
 default without one), 'network' (the network's relative poses composed, no graph).
@@ -50,10 +52,14 @@ itself, as in the EuRoC and synthetic configs, there is nothing to fill.)
 
 Memory: bounded by the window; history only where asked (`history=True`: every online estimate in `history`;
 `smoothed=True`: every smoothed estimate, returned by `finalize()`; or the `on_estimate` / `on_smoothed`
-callbacks).
+callbacks). An exception raised by a callback is raised again by the push (or `finalize()`) that made the estimate,
+once that call has done its work, so the stream stays whole (the frames of a start's replay all get their
+estimates) and can go on; the call's return value is then in `latest` and `history`. `finalize()` ends the stream:
+a later push is refused.
 """
 from __future__ import annotations
 
+import functools
 import logging
 from collections import deque
 from dataclasses import dataclass, replace
@@ -70,6 +76,7 @@ log = logging.getLogger(__name__)
 
 MODES = ("fused", "imu", "network")
 INIT_MODES = ("static", "moving", "auto")
+FRAMES_TO_OUTVOTE = 2  # frames between the newest frame (waiting for its IMU) and the one before it that drop it
 
 
 @dataclass(frozen=True)
@@ -278,6 +285,21 @@ class _Frame:
     imu_gap: bool = False            # in a start's run: the IMU has a gap since the run's previous frame
 
 
+def _stream_call(method):
+    """A public call of OnlineVio: a callback's exception during it is raised again once the call has done its work
+    (see the module docstring)."""
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        try:
+            result = method(self, *args, **kwargs)
+        except BaseException:
+            self._forget_callback_error("the call raised an error of its own")
+            raise
+        self._raise_callback_error()
+        return result
+    return call
+
+
 class OnlineVio:
     """The streaming estimator (see the module docstring).
 
@@ -318,23 +340,7 @@ class OnlineVio:
                  restart_on_divergence: bool = False):
         net = _load_network(checkpoint, device)
         self.mode = mode or ("fused" if net is not None else "imu")
-        if self.mode not in MODES:
-            raise HybridVioError(f"unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
-        if isinstance(init, str) and init not in INIT_MODES:
-            raise HybridVioError(f"unknown initialisation {init!r}; allowed: {', '.join(INIT_MODES)} or a KnownStart"
-                                 " (the CLI's 'gt')")
-        if not isinstance(init, (str, KnownStart)):
-            raise HybridVioError(f"init must be one of {', '.join(INIT_MODES)} or a KnownStart, got {init!r}")
-        if color_order not in ("bgr", "rgb"):
-            raise HybridVioError(f"color_order must be 'bgr' or 'rgb', got {color_order!r}")
-        if self.mode == "network" and init in ("static", "moving"):
-            raise HybridVioError(f"init {init!r} starts the graph, and network mode has none: it composes the "
-                                 "relative poses from the first camera at the origin (init 'auto'), or from a "
-                                 "KnownStart")
-        if provisional and (self.mode != "fused" or init not in ("moving", "auto")):
-            raise HybridVioError(f"provisional estimates are made while a moving start waits for its window: fused "
-                                 f"mode with init 'moving' or 'auto' only, not mode {self.mode!r} with init "
-                                 f"{init if isinstance(init, str) else 'KnownStart'!r}")
+        _check_choices(self.mode, init, color_order, provisional)
         from hybrid_vio.trajectory import check_transform
         T = check_transform(T_cam_imu, "T_cam_imu")
         self.T_cam_imu = T
@@ -343,10 +349,7 @@ class OnlineVio:
         from hybrid_vio.sequence import GRAVITY_M_S2
         self.gravity_m_s2 = _number(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2, "gravity_m_s2")
         _earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
-        if imu_period_s is not None:
-            period = _number(imu_period_s, "imu_period_s")
-            if not (np.isfinite(period) and period > 0):
-                raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
+        period = _imu_period(imu_period_s)
         max_pending_frames = _whole_number(max_pending_frames, "max_pending_frames (frames that wait for their IMU)")
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
@@ -370,20 +373,23 @@ class OnlineVio:
         self._smoothed: list[VioEstimate] | None = [] if smoothed else None
         self._on_estimate, self._on_smoothed = on_estimate, on_smoothed
         self.max_pending_frames = max_pending_frames
+        self.restart_on_divergence = bool(restart_on_divergence)
+        self._want_provisional = bool(provisional)
+        self._init_stream_state()
         # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
         self._gap_from_rate = not _is_config_object(graph_config)
+        if self._gap_from_rate and period is not None:
+            self._apply_gap_rule(period)
+
+    def _init_stream_state(self) -> None:
+        """What the stream builds up as it goes (empty at its beginning)."""
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
-        self._want_provisional = bool(provisional)
         self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
         self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
         self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
-        self.restart_on_divergence = bool(restart_on_divergence)
         self.restarts = 0  # graphs let go after a divergence (restart_on_divergence): the world of the estimates
-        if self._gap_from_rate and imu_period_s is not None:
-            self._apply_gap_rule(period)
-
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
@@ -402,14 +408,18 @@ class OnlineVio:
                        "frames_dropped_no_imu": 0, "frames_before_their_imu": 0, "frames_without_content": 0,
                        "provisional_estimates": 0}
         self._skipped_before_imu = False
+        self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
+        self._finalized = False
+        self._callback_error: Exception | None = None  # raised again at the end of the call that made it
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
 
     # ------------------------------------------------------------------ input
+    @_stream_call
     def push_imu(self, t_s, accel_m_s2, gyro_rad_s) -> list[VioEstimate]:
         """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
-        self._check_not_diverged()
+        self._check_open("push_imu")
         t, acc, gyr = _imu_arrays(t_s, accel_m_s2, gyro_rad_s)
         finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
         usable = finite & usable_imu_samples(acc, gyr)
@@ -437,6 +447,7 @@ class OnlineVio:
             self._trim_imu()
         return self._drain()
 
+    @_stream_call
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
         """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
@@ -444,9 +455,10 @@ class OnlineVio:
         while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for the
         frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
         image or None."""
-        self._check_not_diverged()
+        self._check_open("push_image")
         t = _frame_time(t_s)
-        if not self._frame_time_ok(t):
+        order = self._frame_order(t)
+        if order is None:
             return None
         self._check_known_start_ahead(t)
         if self._front is not None:
@@ -457,29 +469,33 @@ class OnlineVio:
             prepared = None
             if image is not None:
                 _check_image_kind(image)  # not read without a network, but still an image or None
-        previous_t = self._take_frame_time(t)
-        return self._push(_Frame(t, prepared, None, False, bool(imu_valid), previous_t))
+        return self._admit(order, _Frame(t, prepared, None, False, bool(imu_valid)))
 
+    @_stream_call
     def push_frame(self, t_s: float, measurement=None, imu_valid: bool = True) -> VioEstimate | None:
         """A frame at t_s with a relative pose from outside instead of an image: measurement is the pair (previous
         frame, this frame) as (pose6 (6,), variance (6,)) of T_c(prev)_c(this) in the network's convention (turned
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
-        self._check_not_diverged()
+        self._check_open("push_frame")
         t = _frame_time(t_s)
-        if not self._frame_time_ok(t):
+        order = self._frame_order(t)
+        if order is None:
             return None
         self._check_known_start_ahead(t)
         measurement = _checked_measurement(measurement, t)
-        previous_t = self._take_frame_time(t)
-        return self._push(_Frame(t, None, measurement, True, bool(imu_valid), previous_t))
+        return self._admit(order, _Frame(t, None, measurement, True, bool(imu_valid)))
 
+    @_stream_call
     def finalize(self) -> list[VioEstimate] | None:
-        """Process the frames still waiting for IMU, start a moving start that the stream ended short of, hand over
-        the smoothed estimates of the frames still in the window, and return every smoothed estimate if made with
-        smoothed=True (else None). After the graph diverged: only that list, as it stood."""
-        if self._diverged:
+        """End the stream: process the frames still waiting for IMU, start a moving start that the stream ended
+        short of, hand over the smoothed estimates of the frames still in the window, and return every smoothed
+        estimate if made with smoothed=True (else None). After the graph diverged, or called again: only that
+        list, as it stood."""
+        if self._diverged or self._finalized:
             return list(self._smoothed) if self._smoothed is not None else None
+        self._finalized = True
+        self._drop_behind()
         while self._pending:
             self._process(self._pending.popleft())
         if self.estimator is None and self._init_mode == "moving" and self._init_frames:
@@ -496,9 +512,12 @@ class OnlineVio:
         self._provisional = None  # a stream that never started: its provisional graph is let go
         return list(self._smoothed) if self._smoothed is not None else None
 
-    def _check_not_diverged(self) -> None:
+    def _check_open(self, call: str) -> None:
         if self._diverged:
             raise GraphDiverged(self._diverged)
+        if self._finalized:
+            raise HybridVioError(f"{call} after finalize(): finalize() ended the stream; a new stream needs a new "
+                                 "OnlineVio")
 
     def _restart(self, err) -> None:
         """restart_on_divergence: let the diverged graph go and wait for a new start, in the next world."""
@@ -545,19 +564,65 @@ class OnlineVio:
             self._apply_gap_rule(float(np.median(np.diff(self._first_imu_t))))
 
     # ------------------------------------------------------------------ frames
-    def _frame_time_ok(self, t: float) -> bool:
-        """Whether a frame at t can come next; if not, says why and counts it as dropped."""
+    def _frame_order(self, t: float) -> str | None:
+        """Where a frame at t goes: 'next' (after the newest frame), 'behind' (before the newest frame, which waits
+        for its IMU, and after the frames before it: it may outvote it, see `_admit`), or None: dropped, with a
+        warning and counted."""
         if not np.isfinite(t):
             log.warning("dropped a frame with time %r (not finite)", t)
             self.counts["frames_dropped_out_of_order"] += 1
+            return None
+        if t > self._last_frame_t:
+            self._drop_behind()  # the newest frame holds: the frames behind it go
+            return "next"
+        if t < self._last_frame_t and self._may_outvote(t):
+            return "behind"
+        self._drop_frame(t, "repeats" if t == self._last_frame_t else "is before", self._last_frame_t)
+        return None
+
+    def _may_outvote(self, t: float) -> bool:
+        """Whether a frame at t, before the newest frame, is after every frame before that one, while the newest
+        frame still waits for its IMU (one that was processed holds)."""
+        newest = self._pending[-1] if self._pending else None
+        if newest is None or newest.t_s != self._last_frame_t or not self._needs_imu(newest) or \
+                self._imu.last_t_s >= newest.t_s:
             return False
-        if t <= self._last_frame_t:
-            what = "repeats" if t == self._last_frame_t else "is before"
-            log.warning("dropped the frame at t=%.6f s: it %s the previous frame's time %.6f s", t, what,
-                        self._last_frame_t)
-            self.counts["frames_dropped_out_of_order"] += 1
-            return False
-        return True
+        return t > (self._behind[-1].t_s if self._behind else newest.prev_t_s)
+
+    def _drop_frame(self, t: float, what: str, previous_t: float) -> None:
+        log.warning("dropped the frame at t=%.6f s: it %s the previous frame's time %.6f s", t, what, previous_t)
+        self.counts["frames_dropped_out_of_order"] += 1
+
+    def _drop_behind(self) -> None:
+        """The frames held behind the newest frame go: it holds (it was processed, a later frame came, or the
+        stream ended)."""
+        for frame in self._behind:
+            self._drop_frame(frame.t_s, "is before", self._last_frame_t)
+        self._behind = []
+
+    def _admit(self, order: str, frame: _Frame) -> VioEstimate | None:
+        """Take a frame that `_frame_order` placed. A frame behind the newest one is held; once FRAMES_TO_OUTVOTE
+        are, the newest frame's time is taken for a wrong stamp: it is dropped and the held frames come in its
+        place. A (pose6, var) measurement pairs a frame with the one pushed before it, so the first held frame's
+        spans the dropped one and is not used (`_graph_measurements`)."""
+        if order == "next":
+            frame.prev_t_s = self._take_frame_time(frame.t_s)
+            return self._push(frame)
+        frame.prev_t_s = self._behind[-1].t_s if self._behind else self._last_frame_t
+        self._behind.append(frame)
+        if len(self._behind) < FRAMES_TO_OUTVOTE:
+            return None
+        wrong = self._pending.pop()
+        log.warning("dropped the frame at t=%.6f s: %d frames after it came with times between it and the frame "
+                    "before it (t=%.6f s), so its time is taken for a wrong stamp", wrong.t_s, len(self._behind),
+                    wrong.prev_t_s)
+        self.counts["frames_dropped_out_of_order"] += 1
+        self.counts["frames"] += len(self._behind) - 1
+        self._last_frame_t = self._behind[-1].t_s
+        self._pending.extend(self._behind)
+        self._behind = []
+        done = self._drain()
+        return done[-1] if done and done[-1].t_s == frame.t_s else None
 
     def _check_known_start_ahead(self, t: float) -> None:
         """A frame later than a known start's time, while no frame at that time has come: the start can never be
@@ -594,6 +659,8 @@ class OnlineVio:
                     break
                 self._count_processed_before_imu(frame)
             self._pending.popleft()
+            if frame.t_s == self._last_frame_t:  # the newest frame is processed: it holds
+                self._drop_behind()
             est = self._process(frame)
             if est is not None:
                 out.append(est)
@@ -1042,7 +1109,7 @@ class OnlineVio:
         if self.history is not None and keep:
             self.history.append(est)
         if self._on_estimate is not None:
-            self._on_estimate(est)
+            self._call_back(self._on_estimate, est)
         return est
 
     def _smoothed_hook(self, est) -> None:
@@ -1050,7 +1117,29 @@ class OnlineVio:
         if self._smoothed is not None:
             self._smoothed.append(vio)
         if self._on_smoothed is not None:
-            self._on_smoothed(vio)
+            self._call_back(self._on_smoothed, vio)
+
+    def _call_back(self, callback, est: VioEstimate) -> None:
+        """Call on_estimate / on_smoothed; what it raises waits for the end of the call (`_stream_call`), so that
+        the graph and the start's replay are not left half-done. Only the first exception of a call is kept."""
+        try:
+            callback(est)
+        except Exception as err:
+            if self._callback_error is None:
+                self._callback_error = err
+            else:
+                log.warning("a callback raised again in the same call, at t=%.6f s: %r (the first is raised)",
+                            est.t_s, err)
+
+    def _raise_callback_error(self) -> None:
+        err, self._callback_error = self._callback_error, None
+        if err is not None:
+            raise err
+
+    def _forget_callback_error(self, why: str) -> None:
+        if self._callback_error is not None:
+            log.warning("a callback raised %r; %s, which is raised instead", self._callback_error, why)
+            self._callback_error = None
 
 
 def _finite_vector(values, n: int, what: str) -> np.ndarray:
@@ -1168,6 +1257,36 @@ def _pose6(measurement) -> np.ndarray:
         from hybrid_vio.conventions import matrix_to_pose6
         return matrix_to_pose6(np.asarray(measurement.T_ci_cj, float))
     return np.asarray(measurement[0], float)
+
+
+def _check_choices(mode: str, init, color_order: str, provisional: bool) -> None:
+    """OnlineVio's mode, init, color_order and provisional, alone and together (HybridVioError)."""
+    if mode not in MODES:
+        raise HybridVioError(f"unknown mode {mode!r}; allowed: {', '.join(MODES)}")
+    if isinstance(init, str) and init not in INIT_MODES:
+        raise HybridVioError(f"unknown initialisation {init!r}; allowed: {', '.join(INIT_MODES)} or a KnownStart"
+                             " (the CLI's 'gt')")
+    if not isinstance(init, (str, KnownStart)):
+        raise HybridVioError(f"init must be one of {', '.join(INIT_MODES)} or a KnownStart, got {init!r}")
+    if color_order not in ("bgr", "rgb"):
+        raise HybridVioError(f"color_order must be 'bgr' or 'rgb', got {color_order!r}")
+    if mode == "network" and init in ("static", "moving"):
+        raise HybridVioError(f"init {init!r} starts the graph, and network mode has none: it composes the "
+                             "relative poses from the first camera at the origin (init 'auto'), or from a "
+                             "KnownStart")
+    if provisional and (mode != "fused" or init not in ("moving", "auto")):
+        raise HybridVioError(f"provisional estimates are made while a moving start waits for its window: fused "
+                             f"mode with init 'moving' or 'auto' only, not mode {mode!r} with init "
+                             f"{init if isinstance(init, str) else 'KnownStart'!r}")
+
+
+def _imu_period(imu_period_s) -> float | None:
+    if imu_period_s is None:
+        return None
+    period = _number(imu_period_s, "imu_period_s")
+    if not (np.isfinite(period) and period > 0):
+        raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
+    return period
 
 
 def _load_network(checkpoint, device):

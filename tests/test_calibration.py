@@ -2,17 +2,19 @@
 synthetic IMU rows, and the effect of the fitted (and the shipped) calibration on real KITTI gyro data."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.io
+import yaml
 from scipy.spatial.transform import Rotation
 
 from hybrid_vio.calibration import (
     fit_timing, gyro_scale_errors, integrate_gyro, make_window_data, residual_stats_mrad, sequence_window_data)
 from hybrid_vio.cli import main
-from hybrid_vio.datasets.kitti import kitti_calibration, load_imu_timing
+from hybrid_vio.datasets.kitti import KittiImuTiming, kitti_calibration, load_imu_timing
 from hybrid_vio.formats import write_kitti_poses
 
 REPO = Path(__file__).resolve().parents[1]
@@ -203,6 +205,8 @@ def test_fit_on_part_of_a_real_training_sequence(kitti_dir):
 def test_shipped_calibration_reduces_gyro_error_on_a_training_sequence(kitti_dir):
     timing = load_imu_timing(SHIPPED)
     assert timing.source.startswith("hybrid-vio calibrate") and "--seqs 05 06 07 08" in timing.source
+    written = yaml.safe_load(SHIPPED.read_text())  # every field, as `calibrate` writes them now
+    assert list(written) == [f.name for f in dataclasses.fields(KittiImuTiming)]
     data = [sequence_window_data(kitti_dir, "06", frames=(0, 600))]
     before, _ = residual_stats_mrad(data, 0.1, 0.0, np.zeros(3))
     after, _ = residual_stats_mrad(data, timing.frame_period_s, timing.image_row_offset,
@@ -216,7 +220,7 @@ def test_shipped_calibration_through_the_odometry_loader(kitti_dir):
     an independent integration (fine time grid, rate interpolated in time) gives the same window residuals as the
     fit's own integration, and far smaller ones than with the nominal timing."""
     from hybrid_vio.calibration import GyroWindowData, window_residuals
-    from hybrid_vio.datasets.kitti import KittiImuTiming, load_kitti_odometry
+    from hybrid_vio.datasets.kitti import load_kitti_odometry
 
     starts = np.arange(10, 600, 10)
 

@@ -25,6 +25,12 @@ def _start(drive: _Drive) -> KnownStart:
     return KnownStart(drive.scenario.pose(t0).matrix(), drive.scenario.velocity_n(t0), GRAVITY, t_s=t0)
 
 
+def _known_vio(drive: _Drive, mode: str, **kwargs) -> OnlineVio:
+    """An OnlineVio started from the drive's true state at its first frame."""
+    return OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
+                     init=_start(drive), mode=mode, **kwargs)
+
+
 def _imu_upto(drive: _Drive, vio: OnlineVio, t: float, fed: int) -> int:
     upto = int(np.searchsorted(drive.t_imu, t)) + 1
     vio.push_imu(drive.t_imu[fed:upto], drive.acc[fed:upto], drive.gyr[fed:upto])
@@ -39,8 +45,7 @@ def _pair(drive: _Drive, k: int, var=(1e-4,) * 3 + (1e-6,) * 3):
 def _stream(drive: _Drive, mode: str, bad_at: int | None = None, bad=None, n: int = 20):
     """Frames 0..n-1 with exact (pose6, var) pairs; at frame bad_at a bad measurement is pushed first (refused),
     then the right one. Returns the online poses T_world_cam (n, 4, 4)."""
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                    init=_start(drive), mode=mode, history=True)
+    vio = _known_vio(drive, mode, history=True)
     fed = 0
     for k in range(n):
         t = drive.t_frames[k]
@@ -75,8 +80,7 @@ def test_a_pair_whose_first_frame_failed_in_the_graph_is_not_attached_to_the_fra
     so it must not become a factor over frames 4 -> 6. A pair that the fusion noise model cannot turn into a factor
     (frame 7, made to fail) is dropped too, and the frame stays, IMU-only."""
     drive = _Drive(3.0)
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                    init=_start(drive), mode="fused", history=True)
+    vio = _known_vio(drive, "fused", history=True)
     fed = 0
     for k in range(9):
         fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
@@ -210,8 +214,7 @@ def test_frames_that_cannot_wait_for_an_imu_that_has_not_come_are_dropped_not_cr
     """A known start, then an IMU driver 2 s late: the frames that wait longer than max_pending_frames, and those
     still waiting at finalize, are dropped (counted, one warning) until IMU comes; later ones are estimated."""
     drive = _Drive(4.0)
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                    init=_start(drive), mode="imu", max_pending_frames=4, history=True)
+    vio = _known_vio(drive, "imu", max_pending_frames=4, history=True)
     late = drive.t_frames[0] + 2.0
     for t in drive.t_frames[drive.t_frames < late]:
         vio.push_frame(t)
@@ -225,8 +228,7 @@ def test_frames_that_cannot_wait_for_an_imu_that_has_not_come_are_dropped_not_cr
     dropped = vio.counts["frames_dropped_no_imu"]
     assert n_before + dropped + (len(vio.history) - n_before) == len(drive.t_frames)
 
-    idle = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                     init=_start(drive), mode="imu")
+    idle = _known_vio(drive, "imu")
     for t in drive.t_frames[:3]:
         idle.push_frame(t)
     idle.finalize()  # the frames waiting for an IMU that never came: dropped, no error
@@ -235,8 +237,7 @@ def test_frames_that_cannot_wait_for_an_imu_that_has_not_come_are_dropped_not_cr
 
 def test_a_known_start_no_frame_reaches_is_refused_when_the_later_frame_is_pushed():
     drive = _Drive(3.0)
-    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                    init=_start(drive), mode="fused")
+    vio = _known_vio(drive, "fused")
     with pytest.raises(HybridVioError, match=r"no frame came at that time and this one is at"):
         vio.push_frame(drive.t_frames[1])  # the start's frame (t_frames[0]) never came
     _imu_upto(drive, vio, drive.t_frames[2], 0)
@@ -296,8 +297,7 @@ def test_frames_processed_before_an_imu_that_lags_are_counted_and_warned_once(ca
     drive = _Drive(4.0)
 
     def run(lag_s):
-        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(drive.T_BODY_CAM), graph_config=EstimatorConfig(),
-                        init=_start(drive), mode="imu", max_pending_frames=4)
+        vio = _known_vio(drive, "imu", max_pending_frames=4)
         fed = _imu_upto(drive, vio, drive.t_frames[0], 0)
         for t in drive.t_frames:
             vio.push_frame(t)
@@ -356,3 +356,70 @@ def test_imu_times_given_as_text_are_refused():
         with pytest.raises(HybridVioError, match="IMU samples must be numbers"):
             vio.push_imu(t, np.zeros((np.size(t), 3)), np.zeros((np.size(t), 3)))
     assert vio.counts["imu_samples"] == 0
+
+
+def _frames_with_a_wrong_stamp(drive: _Drive, wrong_after: int | None, ahead_s: float, n: int = 20):
+    """Frames 0..n-1 with exact pairs, the IMU pushed up to each before it; after frame wrong_after one frame
+    stamped ahead_s after it (its IMU never comes). Returns the OnlineVio, after finalize()."""
+    vio = _known_vio(drive, "fused", history=True)
+    fed = 0
+    for k in range(n):
+        t = drive.t_frames[k]
+        fed = _imu_upto(drive, vio, t, fed)
+        measured = k and not (wrong_after is None and k == 11)  # without the stamp: frame 11 has no pair
+        vio.push_frame(t, _pair(drive, k) if measured else None)
+        if k == wrong_after:
+            assert vio.push_frame(t + ahead_s, _pair(drive, k + 1)) is None  # waits for its IMU
+    vio.finalize()
+    return vio
+
+
+def test_a_frame_stamped_far_ahead_is_dropped_once_two_later_frames_come_before_it(caplog):
+    """A frame 1000 s ahead (a clock glitch) would make every later frame 'before the previous frame': two frames
+    between it and the frame before it drop it instead, and the stream goes on as one without that frame. The
+    first of them pairs with the dropped frame (push order), so its pair is not used."""
+    drive = _Drive(3.0)
+    clean = _frames_with_a_wrong_stamp(drive, None, 0.0)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
+        glitched = _frames_with_a_wrong_stamp(drive, 10, 1000.0)
+    assert "taken for a wrong stamp" in caplog.text and "its first frame (t=1001.103000 s)" in caplog.text
+    assert glitched.counts["frames_dropped_out_of_order"] == 1 and glitched.counts["frames"] == 20
+    np.testing.assert_array_equal([e.t_s for e in glitched.history], drive.t_frames[:20])
+    np.testing.assert_allclose(np.stack([e.T_world_body for e in glitched.history]),
+                               np.stack([e.T_world_body for e in clean.history]), atol=1e-9)
+
+
+def test_a_frame_that_came_early_still_drops_the_one_frame_before_it():
+    """Two frames swapped (k+1, then k) while k+1 waits for its IMU: k alone does not outvote k+1, so k is dropped
+    when k+2 comes, as an out-of-order frame always was; a processed frame is never outvoted."""
+    drive = _Drive(3.0)
+    vio = _known_vio(drive, "fused", history=True)
+    t = drive.t_frames
+    fed = 0
+    for k in range(5):
+        fed = _imu_upto(drive, vio, t[k], fed)
+        vio.push_frame(t[k])
+    vio.push_frame(t[6])
+    vio.push_frame(t[5])  # held behind frame 6
+    fed = _imu_upto(drive, vio, t[7], fed)  # frame 6 is processed: it holds, and frame 5 goes
+    assert vio.counts["frames_dropped_out_of_order"] == 1
+    vio.push_frame(t[7])
+    vio.push_frame(t[6] - 0.01)  # before a processed frame
+    vio.push_frame(t[6] - 0.02)
+    assert vio.counts["frames_dropped_out_of_order"] == 3
+    np.testing.assert_array_equal([e.t_s for e in vio.history], [*t[:5], t[6], t[7]])
+
+
+@pytest.mark.parametrize("push", [lambda v: v.push_imu(9.0, np.zeros(3), np.zeros(3)),
+                                  lambda v: v.push_frame(9.0), lambda v: v.push_image(9.0, None)])
+def test_a_push_after_finalize_is_refused_and_finalize_again_returns_the_same(push):
+    drive = _Drive(1.0)
+    vio = _known_vio(drive, "fused", smoothed=True)
+    fed = 0
+    for k in range(5):
+        fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
+        vio.push_frame(drive.t_frames[k])
+    first = vio.finalize()
+    with pytest.raises(HybridVioError, match=r"after finalize\(\): finalize\(\) ended the stream"):
+        push(vio)
+    assert len(first) == 5 and vio.finalize() == first

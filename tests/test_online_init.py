@@ -876,3 +876,45 @@ def test_a_smoothed_estimate_that_runs_away_at_the_streams_end_ends_it_as_any_ot
     assert len(smoothed) == handed and vio.finalize() == smoothed
     with pytest.raises(GraphDiverged):
         vio.push_frame(s.t_frames[-1] + 1.0)
+
+
+class _CallbackFailed(Exception):
+    pass
+
+
+def test_a_callback_that_raises_during_the_starts_replay_loses_no_estimate():
+    """on_estimate raises at the start's first estimate: the push that started the graph raises it once its
+    replay is done, every replayed frame still reaches the callback and history, and the stream goes on as
+    without the failure."""
+    s = drive()
+
+    def run(fail_once: bool):
+        seen, failed = [], []
+
+        def callback(est):
+            seen.append(est.t_s)
+            if fail_once and not failed:
+                failed.append(est.t_s)
+                raise _CallbackFailed("the caller's own error")
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                        mode="fused", history=True, on_estimate=callback)
+        var = np.array([1e-4] * 3 + [1e-6] * 3)
+        fed, raised_at = 0, []
+        for k, t in enumerate(s.t_frames):
+            upto = int(np.searchsorted(s.t_imu, t)) + 1
+            vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+            fed = upto
+            try:
+                vio.push_frame(t, (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k else None)
+            except _CallbackFailed:
+                raised_at.append(k)
+                assert vio.latest is not None and vio.latest.t_s == t  # the push's own estimate, made
+        vio.finalize()
+        return vio, seen, raised_at
+    clean, seen_clean, _ = run(False)
+    failing, seen_failing, raised_at = run(True)
+    assert len(raised_at) == 1 and clean.history[0].t_s == s.t_frames[0]
+    assert len(clean.history) > raised_at[0] + 1  # the start replayed frames before the push that made it
+    assert seen_failing == seen_clean == [e.t_s for e in clean.history]
+    np.testing.assert_array_equal(np.stack([e.T_world_body for e in failing.history]),
+                                  np.stack([e.T_world_body for e in clean.history]))

@@ -21,3 +21,4 @@ rotation_correction_rad:
 - 0.008491431046497227
 source: hybrid-vio calibrate --data /work/shared/data/kitti --seqs 05 06 07 08 --out
   configs/calibration/kitti_imu.yaml
+rows_follow_frame_times: false
