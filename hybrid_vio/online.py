@@ -54,8 +54,9 @@ Memory: bounded by the window; history only where asked (`history=True`: every o
 `smoothed=True`: every smoothed estimate, returned by `finalize()`; or the `on_estimate` / `on_smoothed`
 callbacks). An exception raised by a callback is raised again by the push (or `finalize()`) that made the estimate,
 once that call has done its work, so the stream stays whole (the frames of a start's replay all get their
-estimates) and can go on; the call's return value is then in `latest` and `history`. `finalize()` ends the stream:
-a later push is refused.
+estimates) and can go on; what the call would have returned is lost, its newest estimate is in `latest` (and
+`history`, if kept). A callback may not push into the stream (HybridVioError). `finalize()` ends the stream: a
+later push is refused.
 """
 from __future__ import annotations
 
@@ -290,11 +291,17 @@ def _stream_call(method):
     (see the module docstring)."""
     @functools.wraps(method)
     def call(self, *args, **kwargs):
+        if self._in_call:  # from a callback: the stream is half-way through a call
+            raise HybridVioError(f"{method.__name__} from inside a callback: OnlineVio is not re-entrant; keep what "
+                                 "the callback is given and push after the call has returned")
+        self._in_call = True
         try:
             result = method(self, *args, **kwargs)
         except BaseException:
             self._forget_callback_error("the call raised an error of its own")
             raise
+        finally:
+            self._in_call = False
         self._raise_callback_error()
         return result
     return call
@@ -411,6 +418,7 @@ class OnlineVio:
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
         self._callback_error: Exception | None = None  # raised again at the end of the call that made it
+        self._in_call = False  # a public call is under way (a callback may not make another)
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
 
@@ -494,7 +502,6 @@ class OnlineVio:
         list, as it stood."""
         if self._diverged or self._finalized:
             return list(self._smoothed) if self._smoothed is not None else None
-        self._finalized = True
         self._drop_behind()
         while self._pending:
             self._process(self._pending.popleft())
@@ -510,6 +517,7 @@ class OnlineVio:
                 log.warning("the graph diverged at the stream's end, %s; the smoothed estimates of its last window "
                             "are not handed over", err)
         self._provisional = None  # a stream that never started: its provisional graph is let go
+        self._finalized = True  # only now: a finalize() cut short (an exception) can be called again
         return list(self._smoothed) if self._smoothed is not None else None
 
     def _check_open(self, call: str) -> None:
@@ -573,7 +581,6 @@ class OnlineVio:
             self.counts["frames_dropped_out_of_order"] += 1
             return None
         if t > self._last_frame_t:
-            self._drop_behind()  # the newest frame holds: the frames behind it go
             return "next"
         if t < self._last_frame_t and self._may_outvote(t):
             return "behind"
@@ -603,16 +610,19 @@ class OnlineVio:
     def _admit(self, order: str, frame: _Frame) -> VioEstimate | None:
         """Take a frame that `_frame_order` placed. A frame behind the newest one is held; once FRAMES_TO_OUTVOTE
         are, the newest frame's time is taken for a wrong stamp: it is dropped and the held frames come in its
-        place. A (pose6, var) measurement pairs a frame with the one pushed before it, so the first held frame's
-        spans the dropped one and is not used (`_graph_measurements`)."""
+        place. A measurement given with the first held frame (push_frame) pairs it with the frame pushed before it,
+        the dropped one, and is not used; a network front end pairs images itself, and the dropped frame's image
+        never reached it."""
         if order == "next":
+            self._drop_behind()  # the newest frame holds: the frames behind it go
             frame.prev_t_s = self._take_frame_time(frame.t_s)
             return self._push(frame)
-        frame.prev_t_s = self._behind[-1].t_s if self._behind else self._last_frame_t
+        frame.prev_t_s = self._behind[-1].t_s if self._behind else self._pending[-1].prev_t_s
         self._behind.append(frame)
         if len(self._behind) < FRAMES_TO_OUTVOTE:
             return None
         wrong = self._pending.pop()
+        self._behind[0] = _without_pair_from(self._behind[0], wrong)
         log.warning("dropped the frame at t=%.6f s: %d frames after it came with times between it and the frame "
                     "before it (t=%.6f s), so its time is taken for a wrong stamp", wrong.t_s, len(self._behind),
                     wrong.prev_t_s)
@@ -1257,6 +1267,17 @@ def _pose6(measurement) -> np.ndarray:
         from hybrid_vio.conventions import matrix_to_pose6
         return matrix_to_pose6(np.asarray(measurement.T_ci_cj, float))
     return np.asarray(measurement[0], float)
+
+
+def _without_pair_from(frame: _Frame, dropped: _Frame) -> _Frame:
+    """frame, its measurement left out where it was given from outside and pairs it with `dropped` (a (pose6, var)
+    pairs with the frame pushed before, a RelativePose names its first frame)."""
+    m = frame.measurement
+    if not frame.external or m is None or (not isinstance(m, tuple) and getattr(m, "t_i_s", None) != dropped.t_s):
+        return frame
+    log.warning("left out the relative pose given with the frame at t=%.6f s: it pairs the frame with the one "
+                "dropped at t=%.6f s", frame.t_s, dropped.t_s)
+    return replace(frame, measurement=None)
 
 
 def _check_choices(mode: str, init, color_order: str, provisional: bool) -> None:

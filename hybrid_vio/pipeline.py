@@ -240,7 +240,7 @@ class OracleSource:
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
                  source=None, measurement_filter=None, fusion_noise=None, init=None, on_frame=None,
-                 on_provisional=None) -> RunResult:
+                 on_provisional=None, partial_on_divergence: bool = False) -> RunResult:
     """Stream one sequence through the chosen mode: a driver of `OnlineVio`, fed in time order (the IMU up to the
     first sample after each frame, then the frame).
 
@@ -257,6 +257,10 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     on_provisional: optional callable (k, VioEstimate) given frame k's provisional estimate during a moving start
     (`OnlineVio(provisional=True)`: init 'moving' or 'auto', fused mode); the trajectory holds the lasting
     estimates only (frames before the start filled as above).
+    partial_on_divergence: a graph that diverges ends the run with what came before, instead of raising
+    GraphDiverged: the result then covers frames 0..k-1 before the frame k that diverged (every frame at the
+    stream's end), the frames of the diverged graph's window take their online estimate as the smoothed one, and
+    stats["diverged"] says where and why (`_diverged_stats`).
     """
     from hybrid_vio.online import OnlineVio
     init = _checked_request(seq, mode, model, source, init)
@@ -299,29 +303,77 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                     on_smoothed=on_smoothed if mode != "network" else None)
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
-    _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
-    try:
-        vio.finalize()
-    except GraphDiverged as err:
-        raise GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}") from None
+    diverged = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
+    done = n if diverged is None else _frames_kept(diverged, n, poses, partial_on_divergence)
+    t, poses, covs, smoothed_poses = t[:done], poses[:done], _head(covs, done), _head(smoothed_poses, done)
+    net_pose6, net_var = net_pose6[:done - 1], net_var[:done - 1]
     first = _first_estimated(poses)
     if first is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     _fill_before_start(poses, net_pose6, first)
     trajectory = _nearest_rotations(t, poses)
-    smoothed = None
-    if smoothed_poses is not None:
-        _fill_before_start(smoothed_poses, net_pose6, first)
-        smoothed = Trajectory(t, smoothed_poses)
+    smoothed, from_online = _smoothed_trajectory(smoothed_poses, trajectory, net_pose6, first, diverged is not None)
     wall = time.perf_counter() - wall_start
     if bar is not None:
         bar.close()
     if hasattr(source, "report"):
         source.report()
     stats, gate_log = _run_stats(t, wall, net_pose6, source, init, vio, first)
+    if diverged is not None:
+        stats["diverged"] = _diverged_stats(diverged, done, n, from_online)
+        gate_log = gate_log[(gate_log[:, :2] < done).all(axis=1)] if gate_log is not None else None
     has_source = source is not None
     return RunResult(seq.name, mode, trajectory, smoothed, covs,
                      net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
+
+
+def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar,
+                       net_pose6: np.ndarray, net_var: np.ndarray) -> GraphDiverged | None:
+    """`_stream_frames`, then `finalize()`: the GraphDiverged that ended the stream (its frame None at the stream's
+    end), or None."""
+    try:
+        _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
+    except GraphDiverged as err:
+        return err
+    try:
+        vio.finalize()
+    except GraphDiverged as err:
+        return GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}")
+    return None
+
+
+def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray, partial: bool) -> int:
+    """The frames a run that diverged keeps (the frames before the one that diverged, every frame at the stream's
+    end), where it is asked to and they hold two or more frames and an estimate; else it raises the divergence."""
+    done = n if diverged.frame is None else diverged.frame
+    if not partial or done < 2 or _first_estimated(poses[:done]) is None:
+        raise diverged
+    return done
+
+
+def _head(a: np.ndarray | None, k: int) -> np.ndarray | None:
+    return None if a is None else a[:k]
+
+
+def _smoothed_trajectory(smoothed_poses: np.ndarray | None, online: Trajectory, net_pose6: np.ndarray, first: int,
+                         fill_unsmoothed: bool) -> tuple[Trajectory | None, int]:
+    """The smoothed trajectory (None without a graph), frames before the start filled as the online one's; with
+    fill_unsmoothed (a divergence: its graph's window was never smoothed) frames without a smoothed estimate take
+    their online one. Returns it and how many frames were so filled."""
+    if smoothed_poses is None:
+        return None, 0
+    _fill_before_start(smoothed_poses, net_pose6, first)
+    unsmoothed = ~np.isfinite(smoothed_poses).all(axis=(1, 2)) if fill_unsmoothed else np.zeros(len(online), bool)
+    smoothed_poses[unsmoothed] = online.poses[unsmoothed]
+    return Trajectory(online.t_s, smoothed_poses), int(unsmoothed.sum())
+
+
+def _diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: int) -> dict:
+    """stats["diverged"] of a run that a divergence ended: the frame that diverged (None at the stream's end),
+    the frames the result holds (0..done-1 of n), how many of them have their online estimate as the smoothed one,
+    and why."""
+    return {"frame": err.frame, "frames_estimated": done, "frames_in_sequence": n,
+            "smoothed_from_online": smoothed_from_online, "why": err.what}
 
 
 def _checked_request(seq: Sequence, mode: str, model, source, init):

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_vio.errors import HybridVioError
+from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
 from hybrid_vio.fusion_noise import for_network
 from hybrid_vio.io_utils import check_output_dir, write_json
@@ -141,11 +141,17 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
                              "or auto)", path=data)
     result = run_sequence(seq, mode, model=model,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
-                          progress=progress, init=init)
-    summary = summarize(seq, result)
+                          progress=progress, init=init, partial_on_divergence=True)
+    done = len(result.trajectory)
+    estimated = seq if done == len(seq) else seq.frames(0, done)  # a divergence ended the run early
+    summary = summarize(estimated, result)
     if mode == "fused":
         summary["fusion_noise"] = for_network(model).to_dict()
-    write_run(out, seq, result, summary)
+    write_run(out, estimated, result, summary)
+    diverged = result.stats.get("diverged")
+    if diverged is not None:  # what came before is written, and the run still fails
+        raise GraphDiverged(f"{diverged['why']}; the estimates of frames 0-{done - 1} are written to {out} "
+                            "(summary.json: stats.diverged)", frame=diverged["frame"])
     return {**summary, "out_dir": str(out)}
 
 

@@ -31,6 +31,15 @@ def _known_vio(drive: _Drive, mode: str, **kwargs) -> OnlineVio:
                      init=_start(drive), mode=mode, **kwargs)
 
 
+def _frames_upto(drive: _Drive, vio: OnlineVio, n: int) -> int:
+    """Frames 0..n-1 without measurements, each after the IMU up to it; returns the IMU samples fed."""
+    fed = 0
+    for k in range(n):
+        fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
+        vio.push_frame(drive.t_frames[k])
+    return fed
+
+
 def _imu_upto(drive: _Drive, vio: OnlineVio, t: float, fed: int) -> int:
     upto = int(np.searchsorted(drive.t_imu, t)) + 1
     vio.push_imu(drive.t_imu[fed:upto], drive.acc[fed:upto], drive.gyr[fed:upto])
@@ -377,12 +386,14 @@ def _frames_with_a_wrong_stamp(drive: _Drive, wrong_after: int | None, ahead_s: 
 def test_a_frame_stamped_far_ahead_is_dropped_once_two_later_frames_come_before_it(caplog):
     """A frame 1000 s ahead (a clock glitch) would make every later frame 'before the previous frame': two frames
     between it and the frame before it drop it instead, and the stream goes on as one without that frame. The
-    first of them pairs with the dropped frame (push order), so its pair is not used."""
+    first of them pairs with the dropped frame (push order), so its pair is not used (by a start too: see
+    test_online_init)."""
     drive = _Drive(3.0)
     clean = _frames_with_a_wrong_stamp(drive, None, 0.0)
     with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
         glitched = _frames_with_a_wrong_stamp(drive, 10, 1000.0)
-    assert "taken for a wrong stamp" in caplog.text and "its first frame (t=1001.103000 s)" in caplog.text
+    assert "taken for a wrong stamp" in caplog.text
+    assert "left out the relative pose given with the frame at t=1.203000 s" in caplog.text
     assert glitched.counts["frames_dropped_out_of_order"] == 1 and glitched.counts["frames"] == 20
     np.testing.assert_array_equal([e.t_s for e in glitched.history], drive.t_frames[:20])
     np.testing.assert_allclose(np.stack([e.T_world_body for e in glitched.history]),
@@ -395,10 +406,7 @@ def test_a_frame_that_came_early_still_drops_the_one_frame_before_it():
     drive = _Drive(3.0)
     vio = _known_vio(drive, "fused", history=True)
     t = drive.t_frames
-    fed = 0
-    for k in range(5):
-        fed = _imu_upto(drive, vio, t[k], fed)
-        vio.push_frame(t[k])
+    fed = _frames_upto(drive, vio, 5)
     vio.push_frame(t[6])
     vio.push_frame(t[5])  # held behind frame 6
     fed = _imu_upto(drive, vio, t[7], fed)  # frame 6 is processed: it holds, and frame 5 goes
@@ -415,11 +423,62 @@ def test_a_frame_that_came_early_still_drops_the_one_frame_before_it():
 def test_a_push_after_finalize_is_refused_and_finalize_again_returns_the_same(push):
     drive = _Drive(1.0)
     vio = _known_vio(drive, "fused", smoothed=True)
-    fed = 0
-    for k in range(5):
-        fed = _imu_upto(drive, vio, drive.t_frames[k], fed)
-        vio.push_frame(drive.t_frames[k])
+    _frames_upto(drive, vio, 5)
     first = vio.finalize()
     with pytest.raises(HybridVioError, match=r"after finalize\(\): finalize\(\) ended the stream"):
         push(vio)
     assert len(first) == 5 and vio.finalize() == first
+
+
+def test_a_refused_push_does_not_cost_a_held_frame():
+    drive = _Drive(3.0)
+    vio = _known_vio(drive, "fused", history=True)
+    t = drive.t_frames
+    fed = _frames_upto(drive, vio, 3)
+    vio.push_frame(t[2] + 1000.0)  # waits for its IMU
+    fed = _imu_upto(drive, vio, t[3], fed)
+    vio.push_frame(t[3])  # held
+    with pytest.raises(HybridVioError):
+        vio.push_image(t[2] + 2000.0, "not an image")
+    fed = _imu_upto(drive, vio, t[4], fed)
+    assert vio.push_frame(t[4]) is not None  # outvotes the wrong stamp with the frame still held
+    assert vio.counts["frames_dropped_out_of_order"] == 1
+    np.testing.assert_array_equal([e.t_s for e in vio.history], t[:5])
+
+
+def test_a_callback_may_not_push_into_the_stream_it_is_called_from():
+    drive = _Drive(1.0)
+    inner = []
+
+    def callback(est):
+        try:
+            vio.push_imu(est.t_s + 5.0, np.zeros(3), np.zeros(3))
+        except HybridVioError as err:
+            inner.append(str(err))
+            raise
+    vio = _known_vio(drive, "fused", on_estimate=callback)
+    fed = _imu_upto(drive, vio, drive.t_frames[0], 0)
+    with pytest.raises(HybridVioError, match="push_imu from inside a callback: OnlineVio is not re-entrant"):
+        vio.push_frame(drive.t_frames[0])
+    assert len(inner) == 1 and vio.latest.t_s == drive.t_frames[0]
+    assert vio.counts["imu_samples"] == fed  # the nested push took nothing
+
+
+def test_a_finalize_cut_short_can_be_called_again():
+    """An exception out of finalize() (here a KeyboardInterrupt in a callback, which is not held back) leaves the
+    stream open: finalize() again does the rest."""
+    drive = _Drive(1.0)
+    stop = []
+
+    def callback(est):
+        if stop:
+            stop.pop()
+            raise KeyboardInterrupt
+    vio = _known_vio(drive, "fused", smoothed=True, history=True, on_smoothed=callback)
+    _frames_upto(drive, vio, 5)
+    stop.append(True)
+    with pytest.raises(KeyboardInterrupt):
+        vio.finalize()
+    assert [e.t_s for e in vio.finalize()] == list(drive.t_frames[:5])
+    with pytest.raises(HybridVioError, match="after finalize"):
+        vio.push_frame(9.0)

@@ -918,3 +918,31 @@ def test_a_callback_that_raises_during_the_starts_replay_loses_no_estimate():
     assert seen_failing == seen_clean == [e.t_s for e in clean.history]
     np.testing.assert_array_equal(np.stack([e.T_world_body for e in failing.history]),
                                   np.stack([e.T_world_body for e in clean.history]))
+
+
+def test_a_moving_start_leaves_out_the_pair_that_starts_at_a_dropped_wrong_stamp():
+    """Frame 5 comes stamped 1000 s late and is outvoted; frame 6's pair (5 -> 6, given with it) must not be taken
+    for 4 -> 6 by the alignment: the start is that of the stream without frame 5, frame 6 without a pair."""
+    s = drive()
+    var = np.array([1e-4] * 3 + [1e-6] * 3)
+
+    def run(glitch: bool):
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
+                        mode="fused", history=True)
+        fed = 0
+        for k, t in enumerate(s.t_frames):
+            upto = int(np.searchsorted(s.t_imu, t)) + 1
+            vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
+            fed = upto
+            pair = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k else None
+            if k == 5:
+                if glitch:
+                    vio.push_frame(t + 1000.0, pair)
+                continue
+            vio.push_frame(t, None if k == 6 and not glitch else pair)
+        vio.finalize()
+        return vio
+    clean, glitched = run(False), run(True)
+    assert glitched.counts["frames_dropped_out_of_order"] == 1 and glitched.init_message == clean.init_message
+    np.testing.assert_allclose(np.stack([e.T_world_body for e in glitched.history]),
+                               np.stack([e.T_world_body for e in clean.history]), atol=1e-9)

@@ -217,6 +217,54 @@ def test_a_graph_that_diverges_is_named_by_sequence_mode_and_frame(seq, graph_cf
         run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
 
 
+def test_a_run_that_diverges_can_keep_the_frames_before_it(seq, graph_cfg):
+    """partial_on_divergence: the result holds frames 0..k-1 before the frame k that diverged, each with the
+    online estimate the full run gave it up to there, and says where and why; the diverged window's frames take
+    their online estimate as the smoothed one."""
+    import dataclasses
+    from hybrid_vio.errors import GraphDiverged
+    cfg = dataclasses.replace(graph_cfg, max_accel_bias_m_s2=0.1)  # passed at frame 21
+    with pytest.raises(GraphDiverged) as raised:
+        run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
+    k = raised.value.frame
+    seen = {}  # frame -> the graph's online T_world_body
+    part = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                        partial_on_divergence=True,
+                        on_frame=lambda j, graph: seen.setdefault(j, graph.latest.T_world_body))
+    d = part.stats["diverged"]
+    assert d["frame"] == k and d["frames_estimated"] == k == len(part.trajectory) == part.stats["frames"]
+    assert d["frames_in_sequence"] == len(seq) and "beyond max_accel_bias_m_s2 = 0.1" in d["why"] and k > 10
+    np.testing.assert_array_equal(part.trajectory.t_s, seq.cam_t_s[:k])
+    T_body_cam = np.linalg.inv(seq.calib.T_cam_imu)
+    assert sorted(seen) == list(range(k))
+    np.testing.assert_allclose(part.trajectory.poses, np.stack([seen[j] for j in range(k)]) @ T_body_cam, atol=1e-6)
+    assert part.net_pose6.shape == (k - 1, 6) and part.cov_pose_body.shape == (k, 6, 6)
+    assert 0 < d["smoothed_from_online"] <= k and np.isfinite(part.smoothed.poses).all()  # the window's frames
+    last = slice(k - d["smoothed_from_online"], k)
+    np.testing.assert_array_equal(part.smoothed.poses[last], part.trajectory.poses[last])
+    assert (part.gate_log[:, :2] < k).all()
+
+
+def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(synthetic, tmp_path, capsys):
+    from hybrid_vio.cli import main
+    from hybrid_vio.formats import read_tum
+    from hybrid_vio.resources import config_path
+    cfg = tmp_path / "tight_bias.yaml"
+    # 13.3 m/s at the start, 13.4 at frame 57 of the truth: the IMU-only estimate passes 13.4 m/s at frame 43
+    cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
+    out = tmp_path / "run"
+    rc = main(["run", "--data", str(synthetic), "--seq", "00", "--mode", "imu", "--graph-config", str(cfg),
+               "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("hybrid-vio run: error: frame ")
+    assert "beyond max_speed_m_s = 13.4" in err[-1] and f"are written to {out}" in err[-1]
+    summary = json.loads((out / "summary.json").read_text())
+    k = summary["stats"]["diverged"]["frame"]
+    assert summary["sequence"] == f"00[0:{k}]" and summary["metrics"]["ate_m"] > 0
+    assert len(read_tum(out / "trajectory.tum")) == k == len(np.loadtxt(out / "trajectory_kitti.txt"))
+    assert len(np.load(out / "covariances.npz")["t_s"]) == k
+
+
 def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):
     """A moving start's world is gravity-aligned with the first camera at the origin, the ground truth's is KITTI's
     camera-0 world: ATE and horizontal error without alignment compare the two worlds, so summary.json has them
