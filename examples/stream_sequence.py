@@ -16,6 +16,7 @@ Usage:
         --provisional
     python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt \
         --lose-every 10
+    python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip --stamp-ahead 100 1000
 """
 from __future__ import annotations
 
@@ -37,11 +38,13 @@ def sensor_stream(seq, latency_s: float):
     return [(t, kind, index) for t, _, kind, index in sorted(events)]
 
 
-def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0) -> None:
+def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0,
+           stamp_ahead: tuple[int, float] | None = None) -> None:
     """Push every event of `sensor_stream` into vio, then finalize it. An image that cannot be read, or that vio
     refuses (its time left free), is a lost frame (pushed as None), as a driver's would be and as `hybrid-vio run`
     takes it; any other refusal (a still start asked for on a moving start) ends the stream. lose_every N > 0: every
-    N-th image (frames N-1, 2N-1, ...) is pushed as lost too, as by a driver that drops frames."""
+    N-th image (frames N-1, 2N-1, ...) is pushed as lost too, as by a driver that drops frames. stamp_ahead (K, S):
+    image K is pushed stamped S seconds after its time, as by a camera clock that jumps once."""
     imu = seq.imu
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
@@ -56,8 +59,9 @@ def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0) ->
             print(f"stream_sequence: frame {i} unreadable, pushed as lost: {err}", file=sys.stderr)
             image = None
         taken = vio.counts["frames"]
+        t_s = seq.cam_t_s[i] + (stamp_ahead[1] if stamp_ahead is not None and i == stamp_ahead[0] else 0.0)
         try:
-            vio.push_image(seq.cam_t_s[i], image)
+            vio.push_image(t_s, image)
         except HybridVioError as err:
             if vio.counts["frames"] != taken:  # the frame was taken: a refusal of the stream (its start), not of it
                 raise
@@ -96,12 +100,20 @@ def main(argv=None) -> int:
                    help="print every N-th estimate (from the first; default 50)")
     p.add_argument("--lose-every", type=int, default=0, metavar="N",
                    help="push every N-th image as lost (None), as a driver that drops frames (default 0: none)")
+    p.add_argument("--stamp-ahead", nargs=2, type=float, default=None, metavar=("FRAME", "SECONDS"),
+                   help="push image FRAME stamped SECONDS after its time, as a camera clock that jumps once")
     p.add_argument("--provisional", action="store_true",
                    help="estimates from a provisional graph while a moving start waits for its window")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
     if args.lose_every < 0:
         p.error(f"--lose-every must be >= 0, got {args.lose_every}")
+    stamp_ahead = None
+    if args.stamp_ahead is not None:
+        frame, ahead_s = args.stamp_ahead
+        if not (frame.is_integer() and frame >= 0 and np.isfinite(ahead_s)):
+            p.error(f"--stamp-ahead takes a frame number >= 0 and a finite time in s, got {args.stamp_ahead}")
+        stamp_ahead = (int(frame), ahead_s)
     try:
         net = load_network(args.checkpoint) if args.checkpoint else None
         data = Path(args.data)
@@ -122,7 +134,7 @@ def main(argv=None) -> int:
                         graph_config=args.graph_config or str(default_graph_config(seq, data)), init=args.init,
                         gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
                         on_estimate=publish, provisional=args.provisional)
-        stream(seq, vio, args.latency_s, args.lose_every)
+        stream(seq, vio, args.latency_s, args.lose_every, stamp_ahead)
     except HybridVioError as err:
         print(f"stream_sequence: error: {err}", file=sys.stderr)
         return 2

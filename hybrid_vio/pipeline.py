@@ -31,6 +31,7 @@ from hybrid_vio.trajectory import Trajectory
 from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
+MIN_FRAMES_KEPT = 3  # a run cut short by a divergence is kept from this many frames on (an alignment needs 3)
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
 
 logger = logging.getLogger(__name__)
@@ -258,9 +259,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     (`OnlineVio(provisional=True)`: init 'moving' or 'auto', fused mode); the trajectory holds the lasting
     estimates only (frames before the start filled as above).
     partial_on_divergence: a graph that diverges ends the run with what came before, instead of raising
-    GraphDiverged: the result then covers frames 0..k-1 before the frame k that diverged (every frame at the
-    stream's end), the frames of the diverged graph's window take their online estimate as the smoothed one, and
-    stats["diverged"] says where and why (`_diverged_stats`).
+    GraphDiverged: the result then covers frames 0..k-1 before the frame k that diverged (from MIN_FRAMES_KEPT
+    frames on; every frame if the stream ended first), the frames of the diverged graph's window take their online
+    estimate as the smoothed one, and stats["diverged"] says where and why (`_diverged_stats`).
     """
     from hybrid_vio.online import OnlineVio
     init = _checked_request(seq, mode, model, source, init)
@@ -343,12 +344,17 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
 
 
 def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray, partial: bool) -> int:
-    """The frames a run that diverged keeps (the frames before the one that diverged, every frame at the stream's
-    end), where it is asked to and they hold two or more frames and an estimate; else it raises the divergence."""
-    done = n if diverged.frame is None else diverged.frame
-    if not partial or done < 2 or _first_estimated(poses[:done]) is None:
+    """How many frames a run that diverged keeps: those from the first estimated one up to the first without an
+    estimate (a start's replay, or frames that waited for their IMU, can diverge inside a later frame's push),
+    where it is asked to and they make at least MIN_FRAMES_KEPT; else it raises the divergence."""
+    stop = n if diverged.frame is None else diverged.frame
+    first = _first_estimated(poses[:stop])
+    if first is not None:
+        missing = np.flatnonzero(~np.isfinite(poses[first:stop]).all(axis=(1, 2)))
+        stop = first + int(missing[0]) if len(missing) else stop
+    if not partial or first is None or stop < MIN_FRAMES_KEPT:
         raise diverged
-    return done
+    return stop
 
 
 def _head(a: np.ndarray | None, k: int) -> np.ndarray | None:
@@ -369,9 +375,10 @@ def _smoothed_trajectory(smoothed_poses: np.ndarray | None, online: Trajectory, 
 
 
 def _diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: int) -> dict:
-    """stats["diverged"] of a run that a divergence ended: the frame that diverged (None at the stream's end),
-    the frames the result holds (0..done-1 of n), how many of them have their online estimate as the smoothed one,
-    and why."""
+    """stats["diverged"] of a run that a divergence ended: the frame whose push found it (None at the stream's
+    end), the frames the result holds (0..done-1 of n: frame `done` is the one that diverged, unless the stream
+    ended first), how many of them have their online estimate as the smoothed one, and why. The graph's counters in
+    stats (accepted, gated, latency) include the update that diverged; the gate log holds the kept frames only."""
     return {"frame": err.frame, "frames_estimated": done, "frames_in_sequence": n,
             "smoothed_from_online": smoothed_from_online, "why": err.what}
 

@@ -124,6 +124,11 @@ def test_the_streaming_example_loses_every_nth_image_when_asked():
     example["stream"](seq, vio, 0.0, lose_every=3)
     assert [v for kind, v in pushed if kind == "image"] == [0, 1, None, 3, 4, None, 6]
     assert pushed.index(("image", None)) > pushed.index(("imu", imu_t[20]))  # frame 2 after the IMU up to it
+    # --stamp-ahead K S: image K (and only it) with its time S s later, pushed where its true time is
+    times = []
+    vio.push_image = lambda t, image: times.append((round(float(t), 6), int(image[0, 0])))
+    example["stream"](seq, vio, 0.0, stamp_ahead=(4, 1000.0))
+    assert times == [(round(t, 6), k) for k, t in enumerate(cam_t)][:4] + [(1000.4, 4), (0.5, 5), (0.6, 6)]
 
 
 @pytest.mark.slow  # about 3 s
