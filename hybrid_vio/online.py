@@ -1,6 +1,7 @@
 """`OnlineVio`: the one streaming core of hybrid-vio, for a robot's loop, a bag, or a recorded sequence.
 
-Push IMU samples and camera images by time, in any interleaving, from a plain loop (no threads):
+Push IMU samples and camera images by time, in any interleaving, from a plain loop, or from driver threads (the
+calls are serialized: one waits while another runs):
 
     vio = OnlineVio("ema_vio.pt", T_cam_imu=T_cam_imu, graph_config="configs/graph/euroc.yaml", init="auto")
     vio.push_imu(t_s, accel_m_s2, gyro_rad_s)        # one sample, or arrays (M,), (M, 3), (M, 3)
@@ -55,13 +56,15 @@ Memory: bounded by the window; history only where asked (`history=True`: every o
 callbacks). An exception raised by a callback is raised again by the push (or `finalize()`) that made the estimate,
 once that call has done its work, so the stream stays whole (the frames of a start's replay all get their
 estimates) and can go on; what the call would have returned is lost, its newest estimate is in `latest` (and
-`history`, if kept). A callback may not push into the stream (HybridVioError). `finalize()` ends the stream: a
+`history`, if kept). A callback may not push into the stream (HybridVioError), nor wait for another thread's
+push (which waits for it). `finalize()` ends the stream: a
 later push is refused.
 """
 from __future__ import annotations
 
 import functools
 import logging
+import threading
 from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -291,19 +294,20 @@ def _stream_call(method):
     (see the module docstring)."""
     @functools.wraps(method)
     def call(self, *args, **kwargs):
-        if self._in_call:  # from a callback: the stream is half-way through a call
+        if self._call_thread == threading.get_ident():  # from a callback: the stream is half-way through a call
             raise HybridVioError(f"{method.__name__} from inside a callback: OnlineVio is not re-entrant; keep what "
                                  "the callback is given and push after the call has returned")
-        self._in_call = True
-        try:
-            result = method(self, *args, **kwargs)
-        except BaseException:
-            self._forget_callback_error("the call raised an error of its own")
-            raise
-        finally:
-            self._in_call = False
-        self._raise_callback_error()
-        return result
+        with self._lock:  # another thread's call waits for this one
+            self._call_thread = threading.get_ident()
+            try:
+                result = method(self, *args, **kwargs)
+            except BaseException:
+                self._forget_callback_error("the call raised an error of its own")
+                raise
+            finally:
+                self._call_thread = None
+            self._raise_callback_error()
+            return result
     return call
 
 
@@ -418,7 +422,8 @@ class OnlineVio:
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
         self._callback_error: Exception | None = None  # raised again at the end of the call that made it
-        self._in_call = False  # a public call is under way (a callback may not make another)
+        self._lock = threading.Lock()  # one public call at a time, from any thread
+        self._call_thread: int | None = None  # the thread of the call under way (its callbacks may not make another)
         self._latest: VioEstimate | None = None
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
 

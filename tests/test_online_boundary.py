@@ -482,3 +482,52 @@ def test_a_finalize_cut_short_can_be_called_again():
     assert [e.t_s for e in vio.finalize()] == list(drive.t_frames[:5])
     with pytest.raises(HybridVioError, match="after finalize"):
         vio.push_frame(9.0)
+
+
+def test_an_imu_thread_and_a_camera_thread_give_the_stream_of_one_loop():
+    """The calls of two driver threads are serialized: frames wait for their IMU (max_pending_frames above the
+    stream's length), so the estimates are those of one loop that pushes each frame after its IMU."""
+    import sys
+    import threading
+    drive = _Drive(4.0)
+    n = len(drive.t_frames)
+    one_loop = _known_vio(drive, "fused", history=True)
+    fed = 0
+    for k in range(n):
+        fed = _imu_upto(drive, one_loop, drive.t_frames[k], fed)
+        one_loop.push_frame(drive.t_frames[k], _pair(drive, k) if k else None)
+    end = _imu_upto(drive, one_loop, drive.t_frames[-1] + 0.05, fed)
+    threaded = _known_vio(drive, "fused", history=True, max_pending_frames=10 * n)
+
+    errors = []
+
+    def imu_driver():
+        for a in range(0, end, 3):
+            threaded.push_imu(drive.t_imu[a:min(a + 3, end)], drive.acc[a:min(a + 3, end)],
+                              drive.gyr[a:min(a + 3, end)])
+
+    def camera_driver():
+        for k in range(n):
+            threaded.push_frame(drive.t_frames[k], _pair(drive, k) if k else None)
+
+    def catching(driver):
+        try:
+            driver()
+        except Exception as err:  # a thread's error would otherwise only be printed
+            errors.append(err)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch often: without the lock 11 of 20 runs failed here
+    try:
+        drivers = [threading.Thread(target=catching, args=(d,)) for d in (imu_driver, camera_driver)]
+        for d in drivers:
+            d.start()
+        for d in drivers:
+            d.join()
+    finally:
+        sys.setswitchinterval(switch)
+    assert errors == []
+    threaded.finalize()
+    one_loop.finalize()
+    assert [e.t_s for e in threaded.history] == list(drive.t_frames)
+    np.testing.assert_allclose(np.stack([e.T_world_body for e in threaded.history]),
+                               np.stack([e.T_world_body for e in one_loop.history]), atol=1e-9)
