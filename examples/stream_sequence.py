@@ -120,6 +120,8 @@ def main(argv=None) -> int:
         seq = load_sequence(data, args.seq, None, net.cfg.visual.image_channels if net else 1)
         if seq.imu is None or seq.images is None:
             raise HybridVioError(f"sequence {seq.name} needs IMU and images to be streamed", path=data)
+        if stamp_ahead is not None and stamp_ahead[0] >= len(seq):
+            p.error(f"--stamp-ahead: frame {stamp_ahead[0]} is beyond the {len(seq)} frames of {seq.name}")
         seen, provisional = [], []  # the estimates that count, and the provisional ones they supersede
 
         def publish(est):

@@ -57,7 +57,8 @@ callbacks). An exception raised by a callback is raised again by the push (or `f
 once that call has done its work, so the stream stays whole (the frames of a start's replay all get their
 estimates) and can go on; what the call would have returned is lost, its newest estimate is in `latest` (and
 `history`, if kept). A callback may not push into the stream (HybridVioError), nor wait for another thread's
-push (which waits for it). `finalize()` ends the stream: a
+push (which waits for it). Attributes read from another thread (`latest`, `history`, `counts`) may show a call
+half-way. `finalize()` ends the stream: a
 later push is refused.
 """
 from __future__ import annotations
@@ -391,6 +392,14 @@ class OnlineVio:
         self._gap_from_rate = not _is_config_object(graph_config)
         if self._gap_from_rate and period is not None:
             self._apply_gap_rule(period)
+
+    def __getstate__(self) -> dict:  # a copy (copy.deepcopy, pickle) gets a lock of its own
+        state = dict(self.__dict__)
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None)
 
     def _init_stream_state(self) -> None:
         """What the stream builds up as it goes (empty at its beginning)."""

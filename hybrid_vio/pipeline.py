@@ -31,7 +31,7 @@ from hybrid_vio.trajectory import Trajectory
 from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
-MIN_FRAMES_KEPT = 3  # a run cut short by a divergence is kept from this many frames on (an alignment needs 3)
+MIN_FRAMES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
 
 logger = logging.getLogger(__name__)
@@ -344,15 +344,16 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
 
 
 def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray, partial: bool) -> int:
-    """How many frames a run that diverged keeps: those from the first estimated one up to the first without an
-    estimate (a start's replay, or frames that waited for their IMU, can diverge inside a later frame's push),
-    where it is asked to and they make at least MIN_FRAMES_KEPT; else it raises the divergence."""
+    """How many frames a run that diverged keeps (0..stop-1, those before the first estimate filled as usual): up to
+    the first frame after the first estimate without one (a start's replay, or frames that waited for their IMU,
+    can diverge inside a later frame's push), where it is asked to and at least MIN_FRAMES_KEPT of them are
+    estimates; else it raises the divergence."""
     stop = n if diverged.frame is None else diverged.frame
     first = _first_estimated(poses[:stop])
     if first is not None:
         missing = np.flatnonzero(~np.isfinite(poses[first:stop]).all(axis=(1, 2)))
         stop = first + int(missing[0]) if len(missing) else stop
-    if not partial or first is None or stop < MIN_FRAMES_KEPT:
+    if not partial or first is None or stop - first < MIN_FRAMES_KEPT:
         raise diverged
     return stop
 
@@ -376,10 +377,12 @@ def _smoothed_trajectory(smoothed_poses: np.ndarray | None, online: Trajectory, 
 
 def _diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: int) -> dict:
     """stats["diverged"] of a run that a divergence ended: the frame whose push found it (None at the stream's
-    end), the frames the result holds (0..done-1 of n: frame `done` is the one that diverged, unless the stream
-    ended first), how many of them have their online estimate as the smoothed one, and why. The graph's counters in
-    stats (accepted, gated, latency) include the update that diverged; the gate log holds the kept frames only."""
-    return {"frame": err.frame, "frames_estimated": done, "frames_in_sequence": n,
+    end; a start's replay diverges inside a later frame's push), the frames the result holds (0..done-1 of n:
+    frame `done`, where done < n, is the first without an estimate; those before stats["init"]
+    ["frames_before_start"] are filled as in any run), how many of them have their online estimate as the
+    smoothed one, and why. The graph's counters in stats (accepted, gated, latency) include the update that
+    diverged; the gate log holds the kept frames only."""
+    return {"frame": err.frame, "frames_kept": done, "frames_in_sequence": n,
             "smoothed_from_online": smoothed_from_online, "why": err.what}
 
 

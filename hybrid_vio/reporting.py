@@ -150,8 +150,10 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     write_run(out, estimated, result, summary)
     diverged = result.stats.get("diverged")
     if diverged is not None:  # what came before is written, and the run still fails
-        raise GraphDiverged(f"{diverged['why']}; the estimates of frames 0-{done - 1} are written to {out} "
-                            "(summary.json: stats.diverged)", frame=diverged["frame"])
+        first = result.stats["init"]["frames_before_start"]
+        filled = f", those before frame {first} filled from the first estimate" if first else ""
+        raise GraphDiverged(f"{diverged['why']}; frames 0-{done - 1} are written to {out}{filled} (summary.json: "
+                            "stats.diverged)", frame=diverged["frame"])
     return {**summary, "out_dir": str(out)}
 
 

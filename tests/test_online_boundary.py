@@ -531,3 +531,18 @@ def test_an_imu_thread_and_a_camera_thread_give_the_stream_of_one_loop():
     assert [e.t_s for e in threaded.history] == list(drive.t_frames)
     np.testing.assert_allclose(np.stack([e.T_world_body for e in threaded.history]),
                                np.stack([e.T_world_body for e in one_loop.history]), atol=1e-9)
+
+
+def test_a_copy_made_before_the_start_has_a_lock_of_its_own_and_streams_as_the_original():
+    import copy
+    import pickle
+    drive = _Drive(1.0)
+    vio = _known_vio(drive, "fused", history=True)
+    _imu_upto(drive, vio, drive.t_frames[0], 0)
+    copies = [copy.deepcopy(vio), pickle.loads(pickle.dumps(vio))]  # no graph yet: nothing of gtsam to copy
+    for v in [vio, *copies]:
+        _frames_upto(drive, v, 5)
+    assert all(c._lock is not vio._lock for c in copies)
+    for c in copies:
+        np.testing.assert_array_equal(np.stack([e.T_world_body for e in c.history]),
+                                      np.stack([e.T_world_body for e in vio.history]))

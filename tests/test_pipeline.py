@@ -232,7 +232,7 @@ def test_a_run_that_diverges_can_keep_the_frames_before_it(seq, graph_cfg):
                         partial_on_divergence=True,
                         on_frame=lambda j, graph: seen.setdefault(j, graph.latest.T_world_body))
     d = part.stats["diverged"]
-    assert d["frame"] == k and d["frames_estimated"] == k == len(part.trajectory) == part.stats["frames"]
+    assert d["frame"] == k and d["frames_kept"] == k == len(part.trajectory) == part.stats["frames"]
     assert d["frames_in_sequence"] == len(seq) and "beyond max_accel_bias_m_s2 = 0.1" in d["why"] and k > 10
     np.testing.assert_array_equal(part.trajectory.t_s, seq.cam_t_s[:k])
     T_body_cam = np.linalg.inv(seq.calib.T_cam_imu)
@@ -248,19 +248,24 @@ def test_a_run_that_diverges_can_keep_the_frames_before_it(seq, graph_cfg):
 def test_a_divergence_inside_a_starts_replay_keeps_the_frames_estimated_before_it(seq, graph_cfg):
     """A moving start replays its window inside a later frame's push, and the replay diverges: the run keeps the
     frames up to the first one without an estimate, not up to the push; fewer than `pipeline.MIN_FRAMES_KEPT` (3)
-    frames, as after a divergence at frame 2, raise the divergence itself."""
+    estimates, as after a divergence at frame 2, or at frame 4 of a start made at frame 3 (frames 0-2 without
+    relative poses, filled with its pose), raise the divergence itself."""
     import dataclasses
     from hybrid_vio.errors import GraphDiverged
     cfg = dataclasses.replace(graph_cfg, max_accel_bias_m_s2=0.02)  # passed at frame 5, in the replay
     part = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
                         init="moving", partial_on_divergence=True)
     d = part.stats["diverged"]
-    assert d["frames_estimated"] == 5 < d["frame"] and "after a moving start" in d["why"]
+    assert d["frames_kept"] == 5 < d["frame"] and "after a moving start" in d["why"]
     assert len(part.trajectory) == 5 and np.isfinite(part.trajectory.poses).all()
     cfg = dataclasses.replace(graph_cfg, max_accel_bias_m_s2=3e-3)  # passed at frame 2
     with pytest.raises(GraphDiverged, match=r"^frame 2: sequence 00, fused mode: the graph diverged"):
         run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
                      partial_on_divergence=True)
+    cfg = dataclasses.replace(graph_cfg, max_accel_bias_m_s2=3e-4)
+    with pytest.raises(GraphDiverged, match="after a moving start"):
+        run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1), init="moving",
+                     partial_on_divergence=True, measurement_filter=lambda k, p, v: None if k <= 3 else (p, v))
 
 
 def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(synthetic, tmp_path, capsys):
