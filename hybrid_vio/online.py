@@ -53,13 +53,16 @@ itself, as in the EuRoC and synthetic configs, there is nothing to fill.)
 
 Memory: bounded by the window; history only where asked (`history=True`: every online estimate in `history`;
 `smoothed=True`: every smoothed estimate, returned by `finalize()`; or the `on_estimate` / `on_smoothed`
-callbacks). An exception raised by a callback is raised again by the push (or `finalize()`) that made the estimate,
-once that call has done its work, so the stream stays whole (the frames of a start's replay all get their
-estimates) and can go on; what the call would have returned is lost, its newest estimate is in `latest` (and
-`history`, if kept). A callback may not push into the stream (HybridVioError), nor wait for another thread's
-push (which waits for it). Attributes read from another thread (`latest`, `history`, `counts`) may show a call
-half-way. `finalize()` ends the stream: a
-later push is refused.
+callbacks).
+
+Calls, callbacks and threads: the public calls may come from several threads; they run one at a time. Callbacks
+run in the thread whose call made the estimate. An exception raised by a callback is raised again by the push (or
+`finalize()`) that made the estimate, once that call has done its work, so the stream stays whole (the frames of
+a start's replay all get their estimates) and can go on; what the call would have returned is lost, its newest
+estimate is in `latest` (and `history`, if kept). A callback may not push into the stream (HybridVioError), nor
+wait for another thread's push (which waits for it). Attributes read from another thread (`latest`, `history`,
+`counts`) may show a call half-way. `finalize()` ends the stream: a later push is refused. An OnlineVio can be
+copied (copy.deepcopy, pickle) only before its graph starts (gtsam's smoother cannot be copied).
 """
 from __future__ import annotations
 
@@ -290,9 +293,10 @@ class _Frame:
     imu_gap: bool = False            # in a start's run: the IMU has a gap since the run's previous frame
 
 
-def _stream_call(method):
-    """A public call of OnlineVio: a callback's exception during it is raised again once the call has done its work
-    (see the module docstring)."""
+def _serialized_call(method):
+    """A public call of OnlineVio (see the module docstring): one at a time, from any thread (a lock); refused from
+    a callback in the call's own thread (it would change the stream half-way through the call); a callback's
+    exception during it is raised again once the call has done its work."""
     @functools.wraps(method)
     def call(self, *args, **kwargs):
         if self._call_thread == threading.get_ident():  # from a callback: the stream is half-way through a call
@@ -303,7 +307,7 @@ def _stream_call(method):
             try:
                 result = method(self, *args, **kwargs)
             except BaseException:
-                self._forget_callback_error("the call raised an error of its own")
+                self._forget_callback_error()
                 raise
             finally:
                 self._call_thread = None
@@ -387,6 +391,9 @@ class OnlineVio:
         self.max_pending_frames = max_pending_frames
         self.restart_on_divergence = bool(restart_on_divergence)
         self._want_provisional = bool(provisional)
+        self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
+        self._lock = threading.Lock()  # one public call at a time, from any thread
+        self._call_thread: int | None = None  # the thread of the call under way (its callbacks may not make another)
         self._init_stream_state()
         # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
         self._gap_from_rate = not _is_config_object(graph_config)
@@ -402,7 +409,7 @@ class OnlineVio:
         self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None)
 
     def _init_stream_state(self) -> None:
-        """What the stream builds up as it goes (empty at its beginning)."""
+        """What the stream builds up as it goes, empty (once, from __init__: a stream is not started again)."""
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
         self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
@@ -431,13 +438,10 @@ class OnlineVio:
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
         self._callback_error: Exception | None = None  # raised again at the end of the call that made it
-        self._lock = threading.Lock()  # one public call at a time, from any thread
-        self._call_thread: int | None = None  # the thread of the call under way (its callbacks may not make another)
         self._latest: VioEstimate | None = None
-        self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
 
     # ------------------------------------------------------------------ input
-    @_stream_call
+    @_serialized_call
     def push_imu(self, t_s, accel_m_s2, gyro_rad_s) -> list[VioEstimate]:
         """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
@@ -469,7 +473,7 @@ class OnlineVio:
             self._trim_imu()
         return self._drain()
 
-    @_stream_call
+    @_serialized_call
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
         """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
@@ -479,7 +483,7 @@ class OnlineVio:
         image or None."""
         self._check_open("push_image")
         t = _frame_time(t_s)
-        order = self._frame_order(t)
+        order = self._place_frame(t)
         if order is None:
             return None
         self._check_known_start_ahead(t)
@@ -493,7 +497,7 @@ class OnlineVio:
                 _check_image_kind(image)  # not read without a network, but still an image or None
         return self._admit(order, _Frame(t, prepared, None, False, bool(imu_valid)))
 
-    @_stream_call
+    @_serialized_call
     def push_frame(self, t_s: float, measurement=None, imu_valid: bool = True) -> VioEstimate | None:
         """A frame at t_s with a relative pose from outside instead of an image: measurement is the pair (previous
         frame, this frame) as (pose6 (6,), variance (6,)) of T_c(prev)_c(this) in the network's convention (turned
@@ -501,14 +505,14 @@ class OnlineVio:
         only). Returns as `push_image`."""
         self._check_open("push_frame")
         t = _frame_time(t_s)
-        order = self._frame_order(t)
+        order = self._place_frame(t)
         if order is None:
             return None
         self._check_known_start_ahead(t)
         measurement = _checked_measurement(measurement, t)
         return self._admit(order, _Frame(t, None, measurement, True, bool(imu_valid)))
 
-    @_stream_call
+    @_serialized_call
     def finalize(self) -> list[VioEstimate] | None:
         """End the stream: process the frames still waiting for IMU, start a moving start that the stream ended
         short of, hand over the smoothed estimates of the frames still in the window, and return every smoothed
@@ -516,7 +520,7 @@ class OnlineVio:
         list, as it stood."""
         if self._diverged or self._finalized:
             return list(self._smoothed) if self._smoothed is not None else None
-        self._drop_behind()
+        self._drop_held_frames()
         while self._pending:
             self._process(self._pending.popleft())
         if self.estimator is None and self._init_mode == "moving" and self._init_frames:
@@ -586,7 +590,7 @@ class OnlineVio:
             self._apply_gap_rule(float(np.median(np.diff(self._first_imu_t))))
 
     # ------------------------------------------------------------------ frames
-    def _frame_order(self, t: float) -> str | None:
+    def _place_frame(self, t: float) -> str | None:
         """Where a frame at t goes: 'next' (after the newest frame), 'behind' (before the newest frame, which waits
         for its IMU, and after the frames before it: it may outvote it, see `_admit`), or None: dropped, with a
         warning and counted."""
@@ -604,9 +608,9 @@ class OnlineVio:
     def _may_outvote(self, t: float) -> bool:
         """Whether a frame at t, before the newest frame, is after every frame before that one, while the newest
         frame still waits for its IMU (one that was processed holds)."""
-        newest = self._pending[-1] if self._pending else None
-        if newest is None or newest.t_s != self._last_frame_t or not self._needs_imu(newest) or \
-                self._imu.last_t_s >= newest.t_s:
+        newest = self._pending[-1] if self._pending else None  # the newest frame, if it still waits
+        # its IMU has come only if a drain was cut short (an error out of a start): it is processed next, and holds
+        if newest is None or not self._needs_imu(newest) or self._imu.last_t_s >= newest.t_s:
             return False
         return t > (self._behind[-1].t_s if self._behind else newest.prev_t_s)
 
@@ -614,7 +618,7 @@ class OnlineVio:
         log.warning("dropped the frame at t=%.6f s: it %s the previous frame's time %.6f s", t, what, previous_t)
         self.counts["frames_dropped_out_of_order"] += 1
 
-    def _drop_behind(self) -> None:
+    def _drop_held_frames(self) -> None:
         """The frames held behind the newest frame go: it holds (it was processed, a later frame came, or the
         stream ended)."""
         for frame in self._behind:
@@ -622,13 +626,13 @@ class OnlineVio:
         self._behind = []
 
     def _admit(self, order: str, frame: _Frame) -> VioEstimate | None:
-        """Take a frame that `_frame_order` placed. A frame behind the newest one is held; once FRAMES_TO_OUTVOTE
+        """Take a frame that `_place_frame` placed. A frame behind the newest one is held; once FRAMES_TO_OUTVOTE
         are, the newest frame's time is taken for a wrong stamp: it is dropped and the held frames come in its
         place. A measurement given with the first held frame (push_frame) pairs it with the frame pushed before it,
         the dropped one, and is not used; a network front end pairs images itself, and the dropped frame's image
         never reached it."""
         if order == "next":
-            self._drop_behind()  # the newest frame holds: the frames behind it go
+            self._drop_held_frames()  # the newest frame holds: the frames behind it go
             frame.prev_t_s = self._take_frame_time(frame.t_s)
             return self._push(frame)
         frame.prev_t_s = self._behind[-1].t_s if self._behind else self._pending[-1].prev_t_s
@@ -636,17 +640,15 @@ class OnlineVio:
         if len(self._behind) < FRAMES_TO_OUTVOTE:
             return None
         wrong = self._pending.pop()
-        self._behind[0] = _without_pair_from(self._behind[0], wrong)
+        self._behind[0] = _without_measurement_from(self._behind[0], wrong)
         log.warning("dropped the frame at t=%.6f s: %d frames after it came with times between it and the frame "
                     "before it (t=%.6f s), so its time is taken for a wrong stamp", wrong.t_s, len(self._behind),
                     wrong.prev_t_s)
         self.counts["frames_dropped_out_of_order"] += 1
         self.counts["frames"] += len(self._behind) - 1
-        self._last_frame_t = self._behind[-1].t_s
-        self._pending.extend(self._behind)
-        self._behind = []
-        done = self._drain()
-        return done[-1] if done and done[-1].t_s == frame.t_s else None
+        held, self._behind = self._behind, []
+        self._last_frame_t = held[-1].t_s
+        return self._push(*held)
 
     def _check_known_start_ahead(self, t: float) -> None:
         """A frame later than a known start's time, while no frame at that time has come: the start can never be
@@ -666,10 +668,11 @@ class OnlineVio:
         self.counts["frames"] += 1
         return previous
 
-    def _push(self, frame: _Frame) -> VioEstimate | None:
-        self._pending.append(frame)
+    def _push(self, *frames: _Frame) -> VioEstimate | None:
+        """Queue frames (in time order) and process what can be; the last frame's estimate if it was made now."""
+        self._pending.extend(frames)
         done = self._drain()
-        return done[-1] if done and done[-1].t_s == frame.t_s else None
+        return done[-1] if done and done[-1].t_s == frames[-1].t_s else None
 
     def _needs_imu(self, frame: _Frame) -> bool:
         return self.mode != "network" or not frame.external
@@ -684,7 +687,7 @@ class OnlineVio:
                 self._count_processed_before_imu(frame)
             self._pending.popleft()
             if frame.t_s == self._last_frame_t:  # the newest frame is processed: it holds
-                self._drop_behind()
+                self._drop_held_frames()
             est = self._process(frame)
             if est is not None:
                 out.append(est)
@@ -1133,7 +1136,7 @@ class OnlineVio:
         if self.history is not None and keep:
             self.history.append(est)
         if self._on_estimate is not None:
-            self._call_back(self._on_estimate, est)
+            self._run_callback(self._on_estimate, est)
         return est
 
     def _smoothed_hook(self, est) -> None:
@@ -1141,10 +1144,10 @@ class OnlineVio:
         if self._smoothed is not None:
             self._smoothed.append(vio)
         if self._on_smoothed is not None:
-            self._call_back(self._on_smoothed, vio)
+            self._run_callback(self._on_smoothed, vio)
 
-    def _call_back(self, callback, est: VioEstimate) -> None:
-        """Call on_estimate / on_smoothed; what it raises waits for the end of the call (`_stream_call`), so that
+    def _run_callback(self, callback, est: VioEstimate) -> None:
+        """Call on_estimate / on_smoothed; what it raises waits for the end of the call (`_serialized_call`), so that
         the graph and the start's replay are not left half-done. Only the first exception of a call is kept."""
         try:
             callback(est)
@@ -1160,9 +1163,11 @@ class OnlineVio:
         if err is not None:
             raise err
 
-    def _forget_callback_error(self, why: str) -> None:
+    def _forget_callback_error(self) -> None:
+        """The call raised an error of its own: that one is raised, the callback's is only logged."""
         if self._callback_error is not None:
-            log.warning("a callback raised %r; %s, which is raised instead", self._callback_error, why)
+            log.warning("a callback raised %r; the call raised an error of its own, which is raised instead",
+                        self._callback_error)
             self._callback_error = None
 
 
@@ -1283,11 +1288,13 @@ def _pose6(measurement) -> np.ndarray:
     return np.asarray(measurement[0], float)
 
 
-def _without_pair_from(frame: _Frame, dropped: _Frame) -> _Frame:
+def _without_measurement_from(frame: _Frame, dropped: _Frame) -> _Frame:
     """frame, its measurement left out where it was given from outside and pairs it with `dropped` (a (pose6, var)
     pairs with the frame pushed before, a RelativePose names its first frame)."""
+    from graph.estimator import RelativePose
     m = frame.measurement
-    if not frame.external or m is None or (not isinstance(m, tuple) and getattr(m, "t_i_s", None) != dropped.t_s):
+    pairs_with_dropped = isinstance(m, tuple) or (isinstance(m, RelativePose) and m.t_i_s == dropped.t_s)
+    if not frame.external or not pairs_with_dropped:
         return frame
     log.warning("left out the relative pose given with the frame at t=%.6f s: it pairs the frame with the one "
                 "dropped at t=%.6f s", frame.t_s, dropped.t_s)

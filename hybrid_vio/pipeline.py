@@ -31,7 +31,7 @@ from hybrid_vio.trajectory import Trajectory
 from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
-MIN_FRAMES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
+MIN_ESTIMATES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
 
 logger = logging.getLogger(__name__)
@@ -259,9 +259,11 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     (`OnlineVio(provisional=True)`: init 'moving' or 'auto', fused mode); the trajectory holds the lasting
     estimates only (frames before the start filled as above).
     partial_on_divergence: a graph that diverges ends the run with what came before, instead of raising
-    GraphDiverged: the result then covers frames 0..k-1 before the frame k that diverged (from MIN_FRAMES_KEPT
-    frames on; every frame if the stream ended first), the frames of the diverged graph's window take their online
-    estimate as the smoothed one, and stats["diverged"] says where and why (`_diverged_stats`).
+    GraphDiverged: the result then covers frames 0..k-1 before the first frame k without an estimate (the frame
+    that diverged; a start's replay diverges inside a later frame's push; every frame if the stream ended first),
+    if at least MIN_ESTIMATES_KEPT of them are estimates (else the divergence is raised); the frames of the
+    diverged graph's window take their online estimate as the smoothed one, and stats["diverged"] says where and
+    why (`_diverged_stats`).
     """
     from hybrid_vio.online import OnlineVio
     init = _checked_request(seq, mode, model, source, init)
@@ -305,9 +307,12 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
     diverged = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
-    done = n if diverged is None else _frames_kept(diverged, n, poses, partial_on_divergence)
-    t, poses, covs, smoothed_poses = t[:done], poses[:done], _head(covs, done), _head(smoothed_poses, done)
-    net_pose6, net_var = net_pose6[:done - 1], net_var[:done - 1]
+    if diverged is not None and not partial_on_divergence:
+        raise diverged
+    done = n if diverged is None else _frames_kept(diverged, n, poses)
+    t, poses, net_pose6, net_var = t[:done], poses[:done], net_pose6[:done - 1], net_var[:done - 1]
+    covs = covs[:done] if covs is not None else None
+    smoothed_poses = smoothed_poses[:done] if smoothed_poses is not None else None
     first = _first_estimated(poses)
     if first is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
@@ -343,30 +348,26 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
     return None
 
 
-def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray, partial: bool) -> int:
-    """How many frames a run that diverged keeps (0..stop-1, those before the first estimate filled as usual): up to
-    the first frame after the first estimate without one (a start's replay, or frames that waited for their IMU,
-    can diverge inside a later frame's push), where it is asked to and at least MIN_FRAMES_KEPT of them are
-    estimates; else it raises the divergence."""
+def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray) -> int:
+    """How many frames a run that diverged keeps, from poses (n, 4, 4) T_world_cam (NaN where no estimate came):
+    frames 0..stop-1, up to the first frame after the first estimate without one (those before the first estimate
+    are filled as in any run). Fewer than MIN_ESTIMATES_KEPT estimates raise the divergence instead."""
     stop = n if diverged.frame is None else diverged.frame
     first = _first_estimated(poses[:stop])
     if first is not None:
         missing = np.flatnonzero(~np.isfinite(poses[first:stop]).all(axis=(1, 2)))
         stop = first + int(missing[0]) if len(missing) else stop
-    if not partial or first is None or stop - first < MIN_FRAMES_KEPT:
+    if first is None or stop - first < MIN_ESTIMATES_KEPT:
         raise diverged
     return stop
 
 
-def _head(a: np.ndarray | None, k: int) -> np.ndarray | None:
-    return None if a is None else a[:k]
-
-
 def _smoothed_trajectory(smoothed_poses: np.ndarray | None, online: Trajectory, net_pose6: np.ndarray, first: int,
                          fill_unsmoothed: bool) -> tuple[Trajectory | None, int]:
-    """The smoothed trajectory (None without a graph), frames before the start filled as the online one's; with
-    fill_unsmoothed (a divergence: its graph's window was never smoothed) frames without a smoothed estimate take
-    their online one. Returns it and how many frames were so filled."""
+    """The smoothed trajectory from smoothed_poses (N, 4, 4) T_world_cam, NaN where none came (None without a
+    graph), frames before the start filled as the online one's; with fill_unsmoothed (a divergence: its graph's
+    window was never smoothed) frames without a smoothed estimate take their online one. Returns it and how many
+    frames were so filled."""
     if smoothed_poses is None:
         return None, 0
     _fill_before_start(smoothed_poses, net_pose6, first)

@@ -202,11 +202,14 @@ def test_fit_on_part_of_a_real_training_sequence(kitti_dir):
     assert fit.rms_after_mrad[2] < 0.2 * fit.rms_before_mrad[2]
 
 
+def test_the_shipped_calibration_holds_every_field_calibrate_writes():
+    written = yaml.safe_load(SHIPPED.read_text())  # `calibrate` writes the fields in their order (sort_keys=False)
+    assert list(written) == [f.name for f in dataclasses.fields(KittiImuTiming)]
+
+
 def test_shipped_calibration_reduces_gyro_error_on_a_training_sequence(kitti_dir):
     timing = load_imu_timing(SHIPPED)
     assert timing.source.startswith("hybrid-vio calibrate") and "--seqs 05 06 07 08" in timing.source
-    written = yaml.safe_load(SHIPPED.read_text())  # every field, as `calibrate` writes them now
-    assert list(written) == [f.name for f in dataclasses.fields(KittiImuTiming)]
     data = [sequence_window_data(kitti_dir, "06", frames=(0, 600))]
     before, _ = residual_stats_mrad(data, 0.1, 0.0, np.zeros(3))
     after, _ = residual_stats_mrad(data, timing.frame_period_s, timing.image_row_offset,

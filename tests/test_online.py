@@ -131,6 +131,18 @@ def test_the_streaming_example_loses_every_nth_image_when_asked():
     assert times == [(round(t, 6), k) for k, t in enumerate(cam_t)][:4] + [(1000.4, 4), (0.5, 5), (0.6, 6)]
 
 
+@pytest.mark.parametrize("stamp_ahead, says", [(["1.5", "3"], "a frame number >= 0"),
+                                               (["-1", "3"], "a frame number >= 0"),
+                                               (["2", "nan"], "a finite time in s"),
+                                               (["5000", "3"], "frame 5000 is beyond the")])
+def test_the_streaming_example_refuses_a_stamp_ahead_it_cannot_do(synthetic, capsys, stamp_ahead, says):
+    import runpy
+    example = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "stream_sequence.py"))
+    with pytest.raises(SystemExit) as stop:
+        example["main"](["--data", str(synthetic), "--seq", "00", "--stamp-ahead", *stamp_ahead, "--threads", "1"])
+    assert stop.value.code == 2 and says in capsys.readouterr().err
+
+
 @pytest.mark.slow  # about 3 s
 def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(synthetic, seq, graph_cfg, capsys):
     """examples/stream_sequence.py (README's live loop, runnable): images pushed 20 ms late among the IMU samples,

@@ -411,9 +411,9 @@ def test_a_frame_that_came_early_still_drops_the_one_frame_before_it():
     vio.push_frame(t[5])  # held behind frame 6
     fed = _imu_upto(drive, vio, t[7], fed)  # frame 6 is processed: it holds, and frame 5 goes
     assert vio.counts["frames_dropped_out_of_order"] == 1
-    vio.push_frame(t[7])
-    vio.push_frame(t[6] - 0.01)  # before a processed frame
-    vio.push_frame(t[6] - 0.02)
+    vio.push_frame(t[7])  # processed at once: its IMU is in
+    vio.push_frame(t[6] + 0.01)  # between frames 6 and 7, which holds: dropped, not held
+    vio.push_frame(t[6] + 0.02)
     assert vio.counts["frames_dropped_out_of_order"] == 3
     np.testing.assert_array_equal([e.t_s for e in vio.history], [*t[:5], t[6], t[7]])
 

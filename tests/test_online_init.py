@@ -920,26 +920,36 @@ def test_a_callback_that_raises_during_the_starts_replay_loses_no_estimate():
                                   np.stack([e.T_world_body for e in clean.history]))
 
 
-def test_a_moving_start_leaves_out_the_pair_that_starts_at_a_dropped_wrong_stamp():
-    """Frame 5 comes stamped 1000 s late and is outvoted; frame 6's pair (5 -> 6, given with it) must not be taken
-    for 4 -> 6 by the alignment: the start is that of the stream without frame 5, frame 6 without a pair."""
+@pytest.mark.parametrize("kind", ["pose6", "relative_pose"])
+def test_a_moving_start_leaves_out_the_pair_that_starts_at_a_dropped_wrong_stamp(kind):
+    """Frame 5 comes stamped 1000 s late and is outvoted; frame 6's pair (5 -> 6, given with it: as (pose6, var),
+    which pairs with the frame pushed before, or as a RelativePose from frame 5's stamp) must not be taken for
+    4 -> 6 by the alignment: the start is that of the stream without frame 5, frame 6 without a pair."""
+    from graph.estimator import RelativePose
     s = drive()
     var = np.array([1e-4] * 3 + [1e-6] * 3)
+    cov = np.diag([1e-6] * 3 + [1e-4] * 3)  # GTSAM's order: rotation, translation
+
+    def pair(t_prev_true: float, t_prev_stamp: float, t: float):
+        rel = s.rel(t_prev_true, t)
+        return (matrix_to_pose6(rel), var) if kind == "pose6" else RelativePose(t_prev_stamp, rel, cov)
 
     def run(glitch: bool):
         vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
                         mode="fused", history=True)
-        fed = 0
-        for k, t in enumerate(s.t_frames):
+        fed, tf = 0, s.t_frames
+        for k, t in enumerate(tf):
             upto = int(np.searchsorted(s.t_imu, t)) + 1
             vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
             fed = upto
-            pair = (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var) if k else None
             if k == 5:
                 if glitch:
-                    vio.push_frame(t + 1000.0, pair)
+                    vio.push_frame(t + 1000.0, pair(tf[4], tf[4], t))
                 continue
-            vio.push_frame(t, None if k == 6 and not glitch else pair)
+            if k == 0 or (k == 6 and not glitch):
+                vio.push_frame(t)
+            else:
+                vio.push_frame(t, pair(tf[k - 1], tf[k - 1] + (1000.0 if k == 6 else 0.0), t))
         vio.finalize()
         return vio
     clean, glitched = run(False), run(True)

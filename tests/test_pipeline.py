@@ -247,7 +247,7 @@ def test_a_run_that_diverges_can_keep_the_frames_before_it(seq, graph_cfg):
 
 def test_a_divergence_inside_a_starts_replay_keeps_the_frames_estimated_before_it(seq, graph_cfg):
     """A moving start replays its window inside a later frame's push, and the replay diverges: the run keeps the
-    frames up to the first one without an estimate, not up to the push; fewer than `pipeline.MIN_FRAMES_KEPT` (3)
+    frames up to the first one without an estimate, not up to the push; fewer than `pipeline.MIN_ESTIMATES_KEPT` (3)
     estimates, as after a divergence at frame 2, or at frame 4 of a start made at frame 3 (frames 0-2 without
     relative poses, filled with its pose), raise the divergence itself."""
     import dataclasses
@@ -268,11 +268,13 @@ def test_a_divergence_inside_a_starts_replay_keeps_the_frames_estimated_before_i
                      partial_on_divergence=True, measurement_filter=lambda k, p, v: None if k <= 3 else (p, v))
 
 
-def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(synthetic, tmp_path, capsys):
+def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(synthetic, seq, tmp_path, capsys):
+    """The files hold frames 0..k-1, and summary.json scores them: its ATE (a ground-truth start: no alignment)
+    is the RMS of trajectory_kitti.txt's positions against the ground truth's first k."""
     from hybrid_vio.cli import main
     from hybrid_vio.formats import read_tum
     from hybrid_vio.resources import config_path
-    cfg = tmp_path / "tight_bias.yaml"
+    cfg = tmp_path / "speed_limit.yaml"
     # 13.3 m/s at the start, 13.4 at frame 57 of the truth: the IMU-only estimate passes 13.4 m/s at frame 43
     cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
     out = tmp_path / "run"
@@ -280,12 +282,15 @@ def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(syntheti
                "--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("hybrid-vio run: error: frame ")
-    assert "beyond max_speed_m_s = 13.4" in err[-1] and f"are written to {out}" in err[-1]
+    assert "beyond max_speed_m_s = 13.4" in err[-1] and f"are written to {out} (summary.json" in err[-1]
     summary = json.loads((out / "summary.json").read_text())
     k = summary["stats"]["diverged"]["frame"]
-    assert summary["sequence"] == f"00[0:{k}]" and summary["metrics"]["ate_m"] > 0
-    assert len(read_tum(out / "trajectory.tum")) == k == len(np.loadtxt(out / "trajectory_kitti.txt"))
-    assert len(np.load(out / "covariances.npz")["t_s"]) == k
+    assert summary["stats"]["diverged"]["frames_kept"] == k > 10 and f"frames 0-{k - 1} are written" in err[-1]
+    assert summary["sequence"] == f"00[0:{k}]"
+    positions = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+    assert len(positions) == k == len(read_tum(out / "trajectory.tum")) == len(np.load(out / "covariances.npz")["t_s"])
+    rms = np.sqrt(np.mean(np.sum((positions - seq.gt.poses[:k, :3, 3]) ** 2, axis=1)))
+    assert summary["metrics"]["ate_m"] == pytest.approx(rms, rel=1e-6) and rms > 0
 
 
 def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):
