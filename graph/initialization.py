@@ -201,10 +201,11 @@ def align_moving(frame_t_s: np.ndarray, rel_cam: np.ndarray, cov_trans_cam: np.n
     """
     n = len(rel_cam)
     frame_t_s = np.asarray(frame_t_s, float)
+    shapes_fit = np.shape(rel_cam) == (n, 4, 4) and np.shape(cov_trans_cam) == (n, 3, 3) and len(frame_t_s) == n + 1
     measured = (np.isfinite(np.asarray(rel_cam, float)).all(axis=(1, 2))
-                & np.isfinite(np.asarray(cov_trans_cam, float)).all(axis=(1, 2))) if n else np.zeros(0, bool)
+                & np.isfinite(np.asarray(cov_trans_cam, float)).all(axis=(1, 2))) if shapes_fit else np.zeros(0, bool)
     n_measured = int(measured.sum())
-    if n_measured < 2 or len(frame_t_s) != n + 1 or np.shape(cov_trans_cam) != (n, 3, 3):
+    if n_measured < 2 or not shapes_fit:
         raise ValueError(f"align_moving needs N >= 2 relative poses for N+1 frames, got {n_measured} measured of {n} "
                          f"and {len(frame_t_s)} frames")
     T_bc = np.asarray(T_body_cam, float)
