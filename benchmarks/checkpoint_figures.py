@@ -93,9 +93,10 @@ def figures_path(name: str) -> Path:
 
 def measure(name: str, data: Path) -> dict:
     """Run compare with the shipped checkpoint on its test set in data; returns `figures`."""
-    from hybrid_vio.reporting import compare
+    from hybrid_vio.reporting import compare, raise_for_divergence
     from hybrid_vio.resources import checkpoint_path
     report = compare(data, TEST_SETS[name]["sequences"], str(checkpoint_path(name)), progress=False)
+    raise_for_divergence(report)  # figures of runs cut short would not compare with the file's
     return figures(report)
 
 

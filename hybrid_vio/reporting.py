@@ -142,8 +142,7 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     result = run_sequence(seq, mode, model=model,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
                           progress=progress, init=init, partial_on_divergence=True)
-    done = len(result.trajectory)
-    estimated = seq if done == len(seq) else seq.frames(0, done)  # a divergence ended the run early
+    estimated = frames_estimated(seq, result)
     summary = summarize(estimated, result)
     if mode == "fused":
         summary["fusion_noise"] = for_network(model).to_dict()
@@ -152,9 +151,16 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     if diverged is not None:  # what came before is written, and the run still fails
         first = result.stats["init"]["frames_before_start"]
         filled = f", those before frame {first} filled from the first estimate" if first else ""
-        raise GraphDiverged(f"{diverged['why']}; frames 0-{done - 1} are written to {out}{filled} (summary.json: "
-                            "stats.diverged)", frame=diverged["frame"])
+        raise GraphDiverged(f"{diverged['why']}; frames 0-{len(estimated) - 1} are written to {out}{filled} "
+                            "(summary.json: stats.diverged)", frame=diverged["frame"])
     return {**summary, "out_dir": str(out)}
+
+
+def frames_estimated(seq, result: RunResult):
+    """The part of `seq` that `result` covers: all of it, or frames 0..k-1 of a run that a divergence ended
+    (`run_sequence(partial_on_divergence=True)`), which its metrics are scored on."""
+    done = len(result.trajectory)
+    return seq if done == len(seq) else seq.frames(0, done)
 
 
 # ---------------------------------------------------------------- compare
@@ -174,23 +180,54 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
         configs.append(_graph_config(seq, data, graph_config))
     per_seq, runs = {}, {}
     for seq, cfg in zip(sequences, configs):
-        results = {mode: run_sequence(seq, mode, model=model if mode != "imu" else None,
-                                      graph_config=cfg if mode != "network" else None, progress=progress)
-                   for mode in MODES}
-        summaries = {mode: summarize(seq, r) for mode, r in results.items()}
-        per_seq[seq.name] = {mode: _row(s) for mode, s in summaries.items()}
-        per_seq[seq.name]["network_covariance"] = summaries["network"].get("network_covariance")
+        outcomes = {mode: _run_or_divergence(seq, mode, model, cfg, progress) for mode in MODES}
+        results = {mode: r for mode, r in outcomes.items() if isinstance(r, RunResult)}
+        summaries = {mode: summarize(frames_estimated(seq, r), r) for mode, r in results.items()}
+        per_seq[seq.name] = {mode: _row(summaries[mode]) if mode in results else _row_without_result(seq, err)
+                             for mode, err in outcomes.items()}
+        per_seq[seq.name]["network_covariance"] = summaries.get("network", {}).get("network_covariance")
         runs[seq.name] = (seq, results)
         if out is not None:
             for mode, r in results.items():
-                write_run(out / seq.name / mode, seq, r, summaries[mode])
-    report = {mode: _average([per_seq[s][mode] for s in per_seq]) for mode in MODES}
+                write_run(out / seq.name / mode, frames_estimated(seq, r), r, summaries[mode])
+    report = {mode: _average(per_seq, mode) for mode in MODES}
     report["per_seq"] = per_seq
+    report["diverged"] = [{"sequence": name, "mode": mode, **row[mode]["diverged"]}
+                          for name, row in per_seq.items() for mode in MODES if "diverged" in row[mode]]
     report["fusion_noise"] = for_network(model).to_dict()
     if out is not None:
         report["plots"] = write_compare_plots(out, runs, per_seq)
         write_json(out / "compare.json", report)
     return report
+
+
+def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool) -> RunResult | GraphDiverged:
+    """One mode's run of `compare`: what came before a divergence (`run_sequence(partial_on_divergence=True)`), or
+    the GraphDiverged of a run that diverged before it had enough estimates to keep; the other runs go on."""
+    try:
+        return run_sequence(seq, mode, model=model if mode != "imu" else None,
+                            graph_config=graph_config if mode != "network" else None, progress=progress,
+                            partial_on_divergence=True)
+    except GraphDiverged as err:
+        return err
+
+
+def raise_for_divergence(report: dict, out: Path | None = None) -> None:
+    """GraphDiverged in one line naming every run of a `compare` report that diverged, once its table and files are
+    out (nothing where none did)."""
+    if not report["diverged"]:
+        return
+    runs = "; ".join(f"sequence {d['sequence']} {d['mode']} mode, {_kept(d)}" for d in report["diverged"])
+    where = f", written to {out / 'compare.json'}" if out is not None else ""
+    raise GraphDiverged(f"{len(report['diverged'])} run(s) diverged: {runs}; their rows score the frames kept, the "
+                        f"averages leave those modes out (the report's 'diverged'{where})")
+
+
+def _kept(diverged: dict) -> str:
+    """'frames 0-42 of 1000 kept (at frame 43)' from a row's `diverged`."""
+    at = "at the stream's end" if diverged["frame"] is None else f"at frame {diverged['frame']}"
+    kept, n = diverged["frames_kept"], diverged["frames_in_sequence"]
+    return (f"frames 0-{kept - 1} of {n} kept" if kept else f"none of {n} frames kept") + f" ({at})"
 
 
 def _row(summary: dict) -> dict:
@@ -202,14 +239,31 @@ def _row(summary: dict) -> dict:
             row[k] = summary["stats"][k]
     if "metrics_smoothed" in summary:
         row["t_rel_pct_smoothed"] = summary["metrics_smoothed"]["t_rel_pct"]
+    if "diverged" in summary["stats"]:  # the metrics above score frames 0..frames_kept-1
+        row["diverged"] = {k: summary["stats"]["diverged"][k]
+                           for k in ("frame", "frames_kept", "frames_in_sequence", "why")}
     return row
 
 
-def _average(rows: list[dict]) -> dict:
-    """The paper's 'average' row: the mean of the per-sequence values (not the devkit's pooled segments)."""
-    keys = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
+ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
+
+
+def _row_without_result(seq, err: GraphDiverged) -> dict:
+    """The row of a run that diverged before it had estimates enough to keep: no metrics, and where and why."""
+    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [],
+            "diverged": {"frame": err.frame, "frames_kept": 0, "frames_in_sequence": len(seq), "why": err.what}}
+
+
+def _average(per_seq: dict, mode: str) -> dict:
+    """The paper's 'average' row of one mode: the mean of the per-sequence values (not the devkit's pooled
+    segments); None where the mode diverged on a sequence (`diverged_on` names them), since an average over
+    fewer or shorter sequences than the other modes' would not compare with theirs."""
+    rows = [row[mode] for row in per_seq.values()]
+    diverged_on = [name for name, row in per_seq.items() if "diverged" in row[mode]]
+    if diverged_on:
+        return {**dict.fromkeys(ROW_METRICS), "diverged_on": diverged_on}
     out = {}
-    for k in keys:
+    for k in ROW_METRICS:
         values = [r[k] for r in rows if r[k] is not None]
         out[k] = float(np.mean(values)) if values else None
     return out
@@ -236,11 +290,15 @@ def format_compare_table(report: dict) -> str:
     lines = [header, "-" * len(header)]
 
     def drift(row):  # r_rel to 3 decimals: a fused run's is 0.06-0.3 deg/100 m
-        return "".join(_fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14, 3) for m in MODES)
+        return "".join(f"{'diverged':>15}{'-':>14}" if "diverged" in row[m] else
+                       _fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14, 3) for m in MODES)
+
+    def fused(row, key):  # a fused run that diverged scores fewer frames: not comparable, left out
+        return None if "diverged" in row["fused"] else row["fused"].get(key)
     for name, row in report["per_seq"].items():
         lines.append(f"{name:<{w}}" + drift(row)
-                     + _fmt(row["fused"]["ate_m"], 13) + _fmt(row["fused"]["hpe_m"], 13)
-                     + _fmt(row["network"].get("step_error_pct"), 15) + _fmt(row["fused"].get("step_error_pct"), 13)
+                     + _fmt(fused(row, "ate_m"), 13) + _fmt(fused(row, "hpe_m"), 13)
+                     + _fmt(row["network"].get("step_error_pct"), 15) + _fmt(fused(row, "step_error_pct"), 13)
                      + _fmt_share(row.get("network_covariance") or {}))
     lines.append(f"{'avg':<{w}}" + drift(report)
                  + _fmt(report["fused"]["ate_m"], 13) + _fmt(report["fused"]["hpe_m"], 13)
@@ -249,6 +307,9 @@ def format_compare_table(report: dict) -> str:
                  "paper; step% = RMS frame-to-frame translation error over the mean distance per frame "
                  "(`metrics.step_error_pct`); cov in 95% = share of the network's relative-pose errors inside its 95% ellipse, with "
                  "its 95% interval (block bootstrap, `uncertainty.share_interval`)")
+    for d in report.get("diverged", []):
+        lines.append(f"diverged: {d['why']}; {_kept(d)}, scored in compare.json, left out of the {d['mode']} "
+                     "average")
     if "fusion_noise" in report:
         noise = report["fusion_noise"]
         lines.append(f"fused with the checkpoint's fusion noise model: {noise['label'] or noise['kind']}")
@@ -263,8 +324,8 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
     written = []
     for name, (seq, results) in runs.items():
         fig, axes = plt.subplots(1, 3, figsize=(17, 5))
-        plot_top_view(axes[0], {"ground truth": seq.gt, **{m: r.trajectory for m, r in results.items()}},
-                      vertical_axis(seq))
+        plot_top_view(axes[0], {"ground truth": seq.gt, **{_plot_label(m, per_seq[name][m]): r.trajectory
+                                                           for m, r in results.items()}}, vertical_axis(seq))
         axes[0].set_title(f"sequence {name}: top view")
         for mode in MODES:
             if per_seq[name][mode]["per_length"]:
@@ -279,6 +340,8 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
     ks = np.array(K_SIGMAS)
     axes[0].plot(ks, [2 * _phi(k) - 1 for k in ks], "k--", label="Gaussian expectation")
     for name, (seq, results) in runs.items():
+        if "network" not in results:
+            continue
         c = consistency(results["network"].net_pose6, results["network"].net_var, seq.gt)
         if not c.get("pairs"):
             continue
@@ -300,6 +363,11 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
     plt.close(fig)
     written.append(str(path))
     return written
+
+
+def _plot_label(mode: str, row: dict) -> str:
+    """'imu', or 'imu (diverged: frames 0-42)' for a run that a divergence cut short."""
+    return f"{mode} (diverged: frames 0-{row['diverged']['frames_kept'] - 1})" if "diverged" in row else mode
 
 
 def _phi(k: float) -> float:

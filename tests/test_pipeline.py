@@ -293,6 +293,69 @@ def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(syntheti
     assert summary["metrics"]["ate_m"] == pytest.approx(rms, rel=1e-6) and rms > 0
 
 
+@pytest.mark.slow  # about 6 s: two compares
+def test_compare_goes_on_past_a_mode_that_diverges_and_fails_in_one_line(synthetic, seq, tiny_checkpoint, tmp_path,
+                                                                        capsys):
+    """The speed limit of the test above makes the IMU-only run diverge: compare still runs every mode, the
+    network row and average are those of a compare without the limit, the IMU row scores the frames kept (its ATE
+    against the ground truth by hand, as `run` writes them), its average is left out, and the command exits 2 in
+    one line naming the run."""
+    from hybrid_vio.cli import main
+    from hybrid_vio.resources import config_path
+    cfg = tmp_path / "speed_limit.yaml"
+    cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
+    out = tmp_path / "compare"
+    rc = main(["compare", "--data", str(synthetic), "--seqs", "00", "--checkpoint", str(tiny_checkpoint),
+               "--graph-config", str(cfg), "--out", str(out), "--json", "--no-progress"])
+    captured = capsys.readouterr()
+    report, err = json.loads(captured.out), captured.err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("hybrid-vio compare: error: ") and "sequence 00 imu mode, frames 0-" in err[-1]
+    imu = report["per_seq"]["00"]["imu"]
+    k = imu["diverged"]["frames_kept"]
+    assert k == imu["diverged"]["frame"] > 10 and "beyond max_speed_m_s = 13.4" in imu["diverged"]["why"]
+    assert {"sequence": "00", "mode": "imu", **imu["diverged"]} in report["diverged"]
+    assert report["imu"] == {**dict.fromkeys(report["network"]), "diverged_on": ["00"]}
+    positions = np.loadtxt(out / "00" / "imu" / "trajectory_kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+    rms = np.sqrt(np.mean(np.sum((positions - seq.gt.poses[:k, :3, 3]) ** 2, axis=1)))
+    assert len(positions) == k and imu["ate_m"] == pytest.approx(rms, rel=1e-6)
+    assert main(["compare", "--data", str(synthetic), "--seqs", "00", "--checkpoint", str(tiny_checkpoint),
+                 "--json", "--no-progress"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["diverged"] == [] and "diverged" not in plain["per_seq"]["00"]["imu"]
+    assert report["network"] == plain["network"]
+    for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct", "segments"):
+        assert report["per_seq"]["00"]["network"][key] == plain["per_seq"]["00"]["network"][key]
+    for plot in report["plots"]:
+        assert open(plot, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow  # about 3 s
+def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synthetic, tiny_checkpoint, tmp_path,
+                                                                          monkeypatch):
+    """A run that diverges before it has estimates enough to keep (`run_sequence` raises even with
+    partial_on_divergence) gets a row without metrics that says where and why, and no files; the other modes are
+    scored and written as usual."""
+    from hybrid_vio import reporting
+    from hybrid_vio.errors import GraphDiverged
+    real = reporting.run_sequence
+
+    def imu_diverges_at_once(seq, mode, **kwargs):
+        if mode == "imu":
+            raise GraphDiverged("sequence 01, imu mode: the graph diverged (for the test)", frame=2)
+        return real(seq, mode, **kwargs)
+    monkeypatch.setattr(reporting, "run_sequence", imu_diverges_at_once)
+    report = reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=tmp_path / "c", progress=False)
+    imu = report["per_seq"]["01"]["imu"]
+    assert imu["diverged"] == {"frame": 2, "frames_kept": 0, "frames_in_sequence": 81,
+                               "why": "sequence 01, imu mode: the graph diverged (for the test)"}
+    assert imu["t_rel_pct"] is imu["ate_m"] is None and report["imu"]["diverged_on"] == ["01"]
+    assert not (tmp_path / "c" / "01" / "imu").exists() and (tmp_path / "c" / "01" / "fused" / "summary.json").is_file()
+    assert report["per_seq"]["01"]["fused"]["ate_m"] > 0 and "diverged" not in report["per_seq"]["01"]["fused"]
+    with pytest.raises(GraphDiverged, match=r"^1 run\(s\) diverged: sequence 01 imu mode, none of 81 frames kept "
+                                            r"\(at frame 2\)"):
+        reporting.raise_for_divergence(report)
+
+
 def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):
     """A moving start's world is gravity-aligned with the first camera at the origin, the ground truth's is KITTI's
     camera-0 world: ATE and horizontal error without alignment compare the two worlds, so summary.json has them

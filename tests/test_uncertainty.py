@@ -71,6 +71,23 @@ def test_the_compare_table_prints_the_step_errors_and_the_share_with_its_interva
     assert rows["09"].split()[-4:] == ["-", "-", "95.0%", "-"]  # no step error (a report made before it existed)
 
 
+def test_the_compare_table_marks_a_run_that_diverged_and_leaves_its_figures_out():
+    """A diverged row's figures score fewer frames than the others': the table prints 'diverged' and '-' where they
+    would stand (the fused ATE too), and one line below says where and why."""
+    from hybrid_vio.reporting import MODES, format_compare_table
+    metrics = {"t_rel_pct": 1.0, "r_rel_deg_per_100m": 0.1, "ate_m": 2.0, "hpe_m": 1.5, "step_error_pct": 4.0}
+    per_seq = {"07": {m: dict(metrics) for m in MODES}}
+    diverged = {"frame": 43, "frames_kept": 43, "frames_in_sequence": 151, "why": "sequence 07, fused mode: ran away"}
+    per_seq["07"]["fused"]["diverged"] = diverged
+    report = {"network": dict(metrics), "fused": {**dict.fromkeys(metrics), "diverged_on": ["07"]},
+              "imu": dict(metrics), "per_seq": per_seq, "diverged": [{"sequence": "07", "mode": "fused", **diverged}]}
+    lines = format_compare_table(report).splitlines()
+    assert lines[2].split() == ["07", "1.00", "0.100", "diverged", "-", "1.00", "0.100", "-", "-", "4.00", "-", "-"]
+    assert lines[3].split() == ["avg", "1.00", "0.100", "-", "-", "1.00", "0.100", "-", "-", "4.00", "-"]
+    assert lines[5] == ("diverged: sequence 07, fused mode: ran away; frames 0-42 of 151 kept (at frame 43), scored "
+                        "in compare.json, left out of the fused average")
+
+
 def test_the_compare_table_keeps_its_columns_for_long_sequence_names():
     """A name longer than the column (EuRoC's V1_01_clip) widens the column; every value keeps its place after it."""
     from hybrid_vio.reporting import MODES, format_compare_table

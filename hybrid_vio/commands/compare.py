@@ -21,16 +21,17 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.reporting import compare, format_compare_table
+    from hybrid_vio.reporting import compare, format_compare_table, raise_for_divergence
     if args.checkpoint is None:
         raise HybridVioError("compare needs --checkpoint (the network of the network and fused modes)")
-    report = compare(Path(args.data), args.seqs, args.checkpoint, args.graph_config, args.imu_timing,
-                     Path(args.out) if args.out else None, progress=not (args.no_progress or args.json),
-                     device=args.device)
+    out = Path(args.out) if args.out else None
+    report = compare(Path(args.data), args.seqs, args.checkpoint, args.graph_config, args.imu_timing, out,
+                     progress=not (args.no_progress or args.json), device=args.device)
     if args.json:
         print(json.dumps(report))
     else:
         print(format_compare_table(report))
         for path in report.get("plots", []):
             print(f"plot: {path}")
+    raise_for_divergence(report, out)  # the table and files are out: a run that diverged still fails the command
     return 0

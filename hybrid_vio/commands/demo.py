@@ -74,7 +74,7 @@ def run(args) -> int:
     from hybrid_vio.config import load_config
     from hybrid_vio.devices import resolve_device
     from hybrid_vio.errors import HybridVioError
-    from hybrid_vio.reporting import compare, format_compare_table
+    from hybrid_vio.reporting import compare, format_compare_table, raise_for_divergence
     from hybrid_vio.synthetic.config import SyntheticDatasetConfig
     config_path = Path(args.dataset_config)
     resolve_device(args.device)  # a device that is not there: say so before building the test set
@@ -91,9 +91,10 @@ def run(args) -> int:
                      progress=not (args.no_progress or quiet), device=args.device)
     if args.json:
         print(json.dumps(report))
-        return 0
-    print(format_compare_table(report))
-    for path in report.get("plots", []):
-        print(f"plot: {path}")
-    print(f"trajectories and summaries: {out / 'compare'}")
+    else:
+        print(format_compare_table(report))
+        for path in report.get("plots", []):
+            print(f"plot: {path}")
+        print(f"trajectories and summaries: {out / 'compare'}")
+    raise_for_divergence(report, out / "compare")
     return 0
