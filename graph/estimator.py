@@ -369,12 +369,13 @@ class SlidingWindowEstimator:
             c = np.asarray(c, dtype=float)
             if c.shape != (n, n) or not np.all(np.isfinite(c)) or np.min(np.linalg.eigvalsh(_sym(c))) <= 0:
                 raise ValueError(f"{name} must be a positive definite {n}x{n} matrix")
+        # the first frame would count as diverged: say that the start is wrong, not the graph
         why = bias_beyond_limits(bias, cfg)
-        if why:  # the first frame would count as diverged: say that the start is wrong, not the graph
+        if why:
             raise ValueError(f"the start's bias_acc_gyro is not a bias the graph takes: {why}")
-        speed = float(np.linalg.norm(v_world_m_s))
-        if speed > cfg.max_speed_m_s:
-            raise ValueError(f"the start's speed {speed:.3g} m/s is beyond max_speed_m_s = {cfg.max_speed_m_s:g}")
+        why = speed_beyond_limit(v_world_m_s, cfg)
+        if why:
+            raise ValueError(f"the start's v_world_m_s is not a velocity the graph takes: {why}")
         self._t0 = t_s
         self._frame_t[0] = t_s
         self._newest = 0

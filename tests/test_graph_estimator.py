@@ -616,7 +616,8 @@ def test_what_counts_as_runaway():
     est = make_estimator()
     with pytest.raises(ValueError, match="the start's bias_acc_gyro is not a bias the graph takes: gyro bias 1.5"):
         est.initialize(0.0, np.eye(4), np.zeros(3), np.array([0, 0, 0, 1.5, 0, 0]))
-    with pytest.raises(ValueError, match="the start's speed 200 m/s is beyond max_speed_m_s = 150"):
+    with pytest.raises(ValueError, match="the start's v_world_m_s is not a velocity the graph takes: speed 200 m/s, "
+                                         "beyond max_speed_m_s = 150"):
         est.initialize(0.0, np.eye(4), np.array([0, 200.0, 0]))
     assert not est.initialized
 
