@@ -16,6 +16,7 @@ Usage: python benchmarks/checkpoint_figures.py ema_vio_synthetic [--data DIR] [-
 The figures hold for the IMU the file names (`imu_source`: the simulated one for both test sets here). --kitti
 renders 09 and 10 with the simulated IMU even where the KITTI folder holds their real IMU (the acceptance
 machines); --data with another IMU than the file's is not compared (exit 2) and --json prints its figures instead.
+A run whose graph diverges ends the check with exit 2 (`reporting.raise_for_divergence`).
 """
 from __future__ import annotations
 

@@ -189,4 +189,14 @@ def speed_beyond_limit(v_world_m_s, config: EstimatorConfig) -> str:
     speed = math.hypot(*(float(v) for v in v_world_m_s))
     if speed <= config.max_speed_m_s:
         return ""
-    return f"speed {speed:.3g} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"
+    return f"speed {shown_beyond(speed, config.max_speed_m_s)} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"
+
+
+def shown_beyond(value: float, limit: float) -> str:
+    """A value beyond limit, to 3 significant digits or as many more as it takes to print it beyond the limit
+    (13.4001 against 13.4, not 13.4)."""
+    for digits in range(3, 18):
+        text = f"{value:.{digits}g}"
+        if float(text) > limit:
+            return text
+    return repr(value)

@@ -113,6 +113,9 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
     if result.smoothed is not None:
         write_kitti_poses(out / "smoothed_kitti.txt", result.smoothed.poses)
         write_tum(out / "smoothed.tum", result.smoothed)
+    else:  # an earlier graph mode's, in a folder used again, would pass for this run's
+        for name in ("smoothed_kitti.txt", "smoothed.tum"):
+            (out / name).unlink(missing_ok=True)
     arrays = {"t_s": seq.cam_t_s}
     if result.cov_pose_body is not None:
         arrays["cov_pose_body_rot_trans"] = result.cov_pose_body
@@ -123,6 +126,19 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
     with atomic_write(out / "covariances.npz", "wb") as handle:
         np.savez(handle, **arrays)
     write_json(out / "summary.json", {**summary, "out_dir": str(out)})
+
+
+RUN_FILES = ("trajectory_kitti.txt", "trajectory.tum", "smoothed_kitti.txt", "smoothed.tum", "covariances.npz")
+
+
+def write_run_without_result(out: Path, seq, mode: str, diverged: dict) -> None:
+    """The folder of a run that diverged before it had frames to keep: summary.json with `stats.diverged`, and none
+    of `write_run`'s other files (an earlier run's are removed: they would contradict it)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+    write_json(out / "summary.json", {"sequence": seq.name, "mode": mode, "stats": {"diverged": diverged},
+                                      "out_dir": str(out)})
 
 
 def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True,
@@ -180,16 +196,8 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
         configs.append(_graph_config(seq, data, graph_config))
     per_seq, runs = {}, {}
     for seq, cfg in zip(sequences, configs):
-        outcomes = {mode: _run_or_divergence(seq, mode, model, cfg, progress) for mode in MODES}
-        results = {mode: r for mode, r in outcomes.items() if isinstance(r, RunResult)}
-        summaries = {mode: summarize(frames_estimated(seq, r), r) for mode, r in results.items()}
-        per_seq[seq.name] = {mode: _row(summaries[mode]) if mode in results else _row_without_result(seq, err)
-                             for mode, err in outcomes.items()}
-        per_seq[seq.name]["network_covariance"] = summaries.get("network", {}).get("network_covariance")
+        results, per_seq[seq.name] = _compare_modes(seq, model, cfg, progress, out)
         runs[seq.name] = (seq, results)
-        if out is not None:
-            for mode, r in results.items():
-                write_run(out / seq.name / mode, frames_estimated(seq, r), r, summaries[mode])
     report = {mode: _average(per_seq, mode) for mode in MODES}
     report["per_seq"] = per_seq
     report["diverged"] = [{"sequence": name, "mode": mode, **row[mode]["diverged"]}
@@ -199,6 +207,26 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
         report["plots"] = write_compare_plots(out, runs, per_seq)
         write_json(out / "compare.json", report)
     return report
+
+
+def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -> tuple[dict, dict]:
+    """The three modes on one sequence: {mode: RunResult} of the runs that kept frames, and the sequence's rows of
+    the report; with out, each mode's files in out/SEQ/MODE (`write_run`, or `write_run_without_result`)."""
+    results, rows, summaries = {}, {}, {}
+    for mode in MODES:
+        outcome = _run_or_divergence(seq, mode, model, graph_config, progress)
+        if isinstance(outcome, GraphDiverged):
+            rows[mode] = _row_without_result(seq, outcome)
+            if out is not None:
+                write_run_without_result(out / seq.name / mode, seq, mode, rows[mode]["diverged"])
+            continue
+        scored = frames_estimated(seq, outcome)
+        summaries[mode], results[mode] = summarize(scored, outcome), outcome
+        rows[mode] = _row(summaries[mode])
+        if out is not None:
+            write_run(out / seq.name / mode, scored, outcome, summaries[mode])
+    rows["network_covariance"] = summaries.get("network", {}).get("network_covariance")
+    return results, rows
 
 
 def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool) -> RunResult | GraphDiverged:
@@ -218,21 +246,30 @@ def raise_for_divergence(report: dict, out: Path | None = None) -> None:
     if not report["diverged"]:
         return
     runs = "; ".join(f"sequence {d['sequence']} {d['mode']} mode, {_kept(d)}" for d in report["diverged"])
-    where = f", written to {out / 'compare.json'}" if out is not None else ""
-    raise GraphDiverged(f"{len(report['diverged'])} run(s) diverged: {runs}; their rows score the frames kept, the "
+    where = f", in {out / 'compare.json'}" if out is not None else ""
+    raise GraphDiverged(f"{len(report['diverged'])} run(s) diverged: {runs}; a row scores the frames it kept, the "
                         f"averages leave those modes out (the report's 'diverged'{where})")
 
 
 def _kept(diverged: dict) -> str:
     """'frames 0-42 of 1000 kept (at frame 43)' from a row's `diverged`."""
     at = "at the stream's end" if diverged["frame"] is None else f"at frame {diverged['frame']}"
-    kept, n = diverged["frames_kept"], diverged["frames_in_sequence"]
-    return (f"frames 0-{kept - 1} of {n} kept" if kept else f"none of {n} frames kept") + f" ({at})"
+    return f"{_frames_kept(diverged)} of {diverged['frames_in_sequence']} kept ({at})"
+
+
+def _frames_kept(diverged: dict) -> str:
+    """'frames 0-42' (or 'no frames') from a row's `diverged`."""
+    kept = diverged["frames_kept"]
+    return f"frames 0-{kept - 1}" if kept else "no frames"
+
+
+ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
+DIVERGED_KEYS = ("frame", "frames_kept", "frames_in_sequence", "why")  # of a row's `diverged` (`_diverged_stats`)
 
 
 def _row(summary: dict) -> dict:
     m = summary["metrics"]
-    row = {k: m[k] for k in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct", "segments")}
+    row = {k: m[k] for k in (*ROW_METRICS, "segments")}
     row["per_length"] = m["per_length"]
     for k in ("frames_per_s", "real_time_factor", "gated", "accepted", "latency_ms_median"):
         if k in summary["stats"]:
@@ -240,18 +277,14 @@ def _row(summary: dict) -> dict:
     if "metrics_smoothed" in summary:
         row["t_rel_pct_smoothed"] = summary["metrics_smoothed"]["t_rel_pct"]
     if "diverged" in summary["stats"]:  # the metrics above score frames 0..frames_kept-1
-        row["diverged"] = {k: summary["stats"]["diverged"][k]
-                           for k in ("frame", "frames_kept", "frames_in_sequence", "why")}
+        row["diverged"] = {k: summary["stats"]["diverged"][k] for k in DIVERGED_KEYS}
     return row
-
-
-ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
 
 
 def _row_without_result(seq, err: GraphDiverged) -> dict:
     """The row of a run that diverged before it had estimates enough to keep: no metrics, and where and why."""
-    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [],
-            "diverged": {"frame": err.frame, "frames_kept": 0, "frames_in_sequence": len(seq), "why": err.what}}
+    diverged = dict(zip(DIVERGED_KEYS, (err.frame, 0, len(seq), err.what)))
+    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [], "diverged": diverged}
 
 
 def _average(per_seq: dict, mode: str) -> dict:
@@ -308,8 +341,8 @@ def format_compare_table(report: dict) -> str:
                  "(`metrics.step_error_pct`); cov in 95% = share of the network's relative-pose errors inside its 95% ellipse, with "
                  "its 95% interval (block bootstrap, `uncertainty.share_interval`)")
     for d in report.get("diverged", []):
-        lines.append(f"diverged: {d['why']}; {_kept(d)}, scored in compare.json, left out of the {d['mode']} "
-                     "average")
+        scored = "its row scores them" if d["frames_kept"] else "its row has no figures"
+        lines.append(f"diverged: {d['why']}; {_kept(d)}, {scored}, left out of the {d['mode']} average")
     if "fusion_noise" in report:
         noise = report["fusion_noise"]
         lines.append(f"fused with the checkpoint's fusion noise model: {noise['label'] or noise['kind']}")
@@ -367,7 +400,7 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
 
 def _plot_label(mode: str, row: dict) -> str:
     """'imu', or 'imu (diverged: frames 0-42)' for a run that a divergence cut short."""
-    return f"{mode} (diverged: frames 0-{row['diverged']['frames_kept'] - 1})" if "diverged" in row else mode
+    return f"{mode} (diverged: {_frames_kept(row['diverged'])})" if "diverged" in row else mode
 
 
 def _phi(k: float) -> float:

@@ -306,10 +306,13 @@ def test_compare_goes_on_past_a_mode_that_diverges_and_fails_in_one_line(synthet
     cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
     out = tmp_path / "compare"
     rc = main(["compare", "--data", str(synthetic), "--seqs", "00", "--checkpoint", str(tiny_checkpoint),
-               "--graph-config", str(cfg), "--out", str(out), "--json", "--no-progress"])
+               "--graph-config", str(cfg), "--out", str(out), "--no-progress"])
     captured = capsys.readouterr()
-    report, err = json.loads(captured.out), captured.err.strip().splitlines()
+    report, err = json.loads((out / "compare.json").read_text()), captured.err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("hybrid-vio compare: error: ") and "sequence 00 imu mode, frames 0-" in err[-1]
+    table = captured.out.splitlines()  # the table and its plots are printed before the error
+    assert table[2].split()[5:7] == ["diverged", "-"] and table[-1].startswith("plot: ")
+    assert any(line.startswith("diverged: sequence 00, imu mode: ") for line in table)
     imu = report["per_seq"]["00"]["imu"]
     k = imu["diverged"]["frames_kept"]
     assert k == imu["diverged"]["frame"] > 10 and "beyond max_speed_m_s = 13.4" in imu["diverged"]["why"]
@@ -323,18 +326,21 @@ def test_compare_goes_on_past_a_mode_that_diverges_and_fails_in_one_line(synthet
     plain = json.loads(capsys.readouterr().out)
     assert plain["diverged"] == [] and "diverged" not in plain["per_seq"]["00"]["imu"]
     assert report["network"] == plain["network"]
-    for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct", "segments"):
-        assert report["per_seq"]["00"]["network"][key] == plain["per_seq"]["00"]["network"][key]
+    went_on = [m for m in ("network", "fused") if "diverged" not in report["per_seq"]["00"][m]]
+    assert "network" in went_on and len(report["diverged"]) == 3 - len(went_on)
+    for mode in went_on:  # the modes that did not diverge: as without the limit
+        for key in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct", "segments"):
+            assert report["per_seq"]["00"][mode][key] == plain["per_seq"]["00"][mode][key], (mode, key)
     for plot in report["plots"]:
         assert open(plot, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.slow  # about 3 s
+@pytest.mark.slow  # about 5 s: two compares
 def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synthetic, tiny_checkpoint, tmp_path,
                                                                           monkeypatch):
     """A run that diverges before it has estimates enough to keep (`run_sequence` raises even with
-    partial_on_divergence) gets a row without metrics that says where and why, and no files; the other modes are
-    scored and written as usual."""
+    partial_on_divergence) gets a row without metrics that says where and why, and a folder with its summary only
+    (one used again loses the earlier run's files); the other modes are scored and written as usual."""
     from hybrid_vio import reporting
     from hybrid_vio.errors import GraphDiverged
     real = reporting.run_sequence
@@ -343,17 +349,26 @@ def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synth
         if mode == "imu":
             raise GraphDiverged("sequence 01, imu mode: the graph diverged (for the test)", frame=2)
         return real(seq, mode, **kwargs)
+    out = tmp_path / "c"
+    first = reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)
+    assert first["diverged"] == [] and (out / "01" / "imu" / "trajectory.tum").is_file()
     monkeypatch.setattr(reporting, "run_sequence", imu_diverges_at_once)
-    report = reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=tmp_path / "c", progress=False)
+    report = reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)  # the same folder
     imu = report["per_seq"]["01"]["imu"]
     assert imu["diverged"] == {"frame": 2, "frames_kept": 0, "frames_in_sequence": 81,
                                "why": "sequence 01, imu mode: the graph diverged (for the test)"}
     assert imu["t_rel_pct"] is imu["ate_m"] is None and report["imu"]["diverged_on"] == ["01"]
-    assert not (tmp_path / "c" / "01" / "imu").exists() and (tmp_path / "c" / "01" / "fused" / "summary.json").is_file()
-    assert report["per_seq"]["01"]["fused"]["ate_m"] > 0 and "diverged" not in report["per_seq"]["01"]["fused"]
-    with pytest.raises(GraphDiverged, match=r"^1 run\(s\) diverged: sequence 01 imu mode, none of 81 frames kept "
-                                            r"\(at frame 2\)"):
-        reporting.raise_for_divergence(report)
+    # the earlier run's imu files are gone and its summary says why; the other modes are written as before
+    assert sorted(p.name for p in (out / "01" / "imu").iterdir()) == ["summary.json"]
+    assert json.loads((out / "01" / "imu" / "summary.json").read_text())["stats"]["diverged"] == imu["diverged"]
+    assert report["per_seq"]["01"]["fused"]["ate_m"] == first["per_seq"]["01"]["fused"]["ate_m"] > 0
+    assert "diverged" not in report["per_seq"]["01"]["fused"]
+    assert json.loads((out / "compare.json").read_text())["diverged"] == report["diverged"]
+    with pytest.raises(GraphDiverged, match=r"^1 run\(s\) diverged: sequence 01 imu mode, no frames of 81 kept "
+                                            r"\(at frame 2\); .* \(the report's 'diverged', in .*compare\.json\)$"):
+        reporting.raise_for_divergence(report, out)
+    assert ("diverged: sequence 01, imu mode: the graph diverged (for the test); no frames of 81 kept (at frame 2), "
+            "its row has no figures, left out of the imu average") in reporting.format_compare_table(report).splitlines()
 
 
 def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):

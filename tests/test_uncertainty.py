@@ -84,8 +84,8 @@ def test_the_compare_table_marks_a_run_that_diverged_and_leaves_its_figures_out(
     lines = format_compare_table(report).splitlines()
     assert lines[2].split() == ["07", "1.00", "0.100", "diverged", "-", "1.00", "0.100", "-", "-", "4.00", "-", "-"]
     assert lines[3].split() == ["avg", "1.00", "0.100", "-", "-", "1.00", "0.100", "-", "-", "4.00", "-"]
-    assert lines[5] == ("diverged: sequence 07, fused mode: ran away; frames 0-42 of 151 kept (at frame 43), scored "
-                        "in compare.json, left out of the fused average")
+    assert lines[5] == ("diverged: sequence 07, fused mode: ran away; frames 0-42 of 151 kept (at frame 43), its row "
+                        "scores them, left out of the fused average")
 
 
 def test_the_compare_table_keeps_its_columns_for_long_sequence_names():
