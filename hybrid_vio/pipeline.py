@@ -137,12 +137,13 @@ def initial_bias(seq: Sequence, config) -> tuple[np.ndarray, str]:
 
 def known_start(seq: Sequence, config):
     """The `online.KnownStart` of `--init gt`: the ground-truth pose and velocity at frame 0, in the ground truth's
-    world (its gravity from the sequence), with the best bias the data offers (`initial_bias`)."""
+    world (its gravity from the sequence), with the best bias the data offers (`initial_bias`; zero, and not named,
+    without a graph config: network mode has no bias)."""
     from hybrid_vio.online import KnownStart
     T0, v0 = initial_state(seq)
-    bias, how = initial_bias(seq, config) if config is not None else (np.zeros(6), "zero bias")
+    bias, how = initial_bias(seq, config) if config is not None else (np.zeros(6), None)
     return KnownStart(T0, v0, np.asarray(seq.gravity_world_m_s2, float), bias, float(seq.cam_t_s[0]),
-                      f"ground truth at frame 0, {how}")
+                      "ground truth at frame 0" + (f", {how}" if how else ""))
 
 
 def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:

@@ -150,12 +150,12 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     if mode == "imu":  # no network to run on it, but a device that is not there is still an error
         from hybrid_vio.devices import resolve_device
         resolve_device(device)
-    model = _model(checkpoint, device) if mode != "imu" else None
-    seq = load_sequence(data, seq_name, imu_timing, _channels(model))
+    model = _model(checkpoint, device)  # in imu mode too: a checkpoint given and not there is an error all the same
+    seq = load_sequence(data, seq_name, imu_timing, _channels(model if mode != "imu" else None))
     if init == "gt" and seq.gt is None:
         raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
                              "or auto)", path=data)
-    result = run_sequence(seq, mode, model=model,
+    result = run_sequence(seq, mode, model=model if mode != "imu" else None,
                           graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
                           progress=progress, init=init, partial_on_divergence=True)
     estimated = frames_estimated(seq, result)
@@ -187,7 +187,7 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
     if out is not None:
         check_output_dir(out)
     model = _model(checkpoint, device)
-    sequences = [load_sequence(data, name, imu_timing, _channels(model))  # every input checked before work
+    sequences = [load_sequence(data, name, imu_timing, _channels(model), seq_option="--seqs")  # checked before work
                  for name in seq_names]
     configs = []
     for name, seq in zip(seq_names, sequences):

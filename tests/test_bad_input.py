@@ -339,7 +339,25 @@ def test_gravity_in_g_units_in_calib_yaml_is_refused_naming_the_file(kitti, caps
 def test_a_euroc_folder_refuses_another_sequence_name(euroc, capsys, no_work):
     data, out = euroc
     rc, _, err = run(["--data", data, "--seq", "77", "--mode", "imu", "--out", out], capsys)
-    assert_one_line_error(rc, err, f"a EuRoC folder holds one sequence, {data.name!r}: --seq '77' names another")
+    assert_one_line_error(rc, err, f"a EuRoC folder holds one sequence, {data.name!r}: --seq '77' names another "
+                                   "(leave --seq out, or name that one)")
+    assert not out.exists()
+    rc = main(["compare", "--data", str(data), "--seqs", "77", "--checkpoint", "ema_vio_synthetic.pt", "--out",
+               str(out)])  # compare has no --seq to leave out
+    assert_one_line_error(rc, capsys.readouterr().err, f"--seqs '77' names another (--seqs {data.name})",
+                          command="compare")
+    assert not out.exists()
+
+
+def test_imu_mode_refuses_a_checkpoint_that_is_not_one_though_it_runs_no_network(euroc, tmp_path, capsys, no_work):
+    """A --checkpoint given in imu mode is not used, but a wrong one is still a user's mistake: said, not ignored."""
+    data, out = euroc
+    rc, _, err = run(["--data", data, "--mode", "imu", "--checkpoint", tmp_path / "nosuch.pt", "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{tmp_path / 'nosuch.pt'}: checkpoint not found")
+    not_one = tmp_path / "graph.yaml"
+    not_one.write_text("max_speed_m_s: 10\n")
+    rc, _, err = run(["--data", data, "--mode", "imu", "--checkpoint", not_one, "--out", out], capsys)
+    assert_one_line_error(rc, err, f"{not_one}: not a readable checkpoint")
     assert not out.exists()
 
 

@@ -13,8 +13,10 @@ def register(subparsers) -> None:
                     "sequence and averaged, ATE and horizontal position error) and writes plots: top views, error "
                     "against distance, and the calibration of the learned covariances.")
     add_data_arguments(p)
-    p.add_argument("--seqs", nargs="+", required=True, help="sequence names (KITTI layout)")
-    p.add_argument("--out", default=None, help="folder for trajectories, summaries and plots")
+    p.add_argument("--seqs", nargs="+", required=True,
+                   help="sequence names: NN of a KITTI-layout folder, or a EuRoC folder's own name (V1_01_clip)")
+    p.add_argument("--out", default=None, help="folder for trajectories, summaries and plots (without it: the "
+                                               "table only)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.set_defaults(func=run)
 

@@ -19,8 +19,11 @@ def sequence_or_default(data: Path, seq: str | None, default: str = "00") -> str
     return default
 
 
-def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_channels: int = 1):
+def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_channels: int = 1,
+                  seq_option: str = "--seq"):
     """A EuRoC folder (holding mav0/; seq None or the folder's name) or sequence `seq` of a KITTI-layout folder.
+
+    seq_option: the command's option that named seq (`--seq`, or `--seqs` of compare), for its error messages.
 
     image_channels: 3 reads a KITTI-layout folder's colour images (image_2) as RGB, 1 grey (EuRoC is grey).
 
@@ -37,8 +40,9 @@ def load_sequence(data: Path, seq: str | None, imu_timing: str | None, image_cha
                                  "own times (leave it out)", path=data)
         name = sequence_name(data)
         if seq is not None and seq != name:  # one folder, one sequence: another name would run it again
-            raise HybridVioError(f"a EuRoC folder holds one sequence, {name!r}: --seq {seq!r} names another (leave "
-                                 "--seq out, or name that one)", path=data)
+            remedy = "leave --seq out, or name that one" if seq_option == "--seq" else f"{seq_option} {name}"
+            raise HybridVioError(f"a EuRoC folder holds one sequence, {name!r}: {seq_option} {seq!r} names another "
+                                 f"({remedy})", path=data)
         return load_euroc(data)
     if seq is None:
         raise HybridVioError("--seq is required for a KITTI-layout folder", path=data)
