@@ -189,14 +189,17 @@ def speed_beyond_limit(v_world_m_s, config: EstimatorConfig) -> str:
     speed = math.hypot(*(float(v) for v in v_world_m_s))
     if speed <= config.max_speed_m_s:
         return ""
-    return f"speed {shown_beyond(speed, config.max_speed_m_s)} m/s, beyond max_speed_m_s = {config.max_speed_m_s:g}"
+    return beyond_limit("speed", speed, "m/s", "max_speed_m_s", config.max_speed_m_s)
 
 
-def shown_beyond(value: float, limit: float) -> str:
-    """A value beyond limit, to 3 significant digits or as many more as it takes to print it beyond the limit
-    (13.4001 against 13.4, not 13.4)."""
+def beyond_limit(what: str, value: float, unit: str, name: str, limit: float) -> str:
+    """'speed 13.4001 m/s, beyond max_speed_m_s = 13.4': a value beyond a limit (value > limit), each printed with
+    as many digits as it takes to read the one beyond the other (the limit as set, 3 significant digits of the
+    value or more)."""
+    limit_text = f"{limit:g}" if float(f"{limit:g}") == limit else repr(limit)
+    value_text = repr(value)
     for digits in range(3, 18):
-        text = f"{value:.{digits}g}"
-        if float(text) > limit:
-            return text
-    return repr(value)
+        if float(f"{value:.{digits}g}") > limit:
+            value_text = f"{value:.{digits}g}"
+            break
+    return f"{what} {value_text} {unit}, beyond {name} = {limit_text}"

@@ -59,7 +59,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, C, V, X
 
-from graph.config import EstimatorConfig, shown_beyond, speed_beyond_limit
+from graph.config import EstimatorConfig, beyond_limit, speed_beyond_limit
 from graph.imu import ImuBuffer, make_params, preintegrate
 from graph.initialization import rotation_between
 from graph.measurements import chi2_ppf_even, mahalanobis2, predicted_relative_cov
@@ -891,11 +891,9 @@ def bias_beyond_limits(bias_acc_gyro: np.ndarray, config: EstimatorConfig) -> st
     """Which bias (6,) [acc, gyro] norm is beyond the config's limits, or ""."""
     acc, gyro = np.linalg.norm(bias_acc_gyro[:3]), np.linalg.norm(bias_acc_gyro[3:])
     if acc > config.max_accel_bias_m_s2:
-        return (f"accelerometer bias {shown_beyond(acc, config.max_accel_bias_m_s2)} m/s^2, beyond "
-                f"max_accel_bias_m_s2 = {config.max_accel_bias_m_s2:g}")
+        return beyond_limit("accelerometer bias", acc, "m/s^2", "max_accel_bias_m_s2", config.max_accel_bias_m_s2)
     if gyro > config.max_gyro_bias_rad_s:
-        return (f"gyro bias {shown_beyond(gyro, config.max_gyro_bias_rad_s)} rad/s, beyond max_gyro_bias_rad_s = "
-                f"{config.max_gyro_bias_rad_s:g}")
+        return beyond_limit("gyro bias", gyro, "rad/s", "max_gyro_bias_rad_s", config.max_gyro_bias_rad_s)
     return ""
 
 

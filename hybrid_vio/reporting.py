@@ -150,14 +150,20 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     if mode == "imu":  # no network to run on it, but a device that is not there is still an error
         from hybrid_vio.devices import resolve_device
         resolve_device(device)
-    model = _model(checkpoint, device)  # in imu mode too: a checkpoint given and not there is an error all the same
+    # in imu mode too (on the CPU, and not used): a checkpoint given that is not one is an error all the same
+    model = _model(checkpoint, device if mode != "imu" else "cpu")
     seq = load_sequence(data, seq_name, imu_timing, _channels(model if mode != "imu" else None))
     if init == "gt" and seq.gt is None:
         raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
                              "or auto)", path=data)
-    result = run_sequence(seq, mode, model=model if mode != "imu" else None,
-                          graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
-                          progress=progress, init=init, partial_on_divergence=True)
+    try:
+        result = run_sequence(seq, mode, model=model if mode != "imu" else None,
+                              graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
+                              progress=progress, init=init, partial_on_divergence=True)
+    except GraphDiverged as err:  # too early to keep frames: the folder says so, and holds no earlier run's files
+        write_run_without_result(out, seq, mode, diverged_without_result(seq, err))
+        raise GraphDiverged(f"{err.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
+                            frame=err.frame) from None
     estimated = frames_estimated(seq, result)
     summary = summarize(estimated, result)
     if mode == "fused":
@@ -246,9 +252,9 @@ def raise_for_divergence(report: dict, out: Path | None = None) -> None:
     if not report["diverged"]:
         return
     runs = "; ".join(f"sequence {d['sequence']} {d['mode']} mode, {_kept(d)}" for d in report["diverged"])
-    where = f", in {out / 'compare.json'}" if out is not None else ""
+    where = f"{out / 'compare.json'}" if out is not None else "--json"
     raise GraphDiverged(f"{len(report['diverged'])} run(s) diverged: {runs}; a row scores the frames it kept, the "
-                        f"averages leave those modes out (the report's 'diverged'{where})")
+                        f"averages leave those modes out ({where}: 'diverged')")
 
 
 def _kept(diverged: dict) -> str:
@@ -281,10 +287,15 @@ def _row(summary: dict) -> dict:
     return row
 
 
+def diverged_without_result(seq, err: GraphDiverged) -> dict:
+    """stats["diverged"] of a run that diverged before it had estimates enough to keep (DIVERGED_KEYS)."""
+    return dict(zip(DIVERGED_KEYS, (err.frame, 0, len(seq), err.what)))
+
+
 def _row_without_result(seq, err: GraphDiverged) -> dict:
     """The row of a run that diverged before it had estimates enough to keep: no metrics, and where and why."""
-    diverged = dict(zip(DIVERGED_KEYS, (err.frame, 0, len(seq), err.what)))
-    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [], "diverged": diverged}
+    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [],
+            "diverged": diverged_without_result(seq, err)}
 
 
 def _average(per_seq: dict, mode: str) -> dict:

@@ -618,6 +618,9 @@ def test_what_counts_as_runaway():
         dataclasses.replace(ok, v_world_m_s=np.array([0, 150.0001, 0])), cfg)
     assert "gyro bias 1.00002 rad/s, beyond max_gyro_bias_rad_s = 1" in _runaway(
         dataclasses.replace(ok, bias_acc_gyro=np.array([0, 0, 0, 0, 1.00002, 0])), cfg)
+    fine = dataclasses.replace(cfg, max_speed_m_s=13.4999999)  # a limit that :g would print as 13.5
+    assert "speed 13.5 m/s, beyond max_speed_m_s = 13.4999999" in _runaway(
+        dataclasses.replace(ok, v_world_m_s=np.array([13.49999995, 0, 0])), fine)
     est = make_estimator()
     with pytest.raises(ValueError, match="the start's bias_acc_gyro is not a bias the graph takes: gyro bias 1.5"):
         est.initialize(0.0, np.eye(4), np.zeros(3), np.array([0, 0, 0, 1.5, 0, 0]))

@@ -365,10 +365,40 @@ def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synth
     assert "diverged" not in report["per_seq"]["01"]["fused"]
     assert json.loads((out / "compare.json").read_text())["diverged"] == report["diverged"]
     with pytest.raises(GraphDiverged, match=r"^1 run\(s\) diverged: sequence 01 imu mode, no frames of 81 kept "
-                                            r"\(at frame 2\); .* \(the report's 'diverged', in .*compare\.json\)$"):
+                                            r"\(at frame 2\); .* \(.*compare\.json: 'diverged'\)$"):
         reporting.raise_for_divergence(report, out)
     assert ("diverged: sequence 01, imu mode: the graph diverged (for the test); no frames of 81 kept (at frame 2), "
             "its row has no figures, left out of the imu average") in reporting.format_compare_table(report).splitlines()
+
+
+def test_run_into_a_folder_used_before_leaves_none_of_the_earlier_runs_files(synthetic, tiny_checkpoint, tmp_path,
+                                                                             monkeypatch, capsys):
+    """A network run after an imu run in one folder: no smoothed files (network mode has none), and its known start
+    names no bias. A run that diverges before it has frames to keep: summary.json only, saying where and why."""
+    from hybrid_vio import reporting
+    from hybrid_vio.cli import main
+    from hybrid_vio.errors import GraphDiverged
+    out = tmp_path / "run"
+    args = ["run", "--data", str(synthetic), "--seq", "01", "--out", str(out), "--no-progress"]
+    assert main([*args, "--mode", "imu"]) == 0 and (out / "smoothed.tum").is_file()
+    assert main([*args, "--mode", "network", "--checkpoint", str(tiny_checkpoint)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["covariances.npz", "summary.json", "trajectory.tum",
+                                                     "trajectory_kitti.txt"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "network" and summary["stats"]["init"]["how"] == "ground truth at frame 0"
+    capsys.readouterr()
+
+    def diverges_at_once(seq, mode, **kwargs):
+        raise GraphDiverged("sequence 01, imu mode: the graph diverged (for the test)", frame=2)
+    monkeypatch.setattr(reporting, "run_sequence", diverges_at_once)
+    assert main([*args, "--mode", "imu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == (f"hybrid-vio run: error: frame 2: sequence 01, imu mode: the graph diverged (for the test); no "
+                   f"frames kept ({out / 'summary.json'}: stats.diverged)")
+    assert [p.name for p in out.iterdir()] == ["summary.json"]
+    assert json.loads((out / "summary.json").read_text())["stats"]["diverged"] == {
+        "frame": 2, "frames_kept": 0, "frames_in_sequence": 81,
+        "why": "sequence 01, imu mode: the graph diverged (for the test)"}
 
 
 def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_out_of_its_summary(seq, graph_cfg):

@@ -30,7 +30,8 @@ def add_data_arguments(p) -> None:
     p.add_argument("--data", required=True, help="a KITTI-layout folder (real or synthetic) or a EuRoC sequence folder")
     p.add_argument("--checkpoint", default=None, type=user_checkpoint,
                    help="network checkpoint (.pt, or the name of a shipped one: ema_vio_synthetic.pt, "
-                        "ema_vio_kitti_motion.pt); required for network and fused")
+                        "ema_vio_kitti_motion.pt); required for network and fused (imu mode checks one given, and "
+                        "does not use it)")
     p.add_argument("--graph-config", default=None, type=user_config,
                    help="estimator YAML (default: configs/graph/synthetic.yaml for simulated IMU, kitti.yaml for "
                         "real KITTI, euroc.yaml for EuRoC)")
