@@ -156,14 +156,12 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     if init == "gt" and seq.gt is None:
         raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
                              "or auto)", path=data)
-    try:
-        result = run_sequence(seq, mode, model=model if mode != "imu" else None,
-                              graph_config=_graph_config(seq, data, graph_config) if mode != "network" else None,
-                              progress=progress, init=init, partial_on_divergence=True)
-    except GraphDiverged as err:  # too early to keep frames: the folder says so, and holds no earlier run's files
-        write_run_without_result(out, seq, mode, diverged_without_result(seq, err))
-        raise GraphDiverged(f"{err.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
-                            frame=err.frame) from None
+    result = _run_or_divergence(seq, mode, model,
+                                _graph_config(seq, data, graph_config) if mode != "network" else None, progress, init)
+    if isinstance(result, GraphDiverged):  # too early to keep frames: the folder says so, and holds no earlier run's
+        write_run_without_result(out, seq, mode, diverged_without_result(seq, result))
+        raise GraphDiverged(f"{result.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
+                            frame=result.frame)
     estimated = frames_estimated(seq, result)
     summary = summarize(estimated, result)
     if mode == "fused":
@@ -235,13 +233,14 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -
     return results, rows
 
 
-def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool) -> RunResult | GraphDiverged:
-    """One mode's run of `compare`: what came before a divergence (`run_sequence(partial_on_divergence=True)`), or
-    the GraphDiverged of a run that diverged before it had enough estimates to keep; the other runs go on."""
+def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool, init=None) -> RunResult | GraphDiverged:
+    """One mode's run of `run` or `compare` (model and graph_config given to the modes that use them): what came
+    before a divergence (`run_sequence(partial_on_divergence=True)`), or the GraphDiverged of a run that diverged
+    before it had enough estimates to keep."""
     try:
         return run_sequence(seq, mode, model=model if mode != "imu" else None,
                             graph_config=graph_config if mode != "network" else None, progress=progress,
-                            partial_on_divergence=True)
+                            init=init, partial_on_divergence=True)
     except GraphDiverged as err:
         return err
 
@@ -260,10 +259,10 @@ def raise_for_divergence(report: dict, out: Path | None = None) -> None:
 def _kept(diverged: dict) -> str:
     """'frames 0-42 of 1000 kept (at frame 43)' from a row's `diverged`."""
     at = "at the stream's end" if diverged["frame"] is None else f"at frame {diverged['frame']}"
-    return f"{_frames_kept(diverged)} of {diverged['frames_in_sequence']} kept ({at})"
+    return f"{_frames_kept_text(diverged)} of {diverged['frames_in_sequence']} kept ({at})"
 
 
-def _frames_kept(diverged: dict) -> str:
+def _frames_kept_text(diverged: dict) -> str:
     """'frames 0-42' (or 'no frames') from a row's `diverged`."""
     kept = diverged["frames_kept"]
     return f"frames 0-{kept - 1}" if kept else "no frames"
@@ -411,7 +410,7 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
 
 def _plot_label(mode: str, row: dict) -> str:
     """'imu', or 'imu (diverged: frames 0-42)' for a run that a divergence cut short."""
-    return f"{mode} (diverged: {_frames_kept(row['diverged'])})" if "diverged" in row else mode
+    return f"{mode} (diverged: {_frames_kept_text(row['diverged'])})" if "diverged" in row else mode
 
 
 def _phi(k: float) -> float:

@@ -111,7 +111,8 @@ def test_alignment_recovers_gravity_and_velocity_exactly_on_exact_motion():
     gaps[1:] = np.nan
     with pytest.raises(ValueError, match="needs N >= 2 relative poses for N\\+1 frames, got 1 measured of 10"):
         align_moving(tf, gaps, np.tile(np.eye(3) * 1e-4, (10, 1, 1)), buf, T_BODY_CAM, EstimatorConfig(), G)
-    for bad_covs, times in ((np.ones((10, 3)), tf), (np.tile(np.eye(3), (10, 1, 1)), tf[:-1])):  # shapes that do not fit
+    # shapes that do not fit
+    for bad_covs, times in ((np.ones((10, 3)), tf), (np.tile(np.eye(3), (10, 1, 1)), tf[:-1])):
         with pytest.raises(ValueError, match="needs N >= 2 relative poses for N\\+1 frames"):
             align_moving(times, rel, bad_covs, buf, T_BODY_CAM, EstimatorConfig(), G)
 

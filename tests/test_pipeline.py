@@ -309,7 +309,8 @@ def test_compare_goes_on_past_a_mode_that_diverges_and_fails_in_one_line(synthet
                "--graph-config", str(cfg), "--out", str(out), "--no-progress"])
     captured = capsys.readouterr()
     report, err = json.loads((out / "compare.json").read_text()), captured.err.strip().splitlines()
-    assert rc == 2 and err[-1].startswith("hybrid-vio compare: error: ") and "sequence 00 imu mode, frames 0-" in err[-1]
+    assert rc == 2 and err[-1].startswith("hybrid-vio compare: error: ")
+    assert "sequence 00 imu mode, frames 0-" in err[-1]
     table = captured.out.splitlines()  # the table and its plots are printed before the error
     assert table[2].split()[5:7] == ["diverged", "-"] and table[-1].startswith("plot: ")
     assert any(line.startswith("diverged: sequence 00, imu mode: ") for line in table)
@@ -367,8 +368,9 @@ def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synth
     with pytest.raises(GraphDiverged, match=r"^1 run\(s\) diverged: sequence 01 imu mode, no frames of 81 kept "
                                             r"\(at frame 2\); .* \(.*compare\.json: 'diverged'\)$"):
         reporting.raise_for_divergence(report, out)
+    table = reporting.format_compare_table(report).splitlines()
     assert ("diverged: sequence 01, imu mode: the graph diverged (for the test); no frames of 81 kept (at frame 2), "
-            "its row has no figures, left out of the imu average") in reporting.format_compare_table(report).splitlines()
+            "its row has no figures, left out of the imu average") in table
 
 
 def test_run_into_a_folder_used_before_leaves_none_of_the_earlier_runs_files(synthetic, tiny_checkpoint, tmp_path,

@@ -28,7 +28,8 @@ def register(subparsers) -> None:
         "demo", help="the one-command demo: synthetic test set, shipped checkpoint, compare",
         description="Builds or reuses the synthetic test set, runs network / fused / IMU-only odometry with the "
                     "shipped checkpoint, prints the comparison table and writes the plots.")
-    p.add_argument("--out", default="runs/demo", help="work folder: test data in OUT/data, results in OUT/compare (default: runs/demo)")
+    p.add_argument("--out", default="runs/demo",
+                   help="work folder: test data in OUT/data, results in OUT/compare (default: %(default)s)")
     p.add_argument("--checkpoint", default=DEMO_CHECKPOINT, type=user_checkpoint,
                    help=f"network checkpoint (default: the shipped {DEMO_CHECKPOINT})")
     p.add_argument("--dataset-config", default=DEMO_DATASET_CONFIG, type=user_config,
