@@ -113,6 +113,20 @@ class KnownStart:
 
 
 @dataclass(frozen=True)
+class WorldLetGo:
+    """A world that a divergence ended (`OnlineVio(restart_on_divergence=True)`): its number (`VioEstimate.world`),
+    its start (`OnlineVio.init_used`, `init_message`), the time of the frame whose update diverged, why, and its
+    graph's counters (`graph.estimator.EstimatorStats`)."""
+
+    world: int
+    init_used: str | None
+    init_message: str
+    t_s: float
+    why: str
+    graph_stats: object
+
+
+@dataclass(frozen=True)
 class VioEstimate:
     """The estimate of one frame.
 
@@ -341,7 +355,8 @@ class OnlineVio:
     VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
     or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a still start that the
     data refuses raises its HybridVioError at that push, and in IMU mode only a still start is possible); its
-    estimates carry the next `world` number, `restarts` counts them, and `estimator` is the new world's graph. The
+    estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
+    started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
     frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)
     estimate; `latest` is None until the new start. A divergence at `finalize()` only logs a warning. Without it
     (the default) a divergence ends the stream (GraphDiverged at that push and every later one).
@@ -417,6 +432,7 @@ class OnlineVio:
         self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
         self.restarts = 0  # graphs let go after a divergence (restart_on_divergence): the world of the estimates
+        self.worlds_let_go: list[WorldLetGo] = []  # those graphs' worlds, in order
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
@@ -545,10 +561,14 @@ class OnlineVio:
             raise HybridVioError(f"{call} after finalize(): finalize() ended the stream; a new stream needs a new "
                                  "OnlineVio")
 
-    def _restart(self, err) -> None:
-        """restart_on_divergence: let the diverged graph go and wait for a new start, in the next world."""
+    def _restart(self, err, t_s: float) -> None:
+        """restart_on_divergence: let the diverged graph go (kept in `worlds_let_go`) and wait for a new start, in
+        the next world; t_s: the frame whose update diverged."""
+        why = self._divergence(err)
+        self.worlds_let_go.append(WorldLetGo(self.restarts, self.init_used, self.init_message, t_s, why,
+                                             self.estimator.stats))
         self.restarts += 1
-        log.warning("%s; starting again, in world %d", self._divergence(err), self.restarts)
+        log.warning("%s; starting again, in world %d", why, self.restarts)
         self.estimator, self._provisional, self._known, self._latest = None, None, None, None
         self._init_mode = self.init_requested if self.init_requested != "known" else "auto"
         self._still_refused, self._init_failure, self._longest_broken_run_s = False, "", 0.0
@@ -757,7 +777,7 @@ class OnlineVio:
                 return None
             if not self.restart_on_divergence:
                 raise self._end_stream(err) from None
-            self._restart(err)
+            self._restart(err, frame.t_s)
             return None
         self._trim_imu()
         return est

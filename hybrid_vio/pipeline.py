@@ -46,6 +46,9 @@ class RunResult:
     net_pose6 / net_var (N-1, 6): the network's relative poses of T_ck_ck+1 and their variances ([t, psi]; NaN where
     there was no prediction); stats: counters (gated measurements, rebuilds, ...) and timing; gate_log (M, 4):
     per gated-or-accepted measurement (frame i, frame j, squared Mahalanobis innovation, accepted 0/1).
+    A run with restarts (`run_sequence(restart_on_divergence=True)`) gives one result per world it kept: its arrays
+    and frame indices cover frames first_frame.. of the sequence; the first world kept holds the later ones in
+    next_worlds.
     """
 
     sequence: str
@@ -57,6 +60,9 @@ class RunResult:
     net_var: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
     gate_log: np.ndarray | None = None
+    world: int = 0
+    first_frame: int = 0
+    next_worlds: tuple = ()
 
 
 def default_graph_config(seq: Sequence, data_dir: Path | None = None) -> Path:
@@ -242,7 +248,8 @@ class OracleSource:
 
 def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progress: bool = False,
                  source=None, measurement_filter=None, fusion_noise=None, init=None, on_frame=None,
-                 on_provisional=None, partial_on_divergence: bool = False) -> RunResult:
+                 on_provisional=None, partial_on_divergence: bool = False,
+                 restart_on_divergence: bool = False) -> RunResult:
     """Stream one sequence through the chosen mode: a driver of `OnlineVio`, fed in time order (the IMU up to the
     first sample after each frame, then the frame).
 
@@ -265,9 +272,14 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     if at least MIN_ESTIMATES_KEPT of them are estimates (else the divergence is raised); the frames of the
     diverged graph's window take their online estimate as the smoothed one, and stats["diverged"] says where and
     why (`_diverged_stats`).
+    restart_on_divergence (graph modes): a graph that diverges is let go and the stream starts again in a new world
+    (`OnlineVio(restart_on_divergence=True)`); the result is then split by world (`_results_by_world`).
     """
     from hybrid_vio.online import OnlineVio
     init = _checked_request(seq, mode, model, source, init)
+    if restart_on_divergence and mode == "network":
+        raise HybridVioError("restarting after a divergence needs a graph: fused or imu mode (network mode has none "
+                             "to diverge)")
     if mode != "network":
         graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if source is None and model is not None and mode != "imu":
@@ -284,6 +296,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     poses = np.full((n, 4, 4), np.nan)
     covs = np.full((n, 6, 6), np.nan) if mode != "network" else None
     smoothed_poses = np.full((n, 4, 4), np.nan) if mode != "network" else None
+    worlds = np.full(n, -1)  # the world of each frame's online estimate
 
     def frame_of(t_s: float) -> int:
         return int(np.searchsorted(t, t_s - 1e-9))
@@ -293,7 +306,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         if not est.initialized:
             on_provisional(k, est)
             return
-        poses[k] = est.T_world_cam
+        poses[k], worlds[k] = est.T_world_cam, est.world
         if covs is not None and est.cov_pose_body is not None:
             covs[k] = est.cov_pose_body
 
@@ -303,13 +316,18 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
                     gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
                     fusion_noise=fusion_noise, history=True, on_estimate=on_estimate,
-                    provisional=on_provisional is not None,
+                    provisional=on_provisional is not None, restart_on_divergence=restart_on_divergence,
                     on_smoothed=on_smoothed if mode != "network" else None)
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
-    diverged = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
+    diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6,
+                                           net_var)
     if diverged is not None and not partial_on_divergence:
         raise diverged
+    if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
+        wall = _close(bar, source, wall_start)
+        return _results_by_world(seq, mode, vio, init, source, wall, worlds,
+                                 _RunArrays(poses, covs, smoothed_poses, net_pose6, net_var), refused)
     done = n if diverged is None else _frames_kept(diverged, n, poses)
     t, poses, net_pose6, net_var = t[:done], poses[:done], net_pose6[:done - 1], net_var[:done - 1]
     covs = covs[:done] if covs is not None else None
@@ -320,12 +338,10 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     _fill_before_start(poses, net_pose6, first)
     trajectory = _nearest_rotations(t, poses)
     smoothed, from_online = _smoothed_trajectory(smoothed_poses, trajectory, net_pose6, first, diverged is not None)
-    wall = time.perf_counter() - wall_start
-    if bar is not None:
-        bar.close()
-    if hasattr(source, "report"):
-        source.report()
-    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, vio, first)
+    wall = _close(bar, source, wall_start)
+    graph_stats = vio.estimator.stats if vio.estimator is not None else None
+    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, (vio.init_used, vio.init_message), graph_stats,
+                                 first)
     if diverged is not None:
         stats["diverged"] = _diverged_stats(diverged, done, n, from_online)
         gate_log = gate_log[(gate_log[:, :2] < done).all(axis=1)] if gate_log is not None else None
@@ -334,19 +350,135 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                      net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
 
 
+def _close(bar, source, wall_start: float) -> float:
+    """End the progress bar, report the frames the source skipped; the run's wall time (s)."""
+    wall = time.perf_counter() - wall_start
+    if bar is not None:
+        bar.close()
+    if hasattr(source, "report"):
+        source.report()
+    return wall
+
+
+@dataclass
+class _RunArrays:
+    """`run_sequence`'s per-frame arrays of a whole sequence of N frames, NaN where nothing came: poses (N, 4, 4)
+    T_world_cam online, covs (N, 6, 6) [rot, trans] body, smoothed (N, 4, 4) T_world_cam (None in network mode),
+    net_pose6 / net_var (N-1, 6) by pair."""
+
+    poses: np.ndarray
+    covs: np.ndarray | None
+    smoothed: np.ndarray | None
+    net_pose6: np.ndarray
+    net_var: np.ndarray
+
+
+def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, worlds: np.ndarray,
+                      arrays: _RunArrays, refused: str | None) -> RunResult:
+    """A run with restarts, split by world (worlds (N,): each frame's, -1 for none): one RunResult per world with
+    MIN_ESTIMATES_KEPT estimates or more (none: the first divergence is raised, GraphDiverged), covering its
+    frames (world 0 from frame 0, frames before its start filled
+    as in any run; a later one from its first estimate) up to its first frame without one, the frames of a
+    diverged graph's window with their online estimate as the smoothed one. Each result's stats carry its
+    `world` and `first_frame`, and `worlds`: every world of the run (`_world_entry`; refused: why the stream ended
+    waiting for the last world's start); the one a divergence ended carries `diverged` too. Returns the first world
+    kept, with the later ones in next_worlds."""
+    let_go = {w.world: w for w in vio.worlds_let_go}
+    entries, results = [], []
+    for world in range(vio.restarts + 1):
+        span = _world_span(worlds, world)
+        start = (let_go[world].init_used, let_go[world].init_message) if world in let_go else \
+            (vio.init_used, vio.init_message or refused)
+        entries.append(_world_entry(seq, world, span, start, let_go.get(world)))
+        if span is not None:
+            graph_stats = let_go[world].graph_stats if world in let_go else vio.estimator.stats
+            results.append(_world_result(seq, mode, world, span, arrays, source, wall,
+                                         init if world == 0 else _restart_request(init), start, graph_stats))
+    if not results:  # as a run without restarts that diverged too soon: the first divergence
+        ended = vio.worlds_let_go[0]
+        raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {ended.why}; no world of the run's "
+                            f"{len(entries)} kept {MIN_ESTIMATES_KEPT} estimates", frame=_frame_at(seq, ended.t_s))
+    for result in results:
+        result.stats["worlds"] = entries
+        ended = let_go.get(result.world)
+        if ended is not None:
+            kept = len(result.trajectory)
+            result.stats["diverged"] = _diverged_stats(GraphDiverged(ended.why, frame=_frame_at(seq, ended.t_s)),
+                                                       kept, len(seq), result.stats.pop("smoothed_from_online"))
+        else:
+            result.stats.pop("smoothed_from_online")
+    results[0].next_worlds = tuple(results[1:])
+    return results[0]
+
+
+def _world_span(worlds: np.ndarray, world: int) -> tuple[int, int] | None:
+    """Frames (first, stop) a world's result covers (world 0 from frame 0), or None for fewer than
+    MIN_ESTIMATES_KEPT estimates."""
+    mine = np.flatnonzero(worlds == world)
+    if len(mine) < MIN_ESTIMATES_KEPT:
+        return None
+    other = np.flatnonzero(worlds[mine[0]:] != world)
+    stop = int(mine[0] + other[0]) if len(other) else len(worlds)
+    return (0 if world == 0 else int(mine[0]), stop) if stop - mine[0] >= MIN_ESTIMATES_KEPT else None
+
+
+def _world_entry(seq: Sequence, world: int, span, start: tuple, ended) -> dict:
+    """stats["worlds"][world]: its start (`OnlineVio.init_used` and how; None: none before the stream ended), the
+    frames [first, last] of its result (None: fewer than MIN_ESTIMATES_KEPT estimates kept), the frame whose update
+    diverged and why (None for the world the stream ended in)."""
+    return {"world": world, "start": start[0], "how": start[1] or None,
+            "frames": None if span is None else [span[0], span[1] - 1],
+            "diverged_at_frame": None if ended is None else _frame_at(seq, ended.t_s),
+            "ended": None if ended is None else ended.why}
+
+
+def _frame_at(seq: Sequence, t_s: float) -> int:
+    return int(np.searchsorted(seq.cam_t_s, t_s - 1e-9))
+
+
+def _restart_request(init) -> str:
+    """The start a restart waits for (`OnlineVio._restart`): the one asked for, 'auto' after a known start."""
+    return init if isinstance(init, str) and init != "gt" else "auto"
+
+
+def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, source,
+                  wall: float, init, start: tuple, graph_stats) -> RunResult:
+    """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`)."""
+    a, b = span
+    t = seq.cam_t_s[a:b]
+    poses, net_pose6 = arrays.poses[a:b].copy(), arrays.net_pose6[a:b - 1]
+    first = _first_estimated(poses)
+    _fill_before_start(poses, net_pose6, first)
+    trajectory = _nearest_rotations(t, poses)
+    smoothed = None if arrays.smoothed is None else arrays.smoothed[a:b].copy()
+    smoothed, from_online = _smoothed_trajectory(smoothed, trajectory, net_pose6, first, True)
+    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, start, graph_stats, first)
+    stats.update(_timing_stats(seq.cam_t_s, wall), world=world, first_frame=a, smoothed_from_online=from_online)
+    has_source = source is not None
+    return RunResult(seq.name, mode, trajectory, smoothed, None if arrays.covs is None else arrays.covs[a:b],
+                     net_pose6 if has_source else None, arrays.net_var[a:b - 1] if has_source else None, stats,
+                     gate_log, world, a)
+
+
 def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar,
-                       net_pose6: np.ndarray, net_var: np.ndarray) -> GraphDiverged | None:
+                       net_pose6: np.ndarray, net_var: np.ndarray) -> tuple[GraphDiverged | None, str | None]:
     """`_stream_frames`, then `finalize()`: the GraphDiverged that ended the stream (its frame None at the stream's
-    end), or None."""
+    end), or None; and, after a restart, why the stream ended waiting for a new start that the data refused (an
+    IMU-only run on the move has none), or None."""
     try:
         _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
     except GraphDiverged as err:
-        return err
+        return err, None
+    except HybridVioError as err:
+        if not (vio.restarts and vio.estimator is None):
+            raise
+        logger.warning(f"sequence {seq.name}, {mode} mode: no start after the restart, the run ends here: {err}")
+        return None, str(err)
     try:
         vio.finalize()
     except GraphDiverged as err:
-        return GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}")
-    return None
+        return GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}"), None
+    return None, None
 
 
 def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray) -> int:
@@ -407,22 +539,27 @@ def _checked_request(seq: Sequence, mode: str, model, source, init):
     return init
 
 
-def _run_stats(t: np.ndarray, wall: float, net_pose6: np.ndarray, source, init, vio, first: int
-               ) -> tuple[dict, np.ndarray | None]:
-    """A run's stats (summary.json's "stats") and the graph's gate log (rows: frame i, frame j, statistic,
-    accepted; frames of the sequence), None without a graph."""
+def _timing_stats(t: np.ndarray, wall: float) -> dict:
+    """Wall time, frames per second and real-time factor of a run over frame times t (N,) that took wall s."""
     n, duration = len(t), float(t[-1] - t[0])
-    stats = {"frames": n, "wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
-             "real_time_factor": duration / wall if wall > 0 else float("inf"),
+    return {"wall_s": wall, "frames_per_s": (n - 1) / wall if wall > 0 else float("inf"),
+            "real_time_factor": duration / wall if wall > 0 else float("inf")}
+
+
+def _run_stats(t: np.ndarray, wall: float, net_pose6: np.ndarray, source, init, start: tuple, graph_stats,
+               first: int) -> tuple[dict, np.ndarray | None]:
+    """A run's stats (summary.json's "stats") and the graph's gate log (rows: frame i, frame j, statistic,
+    accepted; frames of t), None without a graph. start: (`OnlineVio.init_used`, `init_message`); graph_stats: the
+    graph's `EstimatorStats` (None: none)."""
+    stats = {"frames": len(t), **_timing_stats(t, wall),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
              "frames_without_content": int(getattr(source, "blinded", 0)),
              "pairs_across_missed_frames": int(getattr(source, "skipped_long_pairs", 0)),
-             "init": {"requested": init if isinstance(init, str) else "known", "used": vio.init_used,
-                      "how": vio.init_message,
-                      "frames_before_start": first}}
+             "init": {"requested": init if isinstance(init, str) else "known", "used": start[0],
+                      "how": start[1], "frames_before_start": first}}
     gate_log = None
-    if vio.estimator is not None:
-        s = vio.estimator.stats
+    if graph_stats is not None:
+        s = graph_stats
         stats.update(accepted=s.accepted, gated=s.gated, rebuilds=s.rebuilds, imu_gap_intervals=s.imu_gap_intervals,
                      **_latency_stats(s.latency_s))
         gate_log = np.array(s.gate_log, dtype=float).reshape(-1, 4)

@@ -131,20 +131,46 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
 RUN_FILES = ("trajectory_kitti.txt", "trajectory.tum", "smoothed_kitti.txt", "smoothed.tum", "covariances.npz")
 
 
-def write_run_without_result(out: Path, seq, mode: str, diverged: dict) -> None:
-    """The folder of a run that diverged before it had frames to keep: summary.json with `stats.diverged`, and none
-    of `write_run`'s other files (an earlier run's are removed: they would contradict it)."""
+def write_run_without_result(out: Path, seq, mode: str, diverged: dict, stats: dict | None = None) -> None:
+    """The folder of a run that diverged before it had frames to keep: summary.json with `stats.diverged` (and
+    `stats`' other keys), and none of `write_run`'s other files (an earlier run's are removed: they would
+    contradict it)."""
     out.mkdir(parents=True, exist_ok=True)
     for name in RUN_FILES:
         (out / name).unlink(missing_ok=True)
-    write_json(out / "summary.json", {"sequence": seq.name, "mode": mode, "stats": {"diverged": diverged},
-                                      "out_dir": str(out)})
+    write_json(out / "summary.json", {"sequence": seq.name, "mode": mode,
+                                      "stats": {**(stats or {}), "diverged": diverged}, "out_dir": str(out)})
+
+
+WORLD_FOLDER = "world_{}"  # the folder of world N >= 1 of a run with restarts, in the run's folder (world 0's)
+
+
+def world_folder(out: Path, world: int) -> Path:
+    return out if world == 0 else out / WORLD_FOLDER.format(world)
+
+
+def _remove_other_worlds(out: Path, written: set[int]) -> None:
+    """An earlier run's world folders in out that this run did not write: their run files go (they would pass for
+    this run's), and the folder with them where nothing else is in it."""
+    for folder in out.glob(WORLD_FOLDER.format("*")):
+        number = folder.name[len(WORLD_FOLDER.format("")):]
+        if not folder.is_dir() or not (number.isascii() and number.isdigit()) or int(number) in written:
+            continue
+        for name in (*RUN_FILES, "summary.json"):
+            (folder / name).unlink(missing_ok=True)
+        if not any(folder.iterdir()):
+            folder.rmdir()
 
 
 def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timing, out: Path, progress=True,
-                  device: str = "cpu", init=None) -> dict:
+                  device: str = "cpu", init=None, restart: bool = False) -> dict:
+    """`hybrid-vio run`: one mode on one sequence, its files in out; restart: start again after a divergence
+    (`_write_worlds`). Returns the summary (with out_dir) of the first world kept."""
     from hybrid_vio.datasets import load_sequence
     check_output_dir(out)
+    if restart and mode == "network":
+        raise HybridVioError("--restart-on-divergence needs a graph: --mode fused or imu (network mode has none to "
+                             "diverge)")
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
     if mode == "imu":  # no network to run on it, but a device that is not there is still an error
@@ -157,7 +183,11 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
         raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
                              "or auto)", path=data)
     result = _run_or_divergence(seq, mode, model,
-                                _graph_config(seq, data, graph_config) if mode != "network" else None, progress, init)
+                                _graph_config(seq, data, graph_config) if mode != "network" else None, progress, init,
+                                restart)
+    if "worlds" in getattr(result, "stats", {}):  # it restarted
+        return _write_worlds(out, seq, model, result)
+    _remove_other_worlds(out, set())
     if isinstance(result, GraphDiverged):  # too early to keep frames: the folder says so, and holds no earlier run's
         write_run_without_result(out, seq, mode, diverged_without_result(seq, result))
         raise GraphDiverged(f"{result.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
@@ -176,11 +206,38 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     return {**summary, "out_dir": str(out)}
 
 
+def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
+    """The files of a run that restarted: each world's in `world_folder` (world 0's in out) as `write_run` writes a
+    run, scored on its own frames; a world that diverged before it kept enough estimates gets its summary.json
+    only, one that never started no folder. Every summary.json has `stats.worlds`. Returns the first world kept's
+    summary, with next_worlds: the later ones'."""
+    kept = {r.world: r for r in (result, *result.next_worlds)}
+    summaries = []
+    for entry in result.stats["worlds"]:
+        folder, run = world_folder(out, entry["world"]), kept.get(entry["world"])
+        if run is None:
+            if entry["start"] is not None:
+                diverged = dict(zip(DIVERGED_KEYS, (entry["diverged_at_frame"], 0, len(seq), entry["ended"])))
+                write_run_without_result(folder, seq, result.mode, diverged,
+                                         {"world": entry["world"], "worlds": result.stats["worlds"]})
+            continue
+        scored = frames_estimated(seq, run)
+        summary = summarize(scored, run)
+        if run.mode == "fused":
+            summary["fusion_noise"] = for_network(model).to_dict()
+        write_run(folder, scored, run, summary)
+        summaries.append({**summary, "out_dir": str(folder)})
+    _remove_other_worlds(out, {e["world"] for e in result.stats["worlds"]
+                               if e["world"] in kept or e["start"] is not None})
+    return {**summaries[0], "next_worlds": summaries[1:]}
+
+
 def frames_estimated(seq, result: RunResult):
-    """The part of `seq` that `result` covers: all of it, or frames 0..k-1 of a run that a divergence ended
-    (`run_sequence(partial_on_divergence=True)`), which its metrics are scored on."""
-    done = len(result.trajectory)
-    return seq if done == len(seq) else seq.frames(0, done)
+    """The part of `seq` that `result` covers: all of it, frames 0..k-1 of a run that a divergence ended
+    (`run_sequence(partial_on_divergence=True)`), or one world's frames of a run that restarted, which its metrics
+    are scored on."""
+    first, done = result.first_frame, len(result.trajectory)
+    return seq if (first, done) == (0, len(seq)) else seq.frames(first, first + done)
 
 
 # ---------------------------------------------------------------- compare
@@ -233,14 +290,16 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -
     return results, rows
 
 
-def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool, init=None) -> RunResult | GraphDiverged:
+def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool, init=None, restart: bool = False
+                       ) -> RunResult | GraphDiverged:
     """One mode's run of `run` or `compare` (model and graph_config given to the modes that use them): what came
     before a divergence (`run_sequence(partial_on_divergence=True)`), or the GraphDiverged of a run that diverged
-    before it had enough estimates to keep."""
+    before it had enough estimates to keep; restart: a run that starts again after each divergence
+    (`run_sequence(restart_on_divergence=True)`)."""
     try:
         return run_sequence(seq, mode, model=model if mode != "imu" else None,
                             graph_config=graph_config if mode != "network" else None, progress=progress,
-                            init=init, partial_on_divergence=True)
+                            init=init, partial_on_divergence=True, restart_on_divergence=restart)
     except GraphDiverged as err:
         return err
 

@@ -671,6 +671,9 @@ def test_restart_on_divergence_lets_the_graph_go_and_starts_again_in_a_new_world
         vio.finalize()
     assert vio.restarts == 1 and vio.init_used == "moving" and vio.initialized
     assert "the graph diverged after a moving start, the estimate ran away at frame" in caplog.text
+    (ended,) = vio.worlds_let_go  # what the first world started from, where and why it ended
+    assert (ended.world, ended.init_used) == (0, "moving") and ended.why in caplog.text
+    assert "accelerometer bias" in ended.why and ended.graph_stats.updates > 0 and ended.t_s in s.t_frames
     assert "starting again, in world 1" in caplog.text
     limit = vio.config.max_accel_bias_m_s2
     assert all(np.isfinite(e.T_world_body).all() and np.linalg.norm(e.bias_acc_gyro[:3]) <= limit for e in seen)

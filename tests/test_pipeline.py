@@ -293,6 +293,157 @@ def test_run_writes_what_came_before_a_divergence_and_fails_in_one_line(syntheti
     assert summary["metrics"]["ate_m"] == pytest.approx(rms, rel=1e-6) and rms > 0
 
 
+def _se3_aligned_rms(positions: np.ndarray, truth: np.ndarray) -> float:
+    """RMS (m) of positions (N, 3) against truth (N, 3) after the best rotation and shift (Kabsch, by scipy)."""
+    from scipy.spatial.transform import Rotation
+    p, g = positions - positions.mean(axis=0), truth - truth.mean(axis=0)
+    rotation, _ = Rotation.align_vectors(g, p)
+    return float(np.sqrt(np.mean(np.sum((rotation.apply(p) - g) ** 2, axis=1))))
+
+
+def _bias_limited(graph_cfg):
+    import dataclasses
+    return dataclasses.replace(graph_cfg, max_accel_bias_m_s2=0.1)  # the oracle's run passes it at frame 21
+
+
+def test_a_run_with_restarts_is_split_by_world_each_on_the_truth_of_its_frames(seq, graph_cfg):
+    """restart_on_divergence, at a bias limit that the oracle's graph passes again and again: world 0 is the run
+    that partial_on_divergence keeps, to the bit; each later world is a moving start ('auto' after the ground-truth
+    one) after the frame that diverged, up to its own divergence or the stream's end, the worlds in order and
+    apart; each lies on the ground truth of its frames after an SE(3) alignment (Kabsch by scipy: within 0.5% of
+    its path); stats.worlds names them all. Without a divergence, restarts change nothing; network mode has no
+    graph to restart."""
+    from hybrid_vio.errors import HybridVioError
+    cfg = _bias_limited(graph_cfg)
+    part = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                        partial_on_divergence=True)
+    first = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         restart_on_divergence=True)
+    runs, worlds = [first, *first.next_worlds], first.stats["worlds"]
+    assert [r.world for r in runs] == [w["world"] for w in worlds] == list(range(len(worlds))) and len(runs) >= 3
+    np.testing.assert_array_equal(first.trajectory.poses, part.trajectory.poses)
+    np.testing.assert_array_equal(first.smoothed.poses, part.smoothed.poses)
+    for key in ("frame", "frames_kept", "smoothed_from_online"):
+        assert first.stats["diverged"][key] == part.stats["diverged"][key]
+    for run, world, following in zip(runs, worlds, [*worlds[1:], None]):
+        a, b = world["frames"][0], world["frames"][1] + 1
+        assert run.first_frame == a and run.stats["first_frame"] == a and run.stats["worlds"] == worlds
+        np.testing.assert_array_equal(run.trajectory.t_s, seq.cam_t_s[a:b])
+        assert run.net_pose6.shape == (b - a - 1, 6) and run.cov_pose_body.shape == (b - a, 6, 6)
+        if following is None:
+            assert b == len(seq) and world["ended"] is None and "diverged" not in run.stats
+        else:
+            assert b <= world["diverged_at_frame"] < following["frames"][0]
+            assert run.stats["diverged"]["frame"] == world["diverged_at_frame"]
+            assert "beyond max_accel_bias_m_s2 = 0.1" in world["ended"] == run.stats["diverged"]["why"]
+        truth = seq.gt.poses[a:b, :3, 3]
+        path_m = np.sum(np.linalg.norm(np.diff(truth, axis=0), axis=1))
+        assert _se3_aligned_rms(run.trajectory.poses[:, :3, 3], truth) < 0.005 * path_m
+        if run.world:
+            assert world["start"] == "moving" == run.stats["init"]["used"] and run.stats["init"]["requested"] == "auto"
+    plain = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1))
+    again = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         restart_on_divergence=True)
+    np.testing.assert_array_equal(plain.trajectory.poses, again.trajectory.poses)
+    assert "worlds" not in again.stats and again.next_worlds == ()
+    with pytest.raises(HybridVioError, match="needs a graph: fused or imu mode"):
+        run_sequence(seq, "network", source=OracleSource(seq), restart_on_divergence=True)
+
+
+def _run_with_the_oracle(monkeypatch, graph_config) -> None:
+    """`run` and `compare` with the oracle (seed 1) in place of any network, and graph_config in place of any."""
+    from hybrid_vio import reporting
+    real = reporting.run_sequence
+
+    def with_oracle(s, mode, **kwargs):
+        return real(s, mode, **{**kwargs, "model": None, "source": OracleSource(s, 0.03, 0.002, seed=1),
+                                "graph_config": graph_config})
+    monkeypatch.setattr(reporting, "run_sequence", with_oracle)
+    monkeypatch.setattr(reporting, "_model", lambda checkpoint, device="cpu": None)
+
+
+def test_a_run_whose_every_world_diverges_too_soon_fails_as_one_without_restarts(synthetic, graph_cfg, tmp_path,
+                                                                                 monkeypatch, capsys):
+    """Every graph diverging on its second frame (by the test): no world keeps 3 estimates, so `run
+    --restart-on-divergence` ends as a run without restarts that diverged too soon: one line naming the first
+    divergence, exit 2, and a folder used before left with that run's summary.json only."""
+    from graph.estimator import EstimatorDiverged, SlidingWindowEstimator
+    real_add = SlidingWindowEstimator.add_frame
+
+    def add_frame(self, *args, **kwargs):
+        self.calls_by_the_test = getattr(self, "calls_by_the_test", 0) + 1
+        if self.calls_by_the_test == 2:
+            raise EstimatorDiverged("the estimate ran away (by the test)")
+        return real_add(self, *args, **kwargs)
+    _run_with_the_oracle(monkeypatch, graph_cfg)
+    out = tmp_path / "run"
+    args = ["run", "--data", str(synthetic), "--seq", "00", "--out", str(out), "--no-progress", "--checkpoint", "u.pt"]
+    assert main(args) == 0 and (out / "trajectory.tum").is_file()
+    (out / "world_1").mkdir()
+    (out / "world_1" / "trajectory.tum").write_text("")  # as an earlier run with restarts left it
+    monkeypatch.setattr(SlidingWindowEstimator, "add_frame", add_frame)
+    capsys.readouterr()
+    assert main([*args, "--restart-on-divergence"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any("starting again, in world 2" in line for line in err)
+    assert err[-1].startswith("hybrid-vio run: error: frame 2: sequence 00, fused mode: the graph diverged after a "
+                              "known start, the estimate ran away (by the test); no world of the run's ")
+    assert err[-1].endswith(f"kept 3 estimates; no frames kept ({out / 'summary.json'}: stats.diverged)")
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    assert json.loads((out / "summary.json").read_text())["stats"]["diverged"]["frame"] == 2
+
+
+def test_run_with_restarts_writes_each_world_in_its_folder(synthetic, seq, graph_cfg, tmp_path, monkeypatch, capsys):
+    """`run --restart-on-divergence` (the oracle in place of the network, at the bias limit above): world 0's files
+    in OUT, world N's in OUT/world_N, each summary.json scoring its own frames (its SE(3)-aligned ATE that of its
+    trajectory file against those frames' ground truth, by hand) and naming every world; exit 0 and a line that
+    says where each world ended. A run without restarts into the same folder removes the world folders' run files
+    (a file of the user's there stays)."""
+    _run_with_the_oracle(monkeypatch, _bias_limited(graph_cfg))
+    out = tmp_path / "run"
+    args = ["run", "--data", str(synthetic), "--seq", "00", "--out", str(out), "--no-progress"]
+    assert main([*args, "--checkpoint", "unused.pt", "--restart-on-divergence"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    worlds = json.loads((out / "summary.json").read_text())["stats"]["worlds"]
+    assert len(worlds) >= 3 and printed[-1].startswith(f"restarted {len(worlds) - 1} time(s) after a divergence: "
+                                                       f"world 0 (frames 0-{worlds[0]['frames'][1]}, diverged at "
+                                                       f"frame {worlds[0]['diverged_at_frame']}); world 1 (frames ")
+    for world in worlds:
+        folder = out if world["world"] == 0 else out / f"world_{world['world']}"
+        summary = json.loads((folder / "summary.json").read_text())
+        a, b = world["frames"][0], world["frames"][1] + 1
+        assert summary["sequence"] == f"00[{a}:{b}]" and summary["stats"]["worlds"] == worlds
+        assert f"written to {folder}" in printed
+        positions = np.loadtxt(folder / "trajectory_kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+        assert len(positions) == b - a == len(np.load(folder / "covariances.npz")["t_s"])
+        rms = _se3_aligned_rms(positions, seq.gt.poses[a:b, :3, 3])
+        assert summary["metrics"]["ate_se3_m"] == pytest.approx(rms, rel=1e-6)
+    (out / "world_1" / "notes.txt").write_text("mine")
+    assert main(args + ["--checkpoint", "unused.pt"]) == 2  # diverges at frame 21, no restart
+    assert [p.name for p in (out / "world_1").iterdir()] == ["notes.txt"] and not (out / "world_2").exists()
+
+
+def test_a_restart_that_finds_no_start_writes_the_first_world_only(synthetic, seq, tmp_path, capsys):
+    """IMU only, past the speed limit at frame 43: with restarts the run goes on, but a drive that never stands
+    still gives IMU-only mode no new start: world 0's frames are written, no folder for world 1, and exit 0."""
+    from hybrid_vio.resources import config_path
+    cfg = tmp_path / "speed_limit.yaml"
+    cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
+    out = tmp_path / "run"
+    assert main(["run", "--data", str(synthetic), "--seq", "00", "--mode", "imu", "--graph-config", str(cfg),
+                 "--out", str(out), "--no-progress", "--restart-on-divergence"]) == 0
+    worlds = json.loads((out / "summary.json").read_text())["stats"]["worlds"]
+    k = worlds[0]["diverged_at_frame"]
+    assert [w["start"] for w in worlds] == ["known", None] and worlds[0]["frames"] == [0, k - 1] and k > 10
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        f"restarted 1 time(s) after a divergence: world 0 (frames 0-{k - 1}, diverged at frame {k}); world 1 (no "
+        "start) (summary.json: stats.worlds)")
+    assert len(np.loadtxt(out / "trajectory_kitti.txt")) == k and not (out / "world_1").exists()
+    assert main(["run", "--data", str(synthetic), "--seq", "00", "--mode", "network", "--out", str(out),
+                 "--checkpoint", "x.pt", "--restart-on-divergence"]) == 2
+    assert "--restart-on-divergence needs a graph" in capsys.readouterr().err
+
+
 @pytest.mark.slow  # about 6 s: two compares
 def test_compare_goes_on_past_a_mode_that_diverges_and_fails_in_one_line(synthetic, seq, tiny_checkpoint, tmp_path,
                                                                         capsys):

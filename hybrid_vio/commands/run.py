@@ -22,6 +22,11 @@ def register(subparsers) -> None:
                    help="the first state: from the ground truth (gt, the default where there is one), from a still "
                         "IMU (static), from the network's first relative poses aligned with the IMU (moving), or "
                         "whichever the data allows (auto, the default without ground truth)")
+    p.add_argument("--restart-on-divergence", action="store_true",
+                   help="fused and imu modes: when the graph diverges, start again in a new world (a still or moving "
+                        "start, as --init asks; auto after a gt start) and go on; world N's files go to "
+                        "OUT/world_N (world 0's to OUT), each scored on its own frames (default: the run ends "
+                        "there, its frames before the divergence written, exit 2)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -47,13 +52,27 @@ def run(args) -> int:
     from hybrid_vio.reporting import run_and_write
     summary = run_and_write(Path(args.data), args.seq, args.mode, args.checkpoint, args.graph_config,
                             args.imu_timing, Path(args.out), progress=not args.no_progress, device=args.device,
-                            init=args.init)
-    print(result_line(summary))
-    start = summary["stats"].get("init") or {}
-    if start.get("used"):
-        print(f"start: {start['used']} ({start['how']})")
-    print(f"written to {summary['out_dir']}")
+                            init=args.init, restart=args.restart_on_divergence)
+    for world in (summary, *summary.get("next_worlds", ())):
+        print(result_line(world))
+        start = world["stats"].get("init") or {}
+        if start.get("used"):
+            print(f"start: {start['used']} ({start['how']})")
+        print(f"written to {world['out_dir']}")
+    if "worlds" in summary["stats"]:
+        print(restarts_line(summary["stats"]["worlds"]))
     return 0
+
+
+def restarts_line(worlds: list) -> str:
+    """'restarted 1 time(s): world 0 (frames 0-120) diverged at frame 121; world 1 ...' from stats.worlds."""
+    parts = []
+    for w in worlds:
+        frames = f"frames {w['frames'][0]}-{w['frames'][1]}" if w["frames"] else \
+            ("no start" if w["start"] is None else "too few frames to keep")
+        end = "" if w["diverged_at_frame"] is None else f", diverged at frame {w['diverged_at_frame']}"
+        parts.append(f"world {w['world']} ({frames}{end})")
+    return f"restarted {len(worlds) - 1} time(s) after a divergence: {'; '.join(parts)} (summary.json: stats.worlds)"
 
 
 def result_line(summary: dict) -> str:
@@ -62,7 +81,8 @@ def result_line(summary: dict) -> str:
     devkit segments); the ATE without alignment after a known start, SE(3)- and 4-DoF-aligned after one in its own
     world."""
     stats = summary["stats"]
-    line = f"{summary['sequence']} {summary['mode']}: {stats['frames_per_s']:.1f} frames/s " \
+    world = f" (world {stats['world']})" if "world" in stats else ""
+    line = f"{summary['sequence']} {summary['mode']}{world}: {stats['frames_per_s']:.1f} frames/s " \
            f"(real-time factor {stats['real_time_factor']:.1f})"
     m = summary.get("metrics")
     if not m:
