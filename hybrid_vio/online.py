@@ -358,7 +358,8 @@ class OnlineVio:
     estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
     started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
     frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)
-    estimate; `latest` is None until the new start. A divergence at `finalize()` only logs a warning. Without it
+    estimate; `latest` is None until the new start. A divergence at `finalize()` only logs a warning (and
+    `diverged_at_end` says why). Without it
     (the default) a divergence ends the stream (GraphDiverged at that push and every later one).
     """
 
@@ -433,6 +434,7 @@ class OnlineVio:
         self._diverged = ""  # why the graph diverged: the stream has ended
         self.restarts = 0  # graphs let go after a divergence (restart_on_divergence): the world of the estimates
         self.worlds_let_go: list[WorldLetGo] = []  # those graphs' worlds, in order
+        self.diverged_at_end = ""  # why the last graph diverged at finalize() (restart_on_divergence: only logged)
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
@@ -548,8 +550,8 @@ class OnlineVio:
             except EstimatorDiverged as err:  # a smoothed estimate of the last window ran away
                 if not self.restart_on_divergence:
                     raise self._end_stream(err, " (at the stream's end)") from None
-                log.warning("the graph diverged at the stream's end, %s; the smoothed estimates of its last window "
-                            "are not handed over", err)
+                self.diverged_at_end = self._divergence(err, " (at the stream's end)")
+                log.warning("%s; the smoothed estimates of its last window are not handed over", self.diverged_at_end)
         self._provisional = None  # a stream that never started: its provisional graph is let go
         self._finalized = True  # only now: a finalize() cut short (an exception) can be called again
         return list(self._smoothed) if self._smoothed is not None else None

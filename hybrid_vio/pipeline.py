@@ -47,8 +47,8 @@ class RunResult:
     there was no prediction); stats: counters (gated measurements, rebuilds, ...) and timing; gate_log (M, 4):
     per gated-or-accepted measurement (frame i, frame j, squared Mahalanobis innovation, accepted 0/1).
     A run with restarts (`run_sequence(restart_on_divergence=True)`) gives one result per world it kept: its arrays
-    and frame indices cover frames first_frame.. of the sequence; the first world kept holds the later ones in
-    next_worlds.
+    cover frames first_frame.. of the sequence, and the gate log's frames count from there (stats' "diverged" and
+    "worlds" name frames of the sequence); the first world kept holds the later ones in next_worlds.
     """
 
     sequence: str
@@ -322,6 +322,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
     diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6,
                                            net_var)
+    if diverged is None and vio.diverged_at_end and not vio.restarts:  # finalize only warned (restarts asked for)
+        diverged = GraphDiverged(f"sequence {seq.name}, {mode} mode: {vio.diverged_at_end}")
     if diverged is not None and not partial_on_divergence:
         raise diverged
     if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
@@ -384,29 +386,32 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, 
     waiting for the last world's start); the one a divergence ended carries `diverged` too. Returns the first world
     kept, with the later ones in next_worlds."""
     let_go = {w.world: w for w in vio.worlds_let_go}
+    ends = {w.world: (w.why, _frame_at(seq, w.t_s)) for w in vio.worlds_let_go}  # world -> (why, frame | None)
+    if vio.diverged_at_end:
+        ends[vio.restarts] = (vio.diverged_at_end, None)
     entries, results = [], []
     for world in range(vio.restarts + 1):
         span = _world_span(worlds, world)
-        start = (let_go[world].init_used, let_go[world].init_message) if world in let_go else \
-            (vio.init_used, vio.init_message or refused)
-        entries.append(_world_entry(seq, world, span, start, let_go.get(world)))
+        if world in let_go:
+            start = (let_go[world].init_used, let_go[world].init_message)
+        else:  # a start the graph refused may have set init_used before it failed
+            start = (None, refused) if refused else (vio.init_used, vio.init_message)
+        entries.append(_world_entry(world, span, start, ends.get(world)))
         if span is not None:
             graph_stats = let_go[world].graph_stats if world in let_go else vio.estimator.stats
             results.append(_world_result(seq, mode, world, span, arrays, source, wall,
                                          init if world == 0 else _restart_request(init), start, graph_stats))
     if not results:  # as a run without restarts that diverged too soon: the first divergence
-        ended = vio.worlds_let_go[0]
-        raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {ended.why}; no world of the run's "
-                            f"{len(entries)} kept {MIN_ESTIMATES_KEPT} estimates", frame=_frame_at(seq, ended.t_s))
+        why, frame = ends[0]
+        raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {why}; no world of the run's {len(entries)} kept "
+                            f"{MIN_ESTIMATES_KEPT} estimates", frame=frame)
     for result in results:
         result.stats["worlds"] = entries
-        ended = let_go.get(result.world)
-        if ended is not None:
-            kept = len(result.trajectory)
-            result.stats["diverged"] = _diverged_stats(GraphDiverged(ended.why, frame=_frame_at(seq, ended.t_s)),
-                                                       kept, len(seq), result.stats.pop("smoothed_from_online"))
-        else:
-            result.stats.pop("smoothed_from_online")
+        from_online = result.stats.pop("smoothed_from_online")
+        if result.world in ends:
+            why, frame = ends[result.world]
+            result.stats["diverged"] = _diverged_stats(GraphDiverged(why, frame=frame), len(result.trajectory),
+                                                       len(seq), from_online)
     results[0].next_worlds = tuple(results[1:])
     return results[0]
 
@@ -422,14 +427,14 @@ def _world_span(worlds: np.ndarray, world: int) -> tuple[int, int] | None:
     return (0 if world == 0 else int(mine[0]), stop) if stop - mine[0] >= MIN_ESTIMATES_KEPT else None
 
 
-def _world_entry(seq: Sequence, world: int, span, start: tuple, ended) -> dict:
-    """stats["worlds"][world]: its start (`OnlineVio.init_used` and how; None: none before the stream ended), the
-    frames [first, last] of its result (None: fewer than MIN_ESTIMATES_KEPT estimates kept), the frame whose update
-    diverged and why (None for the world the stream ended in)."""
+def _world_entry(world: int, span, start: tuple, end: tuple | None) -> dict:
+    """stats["worlds"][world]: its start (`OnlineVio.init_used` and how; None: none before the stream ended, how
+    then says why where the data refused one), the frames [first, last] of its result (None: fewer than
+    MIN_ESTIMATES_KEPT estimates kept), and end = (why, frame) of its divergence: the frame whose update diverged
+    (None at the stream's end), None for a world the stream ended in."""
     return {"world": world, "start": start[0], "how": start[1] or None,
             "frames": None if span is None else [span[0], span[1] - 1],
-            "diverged_at_frame": None if ended is None else _frame_at(seq, ended.t_s),
-            "ended": None if ended is None else ended.why}
+            "diverged_at_frame": None if end is None else end[1], "ended": None if end is None else end[0]}
 
 
 def _frame_at(seq: Sequence, t_s: float) -> int:
@@ -453,6 +458,8 @@ def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], a
     smoothed = None if arrays.smoothed is None else arrays.smoothed[a:b].copy()
     smoothed, from_online = _smoothed_trajectory(smoothed, trajectory, net_pose6, first, True)
     stats, gate_log = _run_stats(t, wall, net_pose6, source, init, start, graph_stats, first)
+    if gate_log is not None:  # frames of the result; its graph's last row can be the update that diverged
+        gate_log = gate_log[(gate_log[:, :2] < b - a).all(axis=1)]
     stats.update(_timing_stats(seq.cam_t_s, wall), world=world, first_frame=a, smoothed_from_online=from_online)
     has_source = source is not None
     return RunResult(seq.name, mode, trajectory, smoothed, None if arrays.covs is None else arrays.covs[a:b],

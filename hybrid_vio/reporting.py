@@ -154,7 +154,8 @@ def _remove_other_worlds(out: Path, written: set[int]) -> None:
     this run's), and the folder with them where nothing else is in it."""
     for folder in out.glob(WORLD_FOLDER.format("*")):
         number = folder.name[len(WORLD_FOLDER.format("")):]
-        if not folder.is_dir() or not (number.isascii() and number.isdigit()) or int(number) in written:
+        if not folder.is_dir() or not (number.isascii() and number.isdigit()) or str(int(number)) != number \
+                or int(number) in written:
             continue
         for name in (*RUN_FILES, "summary.json"):
             (folder / name).unlink(missing_ok=True)
@@ -209,14 +210,15 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
 def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
     """The files of a run that restarted: each world's in `world_folder` (world 0's in out) as `write_run` writes a
     run, scored on its own frames; a world that diverged before it kept enough estimates gets its summary.json
-    only, one that never started no folder. Every summary.json has `stats.worlds`. Returns the first world kept's
-    summary, with next_worlds: the later ones'."""
+    only, one that never started (or started too near the stream's end) no folder. Every summary.json has `stats.worlds`. Returns the first world kept's
+    summary, with next_worlds: the later ones'. A world folder another run left (`world_N` for a world this run
+    did not write) loses its run files."""
     kept = {r.world: r for r in (result, *result.next_worlds)}
     summaries = []
     for entry in result.stats["worlds"]:
         folder, run = world_folder(out, entry["world"]), kept.get(entry["world"])
         if run is None:
-            if entry["start"] is not None:
+            if entry["ended"] is not None:  # started and diverged too soon (a world that never started: no folder)
                 diverged = dict(zip(DIVERGED_KEYS, (entry["diverged_at_frame"], 0, len(seq), entry["ended"])))
                 write_run_without_result(folder, seq, result.mode, diverged,
                                          {"world": entry["world"], "worlds": result.stats["worlds"]})
@@ -228,7 +230,7 @@ def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
         write_run(folder, scored, run, summary)
         summaries.append({**summary, "out_dir": str(folder)})
     _remove_other_worlds(out, {e["world"] for e in result.stats["worlds"]
-                               if e["world"] in kept or e["start"] is not None})
+                               if e["world"] in kept or e["ended"] is not None})
     return {**summaries[0], "next_worlds": summaries[1:]}
 
 

@@ -757,7 +757,9 @@ def test_a_divergence_at_the_streams_end_with_restarts_only_warns(caplog):
     vio.estimator.config = dataclasses.replace(vio.estimator.config, max_accel_bias_m_s2=1e-12)
     with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"):
         out = vio.finalize()
-    assert "the graph diverged at the stream's end" in caplog.text and "starting again" not in caplog.text
+    assert vio.diverged_at_end.startswith("the graph diverged after a moving start, ")
+    assert vio.diverged_at_end.endswith("(at the stream's end)") and vio.diverged_at_end in caplog.text
+    assert "starting again" not in caplog.text
     assert vio.restarts == 0 and out and all(e.world == 0 for e in out) and len(out) < len(s.t_frames)
 
 

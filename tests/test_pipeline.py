@@ -317,8 +317,14 @@ def test_a_run_with_restarts_is_split_by_world_each_on_the_truth_of_its_frames(s
     cfg = _bias_limited(graph_cfg)
     part = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
                         partial_on_divergence=True)
+    seen = {}  # frame -> (T_world_body, cov_pose) of the graph's online estimate, at frames it ends an update on
     first = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
-                         restart_on_divergence=True)
+                         restart_on_divergence=True,
+                         on_frame=lambda j, graph: seen.setdefault(j, (graph.latest.T_world_body,
+                                                                       graph.latest.cov_pose)))
+    oracle = OracleSource(seq, 0.03, 0.002, seed=1)
+    measured = np.array([oracle.measure(k)[0] for k in range(1, len(seq))])  # drawn in the order the run drew them
+    T_body_cam = np.linalg.inv(seq.calib.T_cam_imu)
     runs, worlds = [first, *first.next_worlds], first.stats["worlds"]
     assert [r.world for r in runs] == [w["world"] for w in worlds] == list(range(len(worlds))) and len(runs) >= 3
     np.testing.assert_array_equal(first.trajectory.poses, part.trajectory.poses)
@@ -329,7 +335,14 @@ def test_a_run_with_restarts_is_split_by_world_each_on_the_truth_of_its_frames(s
         a, b = world["frames"][0], world["frames"][1] + 1
         assert run.first_frame == a and run.stats["first_frame"] == a and run.stats["worlds"] == worlds
         np.testing.assert_array_equal(run.trajectory.t_s, seq.cam_t_s[a:b])
-        assert run.net_pose6.shape == (b - a - 1, 6) and run.cov_pose_body.shape == (b - a, 6, 6)
+        np.testing.assert_array_equal(run.net_pose6, measured[a:b - 1])
+        updates = [k for k in seen if a <= k < b]
+        assert len(updates) > (b - a) // 2  # a moving start's replay ends one update over many frames
+        np.testing.assert_allclose(run.trajectory.poses[[k - a for k in updates]],
+                                   np.stack([seen[k][0] for k in updates]) @ T_body_cam, atol=1e-6)
+        np.testing.assert_array_equal(run.cov_pose_body[[k - a for k in updates]],
+                                      np.stack([seen[k][1] for k in updates]))
+        assert len(run.gate_log) and run.gate_log[:, :2].max() < b - a  # frames of the world, the kept ones
         if following is None:
             assert b == len(seq) and world["ended"] is None and "diverged" not in run.stats
         else:
@@ -360,6 +373,59 @@ def _run_with_the_oracle(monkeypatch, graph_config) -> None:
                                 "graph_config": graph_config})
     monkeypatch.setattr(reporting, "run_sequence", with_oracle)
     monkeypatch.setattr(reporting, "_model", lambda checkpoint, device="cpu": None)
+
+
+def _graph_finalize_diverges(monkeypatch) -> None:
+    """Every graph's finalize() raises EstimatorDiverged, as a smoothed estimate that runs away in the last window."""
+    from graph.estimator import EstimatorDiverged, SlidingWindowEstimator
+
+    def finalize(self):
+        raise EstimatorDiverged("a smoothed estimate ran away (by the test)")
+    monkeypatch.setattr(SlidingWindowEstimator, "finalize", finalize)
+
+
+def test_restarts_and_a_divergence_at_the_streams_end(seq, graph_cfg, monkeypatch):
+    """The last graph diverging at finalize() (restarts only log it): a run without a restart on the way keeps all
+    frames as a run without restarts does, stats.diverged at the stream's end (frame None) and the last window's
+    smoothed estimates its online ones; with restarts, so does the last world, and stats.worlds says so."""
+    _graph_finalize_diverges(monkeypatch)
+    plain = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         partial_on_divergence=True)
+    asked = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         partial_on_divergence=True, restart_on_divergence=True)
+    d = asked.stats["diverged"]
+    assert d["frame"] is None and d["frames_kept"] == len(seq) and "(at the stream's end)" in d["why"]
+    assert d["smoothed_from_online"] == plain.stats["diverged"]["smoothed_from_online"] > 0
+    np.testing.assert_array_equal(asked.smoothed.poses, plain.smoothed.poses)
+    np.testing.assert_array_equal(asked.trajectory.poses, plain.trajectory.poses)
+    first = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg),
+                         source=OracleSource(seq, 0.03, 0.002, seed=1), restart_on_divergence=True)
+    last, entry = first.next_worlds[-1], first.stats["worlds"][-1]
+    assert entry["diverged_at_frame"] is None and entry["ended"].endswith("(at the stream's end)")
+    assert last.stats["diverged"]["frame"] is None and last.stats["diverged"]["why"] == entry["ended"]
+    assert 0 < last.stats["diverged"]["smoothed_from_online"] <= len(last.trajectory)  # its window: all 26
+    assert np.isfinite(last.smoothed.poses).all()
+
+
+def test_a_restart_whose_start_the_graph_refuses_ends_the_run_there(seq, graph_cfg, monkeypatch):
+    """The first restart's graph refusing its start (a HybridVioError, as a still start's gyro bias beyond its
+    limits): world 0 is kept, the run ends there, and world 1's entry says it had no start and why."""
+    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.online import OnlineVio
+    new_graph, made = OnlineVio._new_graph, []
+
+    def refusing(self, *args, **kwargs):
+        made.append(1)
+        if len(made) == 2:
+            raise HybridVioError("the start at t=2.2 s cannot be used: refused (by the test)")
+        return new_graph(self, *args, **kwargs)
+    monkeypatch.setattr(OnlineVio, "_new_graph", refusing)
+    first = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg),
+                         source=OracleSource(seq, 0.03, 0.002, seed=1), restart_on_divergence=True)
+    assert first.next_worlds == () and first.stats["diverged"]["frames_kept"] == 21 == len(first.trajectory)
+    assert first.stats["worlds"][1] == {"world": 1, "start": None, "frames": None, "diverged_at_frame": None,
+                                        "ended": None,
+                                        "how": "the start at t=2.2 s cannot be used: refused (by the test)"}
 
 
 def test_a_run_whose_every_world_diverges_too_soon_fails_as_one_without_restarts(synthetic, graph_cfg, tmp_path,

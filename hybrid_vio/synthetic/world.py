@@ -132,15 +132,15 @@ class FlatGround:
 class PathGround:
     """The road surface along a path with hills: at each query, the local plane of the smoothed road below it.
 
-    road_xyz (P, 3): points on the road surface (z up), in order along the path, about 1 m apart. smooth_m: the
+    road_xyz (P, 3): points on the road surface (z up), in order along the path, about 1 m apart. smooth_points: the
     height smoothing's Gaussian width, in points, so metres at that spacing only: the KITTI twin gives one point per
     frame (0-2.6 m apart), which widens it on fast roads and narrows it where the car is slow (kept so: a width in
     metres would change every rendered KITTI-motion image).
     """
 
-    def __init__(self, road_xyz: np.ndarray, smooth_m: float = 8.0, fit_half_m: float = 15.0):
+    def __init__(self, road_xyz: np.ndarray, smooth_points: float = 8.0, fit_half_m: float = 15.0):
         road = np.asarray(road_xyz, dtype=float)
-        z = gaussian_filter1d(road[:, 2], smooth_m, mode="nearest")
+        z = gaussian_filter1d(road[:, 2], smooth_points, mode="nearest")
         self._xy = road[:, :2]
         self._z = z
         self._tree = cKDTree(self._xy)
