@@ -354,7 +354,8 @@ class OnlineVio:
     restart_on_divergence: a graph that diverges is let go and the stream starts again, in a new world, as
     VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
     or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a still start that the
-    data refuses raises its HybridVioError at that push, and in IMU mode only a still start is possible); its
+    data refuses raises its HybridVioError at that push and is tried again with the next frames, and in IMU mode
+    only a still start is possible, which an IMU at constant speed passes: `run` restarts in fused mode only); its
     estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
     started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
     frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)

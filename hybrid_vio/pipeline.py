@@ -32,6 +32,10 @@ from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
 MIN_ESTIMATES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
+RESTART_NEEDS_FUSED = (
+    "restarting after a divergence needs fused mode: network mode has no graph to diverge, and in IMU-only mode "
+    "the new start could only be a still one, which an IMU moving at constant speed passes (the new world would "
+    "start at zero velocity); fused mode's still test also asks the network's speed")
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
 
 logger = logging.getLogger(__name__)
@@ -272,14 +276,14 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     if at least MIN_ESTIMATES_KEPT of them are estimates (else the divergence is raised); the frames of the
     diverged graph's window take their online estimate as the smoothed one, and stats["diverged"] says where and
     why (`_diverged_stats`).
-    restart_on_divergence (graph modes): a graph that diverges is let go and the stream starts again in a new world
-    (`OnlineVio(restart_on_divergence=True)`); the result is then split by world (`_results_by_world`).
+    restart_on_divergence (fused mode, RESTART_NEEDS_FUSED): a graph that diverges is let go and the stream starts
+    again in a new world (`OnlineVio(restart_on_divergence=True)`); the result is then split by world
+    (`_results_by_world`).
     """
     from hybrid_vio.online import OnlineVio
     init = _checked_request(seq, mode, model, source, init)
-    if restart_on_divergence and mode == "network":
-        raise HybridVioError("restarting after a divergence needs a graph: fused or imu mode (network mode has none "
-                             "to diverge)")
+    if restart_on_divergence and mode != "fused":
+        raise HybridVioError(RESTART_NEEDS_FUSED)
     if mode != "network":
         graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if source is None and model is not None and mode != "imu":
@@ -470,22 +474,45 @@ def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], a
 def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar,
                        net_pose6: np.ndarray, net_var: np.ndarray) -> tuple[GraphDiverged | None, str | None]:
     """`_stream_frames`, then `finalize()`: the GraphDiverged that ended the stream (its frame None at the stream's
-    end), or None; and, after a restart, why the stream ended waiting for a new start that the data refused (an
-    IMU-only run on the move has none), or None."""
+    end), or None; and why the data refused the last world's start where the stream ended waiting for it after a
+    restart (`_RestartWait`: a still start asked for on the move, say), or None."""
+    wait = _RestartWait(f"sequence {seq.name}, {mode} mode")
     try:
-        _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var)
+        _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var, wait)
     except GraphDiverged as err:
         return err, None
-    except HybridVioError as err:
-        if not (vio.restarts and vio.estimator is None):
-            raise
-        logger.warning(f"sequence {seq.name}, {mode} mode: no start after the restart, the run ends here: {err}")
-        return None, str(err)
     try:
-        vio.finalize()
+        wait.push(vio, vio.finalize)
     except GraphDiverged as err:
         return GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {err.what}"), None
-    return None, None
+    return None, wait.refused(vio)
+
+
+class _RestartWait:
+    """While a run waits for a new start after a restart, a start the data refuses (`OnlineVio` raises a
+    HybridVioError at that push, and tries again with the next frames) is noted, once per world in the log, and
+    the stream goes on: a still start may come where the vehicle stops. Anything else is raised."""
+
+    def __init__(self, run: str):
+        self.run = run
+        self.world, self.why = None, None  # the world of the last refusal, and why
+
+    def push(self, vio, call, *args, **kwargs):
+        try:
+            return call(*args, **kwargs)
+        except GraphDiverged:
+            raise
+        except HybridVioError as err:
+            if not (vio.restarts and vio.estimator is None):
+                raise
+            if self.world != vio.restarts:
+                logger.warning(f"{self.run}: world {vio.restarts} waits for a start the data allows ({err}); tried "
+                               "again at each frame")
+            self.world, self.why = vio.restarts, str(err)
+
+    def refused(self, vio) -> str | None:
+        """Why the last world's start was refused, if the stream ended before one was made."""
+        return self.why if self.world == vio.restarts and vio.estimator is None else None
 
 
 def _frames_kept(diverged: GraphDiverged, n: int, poses: np.ndarray) -> int:
@@ -603,23 +630,23 @@ def _nearest_rotations(t_s, poses) -> Trajectory:
 
 
 def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar, net_pose6: np.ndarray,
-                   net_var: np.ndarray) -> None:
+                   net_var: np.ndarray, wait: _RestartWait) -> None:
     """`run_sequence`'s feed: per frame k, the IMU up to its first sample after the frame, then the frame with its
-    measurement (kept in net_pose6 / net_var (N-1, 6) by pair). A graph that diverges is named by sequence, mode
-    and frame (a `compare` or a benchmark runs many)."""
+    measurement (kept in net_pose6 / net_var (N-1, 6) by pair), each push through `wait`. A graph that diverges is
+    named by sequence, mode and frame (a `compare` or a benchmark runs many)."""
     t = seq.cam_t_s
     fed = k = 0
     try:
         for k in range(len(seq)):
             if seq.imu is not None:
-                fed = _feed_imu(vio, seq, fed, t[k])
+                fed = _feed_imu(vio, seq, fed, t[k], wait)
             measurement = source.measure(k) if source is not None and k > 0 else None
             if measurement is not None and measurement_filter is not None:
                 measurement = measurement_filter(k, *measurement)
             if measurement is not None:
                 net_pose6[k - 1], net_var[k - 1] = measurement
-            vio.push_frame(float(t[k]), measurement if mode != "imu" else None,
-                           imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
+            wait.push(vio, vio.push_frame, float(t[k]), measurement if mode != "imu" else None,
+                      imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
             if on_frame is not None and vio.estimator is not None and vio.estimator.newest_t_s == t[k]:
                 on_frame(k, vio.estimator)
             if bar is not None and k > 0:
@@ -628,10 +655,12 @@ def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on
         raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {err.what}", frame=k) from None
 
 
-def _feed_imu(vio, seq: Sequence, cursor: int, until_t_s: float) -> int:
+def _feed_imu(vio, seq: Sequence, cursor: int, until_t_s: float, wait: _RestartWait) -> int:
     """Give `vio` the IMU samples after the cursor up to until_t_s (+ one past it, which preintegration needs to
-    cover the interval's end). Returns the new cursor."""
+    cover the interval's end), through `wait` (a refused start comes after the samples are taken). Returns the new
+    cursor."""
     end = min(int(np.searchsorted(seq.imu.t_s, until_t_s, side="right")) + 1, len(seq.imu))
     if end > cursor:
-        vio.push_imu(seq.imu.t_s[cursor:end], seq.imu.accel_m_s2[cursor:end], seq.imu.gyro_rad_s[cursor:end])
+        wait.push(vio, vio.push_imu, seq.imu.t_s[cursor:end], seq.imu.accel_m_s2[cursor:end],
+                  seq.imu.gyro_rad_s[cursor:end])
     return max(end, cursor)

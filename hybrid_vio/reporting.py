@@ -9,7 +9,8 @@ from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
 from hybrid_vio.fusion_noise import for_network
 from hybrid_vio.io_utils import check_output_dir, write_json
-from hybrid_vio.pipeline import MODES, RunResult, default_graph_config, load_graph_config, run_sequence
+from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, default_graph_config, load_graph_config,
+                                 run_sequence)
 
 PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
                "10": {"t_rel_pct": 7.46, "r_rel_deg_per_100m": 2.26}}  # EMA-VIO, Table I of the paper
@@ -169,9 +170,8 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     (`_write_worlds`). Returns the summary (with out_dir) of the first world kept."""
     from hybrid_vio.datasets import load_sequence
     check_output_dir(out)
-    if restart and mode == "network":
-        raise HybridVioError("--restart-on-divergence needs a graph: --mode fused or imu (network mode has none to "
-                             "diverge)")
+    if restart and mode != "fused":
+        raise HybridVioError(f"--restart-on-divergence: {RESTART_NEEDS_FUSED}")
     if mode != "imu" and checkpoint is None:
         raise HybridVioError(f"--mode {mode} needs --checkpoint")
     if mode == "imu":  # no network to run on it, but a device that is not there is still an error

@@ -359,8 +359,9 @@ def test_a_run_with_restarts_is_split_by_world_each_on_the_truth_of_its_frames(s
                          restart_on_divergence=True)
     np.testing.assert_array_equal(plain.trajectory.poses, again.trajectory.poses)
     assert "worlds" not in again.stats and again.next_worlds == ()
-    with pytest.raises(HybridVioError, match="needs a graph: fused or imu mode"):
-        run_sequence(seq, "network", source=OracleSource(seq), restart_on_divergence=True)
+    for mode in ("network", "imu"):
+        with pytest.raises(HybridVioError, match="needs fused mode"):
+            run_sequence(seq, mode, source=OracleSource(seq), restart_on_divergence=True)
 
 
 def _run_with_the_oracle(monkeypatch, graph_config) -> None:
@@ -407,25 +408,40 @@ def test_restarts_and_a_divergence_at_the_streams_end(seq, graph_cfg, monkeypatc
     assert np.isfinite(last.smoothed.poses).all()
 
 
-def test_a_restart_whose_start_the_graph_refuses_ends_the_run_there(seq, graph_cfg, monkeypatch):
-    """The first restart's graph refusing its start (a HybridVioError, as a still start's gyro bias beyond its
-    limits): world 0 is kept, the run ends there, and world 1's entry says it had no start and why."""
+@pytest.mark.parametrize("refused", ["once", "always"])
+def test_a_start_refused_after_a_restart_is_tried_again_with_the_next_frames(seq, graph_cfg, monkeypatch, caplog,
+                                                                             refused):
+    """The first restart's graph refusing its start (a HybridVioError at that push, as a still start's gyro bias
+    beyond its limits): the run goes on, with one warning, and the next frames make a new moving start, a second
+    later than without the refusal (its frames were used); refused every time, world 0 is kept, and world 1's
+    entry says it had no start and why."""
+    import logging
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.online import OnlineVio
+    cfg = _bias_limited(graph_cfg)
+    unrefused = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                             restart_on_divergence=True).stats["worlds"]
     new_graph, made = OnlineVio._new_graph, []
 
     def refusing(self, *args, **kwargs):
         made.append(1)
-        if len(made) == 2:
+        if len(made) == 2 or (refused == "always" and len(made) > 2):
             raise HybridVioError("the start at t=2.2 s cannot be used: refused (by the test)")
         return new_graph(self, *args, **kwargs)
     monkeypatch.setattr(OnlineVio, "_new_graph", refusing)
-    first = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg),
-                         source=OracleSource(seq, 0.03, 0.002, seed=1), restart_on_divergence=True)
-    assert first.next_worlds == () and first.stats["diverged"]["frames_kept"] == 21 == len(first.trajectory)
-    assert first.stats["worlds"][1] == {"world": 1, "start": None, "frames": None, "diverged_at_frame": None,
-                                        "ended": None,
-                                        "how": "the start at t=2.2 s cannot be used: refused (by the test)"}
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.pipeline"):
+        first = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                             restart_on_divergence=True)
+    worlds = first.stats["worlds"]
+    assert worlds[0] == unrefused[0] and first.stats["diverged"]["frames_kept"] == 21 == len(first.trajectory)
+    assert caplog.text.count("world 1 waits for a start the data allows (the start at t=2.2 s cannot be used") == 1
+    if refused == "once":
+        assert worlds[1]["start"] == "moving" and worlds[1]["frames"][0] >= unrefused[1]["frames"][0] + 10
+        assert first.next_worlds[0].first_frame == worlds[1]["frames"][0]
+    else:
+        assert len(made) > 10 and first.next_worlds == () and worlds[1] == {
+            "world": 1, "start": None, "frames": None, "diverged_at_frame": None, "ended": None,
+            "how": "the start at t=2.2 s cannot be used: refused (by the test)"}
 
 
 def test_a_run_whose_every_world_diverges_too_soon_fails_as_one_without_restarts(synthetic, graph_cfg, tmp_path,
@@ -489,25 +505,20 @@ def test_run_with_restarts_writes_each_world_in_its_folder(synthetic, seq, graph
     assert [p.name for p in (out / "world_1").iterdir()] == ["notes.txt"] and not (out / "world_2").exists()
 
 
-def test_a_restart_that_finds_no_start_writes_the_first_world_only(synthetic, seq, tmp_path, capsys):
-    """IMU only, past the speed limit at frame 43: with restarts the run goes on, but a drive that never stands
-    still gives IMU-only mode no new start: world 0's frames are written, no folder for world 1, and exit 0."""
-    from hybrid_vio.resources import config_path
-    cfg = tmp_path / "speed_limit.yaml"
-    cfg.write_text(config_path("graph/synthetic.yaml").read_text() + "max_speed_m_s: 13.4\n")
+def test_run_restarts_in_fused_mode_only(synthetic, tmp_path, capsys):
+    """IMU-only mode could only restart from a still start, which an IMU at constant speed passes (the synthetic
+    drive's IMU at 13 m/s does), and network mode has no graph: one line, exit 2, before any
+    work."""
     out = tmp_path / "run"
-    assert main(["run", "--data", str(synthetic), "--seq", "00", "--mode", "imu", "--graph-config", str(cfg),
-                 "--out", str(out), "--no-progress", "--restart-on-divergence"]) == 0
-    worlds = json.loads((out / "summary.json").read_text())["stats"]["worlds"]
-    k = worlds[0]["diverged_at_frame"]
-    assert [w["start"] for w in worlds] == ["known", None] and worlds[0]["frames"] == [0, k - 1] and k > 10
-    assert capsys.readouterr().out.splitlines()[-1] == (
-        f"restarted 1 time(s) after a divergence: world 0 (frames 0-{k - 1}, diverged at frame {k}); world 1 (no "
-        "start) (summary.json: stats.worlds)")
-    assert len(np.loadtxt(out / "trajectory_kitti.txt")) == k and not (out / "world_1").exists()
-    assert main(["run", "--data", str(synthetic), "--seq", "00", "--mode", "network", "--out", str(out),
-                 "--checkpoint", "x.pt", "--restart-on-divergence"]) == 2
-    assert "--restart-on-divergence needs a graph" in capsys.readouterr().err
+    for mode in ("imu", "network"):
+        assert main(["run", "--data", str(synthetic), "--seq", "00", "--mode", mode, "--out", str(out),
+                     "--checkpoint", "x.pt", "--restart-on-divergence"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == ["hybrid-vio run: error: --restart-on-divergence: restarting after a divergence needs fused "
+                       "mode: network mode has no graph to diverge, and in IMU-only mode the new start could only "
+                       "be a still one, which an IMU moving at constant speed passes (the new world would start at "
+                       "zero velocity); fused mode's still test also asks the network's speed"]
+    assert not out.exists()
 
 
 @pytest.mark.slow  # about 6 s: two compares

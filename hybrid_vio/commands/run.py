@@ -23,7 +23,7 @@ def register(subparsers) -> None:
                         "IMU (static), from the network's first relative poses aligned with the IMU (moving), or "
                         "whichever the data allows (auto, the default without ground truth)")
     p.add_argument("--restart-on-divergence", action="store_true",
-                   help="fused and imu modes: when the graph diverges, start again in a new world (a still or moving "
+                   help="fused mode: when the graph diverges, start again in a new world (a still or moving "
                         "start, as --init asks; auto after a gt start) and go on; world N's files go to "
                         "OUT/world_N (world 0's to OUT), each scored on its own frames (default: the run ends "
                         "there, its frames before the divergence written, exit 2)")
