@@ -5,10 +5,10 @@ Layers: `network/` (PyTorch only) and `graph/` (gtsam + numpy only) never import
 `hybrid_vio.OnlineVio` is the streaming API (`hybrid_vio.online`), imported on first use so that
 `import hybrid_vio` stays light.
 """
-from hybrid_vio.errors import GraphDiverged, HybridVioError
+from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 
 __version__ = "0.1.0"
-__all__ = ["GraphDiverged", "HybridVioError", "KnownStart", "OnlineVio", "VioEstimate", "__version__"]
+__all__ = ["GraphDiverged", "HybridVioError", "KnownStart", "OnlineVio", "StartRefused", "VioEstimate", "__version__"]
 _ONLINE = ("KnownStart", "OnlineVio", "VioEstimate")
 
 

@@ -3,7 +3,8 @@
 Every error that a user can cause (bad file, bad config, bad argument) is raised as `HybridVioError`,
 with a message that says what was wrong and where. The CLI prints it as one line and exits with status 2.
 `GraphDiverged` is the one kind that callers tell apart: a graph whose estimate ran away mid-stream, which a
-replay of many fusion models takes as that model's failure rather than the run's.
+replay of many fusion models takes as that model's failure rather than the run's. `StartRefused`, a start the data
+or the graph refuses, is the other: the stream can go on and the start is tried again with later frames.
 """
 from __future__ import annotations
 
@@ -33,6 +34,11 @@ class HybridVioError(Exception):
         if self.key is not None:
             where.append(f"key '{self.key}'")
         return f"{', '.join(where)}: {self.what}" if where else self.what
+
+
+class StartRefused(HybridVioError):
+    """A start that the data (a still start asked for on the move) or the graph (a bias beyond its limits) refuses:
+    `OnlineVio` raises it at that push and tries again with the next frames."""
 
 
 class GraphDiverged(HybridVioError):

@@ -77,7 +77,7 @@ from typing import Callable
 import numpy as np
 
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
-from hybrid_vio.errors import GraphDiverged, HybridVioError
+from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s, usable_imu_samples
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,9 @@ class KnownStart:
             object.__setattr__(self, "bias_acc_gyro", _finite_vector(self.bias_acc_gyro, 6, "KnownStart.bias_acc_gyro"))
         if self.t_s is not None and not np.isfinite(self.t_s):
             raise HybridVioError(f"KnownStart.t_s must be a finite time or None, got {self.t_s!r}")
+
+
+STREAM_ENDED = "no later estimate can be trusted, so the stream has ended"  # a GraphDiverged's last words
 
 
 @dataclass(frozen=True)
@@ -580,7 +583,7 @@ class OnlineVio:
 
     def _end_stream(self, err, where: str = "") -> GraphDiverged:
         """The error to raise for the graph's EstimatorDiverged err; every later push raises it again."""
-        self._diverged = f"{self._divergence(err, where)}; no later estimate can be trusted, so the stream has ended"
+        self._diverged = f"{self._divergence(err, where)}; {STREAM_ENDED}"
         return GraphDiverged(self._diverged)
 
     def _divergence(self, err, where: str = "") -> str:
@@ -884,10 +887,10 @@ class OnlineVio:
             return self._start_from(start, 0)
         if self._init_mode == "static":
             self._still_refused = True
-            raise HybridVioError(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
+            raise StartRefused(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
         if self.mode != "fused":
             self._still_refused = True
-            raise HybridVioError(f"no known start and the IMU is not still at t={tk:.3f} s ({why}): without "
+            raise StartRefused(f"no known start and the IMU is not still at t={tk:.3f} s ({why}): without "
                                  "relative poses only a still start is possible (or a known one, --init gt)")
         log.info("initialisation: auto found the start moving (%s); aligning the first relative poses with the IMU",
                  why)
@@ -1118,8 +1121,10 @@ class OnlineVio:
         try:
             return graph, graph.initialize(t0, T_world_body, v_world, bias, **kwargs)
         except ValueError as err:  # a start the graph refuses (a still start's gyro bias beyond its limits, say)
-            raise HybridVioError(f"the start at t={t0:.6f} s ({self.init_message or self.init_used}) cannot be "
-                                 f"used: {err}") from None
+            refused = StartRefused(f"the start at t={t0:.6f} s ({self.init_message or self.init_used}) cannot be "
+                                   f"used: {err}")
+            self.init_used, self.init_message = None, ""  # no start was made
+            raise refused from None
 
     # ------------------------------------------------------------------ output
     def _trim_imu(self) -> None:

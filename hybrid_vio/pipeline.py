@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hybrid_vio.conventions import se3_inverse
-from hybrid_vio.errors import GraphDiverged, HybridVioError
+from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 from hybrid_vio.logs import EventCounter
 from hybrid_vio.progress import progress_bar
 from hybrid_vio.resources import config_path
@@ -280,7 +280,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     again in a new world (`OnlineVio(restart_on_divergence=True)`); the result is then split by world
     (`_results_by_world`).
     """
-    from hybrid_vio.online import OnlineVio
+    from hybrid_vio.online import STREAM_ENDED, OnlineVio
     init = _checked_request(seq, mode, model, source, init)
     if restart_on_divergence and mode != "fused":
         raise HybridVioError(RESTART_NEEDS_FUSED)
@@ -327,7 +327,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6,
                                            net_var)
     if diverged is None and vio.diverged_at_end and not vio.restarts:  # finalize only warned (restarts asked for)
-        diverged = GraphDiverged(f"sequence {seq.name}, {mode} mode: {vio.diverged_at_end}")
+        diverged = GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {vio.diverged_at_end}; "
+                                 f"{STREAM_ENDED}")
     if diverged is not None and not partial_on_divergence:
         raise diverged
     if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
@@ -489,9 +490,9 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
 
 
 class _RestartWait:
-    """While a run waits for a new start after a restart, a start the data refuses (`OnlineVio` raises a
-    HybridVioError at that push, and tries again with the next frames) is noted, once per world in the log, and
-    the stream goes on: a still start may come where the vehicle stops. Anything else is raised."""
+    """While a run waits for a new start after a restart, a start the data or the graph refuses (`OnlineVio` raises
+    StartRefused at that push, and tries again with the next frames) is noted, once per world in the log, and the
+    stream goes on: a still start may come where the vehicle stops. Any other error is raised."""
 
     def __init__(self, run: str):
         self.run = run
@@ -500,9 +501,7 @@ class _RestartWait:
     def push(self, vio, call, *args, **kwargs):
         try:
             return call(*args, **kwargs)
-        except GraphDiverged:
-            raise
-        except HybridVioError as err:
+        except StartRefused as err:
             if not (vio.restarts and vio.estimator is None):
                 raise
             if self.world != vio.restarts:

@@ -204,10 +204,11 @@ def test_still_start_refuses_a_moving_start():
                                             np.array([1.5, 0.3, 0.0]), np.array([0.0, 0.0, 0.3])), 3.0,
                  t_frame0=0.1)
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static")
-    with pytest.raises(HybridVioError, match="not still"):
+    from hybrid_vio.errors import StartRefused
+    with pytest.raises(StartRefused, match="not still"):  # a HybridVioError that a restart's wait goes on past
         stream(s, vio, measurements=False)
     # IMU only, without a known start, only a still start is possible: auto says so
-    with pytest.raises(HybridVioError, match="only a still start"):
+    with pytest.raises(StartRefused, match="only a still start"):
         stream(s, OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="auto"),
                measurements=False)
 
@@ -802,6 +803,25 @@ def test_a_known_start_with_a_bias_the_graph_would_call_diverged_is_refused_at_o
     with pytest.raises(HybridVioError, match=r"KnownStart.bias_acc_gyro is not a bias the graph takes: accelerometer "
                                              r"bias 3 m/s\^2, beyond max_accel_bias_m_s2 = 2\.5"):
         OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init=start, mode="imu")
+
+
+def test_a_start_the_graph_refuses_is_a_start_refused_and_names_no_start():
+    """A still start whose gyro bias (0.02 rad/s on one axis) is beyond the graph's limit: StartRefused at that push
+    (a HybridVioError; a restart's wait goes on past it), no start named, and the stream still open."""
+    import dataclasses
+
+    from hybrid_vio.errors import StartRefused
+    t, acc, gyr = _still_imu(3.0, np.random.default_rng(3))
+    cfg = dataclasses.replace(EstimatorConfig(), max_gyro_bias_rad_s=0.015)
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=cfg, init="static", mode="imu")
+    vio.push_imu(t, acc, gyr)
+    with pytest.raises(StartRefused, match=r"the start at t=.* cannot be used: .*gyro bias .* beyond "
+                                           r"max_gyro_bias_rad_s = 0\.015"):
+        for tf in np.arange(0.0, 2.9, 0.1) + 0.002:
+            vio.push_frame(tf)
+    assert vio.init_used is None and vio.init_message == "" and not vio.initialized
+    with pytest.raises(StartRefused, match="cannot be used"):  # tried again with the next frame
+        vio.push_frame(tf + 0.1)
 
 
 def test_a_provisional_graph_that_diverges_is_let_go_and_started_again(monkeypatch, caplog):

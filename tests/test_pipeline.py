@@ -396,6 +396,7 @@ def test_restarts_and_a_divergence_at_the_streams_end(seq, graph_cfg, monkeypatc
                          partial_on_divergence=True, restart_on_divergence=True)
     d = asked.stats["diverged"]
     assert d["frame"] is None and d["frames_kept"] == len(seq) and "(at the stream's end)" in d["why"]
+    assert d["why"] == plain.stats["diverged"]["why"]
     assert d["smoothed_from_online"] == plain.stats["diverged"]["smoothed_from_online"] > 0
     np.testing.assert_array_equal(asked.smoothed.poses, plain.smoothed.poses)
     np.testing.assert_array_equal(asked.trajectory.poses, plain.trajectory.poses)
@@ -411,12 +412,12 @@ def test_restarts_and_a_divergence_at_the_streams_end(seq, graph_cfg, monkeypatc
 @pytest.mark.parametrize("refused", ["once", "always"])
 def test_a_start_refused_after_a_restart_is_tried_again_with_the_next_frames(seq, graph_cfg, monkeypatch, caplog,
                                                                              refused):
-    """The first restart's graph refusing its start (a HybridVioError at that push, as a still start's gyro bias
-    beyond its limits): the run goes on, with one warning, and the next frames make a new moving start, a second
+    """The first restart's graph refusing its start (StartRefused at that push, as a still start's gyro bias beyond
+    its limits): the run goes on, with one warning, and the next frames make a new moving start, a second
     later than without the refusal (its frames were used); refused every time, world 0 is kept, and world 1's
     entry says it had no start and why."""
     import logging
-    from hybrid_vio.errors import HybridVioError
+    from hybrid_vio.errors import StartRefused
     from hybrid_vio.online import OnlineVio
     cfg = _bias_limited(graph_cfg)
     unrefused = run_sequence(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
@@ -426,7 +427,7 @@ def test_a_start_refused_after_a_restart_is_tried_again_with_the_next_frames(seq
     def refusing(self, *args, **kwargs):
         made.append(1)
         if len(made) == 2 or (refused == "always" and len(made) > 2):
-            raise HybridVioError("the start at t=2.2 s cannot be used: refused (by the test)")
+            raise StartRefused("the start at t=2.2 s cannot be used: refused (by the test)")
         return new_graph(self, *args, **kwargs)
     monkeypatch.setattr(OnlineVio, "_new_graph", refusing)
     with caplog.at_level(logging.WARNING, logger="hybrid_vio.pipeline"):
@@ -442,6 +443,19 @@ def test_a_start_refused_after_a_restart_is_tried_again_with_the_next_frames(seq
         assert len(made) > 10 and first.next_worlds == () and worlds[1] == {
             "world": 1, "start": None, "frames": None, "diverged_at_frame": None, "ended": None,
             "how": "the start at t=2.2 s cannot be used: refused (by the test)"}
+
+
+def test_bad_input_while_a_restart_waits_for_its_start_is_raised_all_the_same(seq, graph_cfg):
+    """Only a refused start lets the run go on while a world waits for its start: a measurement with a variance of
+    0 at frame 27, while world 1 aligns frames 22-32, fails the run as it does in a running world."""
+    from hybrid_vio.errors import HybridVioError
+
+    def zero_variance_at(frame):
+        return lambda k, pose6, var: (pose6, np.zeros(6) if k == frame else var)
+    for frame in (10, 27):
+        with pytest.raises(HybridVioError, match="variances must be positive"):
+            run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg), restart_on_divergence=True,
+                         source=OracleSource(seq, 0.03, 0.002, seed=1), measurement_filter=zero_variance_at(frame))
 
 
 def test_a_run_whose_every_world_diverges_too_soon_fails_as_one_without_restarts(synthetic, graph_cfg, tmp_path,
