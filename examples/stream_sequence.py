@@ -7,7 +7,9 @@ in (`init="auto"` by default: a still or a moving start). Every `--print-every`-
 (time since the first frame); with `--provisional`, a moving start's provisional estimates too (marked so), which
 are not scored: at the end, where the sequence has ground truth, the online trajectory is scored as `hybrid-vio
 evaluate` scores one (devkit t_rel where the path is long enough; ATE after SE(3) alignment, the start being in its
-own world).
+own world). With `--restart-on-divergence` a graph that diverges is let go and the stream starts again in a new
+world (`OnlineVio(restart_on_divergence=True)`); a start refused while it waits (`StartRefused`) is tried again with
+the next frames, and each world is scored on its own.
 
 Usage:
     python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip
@@ -17,6 +19,8 @@ Usage:
     python examples/stream_sequence.py --data data/kitti_motion_6w --seq 07 --checkpoint ema_vio_kitti_motion.pt \
         --lose-every 10
     python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip --stamp-ahead 100 1000
+    python examples/stream_sequence.py --data ../shared/data/euroc/V1_01_clip --checkpoint ema_vio_synthetic.pt \
+        --graph-config FILE --restart-on-divergence
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from hybrid_vio import OnlineVio
-from hybrid_vio.errors import HybridVioError
+from hybrid_vio.errors import HybridVioError, StartRefused
 
 
 def sensor_stream(seq, latency_s: float):
@@ -44,11 +48,12 @@ def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0,
     refuses (its time left free), is a lost frame (pushed as None), as a driver's would be and as `hybrid-vio run`
     takes it; any other refusal (a still start asked for on a moving start) ends the stream. lose_every N > 0: every
     N-th image (frames N-1, 2N-1, ...) is pushed as lost too, as by a driver that drops frames. stamp_ahead (K, S):
-    image K is pushed stamped S seconds after its time, as by a camera clock that jumps once."""
-    imu = seq.imu
+    image K is pushed stamped S seconds after its time, as by a camera clock that jumps once. After a restart
+    (restart_on_divergence), a refused start is printed once per world and the stream goes on (`pushed`)."""
+    imu, waits = seq.imu, set()
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
-            vio.push_imu(imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
+            pushed(vio, waits, vio.push_imu, imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
             continue
         if lose_every and i % lose_every == lose_every - 1:
             vio.push_image(seq.cam_t_s[i], None)
@@ -61,13 +66,27 @@ def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0,
         taken = vio.counts["frames"]
         t_s = seq.cam_t_s[i] + (stamp_ahead[1] if stamp_ahead is not None and i == stamp_ahead[0] else 0.0)
         try:
-            vio.push_image(t_s, image)
+            pushed(vio, waits, vio.push_image, t_s, image)
         except HybridVioError as err:
             if vio.counts["frames"] != taken:  # the frame was taken: a refusal of the stream (its start), not of it
                 raise
             print(f"stream_sequence: frame {i} refused, pushed as lost: {err}", file=sys.stderr)
-            vio.push_image(seq.cam_t_s[i], None)
-    vio.finalize()
+            pushed(vio, waits, vio.push_image, seq.cam_t_s[i], None)
+    pushed(vio, waits, vio.finalize)
+
+
+def pushed(vio, waits: set, call, *args) -> None:
+    """call(*args) (a push, or finalize); a StartRefused while a restart waits for its start is printed, once per
+    world (`waits`: the worlds printed), and let pass: the next frames try again (a still start may come where the
+    vehicle stops)."""
+    try:
+        call(*args)
+    except StartRefused as err:
+        if not getattr(vio, "restarts", 0) or vio.estimator is not None:
+            raise
+        if vio.restarts not in waits:
+            print(f"stream_sequence: world {vio.restarts} waits for a start: {err}", file=sys.stderr)
+            waits.add(vio.restarts)
 
 
 def online_trajectory(seq, history):
@@ -104,6 +123,8 @@ def main(argv=None) -> int:
                    help="push image FRAME stamped SECONDS after its time, as a camera clock that jumps once")
     p.add_argument("--provisional", action="store_true",
                    help="estimates from a provisional graph while a moving start waits for its window")
+    p.add_argument("--restart-on-divergence", action="store_true",
+                   help="a graph that diverges is let go and the stream starts again, in a new world")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
     if args.lose_every < 0:
@@ -135,25 +156,38 @@ def main(argv=None) -> int:
         vio = OnlineVio(net, T_cam_imu=seq.calib.T_cam_imu,
                         graph_config=args.graph_config or str(default_graph_config(seq, data)), init=args.init,
                         gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
-                        on_estimate=publish, provisional=args.provisional)
+                        on_estimate=publish, provisional=args.provisional,
+                        restart_on_divergence=args.restart_on_divergence)
         stream(seq, vio, args.latency_s, args.lose_every, stamp_ahead)
     except HybridVioError as err:
         print(f"stream_sequence: error: {err}", file=sys.stderr)
         return 2
-    print(f"start: {vio.init_used} - {vio.init_message}")
+    for ended in vio.worlds_let_go:
+        print(f"world {ended.world} start: {ended.init_used} - {ended.init_message}; ended: {ended.why}")
+    world = f"world {vio.restarts} " if vio.restarts else ""
+    print(f"{world}start: {vio.init_used or 'none'} - {vio.init_message}")
     print(f"{len(seen)} estimates for {len(seq)} frames ({len(provisional)} provisional before the start); input "
           f"counts: {vio.counts}")
-    if seq.gt is not None and len(seen) > 1:
-        from hybrid_vio.metrics import evaluate
-        from hybrid_vio.reporting import up_directions
-        from hybrid_vio.trajectory import Trajectory
-        est, frames = online_trajectory(seq, seen)
-        gt = Trajectory(seq.gt.t_s[frames], seq.gt.poses[frames])
-        m = evaluate(gt, est, **up_directions(seq, vio.init_used))
-        devkit = f"t_rel {m.t_rel_pct:.2f} %, r_rel {m.r_rel_deg_per_100m:.2f} deg/100 m, " if m.segments else ""
-        four_dof = f", {m.ate_4dof_m:.3f} m 4-DoF" if np.isfinite(m.ate_4dof_m) else ""
-        print(f"against the ground truth: {devkit}ATE {m.ate_se3_m:.3f} m SE(3)-aligned{four_dof}")
+    if seq.gt is not None:
+        starts = [w.init_used for w in vio.worlds_let_go] + [vio.init_used]
+        for world, start in enumerate(starts):  # one world without restarts; each scored on its own
+            mine = [e for e in seen if e.world == world]
+            if len(mine) > 2:
+                print(("" if not vio.restarts else f"world {world}: ") + score(seq, mine, start))
     return 0
+
+
+def score(seq, estimates, start: str) -> str:
+    """The online estimates of one world against the ground truth of their frames, after a `start` start."""
+    from hybrid_vio.metrics import evaluate
+    from hybrid_vio.reporting import up_directions
+    from hybrid_vio.trajectory import Trajectory
+    est, frames = online_trajectory(seq, estimates)
+    gt = Trajectory(seq.gt.t_s[frames], seq.gt.poses[frames])
+    m = evaluate(gt, est, **up_directions(seq, start))
+    devkit = f"t_rel {m.t_rel_pct:.2f} %, r_rel {m.r_rel_deg_per_100m:.2f} deg/100 m, " if m.segments else ""
+    four_dof = f", {m.ate_4dof_m:.3f} m 4-DoF" if np.isfinite(m.ate_4dof_m) else ""
+    return f"against the ground truth: {devkit}ATE {m.ate_se3_m:.3f} m SE(3)-aligned{four_dof}"
 
 
 if __name__ == "__main__":

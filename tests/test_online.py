@@ -4,6 +4,7 @@ changes nothing; images of any size and kind reach the network as the loader's w
 stays that of the window."""
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -164,6 +165,33 @@ def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(
     expected = ate_rmse(Trajectory(seq.cam_t_s[frames], seq.gt.poses[frames]),
                         Trajectory(seq.cam_t_s[frames], run.trajectory.poses[frames]), "se3")
     assert ate == pytest.approx(expected, abs=1.5e-3) and ate > 0.01
+
+
+@pytest.mark.slow  # about 8 s
+def test_the_streaming_example_restarts_as_run_does(euroc_clip_dir, tmp_path, capsys):
+    """stream_sequence.py --restart-on-divergence on the EuRoC clip past a speed limit of 1 m/s: the stream goes on
+    in new worlds, and the worlds after the first (whose start differs: auto here, the ground truth in `run`) score
+    as `run --restart-on-divergence` scores them."""
+    import re
+    import runpy
+
+    from hybrid_vio.resources import config_path
+    cfg = tmp_path / "speed_limit.yaml"
+    cfg.write_text(config_path("graph/euroc.yaml").read_text() + "max_speed_m_s: 1.0\n")
+    example = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "stream_sequence.py"))
+    args = ["--data", str(euroc_clip_dir), "--checkpoint", CHECKPOINT, "--graph-config", str(cfg)]
+    assert example["main"]([*args, "--restart-on-divergence", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    streamed = {int(w): float(a) for w, a in re.findall(r"^world (\d+): against the ground truth: ATE ([\d.]+) m",
+                                                        out, re.M)}
+    assert "ended: the graph diverged after a moving start" in out and len(streamed) >= 3
+    from hybrid_vio.cli import main
+    assert main(["run", "--mode", "fused", *args, "--restart-on-divergence", "--out", str(tmp_path / "run"),
+                 "--no-progress", "--threads", "1"]) == 0
+    worlds = json.loads((tmp_path / "run" / "summary.json").read_text())["stats"]["worlds"]
+    for world in (w for w in worlds[1:] if w["frames"]):
+        summary = json.loads((tmp_path / "run" / f"world_{world['world']}" / "summary.json").read_text())
+        assert streamed[world["world"]] == pytest.approx(summary["metrics"]["ate_se3_m"], abs=1e-3)
 
 
 def _imu_only_stream(seq, cfg, faulty: bool):
