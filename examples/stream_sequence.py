@@ -43,20 +43,21 @@ def sensor_stream(seq, latency_s: float):
 
 
 def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0,
-           stamp_ahead: tuple[int, float] | None = None) -> None:
+           stamp_ahead: tuple[int, float] | None = None) -> dict:
     """Push every event of `sensor_stream` into vio, then finalize it. An image that cannot be read, or that vio
     refuses (its time left free), is a lost frame (pushed as None), as a driver's would be and as `hybrid-vio run`
     takes it; any other refusal (a still start asked for on a moving start) ends the stream. lose_every N > 0: every
     N-th image (frames N-1, 2N-1, ...) is pushed as lost too, as by a driver that drops frames. stamp_ahead (K, S):
     image K is pushed stamped S seconds after its time, as by a camera clock that jumps once. After a restart
-    (restart_on_divergence), a refused start is printed once per world and the stream goes on (`pushed`)."""
-    imu, waits = seq.imu, set()
+    (restart_on_divergence), a refused start is printed once per world and the stream goes on (`pushed`). Returns
+    {world: why its start was last refused} of the worlds that waited so."""
+    imu, waits = seq.imu, {}
     for _, kind, i in sensor_stream(seq, latency_s):
         if kind == "imu":
             pushed(vio, waits, vio.push_imu, imu.t_s[i], imu.accel_m_s2[i], imu.gyro_rad_s[i])
             continue
         if lose_every and i % lose_every == lose_every - 1:
-            vio.push_image(seq.cam_t_s[i], None)
+            pushed(vio, waits, vio.push_image, seq.cam_t_s[i], None)
             continue
         try:
             image = seq.images.read(i) if seq.images.has(i) else None
@@ -73,12 +74,13 @@ def stream(seq, vio: OnlineVio, latency_s: float = 0.02, lose_every: int = 0,
             print(f"stream_sequence: frame {i} refused, pushed as lost: {err}", file=sys.stderr)
             pushed(vio, waits, vio.push_image, seq.cam_t_s[i], None)
     pushed(vio, waits, vio.finalize)
+    return waits
 
 
-def pushed(vio, waits: set, call, *args) -> None:
+def pushed(vio, waits: dict, call, *args) -> None:
     """call(*args) (a push, or finalize); a StartRefused while a restart waits for its start is printed, once per
-    world (`waits`: the worlds printed), and let pass: the next frames try again (a still start may come where the
-    vehicle stops)."""
+    world, kept in waits ({world: why}), and let pass: the next frames try again (a still start may come where
+    the vehicle stops)."""
     try:
         call(*args)
     except StartRefused as err:
@@ -86,7 +88,7 @@ def pushed(vio, waits: set, call, *args) -> None:
             raise
         if vio.restarts not in waits:
             print(f"stream_sequence: world {vio.restarts} waits for a start: {err}", file=sys.stderr)
-            waits.add(vio.restarts)
+        waits[vio.restarts] = str(err)
 
 
 def online_trajectory(seq, history):
@@ -124,11 +126,15 @@ def main(argv=None) -> int:
     p.add_argument("--provisional", action="store_true",
                    help="estimates from a provisional graph while a moving start waits for its window")
     p.add_argument("--restart-on-divergence", action="store_true",
-                   help="a graph that diverges is let go and the stream starts again, in a new world")
+                   help="a graph that diverges is let go and the stream starts again, in a new world (needs "
+                        "--checkpoint: as `run`, fused mode only)")
     add_threads_argument(p)
     args = parse_args_setting_threads(p, argv)
     if args.lose_every < 0:
         p.error(f"--lose-every must be >= 0, got {args.lose_every}")
+    if args.restart_on_divergence and not args.checkpoint:
+        from hybrid_vio.pipeline import RESTART_NEEDS_FUSED
+        p.error(f"--restart-on-divergence needs --checkpoint: {RESTART_NEEDS_FUSED}")
     stamp_ahead = None
     if args.stamp_ahead is not None:
         frame, ahead_s = args.stamp_ahead
@@ -158,21 +164,24 @@ def main(argv=None) -> int:
                         gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)), imu_period_s=seq.imu_period_s,
                         on_estimate=publish, provisional=args.provisional,
                         restart_on_divergence=args.restart_on_divergence)
-        stream(seq, vio, args.latency_s, args.lose_every, stamp_ahead)
+        waits = stream(seq, vio, args.latency_s, args.lose_every, stamp_ahead)
     except HybridVioError as err:
         print(f"stream_sequence: error: {err}", file=sys.stderr)
         return 2
     for ended in vio.worlds_let_go:
         print(f"world {ended.world} start: {ended.init_used} - {ended.init_message}; ended: {ended.why}")
-    world = f"world {vio.restarts} " if vio.restarts else ""
-    print(f"{world}start: {vio.init_used or 'none'} - {vio.init_message}")
+    if not vio.restarts:
+        print(f"start: {vio.init_used} - {vio.init_message}")
+    else:  # the last world: started, or what kept it from starting
+        print(f"world {vio.restarts} start: {vio.init_used or 'none'} - "
+              f"{vio.init_message or waits.get(vio.restarts, 'the stream ended first')}")
     print(f"{len(seen)} estimates for {len(seq)} frames ({len(provisional)} provisional before the start); input "
           f"counts: {vio.counts}")
     if seq.gt is not None:
         starts = [w.init_used for w in vio.worlds_let_go] + [vio.init_used]
         for world, start in enumerate(starts):  # one world without restarts; each scored on its own
             mine = [e for e in seen if e.world == world]
-            if len(mine) > 2:
+            if len(mine) > 1:
                 print(("" if not vio.restarts else f"world {world}: ") + score(seq, mine, start))
     return 0
 

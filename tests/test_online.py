@@ -167,7 +167,37 @@ def test_the_streaming_example_gives_the_trajectory_of_run_without_ground_truth(
     assert ate == pytest.approx(expected, abs=1.5e-3) and ate > 0.01
 
 
-@pytest.mark.slow  # about 8 s
+def test_the_streaming_example_lets_a_refused_start_pass_only_while_a_restart_waits(capsys):
+    """stream_sequence.py's pushes (IMU, images, lost images, finalize) go through `pushed`: a StartRefused while a
+    world waits for its start after a restart is printed once per world and the stream goes on, its reason kept;
+    before any restart, or with a graph running, it ends the stream."""
+    import runpy
+    from types import SimpleNamespace
+
+    from hybrid_vio.errors import StartRefused
+    example = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "stream_sequence.py"))
+    cam_t, imu_t = np.arange(7) * 0.1, np.arange(0, 0.7, 0.01)
+    images = SimpleNamespace(has=lambda k: True, read=lambda k: np.full((4, 4), k, np.uint8))
+    seq = SimpleNamespace(cam_t_s=cam_t, images=images, imu=SimpleNamespace(
+        t_s=imu_t, accel_m_s2=np.zeros((len(imu_t), 3)), gyro_rad_s=np.zeros((len(imu_t), 3))))
+    calls = []
+
+    def refuse(*args):
+        calls.append(args)
+        vio.counts["frames"] += len(args) == 2  # an image push: the frame was taken
+        raise StartRefused(f"not still at call {len(calls)}")
+    vio = SimpleNamespace(counts={"frames": 0}, restarts=2, estimator=None, finalize=refuse, push_imu=refuse,
+                          push_image=refuse)
+    waits = example["stream"](seq, vio, 0.0, lose_every=3)
+    assert len(calls) == len(imu_t) + len(cam_t) + 1 and waits == {2: f"not still at call {len(calls)}"}
+    assert capsys.readouterr().err == "stream_sequence: world 2 waits for a start: not still at call 1\n"
+    for restarts, estimator in ((0, None), (1, object())):
+        vio.restarts, vio.estimator = restarts, estimator
+        with pytest.raises(StartRefused):
+            example["stream"](seq, vio, 0.0)
+
+
+@pytest.mark.slow  # about 15 s
 def test_the_streaming_example_restarts_as_run_does(euroc_clip_dir, tmp_path, capsys):
     """stream_sequence.py --restart-on-divergence on the EuRoC clip past a speed limit of 1 m/s: the stream goes on
     in new worlds, and the worlds after the first (whose start differs: auto here, the ground truth in `run`) score
@@ -185,10 +215,12 @@ def test_the_streaming_example_restarts_as_run_does(euroc_clip_dir, tmp_path, ca
     streamed = {int(w): float(a) for w, a in re.findall(r"^world (\d+): against the ground truth: ATE ([\d.]+) m",
                                                         out, re.M)}
     assert "ended: the graph diverged after a moving start" in out and len(streamed) >= 3
+    assert "world 0: against the ground truth: ATE 1.098 m SE(3)-aligned" in out  # README's figure
     from hybrid_vio.cli import main
     assert main(["run", "--mode", "fused", *args, "--restart-on-divergence", "--out", str(tmp_path / "run"),
                  "--no-progress", "--threads", "1"]) == 0
     worlds = json.loads((tmp_path / "run" / "summary.json").read_text())["stats"]["worlds"]
+    assert sorted(streamed) == [w["world"] for w in worlds if w["frames"]]  # the same worlds kept
     for world in (w for w in worlds[1:] if w["frames"]):
         summary = json.loads((tmp_path / "run" / f"world_{world['world']}" / "summary.json").read_text())
         assert streamed[world["world"]] == pytest.approx(summary["metrics"]["ate_se3_m"], abs=1e-3)
