@@ -295,18 +295,14 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         fusion_noise = for_network(model)
     start = known_start(seq, graph_config) if init == "gt" else init
     n = len(seq)
-    t = seq.cam_t_s
     net_pose6, net_var = np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan)
     poses = np.full((n, 4, 4), np.nan)
     covs = np.full((n, 6, 6), np.nan) if mode != "network" else None
     smoothed_poses = np.full((n, 4, 4), np.nan) if mode != "network" else None
     worlds = np.full(n, -1)  # the world of each frame's online estimate
 
-    def frame_of(t_s: float) -> int:
-        return int(np.searchsorted(t, t_s - 1e-9))
-
     def on_estimate(est) -> None:
-        k = frame_of(est.t_s)
+        k = _frame_at(seq, est.t_s)
         if not est.initialized:
             on_provisional(k, est)
             return
@@ -315,7 +311,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
             covs[k] = est.cov_pose_body
 
     def on_smoothed(est) -> None:
-        smoothed_poses[frame_of(est.t_s)] = est.T_world_cam
+        smoothed_poses[_frame_at(seq, est.t_s)] = est.T_world_cam
 
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
                     gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
@@ -331,30 +327,20 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                                  f"{STREAM_ENDED}")
     if diverged is not None and not partial_on_divergence:
         raise diverged
+    arrays = _RunArrays(poses, covs, smoothed_poses, net_pose6, net_var)
     if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
         wall = _close(bar, source, wall_start)
-        return _results_by_world(seq, mode, vio, init, source, wall, worlds,
-                                 _RunArrays(poses, covs, smoothed_poses, net_pose6, net_var), refused)
+        return _results_by_world(seq, mode, vio, init, source, wall, worlds, arrays, refused)
     done = n if diverged is None else _frames_kept(diverged, n, poses)
-    t, poses, net_pose6, net_var = t[:done], poses[:done], net_pose6[:done - 1], net_var[:done - 1]
-    covs = covs[:done] if covs is not None else None
-    smoothed_poses = smoothed_poses[:done] if smoothed_poses is not None else None
-    first = _first_estimated(poses)
-    if first is None:
+    if _first_estimated(poses[:done]) is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
-    _fill_before_start(poses, net_pose6, first)
-    trajectory = _nearest_rotations(t, poses)
-    smoothed, from_online = _smoothed_trajectory(smoothed_poses, trajectory, net_pose6, first, diverged is not None)
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, (vio.init_used, vio.init_message), graph_stats,
-                                 first)
+    result, from_online = _span_result(seq, mode, (0, done), arrays, source, wall, init,
+                                       (vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
-        stats["diverged"] = _diverged_stats(diverged, done, n, from_online)
-        gate_log = gate_log[(gate_log[:, :2] < done).all(axis=1)] if gate_log is not None else None
-    has_source = source is not None
-    return RunResult(seq.name, mode, trajectory, smoothed, covs,
-                     net_pose6 if has_source else None, net_var if has_source else None, stats, gate_log)
+        result.stats["diverged"] = _diverged_stats(diverged, done, n, from_online)
+    return result
 
 
 def _close(bar, source, wall_start: float) -> float:
@@ -394,7 +380,7 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, 
     ends = {w.world: (w.why, _frame_at(seq, w.t_s)) for w in vio.worlds_let_go}  # world -> (why, frame | None)
     if vio.diverged_at_end:
         ends[vio.restarts] = (vio.diverged_at_end, None)
-    entries, results = [], []
+    entries, results = [], []  # results: (RunResult, frames smoothed from online)
     for world in range(vio.restarts + 1):
         span = _world_span(worlds, world)
         if world in let_go:
@@ -410,15 +396,15 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, 
         why, frame = ends[0]
         raise GraphDiverged(f"sequence {seq.name}, {mode} mode: {why}; no world of the run's {len(entries)} kept "
                             f"{MIN_ESTIMATES_KEPT} estimates", frame=frame)
-    for result in results:
+    for result, from_online in results:
         result.stats["worlds"] = entries
-        from_online = result.stats.pop("smoothed_from_online")
         if result.world in ends:
             why, frame = ends[result.world]
             result.stats["diverged"] = _diverged_stats(GraphDiverged(why, frame=frame), len(result.trajectory),
                                                        len(seq), from_online)
-    results[0].next_worlds = tuple(results[1:])
-    return results[0]
+    first = results[0][0]
+    first.next_worlds = tuple(result for result, _ in results[1:])
+    return first
 
 
 def _world_span(worlds: np.ndarray, world: int) -> tuple[int, int] | None:
@@ -452,8 +438,21 @@ def _restart_request(init) -> str:
 
 
 def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, source,
-                  wall: float, init, start: tuple, graph_stats) -> RunResult:
-    """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`)."""
+                  wall: float, init, start: tuple, graph_stats) -> tuple[RunResult, int]:
+    """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`), its timing the whole
+    run's, and how many of its frames were smoothed from online."""
+    result, from_online = _span_result(seq, mode, span, arrays, source, wall, init, start, graph_stats, True)
+    result.world = world
+    result.stats.update(_timing_stats(seq.cam_t_s, wall), world=world, first_frame=span[0])
+    return result, from_online
+
+
+def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunArrays, source, wall: float, init,
+                 start: tuple, graph_stats, fill_unsmoothed: bool) -> tuple[RunResult, int]:
+    """The RunResult of frames span = (first, stop) of `arrays` (at least one estimated), frames before the first
+    estimate filled from it (`_fill_before_start`), with fill_unsmoothed those without a smoothed estimate from
+    their online one; and how many were so filled. The gate log keeps the rows of those frames, counted from
+    first (the graph's last row can be the update that diverged)."""
     a, b = span
     t = seq.cam_t_s[a:b]
     poses, net_pose6 = arrays.poses[a:b].copy(), arrays.net_pose6[a:b - 1]
@@ -461,15 +460,15 @@ def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], a
     _fill_before_start(poses, net_pose6, first)
     trajectory = _nearest_rotations(t, poses)
     smoothed = None if arrays.smoothed is None else arrays.smoothed[a:b].copy()
-    smoothed, from_online = _smoothed_trajectory(smoothed, trajectory, net_pose6, first, True)
+    smoothed, from_online = _smoothed_trajectory(smoothed, trajectory, net_pose6, first, fill_unsmoothed)
     stats, gate_log = _run_stats(t, wall, net_pose6, source, init, start, graph_stats, first)
-    if gate_log is not None:  # frames of the result; its graph's last row can be the update that diverged
+    if gate_log is not None:
         gate_log = gate_log[(gate_log[:, :2] < b - a).all(axis=1)]
-    stats.update(_timing_stats(seq.cam_t_s, wall), world=world, first_frame=a, smoothed_from_online=from_online)
     has_source = source is not None
-    return RunResult(seq.name, mode, trajectory, smoothed, None if arrays.covs is None else arrays.covs[a:b],
-                     net_pose6 if has_source else None, arrays.net_var[a:b - 1] if has_source else None, stats,
-                     gate_log, world, a)
+    result = RunResult(seq.name, mode, trajectory, smoothed, None if arrays.covs is None else arrays.covs[a:b],
+                       net_pose6 if has_source else None, arrays.net_var[a:b - 1] if has_source else None, stats,
+                       gate_log, first_frame=a)
+    return result, from_online
 
 
 def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar,

@@ -186,51 +186,55 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     result = _run_or_divergence(seq, mode, model,
                                 _graph_config(seq, data, graph_config) if mode != "network" else None, progress, init,
                                 restart)
-    if "worlds" in getattr(result, "stats", {}):  # it restarted
+    if isinstance(result, RunResult) and "worlds" in result.stats:  # it restarted
         return _write_worlds(out, seq, model, result)
     _remove_other_worlds(out, set())
     if isinstance(result, GraphDiverged):  # too early to keep frames: the folder says so, and holds no earlier run's
         write_run_without_result(out, seq, mode, diverged_without_result(seq, result))
         raise GraphDiverged(f"{result.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
                             frame=result.frame)
-    estimated = frames_estimated(seq, result)
-    summary = summarize(estimated, result)
-    if mode == "fused":
-        summary["fusion_noise"] = for_network(model).to_dict()
-    write_run(out, estimated, result, summary)
+    summary = _score_and_write(out, seq, model, result)
     diverged = result.stats.get("diverged")
     if diverged is not None:  # what came before is written, and the run still fails
         first = result.stats["init"]["frames_before_start"]
         filled = f", those before frame {first} filled from the first estimate" if first else ""
-        raise GraphDiverged(f"{diverged['why']}; frames 0-{len(estimated) - 1} are written to {out}{filled} "
+        raise GraphDiverged(f"{diverged['why']}; frames 0-{len(result.trajectory) - 1} are written to {out}{filled} "
                             "(summary.json: stats.diverged)", frame=diverged["frame"])
     return {**summary, "out_dir": str(out)}
+
+
+def _score_and_write(out: Path, seq, model, result: RunResult) -> dict:
+    """`run`'s summary of result, scored on the frames it covers (with the fusion noise model in fused mode), and
+    its files in out (`write_run`)."""
+    scored = frames_estimated(seq, result)
+    summary = summarize(scored, result)
+    if result.mode == "fused":
+        summary["fusion_noise"] = for_network(model).to_dict()
+    write_run(out, scored, result, summary)
+    return summary
 
 
 def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
     """The files of a run that restarted: each world's in `world_folder` (world 0's in out) as `write_run` writes a
     run, scored on its own frames; a world that diverged before it kept enough estimates gets its summary.json
-    only, one that never started (or started too near the stream's end) no folder. Every summary.json has `stats.worlds`. Returns the first world kept's
-    summary, with next_worlds: the later ones'. A world folder another run left (`world_N` for a world this run
-    did not write) loses its run files."""
+    only, one that never started (or started too near the stream's end) no folder. Every summary.json has
+    `stats.worlds`. Returns the first world kept's summary, with next_worlds: the later ones'. A world folder
+    another run left (`world_N` for a world this run did not write) loses its run files."""
     kept = {r.world: r for r in (result, *result.next_worlds)}
-    summaries = []
+    summaries, written = [], set()
     for entry in result.stats["worlds"]:
-        folder, run = world_folder(out, entry["world"]), kept.get(entry["world"])
-        if run is None:
-            if entry["ended"] is not None:  # started and diverged too soon (a world that never started: no folder)
-                diverged = dict(zip(DIVERGED_KEYS, (entry["diverged_at_frame"], 0, len(seq), entry["ended"])))
-                write_run_without_result(folder, seq, result.mode, diverged,
-                                         {"world": entry["world"], "worlds": result.stats["worlds"]})
+        world = entry["world"]
+        folder, run = world_folder(out, world), kept.get(world)
+        if run is not None:
+            summaries.append({**_score_and_write(folder, seq, model, run), "out_dir": str(folder)})
+        elif entry["ended"] is not None:  # started and diverged too soon (a world that never started: no folder)
+            ended = GraphDiverged(entry["ended"], frame=entry["diverged_at_frame"])
+            write_run_without_result(folder, seq, result.mode, diverged_without_result(seq, ended),
+                                     {"world": world, "worlds": result.stats["worlds"]})
+        else:
             continue
-        scored = frames_estimated(seq, run)
-        summary = summarize(scored, run)
-        if run.mode == "fused":
-            summary["fusion_noise"] = for_network(model).to_dict()
-        write_run(folder, scored, run, summary)
-        summaries.append({**summary, "out_dir": str(folder)})
-    _remove_other_worlds(out, {e["world"] for e in result.stats["worlds"]
-                               if e["world"] in kept or e["ended"] is not None})
+        written.add(world)
+    _remove_other_worlds(out, written)
     return {**summaries[0], "next_worlds": summaries[1:]}
 
 
