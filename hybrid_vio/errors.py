@@ -38,7 +38,8 @@ class HybridVioError(Exception):
 
 class StartRefused(HybridVioError):
     """A start that the data (a still start asked for on the move) or the graph (a bias beyond its limits) refuses:
-    `OnlineVio` raises it at that push and tries again with the next frames."""
+    `OnlineVio` raises it at the end of that call (once the call's other frames are processed, if none of them made
+    the start) and tries again with the next frames."""
 
 
 class GraphDiverged(HybridVioError):

@@ -24,7 +24,7 @@ Initialisation (`init`): a `KnownStart` (ground truth or an external fix, in its
 world is gravity-aligned, z up, with the first camera at the origin (`graph.initialization`):
     'static'  the IMU over `init.static_window_s` up to the deciding frame must be still (spreads of
               `init.static_block_s` means below the graph config's thresholds, and the network's speed if
-              measured); refused with a HybridVioError otherwise, and the next frames are judged over their own
+              measured); refused with a StartRefused otherwise, and the next frames are judged over their own
               window (frames and IMU older than it are let go). Gravity direction and gyro bias from the still
               stretch.
     'moving'  the network's first relative poses (metric) over `init.moving_window_s` aligned with IMU
@@ -59,10 +59,12 @@ Calls, callbacks and threads: the public calls may come from several threads; th
 run in the thread whose call made the estimate. An exception raised by a callback is raised again by the push (or
 `finalize()`) that made the estimate, once that call has done its work, so the stream stays whole (the frames of
 a start's replay all get their estimates) and can go on; what the call would have returned is lost, its newest
-estimate is in `latest` (and `history`, if kept). A callback may not push into the stream (HybridVioError), nor
-wait for another thread's push (which waits for it). Attributes read from another thread (`latest`, `history`,
-`counts`) may show a call half-way. `finalize()` ends the stream: a later push is refused. An OnlineVio can be
-copied (copy.deepcopy, pickle) only before its graph starts (gtsam's smoother cannot be copied).
+estimate is in `latest` (and `history`, if kept). A start refused during a call (StartRefused) is raised the same
+way, at the end of the call, unless a later frame of the call made the start: every frame the call completes is
+processed first (a callback's exception wins over it). A callback may not push into the stream (HybridVioError),
+nor wait for another thread's push (which waits for it). Attributes read from another thread (`latest`,
+`history`, `counts`) may show a call half-way. `finalize()` ends the stream: a later push is refused. An
+OnlineVio can be copied (copy.deepcopy, pickle) only before its graph starts (gtsam's smoother cannot be copied).
 """
 from __future__ import annotations
 
@@ -324,11 +326,11 @@ def _serialized_call(method):
             try:
                 result = method(self, *args, **kwargs)
             except BaseException:
-                self._forget_callback_error()
+                self._forget_deferred()
                 raise
             finally:
                 self._call_thread = None
-            self._raise_callback_error()
+            self._raise_deferred()
             return result
     return call
 
@@ -357,7 +359,7 @@ class OnlineVio:
     restart_on_divergence: a graph that diverges is let go and the stream starts again, in a new world, as
     VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
     or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a still start that the
-    data refuses raises its HybridVioError at that push and is tried again with the next frames, and in IMU mode
+    data refuses raises StartRefused at the end of that call and is tried again with the next frames, and in IMU mode
     only a still start is possible, which an IMU at constant speed passes: `run` restarts in fused mode only); its
     estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
     started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
@@ -455,11 +457,12 @@ class OnlineVio:
                        "imu_dropped_out_of_order": 0,
                        "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0,
                        "frames_dropped_no_imu": 0, "frames_before_their_imu": 0, "frames_without_content": 0,
-                       "provisional_estimates": 0}
+                       "frames_diverged": 0, "provisional_estimates": 0}
         self._skipped_before_imu = False
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
         self._callback_error: Exception | None = None  # raised again at the end of the call that made it
+        self._refusal: StartRefused | None = None  # a start refused during a call: raised at its end, if none came
         self._latest: VioEstimate | None = None
 
     # ------------------------------------------------------------------ input
@@ -544,9 +547,9 @@ class OnlineVio:
             return list(self._smoothed) if self._smoothed is not None else None
         self._drop_held_frames()
         while self._pending:
-            self._process(self._pending.popleft())
+            self._unless_refused(self._process, self._pending.popleft())
         if self.estimator is None and self._init_mode == "moving" and self._init_frames:
-            self._start_at_stream_end()
+            self._unless_refused(self._start_at_stream_end)
         if self.estimator is not None:
             from graph.estimator import EstimatorDiverged
             try:
@@ -557,6 +560,9 @@ class OnlineVio:
                 self.diverged_at_end = self._divergence(err, " (at the stream's end)")
                 log.warning("%s; the smoothed estimates of its last window are not handed over", self.diverged_at_end)
         self._provisional = None  # a stream that never started: its provisional graph is let go
+        if self.estimator is None:  # frames still waiting for a start the stream ended before
+            self.counts["frames_before_start"] += len(self._init_frames)
+            self._init_frames = []
         self._finalized = True  # only now: a finalize() cut short (an exception) can be called again
         return list(self._smoothed) if self._smoothed is not None else None
 
@@ -635,7 +641,7 @@ class OnlineVio:
         """Whether a frame at t, before the newest frame, is after every frame before that one, while the newest
         frame still waits for its IMU (one that was processed holds)."""
         newest = self._pending[-1] if self._pending else None  # the newest frame, if it still waits
-        # its IMU has come only if a drain was cut short (an error out of a start): it is processed next, and holds
+        # its IMU has come only if a drain was cut short (an error out of it): it is processed next, and holds
         if newest is None or not self._needs_imu(newest) or self._imu.last_t_s >= newest.t_s:
             return False
         return t > (self._behind[-1].t_s if self._behind else newest.prev_t_s)
@@ -714,7 +720,7 @@ class OnlineVio:
             self._pending.popleft()
             if frame.t_s == self._last_frame_t:  # the newest frame is processed: it holds
                 self._drop_held_frames()
-            est = self._process(frame)
+            est = self._unless_refused(self._process, frame)
             if est is not None:
                 out.append(est)
         return out
@@ -781,6 +787,7 @@ class OnlineVio:
                 self._provisional = None
                 self._provisional_retry_t_s = frame.t_s + self.config.init.moving_min_window_s
                 return None
+            self.counts["frames_diverged"] += 1  # the one frame of the world that gets no estimate
             if not self.restart_on_divergence:
                 raise self._end_stream(err) from None
             self._restart(err, frame.t_s)
@@ -1092,17 +1099,22 @@ class OnlineVio:
         frames = self._init_frames[first:]
         self._init_frames = []
         f0 = frames[0][0]
-        return self._start_graph(f0.t_s, start.T_world_body, start.v_world_m_s, start.bias_acc_gyro,
-                                 (start.cov_pose, start.cov_vel, start.cov_bias), start.gravity_world_m_s2,
-                                 frames[1:])
+        try:
+            return self._start_graph(f0.t_s, start.T_world_body, start.v_world_m_s, start.bias_acc_gyro,
+                                     (start.cov_pose, start.cov_vel, start.cov_bias), start.gravity_world_m_s2,
+                                     frames[1:])
+        except StartRefused:  # the graph refused the start: its frames are let go with it
+            self.counts["frames_before_start"] += len(frames)
+            raise
 
     def _start_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, replay) -> VioEstimate:
         self._provisional = None  # superseded: its frames are replayed here
         self.estimator, first = self._new_graph(t0, T_world_body, v_world, bias, covs, gravity)
+        self._refusal = None  # a start was made since
         est = self._deliver(first)
         for frame, measurement in replay:  # after a restart on the way, the rest waits for the next start
             est = self._graph_step(frame, measurement) if self.estimator is not None else \
-                self._init_step(frame, measurement)
+                self._unless_refused(self._init_step, frame, measurement)
         return est
 
     def _new_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, provisional: bool = False):
@@ -1186,17 +1198,37 @@ class OnlineVio:
                 log.warning("a callback raised again in the same call, at t=%.6f s: %r (the first is raised)",
                             est.t_s, err)
 
-    def _raise_callback_error(self) -> None:
-        err, self._callback_error = self._callback_error, None
-        if err is not None:
-            raise err
+    def _unless_refused(self, step, *args):
+        """step(*args), a StartRefused out of it kept for the end of the call (`_raise_deferred`) instead of
+        raised at once: the frames after it in the same call (those one push_imu completes, finalize()'s, the rest
+        of a replay that diverged) are still processed, and one of them may make the start."""
+        try:
+            return step(*args)
+        except StartRefused as err:
+            self._refusal = err
+            return None
 
-    def _forget_callback_error(self) -> None:
-        """The call raised an error of its own: that one is raised, the callback's is only logged."""
+    def _raise_deferred(self) -> None:
+        """At the end of a call: a callback's exception, else the last start refused during it if no start was
+        made after it."""
+        err, self._callback_error = self._callback_error, None
+        refusal, self._refusal = self._refusal, None
+        if err is not None:
+            if refusal is not None:
+                log.warning("%s; a callback raised %r in the same call, which is raised instead", refusal, err)
+            raise err
+        if refusal is not None:
+            raise refusal
+
+    def _forget_deferred(self) -> None:
+        """The call raised an error of its own: that one is raised; a callback's, or a start refused on the way,
+        is only logged."""
         if self._callback_error is not None:
             log.warning("a callback raised %r; the call raised an error of its own, which is raised instead",
                         self._callback_error)
-            self._callback_error = None
+        if self._refusal is not None:
+            log.warning("%s; the call then raised an error of its own, which is raised instead", self._refusal)
+        self._callback_error, self._refusal = None, None
 
 
 def _finite_vector(values, n: int, what: str) -> np.ndarray:

@@ -490,7 +490,7 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
 
 class _RestartWait:
     """While a run waits for a new start after a restart, a start the data or the graph refuses (`OnlineVio` raises
-    StartRefused at that push, and tries again with the next frames) is noted, once per world in the log, and the
+    StartRefused at the end of that push, and tries again with the next frames) is noted, once per world in the log, and the
     stream goes on: a still start may come where the vehicle stops. Any other error is raised."""
 
     def __init__(self, run: str):

@@ -213,6 +213,127 @@ def test_still_start_refuses_a_moving_start():
                measurements=False)
 
 
+def _stopping_imu(rng):
+    """IMU only, 5 s: the still IMU of `_still_imu` with a 1-Hz swing of 0.5 m/s^2 along x for the first 2 s."""
+    t, acc, gyr = _still_imu(5.0, rng)
+    return t, acc + np.where(t < 2.0, np.sin(2 * np.pi * t), 0.0)[:, None] * np.array([0.5, 0.0, 0.0]), gyr
+
+
+def _through_refusals(call, *args):
+    """call(*args), a StartRefused taken as a refusal to go on past (as a restart's wait does): 'refused', or what
+    the call returned."""
+    from hybrid_vio.errors import StartRefused
+    try:
+        return call(*args)
+    except StartRefused:
+        return "refused"
+
+
+def _frames_accounted(vio: OnlineVio, estimated: int) -> bool:
+    """Every frame taken has an estimate, came before a start (or none), or diverged (`counts`)."""
+    c = vio.counts
+    return c["frames"] == estimated + c["frames_before_start"] + c["frames_dropped_no_imu"] + c["frames_diverged"]
+
+
+def test_a_push_that_completes_many_frames_processes_them_all_past_a_refused_start():
+    """A still start asked for while the IMU still swings, then stops: frames pushed one by one after their IMU are
+    refused until the IMU is still, then start. The same frames pushed ahead of the IMU, which then comes in one
+    push: that push processes every frame it completes, the refused ones and the start (a refusal raises only at
+    the end of a call, and not when a later frame of the call made the start), so both feeds give the same
+    estimates, as the module promises of any interleaving; every frame is accounted for in both."""
+    t, acc, gyr = _stopping_imu(np.random.default_rng(3))
+    frames = np.arange(0.0, 4.9, 0.1) + 0.002
+    feeds = {}
+    for feed in ("frame by frame", "imu last"):
+        vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static",
+                        mode="imu", history=True, max_pending_frames=len(frames))
+        answers = []
+        if feed == "frame by frame":
+            fed = 0
+            for tf in frames:
+                upto = int(np.searchsorted(t, tf)) + 1
+                answers.append(_through_refusals(vio.push_imu, t[fed:upto], acc[fed:upto], gyr[fed:upto]))
+                fed = upto
+                answers.append(_through_refusals(vio.push_frame, tf))
+        else:
+            answers = [_through_refusals(vio.push_frame, tf) for tf in frames]
+            answers.append(_through_refusals(vio.push_imu, t, acc, gyr))
+        answers.append(_through_refusals(vio.finalize))
+        feeds[feed] = vio, answers.count("refused")
+        assert vio.init_used == "static" and _frames_accounted(vio, len(vio.history))
+    (one, refused_one), (last, refused_last) = feeds["frame by frame"], feeds["imu last"]
+    assert refused_one > 5 and refused_last == 0  # the one push made the start after its refused frames
+    assert 1.5 < one.history[0].t_s < 2.5 and one.counts["frames_before_start"] > 5
+    assert [e.t_s for e in last.history] == [e.t_s for e in one.history]
+    for a, b in zip(one.history, last.history):
+        np.testing.assert_allclose(b.T_world_body, a.T_world_body, atol=1e-12)
+
+
+def test_a_start_refused_in_a_replay_lets_the_rest_of_the_replay_wait_for_the_next(monkeypatch):
+    """An IMU that lags: 30 frames are processed before their IMU (max_pending_frames 1), so the still start waits
+    and then replays them all. The first graph diverges on its 3rd frame of that replay (restart_on_divergence),
+    and the next start, made inside the replay, is refused by its graph: the rest of the replay waits for a new
+    start as any later frame would (it comes at the next frame, in world 1, and every frame after it has an
+    estimate there), instead of being lost; every frame is accounted for."""
+    from hybrid_vio.errors import StartRefused
+    made = _failing_graph(monkeypatch, 3)
+    failing_new_graph = OnlineVio._new_graph
+    refused_at = []
+
+    def refusing_the_second(self, t0, *args, **kwargs):
+        if len(made) == 1 and not refused_at:
+            refused_at.append(t0)
+            raise StartRefused(f"the start at t={t0:.6f} s cannot be used (by the test)")
+        return failing_new_graph(self, t0, *args, **kwargs)
+
+    monkeypatch.setattr(OnlineVio, "_new_graph", refusing_the_second)
+    t, acc, gyr = _still_imu(5.0, np.random.default_rng(4))
+    seen = []
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static",
+                    mode="imu", on_estimate=seen.append, max_pending_frames=1, restart_on_divergence=True)
+    early = int(np.searchsorted(t, 0.5))
+    vio.push_imu(t[:early], acc[:early], gyr[:early])
+    frames = np.arange(0.0, 4.5, 0.1) + 0.002
+    for tf in frames[:30]:
+        vio.push_frame(tf)
+    answers = [_through_refusals(vio.push_imu, t[early:], acc[early:], gyr[early:])]
+    answers += [_through_refusals(vio.push_frame, tf) for tf in frames[30:]] + [_through_refusals(vio.finalize)]
+    assert "refused" not in answers and refused_at and refused_at[0] < frames[29]  # refused inside the replay
+    assert vio.restarts == 1 and len(made) == 2 and vio.counts["frames_diverged"] == 1
+    world_1 = [e.t_s for e in seen if e.world == 1]
+    assert refused_at[0] < world_1[0] < frames[29]  # world 1 started inside the replay, after the refusal
+    assert world_1 == [tf for tf in frames if tf >= world_1[0]]  # and every frame from there on has an estimate
+    assert _frames_accounted(vio, len(seen))
+
+
+def test_a_callbacks_exception_wins_over_a_start_refused_in_the_same_call(monkeypatch, caplog):
+    """One IMU push completes every frame: a still start, estimates (the callback raises at the first), the graph
+    diverging on its 20th frame (restart_on_divergence), then frames refused a still start (the IMU swings from
+    2.5 s on). The push raises the callback's exception, the user's error, not the refusal, which the log names;
+    the stream goes on."""
+    _failing_graph(monkeypatch, 20)
+    t, acc, gyr = _still_imu(5.0, np.random.default_rng(5))
+    acc = acc + np.where(t > 2.5, np.sin(2 * np.pi * t), 0.0)[:, None] * np.array([0.5, 0.0, 0.0])
+
+    def on_estimate(est):
+        if not raised:
+            raised.append(est.t_s)
+            raise RuntimeError("the user's callback failed")
+
+    raised = []
+    frames = np.arange(0.0, 4.9, 0.1) + 0.002
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static",
+                    mode="imu", on_estimate=on_estimate, max_pending_frames=len(frames), restart_on_divergence=True)
+    for tf in frames:
+        vio.push_frame(tf)
+    with caplog.at_level(logging.WARNING, logger="hybrid_vio.online"), \
+            pytest.raises(RuntimeError, match="the user's callback failed"):
+        vio.push_imu(t, acc, gyr)
+    assert vio.restarts == 1 and not vio.initialized and raised
+    assert "a still start was asked for, but the data is not still" in caplog.text
+    assert "which is raised instead" in caplog.text
+
+
 def test_auto_aligns_a_moving_start_and_says_so(caplog):
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="auto",
                     mode="fused")
@@ -579,7 +700,8 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
     """Every alignment refused, window 2 s, minimum 1 s, longest 4 s: tries at frames 20, 30, 40, 50, 60 and 70
     (not at each of the 60 frames from 20 on: each costs a least-squares problem over the whole run), the run kept
     within 4 s by the next try (10 frames let go at each try from 40 on), one more at the stream's end (frame 79,
-    9 frames let go), and no start."""
+    9 frames let go), and no start: every frame counted before the start, the 49 let go on the way and the 31 the
+    stream ended with."""
     from graph.initialization import Alignment
     tries = []
 
@@ -592,7 +714,7 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
                     init="moving", mode="fused")
     stream(drive(), vio)
     assert tries == [(2.0, 2.0), (3.0, 3.0), (4.0, 4.0), (5.0, 4.0), (6.0, 4.0), (7.0, 4.0), (7.9, 3.9)]
-    assert not vio.initialized and vio.counts["frames_before_start"] == 49
+    assert not vio.initialized and vio.counts["frames_before_start"] == vio.counts["frames"] == 80
     assert vio.init_message == "the alignment of 3.90 s from t=4.001 s: gravity magnitude 12.00 m/s^2 (by the test)"
 
 
@@ -688,6 +810,7 @@ def test_restart_on_divergence_lets_the_graph_go_and_starts_again_in_a_new_world
     R, t = four_dof_alignment(p_est, p_true, [0, 0, 1], [0, 0, 1])
     assert np.sqrt(np.mean(np.sum((p_est @ R.T + t - p_true) ** 2, axis=1))) < 1e-3  # exact data: 5e-7 m
     assert len(second) == len(s.t_frames) - 25  # every frame from the one after the divergence on (2.5 s)
+    assert vio.counts["frames_diverged"] == 1 and _frames_accounted(vio, len(seen))
     # smoothed: world 0 for the frames that left the 1-s window before the divergence, none for its window, then
     # every frame of world 1
     assert [e.t_s for e in smoothed if e.world == 0] == list(s.t_frames[:10])
