@@ -1,4 +1,5 @@
-"""Atomic file output: a reader never sees a half-written file, an interrupted writer leaves the old file intact."""
+"""Atomic file output (a reader never sees a half-written file, an interrupted writer leaves the old file intact),
+and reading text: its lines, and whole numbers written in it."""
 from __future__ import annotations
 
 import contextlib
@@ -26,6 +27,12 @@ def text_lines(path: str | Path) -> list[str]:
             line += 1
         raise HybridVioError("not a text file (a byte that is not UTF-8)", path=path, line=line) from None
     return io.StringIO(text, newline=None).readlines()
+
+
+def ascii_digits(text: str) -> bool:
+    """Whether text is one or more of the digits 0-9 (str.isdigit alone also takes '²' and others, which int()
+    refuses)."""
+    return text.isascii() and text.isdigit()
 
 
 def current_umask() -> int:

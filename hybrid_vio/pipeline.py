@@ -275,7 +275,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     that diverged; a start's replay diverges inside a later frame's push; every frame if the stream ended first),
     if at least MIN_ESTIMATES_KEPT of them are estimates (else the divergence is raised); the frames of the
     diverged graph's window take their online estimate as the smoothed one, and stats["diverged"] says where and
-    why (`_diverged_stats`).
+    why (`diverged_stats`).
     restart_on_divergence (fused mode, RESTART_NEEDS_FUSED): a graph that diverges is let go and the stream starts
     again in a new world (`OnlineVio(restart_on_divergence=True)`); the result is then split by world
     (`_results_by_world`).
@@ -339,7 +339,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     result, from_online = _span_result(seq, mode, (0, done), arrays, source, wall, init,
                                        (vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
-        result.stats["diverged"] = _diverged_stats(diverged, done, n, from_online)
+        result.stats["diverged"] = diverged_stats(diverged, done, n, from_online)
     return result
 
 
@@ -400,7 +400,7 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, 
         result.stats["worlds"] = entries
         if result.world in ends:
             why, frame = ends[result.world]
-            result.stats["diverged"] = _diverged_stats(GraphDiverged(why, frame=frame), len(result.trajectory),
+            result.stats["diverged"] = diverged_stats(GraphDiverged(why, frame=frame), len(result.trajectory),
                                                        len(seq), from_online)
     first = results[0][0]
     first.next_worlds = tuple(result for result, _ in results[1:])
@@ -541,7 +541,7 @@ def _smoothed_trajectory(smoothed_poses: np.ndarray | None, online: Trajectory, 
     return Trajectory(online.t_s, smoothed_poses), int(unsmoothed.sum())
 
 
-def _diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: int) -> dict:
+def diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: int) -> dict:
     """stats["diverged"] of a run that a divergence ended: the frame whose push found it (None at the stream's
     end; a start's replay diverges inside a later frame's push), the frames the result holds (0..done-1 of n:
     frame `done`, where done < n, is the first without an estimate; those before stats["init"]

@@ -8,9 +8,9 @@ import numpy as np
 from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
 from hybrid_vio.fusion_noise import for_network
-from hybrid_vio.io_utils import check_output_dir, write_json
-from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, default_graph_config, load_graph_config,
-                                 run_sequence)
+from hybrid_vio.io_utils import ascii_digits, check_output_dir, write_json
+from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, default_graph_config, diverged_stats,
+                                 load_graph_config, run_sequence)
 
 PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
                "10": {"t_rel_pct": 7.46, "r_rel_deg_per_100m": 2.26}}  # EMA-VIO, Table I of the paper
@@ -106,16 +106,19 @@ def _leave_out_unaligned(summary: dict) -> None:
                                     "r_rel and the RPE relative")
 
 
+TRAJECTORY_FILES = ("trajectory_kitti.txt", "trajectory.tum")  # the online estimate: KITTI poses, TUM
+SMOOTHED_FILES = ("smoothed_kitti.txt", "smoothed.tum")  # the smoothed one (graph modes), the same formats
+RUN_FILES = (*TRAJECTORY_FILES, *SMOOTHED_FILES, "covariances.npz")
+
+
 def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
     """KITTI + TUM trajectories (online, and smoothed for graph modes), covariances.npz, summary.json."""
     out.mkdir(parents=True, exist_ok=True)
-    write_kitti_poses(out / "trajectory_kitti.txt", result.trajectory.poses)
-    write_tum(out / "trajectory.tum", result.trajectory)
+    _write_trajectory(out, TRAJECTORY_FILES, result.trajectory)
     if result.smoothed is not None:
-        write_kitti_poses(out / "smoothed_kitti.txt", result.smoothed.poses)
-        write_tum(out / "smoothed.tum", result.smoothed)
+        _write_trajectory(out, SMOOTHED_FILES, result.smoothed)
     else:  # an earlier graph mode's, in a folder used again, would pass for this run's
-        for name in ("smoothed_kitti.txt", "smoothed.tum"):
+        for name in SMOOTHED_FILES:
             (out / name).unlink(missing_ok=True)
     arrays = {"t_s": seq.cam_t_s}
     if result.cov_pose_body is not None:
@@ -129,7 +132,10 @@ def write_run(out: Path, seq, result: RunResult, summary: dict) -> None:
     write_json(out / "summary.json", {**summary, "out_dir": str(out)})
 
 
-RUN_FILES = ("trajectory_kitti.txt", "trajectory.tum", "smoothed_kitti.txt", "smoothed.tum", "covariances.npz")
+def _write_trajectory(out: Path, names: tuple[str, str], trajectory) -> None:
+    kitti, tum = names
+    write_kitti_poses(out / kitti, trajectory.poses)
+    write_tum(out / tum, trajectory)
 
 
 def write_run_without_result(out: Path, seq, mode: str, diverged: dict, stats: dict | None = None) -> None:
@@ -155,7 +161,7 @@ def _remove_other_worlds(out: Path, written: set[int]) -> None:
     this run's), and the folder with them where nothing else is in it."""
     for folder in out.glob(WORLD_FOLDER.format("*")):
         number = folder.name[len(WORLD_FOLDER.format("")):]
-        if not folder.is_dir() or not (number.isascii() and number.isdigit()) or str(int(number)) != number \
+        if not folder.is_dir() or not ascii_digits(number) or str(int(number)) != number \
                 or int(number) in written:
             continue
         for name in (*RUN_FILES, "summary.json"):
@@ -334,7 +340,7 @@ def _frames_kept_text(diverged: dict) -> str:
 
 
 ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "hpe_m", "step_error_pct")
-DIVERGED_KEYS = ("frame", "frames_kept", "frames_in_sequence", "why")  # of a row's `diverged` (`_diverged_stats`)
+DIVERGED_KEYS = ("frame", "frames_kept", "frames_in_sequence", "why")  # what a row keeps of `diverged_stats`
 
 
 def _row(summary: dict) -> dict:
@@ -352,8 +358,8 @@ def _row(summary: dict) -> dict:
 
 
 def diverged_without_result(seq, err: GraphDiverged) -> dict:
-    """stats["diverged"] of a run that diverged before it had estimates enough to keep (DIVERGED_KEYS)."""
-    return dict(zip(DIVERGED_KEYS, (err.frame, 0, len(seq), err.what)))
+    """stats["diverged"] of a run that diverged before it had estimates enough to keep."""
+    return diverged_stats(err, 0, len(seq), 0)
 
 
 def _row_without_result(seq, err: GraphDiverged) -> dict:

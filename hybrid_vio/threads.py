@@ -21,6 +21,8 @@ import contextlib
 import os
 import sys
 
+from hybrid_vio.io_utils import ascii_digits
+
 THREADS_ENV = "HYBRID_VIO_THREADS"
 OMP_AT_START = os.environ.get("OMP_NUM_THREADS")  # the user's (or torchrun's) value, before set_env_threads
 ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
@@ -58,7 +60,7 @@ def parallel_processes() -> int:
 def default_threads() -> int:
     for value in (os.environ.get(THREADS_ENV), OMP_AT_START):
         value = (value or "").strip()
-        if value.isascii() and value.isdigit() and int(value) >= 1:
+        if ascii_digits(value) and int(value) >= 1:
             return int(value)
     return max(1, physical_cores() // parallel_processes())
 

@@ -641,7 +641,7 @@ def test_run_into_a_folder_used_before_leaves_none_of_the_earlier_runs_files(syn
                    f"frames kept ({out / 'summary.json'}: stats.diverged)")
     assert [p.name for p in out.iterdir()] == ["summary.json"]
     assert json.loads((out / "summary.json").read_text())["stats"]["diverged"] == {
-        "frame": 2, "frames_kept": 0, "frames_in_sequence": 81,
+        "frame": 2, "frames_kept": 0, "frames_in_sequence": 81, "smoothed_from_online": 0,
         "why": "sequence 01, imu mode: the graph diverged (for the test)"}
 
 

@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.io_utils import ascii_digits
 from hybrid_vio.resources import user_config
 from hybrid_vio.threads import add_threads_argument
 
@@ -60,7 +61,7 @@ def run(args) -> int:
             raise HybridVioError("--kitti-motion needs --seqs (e.g. --seqs 00 01 02)")
         args.seqs = list(dict.fromkeys(args.seqs))  # a sequence named twice is rendered once (as calibrate does)
         for s in args.seqs:
-            if not (len(s) == 2 and s.isascii() and s.isdigit()):
+            if not (len(s) == 2 and ascii_digits(s)):
                 raise HybridVioError(f"sequence names are two digits like 00, got {s!r}")
         poses_dir = Path(args.kitti_motion) / "poses"
         missing = [s for s in args.seqs if not (poses_dir / f"{s}.txt").is_file()]

@@ -21,6 +21,7 @@ from hybrid_vio.config import finite_number, load_yaml_mapping
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_euroc_gt, read_table
+from hybrid_vio.io_utils import ascii_digits
 from hybrid_vio.sanitize import (check_imu_covers_images, clean_imu_samples, imu_interval_coverage, increasing,
                                  warn_dropped_frames)
 from hybrid_vio.sequence import GRAVITY_M_S2, Calibration, CameraIntrinsics, ImageSource, ImuSamples, Sequence
@@ -182,7 +183,7 @@ def _read_image_list(path: Path) -> tuple[list[tuple[int, str]], np.ndarray]:
         if len(fields) != 2:
             raise HybridVioError(f"expected 2 columns (timestamp, filename), found {len(fields)}",
                                  path=path, line=number)
-        if not (fields[0].isascii() and fields[0].isdigit()):  # isdigit alone takes '²', which int() does not
+        if not ascii_digits(fields[0]):
             raise HybridVioError(f"timestamp is not a whole number of ns: {fields[0]!r}", path=path, line=number)
         rows.append((int(fields[0]), fields[1]))
         lines.append(number)

@@ -25,7 +25,7 @@ import numpy as np
 from hybrid_vio.conventions import make_transform
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_table
-from hybrid_vio.io_utils import text_lines
+from hybrid_vio.io_utils import ascii_digits, text_lines
 from hybrid_vio.sanitize import imu_gap_threshold_s
 from hybrid_vio.sequence import CameraIntrinsics
 from hybrid_vio.trajectory import check_rotations
@@ -46,7 +46,7 @@ def parse_timestamp_ns(text: str, path: str | Path | None = None, line: int | No
     stamp, _, fraction = text.partition(".")
     try:
         whole = _dt.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S")
-        if len(fraction) > 9 or (fraction and not (fraction.isascii() and fraction.isdigit())):
+        if len(fraction) > 9 or (fraction and not ascii_digits(fraction)):
             raise ValueError
     except ValueError:
         raise HybridVioError(f"not a timestamp of the form 'YYYY-MM-DD HH:MM:SS.fffffffff': {text!r}",

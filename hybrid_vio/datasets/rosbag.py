@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.io_utils import ascii_digits
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 IMU_TYPES = ("sensor_msgs/msg/Imu",)
@@ -404,7 +405,7 @@ def _stale_stage(path: Path) -> bool:
     """Whether path is the stage (`_Stage`) of a conversion that was killed: .mav0.partial-PID of no live process."""
     prefix = ".mav0.partial-"
     pid = path.name[len(prefix):]
-    if not path.name.startswith(prefix) or not (pid.isascii() and pid.isdigit()):
+    if not path.name.startswith(prefix) or not ascii_digits(pid):
         return False
     try:
         os.kill(int(pid), 0)

@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from hybrid_vio.io_utils import ascii_digits
+
 
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
     if not lo <= value <= hi:
@@ -225,7 +227,7 @@ class SequenceConfig:
     """Hard conditions and sensor faults."""
 
     def __post_init__(self):
-        if not (len(self.name) == 2 and self.name.isascii() and self.name.isdigit()):
+        if not (len(self.name) == 2 and ascii_digits(self.name)):
             raise ValueError(f"name must be two digits like '00', got {self.name!r}")
         _check_range("seed", self.seed, 0, 2**31 - 1)
         _check_range("duration_s", self.duration_s, *DURATION_RANGE_S)

@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from hybrid_vio.config import to_dict
 from hybrid_vio.conventions import make_transform, se3_inverse, so3_exp
+from hybrid_vio.io_utils import ascii_digits
 from hybrid_vio.datasets.kitti import (KittiImuTiming, calib_path, default_imu_timing_file, kitti_calibration,
                                        load_imu_timing, write_kitti_sequence)
 from hybrid_vio.errors import HybridVioError
@@ -283,7 +284,7 @@ def world_name(seq: str, world: int) -> str:
 def trajectory_name(name: str) -> str:
     """The inverse of `world_name` for the trajectory: '07' for '07' and for '07_w1', '07_w2', ..."""
     stem, _, world = name.rpartition("_w")
-    return stem if stem and world.isascii() and world.isdigit() else name
+    return stem if stem and ascii_digits(world) else name
 
 
 def world_conditions(cfg: KittiMotionConfig, rng: np.random.Generator) -> tuple[ConditionsConfig, WorldConfig]:
