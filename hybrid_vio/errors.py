@@ -38,8 +38,9 @@ class HybridVioError(Exception):
 
 class StartRefused(HybridVioError):
     """A start that the data (a still start asked for on the move) or the graph (a bias beyond its limits) refuses:
-    `OnlineVio` raises it at the end of that call (once the call's other frames are processed, if none of them made
-    the start) and tries again with the next frames."""
+    `OnlineVio` raises it at the end of that call, once the call's other frames are processed, unless one of them
+    made a start after it (a callback's exception, or the call's own error, is raised instead, and the refusal only
+    logged), and tries again with the next frames."""
 
 
 class GraphDiverged(HybridVioError):

@@ -358,9 +358,9 @@ class OnlineVio:
     fused mode, init 'moving' or 'auto' only.
     restart_on_divergence: a graph that diverges is let go and the stream starts again, in a new world, as
     VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
-    or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a still start that the
-    data refuses raises StartRefused at the end of that call and is tried again with the next frames, and in IMU mode
-    only a still start is possible, which an IMU at constant speed passes: `run` restarts in fused mode only); its
+    or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a start that the data or
+    the graph refuses raises StartRefused at the end of that call, unless a later frame of the call made the start,
+    and is tried again with the next frames, and in IMU mode only a still start is possible, which an IMU at constant speed passes: `run` restarts in fused mode only); its
     estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
     started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
     frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)
@@ -428,7 +428,7 @@ class OnlineVio:
         return state
 
     def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None)
+        self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None, _callback_error=None, _refusal=None)
 
     def _init_stream_state(self) -> None:
         """What the stream builds up as it goes, empty (once, from __init__: a stream is not started again)."""
@@ -457,7 +457,7 @@ class OnlineVio:
                        "imu_dropped_out_of_order": 0,
                        "frames": 0, "frames_dropped_out_of_order": 0, "frames_before_start": 0,
                        "frames_dropped_no_imu": 0, "frames_before_their_imu": 0, "frames_without_content": 0,
-                       "frames_diverged": 0, "provisional_estimates": 0}
+                       "frames_diverged": 0, "frames_left_at_divergence": 0, "provisional_estimates": 0}
         self._skipped_before_imu = False
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
@@ -542,7 +542,8 @@ class OnlineVio:
         """End the stream: process the frames still waiting for IMU, start a moving start that the stream ended
         short of, hand over the smoothed estimates of the frames still in the window, and return every smoothed
         estimate if made with smoothed=True (else None). After the graph diverged, or called again: only that
-        list, as it stood."""
+        list, as it stood. A StartRefused out of it says why the stream ended without the start it waited for (the
+        stream has ended all the same)."""
         if self._diverged or self._finalized:
             return list(self._smoothed) if self._smoothed is not None else None
         self._drop_held_frames()
@@ -588,7 +589,9 @@ class OnlineVio:
         self.init_used, self.init_message = None, ""
 
     def _end_stream(self, err, where: str = "") -> GraphDiverged:
-        """The error to raise for the graph's EstimatorDiverged err; every later push raises it again."""
+        """The error to raise for the graph's EstimatorDiverged err; every later push raises it again. The frames
+        still waiting are left unprocessed (counted)."""
+        self.counts["frames_left_at_divergence"] += len(self._pending)
         self._diverged = f"{self._divergence(err, where)}; {STREAM_ENDED}"
         return GraphDiverged(self._diverged)
 
@@ -787,7 +790,7 @@ class OnlineVio:
                 self._provisional = None
                 self._provisional_retry_t_s = frame.t_s + self.config.init.moving_min_window_s
                 return None
-            self.counts["frames_diverged"] += 1  # the one frame of the world that gets no estimate
+            self.counts["frames_diverged"] += 1  # its update ran away: it gets no estimate
             if not self.restart_on_divergence:
                 raise self._end_stream(err) from None
             self._restart(err, frame.t_s)
@@ -1112,9 +1115,13 @@ class OnlineVio:
         self.estimator, first = self._new_graph(t0, T_world_body, v_world, bias, covs, gravity)
         self._refusal = None  # a start was made since
         est = self._deliver(first)
-        for frame, measurement in replay:  # after a restart on the way, the rest waits for the next start
-            est = self._graph_step(frame, measurement) if self.estimator is not None else \
-                self._unless_refused(self._init_step, frame, measurement)
+        for i, (frame, measurement) in enumerate(replay):  # after a restart on the way, the rest waits for a start
+            try:
+                est = self._graph_step(frame, measurement) if self.estimator is not None else \
+                    self._unless_refused(self._init_step, frame, measurement)
+            except GraphDiverged:  # the stream has ended: the rest of the replay is left with it
+                self.counts["frames_left_at_divergence"] += len(replay) - i - 1
+                raise
         return est
 
     def _new_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, provisional: bool = False):

@@ -230,9 +230,11 @@ def _through_refusals(call, *args):
 
 
 def _frames_accounted(vio: OnlineVio, estimated: int) -> bool:
-    """Every frame taken has an estimate, came before a start (or none), or diverged (`counts`)."""
+    """Every frame taken has an estimate (in `history`), came before a start (or none), diverged, or was left when
+    a divergence ended the stream (`counts`)."""
     c = vio.counts
-    return c["frames"] == estimated + c["frames_before_start"] + c["frames_dropped_no_imu"] + c["frames_diverged"]
+    return c["frames"] == estimated + c["frames_before_start"] + c["frames_dropped_no_imu"] + c["frames_diverged"] \
+        + c["frames_left_at_divergence"]
 
 
 def test_a_push_that_completes_many_frames_processes_them_all_past_a_refused_start():
@@ -267,6 +269,25 @@ def test_a_push_that_completes_many_frames_processes_them_all_past_a_refused_sta
     assert [e.t_s for e in last.history] == [e.t_s for e in one.history]
     for a, b in zip(one.history, last.history):
         np.testing.assert_allclose(b.T_world_body, a.T_world_body, atol=1e-12)
+
+
+def test_a_divergence_that_ends_the_stream_leaves_the_frames_after_it_counted(monkeypatch):
+    """Without restarts, the graph failing on its 5th frame, inside the still start's replay of one IMU push that
+    completes all 49 frames: the push raises GraphDiverged, and the rest of the replay and the frames still waiting
+    are counted as left (`frames_left_at_divergence`), so that every frame is accounted for."""
+    from hybrid_vio.errors import GraphDiverged
+    _failing_graph(monkeypatch, 5)
+    t, acc, gyr = _still_imu(5.0, np.random.default_rng(1))
+    frames = np.arange(0.0, 4.9, 0.1) + 0.002
+    vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="static",
+                    mode="imu", history=True, max_pending_frames=len(frames))
+    for tf in frames:
+        vio.push_frame(tf)
+    with pytest.raises(GraphDiverged, match="by the test"):
+        vio.push_imu(t, acc, gyr)
+    c = vio.counts
+    assert len(vio.history) == 5 and c["frames_diverged"] == 1 and c["frames"] == len(frames)
+    assert c["frames_left_at_divergence"] > 30 and _frames_accounted(vio, len(vio.history))
 
 
 def test_a_start_refused_in_a_replay_lets_the_rest_of_the_replay_wait_for_the_next(monkeypatch):
@@ -311,6 +332,7 @@ def test_a_callbacks_exception_wins_over_a_start_refused_in_the_same_call(monkey
     diverging on its 20th frame (restart_on_divergence), then frames refused a still start (the IMU swings from
     2.5 s on). The push raises the callback's exception, the user's error, not the refusal, which the log names;
     the stream goes on."""
+    from hybrid_vio.errors import StartRefused
     _failing_graph(monkeypatch, 20)
     t, acc, gyr = _still_imu(5.0, np.random.default_rng(5))
     acc = acc + np.where(t > 2.5, np.sin(2 * np.pi * t), 0.0)[:, None] * np.array([0.5, 0.0, 0.0])
@@ -332,6 +354,8 @@ def test_a_callbacks_exception_wins_over_a_start_refused_in_the_same_call(monkey
     assert vio.restarts == 1 and not vio.initialized and raised
     assert "a still start was asked for, but the data is not still" in caplog.text
     assert "which is raised instead" in caplog.text
+    with pytest.raises(StartRefused, match="not still"):  # the stream goes on: the next frame is refused in turn
+        vio.push_frame(frames[-1] + 0.1)
 
 
 def test_auto_aligns_a_moving_start_and_says_so(caplog):
@@ -671,6 +695,7 @@ def test_a_break_in_the_run_starts_the_provisional_graph_again_with_the_run():
         np.testing.assert_allclose(provisional[e.t_s].T_world_cam[:3, 3], e.T_world_cam[:3, 3], atol=0.01)
     np.testing.assert_allclose(vio.history[0].T_world_cam[:3, 3], 0.0, atol=1e-9)
     assert np.linalg.norm(provisional[t[29]].T_world_cam[:3, 3]) > 10.0  # the first graph's world, 3 s of driving
+    assert vio.counts["frames_before_start"] == 31 and _frames_accounted(vio, len(vio.history))  # provisional aside
 
 
 def test_a_refused_provisional_alignment_is_tried_again_once_the_run_has_grown_by_the_minimum(monkeypatch):
