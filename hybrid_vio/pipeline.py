@@ -37,6 +37,7 @@ RESTART_NEEDS_FUSED = (
     "the new start could only be a still one, which an IMU moving at constant speed passes (the new world would "
     "start at zero velocity); fused mode's still test also asks the network's speed")
 UNREADABLE_SHOWN = 5  # unreadable images named one line each; more are counted into the sequence's summary
+MISSING_IMAGES = "frame(s) have no image file (dropped by the camera or the data set): no relative pose spans them"
 
 logger = logging.getLogger(__name__)
 
@@ -210,7 +211,7 @@ class NetworkSource:
         if not self.seq.images.has(k):
             if k not in self._reported:
                 self._reported.add(k)
-                self.skipped.add("frame(s) skipped, image file missing", f"{self.seq.images.paths[k]}, frame {k}")
+                self.skipped.add(MISSING_IMAGES, f"{self.seq.images.paths[k]}, frame {k}")
             return None
         try:
             return self.front.prepare(self.seq.images.read(k))
@@ -295,10 +296,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         fusion_noise = for_network(model)
     start = known_start(seq, graph_config) if init == "gt" else init
     n = len(seq)
-    net_pose6, net_var = np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan)
-    poses = np.full((n, 4, 4), np.nan)
-    covs = np.full((n, 6, 6), np.nan) if mode != "network" else None
-    smoothed_poses = np.full((n, 4, 4), np.nan) if mode != "network" else None
+    arrays = _RunArrays.empty(n, mode, measured=source is not None)
     worlds = np.full(n, -1)  # the world of each frame's online estimate
 
     def on_estimate(est) -> None:
@@ -306,12 +304,12 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         if not est.initialized:
             on_provisional(k, est)
             return
-        poses[k], worlds[k] = est.T_world_cam, est.world
-        if covs is not None and est.cov_pose_body is not None:
-            covs[k] = est.cov_pose_body
+        arrays.poses[k], worlds[k] = est.T_world_cam, est.world
+        if arrays.covs is not None and est.cov_pose_body is not None:
+            arrays.covs[k] = est.cov_pose_body
 
     def on_smoothed(est) -> None:
-        smoothed_poses[_frame_at(seq, est.t_s)] = est.T_world_cam
+        arrays.smoothed[_frame_at(seq, est.t_s)] = est.T_world_cam
 
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
                     gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
@@ -320,23 +318,21 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
                     on_smoothed=on_smoothed if mode != "network" else None)
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
-    diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6,
-                                           net_var)
+    diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, arrays)
     if diverged is None and vio.diverged_at_end and not vio.restarts:  # finalize only warned (restarts asked for)
         diverged = GraphDiverged(f"sequence {seq.name}, {mode} mode, at the stream's end: {vio.diverged_at_end}; "
                                  f"{STREAM_ENDED}")
     if diverged is not None and not partial_on_divergence:
         raise diverged
-    arrays = _RunArrays(poses, covs, smoothed_poses, net_pose6, net_var)
     if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
         wall = _close(bar, source, wall_start)
-        return _results_by_world(seq, mode, vio, init, source, wall, worlds, arrays, refused)
-    done = n if diverged is None else _frames_kept(diverged, n, poses)
-    if _first_estimated(poses[:done]) is None:
+        return _results_by_world(seq, mode, vio, init, (wall_start, wall_start + wall), worlds, arrays, refused)
+    done = n if diverged is None else _frames_kept(diverged, n, arrays.poses)
+    if _first_estimated(arrays.poses[:done]) is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    result, from_online = _span_result(seq, mode, (0, done), arrays, source, wall, init,
+    result, from_online = _span_result(seq, mode, (0, done), arrays, (wall, _source_counts(source)), init,
                                        (vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
         result.stats["diverged"] = diverged_stats(diverged, done, n, from_online)
@@ -357,22 +353,44 @@ def _close(bar, source, wall_start: float) -> float:
 class _RunArrays:
     """`run_sequence`'s per-frame arrays of a whole sequence of N frames, NaN where nothing came: poses (N, 4, 4)
     T_world_cam online, covs (N, 6, 6) [rot, trans] body, smoothed (N, 4, 4) T_world_cam (None in network mode),
-    net_pose6 / net_var (N-1, 6) by pair."""
+    net_pose6 / net_var (N-1, 6) by pair, from a source of measurements if `measured`; pushed (N, 3): once frame k
+    was pushed, the clock (time.perf_counter, s) and the source's two counts so far (`_source_counts`)."""
 
     poses: np.ndarray
     covs: np.ndarray | None
     smoothed: np.ndarray | None
     net_pose6: np.ndarray
     net_var: np.ndarray
+    measured: bool
+    pushed: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int, mode: str, measured: bool) -> "_RunArrays":
+        graph = mode != "network"
+        return cls(np.full((n, 4, 4), np.nan), np.full((n, 6, 6), np.nan) if graph else None,
+                   np.full((n, 4, 4), np.nan) if graph else None, np.full((n - 1, 6), np.nan),
+                   np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan))
+
+    def span_timing(self, span: tuple[int, int], run: tuple[float, float]) -> tuple[float, tuple[int, int]]:
+        """The wall time (s) and the source's counts of frames span = (first, stop) of a run that lasted run =
+        (start, end) on the clock: from the push of the frame before first (the run's start for the first frame)
+        to that of frame stop-1 (the run's end for the last frame: finalize's smoothing is the last span's)."""
+        a, b = span
+        before = self.pushed[a - 1] if a > 0 else np.array([run[0], 0, 0])
+        after = self.pushed[b - 1].copy()
+        if b == len(self.pushed):
+            after[0] = run[1]
+        return float(after[0] - before[0]), (int(after[1] - before[1]), int(after[2] - before[2]))
 
 
-def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, worlds: np.ndarray,
+def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], worlds: np.ndarray,
                       arrays: _RunArrays, refused: str | None) -> RunResult:
     """A run with restarts, split by world (worlds (N,): each frame's, -1 for none): one RunResult per world with
     MIN_ESTIMATES_KEPT estimates or more (none: the first divergence is raised, GraphDiverged), covering its
     frames (world 0 from frame 0, frames before its start filled
     as in any run; a later one from its first estimate) up to its first frame without one, the frames of a
-    diverged graph's window with their online estimate as the smoothed one. Each result's stats carry its
+    diverged graph's window with their online estimate as the smoothed one, its timing and the source's counts its
+    own (`_RunArrays.span_timing` over run = (start, end) on the clock). Each result's stats carry its
     `world` and `first_frame`, and `worlds`: every world of the run (`_world_entry`; refused: why the stream ended
     waiting for the last world's start); the one a divergence ended carries `diverged` too. Returns the first world
     kept, with the later ones in next_worlds."""
@@ -390,7 +408,7 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, source, wall: float, 
         entries.append(_world_entry(world, span, start, ends.get(world)))
         if span is not None:
             graph_stats = let_go[world].graph_stats if world in let_go else vio.estimator.stats
-            results.append(_world_result(seq, mode, world, span, arrays, source, wall,
+            results.append(_world_result(seq, mode, world, span, arrays, arrays.span_timing(span, run),
                                          init if world == 0 else _restart_request(init), start, graph_stats))
     if not results:  # as a run without restarts that diverged too soon: the first divergence
         why, frame = ends[0]
@@ -437,21 +455,22 @@ def _restart_request(init) -> str:
     return init if isinstance(init, str) and init != "gt" else "auto"
 
 
-def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, source,
-                  wall: float, init, start: tuple, graph_stats) -> tuple[RunResult, int]:
-    """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`), its timing the whole
-    run's, and how many of its frames were smoothed from online."""
-    result, from_online = _span_result(seq, mode, span, arrays, source, wall, init, start, graph_stats, True)
+def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, timing: tuple,
+                  init, start: tuple, graph_stats) -> tuple[RunResult, int]:
+    """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`; timing as
+    `_span_result`'s), and how many of its frames were smoothed from online."""
+    result, from_online = _span_result(seq, mode, span, arrays, timing, init, start, graph_stats, True)
     result.world = world
-    result.stats.update(_timing_stats(seq.cam_t_s, wall), world=world, first_frame=span[0])
+    result.stats.update(world=world, first_frame=span[0])
     return result, from_online
 
 
-def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunArrays, source, wall: float, init,
+def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunArrays, timing: tuple, init,
                  start: tuple, graph_stats, fill_unsmoothed: bool) -> tuple[RunResult, int]:
     """The RunResult of frames span = (first, stop) of `arrays` (at least one estimated), frames before the first
     estimate filled from it (`_fill_before_start`), with fill_unsmoothed those without a smoothed estimate from
-    their online one; and how many were so filled. The gate log keeps the rows of those frames, counted from
+    their online one; and how many were so filled. timing: (wall s, the source's counts (`_source_counts`)) of
+    the span, or of the whole run. The gate log keeps the rows of those frames, counted from
     first (the graph's last row can be the update that diverged)."""
     a, b = span
     t = seq.cam_t_s[a:b]
@@ -461,24 +480,24 @@ def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunAr
     trajectory = _nearest_rotations(t, poses)
     smoothed = None if arrays.smoothed is None else arrays.smoothed[a:b].copy()
     smoothed, from_online = _smoothed_trajectory(smoothed, trajectory, net_pose6, first, fill_unsmoothed)
-    stats, gate_log = _run_stats(t, wall, net_pose6, source, init, start, graph_stats, first)
+    stats, gate_log = _run_stats(t, timing, net_pose6, init, start, graph_stats, first)
     if gate_log is not None:
         gate_log = gate_log[(gate_log[:, :2] < b - a).all(axis=1)]
-    has_source = source is not None
+    measured = arrays.measured
     result = RunResult(seq.name, mode, trajectory, smoothed, None if arrays.covs is None else arrays.covs[a:b],
-                       net_pose6 if has_source else None, arrays.net_var[a:b - 1] if has_source else None, stats,
+                       net_pose6 if measured else None, arrays.net_var[a:b - 1] if measured else None, stats,
                        gate_log, first_frame=a)
     return result, from_online
 
 
 def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar,
-                       net_pose6: np.ndarray, net_var: np.ndarray) -> tuple[GraphDiverged | None, str | None]:
+                       arrays: _RunArrays) -> tuple[GraphDiverged | None, str | None]:
     """`_stream_frames`, then `finalize()`: the GraphDiverged that ended the stream (its frame None at the stream's
     end), or None; and why the data refused the last world's start where the stream ended waiting for it after a
     restart (`_RestartWait`: a still start asked for on the move, say), or None."""
     wait = _RestartWait(f"sequence {seq.name}, {mode} mode")
     try:
-        _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, net_pose6, net_var, wait)
+        _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, arrays, wait)
     except GraphDiverged as err:
         return err, None
     try:
@@ -578,15 +597,22 @@ def _timing_stats(t: np.ndarray, wall: float) -> dict:
             "real_time_factor": duration / wall if wall > 0 else float("inf")}
 
 
-def _run_stats(t: np.ndarray, wall: float, net_pose6: np.ndarray, source, init, start: tuple, graph_stats,
+def _source_counts(source) -> tuple[int, int]:
+    """The frames a measurement source refused as without content, and the pairs it skipped across missed frames
+    (`NetworkSource`; 0 for a source that does neither)."""
+    return int(getattr(source, "blinded", 0)), int(getattr(source, "skipped_long_pairs", 0))
+
+
+def _run_stats(t: np.ndarray, timing: tuple, net_pose6: np.ndarray, init, start: tuple, graph_stats,
                first: int) -> tuple[dict, np.ndarray | None]:
     """A run's stats (summary.json's "stats") and the graph's gate log (rows: frame i, frame j, statistic,
-    accepted; frames of t), None without a graph. start: (`OnlineVio.init_used`, `init_message`); graph_stats: the
-    graph's `EstimatorStats` (None: none)."""
+    accepted; frames of t), None without a graph. timing: (wall s, the source's counts (`_source_counts`)); start:
+    (`OnlineVio.init_used`, `init_message`); graph_stats: the graph's `EstimatorStats` (None: none)."""
+    wall, (without_content, across_missed) = timing
     stats = {"frames": len(t), **_timing_stats(t, wall),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
-             "frames_without_content": int(getattr(source, "blinded", 0)),
-             "pairs_across_missed_frames": int(getattr(source, "skipped_long_pairs", 0)),
+             "frames_without_content": without_content,
+             "pairs_across_missed_frames": across_missed,
              "init": {"requested": init if isinstance(init, str) else "known", "used": start[0],
                       "how": start[1], "frames_before_start": first}}
     gate_log = None
@@ -627,11 +653,12 @@ def _nearest_rotations(t_s, poses) -> Trajectory:
     return Trajectory(t_s, poses)
 
 
-def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar, net_pose6: np.ndarray,
-                   net_var: np.ndarray, wait: _RestartWait) -> None:
+def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on_frame, bar, arrays: _RunArrays,
+                   wait: _RestartWait) -> None:
     """`run_sequence`'s feed: per frame k, the IMU up to its first sample after the frame, then the frame with its
-    measurement (kept in net_pose6 / net_var (N-1, 6) by pair), each push through `wait`. A graph that diverges is
-    named by sequence, mode and frame (a `compare` or a benchmark runs many)."""
+    measurement (kept in arrays.net_pose6 / net_var by pair), each push through `wait`, the clock and the source's
+    counts then kept in arrays.pushed[k]. A graph that diverges is named by sequence, mode and frame (a `compare`
+    or a benchmark runs many)."""
     t = seq.cam_t_s
     fed = k = 0
     try:
@@ -642,9 +669,10 @@ def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on
             if measurement is not None and measurement_filter is not None:
                 measurement = measurement_filter(k, *measurement)
             if measurement is not None:
-                net_pose6[k - 1], net_var[k - 1] = measurement
+                arrays.net_pose6[k - 1], arrays.net_var[k - 1] = measurement
             wait.push(vio, vio.push_frame, float(t[k]), measurement if mode != "imu" else None,
                       imu_valid=bool(seq.imu_interval_valid[k - 1]) if k > 0 else True)
+            arrays.pushed[k] = (time.perf_counter(), *_source_counts(source))
             if on_frame is not None and vio.estimator is not None and vio.estimator.newest_t_s == t[k]:
                 on_frame(k, vio.estimator)
             if bar is not None and k > 0:

@@ -182,9 +182,10 @@ def test_compare_json_stays_one_object_when_frames_are_skipped(synthetic, tiny_c
     captured = capsys.readouterr()
     assert json.loads(captured.out)["per_seq"]["01"]["network"]["segments"] == 0  # stdout is only the JSON object
     # one warning for the sequence, not one per frame and mode: count and first examples
-    warnings = [line for line in captured.err.splitlines() if line.startswith("warning: ") and "skipped" in line]
+    warnings = [line for line in captured.err.splitlines() if line.startswith("warning: ") and "image" in line]
     assert len(warnings) == 1, captured.err
-    assert "sequence 01: 4 frame(s) skipped, image file missing" in warnings[0]
+    assert "sequence 01: 4 frame(s) have no image file (dropped by the camera or the data set): no relative pose " \
+           "spans them" in warnings[0]
     assert "000010.png, frame 10" in warnings[0] and ", ..." in warnings[0]
 
 
@@ -362,6 +363,40 @@ def test_a_run_with_restarts_is_split_by_world_each_on_the_truth_of_its_frames(s
     for mode in ("network", "imu"):
         with pytest.raises(HybridVioError, match="needs fused mode"):
             run_sequence(seq, mode, source=OracleSource(seq), restart_on_divergence=True)
+
+
+class _CountingOracle(OracleSource):
+    """The oracle, counting every pair it measures as a frame without content (as NetworkSource counts those it
+    refuses): a count whose share of each world the test knows."""
+    blinded = 0
+
+    def measure(self, k: int):
+        self.blinded += 1
+        return super().measure(k)
+
+
+def test_each_world_of_a_run_with_restarts_has_its_own_timing_and_counts(seq, graph_cfg):
+    """The worlds' wall times are their own: each positive, their sum within the run's wall time as the test
+    measures it, frames_per_s and real_time_factor of the world's frames over it; the source's counts are those of
+    the world's frames (the counting oracle: one per pair measured, pairs k = first..last, k > 0)."""
+    import time
+    start = time.perf_counter()
+    first = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg), source=_CountingOracle(seq, 0.03, 0.002,
+                                                                                                     seed=1),
+                         restart_on_divergence=True)
+    elapsed = time.perf_counter() - start
+    runs = [first, *first.next_worlds]
+    assert len(runs) >= 3
+    walls = [run.stats["wall_s"] for run in runs]
+    assert all(w > 0 for w in walls) and sum(walls) < elapsed
+    for run in runs:
+        a, n = run.first_frame, len(run.trajectory)
+        st = run.stats
+        assert st["frames_per_s"] == pytest.approx((n - 1) / st["wall_s"])
+        assert st["real_time_factor"] == pytest.approx((seq.cam_t_s[a + n - 1] - seq.cam_t_s[a]) / st["wall_s"])
+        assert st["frames_without_content"] == len([k for k in range(a, a + n) if k > 0])
+    plain = run_sequence(seq, "fused", graph_config=graph_cfg, source=_CountingOracle(seq, 0.03, 0.002, seed=1))
+    assert plain.stats["frames_without_content"] == len(seq) - 1  # a run without worlds: the whole run's
 
 
 def _run_with_the_oracle(monkeypatch, graph_config) -> None:
