@@ -304,7 +304,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         if not est.initialized:
             on_provisional(k, est)
             return
-        arrays.poses[k], worlds[k] = est.T_world_cam, est.world
+        arrays.poses[k], worlds[k], arrays.delivered[k] = est.T_world_cam, est.world, arrays.step
         if arrays.covs is not None and est.cov_pose_body is not None:
             arrays.covs[k] = est.cov_pose_body
 
@@ -332,7 +332,8 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    result, from_online = _span_result(seq, mode, (0, done), arrays, (wall, _source_counts(source)), init,
+    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[1]  # a run cut short: its frames'
+    result, from_online = _span_result(seq, mode, (0, done), arrays, (wall, counts), init,
                                        (vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
         result.stats["diverged"] = diverged_stats(diverged, done, n, from_online)
@@ -354,7 +355,9 @@ class _RunArrays:
     """`run_sequence`'s per-frame arrays of a whole sequence of N frames, NaN where nothing came: poses (N, 4, 4)
     T_world_cam online, covs (N, 6, 6) [rot, trans] body, smoothed (N, 4, 4) T_world_cam (None in network mode),
     net_pose6 / net_var (N-1, 6) by pair, from a source of measurements if `measured`; pushed (N, 3): once frame k
-    was pushed, the clock (time.perf_counter, s) and the source's two counts so far (`_source_counts`)."""
+    was pushed, the clock (time.perf_counter, s) and the source's two counts so far (`_source_counts`);
+    delivered (N,): the step (frame k's IMU and push; N: finalize) that delivered frame k's online estimate, which
+    for a start's replay is a later frame's, -1 for none; step: the step under way."""
 
     poses: np.ndarray
     covs: np.ndarray | None
@@ -363,24 +366,29 @@ class _RunArrays:
     net_var: np.ndarray
     measured: bool
     pushed: np.ndarray
+    delivered: np.ndarray
+    step: int = 0
 
     @classmethod
     def empty(cls, n: int, mode: str, measured: bool) -> "_RunArrays":
         graph = mode != "network"
         return cls(np.full((n, 4, 4), np.nan), np.full((n, 6, 6), np.nan) if graph else None,
                    np.full((n, 4, 4), np.nan) if graph else None, np.full((n - 1, 6), np.nan),
-                   np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan))
+                   np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan), np.full(n, -1))
 
     def span_timing(self, span: tuple[int, int], run: tuple[float, float]) -> tuple[float, tuple[int, int]]:
         """The wall time (s) and the source's counts of frames span = (first, stop) of a run that lasted run =
-        (start, end) on the clock: from the push of the frame before first (the run's start for the first frame)
-        to that of frame stop-1 (the run's end for the last frame: finalize's smoothing is the last span's)."""
+        (start, end) on the clock. The time runs from the end of the step before frame first (the run's start for
+        frame 0) to the end of the step that delivered the span's last estimate (a start's replay comes in a
+        later frame's step; the run's end where the span reaches the last frame: finalize's smoothing is its);
+        the counts are those of the span's own frames."""
         a, b = span
+        n = len(self.pushed)
+        last = max(b - 1, int(self.delivered[a:b].max()))
         before = self.pushed[a - 1] if a > 0 else np.array([run[0], 0, 0])
-        after = self.pushed[b - 1].copy()
-        if b == len(self.pushed):
-            after[0] = run[1]
-        return float(after[0] - before[0]), (int(after[1] - before[1]), int(after[2] - before[2]))
+        end = run[1] if b == n or last >= n else self.pushed[last, 0]
+        counts = self.pushed[b - 1, 1:] - before[1:]
+        return float(end - before[0]), (int(counts[0]), int(counts[1]))
 
 
 def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], worlds: np.ndarray,
@@ -500,6 +508,7 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
         _stream_frames(vio, seq, mode, source, measurement_filter, on_frame, bar, arrays, wait)
     except GraphDiverged as err:
         return err, None
+    arrays.step = len(seq)
     try:
         wait.push(vio, vio.finalize)
     except GraphDiverged as err:
@@ -663,6 +672,7 @@ def _stream_frames(vio, seq: Sequence, mode: str, source, measurement_filter, on
     fed = k = 0
     try:
         for k in range(len(seq)):
+            arrays.step = k
             if seq.imu is not None:
                 fed = _feed_imu(vio, seq, fed, t[k], wait)
             measurement = source.measure(k) if source is not None and k > 0 else None

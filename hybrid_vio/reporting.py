@@ -253,6 +253,9 @@ def frames_estimated(seq, result: RunResult):
 
 
 # ---------------------------------------------------------------- compare
+COMPARE_REPORT = "compare.json"  # in compare's --out, written once every run is done
+
+
 def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=None, out: Path | None = None,
             progress=True, device: str = "cpu") -> dict:
     """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
@@ -268,6 +271,8 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
             raise HybridVioError(f"sequence {name} has no ground truth to compare against", path=data)
         configs.append(_graph_config(seq, data, graph_config))
     per_seq, runs = {}, {}
+    if out is not None:  # an earlier report would stand beside this run's files if the run stops half-way
+        (out / COMPARE_REPORT).unlink(missing_ok=True)
     for seq, cfg in zip(sequences, configs):
         results, per_seq[seq.name] = _compare_modes(seq, model, cfg, progress, out)
         runs[seq.name] = (seq, results)
@@ -278,7 +283,7 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
     report["fusion_noise"] = for_network(model).to_dict()
     if out is not None:
         report["plots"] = write_compare_plots(out, runs, per_seq)
-        write_json(out / "compare.json", report)
+        write_json(out / COMPARE_REPORT, report)
     return report
 
 
@@ -291,7 +296,7 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -
         if isinstance(outcome, GraphDiverged):
             rows[mode] = _row_without_result(seq, outcome)
             if out is not None:
-                write_run_without_result(out / seq.name / mode, seq, mode, rows[mode]["diverged"])
+                write_run_without_result(out / seq.name / mode, seq, mode, diverged_without_result(seq, outcome))
             continue
         scored = frames_estimated(seq, outcome)
         summaries[mode], results[mode] = summarize(scored, outcome), outcome
@@ -322,7 +327,7 @@ def raise_for_divergence(report: dict, out: Path | None = None) -> None:
     if not report["diverged"]:
         return
     runs = "; ".join(f"sequence {d['sequence']} {d['mode']} mode, {_kept(d)}" for d in report["diverged"])
-    where = f"{out / 'compare.json'}" if out is not None else "--json"
+    where = f"{out / COMPARE_REPORT}" if out is not None else "--json"
     raise GraphDiverged(f"{len(report['diverged'])} run(s) diverged: {runs}; a row scores the frames it kept, the "
                         f"averages leave those modes out ({where}: 'diverged')")
 
@@ -353,8 +358,12 @@ def _row(summary: dict) -> dict:
     if "metrics_smoothed" in summary:
         row["t_rel_pct_smoothed"] = summary["metrics_smoothed"]["t_rel_pct"]
     if "diverged" in summary["stats"]:  # the metrics above score frames 0..frames_kept-1
-        row["diverged"] = {k: summary["stats"]["diverged"][k] for k in DIVERGED_KEYS}
+        row["diverged"] = _row_diverged(summary["stats"]["diverged"])
     return row
+
+
+def _row_diverged(diverged: dict) -> dict:
+    return {k: diverged[k] for k in DIVERGED_KEYS}
 
 
 def diverged_without_result(seq, err: GraphDiverged) -> dict:
@@ -365,7 +374,7 @@ def diverged_without_result(seq, err: GraphDiverged) -> dict:
 def _row_without_result(seq, err: GraphDiverged) -> dict:
     """The row of a run that diverged before it had estimates enough to keep: no metrics, and where and why."""
     return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [],
-            "diverged": diverged_without_result(seq, err)}
+            "diverged": _row_diverged(diverged_without_result(seq, err))}
 
 
 def _average(per_seq: dict, mode: str) -> dict:

@@ -842,22 +842,23 @@ def test_restart_on_divergence_lets_the_graph_go_and_starts_again_in_a_new_world
     assert [e.t_s for e in smoothed if e.world == 1] == [e.t_s for e in second]
 
 
-def _failing_graph(monkeypatch, on_call: int, which=lambda made: not made):
+def _failing_graph(monkeypatch, on_call, which=lambda made: not made):
     """OnlineVio's graphs, the first of them (or those `which` picks by how many came before) raising
-    EstimatorDiverged on their add_frame call number on_call (as a runaway graph does); returns the list of graphs
-    made."""
+    EstimatorDiverged on their add_frame call number on_call (as a runaway graph does), or with on_call a dict
+    {graphs made before: call number}, those it names on theirs; returns the list of graphs made."""
     from graph.estimator import EstimatorDiverged
     new_graph, made = OnlineVio._new_graph, []
 
     def failing(self, *args, **kwargs):
         graph, first = new_graph(self, *args, **kwargs)
-        if which(made):
+        fail_at = on_call.get(len(made)) if isinstance(on_call, dict) else on_call if which(made) else None
+        if fail_at is not None:
             add_frame, calls = graph.add_frame, []
 
             def add(*a, **kw):
                 calls.append(1)
-                if len(calls) == on_call:
-                    raise EstimatorDiverged(f"the estimate ran away at frame {on_call} of the graph (by the test)")
+                if len(calls) == fail_at:
+                    raise EstimatorDiverged(f"the estimate ran away at frame {fail_at} of the graph (by the test)")
                 return add_frame(*a, **kw)
             graph.add_frame = add
         made.append(graph)

@@ -378,7 +378,8 @@ class _CountingOracle(OracleSource):
 def test_each_world_of_a_run_with_restarts_has_its_own_timing_and_counts(seq, graph_cfg):
     """The worlds' wall times are their own: each positive, their sum within the run's wall time as the test
     measures it, frames_per_s and real_time_factor of the world's frames over it; the source's counts are those of
-    the world's frames (the counting oracle: one per pair measured, pairs k = first..last, k > 0)."""
+    the world's frames (the counting oracle: one per pair measured, pairs k = first..last, k > 0), as a run cut
+    short by a divergence has its kept frames'."""
     import time
     start = time.perf_counter()
     first = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg), source=_CountingOracle(seq, 0.03, 0.002,
@@ -397,6 +398,51 @@ def test_each_world_of_a_run_with_restarts_has_its_own_timing_and_counts(seq, gr
         assert st["frames_without_content"] == len([k for k in range(a, a + n) if k > 0])
     plain = run_sequence(seq, "fused", graph_config=graph_cfg, source=_CountingOracle(seq, 0.03, 0.002, seed=1))
     assert plain.stats["frames_without_content"] == len(seq) - 1  # a run without worlds: the whole run's
+    part = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg),
+                        source=_CountingOracle(seq, 0.03, 0.002, seed=1), partial_on_divergence=True)
+    assert part.stats["frames_without_content"] == len(part.trajectory) - 1  # its frames', not the one that diverged
+
+
+def test_a_world_that_ends_in_a_replay_is_timed_to_the_step_that_made_its_estimates(seq, graph_cfg, monkeypatch):
+    """The first graph diverging on its 30th frame and the second on the 3rd of its start's replay: world 1's
+    estimates all come in a later frame's step than its frames'. On a clock that counts the steps (frame k's IMU
+    and push), each world's wall_s runs from the end of the step before its first frame to the end of the step that
+    delivered its last estimate (recorded here as each estimate is handed over), or to the run's end for the world
+    that reaches the last frame."""
+    import types
+
+    from test_online_init import _failing_graph
+
+    from hybrid_vio import pipeline
+    from hybrid_vio.online import OnlineVio
+    clock, delivered = [0], {}
+    push_frame, emit = OnlineVio.push_frame, OnlineVio._emit
+    _failing_graph(monkeypatch, {0: 30, 1: 3})
+
+    def counted(self, *args, **kwargs):
+        try:
+            return push_frame(self, *args, **kwargs)
+        finally:
+            clock[0] += 1
+
+    def recorded(self, est, keep=True):
+        if est.initialized:
+            delivered[(est.world, pipeline._frame_at(seq, est.t_s))] = clock[0]
+        return emit(self, est, keep)
+
+    monkeypatch.setattr(OnlineVio, "push_frame", counted)
+    monkeypatch.setattr(OnlineVio, "_emit", recorded)
+    monkeypatch.setattr(pipeline, "time", types.SimpleNamespace(perf_counter=lambda: float(clock[0])))
+    first = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+                         restart_on_divergence=True)
+    runs, n = [first, *first.next_worlds], len(seq)
+    assert [r.world for r in runs] == [0, 1, 2] and len(runs[1].trajectory) == 3
+    for run in runs:
+        a, b = run.first_frame, run.first_frame + len(run.trajectory)
+        last_step = max(step for (world, k), step in delivered.items() if world == run.world and a <= k < b)
+        end = n if b == n or last_step >= n else last_step + 1
+        assert run.stats["wall_s"] == end - a, run.world
+    assert max(step for (world, _), step in delivered.items() if world == 1) > runs[1].first_frame + 2  # a replay
 
 
 def _run_with_the_oracle(monkeypatch, graph_config) -> None:
@@ -638,7 +684,8 @@ def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synth
     assert imu["t_rel_pct"] is imu["ate_m"] is None and report["imu"]["diverged_on"] == ["01"]
     # the earlier run's imu files are gone and its summary says why; the other modes are written as before
     assert sorted(p.name for p in (out / "01" / "imu").iterdir()) == ["summary.json"]
-    assert json.loads((out / "01" / "imu" / "summary.json").read_text())["stats"]["diverged"] == imu["diverged"]
+    written = json.loads((out / "01" / "imu" / "summary.json").read_text())["stats"]["diverged"]
+    assert written == {**imu["diverged"], "smoothed_from_online": 0}  # the row keeps the keys a table needs
     assert report["per_seq"]["01"]["fused"]["ate_m"] == first["per_seq"]["01"]["fused"]["ate_m"] > 0
     assert "diverged" not in report["per_seq"]["01"]["fused"]
     assert json.loads((out / "compare.json").read_text())["diverged"] == report["diverged"]
@@ -648,6 +695,29 @@ def test_compare_keeps_a_row_for_a_mode_that_diverged_with_nothing_to_keep(synth
     table = reporting.format_compare_table(report).splitlines()
     assert ("diverged: sequence 01, imu mode: the graph diverged (for the test); no frames of 81 kept (at frame 2), "
             "its row has no figures, left out of the imu average") in table
+
+
+def test_a_compare_stopped_half_way_leaves_no_earlier_report_beside_its_files(synthetic, tiny_checkpoint, tmp_path,
+                                                                              monkeypatch):
+    """compare.json is written once every run is done: a compare into a folder used before that stops half-way
+    (Ctrl-C during its fused run) leaves no compare.json, where the earlier one would describe other runs than
+    the network run's files just written beside it."""
+    from hybrid_vio import reporting
+    out = tmp_path / "c"
+    reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)
+    assert (out / "compare.json").is_file()
+    before = (out / "01" / "network" / "summary.json").stat().st_mtime_ns
+    real = reporting.run_sequence
+
+    def stopped_at_fused(seq, mode, **kwargs):
+        if mode == "fused":
+            raise KeyboardInterrupt
+        return real(seq, mode, **kwargs)
+    monkeypatch.setattr(reporting, "run_sequence", stopped_at_fused)
+    with pytest.raises(KeyboardInterrupt):
+        reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)
+    assert (out / "01" / "network" / "summary.json").stat().st_mtime_ns > before  # this run's, written
+    assert not (out / "compare.json").exists()
 
 
 def test_run_into_a_folder_used_before_leaves_none_of_the_earlier_runs_files(synthetic, tiny_checkpoint, tmp_path,
