@@ -80,13 +80,21 @@ import numpy as np
 
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
 from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
+from hybrid_vio.front_end import NetworkFrontEnd, check_image_kind
 from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s, usable_imu_samples
+from hybrid_vio.stream_input import (checked_measurement, earth_gravity, finite_vector, frame_time, imu_arrays,
+                                     number, whole_number)
 
 log = logging.getLogger(__name__)
 
 MODES = ("fused", "imu", "network")
 INIT_MODES = ("static", "moving", "auto")
 FRAMES_TO_OUTVOTE = 2  # frames between the newest frame (waiting for its IMU) and the one before it that drop it
+MAX_BRIDGED_SHARE = 0.25
+"""A moving start's run bridges a stretch without relative poses up to this share of its window (5 s on KITTI,
+0.25 s on EuRoC): the alignment of a 1-s window of exact motion with 1 cm of noise on its relative poses, over 300
+seeds, had a median tilt error of 0.77 deg with all 10 pairs measured, 1.15 with the first and last only, and 10.3-
+10.8 with two neighbouring pairs only (half of those alignments refused)."""
 
 
 @dataclass(frozen=True)
@@ -105,11 +113,11 @@ class KnownStart:
     def __post_init__(self):
         from hybrid_vio.trajectory import check_transform
         object.__setattr__(self, "T_world_body", check_transform(self.T_world_body, "KnownStart.T_world_body"))
-        object.__setattr__(self, "v_world_m_s", _finite_vector(self.v_world_m_s, 3, "KnownStart.v_world_m_s"))
-        object.__setattr__(self, "gravity_world_m_s2", _earth_gravity(self.gravity_world_m_s2,
+        object.__setattr__(self, "v_world_m_s", finite_vector(self.v_world_m_s, 3, "KnownStart.v_world_m_s"))
+        object.__setattr__(self, "gravity_world_m_s2", earth_gravity(self.gravity_world_m_s2,
                                                                       "KnownStart.gravity_world_m_s2"))
         if self.bias_acc_gyro is not None:
-            object.__setattr__(self, "bias_acc_gyro", _finite_vector(self.bias_acc_gyro, 6, "KnownStart.bias_acc_gyro"))
+            object.__setattr__(self, "bias_acc_gyro", finite_vector(self.bias_acc_gyro, 6, "KnownStart.bias_acc_gyro"))
         if self.t_s is not None and not np.isfinite(self.t_s):
             raise HybridVioError(f"KnownStart.t_s must be a finite time or None, got {self.t_s!r}")
 
@@ -162,143 +170,6 @@ class VioEstimate:
     smoothed: bool = False
     measurement_offset: np.ndarray | None = None
     world: int = 0
-
-
-def camera_image(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
-    """A camera image as the project's images are: uint8 grey (H, W) or RGB (H, W, 3). Takes grey (H, W) or
-    (H, W, 1), colour (H, W, 3) in `color_order` ('rgb', the project's order, or 'bgr' as OpenCV reads) or (H, W, 4)
-    with alpha; uint8, uint16 (full range) or float in [0, 1]."""
-    image = np.asarray(image)
-    _check_image_kind(image)
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.dtype == np.uint16:
-        image = (image // 257).astype(np.uint8)
-    elif np.issubdtype(image.dtype, np.floating):
-        image = (np.clip(_unit_range(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    if image.ndim == 3:  # (H, W, 3) or (H, W, 4)
-        image = image[:, :, :3]
-        if color_order == "bgr":
-            image = image[:, :, ::-1]
-        return np.ascontiguousarray(image)
-    return image
-
-
-def _check_image_kind(image) -> None:
-    """HybridVioError unless image (an array) has a shape and dtype `camera_image` takes (checked without
-    converting it: IMU-only mode checks images it never reads)."""
-    image = np.asarray(image)
-    if image.ndim not in (2, 3) or min(image.shape[:2], default=0) < 1 or \
-            (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
-        raise HybridVioError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
-    if image.dtype not in (np.uint8, np.uint16) and not np.issubdtype(image.dtype, np.floating):
-        raise HybridVioError(f"image dtype {image.dtype} is not supported (uint8, uint16 or float in [0, 1])")
-
-
-FLOAT_IMAGE_SLACK = 0.25
-"""How far outside [0, 1] a float image may reach before it is refused (what is within is clipped): resampling
-overshoots (bicubic by 2% and more), while 0-255 values given as float, which would otherwise be clipped to a white,
-'blinded' frame without a word, reach far beyond it unless the image is black anyway."""
-
-
-def _unit_range(image: np.ndarray) -> np.ndarray:
-    if not np.all(np.isfinite(image)):
-        raise HybridVioError("a float image has values that are not finite")
-    low, high = float(image.min()), float(image.max())
-    if low < -FLOAT_IMAGE_SLACK or high > 1.0 + FLOAT_IMAGE_SLACK:
-        raise HybridVioError(f"a float image must be in [0, 1], got values from {low:.4g} to {high:.4g} (0-255 "
-                             "values: pass uint8)")
-    return image
-
-
-def pair_imu(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, t0: float, t1: float, n_imu: int) -> np.ndarray:
-    """The network's IMU input (n_imu, 6) [accel, gyro] of pair [t0, t1]: n_imu evenly spaced instants, both ends
-    included, linearly interpolated (`hybrid_vio.windows.imu_for_pair` on arrays)."""
-    t = np.linspace(t0, t1, n_imu)
-    return np.stack([np.interp(t, t_s, accel[:, i]) for i in range(3)]
-                    + [np.interp(t, t_s, gyro[:, i]) for i in range(3)], axis=1)
-
-
-FRAME_SPACING_HISTORY = 50
-MIN_FRAME_SPACINGS = 5
-MAX_BRIDGED_SHARE = 0.25
-"""A moving start's run bridges a stretch without relative poses up to this share of its window (5 s on KITTI,
-0.25 s on EuRoC): the alignment of a 1-s window of exact motion with 1 cm of noise on its relative poses, over 300
-seeds, had a median tilt error of 0.77 deg with all 10 pairs measured, 1.15 with the first and last only, and 10.3-
-10.8 with two neighbouring pairs only (half of those alignments refused)."""
-
-
-class NetworkFrontEnd:
-    """The network between frames: per frame, its grey image resized for the network (or None: a dropped,
-    unreadable or blinded frame); per pair (previous frame, this frame) with both images, IMU samples covering it
-    and no IMU gap, the relative pose and its variance through the causal window of `StreamingPredictor`. Anything
-    else gives no measurement and restarts the window.
-
-    content_check: frames failing `pipeline.image_has_content` count as dropped (counted in `blinded`).
-    imu_gap_s: with a value, a pair whose IMU has a gap longer than that (`graph.imu.max_gap`, the graph's rule)
-    gets no measurement; None: only the caller's imu_valid flag counts.
-    A pair that spans more than the IMU-gap rule's 2.5 frame periods (the median spacing of the last
-    FRAME_SPACING_HISTORY frames, once there are MIN_FRAME_SPACINGS) gets none either: the camera missed frames
-    without saying so, and the network was never shown pairs that far apart (`skipped_long_pairs` counts them)."""
-
-    def __init__(self, net, content_check: bool = True, imu_gap_s: float | None = None, color_order: str = "rgb"):
-        from hybrid_vio.inference import StreamingPredictor
-        self.predictor = StreamingPredictor(net.model, net.variance_scale)
-        v = net.cfg.visual
-        self.height, self.width, self.n_imu = v.image_height, v.image_width, net.cfg.inertial.n_imu
-        self.channels = v.image_channels
-        self.content_check, self.imu_gap_s, self.color_order = content_check, imu_gap_s, color_order
-        self.blinded = 0
-        self.skipped_long_pairs = 0
-        self.previous: tuple[float, np.ndarray | None] | None = None
-        self._spacings: deque[float] = deque(maxlen=FRAME_SPACING_HISTORY)
-
-    def prepare(self, image: np.ndarray | None) -> np.ndarray | None:
-        """uint8 (height, width) grey or (height, width, 3) RGB, as the network takes it, or None (no image, or no
-        content)."""
-        from hybrid_vio.pipeline import image_has_content
-        from hybrid_vio.windows import prepare_image
-        if image is None:
-            return None
-        image = prepare_image(camera_image(image, self.color_order), self.height, self.width, self.channels)
-        if self.content_check and not image_has_content(image):
-            self.blinded += 1
-            return None
-        return image
-
-    def skip(self, t_s: float) -> None:
-        """A frame without image at t_s: no pair spans it."""
-        if self.previous is not None:
-            self._spacing_ok(float(t_s) - self.previous[0])
-        self.previous = (float(t_s), None)
-        self.predictor.reset()
-
-    def _spacing_ok(self, spacing_s: float) -> bool:
-        """Whether a pair this long is within the frames' usual spacing (see the class docstring); the spacing
-        joins the history either way, so that a camera whose rate changes for good is followed."""
-        spacings = self._spacings
-        ok = len(spacings) < MIN_FRAME_SPACINGS or \
-            spacing_s <= imu_gap_threshold_s(float(np.median(spacings)))
-        spacings.append(spacing_s)
-        return ok
-
-    def measure(self, t_s: float, prepared: np.ndarray | None, imu, imu_valid: bool = True):
-        """(pose6 (6,), variance (6,)) of T_c(prev)_c(this), or None. imu: (t_s (M,), accel (M, 3), gyro (M, 3))
-        covering the pair, or None."""
-        from graph.imu import max_gap
-        previous, self.previous = self.previous, (float(t_s), prepared)
-        usable = prepared is not None and previous is not None and previous[1] is not None and imu_valid \
-            and imu is not None and len(imu[0]) > 0
-        if usable and self.imu_gap_s is not None:
-            usable = max_gap(imu[0], previous[0], t_s, self.imu_gap_s) == 0.0
-        if previous is not None and not self._spacing_ok(float(t_s) - previous[0]):
-            usable = False
-            self.skipped_long_pairs += 1
-        if not usable:
-            self.predictor.reset()
-            return None
-        inputs = pair_imu(imu[0], imu[1], imu[2], previous[0], float(t_s), self.n_imu)
-        return self.predictor.push(np.stack([previous[1], prepared]), inputs)
 
 
 @dataclass
@@ -385,10 +256,10 @@ class OnlineVio:
         self.T_body_cam = se3_inverse(T)
         self._Ad_cam_body = adjoint(T)
         from hybrid_vio.sequence import GRAVITY_M_S2
-        self.gravity_m_s2 = _number(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2, "gravity_m_s2")
-        _earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
+        self.gravity_m_s2 = number(GRAVITY_M_S2 if gravity_m_s2 is None else gravity_m_s2, "gravity_m_s2")
+        earth_gravity([0.0, 0.0, self.gravity_m_s2], "gravity_m_s2")
         period = _imu_period(imu_period_s)
-        max_pending_frames = _whole_number(max_pending_frames, "max_pending_frames (frames that wait for their IMU)")
+        max_pending_frames = whole_number(max_pending_frames, "max_pending_frames (frames that wait for their IMU)")
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
@@ -471,7 +342,7 @@ class OnlineVio:
         """IMU samples in the IMU frame: t_s scalar or (M,) s, accel_m_s2 (3,) or (M, 3) specific force, gyro_rad_s
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
         self._check_open("push_imu")
-        t, acc, gyr = _imu_arrays(t_s, accel_m_s2, gyro_rad_s)
+        t, acc, gyr = imu_arrays(t_s, accel_m_s2, gyro_rad_s)
         finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
         usable = finite & usable_imu_samples(acc, gyr)
         t_f = np.where(usable, t, -np.inf)
@@ -500,14 +371,14 @@ class OnlineVio:
 
     @_serialized_call
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
-        """A camera image (any size; grey or colour, see `camera_image`) taken at t_s, or None for a frame whose
+        """A camera image (any size; grey or colour, see `front_end.camera_image`) taken at t_s, or None for a frame whose
         image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
         this frame's estimate, or None while initialising (a provisional one, initialized=False, if asked for) or
         while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for the
         frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
         image or None."""
         self._check_open("push_image")
-        t = _frame_time(t_s)
+        t = frame_time(t_s)
         order = self._place_frame(t)
         if order is None:
             return None
@@ -519,7 +390,7 @@ class OnlineVio:
         else:
             prepared = None
             if image is not None:
-                _check_image_kind(image)  # not read without a network, but still an image or None
+                check_image_kind(image)  # not read without a network, but still an image or None
         return self._admit(order, _Frame(t, prepared, None, False, bool(imu_valid)))
 
     @_serialized_call
@@ -529,12 +400,12 @@ class OnlineVio:
         into a factor by the fusion noise model), or a `graph.estimator.RelativePose`, or None (a state with the IMU
         only). Returns as `push_image`."""
         self._check_open("push_frame")
-        t = _frame_time(t_s)
+        t = frame_time(t_s)
         order = self._place_frame(t)
         if order is None:
             return None
         self._check_known_start_ahead(t)
-        measurement = _checked_measurement(measurement, t)
+        measurement = checked_measurement(measurement, t)
         return self._admit(order, _Frame(t, None, measurement, True, bool(imu_valid)))
 
     @_serialized_call
@@ -1238,114 +1109,6 @@ class OnlineVio:
         self._callback_error, self._refusal = None, None
 
 
-def _finite_vector(values, n: int, what: str) -> np.ndarray:
-    try:
-        v = np.asarray(values, dtype=float)
-    except (TypeError, ValueError):
-        raise HybridVioError(f"{what} must be {n} numbers") from None
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise HybridVioError(f"{what} must be {n} finite numbers, got shape {v.shape}")
-    return v
-
-
-def _number(value, what: str) -> float:
-    """float(value) for a number (or a one-element array); anything else is refused naming `what`."""
-    try:
-        if value is None or isinstance(value, (str, bytes)) or np.size(value) != 1:
-            raise TypeError
-        return float(np.asarray(value, dtype=float).reshape(()))
-    except (TypeError, ValueError):
-        raise HybridVioError(f"{what} must be a number, got {value!r}") from None
-
-
-def _frame_time(t_s) -> float:
-    if isinstance(t_s, (bool, np.bool_)):
-        raise HybridVioError(f"a frame's t_s must be a number, got {t_s!r}")
-    _check_time_precision(t_s, "a frame's t_s")
-    return _number(t_s, "a frame's t_s")
-
-
-def _check_time_precision(value, what: str) -> None:
-    """Refuse times in a float type narrower than float64: float32 rounds epoch seconds (1.4e9 s) to 128 s, and
-    every sample after the first would then repeat a time and be dropped."""
-    try:
-        dtype = np.asarray(value).dtype  # a list of np.float32 too
-    except (TypeError, ValueError):
-        return  # not an array of numbers: refused where it is read
-    if dtype.kind == "f" and dtype.itemsize < 8:
-        raise HybridVioError(f"{what} must be float64 (or Python floats), got {dtype}: it rounds times such as "
-                             "epoch seconds to minutes")
-
-
-def _whole_number(value, what: str, least: int = 1) -> int:
-    """int(value) for a whole number >= least (an int, a numpy integer or 0-d array, or an integral float)."""
-    try:
-        if isinstance(value, (bool, str, bytes)):
-            raise TypeError
-        number = int(value)
-        if number != value or number < least:
-            raise ValueError
-    except (TypeError, ValueError, OverflowError):
-        raise HybridVioError(f"{what} must be a whole number >= {least}, got {value!r}") from None
-    return number
-
-
-def _earth_gravity(g, what: str) -> np.ndarray:
-    """`graph.estimator.check_gravity` at the API's boundary: its refusal as a HybridVioError."""
-    from graph.estimator import check_gravity
-    try:
-        return check_gravity(g, what)
-    except ValueError as err:
-        raise HybridVioError(str(err)) from None
-
-
-def _imu_rows(values, n: int, what: str) -> np.ndarray:
-    """(n, 3) from (n, 3), or from (3,) for one sample; anything else is refused (a (3, n) array is not taken
-    apart silently)."""
-    v = np.asarray(values, dtype=float)
-    if n == 0 and v.size == 0:
-        return np.zeros((0, 3))
-    if n == 1 and v.shape == (3,):
-        v = v[None]
-    if v.shape != (n, 3):
-        raise HybridVioError(f"IMU {what} must be (M, 3) for M = {n} sample times (or (3,) for one), got "
-                             f"{v.shape}")
-    return v
-
-
-def _imu_arrays(t_s, accel_m_s2, gyro_rad_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t (M,), accel (M, 3), gyro (M, 3)) of push_imu's arguments."""
-    try:
-        raw = np.asarray(t_s)
-        _check_time_precision(raw, "IMU sample times")
-        if raw.dtype.kind not in "iuf":  # float("0.03") would take a string
-            raise TypeError(f"times of type {raw.dtype}")
-        t = raw.astype(float)
-        if t.ndim > 1:
-            raise HybridVioError(f"IMU sample times must be a number or (M,), got shape {t.shape}")
-        t = np.atleast_1d(t)
-        return t, _imu_rows(accel_m_s2, len(t), "accel_m_s2"), _imu_rows(gyro_rad_s, len(t), "gyro_rad_s")
-    except (TypeError, ValueError) as err:
-        raise HybridVioError(f"IMU samples must be numbers: {err}") from None
-
-
-def _checked_measurement(measurement, t_s: float):
-    """push_frame's measurement, refused (HybridVioError) unless it is None, a `graph.estimator.RelativePose`
-    (checked when it was made) or (pose6 (6,), variance (6,)) with finite values and positive variances."""
-    from graph.estimator import RelativePose
-    if measurement is None or isinstance(measurement, RelativePose):
-        return measurement
-    what = f"the measurement of the frame at t={t_s:.6f} s"
-    if not isinstance(measurement, (tuple, list)) or len(measurement) != 2:
-        raise HybridVioError(f"{what} must be (pose6, variance), a RelativePose or None, got "
-                             f"{type(measurement).__name__}")
-    pose6 = _finite_vector(measurement[0], 6, f"{what}: pose6")
-    var = _finite_vector(measurement[1], 6, f"{what}: variance")
-    if np.any(var <= 0.0):
-        raise HybridVioError(f"{what}: variances must be positive, got {var.tolist()}")
-    return pose6, var
-
-
 def _pose6(measurement) -> np.ndarray:
     """The pose 6-vector (6,) of a (pose6, var) pair or of a `graph.estimator.RelativePose`."""
     from graph.estimator import RelativePose
@@ -1392,7 +1155,7 @@ def _check_choices(mode: str, init, color_order: str, provisional: bool) -> None
 def _imu_period(imu_period_s) -> float | None:
     if imu_period_s is None:
         return None
-    period = _number(imu_period_s, "imu_period_s")
+    period = number(imu_period_s, "imu_period_s")
     if not (np.isfinite(period) and period > 0):
         raise HybridVioError(f"imu_period_s must be a positive time in s, got {imu_period_s!r}")
     return period

@@ -28,7 +28,6 @@ from hybrid_vio.progress import progress_bar
 from hybrid_vio.resources import config_path
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
-from hybrid_vio.windows import to_channels
 
 MODES = ("network", "fused", "imu")
 MIN_ESTIMATES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
@@ -157,20 +156,6 @@ def known_start(seq: Sequence, config):
                       "ground truth at frame 0" + (f", {how}" if how else ""))
 
 
-def image_has_content(image: np.ndarray, min_std: float = 2.0, max_clipped: float = 0.6) -> bool:
-    """False for a frame that carries no motion information: black or saturated (more than max_clipped of the
-    pixels at 0 or 255; at most 16% in any frame of the synthetic data) or uniform (grey-level std below min_std).
-    They get no measurement (the graph bridges them with the IMU, as over a dropped frame) unless the source is made
-    with content_check=False; a network trained with blinding (`TrainConfig.blind_probability`) then says itself
-    that they carry no motion, by a larger variance (benchmarks/faults.py shows both).
-    image: uint8 (H, W) grey or (H, W, 3) RGB; a colour image is judged by its luminance (`windows.to_channels`),
-    so a pixel counts as clipped only when all three channels are (within rounding) black or white, and a colour
-    frame gets the verdict of its grey version."""
-    image = to_channels(image, 1)
-    clipped = np.mean((image <= 0) | (image >= 255))
-    return bool(clipped <= max_clipped and image.std() >= min_std)
-
-
 # images store of a sequence -> frames already reported as skipped, so that running several modes on one loaded
 # sequence (compare) reports them once
 _REPORTED = weakref.WeakKeyDictionary()
@@ -178,7 +163,7 @@ _REPORTED = weakref.WeakKeyDictionary()
 
 class NetworkSource:
     """Relative-pose measurements from the network for a `Sequence`, by frame index: image k is read lazily, and
-    pair (k-1, k) with its IMU goes through the network front end that `OnlineVio` uses (`online.NetworkFrontEnd`:
+    pair (k-1, k) with its IMU goes through the network front end that `OnlineVio` uses (`front_end.NetworkFrontEnd`:
     resized for the network, causal window). A missing or unreadable image is a dropped frame (no measurement for
     its pairs, the window restarts); so is an IMU gap (the loader's, and with imu_gap_s the same rule on the
     samples, as `OnlineVio` applies it live). Missing image files (data sets drop frames on purpose) are counted and
@@ -186,7 +171,7 @@ class NetworkSource:
     fail `image_has_content` count as dropped too."""
 
     def __init__(self, net, seq: Sequence, content_check: bool = True, imu_gap_s: float | None = None):
-        from hybrid_vio.online import NetworkFrontEnd
+        from hybrid_vio.front_end import NetworkFrontEnd
         self.front = NetworkFrontEnd(net, content_check, imu_gap_s)
         self.seq = seq
         self.skipped = EventCounter()

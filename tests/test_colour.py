@@ -9,7 +9,7 @@ import yaml
 from hybrid_vio.config import from_dict
 from hybrid_vio.datasets.kitti import load_kitti_odometry, write_kitti_image
 from hybrid_vio.inference import StreamingPredictor
-from hybrid_vio.pipeline import image_has_content
+from hybrid_vio.front_end import image_has_content
 from hybrid_vio.synthetic.config import SyntheticDatasetConfig
 from hybrid_vio.synthetic.generate import generate_dataset
 from hybrid_vio.synthetic.render import LUMA, Renderer, intrinsics_from_fov

@@ -19,7 +19,8 @@ from hybrid_vio import OnlineVio
 from hybrid_vio.config import from_dict
 from hybrid_vio.datasets.kitti import load_kitti_odometry
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.online import KnownStart, NetworkFrontEnd, camera_image
+from hybrid_vio.front_end import NetworkFrontEnd, camera_image
+from hybrid_vio.online import KnownStart
 from hybrid_vio.pipeline import default_graph_config, known_start, load_graph_config, run_sequence, with_imu_gap_rule
 from hybrid_vio.synthetic.config import SyntheticDatasetConfig
 from hybrid_vio.synthetic.generate import generate_dataset

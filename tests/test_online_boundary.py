@@ -13,7 +13,8 @@ from graph.estimator import RelativePose
 from hybrid_vio import OnlineVio
 from hybrid_vio.conventions import matrix_to_pose6
 from hybrid_vio.errors import HybridVioError
-from hybrid_vio.online import KnownStart, camera_image
+from hybrid_vio.front_end import camera_image
+from hybrid_vio.online import KnownStart
 from hybrid_vio.sanitize import imu_gap_threshold_s
 from test_online import _Drive
 

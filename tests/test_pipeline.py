@@ -145,7 +145,7 @@ def test_imu_mode_needs_no_checkpoint_and_network_mode_does(synthetic, tmp_path,
 
 
 def test_blinded_frames_get_no_measurement(synthetic):
-    from hybrid_vio.pipeline import image_has_content
+    from hybrid_vio.front_end import image_has_content
     seq = load_kitti_odometry(synthetic, "00")
     frames = [seq.images.read(k) for k in range(0, len(seq), 5)]
     assert all(image_has_content(im) for im in frames)  # every rendered frame passes
