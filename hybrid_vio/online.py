@@ -263,13 +263,12 @@ class OnlineVio:
         self.config = _graph_config(graph_config)
         self.init_requested = init if isinstance(init, str) else "known"
         self._known = init if isinstance(init, KnownStart) else None
-        self._init_mode = init if isinstance(init, str) else None
         if self._known is not None and self._known.bias_acc_gyro is not None:
             from graph.estimator import bias_beyond_limits
             why = bias_beyond_limits(self._known.bias_acc_gyro, self.config)
             if why:  # the graph would call its first frame diverged
                 raise HybridVioError(f"KnownStart.bias_acc_gyro is not a bias the graph takes: {why}")
-        if self.mode == "imu" and self._init_mode == "moving":
+        if self.mode == "imu" and init == "moving":
             raise HybridVioError("a moving start needs relative poses (a network or measurements): not in IMU-only "
                                  "mode; use init 'static' or a known start")
         if fusion_noise is None:
@@ -287,7 +286,8 @@ class OnlineVio:
         self.imu_lookback_s = 60.0  # IMU kept before the first frame arrives (samples may run ahead of images)
         self._lock = threading.Lock()  # one public call at a time, from any thread
         self._call_thread: int | None = None  # the thread of the call under way (its callbacks may not make another)
-        self._init_stream_state()
+        self._empty_stream_state()
+        self._new_start_search(init if isinstance(init, str) else None)
         # the IMU-gap threshold follows the IMU's rate (the loaders' rule) unless the config object says otherwise
         self._gap_from_rate = not _is_config_object(graph_config)
         if self._gap_from_rate and period is not None:
@@ -301,13 +301,10 @@ class OnlineVio:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None, _callback_error=None, _refusal=None)
 
-    def _init_stream_state(self) -> None:
+    def _empty_stream_state(self) -> None:
         """What the stream builds up as it goes, empty (once, from __init__: a stream is not started again)."""
         self._first_imu_t: list[float] = []  # the first samples' times, for the rate when imu_period_s is not given
         self.estimator = None
-        self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
-        self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
-        self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._diverged = ""  # why the graph diverged: the stream has ended
         self.restarts = 0  # graphs let go after a divergence (restart_on_divergence): the world of the estimates
         self.worlds_let_go: list[WorldLetGo] = []  # those graphs' worlds, in order
@@ -315,13 +312,8 @@ class OnlineVio:
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
-        self._init_frames: list[tuple[_Frame, object]] = []   # (frame, measurement) seen before the start
+        self._start_frames: list[tuple[_Frame, object]] = []   # (frame, measurement) seen before the start
         self._last_frame_t = -np.inf
-        self.init_used: str | None = None
-        self.init_message = ""
-        self._init_failure = ""  # why the last moving alignment was refused
-        self._longest_broken_run_s = 0.0  # the longest run of frames that an IMU gap cut
-        self._still_refused = False  # a still start was refused (and the caller may push on)
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
         self.counts = {"imu_samples": 0, "imu_dropped_not_finite": 0, "imu_dropped_out_of_range": 0,
@@ -335,6 +327,19 @@ class OnlineVio:
         self._callback_error: Exception | None = None  # raised again at the end of the call that made it
         self._refusal: StartRefused | None = None  # a start refused during a call: raised at its end, if none came
         self._latest: VioEstimate | None = None
+
+    def _new_start_search(self, mode: str | None) -> None:
+        """The search for a start as at the stream's beginning (from __init__, and after a restart): no start made
+        or named, no refusal or retry pending. mode: 'static', 'moving' or 'auto' (None: a known start)."""
+        self._start_mode = mode  # 'auto' turns into 'moving' once the data is found moving
+        self.init_used: str | None = None
+        self.init_message = ""
+        self._provisional = None  # the provisional graph while a moving start waits (provisional=True)
+        self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
+        self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
+        self._start_failure = ""  # why the last moving alignment was refused
+        self._longest_broken_run_s = 0.0  # the longest run of frames that an IMU gap cut
+        self._still_refused = False  # a still start was refused (and the caller may push on)
 
     # ------------------------------------------------------------------ input
     @_serialized_call
@@ -420,7 +425,7 @@ class OnlineVio:
         self._drop_held_frames()
         while self._pending:
             self._unless_refused(self._process, self._pending.popleft())
-        if self.estimator is None and self._init_mode == "moving" and self._init_frames:
+        if self.estimator is None and self._start_mode == "moving" and self._start_frames:
             self._unless_refused(self._start_at_stream_end)
         if self.estimator is not None:
             from graph.estimator import EstimatorDiverged
@@ -433,8 +438,8 @@ class OnlineVio:
                 log.warning("%s; the smoothed estimates of its last window are not handed over", self.diverged_at_end)
         self._provisional = None  # a stream that never started: its provisional graph is let go
         if self.estimator is None:  # frames still waiting for a start the stream ended before
-            self.counts["frames_before_start"] += len(self._init_frames)
-            self._init_frames = []
+            self.counts["frames_before_start"] += len(self._start_frames)
+            self._start_frames = []
         self._finalized = True  # only now: a finalize() cut short (an exception) can be called again
         return list(self._smoothed) if self._smoothed is not None else None
 
@@ -453,11 +458,8 @@ class OnlineVio:
                                              self.estimator.stats))
         self.restarts += 1
         log.warning("%s; starting again, in world %d", why, self.restarts)
-        self.estimator, self._provisional, self._known, self._latest = None, None, None, None
-        self._init_mode = self.init_requested if self.init_requested != "known" else "auto"
-        self._still_refused, self._init_failure, self._longest_broken_run_s = False, "", 0.0
-        self._moving_retry_t_s = self._provisional_retry_t_s = -np.inf
-        self.init_used, self.init_message = None, ""
+        self.estimator, self._known, self._latest = None, None, None
+        self._new_start_search(self.init_requested if self.init_requested != "known" else "auto")
 
     def _end_stream(self, err, where: str = "") -> GraphDiverged:
         """The error to raise for the graph's EstimatorDiverged err; every later push raises it again. The frames
@@ -632,7 +634,7 @@ class OnlineVio:
         if self.mode == "network":
             return self._network_step(frame.t_s, measurement)
         if self.estimator is None:
-            return self._init_step(frame, measurement)
+            return self._start_step(frame, measurement)
         return self._graph_step(frame, measurement)
 
     def _graph_step(self, frame: _Frame, measurement) -> VioEstimate | None:
@@ -706,7 +708,7 @@ class OnlineVio:
         return self._emit(est)
 
     # ------------------------------------------------------------------ start
-    def _init_step(self, frame: _Frame, measurement) -> VioEstimate | None:
+    def _start_step(self, frame: _Frame, measurement) -> VioEstimate | None:
         if self._known is not None:
             return self._known_step(frame, measurement)
         if len(self._imu) == 0 or frame.t_s < self._imu.first_t_s:
@@ -716,10 +718,10 @@ class OnlineVio:
             self.counts["frames_before_start"] += 1
             return None
         # measured: the image is not needed; an IMU gap since the run's previous frame breaks the run, flagged or not
-        self._init_frames.append((replace(frame, image=None, imu_gap=self._imu_gap_since_last_init_frame(frame.t_s)),
+        self._start_frames.append((replace(frame, image=None, imu_gap=self._imu_gap_since_last_start_frame(frame.t_s)),
                                   measurement))
-        est = self._try_static() if self._init_mode in ("static", "auto") else self._try_moving()
-        if est is None and self._want_provisional and self._init_mode == "moving":
+        est = self._try_static() if self._start_mode in ("static", "auto") else self._try_moving()
+        if est is None and self._want_provisional and self._start_mode == "moving":
             return self._provisional_step(frame, measurement)
         return est
 
@@ -743,14 +745,14 @@ class OnlineVio:
         from graph.initialization import static_start, stillness
         cfg = self.config.init
         if self._still_refused:  # the next frames are judged over their own window, not the stretch refused
-            self._drop_old_init_frames(cfg.static_window_s)
-        frames = [f for f, _ in self._init_frames]
+            self._drop_old_start_frames(cfg.static_window_s)
+        frames = [f for f, _ in self._start_frames]
         t0, tk = frames[0].t_s, frames[-1].t_s
         if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9:
-            self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
             return None  # not enough IMU yet
         if not self._imu_reaches(tk):  # the IMU lags (a frame processed before its IMU): unknown, not "moving"
-            self._drop_old_init_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
             return None
         t, acc, gyr = self._imu.arrays()
         sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
@@ -766,7 +768,7 @@ class OnlineVio:
             if self.init_requested == "auto":
                 log.info("initialisation: auto chose a still start (%s)", why)
             return self._start_from(start, 0)
-        if self._init_mode == "static":
+        if self._start_mode == "static":
             self._still_refused = True
             raise StartRefused(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
         if self.mode != "fused":
@@ -775,7 +777,7 @@ class OnlineVio:
                                  "relative poses only a still start is possible (or a known one, --init gt)")
         log.info("initialisation: auto found the start moving (%s); aligning the first relative poses with the IMU",
                  why)
-        self._init_mode = "moving"
+        self._start_mode = "moving"
         return self._try_moving()
 
     def _imu_reaches(self, t_s: float) -> bool:
@@ -786,7 +788,7 @@ class OnlineVio:
 
     def _median_speed(self) -> float | None:
         speeds = []
-        for (a, _), (b, m) in zip(self._init_frames[:-1], self._init_frames[1:]):
+        for (a, _), (b, m) in zip(self._start_frames[:-1], self._start_frames[1:]):
             T_rel = self._measurement_matrix(m)
             if T_rel is not None:
                 speeds.append(np.linalg.norm(T_rel[0][:3, 3]) / (b.t_s - a.t_s))
@@ -811,9 +813,9 @@ class OnlineVio:
         rather than nothing, and say why where it cannot."""
         cfg = self.config.init
         self._keep_measured_run()  # the run _try_moving would align
-        span = self._init_span_s()
+        span = self._start_span_s()
         last_tried_t = self._moving_retry_t_s - cfg.moving_min_window_s
-        if span >= cfg.moving_window_s - 1e-9 and self._init_frames[-1][0].t_s > last_tried_t + 1e-9:
+        if span >= cfg.moving_window_s - 1e-9 and self._start_frames[-1][0].t_s > last_tried_t + 1e-9:
             self._try_moving(min_span_s=cfg.moving_window_s)  # frames came since the last refused try: once more
         if self.estimator is not None:
             return
@@ -823,7 +825,7 @@ class OnlineVio:
             self.init_message = (f"the stream ended with {self._measured_pairs()} relative pose(s) {since}; the "
                                  "moving start needs 2 or more")
         elif span >= cfg.moving_window_s - 1e-9:
-            self.init_message = self._init_failure or "the moving start's alignment was never consistent"
+            self.init_message = self._start_failure or "the moving start's alignment was never consistent"
         elif span < cfg.moving_min_window_s - 1e-9:
             self.init_message = (f"the stream ended with {span:.2f} s of frames {since}, under the moving start's "
                                  f"minimum of {cfg.moving_min_window_s:g} s")
@@ -834,7 +836,7 @@ class OnlineVio:
             if self.estimator is not None:
                 self.init_message += f" (at the stream's end, short of the {cfg.moving_window_s:g}-s window)"
             else:
-                self.init_message = self._init_failure
+                self.init_message = self._start_failure
         if self.estimator is None:
             if self._longest_broken_run_s > span:  # a moving start needs one unbroken run
                 self.init_message += f"; the longest run between breaks was {self._longest_broken_run_s:.2f} s"
@@ -848,8 +850,8 @@ class OnlineVio:
         `init.moving_max_window_s` by dropping its oldest frames."""
         cfg = self.config.init
         self._keep_measured_run()
-        frames = [f for f, _ in self._init_frames]
-        span = self._init_span_s()
+        frames = [f for f, _ in self._start_frames]
+        span = self._start_span_s()
         last_try = min_span_s is not None
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
         if span < min_span_s - 1e-9 or self._measured_pairs() < 2:
@@ -858,14 +860,14 @@ class OnlineVio:
             return None
         alignment = self._align_run()
         if alignment.start is None:
-            self._init_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
+            self._start_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
             self._moving_retry_t_s = frames[-1].t_s + cfg.moving_min_window_s
             keep_s = cfg.moving_max_window_s - cfg.moving_min_window_s  # the longest run, by the next try
             drop = min(sum(frames[-1].t_s - f.t_s > keep_s + 1e-9 for f in frames), len(frames) - 3)
-            log.info("moving start: %s; trying again in %g s%s", self._init_failure, cfg.moving_min_window_s,
+            log.info("moving start: %s; trying again in %g s%s", self._start_failure, cfg.moving_min_window_s,
                      f", without the oldest {drop} frames" if drop > 0 else "")
             if drop > 0:
-                self._init_frames = self._init_frames[drop:]
+                self._start_frames = self._start_frames[drop:]
                 self.counts["frames_before_start"] += drop
             return None
         self.init_used = "moving"
@@ -879,8 +881,8 @@ class OnlineVio:
         without a relative pose is bridged by the IMU)."""
         from graph.initialization import align_moving
         missing = (np.full((4, 4), np.nan), np.full((3, 3), np.nan))
-        mats = [self._measurement_matrix(m) or missing for _, m in self._init_frames[1:]]
-        return align_moving(np.array([f.t_s for f, _ in self._init_frames]), np.stack([m[0] for m in mats]),
+        mats = [self._measurement_matrix(m) or missing for _, m in self._start_frames[1:]]
+        return align_moving(np.array([f.t_s for f, _ in self._start_frames]), np.stack([m[0] for m in mats]),
                             np.stack([m[1] for m in mats]), self._imu, self.T_body_cam, self.config,
                             self.gravity_m_s2)
 
@@ -891,7 +893,7 @@ class OnlineVio:
             est = self._graph_update(self._provisional, frame, measurement)
             return None if est is None else self._deliver(est, provisional=True)
         cfg = self.config.init
-        span = self._init_span_s()
+        span = self._start_span_s()
         if span < cfg.moving_min_window_s - 1e-9 or span >= cfg.moving_window_s - 1e-9 or self._measured_pairs() < 2 \
                 or frame.t_s < self._provisional_retry_t_s - 1e-9:
             return None  # too short yet, as long as the start's own alignment (which was refused), or refused lately
@@ -899,7 +901,7 @@ class OnlineVio:
         if alignment.start is None:  # tried again once the run has grown by the minimum again, not at every frame
             self._provisional_retry_t_s = frame.t_s + cfg.moving_min_window_s
             return None
-        (f0, _), *replay = self._init_frames
+        (f0, _), *replay = self._start_frames
         log.info("provisional estimates from t=%.3f s until the start: %s", f0.t_s, alignment.start.how)
         start = alignment.start
         self._provisional, first = self._new_graph(f0.t_s, start.T_world_body, start.v_world_m_s,
@@ -917,17 +919,17 @@ class OnlineVio:
 
     def _measured_pairs(self) -> int:
         """How many pairs of the start buffer's run have a relative pose (the alignment needs 2)."""
-        return sum(m is not None for _, m in self._init_frames[1:])
+        return sum(m is not None for _, m in self._start_frames[1:])
 
-    def _init_span_s(self) -> float:
+    def _start_span_s(self) -> float:
         """How long the start buffer's frames span, s."""
-        return self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s if self._init_frames else 0.0
+        return self._start_frames[-1][0].t_s - self._start_frames[0][0].t_s if self._start_frames else 0.0
 
-    def _imu_gap_since_last_init_frame(self, t_s: float) -> bool:
+    def _imu_gap_since_last_start_frame(self, t_s: float) -> bool:
         from graph.imu import max_gap
-        if not self._init_frames or len(self._imu) == 0:
+        if not self._start_frames or len(self._imu) == 0:
             return False
-        return max_gap(self._imu.arrays()[0], self._init_frames[-1][0].t_s, t_s, self.config.imu_gap_s) > 0.0
+        return max_gap(self._imu.arrays()[0], self._start_frames[-1][0].t_s, t_s, self.config.imu_gap_s) > 0.0
 
     def _run_start(self) -> int:
         """The first frame of the start buffer's last run: after the last IMU gap (flagged by the caller, or in the
@@ -936,14 +938,14 @@ class OnlineVio:
         of a long run would give a confident tilt from nothing)."""
         max_bridge_s = MAX_BRIDGED_SHARE * self.config.init.moving_window_s
         start, missing_since = 0, None
-        for i in range(1, len(self._init_frames)):
-            frame, m = self._init_frames[i]
+        for i in range(1, len(self._start_frames)):
+            frame, m = self._start_frames[i]
             if not frame.imu_valid or frame.imu_gap:
                 start, missing_since = i, None
             elif m is not None:
                 missing_since = None
             else:
-                missing_since = self._init_frames[i - 1][0].t_s if missing_since is None else missing_since
+                missing_since = self._start_frames[i - 1][0].t_s if missing_since is None else missing_since
                 if frame.t_s - missing_since > max_bridge_s + 1e-9:
                     start = i
         return start
@@ -953,25 +955,25 @@ class OnlineVio:
         frames before it can never be part of one."""
         first = self._run_start()
         if first > 0:
-            run_s = self._init_frames[first - 1][0].t_s - self._init_frames[0][0].t_s
+            run_s = self._start_frames[first - 1][0].t_s - self._start_frames[0][0].t_s
             self._longest_broken_run_s = max(self._longest_broken_run_s, run_s)
             self.counts["frames_before_start"] += first
-            self._init_frames = self._init_frames[first:]
+            self._start_frames = self._start_frames[first:]
             self._provisional, self._provisional_retry_t_s = None, -np.inf  # it starts again with the new run
-        self._drop_old_init_frames(self.config.init.moving_max_window_s)
+        self._drop_old_start_frames(self.config.init.moving_max_window_s)
 
-    def _drop_old_init_frames(self, keep_s: float) -> None:
-        if not self._init_frames:
+    def _drop_old_start_frames(self, keep_s: float) -> None:
+        if not self._start_frames:
             return
-        tk = self._init_frames[-1][0].t_s
-        while len(self._init_frames) > 1 and tk - self._init_frames[0][0].t_s > keep_s:
-            self._init_frames.pop(0)
+        tk = self._start_frames[-1][0].t_s
+        while len(self._start_frames) > 1 and tk - self._start_frames[0][0].t_s > keep_s:
+            self._start_frames.pop(0)
             self.counts["frames_before_start"] += 1
 
     def _start_from(self, start, first: int) -> VioEstimate:
         self.counts["frames_before_start"] += first
-        frames = self._init_frames[first:]
-        self._init_frames = []
+        frames = self._start_frames[first:]
+        self._start_frames = []
         f0 = frames[0][0]
         try:
             return self._start_graph(f0.t_s, start.T_world_body, start.v_world_m_s, start.bias_acc_gyro,
@@ -989,7 +991,7 @@ class OnlineVio:
         for i, (frame, measurement) in enumerate(replay):  # after a restart on the way, the rest waits for a start
             try:
                 est = self._graph_step(frame, measurement) if self.estimator is not None else \
-                    self._unless_refused(self._init_step, frame, measurement)
+                    self._unless_refused(self._start_step, frame, measurement)
             except GraphDiverged:  # the stream has ended: the rest of the replay is left with it
                 self.counts["frames_left_at_divergence"] += len(replay) - i - 1
                 raise
@@ -1026,8 +1028,8 @@ class OnlineVio:
             self._imu.discard_before(newest)
             return
         cfg = self.config.init
-        if self._init_frames:
-            first = self._init_frames[0][0].t_s
+        if self._start_frames:
+            first = self._start_frames[0][0].t_s
         elif self._pending:
             first = self._pending[0].t_s
         else:

@@ -436,7 +436,7 @@ def test_a_blind_camera_is_not_bridged_and_not_held():
     s = drive()
     held = []
     vio = OnlineVio(None, T_cam_imu=np.linalg.inv(T_BODY_CAM), graph_config=EstimatorConfig(), init="moving",
-                    mode="fused", history=True, on_estimate=lambda e: held.append(len(vio._init_frames)))
+                    mode="fused", history=True, on_estimate=lambda e: held.append(len(vio._start_frames)))
     blind = set(range(61))
     fed, var = 0, np.array([1e-4] * 3 + [1e-6] * 3)
     for k, t in enumerate(s.t_frames):
@@ -444,7 +444,7 @@ def test_a_blind_camera_is_not_bridged_and_not_held():
         vio.push_imu(s.t_imu[fed:upto], s.acc[fed:upto], s.gyr[fed:upto])
         fed = upto
         if k < 61:
-            assert len(vio._init_frames) <= 4  # the blind frames are let go
+            assert len(vio._start_frames) <= 4  # the blind frames are let go
         vio.push_frame(t, None if k in blind else (matrix_to_pose6(s.rel(s.t_frames[k - 1], t)), var))
     vio.finalize()
     assert vio.init_used == "moving" and vio.history[0].t_s == pytest.approx(s.t_frames[60])
@@ -706,7 +706,7 @@ def test_a_refused_provisional_alignment_is_tried_again_once_the_run_has_grown_b
     align = OnlineVio._align_run
 
     def refusing_short_runs(self):
-        span = self._init_frames[-1][0].t_s - self._init_frames[0][0].t_s
+        span = self._start_frames[-1][0].t_s - self._start_frames[0][0].t_s
         spans.append(round(span, 6))
         return Alignment(None, 0.0, None, 0.0, "refused by the test") if span < 2.9 else align(self)
 
@@ -731,7 +731,7 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
     tries = []
 
     def refusing(self):
-        tries.append((round(self._init_frames[-1][0].t_s - 0.0013, 6), round(self._init_span_s(), 6)))
+        tries.append((round(self._start_frames[-1][0].t_s - 0.0013, 6), round(self._start_span_s(), 6)))
         return Alignment(None, 12.0, None, 0.0, "gravity magnitude 12.00 m/s^2 (by the test)")
 
     monkeypatch.setattr(OnlineVio, "_align_run", refusing)
@@ -1016,7 +1016,7 @@ def test_the_streams_end_tries_a_refused_alignment_once_more_with_the_frames_sin
     align = OnlineVio._align_run
 
     def refusing_early(self):
-        if self._init_frames[-1][0].t_s < 7.5:
+        if self._start_frames[-1][0].t_s < 7.5:
             from graph.initialization import Alignment
             return Alignment(None, 12.0, None, 0.0, "refused by the test")
         return align(self)
