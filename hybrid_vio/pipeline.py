@@ -260,14 +260,14 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     GraphDiverged: the result then covers frames 0..k-1 before the first frame k without an estimate (the frame
     that diverged; a start's replay diverges inside a later frame's push; every frame if the stream ended first),
     if at least MIN_ESTIMATES_KEPT of them are estimates (else the divergence is raised); the frames of the
-    diverged graph's window take their online estimate as the smoothed one, and stats["diverged"] says where and
-    why (`diverged_stats`).
+    diverged graph's window take their online estimate as the smoothed one, stats["diverged"] says where and why
+    (`diverged_stats`), and the source's counts in stats are those of the frames kept.
     restart_on_divergence (fused mode, RESTART_NEEDS_FUSED): a graph that diverges is let go and the stream starts
     again in a new world (`OnlineVio(restart_on_divergence=True)`); the result is then split by world
     (`_results_by_world`).
     """
     from hybrid_vio.online import STREAM_ENDED, OnlineVio
-    init = _checked_request(seq, mode, model, source, init)
+    init = checked_request(seq, mode, model, source, init)
     if restart_on_divergence and mode != "fused":
         raise HybridVioError(RESTART_NEEDS_FUSED)
     if mode != "network":
@@ -317,7 +317,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[1]  # a run cut short: its frames'
+    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[0][1]  # a run cut short: its frames'
     result, from_online = _span_result(seq, mode, (0, done), arrays, (wall, counts), init,
                                        (vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
@@ -361,19 +361,21 @@ class _RunArrays:
                    np.full((n, 4, 4), np.nan) if graph else None, np.full((n - 1, 6), np.nan),
                    np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan), np.full(n, -1))
 
-    def span_timing(self, span: tuple[int, int], run: tuple[float, float]) -> tuple[float, tuple[int, int]]:
-        """The wall time (s) and the source's counts of frames span = (first, stop) of a run that lasted run =
-        (start, end) on the clock. The time runs from the end of the step before frame first (the run's start for
-        frame 0) to the end of the step that delivered the span's last estimate (a start's replay comes in a
-        later frame's step; the run's end where the span reaches the last frame: finalize's smoothing is its);
-        the counts are those of the span's own frames."""
+    def span_timing(self, span: tuple[int, int], run: tuple[float, float], since: float = -np.inf
+                    ) -> tuple[tuple[float, tuple[int, int]], float]:
+        """((wall s, the source's counts), the clock at its end) of frames span = (first, stop) of a run that
+        lasted run = (start, end) on the clock. The time runs from the end of the step before frame first (the
+        run's start for frame 0), or from `since` where that is later (the end of the world before, whose
+        start's replay may come in a step of this world's frames), to the end of the step that delivered the
+        span's last estimate (a start's replay comes in a later frame's step; the run's end where the span
+        reaches the last frame: finalize's smoothing is its). The counts are those of the span's own frames."""
         a, b = span
         n = len(self.pushed)
         last = max(b - 1, int(self.delivered[a:b].max()))
         before = self.pushed[a - 1] if a > 0 else np.array([run[0], 0, 0])
         end = run[1] if b == n or last >= n else self.pushed[last, 0]
         counts = self.pushed[b - 1, 1:] - before[1:]
-        return float(end - before[0]), (int(counts[0]), int(counts[1]))
+        return (float(end - max(before[0], since)), (int(counts[0]), int(counts[1]))), float(end)
 
 
 def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], worlds: np.ndarray,
@@ -392,6 +394,7 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, flo
     if vio.diverged_at_end:
         ends[vio.restarts] = (vio.diverged_at_end, None)
     entries, results = [], []  # results: (RunResult, frames smoothed from online)
+    since = -np.inf  # the end of the last kept world's time
     for world in range(vio.restarts + 1):
         span = _world_span(worlds, world)
         if world in let_go:
@@ -401,7 +404,8 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, flo
         entries.append(_world_entry(world, span, start, ends.get(world)))
         if span is not None:
             graph_stats = let_go[world].graph_stats if world in let_go else vio.estimator.stats
-            results.append(_world_result(seq, mode, world, span, arrays, arrays.span_timing(span, run),
+            timing, since = arrays.span_timing(span, run, since)
+            results.append(_world_result(seq, mode, world, span, arrays, timing,
                                          init if world == 0 else _restart_request(init), start, graph_stats))
     if not results:  # as a run without restarts that diverged too soon: the first divergence
         why, frame = ends[0]
@@ -463,7 +467,8 @@ def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunAr
     """The RunResult of frames span = (first, stop) of `arrays` (at least one estimated), frames before the first
     estimate filled from it (`_fill_before_start`), with fill_unsmoothed those without a smoothed estimate from
     their online one; and how many were so filled. timing: (wall s, the source's counts (`_source_counts`)) of
-    the span, or of the whole run. The gate log keeps the rows of those frames, counted from
+    the span (`_RunArrays.span_timing`; a run without restarts has the whole run's wall time, and the counts of
+    the frames it keeps). The gate log keeps the rows of those frames, counted from
     first (the graph's last row can be the update that diverged)."""
     a, b = span
     t = seq.cam_t_s[a:b]
@@ -565,7 +570,7 @@ def diverged_stats(err: GraphDiverged, done: int, n: int, smoothed_from_online: 
             "smoothed_from_online": smoothed_from_online, "why": err.what}
 
 
-def _checked_request(seq: Sequence, mode: str, model, source, init):
+def checked_request(seq: Sequence, mode: str, model, source, init):
     """The start `run_sequence` is to use (its default where init is None), after checking that the sequence has
     what the mode and the start need."""
     if mode not in MODES:

@@ -9,8 +9,8 @@ from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
 from hybrid_vio.fusion_noise import for_network
 from hybrid_vio.io_utils import ascii_digits, check_output_dir, write_json
-from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, default_graph_config, diverged_stats,
-                                 load_graph_config, run_sequence)
+from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, checked_request, default_graph_config,
+                                 diverged_stats, load_graph_config, run_sequence)
 
 PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
                "10": {"t_rel_pct": 7.46, "r_rel_deg_per_100m": 2.26}}  # EMA-VIO, Table I of the paper
@@ -269,6 +269,8 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
     for name, seq in zip(seq_names, sequences):
         if seq.gt is None:
             raise HybridVioError(f"sequence {name} has no ground truth to compare against", path=data)
+        for mode in MODES:  # what each mode needs (images, IMU), before any run or file
+            checked_request(seq, mode, model if mode != "imu" else None, None, None)
         configs.append(_graph_config(seq, data, graph_config))
     per_seq, runs = {}, {}
     if out is not None:  # an earlier report would stand beside this run's files if the run stops half-way

@@ -400,7 +400,7 @@ def test_each_world_of_a_run_with_restarts_has_its_own_timing_and_counts(seq, gr
     assert plain.stats["frames_without_content"] == len(seq) - 1  # a run without worlds: the whole run's
     part = run_sequence(seq, "fused", graph_config=_bias_limited(graph_cfg),
                         source=_CountingOracle(seq, 0.03, 0.002, seed=1), partial_on_divergence=True)
-    assert part.stats["frames_without_content"] == len(part.trajectory) - 1  # its frames', not the one that diverged
+    assert "diverged" in part.stats and part.stats["frames_without_content"] == len(part.trajectory) - 1  # its own
 
 
 def test_a_world_that_ends_in_a_replay_is_timed_to_the_step_that_made_its_estimates(seq, graph_cfg, monkeypatch):
@@ -408,7 +408,8 @@ def test_a_world_that_ends_in_a_replay_is_timed_to_the_step_that_made_its_estima
     estimates all come in a later frame's step than its frames'. On a clock that counts the steps (frame k's IMU
     and push), each world's wall_s runs from the end of the step before its first frame to the end of the step that
     delivered its last estimate (recorded here as each estimate is handed over), or to the run's end for the world
-    that reaches the last frame."""
+    that reaches the last frame; a world starts no earlier than the world before ended (world 2's first frames
+    came while world 1's replay waited), so that no step counts twice."""
     import types
 
     from test_online_init import _failing_graph
@@ -435,14 +436,16 @@ def test_a_world_that_ends_in_a_replay_is_timed_to_the_step_that_made_its_estima
     monkeypatch.setattr(pipeline, "time", types.SimpleNamespace(perf_counter=lambda: float(clock[0])))
     first = run_sequence(seq, "fused", graph_config=graph_cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
                          restart_on_divergence=True)
-    runs, n = [first, *first.next_worlds], len(seq)
+    runs, n, since = [first, *first.next_worlds], len(seq), 0
     assert [r.world for r in runs] == [0, 1, 2] and len(runs[1].trajectory) == 3
     for run in runs:
         a, b = run.first_frame, run.first_frame + len(run.trajectory)
         last_step = max(step for (world, k), step in delivered.items() if world == run.world and a <= k < b)
         end = n if b == n or last_step >= n else last_step + 1
-        assert run.stats["wall_s"] == end - a, run.world
+        assert run.stats["wall_s"] == end - max(a, since), run.world
+        since = end
     assert max(step for (world, _), step in delivered.items() if world == 1) > runs[1].first_frame + 2  # a replay
+    assert sum(run.stats["wall_s"] for run in runs) <= n  # no step counted twice
 
 
 def _run_with_the_oracle(monkeypatch, graph_config) -> None:
@@ -718,6 +721,26 @@ def test_a_compare_stopped_half_way_leaves_no_earlier_report_beside_its_files(sy
         reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)
     assert (out / "01" / "network" / "summary.json").stat().st_mtime_ns > before  # this run's, written
     assert not (out / "compare.json").exists()
+
+
+def test_a_compare_refused_for_its_input_leaves_the_folder_as_it_was(synthetic, tiny_checkpoint, tmp_path):
+    """Data that a mode cannot run on (no images for the network, no IMU for the graph modes) is refused before any
+    run or file: an earlier compare's report and files stay as they were."""
+    import shutil
+
+    from hybrid_vio import reporting
+    from hybrid_vio.errors import HybridVioError
+    out = tmp_path / "c"
+    reporting.compare(synthetic, ["01"], str(tiny_checkpoint), out=out, progress=False)
+    files = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    for missing, refusal in (("image_0", "has no images"), ("imu", "needs IMU data")):
+        data = tmp_path / f"without_{missing}"
+        shutil.copytree(synthetic, data)
+        shutil.rmtree(data / "sequences" / "01" / missing) if missing == "image_0" else \
+            [p.unlink() for p in (data / "imu").glob("01.*")]
+        with pytest.raises(HybridVioError, match=refusal):
+            reporting.compare(data, ["01"], str(tiny_checkpoint), out=out, progress=False)
+        assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == files
 
 
 def test_run_into_a_folder_used_before_leaves_none_of_the_earlier_runs_files(synthetic, tiny_checkpoint, tmp_path,
