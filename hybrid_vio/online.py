@@ -81,9 +81,9 @@ import numpy as np
 from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
 from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 from hybrid_vio.front_end import NetworkFrontEnd, check_image_kind
-from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s, usable_imu_samples
+from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s
 from hybrid_vio.stream_input import (checked_measurement, earth_gravity, finite_vector, frame_time, imu_arrays,
-                                     number, whole_number)
+                                     imu_samples_kept, number, whole_number)
 
 log = logging.getLogger(__name__)
 
@@ -348,13 +348,7 @@ class OnlineVio:
         (3,) or (M, 3). Returns the estimates of frames that were waiting for these samples (usually none)."""
         self._check_open("push_imu")
         t, acc, gyr = imu_arrays(t_s, accel_m_s2, gyro_rad_s)
-        finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
-        usable = finite & usable_imu_samples(acc, gyr)
-        t_f = np.where(usable, t, -np.inf)
-        before = np.maximum.accumulate(np.concatenate([[self._imu.last_t_s], t_f]))[:-1]
-        ordered = usable & (t > before)
-        n_nan, n_range = int((~finite).sum()), int((finite & ~usable).sum())
-        n_order = int((usable & ~ordered).sum())
+        ordered, n_nan, n_range, n_order = imu_samples_kept(t, acc, gyr, self._imu.last_t_s)
         if n_nan or n_range or n_order:
             self.counts["imu_dropped_not_finite"] += n_nan
             self.counts["imu_dropped_out_of_range"] += n_range

@@ -17,6 +17,7 @@ import logging
 import time
 import weakref
 from dataclasses import dataclass, field
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -270,12 +271,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
     init = checked_request(seq, mode, model, source, init)
     if restart_on_divergence and mode != "fused":
         raise HybridVioError(RESTART_NEEDS_FUSED)
-    if mode != "network":
-        graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
-    if source is None and model is not None and mode != "imu":
-        # one IMU-gap rule for the network in every mode, so that cached network outputs replay as run does
-        gap_s = (graph_config or with_imu_gap_rule(load_graph_config(default_graph_config(seq)), seq)).imu_gap_s
-        source = NetworkSource(model, seq, imu_gap_s=gap_s)
+    graph_config, source = _graph_config_and_source(seq, mode, model, source, graph_config)
     if fusion_noise is None:
         from hybrid_vio.fusion_noise import for_network
         fusion_noise = for_network(model)
@@ -317,12 +313,25 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[0][1]  # a run cut short: its frames'
-    result, from_online = _span_result(seq, mode, (0, done), arrays, (wall, counts), init,
-                                       (vio.init_used, vio.init_message), graph_stats, diverged is not None)
+    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[0][1:]  # a run cut short: its frames'
+    result, from_online = _span_result(seq, mode, (0, done), arrays, _Timing(wall, *counts), init,
+                                       _Start(vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
         result.stats["diverged"] = diverged_stats(diverged, done, n, from_online)
     return result
+
+
+def _graph_config_and_source(seq: Sequence, mode: str, model, source, graph_config):
+    """(graph_config, in a graph mode the given one or the sequence's default, with the sequence's IMU-gap rule;
+    the measurement source: the one given, else the model's `NetworkSource` in the network and fused modes, else
+    None). The network's pairs follow the graph's IMU-gap rule, in network mode (no graph) the default config's,
+    so that cached network outputs replay as `run` made them."""
+    if mode != "network":
+        graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
+    if source is None and model is not None and mode != "imu":
+        gaps = graph_config or with_imu_gap_rule(load_graph_config(default_graph_config(seq)), seq)
+        source = NetworkSource(model, seq, imu_gap_s=gaps.imu_gap_s)
+    return graph_config, source
 
 
 def _close(bar, source, wall_start: float) -> float:
@@ -333,6 +342,20 @@ def _close(bar, source, wall_start: float) -> float:
     if hasattr(source, "report"):
         source.report()
     return wall
+
+
+class _Start(NamedTuple):
+    """How a run or a world started: `OnlineVio.init_used` (None: no start) and how (its init_message; without a
+    start, why there was none)."""
+    used: str | None
+    how: str
+
+
+class _Timing(NamedTuple):
+    """A run's or a world's wall time and its measurement source's counts (`_source_counts`)."""
+    wall_s: float
+    frames_without_content: int
+    pairs_across_missed_frames: int
 
 
 @dataclass
@@ -362,8 +385,8 @@ class _RunArrays:
                    np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan), np.full(n, -1))
 
     def span_timing(self, span: tuple[int, int], run: tuple[float, float], since: float = -np.inf
-                    ) -> tuple[tuple[float, tuple[int, int]], float]:
-        """((wall s, the source's counts), the clock at its end) of frames span = (first, stop) of a run that
+                    ) -> tuple[_Timing, float]:
+        """(the _Timing, the clock at its end) of frames span = (first, stop) of a run that
         lasted run = (start, end) on the clock. The time runs from the end of the step before frame first (the
         run's start for frame 0), or from `since` where that is later (the end of the world before, whose
         start's replay may come in a step of this world's frames), to the end of the step that delivered the
@@ -375,7 +398,7 @@ class _RunArrays:
         before = self.pushed[a - 1] if a > 0 else np.array([run[0], 0, 0])
         end = run[1] if b == n or last >= n else self.pushed[last, 0]
         counts = self.pushed[b - 1, 1:] - before[1:]
-        return (float(end - max(before[0], since)), (int(counts[0]), int(counts[1]))), float(end)
+        return _Timing(float(end - max(before[0], since)), int(counts[0]), int(counts[1])), float(end)
 
 
 def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], worlds: np.ndarray,
@@ -398,9 +421,9 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, flo
     for world in range(vio.restarts + 1):
         span = _world_span(worlds, world)
         if world in let_go:
-            start = (let_go[world].init_used, let_go[world].init_message)
+            start = _Start(let_go[world].init_used, let_go[world].init_message)
         else:  # a start the graph refused may have set init_used before it failed
-            start = (None, refused) if refused else (vio.init_used, vio.init_message)
+            start = _Start(None, refused) if refused else _Start(vio.init_used, vio.init_message)
         entries.append(_world_entry(world, span, start, ends.get(world)))
         if span is not None:
             graph_stats = let_go[world].graph_stats if world in let_go else vio.estimator.stats
@@ -433,12 +456,11 @@ def _world_span(worlds: np.ndarray, world: int) -> tuple[int, int] | None:
     return (0 if world == 0 else int(mine[0]), stop) if stop - mine[0] >= MIN_ESTIMATES_KEPT else None
 
 
-def _world_entry(world: int, span, start: tuple, end: tuple | None) -> dict:
-    """stats["worlds"][world]: its start (`OnlineVio.init_used` and how; None: none before the stream ended, how
-    then says why where the data refused one), the frames [first, last] of its result (None: fewer than
+def _world_entry(world: int, span, start: _Start, end: tuple | None) -> dict:
+    """stats["worlds"][world]: its start (`_Start`), the frames [first, last] of its result (None: fewer than
     MIN_ESTIMATES_KEPT estimates kept), and end = (why, frame) of its divergence: the frame whose update diverged
     (None at the stream's end), None for a world the stream ended in."""
-    return {"world": world, "start": start[0], "how": start[1] or None,
+    return {"world": world, "start": start.used, "how": start.how or None,
             "frames": None if span is None else [span[0], span[1] - 1],
             "diverged_at_frame": None if end is None else end[1], "ended": None if end is None else end[0]}
 
@@ -452,8 +474,8 @@ def _restart_request(init) -> str:
     return init if isinstance(init, str) and init != "gt" else "auto"
 
 
-def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, timing: tuple,
-                  init, start: tuple, graph_stats) -> tuple[RunResult, int]:
+def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], arrays: _RunArrays, timing: _Timing,
+                  init, start: _Start, graph_stats) -> tuple[RunResult, int]:
     """The RunResult of frames span = (first, stop) of one world (see `_results_by_world`; timing as
     `_span_result`'s), and how many of its frames were smoothed from online."""
     result, from_online = _span_result(seq, mode, span, arrays, timing, init, start, graph_stats, True)
@@ -462,13 +484,12 @@ def _world_result(seq: Sequence, mode: str, world: int, span: tuple[int, int], a
     return result, from_online
 
 
-def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunArrays, timing: tuple, init,
-                 start: tuple, graph_stats, fill_unsmoothed: bool) -> tuple[RunResult, int]:
+def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunArrays, timing: _Timing, init,
+                 start: _Start, graph_stats, fill_unsmoothed: bool) -> tuple[RunResult, int]:
     """The RunResult of frames span = (first, stop) of `arrays` (at least one estimated), frames before the first
     estimate filled from it (`_fill_before_start`), with fill_unsmoothed those without a smoothed estimate from
-    their online one; and how many were so filled. timing: (wall s, the source's counts (`_source_counts`)) of
-    the span (`_RunArrays.span_timing`; a run without restarts has the whole run's wall time, and the counts of
-    the frames it keeps). The gate log keeps the rows of those frames, counted from
+    their online one; and how many were so filled. timing: the span's (`_RunArrays.span_timing`; a run without
+    restarts has the whole run's wall time, and the counts of the frames it keeps). The gate log keeps the rows of those frames, counted from
     first (the graph's last row can be the update that diverged)."""
     a, b = span
     t = seq.cam_t_s[a:b]
@@ -602,18 +623,16 @@ def _source_counts(source) -> tuple[int, int]:
     return int(getattr(source, "blinded", 0)), int(getattr(source, "skipped_long_pairs", 0))
 
 
-def _run_stats(t: np.ndarray, timing: tuple, net_pose6: np.ndarray, init, start: tuple, graph_stats,
+def _run_stats(t: np.ndarray, timing: _Timing, net_pose6: np.ndarray, init, start: _Start, graph_stats,
                first: int) -> tuple[dict, np.ndarray | None]:
     """A run's stats (summary.json's "stats") and the graph's gate log (rows: frame i, frame j, statistic,
-    accepted; frames of t), None without a graph. timing: (wall s, the source's counts (`_source_counts`)); start:
-    (`OnlineVio.init_used`, `init_message`); graph_stats: the graph's `EstimatorStats` (None: none)."""
-    wall, (without_content, across_missed) = timing
-    stats = {"frames": len(t), **_timing_stats(t, wall),
+    accepted; frames of t), None without a graph. graph_stats: the graph's `EstimatorStats` (None: none)."""
+    stats = {"frames": len(t), **_timing_stats(t, timing.wall_s),
              "measurements": int(np.isfinite(net_pose6).all(axis=1).sum()),
-             "frames_without_content": without_content,
-             "pairs_across_missed_frames": across_missed,
-             "init": {"requested": init if isinstance(init, str) else "known", "used": start[0],
-                      "how": start[1], "frames_before_start": first}}
+             "frames_without_content": timing.frames_without_content,
+             "pairs_across_missed_frames": timing.pairs_across_missed_frames,
+             "init": {"requested": init if isinstance(init, str) else "known", "used": start.used,
+                      "how": start.how, "frames_before_start": first}}
     gate_log = None
     if graph_stats is not None:
         s = graph_stats

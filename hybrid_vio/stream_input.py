@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hybrid_vio.errors import HybridVioError
+from hybrid_vio.sanitize import usable_imu_samples
 
 
 def finite_vector(values, n: int, what: str) -> np.ndarray:
@@ -96,6 +97,19 @@ def imu_arrays(t_s, accel_m_s2, gyro_rad_s) -> tuple[np.ndarray, np.ndarray, np.
         return t, _imu_rows(accel_m_s2, len(t), "accel_m_s2"), _imu_rows(gyro_rad_s, len(t), "gyro_rad_s")
     except (TypeError, ValueError) as err:
         raise HybridVioError(f"IMU samples must be numbers: {err}") from None
+
+
+def imu_samples_kept(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, last_t_s: float
+                     ) -> tuple[np.ndarray, int, int, int]:
+    """Which IMU samples of a push (`imu_arrays`) the stream takes: (kept (M,) bool, how many are dropped as not
+    finite, as beyond the physical range (`sanitize.usable_imu_samples`), and as not after the previous sample).
+    A sample must come after every usable sample before it, in this push or before it (last_t_s); one dropped as
+    not finite or out of range does not raise that bar (its time may be as wrong as its values)."""
+    finite = np.isfinite(t) & np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
+    usable = finite & usable_imu_samples(acc, gyr)
+    latest_before = np.maximum.accumulate(np.concatenate([[last_t_s], np.where(usable, t, -np.inf)]))[:-1]
+    kept = usable & (t > latest_before)
+    return kept, int((~finite).sum()), int((finite & ~usable).sum()), int((usable & ~kept).sum())
 
 
 def checked_measurement(measurement, t_s: float):
