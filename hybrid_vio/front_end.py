@@ -84,6 +84,8 @@ def pair_imu(t_s: np.ndarray, accel: np.ndarray, gyro: np.ndarray, t0: float, t1
 
 FRAME_SPACING_HISTORY = 50
 MIN_FRAME_SPACINGS = 5
+
+
 class NetworkFrontEnd:
     """The network between frames: per frame, its grey image resized for the network (or None: a dropped,
     unreadable or blinded frame); per pair (previous frame, this frame) with both images, IMU samples covering it

@@ -228,16 +228,16 @@ class OnlineVio:
     provisional: estimate frames during a moving start from a provisional graph (see the module docstring);
     fused mode, init 'moving' or 'auto' only.
     restart_on_divergence: a graph that diverges is let go and the stream starts again, in a new world, as
-    VINS-Mono's failure detection does: the next frames wait for a new start as at the stream's beginning (a still
-    or moving start as `init` asks, 'auto' after a known start, whose pose is of the past; a start that the data or
-    the graph refuses raises StartRefused at the end of that call, unless a later frame of the call made the start,
-    and is tried again with the next frames, and in IMU mode only a still start is possible, which an IMU at constant speed passes: `run` restarts in fused mode only); its
-    estimates carry the next `world` number, `restarts` counts them, `worlds_let_go` says what each ended world
-    started from and why it ended (`WorldLetGo`), and `estimator` is the new world's graph. The
-    frame that diverged, the frames before the new start and the diverged graph's window get no (smoothed)
-    estimate; `latest` is None until the new start. A divergence at `finalize()` only logs a warning (and
-    `diverged_at_end` says why). Without it
-    (the default) a divergence ends the stream (GraphDiverged at that push and every later one).
+    VINS-Mono's failure detection does. The next frames wait for a new start as at the stream's beginning: a still
+    or moving start as `init` asks, 'auto' after a known start (whose pose is of the past). A start that the data
+    or the graph refuses raises StartRefused at the end of that call, unless a later frame of the call made the
+    start, and is tried again with the next frames. In IMU mode only a still start is possible, which an IMU at
+    constant speed passes: `run` restarts in fused mode only. The new world's estimates carry the next `world`
+    number, `restarts` counts them, `worlds_let_go` says what each ended world started from and why it ended
+    (`WorldLetGo`), and `estimator` is the new world's graph. The frame that diverged, the frames before the new
+    start and the diverged graph's window get no (smoothed) estimate; `latest` is None until the new start. A
+    divergence at `finalize()` only logs a warning (and `diverged_at_end` says why). Without it (the default) a
+    divergence ends the stream (GraphDiverged at that push and every later one).
     """
 
     def __init__(self, checkpoint=None, *, T_cam_imu: np.ndarray, graph_config=None, init="auto",
@@ -370,12 +370,12 @@ class OnlineVio:
 
     @_serialized_call
     def push_image(self, t_s: float, image: np.ndarray | None, imu_valid: bool = True) -> VioEstimate | None:
-        """A camera image (any size; grey or colour, see `front_end.camera_image`) taken at t_s, or None for a frame whose
-        image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap). Returns
-        this frame's estimate, or None while initialising (a provisional one, initialized=False, if asked for) or
-        while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for the
-        frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be an
-        image or None."""
+        """A camera image (any size; grey or colour, see `front_end.camera_image`) taken at t_s, or None for a frame
+        whose image was lost. imu_valid=False marks the IMU since the previous frame as unreliable (an IMU gap).
+        Returns this frame's estimate, or None while initialising (a provisional one, initialized=False, if asked
+        for) or while its IMU has not arrived. An image it cannot take raises HybridVioError, and t_s stays free for
+        the frame to be pushed again. Without a network (IMU-only mode) the image is not used, but it must still be
+        an image or None."""
         self._check_open("push_image")
         t = frame_time(t_s)
         order = self._place_frame(t)

@@ -17,8 +17,8 @@ import logging
 import time
 import weakref
 from dataclasses import dataclass, field
-from typing import NamedTuple
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -169,7 +169,7 @@ class NetworkSource:
     its pairs, the window restarts); so is an IMU gap (the loader's, and with imu_gap_s the same rule on the
     samples, as `OnlineVio` applies it live). Missing image files (data sets drop frames on purpose) are counted and
     reported in one warning by `report`; the first unreadable images get a warning each. content_check: frames that
-    fail `image_has_content` count as dropped too."""
+    fail `front_end.image_has_content` count as dropped too."""
 
     def __init__(self, net, seq: Sequence, content_check: bool = True, imu_gap_s: float | None = None):
         from hybrid_vio.front_end import NetworkFrontEnd
@@ -324,8 +324,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
 def _graph_config_and_source(seq: Sequence, mode: str, model, source, graph_config):
     """(graph_config, in a graph mode the given one or the sequence's default, with the sequence's IMU-gap rule;
     the measurement source: the one given, else the model's `NetworkSource` in the network and fused modes, else
-    None). The network's pairs follow the graph's IMU-gap rule, in network mode (no graph) the default config's,
-    so that cached network outputs replay as `run` made them."""
+    None). The network's pairs take the graph's IMU-gap threshold, so that cached network outputs replay as
+    `run` made them; in network mode (no graph) a given config's own imu_gap_s, else the default config's with the
+    sequence's rule."""
     if mode != "network":
         graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if source is None and model is not None and mode != "imu":
@@ -489,8 +490,8 @@ def _span_result(seq: Sequence, mode: str, span: tuple[int, int], arrays: _RunAr
     """The RunResult of frames span = (first, stop) of `arrays` (at least one estimated), frames before the first
     estimate filled from it (`_fill_before_start`), with fill_unsmoothed those without a smoothed estimate from
     their online one; and how many were so filled. timing: the span's (`_RunArrays.span_timing`; a run without
-    restarts has the whole run's wall time, and the counts of the frames it keeps). The gate log keeps the rows of those frames, counted from
-    first (the graph's last row can be the update that diverged)."""
+    restarts has the whole run's wall time, and the counts of the frames it keeps). The gate log keeps the rows
+    of those frames, counted from first (the graph's last row can be the update that diverged)."""
     a, b = span
     t = seq.cam_t_s[a:b]
     poses, net_pose6 = arrays.poses[a:b].copy(), arrays.net_pose6[a:b - 1]
@@ -529,8 +530,8 @@ def _stream_to_the_end(vio, seq: Sequence, mode: str, source, measurement_filter
 
 class _RestartWait:
     """While a run waits for a new start after a restart, a start the data or the graph refuses (`OnlineVio` raises
-    StartRefused at the end of that push, and tries again with the next frames) is noted, once per world in the log, and the
-    stream goes on: a still start may come where the vehicle stops. Any other error is raised."""
+    StartRefused at the end of that push, and tries again with the next frames) is noted, once per world in the log,
+    and the stream goes on: a still start may come where the vehicle stops. Any other error is raised."""
 
     def __init__(self, run: str):
         self.run = run

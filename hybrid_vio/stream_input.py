@@ -52,12 +52,12 @@ def whole_number(value, what: str, least: int = 1) -> int:
     try:
         if isinstance(value, (bool, str, bytes)):
             raise TypeError
-        number = int(value)
-        if number != value or number < least:
+        whole = int(value)
+        if whole != value or whole < least:
             raise ValueError
     except (TypeError, ValueError, OverflowError):
         raise HybridVioError(f"{what} must be a whole number >= {least}, got {value!r}") from None
-    return number
+    return whole
 
 
 def earth_gravity(g, what: str) -> np.ndarray:
