@@ -186,7 +186,7 @@ class _Frame:
 def _serialized_call(method):
     """A public call of OnlineVio (see the module docstring): one at a time, from any thread (a lock); refused from
     a callback in the call's own thread (it would change the stream half-way through the call); a callback's
-    exception during it is raised again once the call has done its work."""
+    exception, or a start refused, during it is raised once the call has done its work (`_DeferredErrors`)."""
     @functools.wraps(method)
     def call(self, *args, **kwargs):
         if self._call_thread == threading.get_ident():  # from a callback: the stream is half-way through a call
@@ -197,13 +197,55 @@ def _serialized_call(method):
             try:
                 result = method(self, *args, **kwargs)
             except BaseException:
-                self._forget_deferred()
+                self._deferred.forget()
                 raise
             finally:
                 self._call_thread = None
-            self._raise_deferred()
+            self._deferred.raise_pending()
             return result
     return call
+
+
+class _DeferredErrors:
+    """What a public call keeps for its end (`_serialized_call`): the first exception a callback raised during it,
+    and the last start refused (StartRefused) unless a start was made after it. A callback's exception wins over a
+    refusal; an error of the call's own wins over both, which are then only logged."""
+
+    def __init__(self):
+        self.callback: Exception | None = None
+        self.refusal: StartRefused | None = None
+
+    def callback_raised(self, err: Exception, t_s: float) -> None:
+        if self.callback is None:
+            self.callback = err
+        else:
+            log.warning("a callback raised again in the same call, at t=%.6f s: %r (the first is raised)", t_s, err)
+
+    def start_refused(self, err: StartRefused) -> None:
+        self.refusal = err
+
+    def start_made(self) -> None:
+        self.refusal = None
+
+    def raise_pending(self) -> None:
+        """At the end of a call that did its work: the callback's exception, else the refusal, if any."""
+        err, refusal = self.callback, self.refusal
+        self.callback, self.refusal = None, None
+        if err is not None:
+            if refusal is not None:
+                log.warning("%s; a callback raised %r in the same call, which is raised instead", refusal, err)
+            raise err
+        if refusal is not None:
+            raise refusal
+
+    def forget(self) -> None:
+        """The call raised an error of its own: that one is raised, what was kept only logged."""
+        if self.callback is not None:
+            log.warning("a callback raised %r; the call raised an error of its own, which is raised instead",
+                        self.callback)
+        if self.refusal is not None:
+            log.warning("%s; the call then raised an error of its own, which is raised instead", self.refusal)
+        self.callback, self.refusal = None, None
 
 
 class OnlineVio:
@@ -299,7 +341,7 @@ class OnlineVio:
         return state
 
     def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None, _callback_error=None, _refusal=None)
+        self.__dict__.update(state, _lock=threading.Lock(), _call_thread=None, _deferred=_DeferredErrors())
 
     def _empty_stream_state(self) -> None:
         """What the stream builds up as it goes, empty (once, from __init__: a stream is not started again)."""
@@ -324,8 +366,7 @@ class OnlineVio:
         self._skipped_before_imu = False
         self._behind: list[_Frame] = []  # frames older than the newest one, which waits: they may outvote it
         self._finalized = False
-        self._callback_error: Exception | None = None  # raised again at the end of the call that made it
-        self._refusal: StartRefused | None = None  # a start refused during a call: raised at its end, if none came
+        self._deferred = _DeferredErrors()  # what the call under way raises at its end
         self._latest: VioEstimate | None = None
 
     def _new_start_search(self, mode: str | None) -> None:
@@ -980,7 +1021,7 @@ class OnlineVio:
     def _start_graph(self, t0: float, T_world_body, v_world, bias, covs, gravity, replay) -> VioEstimate:
         self._provisional = None  # superseded: its frames are replayed here
         self.estimator, first = self._new_graph(t0, T_world_body, v_world, bias, covs, gravity)
-        self._refusal = None  # a start was made since
+        self._deferred.start_made()
         est = self._deliver(first)
         for i, (frame, measurement) in enumerate(replay):  # after a restart on the way, the rest waits for a start
             try:
@@ -1066,43 +1107,17 @@ class OnlineVio:
         try:
             callback(est)
         except Exception as err:
-            if self._callback_error is None:
-                self._callback_error = err
-            else:
-                log.warning("a callback raised again in the same call, at t=%.6f s: %r (the first is raised)",
-                            est.t_s, err)
+            self._deferred.callback_raised(err, est.t_s)
 
     def _unless_refused(self, step, *args):
-        """step(*args), a StartRefused out of it kept for the end of the call (`_raise_deferred`) instead of
+        """step(*args), a StartRefused out of it kept for the end of the call (`_DeferredErrors`) instead of
         raised at once: the frames after it in the same call (those one push_imu completes, finalize()'s, the rest
         of a replay that diverged) are still processed, and one of them may make the start."""
         try:
             return step(*args)
         except StartRefused as err:
-            self._refusal = err
+            self._deferred.start_refused(err)
             return None
-
-    def _raise_deferred(self) -> None:
-        """At the end of a call: a callback's exception, else the last start refused during it if no start was
-        made after it."""
-        err, self._callback_error = self._callback_error, None
-        refusal, self._refusal = self._refusal, None
-        if err is not None:
-            if refusal is not None:
-                log.warning("%s; a callback raised %r in the same call, which is raised instead", refusal, err)
-            raise err
-        if refusal is not None:
-            raise refusal
-
-    def _forget_deferred(self) -> None:
-        """The call raised an error of its own: that one is raised; a callback's, or a start refused on the way,
-        is only logged."""
-        if self._callback_error is not None:
-            log.warning("a callback raised %r; the call raised an error of its own, which is raised instead",
-                        self._callback_error)
-        if self._refusal is not None:
-            log.warning("%s; the call then raised an error of its own, which is raised instead", self._refusal)
-        self._callback_error, self._refusal = None, None
 
 
 def _pose6(measurement) -> np.ndarray:
