@@ -777,27 +777,16 @@ class OnlineVio:
 
     def _try_static(self) -> VioEstimate | None:
         """Decide on a still start once the IMU covers the window; the moving start takes over in 'auto'."""
-        from graph.initialization import static_start, stillness
-        cfg = self.config.init
+        from graph.initialization import static_start
         if self._still_refused:  # the next frames are judged over their own window, not the stretch refused
-            self._drop_old_start_frames(cfg.static_window_s)
-        frames = [f for f, _ in self._start_frames]
-        t0, tk = frames[0].t_s, frames[-1].t_s
-        if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9:
-            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
-            return None  # not enough IMU yet
-        if not self._imu_reaches(tk):  # the IMU lags (a frame processed before its IMU): unknown, not "moving"
-            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            self._drop_old_start_frames(self.config.init.static_window_s)
+        window = self._still_window()
+        if window is None:
             return None
-        t, acc, gyr = self._imu.arrays()
-        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
-        still = stillness(t[sel], acc[sel], gyr[sel], cfg, self.gravity_m_s2)
-        speed = self._median_speed()
-        why = still.describe(cfg)
-        if speed is not None:
-            why += f", relative poses' median speed {speed:.3g} m/s (still below {cfg.static_max_speed_m_s:g})"
-        if still.still and (speed is None or speed < cfg.static_max_speed_m_s):
-            start = static_start(acc[sel], gyr[sel], self.T_body_cam, self.config, self.gravity_m_s2)
+        still, why = self._still_verdict(window)
+        tk = self._start_frames[-1][0].t_s
+        if still:
+            start = static_start(window[1], window[2], self.T_body_cam, self.config, self.gravity_m_s2)
             self.init_used = "static"
             self.init_message = f"{start.how}; {why}"
             if self.init_requested == "auto":
@@ -814,6 +803,32 @@ class OnlineVio:
                  why)
         self._start_mode = "moving"
         return self._try_moving()
+
+    def _still_window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The IMU (t (M,), accel (M, 3), gyro (M, 3)) of the still start's window: `init.static_window_s` up to the
+        start buffer's newest frame, from its first frame where that is earlier. None while the IMU does not cover
+        the window, with too few samples yet or lagging behind the frames (unknown, not "moving"); the buffer then
+        keeps what a later still or moving start can use."""
+        cfg = self.config.init
+        t0, tk = self._start_frames[0][0].t_s, self._start_frames[-1][0].t_s
+        if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9 or not self._imu_reaches(tk):
+            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
+            return None
+        t, acc, gyr = self._imu.arrays()
+        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
+        return t[sel], acc[sel], gyr[sel]
+
+    def _still_verdict(self, window) -> tuple[bool, str]:
+        """Whether the IMU window (`_still_window`) is still, and the relative poses' median speed (where there
+        are any) below `init.static_max_speed_m_s`: an IMU cannot tell rest from constant velocity; and why."""
+        from graph.initialization import stillness
+        cfg = self.config.init
+        still = stillness(*window, cfg, self.gravity_m_s2)
+        speed = self._median_speed()
+        why = still.describe(cfg)
+        if speed is not None:
+            why += f", relative poses' median speed {speed:.3g} m/s (still below {cfg.static_max_speed_m_s:g})"
+        return still.still and (speed is None or speed < cfg.static_max_speed_m_s), why
 
     def _imu_reaches(self, t_s: float) -> bool:
         """Whether the IMU has reached t_s: a frame processed before its IMU (the IMU lags past max_pending_frames)
