@@ -776,7 +776,8 @@ class OnlineVio:
                                  k.gravity_world_m_s2, [])
 
     def _try_static(self) -> VioEstimate | None:
-        """Decide on a still start once the IMU covers the window; the moving start takes over in 'auto'."""
+        """Decide on a still start once the IMU covers the window; in 'auto' the moving start takes over where
+        there are relative poses (fused mode), and without them a start that is not still is refused."""
         from graph.initialization import static_start
         if self._still_refused:  # the next frames are judged over their own window, not the stretch refused
             self._drop_old_start_frames(self.config.init.static_window_s)
@@ -807,8 +808,8 @@ class OnlineVio:
     def _still_window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The IMU (t (M,), accel (M, 3), gyro (M, 3)) of the still start's window: `init.static_window_s` up to the
         start buffer's newest frame, from its first frame where that is earlier. None while the IMU does not cover
-        the window, with too few samples yet or lagging behind the frames (unknown, not "moving"); the buffer then
-        keeps what a later still or moving start can use."""
+        the window: its first sample came less than the window before the newest frame, or it has not reached that
+        frame yet (unknown, not "moving"); the buffer then keeps what a later still or moving start can use."""
         cfg = self.config.init
         t0, tk = self._start_frames[0][0].t_s, self._start_frames[-1][0].t_s
         if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9 or not self._imu_reaches(tk):
