@@ -313,8 +313,9 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
     wall = _close(bar, source, wall_start)
     graph_stats = vio.estimator.stats if vio.estimator is not None else None
-    counts = arrays.span_timing((0, done), (wall_start, wall_start + wall))[0][1:]  # a run cut short: its frames'
-    result, from_online = _span_result(seq, mode, (0, done), arrays, _Timing(wall, *counts), init,
+    # the whole run's wall time, and the counts of the frames it keeps (all, or those before a divergence)
+    timing = arrays.span_timing((0, done), (wall_start, wall_start + wall))[0]._replace(wall_s=wall)
+    result, from_online = _span_result(seq, mode, (0, done), arrays, timing, init,
                                        _Start(vio.init_used, vio.init_message), graph_stats, diverged is not None)
     if diverged is not None:
         result.stats["diverged"] = diverged_stats(diverged, done, n, from_online)

@@ -296,9 +296,10 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -
     for mode in MODES:
         outcome = _run_or_divergence(seq, mode, model, graph_config, progress)
         if isinstance(outcome, GraphDiverged):
-            rows[mode] = _row_without_result(seq, outcome)
+            diverged = diverged_without_result(seq, outcome)
+            rows[mode] = _row_without_result(diverged)
             if out is not None:
-                write_run_without_result(out / seq.name / mode, seq, mode, diverged_without_result(seq, outcome))
+                write_run_without_result(out / seq.name / mode, seq, mode, diverged)
             continue
         scored = frames_estimated(seq, outcome)
         summaries[mode], results[mode] = summarize(scored, outcome), outcome
@@ -373,10 +374,10 @@ def diverged_without_result(seq, err: GraphDiverged) -> dict:
     return diverged_stats(err, 0, len(seq), 0)
 
 
-def _row_without_result(seq, err: GraphDiverged) -> dict:
-    """The row of a run that diverged before it had estimates enough to keep: no metrics, and where and why."""
-    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [],
-            "diverged": _row_diverged(diverged_without_result(seq, err))}
+def _row_without_result(diverged: dict) -> dict:
+    """The row of a run that diverged before it had estimates enough to keep (its `diverged_without_result`): no
+    metrics, and where and why."""
+    return {**dict.fromkeys(ROW_METRICS), "segments": 0, "per_length": [], "diverged": _row_diverged(diverged)}
 
 
 def _average(per_seq: dict, mode: str) -> dict:
