@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-MODES = ("network", "fused", "imu")
+from hybrid_vio.online import MODES  # noqa: E402
 TEST_SETS = {
     "ema_vio_synthetic": {
         "sequences": ["00", "01", "02"],

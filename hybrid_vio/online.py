@@ -82,12 +82,13 @@ from hybrid_vio.conventions import adjoint, pose6_to_matrix, se3_inverse
 from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 from hybrid_vio.front_end import NetworkFrontEnd, check_image_kind
 from hybrid_vio.sanitize import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, imu_gap_threshold_s
+from hybrid_vio.start_buffer import TIME_TOLERANCE_S, StartBuffer, reaches
 from hybrid_vio.stream_input import (checked_measurement, earth_gravity, finite_vector, frame_time, imu_arrays,
                                      imu_samples_kept, number, whole_number)
 
 log = logging.getLogger(__name__)
 
-MODES = ("fused", "imu", "network")
+MODES = ("network", "fused", "imu")  # the network alone, fused with the IMU, the IMU alone (compare's columns)
 INIT_MODES = ("static", "moving", "auto")
 FRAMES_TO_OUTVOTE = 2  # frames between the newest frame (waiting for its IMU) and the one before it that drop it
 MAX_BRIDGED_SHARE = 0.25
@@ -354,7 +355,6 @@ class OnlineVio:
         from graph.imu import ImuBuffer
         self._imu = ImuBuffer()             # raw samples: the network's pairs, the start, the replay
         self._pending: deque[_Frame] = deque()
-        self._start_frames: list[tuple[_Frame, object]] = []   # (frame, measurement) seen before the start
         self._last_frame_t = -np.inf
         self._net_pose: np.ndarray | None = None   # network mode: the composed camera pose
         self._net_last = np.zeros(6)
@@ -379,8 +379,8 @@ class OnlineVio:
         self._provisional_retry_t_s = -np.inf  # after a refused (or diverged) provisional graph: its next try
         self._moving_retry_t_s = -np.inf  # after a refused moving alignment: the frame time of the next try
         self._start_failure = ""  # why the last moving alignment was refused
-        self._longest_broken_run_s = 0.0  # the longest run of frames that an IMU gap cut
         self._still_refused = False  # a still start was refused (and the caller may push on)
+        self._start_frames = StartBuffer(self.counts)  # the frames seen since the search began
 
     # ------------------------------------------------------------------ input
     @_serialized_call
@@ -473,8 +473,7 @@ class OnlineVio:
                 log.warning("%s; the smoothed estimates of its last window are not handed over", self.diverged_at_end)
         self._provisional = None  # a stream that never started: its provisional graph is let go
         if self.estimator is None:  # frames still waiting for a start the stream ended before
-            self.counts["frames_before_start"] += len(self._start_frames)
-            self._start_frames = []
+            self._start_frames.let_go()
         self._finalized = True  # only now: a finalize() cut short (an exception) can be called again
         return list(self._smoothed) if self._smoothed is not None else None
 
@@ -753,8 +752,8 @@ class OnlineVio:
             self.counts["frames_before_start"] += 1
             return None
         # measured: the image is not needed; an IMU gap since the run's previous frame breaks the run, flagged or not
-        self._start_frames.append((replace(frame, image=None, imu_gap=self._imu_gap_since_last_start_frame(frame.t_s)),
-                                  measurement))
+        self._start_frames.append(replace(frame, image=None, imu_gap=self._imu_gap_since_last_start_frame(frame.t_s)),
+                                  measurement)
         est = self._try_static() if self._start_mode in ("static", "auto") else self._try_moving()
         if est is None and self._want_provisional and self._start_mode == "moving":
             return self._provisional_step(frame, measurement)
@@ -780,19 +779,19 @@ class OnlineVio:
         there are relative poses (fused mode), and without them a start that is not still is refused."""
         from graph.initialization import static_start
         if self._still_refused:  # the next frames are judged over their own window, not the stretch refused
-            self._drop_old_start_frames(self.config.init.static_window_s)
+            self._start_frames.keep_within(self.config.init.static_window_s)
         window = self._still_window()
         if window is None:
             return None
         still, why = self._still_verdict(window)
-        tk = self._start_frames[-1][0].t_s
+        tk = self._start_frames.last.t_s
         if still:
             start = static_start(window[1], window[2], self.T_body_cam, self.config, self.gravity_m_s2)
             self.init_used = "static"
             self.init_message = f"{start.how}; {why}"
             if self.init_requested == "auto":
                 log.info("initialisation: auto chose a still start (%s)", why)
-            return self._start_from(start, 0)
+            return self._start_from(start)
         if self._start_mode == "static":
             self._still_refused = True
             raise StartRefused(f"a still start was asked for, but the data is not still at t={tk:.3f} s: {why}")
@@ -811,12 +810,12 @@ class OnlineVio:
         the window: its first sample came less than the window before the newest frame, or it has not reached that
         frame yet (unknown, not "moving"); the buffer then keeps what a later still or moving start can use."""
         cfg = self.config.init
-        t0, tk = self._start_frames[0][0].t_s, self._start_frames[-1][0].t_s
-        if self._imu.first_t_s > tk - cfg.static_window_s + 1e-9 or not self._imu_reaches(tk):
-            self._drop_old_start_frames(cfg.static_window_s + cfg.moving_max_window_s)
+        t0, tk = self._start_frames.first.t_s, self._start_frames.last.t_s
+        if self._imu.first_t_s > tk - cfg.static_window_s + TIME_TOLERANCE_S or not self._imu_reaches(tk):
+            self._start_frames.keep_within(cfg.static_window_s + cfg.moving_max_window_s)
             return None
         t, acc, gyr = self._imu.arrays()
-        sel = (t >= min(t0, tk - cfg.static_window_s) - 1e-9) & (t <= tk + 1e-9)
+        sel = (t >= min(t0, tk - cfg.static_window_s) - TIME_TOLERANCE_S) & (t <= tk + TIME_TOLERANCE_S)
         return t[sel], acc[sel], gyr[sel]
 
     def _still_verdict(self, window) -> tuple[bool, str]:
@@ -835,11 +834,11 @@ class OnlineVio:
         """Whether the IMU has reached t_s: a frame processed before its IMU (the IMU lags past max_pending_frames)
         has not the samples to judge stillness by, and a still start judged on less would call still data moving.
         (Holes inside the window are judged on the samples there are, as the block means do.)"""
-        return len(self._imu) > 0 and self._imu.last_t_s >= t_s - 1e-9
+        return len(self._imu) > 0 and reaches(self._imu.last_t_s, t_s)
 
     def _median_speed(self) -> float | None:
         speeds = []
-        for (a, _), (b, m) in zip(self._start_frames[:-1], self._start_frames[1:]):
+        for a, b, m in self._start_frames.pairs():
             T_rel = self._measurement_matrix(m)
             if T_rel is not None:
                 speeds.append(np.linalg.norm(T_rel[0][:3, 3]) / (b.t_s - a.t_s))
@@ -864,20 +863,21 @@ class OnlineVio:
         rather than nothing, and say why where it cannot."""
         cfg = self.config.init
         self._keep_measured_run()  # the run _try_moving would align
-        span = self._start_span_s()
+        span = self._start_frames.span_s()
         last_tried_t = self._moving_retry_t_s - cfg.moving_min_window_s
-        if span >= cfg.moving_window_s - 1e-9 and self._start_frames[-1][0].t_s > last_tried_t + 1e-9:
+        if reaches(span, cfg.moving_window_s) and self._start_frames.last.t_s > last_tried_t + TIME_TOLERANCE_S:
             self._try_moving(min_span_s=cfg.moving_window_s)  # frames came since the last refused try: once more
         if self.estimator is not None:
             return
         since = (f"since the last break (an IMU gap, or more than "
                  f"{MAX_BRIDGED_SHARE * cfg.moving_window_s:g} s without relative poses)")
-        if self._measured_pairs() < 2:
-            self.init_message = (f"the stream ended with {self._measured_pairs()} relative pose(s) {since}; the "
-                                 "moving start needs 2 or more")
-        elif span >= cfg.moving_window_s - 1e-9:
+        pairs = self._start_frames.measured_pairs()
+        if pairs < 2:
+            self.init_message = (f"the stream ended with {pairs} relative pose(s) {since}; the moving start needs 2 "
+                                 "or more")
+        elif reaches(span, cfg.moving_window_s):
             self.init_message = self._start_failure or "the moving start's alignment was never consistent"
-        elif span < cfg.moving_min_window_s - 1e-9:
+        elif not reaches(span, cfg.moving_min_window_s):
             self.init_message = (f"the stream ended with {span:.2f} s of frames {since}, under the moving start's "
                                  f"minimum of {cfg.moving_min_window_s:g} s")
         else:
@@ -889,51 +889,50 @@ class OnlineVio:
             else:
                 self.init_message = self._start_failure
         if self.estimator is None:
-            if self._longest_broken_run_s > span:  # a moving start needs one unbroken run
-                self.init_message += f"; the longest run between breaks was {self._longest_broken_run_s:.2f} s"
+            longest = self._start_frames.longest_broken_run_s
+            if longest > span:  # a moving start needs one unbroken run
+                self.init_message += f"; the longest run between breaks was {longest:.2f} s"
             log.warning("no moving start: %s", self.init_message)
 
     def _try_moving(self, min_span_s: float | None = None) -> VioEstimate | None:
-        """Align the start buffer's last run (`_run_start`), once it spans min_span_s (default:
-        the config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
+        """Align the start buffer's last run (`StartBuffer.run_start`), once it spans min_span_s (default: the
+        config's moving window; given: the stream's end, the last try). A refused alignment is tried again once
         `init.moving_min_window_s` more of frames have come, not at every frame: it costs a least-squares problem
         over the whole run (about 0.1 s for KITTI's 200 frames here), and the run is kept within
         `init.moving_max_window_s` by dropping its oldest frames."""
         cfg = self.config.init
         self._keep_measured_run()
-        frames = [f for f, _ in self._start_frames]
-        span = self._start_span_s()
+        buffer = self._start_frames
+        span = buffer.span_s()
         last_try = min_span_s is not None
         min_span_s = cfg.moving_window_s if min_span_s is None else min_span_s
-        if span < min_span_s - 1e-9 or self._measured_pairs() < 2:
+        if not reaches(span, min_span_s) or buffer.measured_pairs() < 2:
             return None
-        if not last_try and frames[-1].t_s < self._moving_retry_t_s - 1e-9:
+        if not last_try and not reaches(buffer.last.t_s, self._moving_retry_t_s):
             return None
         alignment = self._align_run()
         if alignment.start is None:
-            self._start_failure = f"the alignment of {span:.2f} s from t={frames[0].t_s:.3f} s: {alignment.reason}"
-            self._moving_retry_t_s = frames[-1].t_s + cfg.moving_min_window_s
+            self._start_failure = f"the alignment of {span:.2f} s from t={buffer.first.t_s:.3f} s: {alignment.reason}"
+            self._moving_retry_t_s = buffer.last.t_s + cfg.moving_min_window_s
             keep_s = cfg.moving_max_window_s - cfg.moving_min_window_s  # the longest run, by the next try
-            drop = min(sum(frames[-1].t_s - f.t_s > keep_s + 1e-9 for f in frames), len(frames) - 3)
+            drop = min(buffer.older_than(keep_s), len(buffer) - 3)
             log.info("moving start: %s; trying again in %g s%s", self._start_failure, cfg.moving_min_window_s,
                      f", without the oldest {drop} frames" if drop > 0 else "")
-            if drop > 0:
-                self._start_frames = self._start_frames[drop:]
-                self.counts["frames_before_start"] += drop
+            buffer.drop_oldest(drop)
             return None
         self.init_used = "moving"
         self.init_message = alignment.start.how
         if self.init_requested == "auto":
             log.info("initialisation: %s", alignment.start.how)
-        return self._start_from(alignment.start, 0)
+        return self._start_from(alignment.start)
 
     def _align_run(self):
         """`graph.initialization.align_moving` of the frames in the start buffer (a run with valid IMU; a pair
         without a relative pose is bridged by the IMU)."""
         from graph.initialization import align_moving
         missing = (np.full((4, 4), np.nan), np.full((3, 3), np.nan))
-        mats = [self._measurement_matrix(m) or missing for _, m in self._start_frames[1:]]
-        return align_moving(np.array([f.t_s for f, _ in self._start_frames]), np.stack([m[0] for m in mats]),
+        mats = [self._measurement_matrix(m) or missing for _, _, m in self._start_frames.pairs()]
+        return align_moving(np.array(self._start_frames.times_s()), np.stack([m[0] for m in mats]),
                             np.stack([m[1] for m in mats]), self._imu, self.T_body_cam, self.config,
                             self.gravity_m_s2)
 
@@ -944,9 +943,9 @@ class OnlineVio:
             est = self._graph_update(self._provisional, frame, measurement)
             return None if est is None else self._deliver(est, provisional=True)
         cfg = self.config.init
-        span = self._start_span_s()
-        if span < cfg.moving_min_window_s - 1e-9 or span >= cfg.moving_window_s - 1e-9 or self._measured_pairs() < 2 \
-                or frame.t_s < self._provisional_retry_t_s - 1e-9:
+        span = self._start_frames.span_s()
+        if not reaches(span, cfg.moving_min_window_s) or reaches(span, cfg.moving_window_s) \
+                or self._start_frames.measured_pairs() < 2 or not reaches(frame.t_s, self._provisional_retry_t_s):
             return None  # too short yet, as long as the start's own alignment (which was refused), or refused lately
         alignment = self._align_run()
         if alignment.start is None:  # tried again once the run has grown by the minimum again, not at every frame
@@ -968,63 +967,23 @@ class OnlineVio:
                 est = self._deliver(est, provisional=True)
         return est
 
-    def _measured_pairs(self) -> int:
-        """How many pairs of the start buffer's run have a relative pose (the alignment needs 2)."""
-        return sum(m is not None for _, m in self._start_frames[1:])
-
-    def _start_span_s(self) -> float:
-        """How long the start buffer's frames span, s."""
-        return self._start_frames[-1][0].t_s - self._start_frames[0][0].t_s if self._start_frames else 0.0
-
     def _imu_gap_since_last_start_frame(self, t_s: float) -> bool:
         from graph.imu import max_gap
         if not self._start_frames or len(self._imu) == 0:
             return False
-        return max_gap(self._imu.arrays()[0], self._start_frames[-1][0].t_s, t_s, self.config.imu_gap_s) > 0.0
-
-    def _run_start(self) -> int:
-        """The first frame of the start buffer's last run: after the last IMU gap (flagged by the caller, or in the
-        samples), and after the last stretch without relative poses longer than MAX_BRIDGED_SHARE of the moving
-        window (a lost image or a few are bridged by the IMU; a blind camera is not: two relative poses at one end
-        of a long run would give a confident tilt from nothing)."""
-        max_bridge_s = MAX_BRIDGED_SHARE * self.config.init.moving_window_s
-        start, missing_since = 0, None
-        for i in range(1, len(self._start_frames)):
-            frame, m = self._start_frames[i]
-            if not frame.imu_valid or frame.imu_gap:
-                start, missing_since = i, None
-            elif m is not None:
-                missing_since = None
-            else:
-                missing_since = self._start_frames[i - 1][0].t_s if missing_since is None else missing_since
-                if frame.t_s - missing_since > max_bridge_s + 1e-9:
-                    start = i
-        return start
+        return max_gap(self._imu.arrays()[0], self._start_frames.last.t_s, t_s, self.config.imu_gap_s) > 0.0
 
     def _keep_measured_run(self) -> None:
-        """Keep in the start buffer only the last run (`_run_start`), at most `init.moving_max_window_s` long:
-        frames before it can never be part of one."""
-        first = self._run_start()
-        if first > 0:
-            run_s = self._start_frames[first - 1][0].t_s - self._start_frames[0][0].t_s
-            self._longest_broken_run_s = max(self._longest_broken_run_s, run_s)
-            self.counts["frames_before_start"] += first
-            self._start_frames = self._start_frames[first:]
+        """Keep in the start buffer only its last run (`StartBuffer.run_start`: after the last IMU gap and the last
+        stretch without relative poses longer than MAX_BRIDGED_SHARE of the moving window; a blind camera is not
+        bridged: two relative poses at one end of a long run would give a confident tilt from nothing), at most
+        `init.moving_max_window_s` long."""
+        cfg = self.config.init
+        if self._start_frames.keep_last_run(MAX_BRIDGED_SHARE * cfg.moving_window_s, cfg.moving_max_window_s):
             self._provisional, self._provisional_retry_t_s = None, -np.inf  # it starts again with the new run
-        self._drop_old_start_frames(self.config.init.moving_max_window_s)
 
-    def _drop_old_start_frames(self, keep_s: float) -> None:
-        if not self._start_frames:
-            return
-        tk = self._start_frames[-1][0].t_s
-        while len(self._start_frames) > 1 and tk - self._start_frames[0][0].t_s > keep_s:
-            self._start_frames.pop(0)
-            self.counts["frames_before_start"] += 1
-
-    def _start_from(self, start, first: int) -> VioEstimate:
-        self.counts["frames_before_start"] += first
-        frames = self._start_frames[first:]
-        self._start_frames = []
+    def _start_from(self, start) -> VioEstimate:
+        frames = self._start_frames.take()
         f0 = frames[0][0]
         try:
             return self._start_graph(f0.t_s, start.T_world_body, start.v_world_m_s, start.bias_acc_gyro,
@@ -1080,7 +1039,7 @@ class OnlineVio:
             return
         cfg = self.config.init
         if self._start_frames:
-            first = self._start_frames[0][0].t_s
+            first = self._start_frames.first.t_s
         elif self._pending:
             first = self._pending[0].t_s
         else:

@@ -18,19 +18,19 @@ import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from hybrid_vio.conventions import se3_inverse
 from hybrid_vio.errors import GraphDiverged, HybridVioError, StartRefused
 from hybrid_vio.logs import EventCounter
+from hybrid_vio.online import MODES
 from hybrid_vio.progress import progress_bar
 from hybrid_vio.resources import config_path
 from hybrid_vio.sequence import Sequence
 from hybrid_vio.trajectory import Trajectory
 
-MODES = ("network", "fused", "imu")
 MIN_ESTIMATES_KEPT = 3  # a run cut short by a divergence is kept from this many estimates on (an alignment needs 3)
 RESTART_NEEDS_FUSED = (
     "restarting after a divergence needs fused mode: network mode has no graph to diverge, and in IMU-only mode "
@@ -277,26 +277,12 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         fusion_noise = for_network(model)
     start = known_start(seq, graph_config) if init == "gt" else init
     n = len(seq)
-    arrays = _RunArrays.empty(n, mode, measured=source is not None)
-    worlds = np.full(n, -1)  # the world of each frame's online estimate
-
-    def on_estimate(est) -> None:
-        k = _frame_at(seq, est.t_s)
-        if not est.initialized:
-            on_provisional(k, est)
-            return
-        arrays.poses[k], worlds[k], arrays.delivered[k] = est.T_world_cam, est.world, arrays.step
-        if arrays.covs is not None and est.cov_pose_body is not None:
-            arrays.covs[k] = est.cov_pose_body
-
-    def on_smoothed(est) -> None:
-        arrays.smoothed[_frame_at(seq, est.t_s)] = est.T_world_cam
-
+    arrays = _RunArrays.empty(seq, mode, measured=source is not None, on_provisional=on_provisional)
     vio = OnlineVio(None, T_cam_imu=seq.calib.T_cam_imu, graph_config=graph_config, init=start, mode=mode,
                     gravity_m_s2=float(np.linalg.norm(seq.gravity_world_m_s2)),
-                    fusion_noise=fusion_noise, history=True, on_estimate=on_estimate,
+                    fusion_noise=fusion_noise, history=True, on_estimate=arrays.keep_estimate,
                     provisional=on_provisional is not None, restart_on_divergence=restart_on_divergence,
-                    on_smoothed=on_smoothed if mode != "network" else None)
+                    on_smoothed=arrays.keep_smoothed if mode != "network" else None)
     wall_start = time.perf_counter()
     bar = progress_bar(n, f"{seq.name} {mode}", unit="frame", initial=1, enabled=progress)
     diverged, refused = _stream_to_the_end(vio, seq, mode, source, measurement_filter, on_frame, bar, arrays)
@@ -307,7 +293,7 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
         raise diverged
     if vio.restarts:  # pushes restart and finalize only warns: no divergence came out of the stream
         wall = _close(bar, source, wall_start)
-        return _results_by_world(seq, mode, vio, init, (wall_start, wall_start + wall), worlds, arrays, refused)
+        return _results_by_world(seq, mode, vio, init, (wall_start, wall_start + wall), arrays, refused)
     done = n if diverged is None else _frames_kept(diverged, n, arrays.poses)
     if _first_estimated(arrays.poses[:done]) is None:
         raise HybridVioError(f"sequence {seq.name}: no frame could be estimated ({vio.init_message or 'no start'})")
@@ -323,16 +309,15 @@ def run_sequence(seq: Sequence, mode: str, model=None, graph_config=None, progre
 
 
 def _graph_config_and_source(seq: Sequence, mode: str, model, source, graph_config):
-    """(graph_config, in a graph mode the given one or the sequence's default, with the sequence's IMU-gap rule;
-    the measurement source: the one given, else the model's `NetworkSource` in the network and fused modes, else
-    None). The network's pairs take the graph's IMU-gap threshold, so that cached network outputs replay as
-    `run` made them; in network mode (no graph) a given config's own imu_gap_s, else the default config's with the
-    sequence's rule."""
+    """(graph_config: in a graph mode the given one or the sequence's default, with the sequence's IMU-gap rule
+    (`with_imu_gap_rule`); in network mode, which has no graph, as given; the measurement source: the one given,
+    else the model's `NetworkSource` in the network and fused modes, else None). The network's pairs are cut at
+    the graph's IMU-gap threshold in every mode, so that cached network outputs replay as `run` made them."""
+    rule_applied = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if mode != "network":
-        graph_config = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
+        graph_config = rule_applied
     if source is None and model is not None and mode != "imu":
-        gaps = graph_config or with_imu_gap_rule(load_graph_config(default_graph_config(seq)), seq)
-        source = NetworkSource(model, seq, imu_gap_s=gaps.imu_gap_s)
+        source = NetworkSource(model, seq, imu_gap_s=rule_applied.imu_gap_s)
     return graph_config, source
 
 
@@ -362,14 +347,18 @@ class _Timing(NamedTuple):
 
 @dataclass
 class _RunArrays:
-    """`run_sequence`'s per-frame arrays of a whole sequence of N frames, NaN where nothing came: poses (N, 4, 4)
-    T_world_cam online, covs (N, 6, 6) [rot, trans] body, smoothed (N, 4, 4) T_world_cam (None in network mode),
-    net_pose6 / net_var (N-1, 6) by pair, from a source of measurements if `measured`; pushed (N, 3): once frame k
-    was pushed, the clock (time.perf_counter, s) and the source's two counts so far (`_source_counts`);
-    delivered (N,): the step (frame k's IMU and push; N: finalize) that delivered frame k's online estimate, which
-    for a start's replay is a later frame's, -1 for none; step: the step under way."""
+    """`run_sequence`'s per-frame arrays of a whole sequence of N frames (cam_t_s (N,) its frame times), NaN where
+    nothing came: poses (N, 4, 4) T_world_cam online, worlds (N,) the world of each online estimate (-1: none),
+    covs (N, 6, 6) [rot, trans] body, smoothed (N, 4, 4) T_world_cam (None in network mode), net_pose6 / net_var
+    (N-1, 6) by pair, from a source of measurements if `measured`; pushed (N, 3): once frame k was pushed, the
+    clock (time.perf_counter, s) and the source's two counts so far (`_source_counts`); delivered (N,): the step
+    (frame k's IMU and push; N: finalize) that delivered frame k's online estimate, which for a start's replay is
+    a later frame's, -1 for none; step: the step under way. `keep_estimate` and `keep_smoothed` are the stream's
+    callbacks that fill them; on_provisional is given frame k's provisional estimates instead."""
 
+    cam_t_s: np.ndarray
     poses: np.ndarray
+    worlds: np.ndarray
     covs: np.ndarray | None
     smoothed: np.ndarray | None
     net_pose6: np.ndarray
@@ -377,14 +366,30 @@ class _RunArrays:
     measured: bool
     pushed: np.ndarray
     delivered: np.ndarray
+    on_provisional: Callable | None = None
     step: int = 0
 
     @classmethod
-    def empty(cls, n: int, mode: str, measured: bool) -> "_RunArrays":
-        graph = mode != "network"
-        return cls(np.full((n, 4, 4), np.nan), np.full((n, 6, 6), np.nan) if graph else None,
-                   np.full((n, 4, 4), np.nan) if graph else None, np.full((n - 1, 6), np.nan),
-                   np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan), np.full(n, -1))
+    def empty(cls, seq: Sequence, mode: str, measured: bool, on_provisional=None) -> "_RunArrays":
+        n, graph = len(seq), mode != "network"
+        return cls(seq.cam_t_s, np.full((n, 4, 4), np.nan), np.full(n, -1),
+                   np.full((n, 6, 6), np.nan) if graph else None, np.full((n, 4, 4), np.nan) if graph else None,
+                   np.full((n - 1, 6), np.nan), np.full((n - 1, 6), np.nan), measured, np.full((n, 3), np.nan),
+                   np.full(n, -1), on_provisional)
+
+    def keep_estimate(self, est) -> None:
+        """`OnlineVio`'s on_estimate: a lasting estimate (a `VioEstimate`) goes into its frame's place."""
+        k = _frame_index(self.cam_t_s, est.t_s)
+        if not est.initialized:
+            self.on_provisional(k, est)
+            return
+        self.poses[k], self.worlds[k], self.delivered[k] = est.T_world_cam, est.world, self.step
+        if self.covs is not None and est.cov_pose_body is not None:
+            self.covs[k] = est.cov_pose_body
+
+    def keep_smoothed(self, est) -> None:
+        """`OnlineVio`'s on_smoothed."""
+        self.smoothed[_frame_index(self.cam_t_s, est.t_s)] = est.T_world_cam
 
     def span_timing(self, span: tuple[int, int], run: tuple[float, float], since: float = -np.inf
                     ) -> tuple[_Timing, float]:
@@ -403,9 +408,9 @@ class _RunArrays:
         return _Timing(float(end - max(before[0], since)), int(counts[0]), int(counts[1])), float(end)
 
 
-def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], worlds: np.ndarray,
-                      arrays: _RunArrays, refused: str | None) -> RunResult:
-    """A run with restarts, split by world (worlds (N,): each frame's, -1 for none): one RunResult per world with
+def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, float], arrays: _RunArrays,
+                      refused: str | None) -> RunResult:
+    """A run with restarts, split by world (`_RunArrays.worlds`): one RunResult per world with
     MIN_ESTIMATES_KEPT estimates or more (none: the first divergence is raised, GraphDiverged), covering its
     frames (world 0 from frame 0, frames before its start filled
     as in any run; a later one from its first estimate) up to its first frame without one, the frames of a
@@ -415,13 +420,14 @@ def _results_by_world(seq: Sequence, mode: str, vio, init, run: tuple[float, flo
     waiting for the last world's start); the one a divergence ended carries `diverged` too. Returns the first world
     kept, with the later ones in next_worlds."""
     let_go = {w.world: w for w in vio.worlds_let_go}
-    ends = {w.world: (w.why, _frame_at(seq, w.t_s)) for w in vio.worlds_let_go}  # world -> (why, frame | None)
+    # world -> (why, frame whose update diverged | None)
+    ends = {w.world: (w.why, _frame_index(seq.cam_t_s, w.t_s)) for w in vio.worlds_let_go}
     if vio.diverged_at_end:
         ends[vio.restarts] = (vio.diverged_at_end, None)
     entries, results = [], []  # results: (RunResult, frames smoothed from online)
     since = -np.inf  # the end of the last kept world's time
     for world in range(vio.restarts + 1):
-        span = _world_span(worlds, world)
+        span = _world_span(arrays.worlds, world)
         if world in let_go:
             start = _Start(let_go[world].init_used, let_go[world].init_message)
         else:  # a start the graph refused may have set init_used before it failed
@@ -467,8 +473,9 @@ def _world_entry(world: int, span, start: _Start, end: tuple | None) -> dict:
             "diverged_at_frame": None if end is None else end[1], "ended": None if end is None else end[0]}
 
 
-def _frame_at(seq: Sequence, t_s: float) -> int:
-    return int(np.searchsorted(seq.cam_t_s, t_s - 1e-9))
+def _frame_index(cam_t_s: np.ndarray, t_s: float) -> int:
+    """The index of the frame at t_s among frame times cam_t_s (N,)."""
+    return int(np.searchsorted(cam_t_s, t_s - 1e-9))
 
 
 def _restart_request(init) -> str:

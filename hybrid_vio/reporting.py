@@ -9,7 +9,8 @@ from hybrid_vio.errors import GraphDiverged, HybridVioError
 from hybrid_vio.formats import write_kitti_poses, write_tum
 from hybrid_vio.fusion_noise import for_network
 from hybrid_vio.io_utils import ascii_digits, check_output_dir, write_json
-from hybrid_vio.pipeline import (MODES, RESTART_NEEDS_FUSED, RunResult, checked_request, default_graph_config,
+from hybrid_vio.online import MODES
+from hybrid_vio.pipeline import (RESTART_NEEDS_FUSED, RunResult, checked_request, default_graph_config,
                                  diverged_stats, load_graph_config, run_sequence)
 
 PAPER_KITTI = {"09": {"t_rel_pct": 8.68, "r_rel_deg_per_100m": 1.54},
@@ -34,7 +35,9 @@ def _channels(net) -> int:
     return 1 if net is None else net.cfg.visual.image_channels
 
 
-def _graph_config(seq, data: Path, graph_config):
+def _config_for(seq, data: Path, graph_config):
+    """The EstimatorConfig a `run` or `compare` of seq uses: the YAML graph_config names, else the sequence's
+    default (`default_graph_config`)."""
     return load_graph_config(Path(graph_config) if graph_config else default_graph_config(seq, data))
 
 
@@ -190,7 +193,7 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
         raise HybridVioError(f"--init gt needs ground truth, and sequence {seq.name} has none (use static, moving "
                              "or auto)", path=data)
     result = _run_or_divergence(seq, mode, model,
-                                _graph_config(seq, data, graph_config) if mode != "network" else None, progress, init,
+                                _config_for(seq, data, graph_config) if mode != "network" else None, progress, init,
                                 restart)
     if isinstance(result, RunResult) and "worlds" in result.stats:  # it restarted
         return _write_worlds(out, seq, model, result)
@@ -271,7 +274,7 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
             raise HybridVioError(f"sequence {name} has no ground truth to compare against", path=data)
         for mode in MODES:  # what each mode needs (images, IMU), before any run or file
             checked_request(seq, mode, model if mode != "imu" else None, None, None)
-        configs.append(_graph_config(seq, data, graph_config))
+        configs.append(_config_for(seq, data, graph_config))
     per_seq, runs = {}, {}
     if out is not None:  # an earlier report would stand beside this run's files if the run stops half-way
         (out / COMPARE_REPORT).unlink(missing_ok=True)

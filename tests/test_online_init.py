@@ -706,7 +706,7 @@ def test_a_refused_provisional_alignment_is_tried_again_once_the_run_has_grown_b
     align = OnlineVio._align_run
 
     def refusing_short_runs(self):
-        span = self._start_frames[-1][0].t_s - self._start_frames[0][0].t_s
+        span = self._start_frames.span_s()
         spans.append(round(span, 6))
         return Alignment(None, 0.0, None, 0.0, "refused by the test") if span < 2.9 else align(self)
 
@@ -731,7 +731,7 @@ def test_a_refused_moving_alignment_is_tried_again_once_the_minimum_has_come_ove
     tries = []
 
     def refusing(self):
-        tries.append((round(self._start_frames[-1][0].t_s - 0.0013, 6), round(self._start_span_s(), 6)))
+        tries.append((round(self._start_frames.last.t_s - 0.0013, 6), round(self._start_frames.span_s(), 6)))
         return Alignment(None, 12.0, None, 0.0, "gravity magnitude 12.00 m/s^2 (by the test)")
 
     monkeypatch.setattr(OnlineVio, "_align_run", refusing)
@@ -1016,7 +1016,7 @@ def test_the_streams_end_tries_a_refused_alignment_once_more_with_the_frames_sin
     align = OnlineVio._align_run
 
     def refusing_early(self):
-        if self._start_frames[-1][0].t_s < 7.5:
+        if self._start_frames.last.t_s < 7.5:
             from graph.initialization import Alignment
             return Alignment(None, 12.0, None, 0.0, "refused by the test")
         return align(self)

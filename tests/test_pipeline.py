@@ -428,7 +428,7 @@ def test_a_world_that_ends_in_a_replay_is_timed_to_the_step_that_made_its_estima
 
     def recorded(self, est, keep=True):
         if est.initialized:
-            delivered[(est.world, pipeline._frame_at(seq, est.t_s))] = clock[0]
+            delivered[(est.world, pipeline._frame_index(seq.cam_t_s, est.t_s))] = clock[0]
         return emit(self, est, keep)
 
     monkeypatch.setattr(OnlineVio, "push_frame", counted)
@@ -601,6 +601,13 @@ def test_run_with_restarts_writes_each_world_in_its_folder(synthetic, seq, graph
     (out / "world_1" / "notes.txt").write_text("mine")
     assert main(args + ["--checkpoint", "unused.pt"]) == 2  # diverges at frame 21, no restart
     assert [p.name for p in (out / "world_1").iterdir()] == ["notes.txt"] and not (out / "world_2").exists()
+
+
+def test_the_run_commands_modes_and_starts_are_the_streams():
+    """`hybrid-vio run` spells its choices out (its --help loads no numpy): they must be OnlineVio's."""
+    from hybrid_vio.commands.run import RUN_INITS, RUN_MODES
+    from hybrid_vio.online import INIT_MODES, MODES
+    assert RUN_MODES == MODES and RUN_INITS == ("gt",) + INIT_MODES
 
 
 def test_run_restarts_in_fused_mode_only(synthetic, tmp_path, capsys):

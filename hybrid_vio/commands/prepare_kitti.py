@@ -3,7 +3,6 @@
 """
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from hybrid_vio.errors import HybridVioError

@@ -7,6 +7,10 @@ from hybrid_vio.devices import add_device_argument
 from hybrid_vio.resources import user_checkpoint, user_config
 from hybrid_vio.threads import add_threads_argument
 
+# online.MODES and "gt" + online.INIT_MODES, spelled out so that --help loads no numpy or scipy (a test checks them)
+RUN_MODES = ("network", "fused", "imu")
+RUN_INITS = ("gt", "static", "moving", "auto")
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -16,9 +20,9 @@ def register(subparsers) -> None:
                     "Writes the trajectory (KITTI and TUM), per-frame covariances and summary.json.")
     add_data_arguments(p)
     p.add_argument("--seq", default=None, help="sequence name (KITTI layout: NN); not needed for a EuRoC folder")
-    p.add_argument("--mode", choices=("network", "fused", "imu"), default="fused",
+    p.add_argument("--mode", choices=RUN_MODES, default="fused",
                    help="the network alone, network and IMU fused in the graph (default), or the IMU alone")
-    p.add_argument("--init", choices=("gt", "static", "moving", "auto"), default=None,
+    p.add_argument("--init", choices=RUN_INITS, default=None,
                    help="the first state: from the ground truth (gt, the default where there is one), from a still "
                         "IMU (static), from the network's first relative poses aligned with the IMU (moving), or "
                         "whichever the data allows (auto, the default without ground truth)")

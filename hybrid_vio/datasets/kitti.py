@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from hybrid_vio.config import from_dict, load_config, to_dict
+from hybrid_vio.config import load_config, to_dict
 from hybrid_vio.conventions import make_transform, so3_exp
 from hybrid_vio.errors import HybridVioError
 from hybrid_vio.formats import read_kitti_poses, read_table, write_kitti_poses
