@@ -30,7 +30,6 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from hybrid_vio.online import MODES  # noqa: E402
 TEST_SETS = {
     "ema_vio_synthetic": {
         "sequences": ["00", "01", "02"],
@@ -52,6 +51,7 @@ TOLERANCE = {"relative": 0.03, "absolute": 0.03}
 def figures(report: dict) -> dict:
     """Per sequence, from a compare report: {seq: {mode: {t_rel_pct, r_rel_deg_per_100m}, 'fused_ate_m',
     'fused_hpe_m', 'share_in_95_ellipse'}}."""
+    from hybrid_vio.online import MODES  # here: numpy loads only after main() has set the threads
     out = {}
     for seq, row in report["per_seq"].items():
         entry = {mode: {k: _round(row[mode][k]) for k in ("t_rel_pct", "r_rel_deg_per_100m")} for mode in MODES}

@@ -36,8 +36,8 @@ def _channels(net) -> int:
 
 
 def _config_for(seq, data: Path, graph_config):
-    """The EstimatorConfig a `run` or `compare` of seq uses: the YAML graph_config names, else the sequence's
-    default (`default_graph_config`)."""
+    """The EstimatorConfig that a `run` or `compare` of seq gives its graph modes: the YAML graph_config names,
+    else the sequence's default (`default_graph_config`); `run_sequence` then applies the IMU-gap rule."""
     return load_graph_config(Path(graph_config) if graph_config else default_graph_config(seq, data))
 
 

@@ -1,8 +1,9 @@
 """The frames an `OnlineVio` has seen before its graph starts: the still start's window and the moving start's run.
 
 The buffer keeps, oldest first, each frame (without its image) with the relative pose of the pair that ends at it
-(None where there is none). Every frame it lets go before a start is counted in the stream's
-counts["frames_before_start"], so that the stream's frame count stays whole.
+(None where there is none). The frames it lets go (those that can no longer be part of a start, and at the
+stream's end those still waiting) are counted in the stream's counts["frames_before_start"]; the frames it hands
+to a start (`take`) are the stream's to account for.
 """
 from __future__ import annotations
 
@@ -87,7 +88,8 @@ class StartBuffer:
         return first > 0
 
     def keep_within(self, span_s: float) -> None:
-        """Let go of the oldest frames until the rest span at most span_s (the newest frame always stays)."""
+        """Let go of the oldest frames until the rest span at most span_s, with no tolerance: a frame just over
+        span_s before the newest one goes, where `older_than` would not count it (the newest frame always stays)."""
         if not self._entries:
             return
         newest = self.last.t_s
@@ -107,7 +109,7 @@ class StartBuffer:
             self._counts["frames_before_start"] += n
 
     def let_go(self) -> None:
-        """Let go of every frame (a stream that ends before its start, a start the graph refused)."""
+        """Let go of every frame (a stream that ended before its start)."""
         self.drop_oldest(len(self._entries))
 
     def take(self) -> list[tuple[object, object]]:

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from hybrid_vio import resources
+from hybrid_vio.online import MODES
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from checkpoint_figures import (IMU_SOURCE, MODES, TEST_SETS, differences, imu_sources,  # noqa: E402
+from checkpoint_figures import (IMU_SOURCE, TEST_SETS, differences, imu_sources,  # noqa: E402
                                 kitti_motion_data, measure)
 
 NAMES = sorted(TEST_SETS)

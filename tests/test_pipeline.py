@@ -144,6 +144,24 @@ def test_imu_mode_needs_no_checkpoint_and_network_mode_does(synthetic, tmp_path,
     assert main(["run", "--data", str(synthetic), "--seq", "07", "--mode", "imu", "--out", str(tmp_path / "x")]) == 2
 
 
+def test_every_mode_cuts_the_networks_pairs_at_the_sequences_imu_gap_rule(seq, graph_cfg, tiny_checkpoint):
+    """A given graph config with its own imu_gap_s: the network source's pairs follow the loaders' rule for the
+    sequence's IMU rate in network mode as in fused mode (so that cached outputs replay as the run made them);
+    network mode keeps the config as given (it has no graph)."""
+    import dataclasses
+
+    from hybrid_vio.checkpoint import load_network
+    from hybrid_vio.pipeline import _graph_config_and_source
+    from hybrid_vio.sanitize import imu_gap_threshold_s
+    rule = imu_gap_threshold_s(seq.imu_period_s)
+    own = dataclasses.replace(graph_cfg, imu_gap_s=30 * rule)
+    net = load_network(tiny_checkpoint)
+    for mode in ("network", "fused"):
+        config, source = _graph_config_and_source(seq, mode, net, None, own)
+        assert source.front.imu_gap_s == pytest.approx(rule)
+        assert config is own if mode == "network" else config.imu_gap_s == pytest.approx(rule)
+
+
 def test_blinded_frames_get_no_measurement(synthetic):
     from hybrid_vio.front_end import image_has_content
     seq = load_kitti_odometry(synthetic, "00")
@@ -604,7 +622,8 @@ def test_run_with_restarts_writes_each_world_in_its_folder(synthetic, seq, graph
 
 
 def test_the_run_commands_modes_and_starts_are_the_streams():
-    """`hybrid-vio run` spells its choices out (its --help loads no numpy): they must be OnlineVio's."""
+    """`hybrid-vio run` spells its choices out (its parser does not import the streaming code): they must be
+    OnlineVio's."""
     from hybrid_vio.commands.run import RUN_INITS, RUN_MODES
     from hybrid_vio.online import INIT_MODES, MODES
     assert RUN_MODES == MODES and RUN_INITS == ("gt",) + INIT_MODES

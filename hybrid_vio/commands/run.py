@@ -7,7 +7,8 @@ from hybrid_vio.devices import add_device_argument
 from hybrid_vio.resources import user_checkpoint, user_config
 from hybrid_vio.threads import add_threads_argument
 
-# online.MODES and "gt" + online.INIT_MODES, spelled out so that --help loads no numpy or scipy (a test checks them)
+# online.MODES and "gt" + online.INIT_MODES, spelled out so that building the parsers does not import the streaming
+# code and OpenCV (a test checks that they are the same)
 RUN_MODES = ("network", "fused", "imu")
 RUN_INITS = ("gt", "static", "moving", "auto")
 
