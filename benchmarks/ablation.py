@@ -16,8 +16,12 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-import yaml
+if __name__ == "__main__":  # BLAS reads its thread count once, when numpy loads: set it first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
+
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ROWS = [("VIO (LSTM + LSTM)", "ablation_1_vio"), ("VIO + EA", "ablation_2_ea"),

@@ -24,12 +24,16 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 for path in (REPO, REPO / "benchmarks"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
+
+if __name__ == "__main__":  # BLAS reads its thread count once, when numpy loads: set it from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
+
+import numpy as np  # noqa: E402
 
 VALIDATION, TEST = ("07",), ("09", "10")
 

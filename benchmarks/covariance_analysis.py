@@ -39,11 +39,15 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+if __name__ == "__main__":  # BLAS reads its thread count once, when numpy loads: set it from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
+
+import numpy as np  # noqa: E402
 
 COMPONENTS = ("tx", "ty", "tz", "rx", "ry", "rz")  # hybrid_vio.conventions pose 6-vector order
 TURN_BINS_RAD = (0.005, 0.02)  # |ry| per frame: straight, bend, turn

@@ -26,11 +26,15 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+if __name__ == "__main__":  # BLAS reads its thread count once, when numpy loads: set it from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
+
+import numpy as np  # noqa: E402
 
 FEATURE_SETS = ("scale", "imu", "hidden")
 HIDDEN_COMPONENTS = 16

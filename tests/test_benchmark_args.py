@@ -1,9 +1,14 @@
 """The benchmarks' command lines as README writes them (each script's main, run in-process by `run_benchmark`)."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+from hybrid_vio import threads
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -92,3 +97,39 @@ def test_bad_benchmark_arguments_are_one_line_and_status_2_before_any_work(scrip
     done = run_benchmark(script, args, cwd=tmp_path)
     assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
     assert not any(tmp_path.iterdir())  # nothing written (ablation wrote its train configs into --out before)
+
+
+def _sets_threads(path: Path) -> bool:
+    text = path.read_text()
+    return any(call in text for call in ("add_threads_argument", "set_threads", "early_threads_from_argv"))
+
+
+@pytest.mark.parametrize("script", sorted(p.stem for p in (REPO / "benchmarks").glob("*.py") if _sets_threads(p)))
+def test_a_benchmark_that_sets_threads_does_so_before_numpy_loads(script, tmp_path):
+    """OpenBLAS reads its thread count once, when numpy loads (the project does not need threadpoolctl, which could
+    change it later): a script that sets threads must have set the environment by then. Each script runs with
+    --threads 1 --help where it takes the option (numpy may then not load at all), else with no arguments and the
+    thread count from HYBRID_VIO_THREADS, in a fresh interpreter that notes the environment at numpy's import."""
+    path = REPO / "benchmarks" / f"{script}.py"
+    takes_option = "add_threads_argument" in path.read_text()
+    probe = f"""
+import os, runpy, sys
+seen = []
+class NoteNumpy:
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy" and not seen:
+            seen.append(os.environ.get("OPENBLAS_NUM_THREADS"))
+sys.meta_path.insert(0, NoteNumpy())
+sys.argv = [{str(path)!r}] + ({["--threads", "1", "--help"] if takes_option else ["--help"]!r})
+try:
+    runpy.run_path(sys.argv[0], run_name="__main__")
+except SystemExit:
+    pass
+print("numpy-at", seen[0] if seen else "never")
+"""
+    env = {k: v for k, v in os.environ.items() if k not in threads.ENV_VARS}
+    env[threads.THREADS_ENV] = "1"
+    done = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    said = [line for line in done.stdout.splitlines() if line.startswith("numpy-at")]
+    assert said and said[-1] in ("numpy-at 1", "numpy-at never"), (said, done.stderr[-2000:])
