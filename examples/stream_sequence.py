@@ -28,10 +28,14 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
+if __name__ == "__main__":  # BLAS reads its thread count once, when numpy loads: set it from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
 
-from hybrid_vio import OnlineVio
-from hybrid_vio.errors import HybridVioError, StartRefused
+import numpy as np  # noqa: E402
+
+from hybrid_vio import OnlineVio  # noqa: E402
+from hybrid_vio.errors import HybridVioError, StartRefused  # noqa: E402
 
 
 def sensor_stream(seq, latency_s: float):

@@ -1,4 +1,5 @@
-"""The benchmarks' command lines as README writes them (each script's main, run in-process by `run_benchmark`)."""
+"""The benchmarks' command lines as README writes them (each script's main, run in-process by `run_benchmark`), and
+when the benchmarks and examples set their threads."""
 from __future__ import annotations
 
 import os
@@ -104,13 +105,14 @@ def _sets_threads(path: Path) -> bool:
     return any(call in text for call in ("add_threads_argument", "set_threads", "early_threads_from_argv"))
 
 
-@pytest.mark.parametrize("script", sorted(p.stem for p in (REPO / "benchmarks").glob("*.py") if _sets_threads(p)))
-def test_a_benchmark_that_sets_threads_does_so_before_numpy_loads(script, tmp_path):
+@pytest.mark.parametrize("script", sorted(f"{p.parent.name}/{p.stem}" for folder in ("benchmarks", "examples")
+                                           for p in (REPO / folder).glob("*.py") if _sets_threads(p)))
+def test_a_script_that_sets_threads_does_so_before_numpy_loads(script, tmp_path):
     """OpenBLAS reads its thread count once, when numpy loads (the project does not need threadpoolctl, which could
     change it later): a script that sets threads must have set the environment by then. Each script runs with
     --threads 1 --help where it takes the option (numpy may then not load at all), else with no arguments and the
     thread count from HYBRID_VIO_THREADS, in a fresh interpreter that notes the environment at numpy's import."""
-    path = REPO / "benchmarks" / f"{script}.py"
+    path = REPO / f"{script}.py"
     takes_option = "add_threads_argument" in path.read_text()
     probe = f"""
 import os, runpy, sys
