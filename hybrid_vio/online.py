@@ -45,9 +45,9 @@ it has grown by as much again, and so on) and estimates each frame until the sta
 `initialized=False`, go to the caller and `on_estimate` but not to `history`, and the start's replay of the run
 gives the same frames their lasting estimates. A break in the run (an IMU gap, or a stretch without relative
 poses longer than MAX_BRIDGED_SHARE of the window) restarts it, and the provisional graph starts again with it, so
-that both begin at the same frame; frames
-before a break, frames a refused alignment lets go past `init.moving_max_window_s`, and every frame of a stream
-that never starts keep only their provisional estimate. The provisional graph does not touch the graph that
+that both begin at the same frame; frames before a break, frames a refused alignment lets go past
+`init.moving_max_window_s`, and every frame of a stream that never starts keep only their provisional estimate
+(the frames kept for the start: `hybrid_vio.start_buffer`). The provisional graph does not touch the graph that
 stays: with or without it, the estimates that count are the same. (Where `init.moving_min_window_s` is the window
 itself, as in the EuRoC and synthetic configs, there is nothing to fill.)
 
