@@ -39,10 +39,10 @@ class Stillness:
     still: bool
 
     def describe(self, config: InitConfig) -> str:
-        return (f"accelerometer spread {self.accel_spread_m_s2:.3g} m/s^2 (still below "
-                f"{config.static_accel_spread_m_s2:g}), gyro spread {self.gyro_spread_rad_s:.3g} rad/s (still below "
+        return (f"accelerometer spread {self.accel_spread_m_s2:.3g} m/s^2 (still if below "
+                f"{config.static_accel_spread_m_s2:g}), gyro spread {self.gyro_spread_rad_s:.3g} rad/s (still if below "
                 f"{config.static_gyro_spread_rad_s:g}), mean specific force {self.specific_force_m_s2:.3f} m/s^2 "
-                f"(still within {100 * config.static_gravity_tolerance:g}% of gravity) over {self.duration_s:.2f} s")
+                f"(still if within {100 * config.static_gravity_tolerance:g}% of gravity) over {self.duration_s:.2f} s")
 
 
 @dataclass(frozen=True)

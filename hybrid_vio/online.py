@@ -827,7 +827,7 @@ class OnlineVio:
         speed = self._median_speed()
         why = still.describe(cfg)
         if speed is not None:
-            why += f", relative poses' median speed {speed:.3g} m/s (still below {cfg.static_max_speed_m_s:g})"
+            why += f", relative poses' median speed {speed:.3g} m/s (still if below {cfg.static_max_speed_m_s:g})"
         return still.still and (speed is None or speed < cfg.static_max_speed_m_s), why
 
     def _imu_reaches(self, t_s: float) -> bool:
