@@ -25,17 +25,21 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-import torch
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
 
-from hybrid_vio.config import load_config
-from hybrid_vio.sequence import read_rgb
-from hybrid_vio.training import TrainConfig, resolve_model_config
-from hybrid_vio.windows import prepare_image
-from network.loss import vio_loss
-from network.model import VioNet
-from network.stats import model_stats
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from hybrid_vio.config import load_config  # noqa: E402
+from hybrid_vio.sequence import read_rgb  # noqa: E402
+from hybrid_vio.training import TrainConfig, resolve_model_config  # noqa: E402
+from hybrid_vio.windows import prepare_image  # noqa: E402
+from network.loss import vio_loss  # noqa: E402
+from network.model import VioNet  # noqa: E402
+from network.stats import model_stats  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -87,6 +91,7 @@ def decode_ms(cfg, repeats: int = 20) -> tuple[float, float, int]:
 
 def main(argv=None) -> None:
     from hybrid_vio.cli import positive_int
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, default=REPO / "configs" / "train" / "kitti_paper.yaml")
     parser.add_argument("--kitti", type=Path, default=REPO.parent / "shared" / "data" / "kitti",
@@ -95,9 +100,8 @@ def main(argv=None) -> None:
                         help="sustained TFLOP/s of a GPU on this network (assumed)")
     parser.add_argument("--iters", type=positive_int, default=2, help="timed CPU training steps")
     parser.add_argument("--batch", type=positive_int, default=2, help="windows per CPU training step")
-    parser.add_argument("--threads", type=positive_int, default=2)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    add_threads_argument(parser)
+    args = parse_args_setting_threads(parser, argv)
     cv2.setNumThreads(0)
     train = load_config(args.config, TrainConfig)
     cfg, _ = resolve_model_config(args.config, train)
@@ -116,7 +120,7 @@ def main(argv=None) -> None:
           f"({sum(frames.values())} frames of {' '.join(frames)}), {train.epochs} epochs: "
           f"{total_flops / 1e15:.0f} PFLOP")
     rate = cpu_windows_per_s(cfg, args.iters, args.batch)
-    print(f"measured here, {args.threads} CPU threads: {rate:.2f} training windows/s = "
+    print(f"measured here, {torch.get_num_threads()} CPU threads: {rate:.2f} training windows/s = "
           f"{rate * flops_window / 1e9:.0f} GFLOP/s; the whole run would take {windows * train.epochs / rate / 86400:.0f} "
           f"days on this CPU")
     ms, cached_ms, size = decode_ms(cfg)

@@ -18,6 +18,10 @@ import statistics
 import sys
 import time
 
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:])
+
 import torch  # noqa: E402
 
 from hybrid_vio.config import load_config  # noqa: E402
@@ -90,15 +94,15 @@ def bench(cfg: ModelConfig, iters: int, batch: int) -> dict:
 
 def main(argv=None) -> None:
     from hybrid_vio.cli import positive_int
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", choices=["cpu", "paper", "both"], default="both")
     parser.add_argument("--iters", type=positive_int, default=10, help="timed iterations at CPU scale")
     parser.add_argument("--paper-iters", type=positive_int, default=2, help="timed iterations at paper scale")
     parser.add_argument("--batch", type=positive_int, default=8, help="training batch (windows) at CPU scale")
     parser.add_argument("--paper-batch", type=positive_int, default=2, help="training batch (windows) at paper scale")
-    parser.add_argument("--threads", type=positive_int, default=2, help="torch intra-op threads")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    add_threads_argument(parser)
+    args = parse_args_setting_threads(parser, argv)
     scales = ["cpu", "paper"] if args.scale == "both" else [args.scale]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, training batch {args.batch} (CPU scale), "
           f"{args.paper_batch} (paper scale)")
