@@ -47,11 +47,15 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:], default=1)
+
+import numpy as np  # noqa: E402
 
 from hybrid_vio.resources import checkpoint_path, config_path  # noqa: E402
 
@@ -275,6 +279,7 @@ def format_table(rows: dict) -> str:
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object keyed by scenario")
     p.add_argument("--checkpoint", default=None, type=user_checkpoint,
@@ -284,16 +289,13 @@ def main(argv=None) -> int:
     p.add_argument("--seq", default=None, help="sequence of --data (default: 00; a EuRoC folder's own)")
     p.add_argument("--graph-config", default=None)
     p.add_argument("--scenarios", nargs="+", default=None, help="run only these scenarios (clean always runs)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps runs comparable on a busy machine)")
-    args = p.parse_args(argv)
-
-    import torch
+    add_threads_argument(p, default=1)  # 1 keeps runs comparable on a busy machine
+    args = parse_args_setting_threads(p, argv)
 
     from hybrid_vio.datasets import load_sequence, sequence_or_default
     from hybrid_vio.errors import HybridVioError
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     from hybrid_vio.checkpoint import load_network
-    torch.set_num_threads(args.threads)
     try:
         checkpoint = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint.is_file():

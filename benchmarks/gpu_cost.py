@@ -14,7 +14,7 @@ machine measured (the CPU's training throughput, the cost of reading one KITTI-s
   per window (decoded in the first epoch, from the cache after it).
 
     python benchmarks/gpu_cost.py [--config configs/train/kitti_paper.yaml] [--kitti ../shared/data/kitti]
-                                  [--tflops 25 50 100 200] [--iters 2] [--batch 2]
+                                  [--tflops 25 50 100 200] [--iters 2] [--batch 2] [--threads N]
 """
 from __future__ import annotations
 

@@ -21,10 +21,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-import yaml
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:], default=1)
 
-from hybrid_vio.training import TrainConfig, train
+import yaml  # noqa: E402
+
+from hybrid_vio.training import TrainConfig, train  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = {"cached": {"image_cache": "memory", "num_workers": 0},
@@ -51,14 +54,14 @@ def _timed_run(config: Path, data: Path, out: Path, steps: int) -> tuple[float, 
 
 def main(argv=None) -> None:
     from hybrid_vio.cli import positive_int
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, type=Path, help="KITTI-layout folder (e.g. data/synthetic/val)")
     parser.add_argument("--seqs", nargs="+", default=None, help="sequences (default: all under sequences/)")
     parser.add_argument("--steps", nargs=2, type=positive_int, default=(10, 60), metavar=("A", "B"))
-    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads of the training process")
+    add_threads_argument(parser, default=1)  # the training process's; 1 keeps runs comparable on a busy machine
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    args = parse_args_setting_threads(parser, argv)
     from hybrid_vio.errors import HybridVioError
     if args.steps[0] >= args.steps[1]:
         raise HybridVioError(f"--steps A B needs A < B, got {args.steps[0]} {args.steps[1]}")

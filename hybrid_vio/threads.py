@@ -65,13 +65,16 @@ def default_threads() -> int:
     return max(1, physical_cores() // parallel_processes())
 
 
-def add_threads_argument(parser, torch: bool = True) -> None:
+def add_threads_argument(parser, torch: bool = True, default: int | None = None) -> None:
     """The `--threads N` option of a command that computes (the CLI applies it before the command runs; torch:
-    whether the command uses torch, which is then imported to set its threads)."""
+    whether the command uses torch, which is then imported to set its threads). default: the count without
+    --threads (None: `default_threads()`; a benchmark whose timings must compare on a busy machine takes 1, and
+    gives the same default to `early_threads_from_argv`)."""
     parser.set_defaults(threads_torch=torch)
-    parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help=f"CPU threads for torch, OpenCV and BLAS (default: ${THREADS_ENV}, else "
-                             f"$OMP_NUM_THREADS, else physical cores / parallel processes; here {default_threads()})")
+    where = str(default) if default is not None else (
+        f"${THREADS_ENV}, else $OMP_NUM_THREADS, else physical cores / parallel processes; here {default_threads()}")
+    parser.add_argument("--threads", type=int, default=default, metavar="N",
+                        help=f"CPU threads for torch, OpenCV and BLAS (default: {where})")
 
 
 def set_env_threads(n: int) -> None:
@@ -142,20 +145,26 @@ def limit_worker_threads() -> None:
     set_threads(1, torch=False)
 
 
-def early_threads_from_argv(argv: list[str]) -> None:
-    """Set the BLAS/OpenMP environment variables from `--threads N` (or the default) before numpy is imported.
+def early_threads_from_argv(argv: list[str], default: int | None = None) -> None:
+    """Set the BLAS/OpenMP environment variables from `--threads N` (or the default: `default`, else
+    `default_threads()`) before numpy is imported.
 
-    Only for commands that take --threads; argparse validates the value later."""
+    Only for commands that take --threads; argparse validates the value later. As argparse, it takes `--threads`
+    by a prefix from `--th` on (`--thr 2`, `--thread=2`)."""
     n = None
     for i, arg in enumerate(argv):
-        value = arg.split("=", 1)[1] if arg.startswith("--threads=") else (
-            argv[i + 1] if arg == "--threads" and i + 1 < len(argv) else None)
-        if value is not None:
-            try:
-                n = int(value)
-            except ValueError:
-                return
+        name, given, value = arg.partition("=")
+        if len(name) < 4 or not "--threads".startswith(name):
+            continue
+        if not given:
+            if i + 1 == len(argv):
+                continue
+            value = argv[i + 1]
+        try:
+            n = int(value)
+        except ValueError:
+            return
     if n is not None and n < 1:
         return
     if "numpy" not in sys.modules:
-        set_env_threads(n or default_threads())
+        set_env_threads(n or default or default_threads())

@@ -102,36 +102,73 @@ def test_bad_benchmark_arguments_are_one_line_and_status_2_before_any_work(scrip
 
 def _sets_threads(path: Path) -> bool:
     text = path.read_text()
-    return any(call in text for call in ("add_threads_argument", "set_threads", "early_threads_from_argv"))
+    return any(call in text for call in ("add_threads_argument", "set_threads(", "early_threads_from_argv"))
+
+
+THREADS_PROBE = r"""
+import argparse, os, runpy, sys
+if "numpy" in sys.modules:
+    sys.exit("numpy was loaded before the script ran: the probe would see nothing")
+first_numpy = []
+class NoteNumpy:  # notes the environment when numpy is first imported, and imports nothing itself
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy" and not first_numpy:
+            first_numpy.append(os.environ.get("OPENBLAS_NUM_THREADS"))
+sys.meta_path.insert(0, NoteNumpy())
+class Stop(BaseException):
+    pass
+import hybrid_vio.threads
+def noted(n=None, torch=True):
+    print("set_threads", n, "numpy loaded" if "numpy" in sys.modules else "numpy not loaded")
+    raise Stop
+hybrid_vio.threads.set_threads = noted
+argparse.ArgumentParser.error = lambda self, message: None  # required arguments left out: go on to set_threads
+sys.argv = [SCRIPT] + ARGS
+try:
+    runpy.run_path(SCRIPT, run_name="__main__")
+except Stop:
+    pass
+print("numpy first imported with", first_numpy[0] if first_numpy else "-")
+"""
 
 
 @pytest.mark.parametrize("script", sorted(f"{p.parent.name}/{p.stem}" for folder in ("benchmarks", "examples")
                                            for p in (REPO / folder).glob("*.py") if _sets_threads(p)))
 def test_a_script_that_sets_threads_does_so_before_numpy_loads(script, tmp_path):
     """OpenBLAS reads its thread count once, when numpy loads (the project does not need threadpoolctl, which could
-    change it later): a script that sets threads must have set the environment by then. Each script runs with
-    --threads 1 --help where it takes the option (numpy may then not load at all), else with no arguments and the
-    thread count from HYBRID_VIO_THREADS, in a fresh interpreter that notes the environment at numpy's import."""
+    change it later): a script that sets threads must have set the environment by then, to the count it sets. In a
+    fresh interpreter, each script runs until it calls `set_threads` (its argument errors ignored), with
+    `--threads 3` against HYBRID_VIO_THREADS=1 where it takes the option, else with HYBRID_VIO_THREADS=2; the probe
+    notes OPENBLAS_NUM_THREADS when numpy is first imported."""
     path = REPO / f"{script}.py"
     takes_option = "add_threads_argument" in path.read_text()
-    probe = f"""
-import os, runpy, sys
-seen = []
-class NoteNumpy:
-    def find_spec(self, name, path=None, target=None):
-        if name == "numpy" and not seen:
-            seen.append(os.environ.get("OPENBLAS_NUM_THREADS"))
-sys.meta_path.insert(0, NoteNumpy())
-sys.argv = [{str(path)!r}] + ({["--threads", "1", "--help"] if takes_option else ["--help"]!r})
-try:
-    runpy.run_path(sys.argv[0], run_name="__main__")
-except SystemExit:
-    pass
-print("numpy-at", seen[0] if seen else "never")
-"""
+    args, wanted = (["--threads", "3"], "3") if takes_option else ([], "2")
     env = {k: v for k, v in os.environ.items() if k not in threads.ENV_VARS}
-    env[threads.THREADS_ENV] = "1"
-    done = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=120)
-    said = [line for line in done.stdout.splitlines() if line.startswith("numpy-at")]
-    assert said and said[-1] in ("numpy-at 1", "numpy-at never"), (said, done.stderr[-2000:])
+    env[threads.THREADS_ENV] = "1" if takes_option else "2"
+    done = subprocess.run([sys.executable, "-c", f"SCRIPT = {str(path)!r}\nARGS = {args!r}\n" + THREADS_PROBE],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    lines = done.stdout.splitlines()
+    calls = [line.split() for line in lines if line.startswith("set_threads")]
+    numpy_at = [line.rsplit(" ", 1)[1] for line in lines if line.startswith("numpy first imported with")]
+    assert calls and numpy_at, (lines, done.stderr[-2000:])
+    assert calls[0][1] == (wanted if takes_option else "None"), calls
+    assert numpy_at[0] == wanted or (calls[0][2:] == ["numpy", "not", "loaded"] and numpy_at[0] == "-"), \
+        (calls, numpy_at)
+
+
+def test_the_early_thread_count_takes_the_option_as_argparse_does(monkeypatch):
+    """`early_threads_from_argv` reads --threads N, --threads=N and prefixes from --th on, skips a bad value (argparse
+    refuses it later), and falls back on the given default, else `default_threads()`."""
+    seen = []
+    monkeypatch.setattr(threads, "set_env_threads", seen.append)
+    monkeypatch.setattr(threads, "default_threads", lambda: 7)
+    monkeypatch.delitem(sys.modules, "numpy")  # as before numpy loads (the entry comes back after the test)
+    for argv, wanted in ((["--threads", "3"], 3), (["--threads=4"], 4), (["--thr", "5"], 5), (["--thread=6"], 6),
+                         ([], 7), (["--threads-study"], 7), (["--t", "3"], 7), (["--threads", "0"], None),
+                         (["--threads", "x"], None), (["--threads"], 7)):
+        seen.clear()
+        threads.early_threads_from_argv(argv)
+        assert seen == ([] if wanted is None else [wanted]), argv
+    seen.clear()
+    threads.early_threads_from_argv([], default=1)
+    assert seen == [1]
