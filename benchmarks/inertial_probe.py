@@ -21,11 +21,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:], default=1)
+
+import numpy as np  # noqa: E402
 
 VARIANTS = {
     "wavenet (paper: last step)": {"kind": "wavenet"},
@@ -82,6 +86,7 @@ def probe(variant: dict, train: tuple, val: tuple, steps: int, seed: int = 0) ->
 
 
 def main(argv=None) -> int:
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True)
     parser.add_argument("--train", nargs="+", default=["00", "01", "02", "04", "05", "06", "08"])
@@ -90,9 +95,8 @@ def main(argv=None) -> int:
     parser.add_argument("--n-imu", type=int, default=11)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
-    import torch
-    torch.set_num_threads(1)
+    add_threads_argument(parser, default=1)  # 1 keeps runs comparable on a busy machine
+    args = parse_args_setting_threads(parser, argv)
     data = Path(args.data)
     parts = [pair_data(data, n, args.n_imu) for n in args.train]
     train = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))

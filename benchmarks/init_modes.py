@@ -35,11 +35,15 @@ import logging
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:], default=1)
+
+import numpy as np  # noqa: E402
 
 DEFAULT_DATA = REPO / "data" / "kitti_motion_6w"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
@@ -248,6 +252,7 @@ def euroc_bias(clip: Path) -> dict:
 
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA), help="KITTI-layout folder (default: data/kitti_motion_6w)")
     parser.add_argument("--seqs", nargs="+", default=["07", "09", "10"])
@@ -260,9 +265,8 @@ def main(argv=None) -> int:
     parser.add_argument("--provisional", action="store_true",
                         help="only the moving start's provisional estimates (one run per sequence)")
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
-    import torch
-    torch.set_num_threads(1)
+    add_threads_argument(parser, default=1)  # 1 keeps runs comparable on a busy machine
+    args = parse_args_setting_threads(parser, argv)
     logging.basicConfig(level=logging.ERROR)
     from hybrid_vio.errors import HybridVioError
     report = {}
