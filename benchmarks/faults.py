@@ -51,9 +51,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+THREADS = 1  # the default of --threads: 1 keeps runs comparable on a busy machine
+
 if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
     from hybrid_vio.threads import early_threads_from_argv
-    early_threads_from_argv(sys.argv[1:], default=1)
+    early_threads_from_argv(sys.argv[1:], default=THREADS)
 
 import numpy as np  # noqa: E402
 
@@ -289,7 +291,7 @@ def main(argv=None) -> int:
     p.add_argument("--seq", default=None, help="sequence of --data (default: 00; a EuRoC folder's own)")
     p.add_argument("--graph-config", default=None)
     p.add_argument("--scenarios", nargs="+", default=None, help="run only these scenarios (clean always runs)")
-    add_threads_argument(p, default=1)  # 1 keeps runs comparable on a busy machine
+    add_threads_argument(p, default=THREADS)
     args = parse_args_setting_threads(p, argv)
 
     from hybrid_vio.datasets import load_sequence, sequence_or_default

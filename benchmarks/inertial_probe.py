@@ -25,9 +25,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+THREADS = 1  # the default of --threads: 1 keeps runs comparable on a busy machine
+
 if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
     from hybrid_vio.threads import early_threads_from_argv
-    early_threads_from_argv(sys.argv[1:], default=1)
+    early_threads_from_argv(sys.argv[1:], default=THREADS)
 
 import numpy as np  # noqa: E402
 
@@ -95,7 +97,7 @@ def main(argv=None) -> int:
     parser.add_argument("--n-imu", type=int, default=11)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--json", action="store_true")
-    add_threads_argument(parser, default=1)  # 1 keeps runs comparable on a busy machine
+    add_threads_argument(parser, default=THREADS)
     args = parse_args_setting_threads(parser, argv)
     data = Path(args.data)
     parts = [pair_data(data, n, args.n_imu) for n in args.train]

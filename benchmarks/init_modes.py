@@ -39,9 +39,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+THREADS = 1  # the default of --threads: 1 keeps runs comparable on a busy machine
+
 if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
     from hybrid_vio.threads import early_threads_from_argv
-    early_threads_from_argv(sys.argv[1:], default=1)
+    early_threads_from_argv(sys.argv[1:], default=THREADS)
 
 import numpy as np  # noqa: E402
 
@@ -265,7 +267,7 @@ def main(argv=None) -> int:
     parser.add_argument("--provisional", action="store_true",
                         help="only the moving start's provisional estimates (one run per sequence)")
     parser.add_argument("--json", action="store_true")
-    add_threads_argument(parser, default=1)  # 1 keeps runs comparable on a busy machine
+    add_threads_argument(parser, default=THREADS)
     args = parse_args_setting_threads(parser, argv)
     logging.basicConfig(level=logging.ERROR)
     from hybrid_vio.errors import HybridVioError

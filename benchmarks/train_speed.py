@@ -21,9 +21,11 @@ import tempfile
 import time
 from pathlib import Path
 
+THREADS = 1  # the default of --threads, the training process's: 1 keeps runs comparable on a busy machine
+
 if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
     from hybrid_vio.threads import early_threads_from_argv
-    early_threads_from_argv(sys.argv[1:], default=1)
+    early_threads_from_argv(sys.argv[1:], default=THREADS)
 
 import yaml  # noqa: E402
 
@@ -59,7 +61,7 @@ def main(argv=None) -> None:
     parser.add_argument("--data", required=True, type=Path, help="KITTI-layout folder (e.g. data/synthetic/val)")
     parser.add_argument("--seqs", nargs="+", default=None, help="sequences (default: all under sequences/)")
     parser.add_argument("--steps", nargs=2, type=positive_int, default=(10, 60), metavar=("A", "B"))
-    add_threads_argument(parser, default=1)  # the training process's; 1 keeps runs comparable on a busy machine
+    add_threads_argument(parser, default=THREADS)
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     args = parse_args_setting_threads(parser, argv)
     from hybrid_vio.errors import HybridVioError
