@@ -14,7 +14,7 @@ marginals) and the whole `push_image` call's (with the network), median and p99 
 frames; what the estimator holds at the end (window frames, factor slots, IMU samples). Goal: growth under 50 MB.
 
 Usage: python benchmarks/online_memory.py [--data DIR --seq 07 --first 704 --last 1100] [--frames 30000]
-       [--checkpoint CKPT] [--json]
+       [--checkpoint CKPT] [--json] [--threads N (default 1)]
 """
 from __future__ import annotations
 
@@ -24,11 +24,17 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+THREADS = 1  # the default of --threads: 1 keeps the latencies comparable on a busy machine
+
+if __name__ == "__main__":  # OpenMP and BLAS read their settings once, when they load: set them from --threads first
+    from hybrid_vio.threads import early_threads_from_argv
+    early_threads_from_argv(sys.argv[1:], default=THREADS)
+
+import numpy as np  # noqa: E402
 
 DEFAULT_DATA = REPO / "data" / "kitti_motion_6w"
 DEFAULT_CHECKPOINT = REPO / "hybrid_vio" / "data" / "checkpoints" / "ema_vio_kitti_motion.pt"
@@ -49,13 +55,11 @@ def _stats_ms(values_s) -> dict:
 
 def run(data: Path, seq_name: str, first: int, last: int, frames: int, checkpoint: Path, progress: bool) -> dict:
     import cv2
-    import torch
 
     from hybrid_vio.datasets import load_sequence
     from hybrid_vio.online import OnlineVio
     from hybrid_vio.pipeline import default_graph_config, load_graph_config
     from hybrid_vio.checkpoint import load_network
-    torch.set_num_threads(1)
     seq = load_sequence(data, seq_name, None)
     last = min(last, len(seq) - 1)
     cam_t = seq.cam_t_s[first:last + 1]
@@ -115,6 +119,7 @@ def run(data: Path, seq_name: str, first: int, last: int, frames: int, checkpoin
 def main(argv=None) -> int:
     from hybrid_vio.resources import user_checkpoint
     from hybrid_vio.cli import positive_int
+    from hybrid_vio.threads import add_threads_argument, parse_args_setting_threads
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(DEFAULT_DATA))
     parser.add_argument("--seq", default="07")
@@ -123,7 +128,8 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=positive_int, default=30000)
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), type=user_checkpoint)
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+    add_threads_argument(parser, default=THREADS)
+    args = parse_args_setting_threads(parser, argv)
     from hybrid_vio.errors import HybridVioError
     if not 0 <= args.first < args.last:
         parser.error(f"--first and --last must be frames 0 <= first < last, got {args.first} and {args.last}")

@@ -313,10 +313,13 @@ def _graph_config_and_source(seq: Sequence, mode: str, model, source, graph_conf
     (`with_imu_gap_rule`); in network mode, which has no graph, as given; the measurement source: the one given,
     else the model's `NetworkSource` in the network and fused modes, else None). The network's pairs are cut at
     the graph's IMU-gap threshold in every mode, so that cached network outputs replay as `run` made them."""
+    network_source = source is None and model is not None and mode != "imu"
+    if mode == "network" and not network_source:  # no graph, and no pairs to cut: the rule is not needed
+        return graph_config, source
     rule_applied = with_imu_gap_rule(graph_config or load_graph_config(default_graph_config(seq)), seq)
     if mode != "network":
         graph_config = rule_applied
-    if source is None and model is not None and mode != "imu":
+    if network_source:
         source = NetworkSource(model, seq, imu_gap_s=rule_applied.imu_gap_s)
     return graph_config, source
 

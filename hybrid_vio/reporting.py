@@ -229,22 +229,32 @@ def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
     only, one that never started (or started too near the stream's end) no folder. Every summary.json has
     `stats.worlds`. Returns the first world kept's summary, with next_worlds: the later ones'. A world folder
     another run left (`world_N` for a world this run did not write) loses its run files."""
-    kept = {r.world: r for r in (result, *result.next_worlds)}
     summaries, written = [], set()
-    for entry in result.stats["worlds"]:
-        world = entry["world"]
-        folder, run = world_folder(out, world), kept.get(world)
-        if run is not None:
-            summaries.append({**_score_and_write(folder, seq, model, run), "out_dir": str(folder)})
-        elif entry["ended"] is not None:  # started and diverged too soon (a world that never started: no folder)
-            ended = GraphDiverged(entry["ended"], frame=entry["diverged_at_frame"])
-            write_run_without_result(folder, seq, result.mode, diverged_without_result(seq, ended),
-                                     {"world": world, "worlds": result.stats["worlds"]})
+    for world, outcome in world_outcomes(result):
+        folder = world_folder(out, world)
+        if isinstance(outcome, RunResult):
+            summaries.append({**_score_and_write(folder, seq, model, outcome), "out_dir": str(folder)})
         else:
-            continue
+            write_run_without_result(folder, seq, result.mode, diverged_without_result(seq, outcome),
+                                     {"world": world, "worlds": result.stats["worlds"]})
         written.add(world)
     _remove_other_worlds(out, written)
     return {**summaries[0], "next_worlds": summaries[1:]}
+
+
+def world_outcomes(result: RunResult) -> list[tuple[int, RunResult | GraphDiverged]]:
+    """(world, outcome) of each world of a run that restarted that started: its RunResult, or the GraphDiverged of
+    one that diverged before it kept enough estimates; a world that never started, or started too near the
+    stream's end, is left out. World 0 comes first: it started, since a restart follows its divergence."""
+    kept = {r.world: r for r in (result, *result.next_worlds)}
+    outcomes = []
+    for entry in result.stats["worlds"]:
+        world = entry["world"]
+        if world in kept:
+            outcomes.append((world, kept[world]))
+        elif entry["ended"] is not None:
+            outcomes.append((world, GraphDiverged(entry["ended"], frame=entry["diverged_at_frame"])))
+    return outcomes
 
 
 def frames_estimated(seq, result: RunResult):
@@ -260,8 +270,9 @@ COMPARE_REPORT = "compare.json"  # in compare's --out, written once every run is
 
 
 def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=None, out: Path | None = None,
-            progress=True, device: str = "cpu") -> dict:
-    """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`."""
+            progress=True, device: str = "cpu", restart: bool = False) -> dict:
+    """Run network, fused and imu on each sequence; returns the JSON object of `compare --json`. restart: the
+    fused runs start again after a divergence (`_restarted_row`)."""
     from hybrid_vio.datasets import load_sequence
     if out is not None:
         check_output_dir(out)
@@ -279,12 +290,15 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
     if out is not None:  # an earlier report would stand beside this run's files if the run stops half-way
         (out / COMPARE_REPORT).unlink(missing_ok=True)
     for seq, cfg in zip(sequences, configs):
-        results, per_seq[seq.name] = _compare_modes(seq, model, cfg, progress, out)
+        results, per_seq[seq.name] = _compare_modes(seq, model, cfg, progress, out, restart)
         runs[seq.name] = (seq, results)
     report = {mode: _average(per_seq, mode) for mode in MODES}
     report["per_seq"] = per_seq
-    report["diverged"] = [{"sequence": name, "mode": mode, **row[mode]["diverged"]}
-                          for name, row in per_seq.items() for mode in MODES if "diverged" in row[mode]]
+    # a run that restarted went on to the sequence's end: not a failure, but its row scores world 0 only
+    report["diverged"] = [{"sequence": name, "mode": mode, **row[mode]["diverged"]} for name, row in per_seq.items()
+                          for mode in MODES if "diverged" in row[mode] and "worlds" not in row[mode]]
+    report["restarted"] = [{"sequence": name, "mode": mode, "worlds": row[mode]["worlds"]}
+                           for name, row in per_seq.items() for mode in MODES if "worlds" in row[mode]]
     report["fusion_noise"] = for_network(model).to_dict()
     if out is not None:
         report["plots"] = write_compare_plots(out, runs, per_seq)
@@ -292,25 +306,68 @@ def compare(data: Path, seq_names, checkpoint, graph_config=None, imu_timing=Non
     return report
 
 
-def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None) -> tuple[dict, dict]:
-    """The three modes on one sequence: {mode: RunResult} of the runs that kept frames, and the sequence's rows of
-    the report; with out, each mode's files in out/SEQ/MODE (`write_run`, or `write_run_without_result`)."""
+def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None, restart: bool = False
+                   ) -> tuple[dict, dict]:
+    """The three modes on one sequence: {mode: RunResult} of the runs that kept frames (world 0 of a run that
+    restarted), and the sequence's rows of the report; with out, each mode's files in out/SEQ/MODE (`write_run`,
+    or `write_run_without_result`; world N >= 1 of a run that restarted in its `world_folder`)."""
     results, rows, summaries = {}, {}, {}
     for mode in MODES:
-        outcome = _run_or_divergence(seq, mode, model, graph_config, progress)
-        if isinstance(outcome, GraphDiverged):
-            diverged = diverged_without_result(seq, outcome)
-            rows[mode] = _row_without_result(diverged)
-            if out is not None:
-                write_run_without_result(out / seq.name / mode, seq, mode, diverged)
-            continue
-        scored = frames_estimated(seq, outcome)
-        summaries[mode], results[mode] = summarize(scored, outcome), outcome
-        rows[mode] = _row(summaries[mode])
-        if out is not None:
-            write_run(out / seq.name / mode, scored, outcome, summaries[mode])
+        outcome = _run_or_divergence(seq, mode, model, graph_config, progress, restart=restart and mode == "fused")
+        folder = out / seq.name / mode if out is not None else None
+        restarted = isinstance(outcome, RunResult) and "worlds" in outcome.stats
+        worlds = world_outcomes(outcome) if restarted else [(0, outcome)]
+        world_rows = []
+        for world, world_outcome in worlds:
+            where = world_folder(folder, world) if folder is not None else None
+            row, summary = _compare_row(seq, mode, world_outcome, where,
+                                        {"world": world, "worlds": outcome.stats["worlds"]} if restarted else None)
+            if world == 0:
+                rows[mode] = row
+                if summary is not None:
+                    summaries[mode], results[mode] = summary, world_outcome
+            world_rows.append(_world_row(world, row, summary))
+        if restarted:
+            rows[mode]["worlds"] = _restarted_row(outcome.stats["worlds"], world_rows)
+        if folder is not None:
+            _remove_other_worlds(folder, {world for world, _ in worlds})
     rows["network_covariance"] = summaries.get("network", {}).get("network_covariance")
     return results, rows
+
+
+def _compare_row(seq, mode: str, outcome: RunResult | GraphDiverged, folder: Path | None, stats: dict | None = None
+                 ) -> tuple[dict, dict | None]:
+    """(report row, summary) of one run or world of `compare`, scored on the frames it covers (summary None for one
+    that diverged before it kept frames, whose summary.json gets `stats` besides); with a folder, its files
+    there."""
+    if isinstance(outcome, GraphDiverged):
+        diverged = diverged_without_result(seq, outcome)
+        if folder is not None:
+            write_run_without_result(folder, seq, mode, diverged, stats)
+        return _row_without_result(diverged), None
+    scored = frames_estimated(seq, outcome)
+    summary = summarize(scored, outcome)
+    if folder is not None:
+        write_run(folder, scored, outcome, summary)
+    return _row(summary), summary
+
+
+WORLD_ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_se3_m", "ate_4dof_m", "rpe_trans_m", "rpe_rot_deg")
+
+
+def _world_row(world: int, row: dict, summary: dict | None) -> dict:
+    """What a restarted run's `worlds` list holds of one world: its metrics on its own frames (`WORLD_ROW_METRICS`,
+    which need no common world: relative or aligned), None for one that kept no frames."""
+    metrics = (summary or {}).get("metrics") or {}
+    return {"world": world, **{k: metrics.get(k) for k in WORLD_ROW_METRICS}, "segments": row["segments"]}
+
+
+def _restarted_row(entries: list, world_rows: list) -> list:
+    """A restarted run's `worlds`: each of `stats.worlds` (start, frames, where it ended) with its `_world_row`
+    figures (None for a world that never started)."""
+    figures = {r["world"]: r for r in world_rows}
+    none = dict.fromkeys((*WORLD_ROW_METRICS, "segments"))
+    return [{**entry, **figures.get(entry["world"], none)} for entry in entries]
 
 
 def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool, init=None, restart: bool = False
@@ -419,8 +476,9 @@ def format_compare_table(report: dict) -> str:
     lines = [header, "-" * len(header)]
 
     def drift(row):  # r_rel to 3 decimals: a fused run's is 0.06-0.3 deg/100 m
-        return "".join(f"{'diverged':>15}{'-':>14}" if "diverged" in row[m] else
-                       _fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14, 3) for m in MODES)
+        return "".join(f"{'restarted' if 'worlds' in row[m] else 'diverged':>15}{'-':>14}" if "diverged" in row[m]
+                       else _fmt(row[m]["t_rel_pct"], 15) + _fmt(row[m]["r_rel_deg_per_100m"], 14, 3)
+                       for m in MODES)
 
     def fused(row, key):  # a fused run that diverged scores fewer frames: not comparable, left out
         return None if "diverged" in row["fused"] else row["fused"].get(key)
@@ -439,10 +497,41 @@ def format_compare_table(report: dict) -> str:
     for d in report.get("diverged", []):
         scored = "its row scores them" if d["frames_kept"] else "its row has no figures"
         lines.append(f"diverged: {d['why']}; {_kept(d)}, {scored}, left out of the {d['mode']} average")
+    for r in report.get("restarted", []):
+        lines.append(f"sequence {r['sequence']} {r['mode']} "
+                     + restarts_line(r["worlds"], f"compare.json: per_seq.{r['sequence']}.{r['mode']}.worlds")
+                     + f"; left out of the {r['mode']} average")
+        lines += [f"  {_world_figures(w)}" for w in r["worlds"] if w["frames"] is not None]
     if "fusion_noise" in report:
         noise = report["fusion_noise"]
         lines.append(f"fused with the checkpoint's fusion noise model: {noise['label'] or noise['kind']}")
     return "\n".join(lines)
+
+
+def restarts_line(worlds: list, where: str = "summary.json: stats.worlds") -> str:
+    """'restarted 1 time(s) after a divergence: world 0 (frames 0-120, diverged at frame 121); world 1 (...) (where)'
+    from a run's stats.worlds."""
+    parts = []
+    for w in worlds:
+        frames = f"frames {w['frames'][0]}-{w['frames'][1]}" if w["frames"] else \
+            ("no start" if w["start"] is None else "too few frames to keep")
+        end = "" if w["diverged_at_frame"] is None else f", diverged at frame {w['diverged_at_frame']}"
+        parts.append(f"world {w['world']} ({frames}{end})")
+    return f"restarted {len(worlds) - 1} time(s) after a divergence: {'; '.join(parts)} ({where})"
+
+
+def _world_figures(world: dict) -> str:
+    """'world 1 (moving start, frames 25-80): t_rel 1.23 %, ATE 0.012 m SE(3)-aligned, RPE ...' of a restarted
+    run's world: its own frames' figures, none of which needs the ground truth's world."""
+    line = f"world {world['world']} ({world['start']} start, frames {world['frames'][0]}-{world['frames'][1]}):"
+    figures = []
+    if world["segments"] and world["t_rel_pct"] is not None:
+        figures.append(f"t_rel {world['t_rel_pct']:.2f} %, r_rel {world['r_rel_deg_per_100m']:.3f} deg/100 m")
+    if world["ate_se3_m"] is not None:
+        figures.append(f"ATE {world['ate_se3_m']:.3f} m SE(3)-aligned")
+    if world["rpe_trans_m"] is not None:
+        figures.append(f"RPE {world['rpe_trans_m']:.4f} m / {world['rpe_rot_deg']:.4f} deg per frame")
+    return f"{line} {', '.join(figures) or 'no figures'}"
 
 
 def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
@@ -495,7 +584,10 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
 
 
 def _plot_label(mode: str, row: dict) -> str:
-    """'imu', or 'imu (diverged: frames 0-42)' for a run that a divergence cut short."""
+    """'imu', 'imu (diverged: frames 0-42)' for a run that a divergence cut short, or 'fused (world 0 of 3:
+    frames 0-42)' for one that restarted (the top view draws world 0, in the ground truth's world)."""
+    if "worlds" in row:
+        return f"{mode} (world 0 of {len(row['worlds'])}: {_frames_kept_text(row['diverged'])})"
     return f"{mode} (diverged: {_frames_kept_text(row['diverged'])})" if "diverged" in row else mode
 
 

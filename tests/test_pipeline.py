@@ -162,6 +162,20 @@ def test_every_mode_cuts_the_networks_pairs_at_the_sequences_imu_gap_rule(seq, g
         assert config is own if mode == "network" else config.imu_gap_s == pytest.approx(rule)
 
 
+def test_network_mode_with_a_given_source_reads_no_graph_config(seq, monkeypatch):
+    """Network mode has no graph, and a given source has its pairs already: no graph YAML is read, and both come
+    back as given (before, the sequence's default config was loaded and thrown away)."""
+    from hybrid_vio import pipeline
+
+    def refuse(path):
+        raise AssertionError(f"read {path}")
+    monkeypatch.setattr(pipeline, "load_graph_config", refuse)
+    given = object()
+    assert pipeline._graph_config_and_source(seq, "network", None, given, None) == (None, given)
+    with pytest.raises(AssertionError, match="read"):  # the fused mode needs the sequence's default
+        pipeline._graph_config_and_source(seq, "fused", None, given, None)
+
+
 def test_blinded_frames_get_no_measurement(synthetic):
     from hybrid_vio.front_end import image_has_content
     seq = load_kitti_odometry(synthetic, "00")
@@ -825,3 +839,58 @@ def test_a_run_in_its_own_world_leaves_the_unaligned_ate_and_horizontal_error_ou
     assert network["stats"]["init"]["used"] == "identity"
     assert network["metrics"]["ate_4dof_m"] is None and network["up_directions"]["estimate"] is None
     assert network["metrics"]["ate_se3_m"] > 0
+
+
+
+def test_compare_with_restarts_scores_world_0_in_its_row_and_each_world_on_its_own_frames(
+        synthetic, seq, graph_cfg, tiny_checkpoint, tmp_path, monkeypatch, capsys):
+    """`compare --restart-on-divergence` (the oracle in place of the network's relative poses, at the bias limit
+    above): the fused run is the one `run_sequence(restart_on_divergence=True)` makes. Its row scores world 0 as a
+    compare without restarts scores the frames before the divergence, and says restarted; report.restarted and the
+    row's worlds name every world of stats.worlds, each world's figures those of its own frames (its SE(3)-aligned
+    ATE from its trajectory file, by hand), world N's files in OUT/00/fused/world_N; the fused average is left
+    out, nothing counts as diverged, and the command exits 0. The same compare without restarts into the same
+    folder exits 2, with the same fused row, and removes the world folders."""
+    from hybrid_vio import reporting
+    real = reporting.run_sequence
+    cfg = _bias_limited(graph_cfg)
+
+    def with_oracle(s, mode, **kwargs):
+        return real(s, mode, **{**kwargs, "model": None, "source": OracleSource(s, 0.03, 0.002, seed=1),
+                                "graph_config": cfg})
+    monkeypatch.setattr(reporting, "run_sequence", with_oracle)
+    out = tmp_path / "compare"
+    args = ["compare", "--data", str(synthetic), "--seqs", "00", "--checkpoint", str(tiny_checkpoint),
+            "--out", str(out), "--no-progress"]
+    assert main(args + ["--restart-on-divergence"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    report = json.loads((out / "compare.json").read_text())
+    fused = report["per_seq"]["00"]["fused"]
+    worlds = fused["worlds"]
+    ran = real(seq, "fused", graph_config=cfg, source=OracleSource(seq, 0.03, 0.002, seed=1),
+               restart_on_divergence=True)
+    assert len(worlds) >= 3 and [{k: w[k] for k in ran.stats["worlds"][0]} for w in worlds] == ran.stats["worlds"]
+    assert report["diverged"] == [] and report["restarted"] == [{"sequence": "00", "mode": "fused", "worlds": worlds}]
+    assert report["fused"]["diverged_on"] == ["00"] and report["fused"]["t_rel_pct"] is None
+    assert fused["diverged"]["frames_kept"] == worlds[0]["frames"][1] + 1
+    assert table[2].split()[3:5] == ["restarted", "-"]
+    assert any(line.startswith(f"sequence 00 fused restarted {len(worlds) - 1} time(s) after a divergence: "
+                               f"world 0 (frames 0-{worlds[0]['frames'][1]}, diverged at frame ")
+               for line in table)
+    for world in worlds:
+        folder = out / "00" / "fused" / ("" if world["world"] == 0 else f"world_{world['world']}")
+        a, b = world["frames"][0], world["frames"][1] + 1
+        positions = np.loadtxt(folder / "trajectory_kitti.txt").reshape(-1, 3, 4)[:, :, 3]
+        assert len(positions) == b - a
+        assert world["ate_se3_m"] == pytest.approx(_se3_aligned_rms(positions, seq.gt.poses[a:b, :3, 3]), rel=1e-6)
+        assert json.loads((folder / "summary.json").read_text())["stats"]["worlds"] == ran.stats["worlds"]
+        assert f"  world {world['world']} ({world['start']} start, frames {a}-{b - 1}): " in "\n".join(table)
+        assert f"ATE {world['ate_se3_m']:.3f} m SE(3)-aligned" in "\n".join(table)
+    assert main(args) == 2  # the same compare without restarts: the fused run ends at world 0's divergence
+    plain = json.loads((out / "compare.json").read_text())
+    assert plain["restarted"] == [] and [d["mode"] for d in plain["diverged"]] == ["fused"]
+    for key in ("t_rel_pct", "ate_m", "hpe_m", "step_error_pct"):
+        assert plain["per_seq"]["00"]["fused"][key] == fused[key], key
+    ended = plain["per_seq"]["00"]["fused"]["diverged"]
+    assert {**ended, "why": None} == {**fused["diverged"], "why": None} and fused["diverged"]["why"] in ended["why"]
+    assert not list((out / "00" / "fused").glob("world_*"))

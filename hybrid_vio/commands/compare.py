@@ -18,6 +18,13 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None, help="folder for trajectories, summaries and plots (without it: the "
                                                "table only)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.add_argument("--restart-on-divergence", action="store_true",
+                   help="the fused runs: when the graph diverges, start again in a new world (auto start) and go "
+                        "on to the sequence's end; the fused row then scores world 0 (the ground-truth start's "
+                        "frames up to the divergence) and is left out of the average, the lines under the table "
+                        "score each world on its own frames (relative and aligned figures), world N's files go to "
+                        "OUT/SEQ/fused/world_N, and the command exits 0 (default: the fused run ends at the "
+                        "divergence, and the command exits 2 once the table is out)")
     p.set_defaults(func=run)
 
 
@@ -28,7 +35,8 @@ def run(args) -> int:
         raise HybridVioError("compare needs --checkpoint (the network of the network and fused modes)")
     out = Path(args.out) if args.out else None
     report = compare(Path(args.data), args.seqs, args.checkpoint, args.graph_config, args.imu_timing, out,
-                     progress=not (args.no_progress or args.json), device=args.device)
+                     progress=not (args.no_progress or args.json), device=args.device,
+                     restart=args.restart_on_divergence)
     if args.json:
         print(json.dumps(report))
     else:

@@ -65,19 +65,9 @@ def run(args) -> int:
             print(f"start: {start['used']} ({start['how']})")
         print(f"written to {world['out_dir']}")
     if "worlds" in summary["stats"]:
+        from hybrid_vio.reporting import restarts_line
         print(restarts_line(summary["stats"]["worlds"]))
     return 0
-
-
-def restarts_line(worlds: list) -> str:
-    """'restarted 1 time(s): world 0 (frames 0-120) diverged at frame 121; world 1 ...' from stats.worlds."""
-    parts = []
-    for w in worlds:
-        frames = f"frames {w['frames'][0]}-{w['frames'][1]}" if w["frames"] else \
-            ("no start" if w["start"] is None else "too few frames to keep")
-        end = "" if w["diverged_at_frame"] is None else f", diverged at frame {w['diverged_at_frame']}"
-        parts.append(f"world {w['world']} ({frames}{end})")
-    return f"restarted {len(worlds) - 1} time(s) after a divergence: {'; '.join(parts)} (summary.json: stats.worlds)"
 
 
 def result_line(summary: dict) -> str:
