@@ -366,7 +366,7 @@ def _restarted_row(entries: list, world_rows: list) -> list:
     """A restarted run's `worlds`: each of `stats.worlds` (start, frames, where it ended) with its `_world_row`
     figures (None for a world that never started)."""
     figures = {r["world"]: r for r in world_rows}
-    none = dict.fromkeys((*WORLD_ROW_METRICS, "segments"))
+    none = {**dict.fromkeys(WORLD_ROW_METRICS), "segments": 0}
     return [{**entry, **figures.get(entry["world"], none)} for entry in entries]
 
 
@@ -499,7 +499,7 @@ def format_compare_table(report: dict) -> str:
         lines.append(f"diverged: {d['why']}; {_kept(d)}, {scored}, left out of the {d['mode']} average")
     for r in report.get("restarted", []):
         lines.append(f"sequence {r['sequence']} {r['mode']} "
-                     + restarts_line(r["worlds"], f"compare.json: per_seq.{r['sequence']}.{r['mode']}.worlds")
+                     + restarts_line(r["worlds"], f"the report's per_seq.{r['sequence']}.{r['mode']}.worlds")
                      + f"; left out of the {r['mode']} average")
         lines += [f"  {_world_figures(w)}" for w in r["worlds"] if w["frames"] is not None]
     if "fusion_noise" in report:
@@ -510,12 +510,14 @@ def format_compare_table(report: dict) -> str:
 
 def restarts_line(worlds: list, where: str = "summary.json: stats.worlds") -> str:
     """'restarted 1 time(s) after a divergence: world 0 (frames 0-120, diverged at frame 121); world 1 (...) (where)'
-    from a run's stats.worlds."""
+    from a run's stats.worlds (a last world whose smoothed estimate ran away at finalize(): 'diverged at the
+    stream's end')."""
     parts = []
     for w in worlds:
         frames = f"frames {w['frames'][0]}-{w['frames'][1]}" if w["frames"] else \
             ("no start" if w["start"] is None else "too few frames to keep")
-        end = "" if w["diverged_at_frame"] is None else f", diverged at frame {w['diverged_at_frame']}"
+        end = "" if w["ended"] is None else (", diverged at the stream's end" if w["diverged_at_frame"] is None
+                                             else f", diverged at frame {w['diverged_at_frame']}")
         parts.append(f"world {w['world']} ({frames}{end})")
     return f"restarted {len(worlds) - 1} time(s) after a divergence: {'; '.join(parts)} ({where})"
 
@@ -584,10 +586,10 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
 
 
 def _plot_label(mode: str, row: dict) -> str:
-    """'imu', 'imu (diverged: frames 0-42)' for a run that a divergence cut short, or 'fused (world 0 of 3:
-    frames 0-42)' for one that restarted (the top view draws world 0, in the ground truth's world)."""
+    """'imu', 'imu (diverged: frames 0-42)' for a run that a divergence cut short, or 'fused (world 0: frames 0-42,
+    restarted)' for one that restarted (the top view draws world 0, in the ground truth's world)."""
     if "worlds" in row:
-        return f"{mode} (world 0 of {len(row['worlds'])}: {_frames_kept_text(row['diverged'])})"
+        return f"{mode} (world 0: {_frames_kept_text(row['diverged'])}, restarted)"
     return f"{mode} (diverged: {_frames_kept_text(row['diverged'])})" if "diverged" in row else mode
 
 

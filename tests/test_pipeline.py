@@ -884,8 +884,9 @@ def test_compare_with_restarts_scores_world_0_in_its_row_and_each_world_on_its_o
         assert len(positions) == b - a
         assert world["ate_se3_m"] == pytest.approx(_se3_aligned_rms(positions, seq.gt.poses[a:b, :3, 3]), rel=1e-6)
         assert json.loads((folder / "summary.json").read_text())["stats"]["worlds"] == ran.stats["worlds"]
-        assert f"  world {world['world']} ({world['start']} start, frames {a}-{b - 1}): " in "\n".join(table)
-        assert f"ATE {world['ate_se3_m']:.3f} m SE(3)-aligned" in "\n".join(table)
+        line = next(x for x in table if x.startswith(f"  world {world['world']} ({world['start']} start, frames "
+                                                     f"{a}-{b - 1}): "))
+        assert f"ATE {world['ate_se3_m']:.3f} m SE(3)-aligned" in line
     assert main(args) == 2  # the same compare without restarts: the fused run ends at world 0's divergence
     plain = json.loads((out / "compare.json").read_text())
     assert plain["restarted"] == [] and [d["mode"] for d in plain["diverged"]] == ["fused"]

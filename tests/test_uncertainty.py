@@ -71,6 +71,27 @@ def test_the_compare_table_prints_the_step_errors_and_the_share_with_its_interva
     assert rows["09"].split()[-4:] == ["-", "-", "95.0%", "-"]  # no step error (a report made before it existed)
 
 
+def test_a_restarted_runs_lines_say_where_each_world_ended_and_give_its_own_figures():
+    """`restarts_line` names each world's frames and end: a frame, the stream's end (a smoothed estimate that ran
+    away at finalize(): no frame), or none; `_world_figures` gives t_rel / r_rel only with 100-m segments."""
+    from hybrid_vio.reporting import _world_figures, restarts_line
+    worlds = [{"world": 0, "start": "known", "frames": [0, 120], "diverged_at_frame": 121, "ended": "ran away"},
+              {"world": 1, "start": None, "frames": None, "diverged_at_frame": None, "ended": None},
+              {"world": 2, "start": "moving", "frames": None, "diverged_at_frame": 140, "ended": "ran away"},
+              {"world": 3, "start": "moving", "frames": [150, 400], "diverged_at_frame": None, "ended": "ran away"}]
+    assert restarts_line(worlds, "here") == (
+        "restarted 3 time(s) after a divergence: world 0 (frames 0-120, diverged at frame 121); world 1 (no start); "
+        "world 2 (too few frames to keep, diverged at frame 140); world 3 (frames 150-400, diverged at the stream's "
+        "end) (here)")
+    figures = {"t_rel_pct": 1.234, "r_rel_deg_per_100m": 0.5, "ate_se3_m": 0.0123, "rpe_trans_m": 0.01,
+               "rpe_rot_deg": 0.002}
+    assert _world_figures({**worlds[3], **figures, "segments": 4}) == (
+        "world 3 (moving start, frames 150-400): t_rel 1.23 %, r_rel 0.500 deg/100 m, ATE 0.012 m SE(3)-aligned, "
+        "RPE 0.0100 m / 0.0020 deg per frame")
+    assert _world_figures({**worlds[3], **figures, "segments": 0}).startswith(
+        "world 3 (moving start, frames 150-400): ATE 0.012 m")
+
+
 def test_the_compare_table_marks_a_run_that_diverged_and_leaves_its_figures_out():
     """A diverged row's figures score fewer frames than the others': the table prints 'diverged' and '-' where they
     would stand (the fused ATE too), and one line below says where and why."""

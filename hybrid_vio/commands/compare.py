@@ -23,8 +23,10 @@ def register(subparsers) -> None:
                         "on to the sequence's end; the fused row then scores world 0 (the ground-truth start's "
                         "frames up to the divergence) and is left out of the average, the lines under the table "
                         "score each world on its own frames (relative and aligned figures), world N's files go to "
-                        "OUT/SEQ/fused/world_N, and the command exits 0 (default: the fused run ends at the "
-                        "divergence, and the command exits 2 once the table is out)")
+                        "OUT/SEQ/fused/world_N, and such a run does not fail the command; one that ends without "
+                        "a restart fails it as before, as run's does (world 0 diverging at the stream's end, or no "
+                        "world keeping 3 estimates) (default: the fused run ends at the divergence, and the command "
+                        "exits 2 once the table is out)")
     p.set_defaults(func=run)
 
 
