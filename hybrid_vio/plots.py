@@ -38,12 +38,14 @@ def save_figure(fig, path: str | Path) -> None:
         handle.write(buffer.getvalue())
 
 
-def plot_top_view(ax, trajectories: dict[str, Trajectory], vertical_axis: int) -> None:
-    """Draw each trajectory's positions on the plane normal to vertical_axis (1: KITTI camera y-down world)."""
+def plot_top_view(ax, trajectories: dict[str, Trajectory], vertical_axis: int, colors: dict | None = None) -> None:
+    """Draw each trajectory's positions on the plane normal to vertical_axis (1: KITTI camera y-down world); colors:
+    {label: matplotlib colour} (default: the colour cycle)."""
     a, b = [i for i in range(3) if i != vertical_axis]
     names = "xyz"
     for label, traj in trajectories.items():
-        style = {"color": "black", "linewidth": 2.0} if label.lower().startswith("ground") else {"linewidth": 1.2}
+        style = {"color": "black", "linewidth": 2.0} if label.lower().startswith("ground") else \
+            {"linewidth": 1.2, "color": (colors or {}).get(label)}
         ax.plot(traj.positions[:, a], traj.positions[:, b], label=label, **style)
     ax.set_xlabel(f"{names[a]} [m]")
     ax.set_ylabel(f"{names[b]} [m]")
@@ -52,11 +54,12 @@ def plot_top_view(ax, trajectories: dict[str, Trajectory], vertical_axis: int) -
     ax.grid(True, alpha=0.3)
 
 
-def plot_errors_per_length(ax_t, ax_r, per_length: dict[str, dict], label: str) -> None:
-    """per_length: {length_m: {"t_rel_pct", "r_rel_deg_per_100m"}} (KittiSegmentErrors.per_length())."""
+def plot_errors_per_length(ax_t, ax_r, per_length: dict[str, dict], label: str, color=None) -> None:
+    """per_length: {length_m: {"t_rel_pct", "r_rel_deg_per_100m"}} (KittiSegmentErrors.per_length()); color: a
+    matplotlib colour (default: the colour cycle's next)."""
     lengths = sorted(float(k) for k in per_length)
-    ax_t.plot(lengths, [per_length[_key(per_length, L)]["t_rel_pct"] for L in lengths], "o-", label=label)
-    ax_r.plot(lengths, [per_length[_key(per_length, L)]["r_rel_deg_per_100m"] for L in lengths], "o-", label=label)
+    for ax, key in ((ax_t, "t_rel_pct"), (ax_r, "r_rel_deg_per_100m")):
+        ax.plot(lengths, [per_length[_key(per_length, L)][key] for L in lengths], "o-", label=label, color=color)
     ax_t.set_xlabel("segment length [m]")
     ax_t.set_ylabel("translation error [%]")
     ax_r.set_xlabel("segment length [m]")
@@ -78,10 +81,11 @@ def evaluation_figure(path: str | Path, gt: Trajectory, estimates: dict[str, Tra
     """Top view of truth and estimates, and devkit error per segment length of each estimate."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(16, 5))
-    plot_top_view(axes[0], {"ground truth": gt, **estimates}, vertical_axis)
+    colors = {label: f"C{i}" for i, label in enumerate(estimates)}  # the same in every panel
+    plot_top_view(axes[0], {"ground truth": gt, **estimates}, vertical_axis, colors)
     for label, errors in per_length.items():
         if errors:
-            plot_errors_per_length(axes[1], axes[2], errors, label)
+            plot_errors_per_length(axes[1], axes[2], errors, label, colors.get(label))
     if title:
         fig.suptitle(title)
     save_figure(fig, path)

@@ -542,14 +542,16 @@ def write_compare_plots(out: Path, runs: dict, per_seq: dict) -> list[str]:
     from hybrid_vio.uncertainty import K_SIGMAS, consistency
     plt = _pyplot()
     written = []
+    colors = {mode: f"C{i}" for i, mode in enumerate(MODES)}  # a mode's colour in every panel, whatever is missing
     for name, (seq, results) in runs.items():
         fig, axes = plt.subplots(1, 3, figsize=(17, 5))
-        plot_top_view(axes[0], {"ground truth": seq.gt, **{_plot_label(m, per_seq[name][m]): r.trajectory
-                                                           for m, r in results.items()}}, vertical_axis(seq))
+        labels = {m: _plot_label(m, per_seq[name][m]) for m in results}
+        plot_top_view(axes[0], {"ground truth": seq.gt, **{labels[m]: r.trajectory for m, r in results.items()}},
+                      vertical_axis(seq), colors={labels[m]: colors[m] for m in results})
         axes[0].set_title(f"sequence {name}: top view")
         for mode in MODES:
             if per_seq[name][mode]["per_length"]:
-                plot_errors_per_length(axes[1], axes[2], per_seq[name][mode]["per_length"], mode)
+                plot_errors_per_length(axes[1], axes[2], per_seq[name][mode]["per_length"], mode, colors[mode])
         axes[1].set_title("translation error vs segment length")
         axes[2].set_title("rotation error vs segment length")
         path = out / f"{name}_trajectories.png"

@@ -859,10 +859,17 @@ def test_compare_with_restarts_scores_world_0_in_its_row_and_each_world_on_its_o
         return real(s, mode, **{**kwargs, "model": None, "source": OracleSource(s, 0.03, 0.002, seed=1),
                                 "graph_config": cfg})
     monkeypatch.setattr(reporting, "run_sequence", with_oracle)
+    from hybrid_vio import plots
+    figures, save = [], plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: (figures.append(fig), save(fig, path)))
     out = tmp_path / "compare"
     args = ["compare", "--data", str(synthetic), "--seqs", "00", "--checkpoint", str(tiny_checkpoint),
             "--out", str(out), "--no-progress"]
     assert main(args + ["--restart-on-divergence"]) == 0
+    top, per_length = figures[0].axes[:2]  # the fused run has no error-per-length curve: imu keeps its colour
+    colour = {line.get_label(): line.get_color() for line in top.lines}
+    assert "fused (world 0: frames 0-" in " ".join(colour) and colour["imu"] == \
+        {line.get_label(): line.get_color() for line in per_length.lines}["imu"]
     table = capsys.readouterr().out.splitlines()
     report = json.loads((out / "compare.json").read_text())
     fused = report["per_seq"]["00"]["fused"]
