@@ -5,8 +5,9 @@ The datasets are made cheaply from a small KITTI-layout source (default data/syn
 sequences repeated under new names through symbolic links, so a dataset of any size costs no disk. Sizes are given
 in multiples of the CPU-scale training set (configs/synthetic/default_train.yaml: 96 sequences, 38,496 frames);
 the default 1 2 4 trains on 1x, 2x and 4x that many frames. Each run is a fresh process training
-configs/model/ema_vio_cpu.yaml with batch 16 for --steps steps, no validation, one torch thread; its peak resident
-memory (ru_maxrss) is printed with the dataset's frames and the bytes its prepared images would take in memory.
+configs/model/ema_vio_cpu.yaml with batch 16 for --steps steps, no validation, one thread for torch and BLAS; its
+peak resident memory (ru_maxrss) is printed with the dataset's frames and the bytes its prepared images would take
+in memory.
 
     python benchmarks/train_memory.py [--source data/synthetic/val] [--sizes 1 2 4] [--cached-sizes 1 2] [--steps 20]
 """
@@ -64,7 +65,9 @@ def run(work: Path, data: Path, names: list[str], cache: bool, steps: int) -> in
     config = work / f"train_{len(names)}_{cache}.yaml"
     config.write_text(yaml.safe_dump(cfg))
     out = work / f"run_{len(names)}_{cache}"
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    from hybrid_vio.threads import ENV_VARS
+    # every BLAS / OpenMP variable: an OPENBLAS_NUM_THREADS of the caller's would win over OMP_NUM_THREADS alone
+    env = {**os.environ, "PYTHONPATH": str(REPO), **dict.fromkeys(ENV_VARS, "1")}
     done = subprocess.run([sys.executable, "-c", CHILD, str(config), str(data), str(out), str(steps)], env=env,
                           check=True, capture_output=True, text=True, cwd=REPO)
     return json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_kb"]
