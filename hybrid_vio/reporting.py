@@ -202,7 +202,7 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
         write_run_without_result(out, seq, mode, diverged_without_result(seq, result))
         raise GraphDiverged(f"{result.what}; no frames kept ({out / 'summary.json'}: stats.diverged)",
                             frame=result.frame)
-    summary = _score_and_write(out, seq, model, result)
+    summary = _score_and_write(out, seq, result, _fusion_noise_of(model, result))
     diverged = result.stats.get("diverged")
     if diverged is not None:  # what came before is written, and the run still fails
         first = result.stats["init"]["frames_before_start"]
@@ -212,15 +212,21 @@ def run_and_write(data: Path, seq_name, mode, checkpoint, graph_config, imu_timi
     return {**summary, "out_dir": str(out)}
 
 
-def _score_and_write(out: Path, seq, model, result: RunResult) -> dict:
-    """`run`'s summary of result, scored on the frames it covers (with the fusion noise model in fused mode), and
-    its files in out (`write_run`)."""
+def _score_and_write(out: Path | None, seq, result: RunResult, fusion_noise: dict | None = None) -> dict:
+    """The summary of result, scored on the frames it covers (with fusion_noise, the fused mode's model, where
+    given), and its files in out (`write_run`; none without out)."""
     scored = frames_estimated(seq, result)
     summary = summarize(scored, result)
-    if result.mode == "fused":
-        summary["fusion_noise"] = for_network(model).to_dict()
-    write_run(out, scored, result, summary)
+    if fusion_noise is not None:
+        summary["fusion_noise"] = fusion_noise
+    if out is not None:
+        write_run(out, scored, result, summary)
     return summary
+
+
+def _fusion_noise_of(model, result: RunResult) -> dict | None:
+    """What `run` writes of the fusion noise model into a fused run's summary (None in the other modes)."""
+    return for_network(model).to_dict() if result.mode == "fused" else None
 
 
 def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
@@ -233,7 +239,8 @@ def _write_worlds(out: Path, seq, model, result: RunResult) -> dict:
     for world, outcome in world_outcomes(result):
         folder = world_folder(out, world)
         if isinstance(outcome, RunResult):
-            summaries.append({**_score_and_write(folder, seq, model, outcome), "out_dir": str(folder)})
+            summaries.append({**_score_and_write(folder, seq, outcome, _fusion_noise_of(model, outcome)),
+                              "out_dir": str(folder)})
         else:
             write_run_without_result(folder, seq, result.mode, diverged_without_result(seq, outcome),
                                      {"world": world, "worlds": result.stats["worlds"]})
@@ -317,7 +324,7 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None, r
         folder = out / seq.name / mode if out is not None else None
         restarted = isinstance(outcome, RunResult) and "worlds" in outcome.stats
         worlds = world_outcomes(outcome) if restarted else [(0, outcome)]
-        world_rows = []
+        figures = {}  # world -> its `_world_row` (a run that restarted)
         for world, world_outcome in worlds:
             where = world_folder(folder, world) if folder is not None else None
             row, summary = _compare_row(seq, mode, world_outcome, where,
@@ -326,9 +333,10 @@ def _compare_modes(seq, model, graph_config, progress: bool, out: Path | None, r
                 rows[mode] = row
                 if summary is not None:
                     summaries[mode], results[mode] = summary, world_outcome
-            world_rows.append(_world_row(world, row, summary))
+            if restarted:
+                figures[world] = _world_row(row, summary)
         if restarted:
-            rows[mode]["worlds"] = _restarted_row(outcome.stats["worlds"], world_rows)
+            rows[mode]["worlds"] = _restarted_row(outcome.stats["worlds"], figures)
         if folder is not None:
             _remove_other_worlds(folder, {world for world, _ in worlds})
     rows["network_covariance"] = summaries.get("network", {}).get("network_covariance")
@@ -345,29 +353,25 @@ def _compare_row(seq, mode: str, outcome: RunResult | GraphDiverged, folder: Pat
         if folder is not None:
             write_run_without_result(folder, seq, mode, diverged, stats)
         return _row_without_result(diverged), None
-    scored = frames_estimated(seq, outcome)
-    summary = summarize(scored, outcome)
-    if folder is not None:
-        write_run(folder, scored, outcome, summary)
+    summary = _score_and_write(folder, seq, outcome)
     return _row(summary), summary
 
 
 WORLD_ROW_METRICS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_se3_m", "ate_4dof_m", "rpe_trans_m", "rpe_rot_deg")
 
 
-def _world_row(world: int, row: dict, summary: dict | None) -> dict:
-    """What a restarted run's `worlds` list holds of one world: its metrics on its own frames (`WORLD_ROW_METRICS`,
-    which need no common world: relative or aligned), None for one that kept no frames."""
+def _world_row(row: dict, summary: dict | None) -> dict:
+    """What a restarted run's `worlds` list holds of one world's row and summary: its metrics on its own frames
+    (`WORLD_ROW_METRICS`, which need no common world: relative or aligned), None for one that kept no frames."""
     metrics = (summary or {}).get("metrics") or {}
-    return {"world": world, **{k: metrics.get(k) for k in WORLD_ROW_METRICS}, "segments": row["segments"]}
+    return {**{k: metrics.get(k) for k in WORLD_ROW_METRICS}, "segments": row["segments"]}
 
 
-def _restarted_row(entries: list, world_rows: list) -> list:
-    """A restarted run's `worlds`: each of `stats.worlds` (start, frames, where it ended) with its `_world_row`
-    figures (None for a world that never started)."""
-    figures = {r["world"]: r for r in world_rows}
-    none = {**dict.fromkeys(WORLD_ROW_METRICS), "segments": 0}
-    return [{**entry, **figures.get(entry["world"], none)} for entry in entries]
+def _restarted_row(entries: list, figures: dict) -> list:
+    """A restarted run's `worlds`: each of `stats.worlds` (start, frames, where it ended) with its figures
+    ({world: `_world_row`}; a world that never started gets those of one that kept no frames)."""
+    no_figures = _world_row({"segments": 0}, None)
+    return [{**entry, **figures.get(entry["world"], no_figures)} for entry in entries]
 
 
 def _run_or_divergence(seq, mode: str, model, graph_config, progress: bool, init=None, restart: bool = False
